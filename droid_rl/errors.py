@@ -1,0 +1,17 @@
+"""droid-rl's own error types, raised at the boundary of the public API."""
+
+
+class DroidInputError(ValueError):
+    """Bad input to droid-rl: the message names the field and the expected form."""
+
+
+class DemonstrationError(DroidInputError):
+    """Demonstration data that does not follow the schema of ``docs/schema.md``."""
+
+
+class CheckpointError(DroidInputError):
+    """A checkpoint or saved model that is missing, corrupt or of the wrong form."""
+
+
+class ConfigError(DroidInputError):
+    """A configuration value (method name, hyperparameter, recipe flag) out of its allowed set."""
