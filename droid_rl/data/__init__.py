@@ -1,0 +1,16 @@
+"""Offline heterogeneous demonstrations: schema validation, splitting, replay buffers, storage."""
+
+from droid_rl.data.buffer import BalancedSampler, make_replay_buffer
+from droid_rl.data.demonstrations import demonstrator_count, make_demonstrations
+from droid_rl.data.io import load_demonstrations, save_demonstrations
+from droid_rl.data.split import split_by_episode
+
+__all__ = [
+    "BalancedSampler",
+    "demonstrator_count",
+    "load_demonstrations",
+    "make_demonstrations",
+    "make_replay_buffer",
+    "save_demonstrations",
+    "split_by_episode",
+]

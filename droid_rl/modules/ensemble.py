@@ -1,0 +1,88 @@
+"""An MLP with stacked weights for ``E`` members, evaluated in one batched computation.
+
+Each sample of a batch is routed to its own member (its demonstrator) by gathering that member's
+weight matrices and running one batched matmul (``torch.baddbmm``). The arithmetic per step is that
+of a single MLP whatever ``E`` is, which is what lets DROID keep one strategy network per
+demonstrator without a Python loop over demonstrators.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+from torch import nn
+
+__all__ = ["EnsembleLinear", "EnsembleMLP"]
+
+
+class EnsembleLinear(nn.Module):
+    """``E`` independent linear layers with weights stacked as ``[E, in, out]``.
+
+    Initialised like :class:`torch.nn.Linear` (uniform in ``±1/sqrt(in)``), member by member.
+    """
+
+    def __init__(self, n_members: int, in_features: int, out_features: int) -> None:
+        super().__init__()
+        self.n_members, self.in_features, self.out_features = n_members, in_features, out_features
+        self.weight = nn.Parameter(torch.empty(n_members, in_features, out_features))
+        self.bias = nn.Parameter(torch.empty(n_members, out_features))
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        bound = 1.0 / math.sqrt(self.in_features)
+        nn.init.uniform_(self.weight, -bound, bound)
+        nn.init.uniform_(self.bias, -bound, bound)
+
+    def forward(self, x: torch.Tensor, member: torch.Tensor | None = None) -> torch.Tensor:
+        """Apply each sample's member.
+
+        Args:
+            x: ``[B, M, in]`` (``M`` rows per sample, e.g. one per action for per-action features).
+            member: ``[B]`` int64 member index per sample; ``None`` (or a one-member layer) applies
+                member 0 to every sample.
+
+        Returns:
+            ``[B, M, out]``.
+        """
+        if member is None or self.n_members == 1:
+            return torch.matmul(x, self.weight[0]) + self.bias[0]
+        return torch.baddbmm(self.bias[member].unsqueeze(1), x, self.weight[member])
+
+    def extra_repr(self) -> str:
+        return f"n_members={self.n_members}, in_features={self.in_features}, out_features={self.out_features}"
+
+
+class EnsembleMLP(nn.Module):
+    """An MLP of :class:`EnsembleLinear` layers with GELU between them (SPEC §3: 2 x 64, GELU).
+
+    Args:
+        n_members: number of members ``E`` (1 gives an ordinary MLP).
+        in_features: input width.
+        out_features: output width.
+        hidden: widths of the hidden layers.
+    """
+
+    def __init__(
+        self,
+        n_members: int,
+        in_features: int,
+        out_features: int,
+        hidden: Sequence[int] = (64, 64),
+    ) -> None:
+        super().__init__()
+        widths = [in_features, *hidden, out_features]
+        self.layers = nn.ModuleList(
+            EnsembleLinear(n_members, a, b) for a, b in zip(widths[:-1], widths[1:])
+        )
+        self.activation = nn.GELU()
+        self.n_members = n_members
+
+    def forward(self, x: torch.Tensor, member: torch.Tensor | None = None) -> torch.Tensor:
+        """``x``: ``[B, M, in]``, ``member``: ``[B]`` or ``None`` -> ``[B, M, out]``."""
+        for i, layer in enumerate(self.layers):
+            x = layer(x, member)
+            if i < len(self.layers) - 1:
+                x = self.activation(x)
+        return x

@@ -1,0 +1,236 @@
+"""Reward encoders and Q networks that score every action, with the task + strategy decomposition.
+
+Input side (pluggable, SPEC §5.2):
+
+- *vector* input: ``observation [B, obs_dim]`` -> an MLP with ``n_actions * k`` outputs
+  (CartPole);
+- *per-action features*: ``observation [B, obs_dim]`` and ``action_features [B, A, F]`` -> the same
+  MLP applied to ``[observation, features(s, a)]`` for all ``A`` actions at once, ``k`` outputs per
+  action (Mars, ``A = 4096``); the weights are shared across actions, so the network carries over to
+  unseen terrain.
+
+Decomposition (SPEC §3), for demonstrator ``i``::
+
+    mu_i = mu_task + mu_strat_i,   sigma_i^2 = sigma_task^2 + sigma_strat_i^2,   Q_i = Q_task + Q_strat_i
+
+A head without a task part is either one network on pooled data (``n_members = 1``, AVRIL Batch) or
+an independent network per demonstrator (AVRIL Single).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from tensordict.nn import TensorDictModule
+from torch import nn
+
+from droid_rl.modules.ensemble import EnsembleMLP
+
+__all__ = [
+    "LOG_STD_BOUND",
+    "PerActionNet",
+    "RewardHead",
+    "QHead",
+    "reward_module",
+    "value_module",
+]
+
+# log sigma is squashed to (-5, 5): sigma^-2 <= e^10 keeps the Bellman likelihood and the KL finite
+# in float32, while log sigma = 0 (the N(0, 1) prior, Enhancement 1) sits in the linear middle.
+LOG_STD_BOUND = 5.0
+
+
+def _buffer(value: torch.Tensor | None, size: int, fill: float) -> torch.Tensor:
+    if value is None:
+        return torch.full((size,), fill)
+    value = torch.as_tensor(value, dtype=torch.float32).flatten()
+    if value.numel() != size:
+        raise ValueError(f"normaliser: expected {size} values, got {value.numel()}")
+    return value.clone()
+
+
+class PerActionNet(nn.Module):
+    """An (ensemble) MLP giving ``k`` numbers for every action of a state.
+
+    Inputs are standardised with fixed ``loc``/``scale`` buffers (set them from the training data;
+    they travel with the state dict).
+
+    Args:
+        n_members: ensemble size ``E``; sample ``b`` uses member ``member[b]``.
+        obs_dim: observation width ``d``.
+        n_actions: number of actions ``A``.
+        n_outputs: numbers per action ``k``.
+        feature_dim: ``F`` for per-action-feature input; ``None`` for vector input.
+        hidden: hidden widths.
+        obs_loc, obs_scale: ``[d]`` standardisation of observations.
+        feature_loc, feature_scale: ``[F]`` standardisation of the per-action features.
+    """
+
+    def __init__(
+        self,
+        n_members: int,
+        obs_dim: int,
+        n_actions: int,
+        n_outputs: int,
+        *,
+        feature_dim: int | None = None,
+        hidden: Sequence[int] = (64, 64),
+        obs_loc: torch.Tensor | None = None,
+        obs_scale: torch.Tensor | None = None,
+        feature_loc: torch.Tensor | None = None,
+        feature_scale: torch.Tensor | None = None,
+    ) -> None:
+        super().__init__()
+        self.n_members, self.obs_dim, self.n_actions = n_members, obs_dim, n_actions
+        self.n_outputs, self.feature_dim = n_outputs, feature_dim
+        self.register_buffer("obs_loc", _buffer(obs_loc, obs_dim, 0.0))
+        self.register_buffer("obs_scale", _buffer(obs_scale, obs_dim, 1.0))
+        if feature_dim is None:
+            self.mlp = EnsembleMLP(n_members, obs_dim, n_actions * n_outputs, hidden)
+        else:
+            self.register_buffer("feature_loc", _buffer(feature_loc, feature_dim, 0.0))
+            self.register_buffer("feature_scale", _buffer(feature_scale, feature_dim, 1.0))
+            self.mlp = EnsembleMLP(n_members, obs_dim + feature_dim, n_outputs, hidden)
+
+    def forward(
+        self,
+        observation: torch.Tensor,
+        member: torch.Tensor | None = None,
+        action_features: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """``observation [B, d]``, ``member [B]``, ``action_features [B, A, F]`` -> ``[B, A, k]``."""
+        obs = (observation - self.obs_loc) / self.obs_scale
+        if self.feature_dim is None:
+            out = self.mlp(obs.unsqueeze(-2), member)  # [B, 1, A*k]
+            return out.reshape(*obs.shape[:-1], self.n_actions, self.n_outputs)
+        if action_features is None:
+            raise ValueError("action_features: required by a per-action-feature network")
+        feats = (action_features - self.feature_loc) / self.feature_scale
+        obs = obs.unsqueeze(-2).expand(*feats.shape[:-1], self.obs_dim)
+        return self.mlp(torch.cat([obs, feats], dim=-1), member)
+
+
+class RewardHead(nn.Module):
+    """Gaussian reward posterior ``q(R(s, a)) = N(mu, sigma^2)`` for every action.
+
+    Args:
+        members: a :class:`PerActionNet` with ``k = 2`` (mean, raw log-std) and one member per
+            demonstrator (or one member for a pooled model). With a task part it is the strategy
+            part; without one it is each demonstrator's whole reward.
+        task: an optional one-member :class:`PerActionNet` with ``k = 2``: the shared task part
+            (reward distillation). ``None``: no decomposition.
+    """
+
+    def __init__(self, members: nn.Module, task: nn.Module | None = None) -> None:
+        super().__init__()
+        self.members, self.task = members, task
+
+    @property
+    def distilled(self) -> bool:
+        return self.task is not None
+
+    @staticmethod
+    def _gaussian(raw: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return raw[..., 0], LOG_STD_BOUND * torch.tanh(raw[..., 1] / LOG_STD_BOUND)
+
+    def task_part(self, observation: torch.Tensor, action_features: torch.Tensor | None = None):
+        """``(mu_task, log_sigma_task)``, each ``[B, A]`` (requires a task part)."""
+        return self._gaussian(self.task(observation, None, action_features))
+
+    def forward(
+        self,
+        observation: torch.Tensor,
+        demonstrator: torch.Tensor,
+        action_features: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, ...]:
+        """Returns ``(mean, log_std)`` — plus ``strategy_mean`` when distilled — each ``[B, A]``."""
+        mean, log_std = self._gaussian(self.members(observation, demonstrator, action_features))
+        if self.task is None:
+            return mean, log_std
+        task_mean, task_log_std = self.task_part(observation, action_features)
+        # sigma^2 = sigma_task^2 + sigma_strat^2, in log space for stability
+        total_log_std = 0.5 * torch.logaddexp(2 * task_log_std, 2 * log_std)
+        return task_mean + mean, total_log_std, mean
+
+
+class QHead(nn.Module):
+    """Q values ``Q_i(s, .)`` for every action; ``softmax(Q_i)`` is demonstrator ``i``'s policy.
+
+    Args:
+        members: a :class:`PerActionNet` with ``k = 1``, one member per demonstrator (or one): the
+            strategy part with a task part, each demonstrator's whole Q network without one.
+        task: an optional one-member :class:`PerActionNet` with ``k = 1``: the shared task part
+            (policy distillation).
+    """
+
+    def __init__(self, members: nn.Module, task: nn.Module | None = None) -> None:
+        super().__init__()
+        self.members, self.task = members, task
+
+    @property
+    def distilled(self) -> bool:
+        return self.task is not None
+
+    def task_part(self, observation: torch.Tensor, action_features: torch.Tensor | None = None):
+        """``Q_task [B, A]`` (requires a task part)."""
+        return self.task(observation, None, action_features)[..., 0]
+
+    def forward(
+        self,
+        observation: torch.Tensor,
+        demonstrator: torch.Tensor,
+        action_features: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, ...]:
+        """Returns ``(action_value,)`` — plus ``strategy_value`` when distilled — each ``[B, A]``."""
+        q = self.members(observation, demonstrator, action_features)[..., 0]
+        if self.task is None:
+            return (q,)
+        return self.task_part(observation, action_features) + q, q
+
+
+def _in_keys(features: bool, observation_key, demonstrator_key, features_key) -> list:
+    keys = [observation_key, demonstrator_key]
+    return keys + [features_key] if features else keys
+
+
+def reward_module(
+    head: RewardHead,
+    *,
+    observation_key="observation",
+    demonstrator_key="demonstrator",
+    features_key="action_features",
+    out_prefix: str = "reward",
+) -> TensorDictModule:
+    """Wrap a :class:`RewardHead` as a TensorDictModule.
+
+    Writes ``reward_mean`` and ``reward_log_std`` (``[B, A]``), and ``reward_strategy_mean`` when the
+    head is distilled.
+    """
+    features = getattr(head.members, "feature_dim", None) is not None
+    out = [f"{out_prefix}_mean", f"{out_prefix}_log_std"]
+    if head.distilled:
+        out.append(f"{out_prefix}_strategy_mean")
+    return TensorDictModule(
+        head, in_keys=_in_keys(features, observation_key, demonstrator_key, features_key), out_keys=out
+    )
+
+
+def value_module(
+    head: QHead,
+    *,
+    observation_key="observation",
+    demonstrator_key="demonstrator",
+    features_key="action_features",
+    out_key: str = "action_value",
+) -> TensorDictModule:
+    """Wrap a :class:`QHead` as a TensorDictModule.
+
+    Writes ``action_value`` (``[B, A]``, TorchRL's key for Q values) and ``action_value_strategy``
+    when the head is distilled.
+    """
+    features = getattr(head.members, "feature_dim", None) is not None
+    out = [out_key] + ([f"{out_key}_strategy"] if head.distilled else [])
+    return TensorDictModule(
+        head, in_keys=_in_keys(features, observation_key, demonstrator_key, features_key), out_keys=out
+    )

@@ -1,0 +1,103 @@
+"""DROID: AVRIL per demonstrator with reward and policy distillation (SPEC §3).
+
+Each transition is scored with its own demonstrator's ``(mu_i, sigma_i, Q_i)`` — the networks route
+every sample to its demonstrator — in the AVRIL loss, plus two regularisers that push what the
+demonstrators share into the task parts::
+
+    loss_reward_distillation = alpha * mean(mu_strat_i(s, .)^2)    alpha = 0.01 (MSRD, DROID)
+    loss_policy_distillation = beta  * mean(Q_strat_i(s, .)^2)     beta  = 0.001 (DROID)
+
+The means run over the batch and over *every* action at the demonstrated states: the strategy part
+should stay small wherever the data speaks, not only at the demonstrated action. A regulariser is
+present exactly when its network has a task part (a distilled head writes a ``*_strategy`` entry).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModule
+from tensordict.utils import NestedKey
+
+from droid_rl.errors import ConfigError
+from droid_rl.objectives.avril import AVRILLoss
+
+__all__ = ["DROIDLoss"]
+
+
+class DROIDLoss(AVRILLoss):
+    """AVRIL with per-demonstrator task + strategy decomposition and distillation regularisers.
+
+    Args:
+        reward_network, value_network: as for :class:`AVRILLoss`; a distilled network also writes
+            its strategy part (``reward_strategy_mean`` / ``action_value_strategy``, ``[B, A]``).
+
+    Keyword Args:
+        alpha: weight of the strategy-reward regulariser (reward distillation).
+        beta: weight of the strategy-Q regulariser (policy distillation).
+        **avril_kwargs: the switches of :class:`AVRILLoss` (``kl_all_actions``, ``enhancement_2``, ...).
+
+    Output: the entries of :class:`AVRILLoss`, plus ``loss_reward_distillation`` and/or
+    ``loss_policy_distillation`` for the distilled parts.
+    """
+
+    @dataclass
+    class _AcceptedKeys(AVRILLoss._AcceptedKeys):
+        """AVRIL's keys plus the strategy parts written by distilled networks.
+
+        Attributes:
+            reward_strategy_mean: ``mu_strat_i(s, .)`` written by a distilled reward network.
+            action_value_strategy: ``Q_strat_i(s, .)`` written by a distilled value network.
+        """
+
+        reward_strategy_mean: NestedKey = "reward_strategy_mean"
+        action_value_strategy: NestedKey = "action_value_strategy"
+
+    tensor_keys: _AcceptedKeys
+    default_keys = _AcceptedKeys
+
+    def __init__(
+        self,
+        reward_network: TensorDictModule,
+        value_network: TensorDictModule,
+        *,
+        alpha: float = 0.01,
+        beta: float = 0.001,
+        **avril_kwargs,
+    ) -> None:
+        super().__init__(reward_network, value_network, **avril_kwargs)
+        if alpha < 0 or beta < 0:
+            raise ConfigError(f"alpha, beta: expected non-negative weights, got {alpha!r}, {beta!r}")
+        self.alpha, self.beta = float(alpha), float(beta)
+
+    @property
+    def reward_distillation(self) -> bool:
+        return self.tensor_keys.reward_strategy_mean in self.reward_network.out_keys
+
+    @property
+    def policy_distillation(self) -> bool:
+        return self.tensor_keys.action_value_strategy in self.value_network.out_keys
+
+    @property
+    def out_keys(self) -> list[str]:
+        keys = list(AVRILLoss.out_keys)
+        if self.reward_distillation:
+            keys.append("loss_reward_distillation")
+        if self.policy_distillation:
+            keys.append("loss_policy_distillation")
+        return keys
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        """The DROID loss on a batch of demonstrated transitions (batch ``[B]``)."""
+        td, nxt = self._evaluate(tensordict)
+        losses, diagnostics = self._avril_terms(td, nxt)
+        if self.reward_distillation:
+            losses["reward_distillation"] = (
+                self.alpha * td.get(self.tensor_keys.reward_strategy_mean).pow(2).mean(-1)
+            )
+        if self.policy_distillation:
+            losses["policy_distillation"] = (
+                self.beta * td.get(self.tensor_keys.action_value_strategy).pow(2).mean(-1)
+            )
+        return self._output(losses, diagnostics)
