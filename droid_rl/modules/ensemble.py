@@ -1,9 +1,15 @@
 """An MLP with stacked weights for ``E`` members, evaluated in one batched computation.
 
-Each sample of a batch is routed to its own member (its demonstrator) by gathering that member's
-weight matrices and running one batched matmul (``torch.baddbmm``). The arithmetic per step is that
-of a single MLP whatever ``E`` is, which is what lets DROID keep one strategy network per
-demonstrator without a Python loop over demonstrators.
+Each sample of a batch is routed to its own member (its demonstrator) without a Python loop over
+members, in one of two ways, both costing about the arithmetic of a single MLP whatever ``E`` is:
+
+- *grouped* (few rows per sample, e.g. CartPole's one observation): samples are sorted by member
+  into a zero-padded ``[E, capacity, in]`` block and every layer is one ``torch.baddbmm`` against
+  the stacked ``[E, in, out]`` weights. Weights are read once; the padding costs at most the
+  imbalance of the batch.
+- *gathered* (many rows per sample, e.g. Mars' 4096 per-action feature rows): each sample gathers
+  its member's weights (``[B, in, out]``, small next to ``[B, 4096, in]`` activations) and runs
+  one batched matmul.
 """
 
 from __future__ import annotations
@@ -14,7 +20,10 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
-__all__ = ["EnsembleLinear", "EnsembleMLP"]
+__all__ = ["EnsembleLinear", "EnsembleMLP", "GATHER_MIN_ROWS"]
+
+# From this many rows per sample on, gathering each sample's weights is cheaper than padding.
+GATHER_MIN_ROWS = 64
 
 
 class EnsembleLinear(nn.Module):
@@ -79,10 +88,28 @@ class EnsembleMLP(nn.Module):
         self.activation = nn.GELU()
         self.n_members = n_members
 
-    def forward(self, x: torch.Tensor, member: torch.Tensor | None = None) -> torch.Tensor:
-        """``x``: ``[B, M, in]``, ``member``: ``[B]`` or ``None`` -> ``[B, M, out]``."""
+    def _layers(self, x: torch.Tensor, member: torch.Tensor | None, grouped: bool) -> torch.Tensor:
         for i, layer in enumerate(self.layers):
-            x = layer(x, member)
+            if grouped:
+                x = torch.baddbmm(layer.bias.unsqueeze(1), x, layer.weight)
+            else:
+                x = layer(x, member)
             if i < len(self.layers) - 1:
                 x = self.activation(x)
         return x
+
+    def forward(self, x: torch.Tensor, member: torch.Tensor | None = None) -> torch.Tensor:
+        """``x``: ``[B, M, in]``, ``member``: ``[B]`` int64 or ``None`` -> ``[B, M, out]``."""
+        if member is None or self.n_members == 1 or x.shape[1] >= GATHER_MIN_ROWS:
+            return self._layers(x, member, grouped=False)
+        n, rows = x.shape[0], x.shape[1]
+        counts = torch.bincount(member, minlength=self.n_members)
+        capacity = int(counts.max())
+        order = torch.argsort(member, stable=True)
+        sorted_member = member[order]
+        first = torch.cumsum(counts, 0) - counts
+        slot = torch.empty_like(member)
+        slot[order] = sorted_member * capacity + torch.arange(n, device=x.device) - first[sorted_member]
+        padded = x.new_zeros(self.n_members * capacity, rows, x.shape[-1]).index_copy(0, slot, x)
+        out = self._layers(padded.view(self.n_members, capacity * rows, -1), None, grouped=True)
+        return out.view(self.n_members * capacity, rows, -1).index_select(0, slot)
