@@ -1,0 +1,108 @@
+"""Rollouts of learned policies through the Gymnasium interface, paired with expert episodes.
+
+A rollout starts from the same initial state as the expert demonstration it is compared with
+(SPEC §6). Several episodes run in lockstep, so the policy is evaluated once per time step for all
+live episodes.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import gymnasium as gym
+import numpy as np
+
+from droid_rl.errors import DroidInputError
+
+__all__ = ["Rollout", "rollout_lockstep"]
+
+# policy(observations [k, obs_dim], demonstrators [k]) -> actions [k]
+Policy = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+
+@dataclass
+class Rollout:
+    """One episode of a learned policy.
+
+    Attributes:
+        observations: ``[T + 1, obs_dim]`` visited states, the initial one first.
+        actions: ``[T]`` actions taken.
+        rewards: ``[T]`` rewards returned by the env (the demonstrator's ground truth when the env
+            is made with ``demonstrator=i``).
+        terminated: the episode ended in a terminal state (not by truncation).
+    """
+
+    observations: np.ndarray
+    actions: np.ndarray
+    rewards: np.ndarray
+    terminated: bool
+    info: dict = field(default_factory=dict)
+
+    @property
+    def length(self) -> int:
+        return len(self.actions)
+
+    @property
+    def total_reward(self) -> float:
+        return float(self.rewards.sum())
+
+
+def rollout_lockstep(
+    env_id: str,
+    policy: Policy,
+    reset_options: Sequence[dict],
+    demonstrators: Sequence[int],
+    *,
+    max_steps: int = 500,
+    env_kwargs: dict | None = None,
+    seed: int = 0,
+) -> list[Rollout]:
+    """Run one episode per entry of ``reset_options`` with ``policy``, all episodes in lockstep.
+
+    Args:
+        env_id: a registered Gymnasium id (e.g. ``"droid/HeteroCartPole-v0"``); the env is made
+            with ``demonstrator=i`` so that it reports demonstrator ``i``'s true reward.
+        policy: maps a batch of observations and demonstrator ids to actions.
+        reset_options: per episode, the ``options`` of ``env.reset`` (e.g. the initial state).
+        demonstrators: per episode, whose policy acts (and whose reward is reported).
+        max_steps: cut episodes after this many steps.
+        env_kwargs: extra arguments of ``gym.make``.
+        seed: reset seed of episode ``k`` is ``seed + k``.
+    """
+    if len(reset_options) != len(demonstrators):
+        raise DroidInputError(
+            f"demonstrators: expected one per episode ({len(reset_options)}), got {len(demonstrators)}"
+        )
+    envs = [gym.make(env_id, demonstrator=int(d), **(env_kwargs or {})) for d in demonstrators]
+    obs, acts, rews = [], [], []
+    for k, (env, options) in enumerate(zip(envs, reset_options)):
+        o, _ = env.reset(seed=seed + k, options=options)
+        obs.append([np.asarray(o)])
+        acts.append([])
+        rews.append([])
+    live = list(range(len(envs)))
+    terminated = [False] * len(envs)
+    demo = np.asarray(demonstrators, dtype=np.int64)
+    for _ in range(max_steps):
+        if not live:
+            break
+        batch = np.stack([obs[k][-1] for k in live])
+        actions = np.asarray(policy(batch, demo[live])).reshape(-1)
+        still = []
+        for k, a in zip(live, actions):
+            o, r, term, trunc, _ = envs[k].step(int(a))
+            obs[k].append(np.asarray(o))
+            acts[k].append(int(a))
+            rews[k].append(float(r))
+            if term:
+                terminated[k] = True
+            if not (term or trunc):
+                still.append(k)
+        live = still
+    for env in envs:
+        env.close()
+    return [
+        Rollout(np.stack(o), np.asarray(a, dtype=np.int64), np.asarray(r, dtype=np.float64), t)
+        for o, a, r, t in zip(obs, acts, rews, terminated)
+    ]

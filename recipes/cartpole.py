@@ -1,0 +1,201 @@
+"""Heterogeneous CartPole: AVRIL Batch, AVRIL Single, MSRD and DROID on generated demonstrations.
+
+Top to bottom: generate demonstrations from 4 demonstrators with known rewards, split by episode,
+train each method offline on the same data with the same networks, iterations and learning rate
+(supplement Table 1), then evaluate on the training and held-out demonstrations:
+
+- average log-likelihood of the experts' actions under each demonstrator's learned policy;
+- return of the learned greedy policy under the demonstrator's *true* reward, rolled out from the
+  expert episode's initial state, and its episode length;
+- correlation of the learned reward with the true reward at every action of the held-out states
+  (per demonstrator, and for the task part where the method has one).
+
+    python recipes/cartpole.py --quick --out out/cartpole
+
+writes ``out/cartpole/results.json`` and ``out/cartpole/report.md`` and prints the table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+import envs  # noqa: F401  (registers droid/HeteroCartPole-v0)
+from droid_rl.data import make_demonstrations, make_replay_buffer
+from droid_rl.errors import ConfigError
+from droid_rl.evaluation.metrics import reward_correlation
+from droid_rl.evaluation.model import LearnedModel
+from droid_rl.evaluation.rollout import rollout_lockstep
+from droid_rl.methods import PAPER_METHODS, build_loss, get_method, save_method
+from droid_rl.training import make_logger, train_offline
+from envs.cartpole import generate_demonstrations, initial_states, true_reward
+
+ENV_ID = "droid/HeteroCartPole-v0"
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--quick", action="store_true", help="short episodes and fewer iterations (< 3 min on 2 cores)")
+    p.add_argument("--out", type=Path, default=Path("out/cartpole"), help="output folder")
+    p.add_argument("--seed", type=int, default=0, help="seed of data generation, splits and training")
+    p.add_argument("--methods", nargs="+", default=list(PAPER_METHODS), help="methods to train (keys of METHODS)")
+    p.add_argument("--iterations", type=int, default=None, help="training iterations (default 1000; quick 500)")
+    p.add_argument("--batch-size", type=int, default=256, help="transitions per training step")
+    p.add_argument("--max-steps", type=int, default=None, help="episode length cap (default 500; quick 200)")
+    p.add_argument("--logger", choices=["csv", "wandb", "none"], default="csv", help="training logger")
+    p.add_argument("--no-progress", action="store_true", help="hide progress bars")
+    args = p.parse_args(argv)
+    for m in args.methods:
+        get_method(m)  # a clear ConfigError for an unknown name
+    if args.iterations is None:
+        args.iterations = 500 if args.quick else 1000
+    if args.max_steps is None:
+        args.max_steps = 200 if args.quick else 500
+    if args.iterations < 1 or args.batch_size < 1 or args.max_steps < 2:
+        raise ConfigError("--iterations, --batch-size: expected >= 1; --max-steps: expected >= 2")
+    return args
+
+
+def episode_log_likelihood(model: LearnedModel, demos) -> dict[int, float]:
+    """Average log-likelihood of the expert's actions per episode (nats)."""
+    logp = model.log_probs(demos["observation"], demos["demonstrator"])
+    chosen = logp[np.arange(len(logp)), demos["action"].numpy()]
+    episodes = demos["episode"].numpy()
+    return {int(e): float(chosen[episodes == e].mean()) for e in np.unique(episodes)}
+
+
+def reward_recovery(model: LearnedModel, demos, n_demonstrators: int) -> dict:
+    """Pearson correlation of learned and true reward at every action of the given states."""
+    states = demos["observation"].numpy()
+    per_demo = {}
+    for i in range(n_demonstrators):
+        learned, _ = model.reward(states, i)
+        per_demo[i] = reward_correlation(learned.ravel(), true_reward(states, i).ravel())
+    out = {"per_demonstrator": per_demo, "mean": float(np.nanmean(list(per_demo.values())))}
+    if model.has_task_reward or model.n_members == 1:
+        learned = model.task_reward(states)[0] if model.has_task_reward else model.reward(states, 0)[0]
+        out["task"] = reward_correlation(learned.ravel(), true_reward(states, 0, part="task").ravel())
+    return out
+
+
+def evaluate(model: LearnedModel, demos, starts: dict, max_steps: int, seed: int) -> dict:
+    """Per-episode metrics on one split."""
+    episodes = np.unique(demos["episode"].numpy())
+    demo_of = {int(e): int(demos["demonstrator"][demos["episode"] == e][0]) for e in episodes}
+    loglik = episode_log_likelihood(model, demos)
+    rollouts = rollout_lockstep(
+        ENV_ID,
+        lambda obs, who: model.act(obs, who),
+        [{"initial_state": starts[int(e)]} for e in episodes],
+        [demo_of[int(e)] for e in episodes],
+        max_steps=max_steps,
+        env_kwargs={"max_episode_steps": max_steps},
+        seed=seed,
+    )
+    expert_return = {}
+    for e in episodes:
+        sel = demos["episode"] == e
+        s, a = demos["observation"][sel].numpy(), demos["action"][sel].numpy()
+        expert_return[int(e)] = float(true_reward(s, demo_of[int(e)])[np.arange(len(a)), a].sum())
+    return {
+        "episodes": [
+            {
+                "episode": int(e),
+                "demonstrator": demo_of[int(e)],
+                "log_likelihood": loglik[int(e)],
+                "true_return": r.total_reward,
+                "expert_true_return": expert_return[int(e)],
+                "length": r.length,
+            }
+            for e, r in zip(episodes, rollouts)
+        ]
+    }
+
+
+def summarise(split: dict) -> dict:
+    rows = split["episodes"]
+    return {k: float(np.mean([r[k] for r in rows])) for k in ("log_likelihood", "true_return", "expert_true_return", "length")}
+
+
+def main(argv=None) -> dict:
+    args = parse_args(argv)
+    args.out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+
+    # 1. demonstrations from 4 demonstrators with known rewards (40 train + 20 held-out episodes)
+    data = generate_demonstrations(seed=args.seed, max_steps=args.max_steps)
+    train = make_demonstrations(data["train"], n_actions=2)
+    heldout = make_demonstrations(data["heldout"], n_actions=2)
+    starts = data["initial_state"]
+    n_demo = int(train["demonstrator"].max()) + 1
+    obs = train["observation"]
+    loc, scale = obs.mean(0), obs.std(0).clamp_min(1e-3)
+    print(f"data: {len(train)} train / {len(heldout)} held-out transitions, {n_demo} demonstrators "
+          f"({time.perf_counter() - t0:.1f} s)")
+
+    # 2. every method on the same data, networks, iterations and learning rate
+    results = {"config": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
+               "methods": {}}
+    logger = make_logger(args.logger, log_dir=args.out / "logs", exp_name="cartpole")
+    for name in args.methods:
+        torch.manual_seed(args.seed)
+        loss = build_loss(name, n_demonstrators=n_demo, obs_dim=4, n_actions=2, obs_loc=loc, obs_scale=scale)
+        buffer = make_replay_buffer(train, batch_size=args.batch_size, seed=args.seed)
+        t = time.perf_counter()
+        history = train_offline(loss, buffer, iterations=args.iterations, logger=logger,
+                                progress=not args.no_progress, desc=name)
+        train_s = time.perf_counter() - t
+        save_method(args.out / f"{name}.pt", loss, domain="cartpole", seed=args.seed)
+
+        # 3. evaluation on training and held-out demonstrations
+        model = LearnedModel(loss)
+        res = {"train_seconds": train_s, "final_loss": history[-1]["loss"]}
+        for split_name, split in (("train", train), ("heldout", heldout)):
+            res[split_name] = evaluate(model, split, starts, args.max_steps, args.seed)
+            res[split_name]["summary"] = summarise(res[split_name])
+        res["reward_recovery"] = reward_recovery(model, heldout, n_demo)
+        results["methods"][name] = res
+        s = res["heldout"]["summary"]
+        print(f"{name:>13}: {train_s:5.1f} s  held-out loglik {s['log_likelihood']:.3f}  "
+              f"return {s['true_return']:.1f} (expert {s['expert_true_return']:.1f})")
+
+    results["seconds"] = time.perf_counter() - t0
+    (args.out / "results.json").write_text(json.dumps(results, indent=1))
+    report = render_report(results)
+    (args.out / "report.md").write_text(report)
+    print(report)
+    return results
+
+
+def render_report(results: dict) -> str:
+    lines = ["# Heterogeneous CartPole", "",
+             f"Config: `{json.dumps(results['config'])}`; total {results['seconds']:.0f} s.", ""]
+    for split in ("train", "heldout"):
+        lines += [f"## {'Training' if split == 'train' else 'Held-out'} demonstrations", "",
+                  "| method | log-likelihood | true return | expert true return | episode length |",
+                  "|---|---|---|---|---|"]
+        for name, res in results["methods"].items():
+            s = res[split]["summary"]
+            lines.append(f"| {name} | {s['log_likelihood']:.3f} | {s['true_return']:.1f} | "
+                         f"{s['expert_true_return']:.1f} | {s['length']:.0f} |")
+        lines.append("")
+    lines += ["## Reward recovery (Pearson r, every action at the held-out states)", "",
+              "| method | mean over demonstrators | task part |", "|---|---|---|"]
+    for name, res in results["methods"].items():
+        rr = res["reward_recovery"]
+        task = f"{rr['task']:.3f}" if "task" in rr else "n/a"
+        lines.append(f"| {name} | {rr['mean']:.3f} | {task} |")
+    return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":
+    try:
+        main()
+    except ConfigError as err:
+        sys.exit(f"error: {err}")
