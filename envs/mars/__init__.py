@@ -46,6 +46,7 @@ from envs.mars.grid import (
 )
 from envs.mars.planners import (
     GAMMA,
+    LOOKAHEAD,
     PLANNERS,
     TOP_K,
     Demonstration,
@@ -61,7 +62,7 @@ from envs.mars.terrain import Terrain, TerrainParams, generate_terrain, load_ter
 from envs.mars.viewshed import MAST_HEIGHT_M, occlude, viewshed
 
 __all__ = [
-    "DEFAULT_CACHE", "ENV_TERRAIN", "F", "FEATURE_NAMES", "GAMMA", "GRID_N", "MAST_HEIGHT_M",
+    "DEFAULT_CACHE", "ENV_TERRAIN", "F", "FEATURE_NAMES", "GAMMA", "GRID_N", "LOOKAHEAD", "MAST_HEIGHT_M",
     "N_ACTIONS", "N_SAMPLES", "PLANNERS", "STATE_DIM", "STATE_NAMES", "TOP_K", "Demonstration",
     "FeatureCache", "MarsPathPlanningEnv", "Planner", "Sol", "SolDataset", "Terrain",
     "TerrainParams", "WaypointGrid", "action_features", "action_to_cell", "build_grid",

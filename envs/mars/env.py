@@ -51,8 +51,13 @@ _FEATURE_HIGH = {"turn_deg": 180.0, "unknown_pct": 100.0, "roughness_max_deg": 1
 _OPTIONS = {"sol", "terrain", "start", "goal", "planner", "occlude"}
 
 
+#: Finite stand-ins for "unbounded" (checkers warn on infinite Box bounds): metres and percent.
+_BIG_M = 1e7
+_BIG_PCT = 1e9
+
+
 def _feature_high() -> np.ndarray:
-    high = np.full(F, np.inf, dtype=np.float32)
+    high = np.full(F, _BIG_PCT, dtype=np.float32)
     for i, name in enumerate(FEATURE_NAMES):
         for suffix, v in _FEATURE_HIGH.items():
             if name.endswith(suffix):
@@ -98,8 +103,8 @@ class MarsPathPlanningEnv(gym.Env):
         self.render_mode = render_mode
         self.cache = DEFAULT_CACHE if cache is None else cache
         self.action_space = spaces.Discrete(N_ACTIONS)
-        state_low = np.full(STATE_DIM, -np.inf, np.float32)
-        state_high = np.full(STATE_DIM, np.inf, np.float32)
+        state_low = np.full(STATE_DIM, -_BIG_M, np.float32)
+        state_high = np.full(STATE_DIM, _BIG_M, np.float32)
         state_low[[0, 1, 3, 4, 6, 7, 8]] = 0.0
         state_high[6], state_high[8] = 2.0, 1.0
         self.observation_space = spaces.Dict({

@@ -49,7 +49,7 @@ from envs.mars.state import STEP, make_state
 from envs.mars.terrain import Terrain, check_inside
 
 #: Task weight on added distance, per percent.
-W_LEN = 0.05
+W_LEN = 0.1
 #: Task weight on the end waypoint's distance to the goal (last decision), per percent.
 W_GOAL = 2.0
 #: Weight of the prospective segment 2 relative to segment 1.
@@ -104,17 +104,18 @@ class Planner:
 
 
 #: The default planners: each emphasises a different safety concern (weights sized so the
-#: emphasised feature spans several nats over the candidates of a typical sol).
+#: emphasised feature spans 10-30 nats over the candidates of a typical sol, which makes the
+#: planners deliberate: tens of plausible midpoints, not thousands).
 PLANNERS: tuple[Planner, ...] = (
-    Planner("data-cautious", unknown=0.08),
-    Planner("smooth-ride", roughness_max=0.12, roughness_mean=0.5),
-    Planner("pitch-averse", pitch=0.25),
-    Planner("roll-averse", roll=0.25),
-    Planner("gentle-turns", turn=0.05),
+    Planner("data-cautious", unknown=0.25),
+    Planner("smooth-ride", roughness_max=0.35, roughness_mean=1.5),
+    Planner("pitch-averse", pitch=0.75),
+    Planner("roll-averse", roll=0.75),
+    Planner("gentle-turns", turn=0.15),
     Planner("direct"),
-    Planner("all-round", unknown=0.025, roughness_max=0.04, roughness_mean=0.15, pitch=0.07,
-            roll=0.07, turn=0.012),
-    Planner("tip-over-averse", roughness_max=0.06, pitch=0.12, roll=0.12),
+    Planner("all-round", unknown=0.075, roughness_max=0.12, roughness_mean=0.45, pitch=0.2,
+            roll=0.2, turn=0.035),
+    Planner("tip-over-averse", roughness_max=0.18, pitch=0.36, roll=0.36),
 )
 
 
@@ -124,7 +125,7 @@ def default_planners(n: int = len(PLANNERS), seed: int = 0) -> tuple[Planner, ..
         raise EnvInputError(f"n_planners must be an integer >= 1, got {n!r}")
     out = list(PLANNERS[: int(n)])
     rng = np.random.default_rng(seed)
-    scale = np.array([0.08, 0.12, 0.5, 0.25, 0.25, 0.05])
+    scale = np.array([0.25, 0.35, 1.5, 0.75, 0.75, 0.15])
     while len(out) < n:
         w = rng.dirichlet(np.full(6, 0.5)) * scale * 1.5
         out.append(Planner(f"mixture-{len(out)}", *map(float, w)))

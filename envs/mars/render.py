@@ -63,8 +63,7 @@ def paths_figure(terrain: Terrain, grid: WaypointGrid, paths: Mapping[str, Seque
     if (~known).any():
         ax3.plot_surface(gx, gy, np.where(known, np.nan, floor), color="0.6", linewidth=0,
                          antialiased=False, alpha=0.5)
-    cmap = plt.get_cmap("copper").copy()
-    cmap.set_bad("0.6")
+    cmap = plt.get_cmap("copper").with_extremes(bad="0.6")
     im = ax2.imshow(np.ma.masked_invalid(h), origin="lower", cmap=cmap,
                     extent=(0, terrain.width_m, 0, terrain.height_m))
     fig.colorbar(im, ax=ax2, label="height (m); grey = unknown", shrink=0.8)
