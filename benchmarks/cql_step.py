@@ -1,0 +1,138 @@
+"""Time one optimisation step of DistributionalCQLLoss against TorchRL's DiscreteCQLLoss.
+
+One step = loss forward, backward of ``loss_qvalue + loss_cql``, ``Adam.step()`` and a
+``SoftUpdate`` of the target network. Ours: 51 atoms, dueling, double Q. TorchRL's
+``DiscreteCQLLoss`` on a ``QValueActor`` around ``torchrl.modules.MLP`` with the same hidden layers
+and activation (GELU).
+CartPole sizes (obs 4, 2 actions), batch 256, two hidden layers of 64, CPU.
+
+The two steps are interleaved (ours, theirs, ours, ...) after a warm-up so that load from other
+processes hits both alike; figures are medians over ``--steps`` steps each.
+
+    python benchmarks/cql_step.py [--steps 300] [--warmup 50] [--threads 1]
+
+The last line printed is one JSON object:
+``{"ratio_vs_torchrl_discrete_cql": ours/theirs, "ours_ms": ..., "torchrl_ms": ...}``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import time
+import warnings
+
+import torch
+from tensordict import TensorDict
+from torch import nn
+from torchrl.data import Categorical
+from torchrl.modules import MLP, QValueActor
+from torchrl.objectives import DiscreteCQLLoss, SoftUpdate
+
+from droid_rl.modules.distributional import make_cql_actor
+from droid_rl.objectives.cql import DistributionalCQLLoss
+
+OBS_DIM, N_ACTIONS, BATCH, HIDDEN = 4, 2, 256, (64, 64)
+
+
+def make_batch(batch: int, generator: torch.Generator) -> TensorDict:
+    """A random CartPole-sized batch of transitions ``[batch]`` with ~5% terminal next states."""
+    return TensorDict(
+        {
+            "observation": torch.randn(batch, OBS_DIM, generator=generator),
+            "action": torch.randint(0, N_ACTIONS, (batch,), generator=generator),
+            ("next", "observation"): torch.randn(batch, OBS_DIM, generator=generator),
+            ("next", "reward"): torch.rand(batch, 1, generator=generator),
+            ("next", "terminated"): torch.rand(batch, 1, generator=generator) < 0.05,
+            ("next", "done"): torch.rand(batch, 1, generator=generator) < 0.05,
+        },
+        batch_size=[batch],
+    )
+
+
+def make_step(loss: nn.Module):
+    """One optimisation step of ``loss``: forward, backward, Adam, soft target update."""
+    optim = torch.optim.Adam(loss.parameters(), lr=1e-3)
+    updater = SoftUpdate(loss, tau=0.005)
+
+    def step(batch: TensorDict) -> None:
+        out = loss(batch)
+        total = out["loss_qvalue"] + out["loss_cql"]
+        optim.zero_grad(set_to_none=True)
+        total.backward()
+        optim.step()
+        updater.step()
+
+    return step
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--steps", type=int, default=300, help="timed steps per loss")
+    parser.add_argument("--warmup", type=int, default=50, help="untimed steps per loss")
+    parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    warnings.filterwarnings("ignore")
+
+    ours = DistributionalCQLLoss(
+        make_cql_actor(
+            OBS_DIM, N_ACTIONS, n_atoms=51, v_min=-10.0, v_max=10.0, dueling=True, hidden=HIDDEN
+        ),
+        double=True,
+    )
+    spec = Categorical(N_ACTIONS)
+    mlp = MLP(
+        in_features=OBS_DIM,
+        out_features=N_ACTIONS,
+        num_cells=list(HIDDEN),
+        activation_class=nn.GELU,
+    )
+    theirs = DiscreteCQLLoss(
+        QValueActor(mlp, in_keys=["observation"], spec=spec), action_space=spec
+    )
+    steps = {"ours": make_step(ours), "torchrl": make_step(theirs)}
+
+    gen = torch.Generator().manual_seed(0)
+    batches = [make_batch(BATCH, gen) for _ in range(16)]
+    times: dict[str, list[float]] = {name: [] for name in steps}
+    for i in range(args.warmup + args.steps):
+        batch = batches[i % len(batches)]
+        # alternate which goes first so that neither always runs right after the other's caches
+        order = ("ours", "torchrl") if i % 2 == 0 else ("torchrl", "ours")
+        for name in order:
+            data = batch.clone()
+            t0 = time.perf_counter()
+            steps[name](data)
+            elapsed = time.perf_counter() - t0
+            if i >= args.warmup:
+                times[name].append(elapsed * 1e3)
+
+    ours_ms = statistics.median(times["ours"])
+    torchrl_ms = statistics.median(times["torchrl"])
+    print(
+        f"torch {torch.__version__}, threads={torch.get_num_threads()}, cpus={os.cpu_count()}, "
+        f"batch={BATCH}, hidden={HIDDEN}, steps={args.steps} (+{args.warmup} warm-up) each"
+    )
+    for name in steps:
+        q = statistics.quantiles(times[name], n=10)
+        print(
+            f"{name:>8}: median {statistics.median(times[name]):.3f} ms  "
+            f"p10 {q[0]:.3f}  p90 {q[-1]:.3f}"
+        )
+    print(
+        json.dumps(
+            {
+                "ratio_vs_torchrl_discrete_cql": round(ours_ms / torchrl_ms, 3),
+                "ours_ms": round(ours_ms, 3),
+                "torchrl_ms": round(torchrl_ms, 3),
+            }
+        )
+    )
+
+
+if __name__ == "__main__":
+    main()
