@@ -142,7 +142,8 @@ def test_kink_roughness_adds_up_to_the_slope_change():
     n_pairs = N_SAMPLES - 1
     # Normals turn monotonically in one plane, so consecutive angles sum to the total turn.
     assert f[a, I["seg1_roughness_mean_deg"]] * n_pairs == pytest.approx(total, abs=1e-3)
-    assert math.degrees(math.atan(s / 2)) - 1e-3 <= f[a, I["seg1_roughness_max_deg"]] <= total + 1e-3
+    rmax = f[a, I["seg1_roughness_max_deg"]]
+    assert math.degrees(math.atan(s / 2)) - 1e-3 <= rmax <= total + 1e-3
     assert f[a, I["seg1_pitch_max_deg"]] == pytest.approx(total, abs=1e-4)
 
 
@@ -168,7 +169,8 @@ def test_straight_path_through_goal_and_right_angle():
 def test_candidate_equal_to_current_or_goal_is_finite_and_defined():
     t = occlude(generate_terrain(2, TerrainParams(shape=(64, 64), cell_size=1.0)), (10.5, 10.5))
     grid = build_grid(t)
-    cur, goal = grid.xy[grid.nearest_action((10.5, 10.5))], grid.xy[grid.nearest_action((50.5, 45.5))]
+    cur = grid.xy[grid.nearest_action((10.5, 10.5))]
+    goal = grid.xy[grid.nearest_action((50.5, 45.5))]
     f = feats(t, cur, goal)
     assert np.isfinite(f).all() and f.dtype == np.float32 and f.shape == (4096, len(FEATURE_NAMES))
     here, there = grid.nearest_action(cur), grid.nearest_action(goal)
@@ -230,3 +232,28 @@ def test_bad_points_raise():
             feats(t, cur, goal)
     with pytest.raises(EnvInputError):
         feats(t, (3.0, 3.0), (5.0, 5.0), ref_distance=-1.0)
+
+
+# ---------------------------------------------------------------- properties
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+
+@settings(max_examples=15, deadline=None)
+@given(seed=st.integers(0, 10_000), hole=st.floats(0.0, 0.9),
+       cx=st.floats(0.0, 24.0), cy=st.floats(0.0, 24.0), gx=st.floats(0.0, 24.0),
+       gy=st.floats(0.0, 24.0))
+def test_features_are_finite_and_in_range(seed, hole, cx, cy, gx, gy):
+    rng = np.random.default_rng(seed)
+    h = rng.normal(size=(24, 24)).cumsum(axis=0)
+    h[rng.random(h.shape) < hole] = np.nan
+    h[0, 0] = 1.0  # keep at least one known cell
+    t = Terrain(h, 1.0)
+    f = feats(t, (cx, cy), (gx, gy))
+    assert np.isfinite(f).all() and (f >= 0).all()
+    assert (f[:, I["turn_deg"]] <= 180 + 1e-4).all()
+    for s in ("seg1", "seg2"):
+        assert (f[:, I[f"{s}_unknown_pct"]] <= 100).all()
+        assert (f[:, I[f"{s}_pitch_max_deg"]] < 90).all()
+        rmean, rmax = f[:, I[f"{s}_roughness_mean_deg"]], f[:, I[f"{s}_roughness_max_deg"]]
+        assert (rmean <= rmax + 1e-4).all()

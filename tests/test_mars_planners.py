@@ -48,8 +48,8 @@ def test_reward_parts_add_up_and_respect_step():
     for k in range(len(PLANNERS)):
         tot = true_reward(f, s, k)
         assert tot.shape == (3, 4096)
-        np.testing.assert_allclose(tot, true_reward(f, s, k, "task") + true_reward(f, s, k, "strategy"),
-                                   rtol=1e-5, atol=1e-4)
+        parts = true_reward(f, s, k, "task") + true_reward(f, s, k, "strategy")
+        np.testing.assert_allclose(tot, parts, rtol=1e-5, atol=1e-4)
     task = true_reward(f, s, 0, "task")
     # Only the last decision pays for the end waypoint's distance to the goal.
     f2 = f.copy()

@@ -4,12 +4,14 @@ the ``Discrete(4096)`` environment, synthetic rover planners and the sol dataset
 Modules, one concept each:
 
 - :mod:`~envs.mars.terrain`: :class:`Terrain` (height map, NaN = unknown, metric cell size), the
-  Mars-like generator :func:`generate_terrain`, DEM loaders :func:`load_terrain` / :func:`save_terrain`;
+  Mars-like generator :func:`generate_terrain`, DEM loaders :func:`load_terrain` /
+  :func:`save_terrain`;
 - :mod:`~envs.mars.viewshed`: mast-camera line of sight, :func:`viewshed` / :func:`occlude`;
 - :mod:`~envs.mars.grid`: :class:`WaypointGrid` (IDW heights), action <-> waypoint mapping;
 - :mod:`~envs.mars.features`: :data:`FEATURE_NAMES` and :func:`action_features` (all 4096 at once);
 - :mod:`~envs.mars.state`: the 9-number state, :data:`STATE_NAMES`, :func:`make_state`;
-- :mod:`~envs.mars.planners`: :data:`PLANNERS`, :func:`true_reward`, soft-optimal :func:`demonstrate`;
+- :mod:`~envs.mars.planners`: :data:`PLANNERS`, :func:`true_reward`, soft-optimal
+  :func:`demonstrate`;
 - :mod:`~envs.mars.dataset`: :func:`generate_sols`, :func:`generate_demonstrations`;
 - :mod:`~envs.mars.env`: :class:`MarsPathPlanningEnv` (``droid/MarsPathPlanning-v0``);
 - :mod:`~envs.mars.render`: :func:`render_paths`.
@@ -62,7 +64,8 @@ from envs.mars.terrain import Terrain, TerrainParams, generate_terrain, load_ter
 from envs.mars.viewshed import MAST_HEIGHT_M, occlude, viewshed
 
 __all__ = [
-    "DEFAULT_CACHE", "ENV_TERRAIN", "F", "FEATURE_NAMES", "GAMMA", "GRID_N", "LOOKAHEAD", "MAST_HEIGHT_M",
+    "DEFAULT_CACHE", "ENV_TERRAIN", "F", "FEATURE_NAMES", "GAMMA", "GRID_N", "LOOKAHEAD",
+    "MAST_HEIGHT_M",
     "N_ACTIONS", "N_SAMPLES", "PLANNERS", "STATE_DIM", "STATE_NAMES", "TOP_K", "Demonstration",
     "FeatureCache", "MarsPathPlanningEnv", "Planner", "Sol", "SolDataset", "Terrain",
     "TerrainParams", "WaypointGrid", "action_features", "action_to_cell", "build_grid",

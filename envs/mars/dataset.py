@@ -272,7 +272,8 @@ def generate_demonstrations(sols: SolDataset | None = None, *, n_sols: int = 163
         progress: print one line per 10 sols.
 
     Returns:
-        ``{"train": arrays, "heldout": arrays, "sols": SolDataset}``; ``arrays`` maps the schema keys
+        ``{"train": arrays, "heldout": arrays, "sols": SolDataset}``; ``arrays`` maps the schema
+        keys
         (``"observation"`` [T, 9], ``"action"`` [T], ``"next/observation"``, ``"next/action"``,
         ``"next/terminated"`` [T, 1], ``"next/done"`` [T, 1], ``"demonstrator"``, ``"episode"``
         (= sol id), ``"step"`` (0, 1), ``"sol"``, ``"action_features"`` [T, 4096, F],
@@ -318,4 +319,5 @@ def load_arrays(path: str | Path) -> dict[str, np.ndarray]:
         with np.load(path, allow_pickle=False) as z:
             return {k.replace("__", "/"): z[k] for k in z.files}
     except (OSError, ValueError) as exc:
-        raise EnvInputError(f"path {str(path)!r} is not a saved demonstration .npz ({exc})") from None
+        raise EnvInputError(
+            f"path {str(path)!r} is not a saved demonstration .npz ({exc})") from None

@@ -36,7 +36,14 @@ from gymnasium import spaces
 
 from envs.errors import EnvInputError
 from envs.mars.dataset import SolDataset
-from envs.mars.features import DEFAULT_CACHE, F, FEATURE_NAMES, N_SAMPLES, FeatureCache, action_features
+from envs.mars.features import (
+    DEFAULT_CACHE,
+    FEATURE_NAMES,
+    N_SAMPLES,
+    F,
+    FeatureCache,
+    action_features,
+)
 from envs.mars.grid import N_ACTIONS, build_grid, check_action
 from envs.mars.planners import PLANNERS, Planner, resolve_planner, true_reward
 from envs.mars.state import STATE_DIM, make_state
@@ -124,8 +131,8 @@ class MarsPathPlanningEnv(gym.Env):
         xy = grid.xy
         ok = np.ones(len(xy), bool)
         if need_known_start:
-            rows, cols = (np.minimum((xy[:, 1] / terrain.cell_size).astype(int), terrain.shape[0] - 1),
-                          np.minimum((xy[:, 0] / terrain.cell_size).astype(int), terrain.shape[1] - 1))
+            rows = np.minimum((xy[:, 1] / terrain.cell_size).astype(int), terrain.shape[0] - 1)
+            cols = np.minimum((xy[:, 0] / terrain.cell_size).astype(int), terrain.shape[1] - 1)
             ok = terrain.known[rows, cols]
         a = int(rng.choice(np.flatnonzero(ok)))
         d = np.hypot(*(xy - xy[a]).T)
@@ -138,7 +145,8 @@ class MarsPathPlanningEnv(gym.Env):
         options = dict(options or {})
         unknown = set(options) - _OPTIONS
         if unknown:
-            raise EnvInputError(f"options must use keys from {sorted(_OPTIONS)}, got {sorted(unknown)}")
+            raise EnvInputError(
+                f"options must use keys from {sorted(_OPTIONS)}, got {sorted(unknown)}")
         start, goal = options.get("start"), options.get("goal")
         self.sol_id = -1
         planner = options.get("planner", None)
@@ -154,7 +162,8 @@ class MarsPathPlanningEnv(gym.Env):
             terrain = options["terrain"]
             if not isinstance(terrain, Terrain):
                 raise EnvInputError(
-                    f"options['terrain'] must be an envs.mars.Terrain, got {type(terrain).__name__}")
+                    "options['terrain'] must be an envs.mars.Terrain, "
+                    f"got {type(terrain).__name__}")
         else:
             tseed = int(self.np_random.integers(2**31 - 1))
             terrain = generate_terrain(tseed, self.terrain_params, name=f"env-{tseed}")

@@ -8,7 +8,7 @@ The feature vector of action ``a`` (``F = len(FEATURE_NAMES) = 13``, float32) is
  idx  name                       unit    range        definition
 ====  =========================  ======  ===========  ==============================================
   0   added_distance_pct         %       [0, inf)     ``100 (|c-a| + |a-g| - |c-g|) / d_ref``
-  1   goal_distance_pct          %       [0, inf)     ``100 |a-g| / d_ref`` (what is left to the goal)
+  1   goal_distance_pct          %       [0, inf)     ``100 |a-g| / d_ref`` (left to drive)
   2   turn_deg                   deg     [0, 180]     heading change at ``a`` between c->a and a->g;
                                                       0 when either segment has zero length
   3   seg1_unknown_pct           %       [0, 100]     share of segment samples on cells without data
@@ -315,7 +315,8 @@ def _check_ref(terrain: Terrain, ref_distance: object, direct: float) -> float:
         except (TypeError, ValueError):
             ref = float("nan")
         if not np.isfinite(ref) or ref < 0:
-            raise EnvInputError(f"ref_distance must be a finite distance >= 0 m, got {ref_distance!r}")
+            raise EnvInputError(
+                f"ref_distance must be a finite distance >= 0 m, got {ref_distance!r}")
     return max(ref, terrain.cell_size)
 
 

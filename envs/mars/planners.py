@@ -5,7 +5,7 @@ Reward of planner ``i`` for choosing waypoint ``a`` in state ``s`` (features ``f
 
     R_i(s, a)    = R_task(s, a) + R_strat_i(s, a)
     R_task(s, a) = - W_LEN * added_distance_pct
-                   - [step >= 1] * W_GOAL * goal_distance_pct      (last decision: end near the goal)
+                   - [step >= 1] * W_GOAL * goal_distance_pct   (last decision: end near goal)
     R_strat_i    = - sum_k w_ik * seg1_k  - LOOKAHEAD * sum_k w_ik * seg2_k  - w_i,turn * turn_deg
 
 with ``k`` over (unknown_pct, roughness_max_deg, roughness_mean_deg, pitch_max_deg, roll_max_deg)
@@ -283,7 +283,6 @@ def demonstrate(terrain: Terrain, start: object, goal: object, planner: int | Pl
     p = resolve_planner(planner, planners)
     sq = soft_q0(terrain, start, goal, p, grid=grid, top_k=top_k, gamma=gamma,
                  n_samples=n_samples, cache=cache)
-    s = sq.state0[:2].astype(np.float64)
     s = np.array(check_inside(terrain, start, "start"))
     g = np.array(check_inside(terrain, goal, "goal"))
     ref = float(np.hypot(*(g - s)))

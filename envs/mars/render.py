@@ -1,4 +1,4 @@
-"""Matplotlib figures of a sol: the terrain in 3D and from above, unknown cells shown, with paths."""
+"""Matplotlib figures of a sol: terrain in 3D and from above, unknown cells shown, with paths."""
 
 from __future__ import annotations
 
@@ -25,7 +25,8 @@ def _check_paths(paths: Mapping[str, Sequence]) -> dict[str, np.ndarray]:
     for label, pts in paths.items():
         arr = np.asarray(pts, dtype=np.float64)
         if arr.ndim != 2 or arr.shape[1] != 2 or len(arr) < 1 or not np.isfinite(arr).all():
-            raise EnvInputError(f"paths[{label!r}] must be a list of finite (x, y) points in metres")
+            raise EnvInputError(
+                f"paths[{label!r}] must be a list of finite (x, y) points in metres")
         out[str(label)] = arr
     return out
 

@@ -4,7 +4,8 @@ Coordinates used everywhere in :mod:`envs.mars`:
 
 - a height map ``heights[row, col]`` (metres, ``float64``); ``NaN`` marks a cell without data;
 - cell ``(row, col)`` covers ``x in [col * cell_size, (col + 1) * cell_size)`` and
-  ``y in [row * cell_size, (row + 1) * cell_size)``, so x runs along columns (east) and y along rows;
+  ``y in [row * cell_size, (row + 1) * cell_size)``, so x runs along columns (east) and y along
+  rows;
 - positions ``(x, y)`` are metres in that frame; the terrain spans ``[0, width_m] x [0, height_m]``.
 """
 
@@ -39,7 +40,8 @@ def _check_heights(heights: object, name: str = "heights") -> np.ndarray:
     try:
         arr = np.asarray(heights)
     except Exception as exc:  # ragged lists and the like
-        raise EnvInputError(f"{name} must be a 2-D numeric array, got {type(heights).__name__}") from exc
+        raise EnvInputError(
+            f"{name} must be a 2-D numeric array, got {type(heights).__name__}") from exc
     if arr.dtype == object or not (
         np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)
     ):
@@ -120,7 +122,7 @@ class Terrain:
         return 0.0 <= x <= self.width_m and 0.0 <= y <= self.height_m
 
     def cell_of(self, xy: object) -> tuple[int, int]:
-        """``(row, col)`` of the cell holding ``(x, y)``; points on the far edge map to the last cell."""
+        """``(row, col)`` of the cell holding ``(x, y)``; the far edge maps to the last cell."""
         x, y = check_point(xy, "xy")
         col = int(np.clip(np.floor(x / self.cell_size), 0, self.shape[1] - 1))
         row = int(np.clip(np.floor(y / self.cell_size), 0, self.shape[0] - 1))
@@ -205,7 +207,8 @@ class TerrainParams:
         for name in ("crater_radius", "rock_radius"):
             lo, hi = getattr(self, name)
             if not (0 < lo <= hi and np.isfinite(hi)):
-                raise EnvInputError(f"{name} must be (low, high) with 0 < low <= high, got {(lo, hi)}")
+                raise EnvInputError(
+                    f"{name} must be (low, high) with 0 < low <= high, got {(lo, hi)}")
         if not self.dune_wavelength > 0:
             raise EnvInputError(f"dune_wavelength must be > 0 m, got {self.dune_wavelength!r}")
 
@@ -229,7 +232,8 @@ def _fractal_relief(rng: np.random.Generator, shape: tuple[int, int], cell: floa
     f = np.hypot(fx, fy)
     f[0, 0] = np.inf  # no mean component
     amp = f ** (-beta / 2.0)
-    noise = rng.standard_normal((rows, cols // 2 + 1)) + 1j * rng.standard_normal((rows, cols // 2 + 1))
+    half = (rows, cols // 2 + 1)
+    noise = rng.standard_normal(half) + 1j * rng.standard_normal(half)
     z = np.fft.irfft2(noise * amp, s=shape)
     sd = z.std()
     return z * (std / sd) if sd > 0 else z
@@ -283,7 +287,8 @@ def generate_terrain(seed: int | np.random.Generator | None = 0,
     if p.dune_amplitude > 0 and p.dune_coverage > 0:
         theta = rng.uniform(0, np.pi)
         phase = rng.uniform(0, 2 * np.pi)
-        s = (np.cos(theta) * xs[None, :] + np.sin(theta) * ys[:, None]) * (2 * np.pi / p.dune_wavelength)
+        s = (np.cos(theta) * xs[None, :] + np.sin(theta) * ys[:, None]) * (
+            2 * np.pi / p.dune_wavelength)
         # Asymmetric crest: a sine plus its second harmonic gives a gentle stoss / steep lee side.
         wave = np.sin(s + phase) + 0.35 * np.sin(2 * (s + phase))
         mask_field = _fractal_relief(rng, p.shape, cell, 4.0, 1.0)
@@ -304,7 +309,8 @@ def generate_terrain(seed: int | np.random.Generator | None = 0,
         q = 1.0 - ((xs[None, c0:c1] - cx) ** 2 + (ys[r0:r1, None] - cy) ** 2) / radius**2
         z[r0:r1, c0:c1] += p.rock_height_ratio * radius * np.sqrt(np.clip(q, 0.0, None))
 
-    label = name if name is not None else (f"generated-{seed}" if isinstance(seed, int) else "generated")
+    default = f"generated-{seed}" if isinstance(seed, int) else "generated"
+    label = name if name is not None else default
     return Terrain(z, cell, label)
 
 
@@ -314,7 +320,7 @@ def generate_terrain(seed: int | np.random.Generator | None = 0,
 
 
 def save_terrain(terrain: Terrain, path: str | Path) -> Path:
-    """Write ``heights`` and ``cell_size`` to an ``.npz`` (no pickle); :func:`load_terrain` reads it."""
+    """Write ``heights`` and ``cell_size`` to ``.npz`` (no pickle), for :func:`load_terrain`."""
     path = Path(path)
     if path.suffix != ".npz":
         path = path.with_suffix(".npz")
@@ -355,7 +361,8 @@ def load_terrain(path: str | Path, cell_size: float | None = None, *, key: str =
             loaded = np.load(path, allow_pickle=False)
         except (ValueError, OSError, EOFError) as exc:
             raise EnvInputError(
-                f"path {str(path)!r} is not a height map: expected a numeric .npy/.npz array ({exc})"
+                f"path {str(path)!r} is not a height map: expected a numeric .npy/.npz array "
+                f"({exc})"
             ) from None
         if isinstance(loaded, np.lib.npyio.NpzFile):
             with loaded:
@@ -409,7 +416,8 @@ def _read_geotiff(path: Path) -> tuple[np.ndarray, float, float | None]:
             xres, yres = abs(src.transform.a), abs(src.transform.e)
             nd = src.nodata
     except Exception as exc:  # rasterio raises its own error types
-        raise EnvInputError(f"path {str(path)!r} is not a readable GeoTIFF height map ({exc})") from None
+        raise EnvInputError(
+            f"path {str(path)!r} is not a readable GeoTIFF height map ({exc})") from None
     if not np.isclose(xres, yres, rtol=1e-6):
         raise EnvInputError(f"GeoTIFF {str(path)!r} must have square cells, got {xres} x {yres} m")
     return arr, float(xres), (None if nd is None else float(nd))

@@ -33,9 +33,11 @@ def viewshed(terrain: Terrain, observer_xy: object, mast_height: float = MAST_HE
     """
     x0, y0 = check_inside(terrain, observer_xy, "observer_xy")
     if not (np.isfinite(mast_height) and mast_height >= 0):
-        raise EnvInputError(f"mast_height must be a finite number of metres >= 0, got {mast_height!r}")
+        raise EnvInputError(
+            f"mast_height must be a finite number of metres >= 0, got {mast_height!r}")
     if max_range is not None and not (np.isfinite(max_range) and max_range > 0):
-        raise EnvInputError(f"max_range must be None or a positive number of metres, got {max_range!r}")
+        raise EnvInputError(
+            f"max_range must be None or a positive number of metres, got {max_range!r}")
     h = terrain.heights
     rows, cols = h.shape
     cell = terrain.cell_size
@@ -76,7 +78,8 @@ def viewshed(terrain: Terrain, observer_xy: object, mast_height: float = MAST_HE
     dx = xc[None, :] - x0
     dy = yc[:, None] - y0
     d = np.hypot(dx, dy)
-    ray = np.rint(np.mod(np.arctan2(dy, dx), 2 * np.pi) / (2 * np.pi / n_rays)).astype(np.int64) % n_rays
+    azimuth = np.mod(np.arctan2(dy, dx), 2 * np.pi)
+    ray = np.rint(azimuth / (2 * np.pi / n_rays)).astype(np.int64) % n_rays
     k = np.clip(np.rint(d / step).astype(np.int64) - 1, 0, n_steps - 1)
     visible = vis_ray[ray, k]
     visible |= d <= cell  # the camera always sees the ground right next to it
