@@ -16,7 +16,9 @@ Reward: 0 by default (the environment serves offline learning); with ``reward_pl
 
 ``reset(seed, options)`` options (all optional):
 
-- ``"sol"``: a sol id of the ``dataset`` given to the constructor (terrain, start, goal);
+- ``"sol"``: a sol id of the ``dataset`` given to the constructor (terrain, start, goal; a
+  ``"start"`` / ``"goal"`` given as well overrides the sol's, on the sol's terrain as occluded from
+  the sol's own start);
 - ``"terrain"``: a :class:`envs.mars.Terrain`, used as given (occlude it yourself, or pass
   ``"occlude": True`` to apply the viewshed from the start);
 - ``"start"``, ``"goal"``: ``(x, y)`` metres inside the terrain, ``start != goal``;

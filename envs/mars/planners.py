@@ -49,7 +49,7 @@ from envs.mars.state import STEP, make_state
 from envs.mars.terrain import Terrain, check_inside
 
 #: Task weight on added distance, per percent.
-W_LEN = 0.1
+W_LEN = 0.2
 #: Task weight on the end waypoint's distance to the goal (last decision), per percent.
 W_GOAL = 2.0
 #: Weight of the prospective segment 2 relative to segment 1.
