@@ -8,7 +8,12 @@ train each method offline on the same data with the same networks, iterations an
 - return of the learned greedy policy under the demonstrator's *true* reward, rolled out from the
   expert episode's initial state, and its episode length;
 - correlation of the learned reward with the true reward at every action of the held-out states
-  (per demonstrator, and for the task part where the method has one).
+  (per demonstrator, and for the task part where the method has one);
+- downstream (reward generalisability): for each demonstrator ``i``, all training demonstrations
+  relabelled with ``i``'s reward — the true one as a reference, then each method's learned
+  posterior mean — train an offline CQL policy (distributional, dueling, double Q); it is rolled out
+  from the initial states of ``i``'s held-out episodes and compared with the expert (episode length
+  and true return, as ratios).
 
     python recipes/cartpole.py --quick --out out/cartpole
 
@@ -27,7 +32,8 @@ import numpy as np
 import torch
 
 import envs  # noqa: F401  (registers droid/HeteroCartPole-v0)
-from droid_rl.data import make_demonstrations, make_replay_buffer
+from droid_rl.data import learned_reward_fn, make_demonstrations, make_replay_buffer, relabel_rewards
+from droid_rl.downstream import train_cql
 from droid_rl.errors import ConfigError
 from droid_rl.evaluation.metrics import reward_correlation
 from droid_rl.evaluation.model import LearnedModel
@@ -47,6 +53,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--methods", nargs="+", default=list(PAPER_METHODS), help="methods to train (keys of METHODS)")
     p.add_argument("--iterations", type=int, default=None, help="training iterations (default 1000; quick 500)")
     p.add_argument("--batch-size", type=int, default=256, help="transitions per training step")
+    p.add_argument("--cql-iterations", type=int, default=None, help="downstream CQL iterations (default 1000; quick 300)")
+    p.add_argument("--no-downstream", action="store_true", help="skip the downstream CQL stage")
     p.add_argument("--max-steps", type=int, default=None, help="episode length cap (default 500; quick 200)")
     p.add_argument("--logger", choices=["csv", "wandb", "none"], default="csv", help="training logger")
     p.add_argument("--no-progress", action="store_true", help="hide progress bars")
@@ -55,10 +63,12 @@ def parse_args(argv=None) -> argparse.Namespace:
         get_method(m)  # a clear ConfigError for an unknown name
     if args.iterations is None:
         args.iterations = 500 if args.quick else 1000
+    if args.cql_iterations is None:
+        args.cql_iterations = 300 if args.quick else 1000
     if args.max_steps is None:
         args.max_steps = 200 if args.quick else 500
-    if args.iterations < 1 or args.batch_size < 1 or args.max_steps < 2:
-        raise ConfigError("--iterations, --batch-size: expected >= 1; --max-steps: expected >= 2")
+    if min(args.iterations, args.batch_size, args.cql_iterations) < 1 or args.max_steps < 2:
+        raise ConfigError("--iterations, --batch-size, --cql-iterations: expected >= 1; --max-steps: expected >= 2")
     return args
 
 
@@ -118,6 +128,38 @@ def evaluate(model: LearnedModel, demos, starts: dict, max_steps: int, seed: int
     }
 
 
+def downstream(reward_for, train, heldout, starts, n_demo: int, args) -> dict:
+    """Per demonstrator ``i``: CQL on all training data relabelled with ``reward_for(i)``.
+
+    The policy is rolled out from the initial states of ``i``'s held-out episodes and compared with
+    the expert's episodes (length, and return under ``i``'s true reward).
+    """
+    out = {}
+    for i in range(n_demo):
+        policy = train_cql(relabel_rewards(train, reward_for(i)), n_actions=2,
+                           iterations=args.cql_iterations, seed=args.seed)
+        mine = heldout[heldout["demonstrator"] == i]
+        episodes = np.unique(mine["episode"].numpy())
+        rollouts = rollout_lockstep(
+            ENV_ID, lambda obs, who: policy.act(obs), [{"initial_state": starts[int(e)]} for e in episodes],
+            [i] * len(episodes), max_steps=args.max_steps, env_kwargs={"max_episode_steps": args.max_steps},
+            seed=args.seed,
+        )
+        expert_len, expert_ret = [], []
+        for e in episodes:
+            ep = mine[mine["episode"] == e]
+            s, a = ep["observation"].numpy(), ep["action"].numpy()
+            expert_len.append(len(a))
+            expert_ret.append(float(true_reward(s, i)[np.arange(len(a)), a].sum()))
+        length = float(np.mean([r.length for r in rollouts]))
+        ret = float(np.mean([r.total_reward for r in rollouts]))
+        out[i] = {"length": length, "true_return": ret, "expert_length": float(np.mean(expert_len)),
+                  "expert_true_return": float(np.mean(expert_ret)),
+                  "length_ratio": length / float(np.mean(expert_len)),
+                  "return_ratio": ret / float(np.mean(expert_ret))}
+    return out
+
+
 def summarise(split: dict) -> dict:
     rows = split["episodes"]
     return {k: float(np.mean([r[k] for r in rows])) for k in ("log_likelihood", "true_return", "expert_true_return", "length")}
@@ -165,6 +207,20 @@ def main(argv=None) -> dict:
         print(f"{name:>13}: {train_s:5.1f} s  held-out loglik {s['log_likelihood']:.3f}  "
               f"return {s['true_return']:.1f} (expert {s['expert_true_return']:.1f})")
 
+        if not args.no_downstream:
+            t = time.perf_counter()
+            res["downstream"] = downstream(lambda i: learned_reward_fn(model, i), train, heldout, starts, n_demo, args)
+            print(f"{'':>13}  downstream CQL on its learned reward: {time.perf_counter() - t:.1f} s")
+
+    if not args.no_downstream:
+        # the reference: CQL on the true rewards (what a perfect reward would give)
+        t = time.perf_counter()
+        def truth(i):
+            return lambda obs, who, feats: true_reward(obs, i)
+
+        results["downstream_true_reward"] = downstream(truth, train, heldout, starts, n_demo, args)
+        print(f"{'true reward':>13}  downstream CQL: {time.perf_counter() - t:.1f} s")
+
     results["seconds"] = time.perf_counter() - t0
     (args.out / "results.json").write_text(json.dumps(results, indent=1))
     report = render_report(results)
@@ -191,6 +247,18 @@ def render_report(results: dict) -> str:
         rr = res["reward_recovery"]
         task = f"{rr['task']:.3f}" if "task" in rr else "n/a"
         lines.append(f"| {name} | {rr['mean']:.3f} | {task} |")
+    if "downstream_true_reward" in results:
+        n_demo = len(results["downstream_true_reward"])
+        lines += ["", "## Downstream CQL (held-out episodes; ratio to the expert, per demonstrator)", "",
+                  "Episode-length ratio / true-return ratio of the CQL policy trained on all training data "
+                  "relabelled with demonstrator i's reward.", "",
+                  "| reward | " + " | ".join(f"demonstrator {i}" for i in range(n_demo)) + " |",
+                  "|---|" + "---|" * n_demo]
+        rows = [("true reward", results["downstream_true_reward"])]
+        rows += [(name, res["downstream"]) for name, res in results["methods"].items() if "downstream" in res]
+        for label, d in rows:
+            cells = [f"{d[i]['length_ratio']:.2f} / {d[i]['return_ratio']:.2f}" for i in sorted(d)]
+            lines.append(f"| {label} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 

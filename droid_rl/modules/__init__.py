@@ -1,5 +1,11 @@
-"""Networks of droid-rl: batched ensembles and per-action reward / Q heads."""
+"""Networks of droid-rl: batched ensembles, per-action reward / Q heads, distributional Q nets."""
 
+from droid_rl.modules.distributional import (
+    DuelingDistributionalQNet,
+    dueling_combine,
+    make_cql_actor,
+    make_support,
+)
 from droid_rl.modules.ensemble import EnsembleLinear, EnsembleMLP
 from droid_rl.modules.heads import (
     LOG_STD_BOUND,
@@ -12,6 +18,10 @@ from droid_rl.modules.heads import (
 
 __all__ = [
     "LOG_STD_BOUND",
+    "DuelingDistributionalQNet",
+    "dueling_combine",
+    "make_cql_actor",
+    "make_support",
     "EnsembleLinear",
     "EnsembleMLP",
     "PerActionNet",

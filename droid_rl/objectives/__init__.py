@@ -1,6 +1,13 @@
 """TorchRL loss modules of droid-rl."""
 
 from droid_rl.objectives.avril import AVRILLoss, gaussian_kl_to_standard_normal
+from droid_rl.objectives.cql import DistributionalCQLLoss, categorical_projection
 from droid_rl.objectives.droid import DROIDLoss
 
-__all__ = ["AVRILLoss", "DROIDLoss", "gaussian_kl_to_standard_normal"]
+__all__ = [
+    "AVRILLoss",
+    "DROIDLoss",
+    "DistributionalCQLLoss",
+    "categorical_projection",
+    "gaussian_kl_to_standard_normal",
+]

@@ -1,0 +1,129 @@
+"""Downstream offline RL: a distributional dueling double-Q CQL policy trained on relabelled data.
+
+Reward generalisability (SPEC §4, §6 experiment 3): relabel the demonstrations with a reward
+(a method's learned posterior mean, or the ground truth as a reference) and train offline CQL on
+them; the resulting policy is then rolled out like the imitation policies.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.objectives import SoftUpdate
+
+from droid_rl.data.buffer import make_replay_buffer
+from droid_rl.errors import DemonstrationError
+from droid_rl.modules.distributional import make_cql_actor
+from droid_rl.objectives.cql import DistributionalCQLLoss
+from droid_rl.training import train_offline
+
+__all__ = ["CQLPolicy", "return_support", "train_cql"]
+
+
+def return_support(rewards: torch.Tensor, gamma: float, margin: float = 0.1) -> tuple[float, float]:
+    """A C51 support ``(v_min, v_max)`` covering every discounted return the rewards allow.
+
+    Returns lie in ``[min(r, 0), max(r, 0)] / (1 - gamma)`` (0 included for terminal cut-offs),
+    widened by ``margin`` of the range.
+    """
+    lo = min(float(rewards.min()), 0.0) / (1 - gamma)
+    hi = max(float(rewards.max()), 0.0) / (1 - gamma)
+    pad = margin * max(hi - lo, 1e-3)
+    return lo - pad, hi + pad
+
+
+@dataclass
+class CQLPolicy:
+    """A trained downstream policy: greedy in the expected value of its return distribution.
+
+    Inputs are standardised with the statistics of the training data before the actor sees them.
+    """
+
+    actor: Any
+    obs_loc: torch.Tensor
+    obs_scale: torch.Tensor
+    feature_loc: torch.Tensor | None = None
+    feature_scale: torch.Tensor | None = None
+
+    def _standardise(self, td: TensorDictBase) -> TensorDictBase:
+        out = td.empty()
+        out.set("observation", (td.get("observation") - self.obs_loc) / self.obs_scale)
+        if self.feature_loc is not None:
+            out.set("action_features", (td.get("action_features") - self.feature_loc) / self.feature_scale)
+        return out
+
+    @torch.no_grad()
+    def act(self, observation, action_features=None) -> np.ndarray:
+        """Greedy actions for a batch: ``observation [B, d]`` (``action_features [B, A, F]``) -> ``[B]``."""
+        td = TensorDict({"observation": torch.as_tensor(np.asarray(observation), dtype=torch.float32)},
+                        batch_size=[len(observation)])
+        if action_features is not None:
+            td.set("action_features", torch.as_tensor(np.asarray(action_features), dtype=torch.float32))
+        return self.actor(self._standardise(td)).get("action").numpy()
+
+
+def train_cql(
+    demos: TensorDictBase,
+    *,
+    n_actions: int,
+    iterations: int = 1000,
+    lr: float = 1e-4,
+    batch_size: int = 256,
+    n_atoms: int = 51,
+    dueling: bool = True,
+    double: bool = True,
+    gamma: float = 0.99,
+    cql_weight: float = 1.0,
+    tau: float = 0.005,
+    hidden: tuple[int, ...] = (64, 64),
+    seed: int = 0,
+    progress: bool = False,
+    logger: Any | None = None,
+    desc: str = "cql",
+) -> CQLPolicy:
+    """Train offline CQL (distributional, dueling, double Q) on demonstrations with rewards.
+
+    Args:
+        demos: validated demonstrations with ``("next", "reward")`` (see
+            :func:`droid_rl.data.relabel_rewards`), batch ``[T]``.
+        n_actions: action count.
+        iterations: optimisation steps (supplement Table 1: 1000).
+        lr, batch_size: Adam learning rate and batch size.
+        n_atoms, dueling, double: the Rainbow parts (1 atom, no dueling, no double: plain CQL).
+        gamma: discount; the C51 support is derived from the rewards with :func:`return_support`.
+        cql_weight: weight of the conservative regulariser.
+        tau: soft target-update rate (TorchRL's ``SoftUpdate``).
+        seed: seeds the network initialisation and the sampling.
+    """
+    if ("next", "reward") not in demos.keys(include_nested=True):
+        raise DemonstrationError("next/reward: required to train CQL; relabel the demonstrations first")
+    obs = demos.get("observation")
+    obs_loc, obs_scale = obs.mean(0), obs.std(0).clamp_min(1e-3)
+    data = demos.select("observation", "action", ("next", "observation"), ("next", "reward"),
+                        ("next", "terminated"), ("next", "done")).clone()
+    data.set("observation", (obs - obs_loc) / obs_scale)
+    data.set(("next", "observation"), (demos.get(("next", "observation")) - obs_loc) / obs_scale)
+    feature_loc = feature_scale = None
+    feature_dim = None
+    if "action_features" in demos.keys():
+        feats = demos.get("action_features")
+        feature_dim = feats.shape[-1]
+        flat = feats.reshape(-1, feature_dim)
+        feature_loc, feature_scale = flat.mean(0), flat.std(0).clamp_min(1e-3)
+        data.set("action_features", (feats - feature_loc) / feature_scale)
+        data.set(("next", "action_features"), (demos.get(("next", "action_features")) - feature_loc) / feature_scale)
+
+    torch.manual_seed(seed)
+    v_min, v_max = return_support(demos.get(("next", "reward")), gamma)
+    actor = make_cql_actor(obs.shape[-1], n_actions, feature_dim=feature_dim, n_atoms=n_atoms,
+                           v_min=v_min, v_max=v_max, dueling=dueling, hidden=hidden)
+    loss = DistributionalCQLLoss(actor, gamma=gamma, cql_weight=cql_weight, double=double)
+    updater = SoftUpdate(loss, tau=tau)
+    buffer = make_replay_buffer(data, batch_size=min(batch_size, len(data)), seed=seed)
+    train_offline(loss, buffer, iterations=iterations, lr=lr, progress=progress, logger=logger,
+                  desc=desc, callback=lambda step, losses: updater.step())
+    return CQLPolicy(actor, obs_loc, obs_scale, feature_loc, feature_scale)
