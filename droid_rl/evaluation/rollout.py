@@ -17,8 +17,9 @@ from droid_rl.errors import DroidInputError
 
 __all__ = ["Rollout", "rollout_lockstep"]
 
-# policy(observations [k, obs_dim], demonstrators [k]) -> actions [k]
-Policy = Callable[[np.ndarray, np.ndarray], np.ndarray]
+# policy(observations, demonstrators [k]) -> actions [k]; observations are [k, obs_dim], or a dict of
+# such stacks for Dict observation spaces (e.g. Mars: "state" [k, 9], "action_features" [k, 4096, F])
+Policy = Callable[[np.ndarray | dict, np.ndarray], np.ndarray]
 
 
 @dataclass
@@ -26,7 +27,8 @@ class Rollout:
     """One episode of a learned policy.
 
     Attributes:
-        observations: ``[T + 1, obs_dim]`` visited states, the initial one first.
+        observations: ``[T + 1, obs_dim]`` visited states, the initial one first (for a Dict
+            observation space, a dict of such stacks).
         actions: ``[T]`` actions taken.
         rewards: ``[T]`` rewards returned by the env (the demonstrator's ground truth when the env
             is made with ``demonstrator=i``).
@@ -48,6 +50,12 @@ class Rollout:
         return float(self.rewards.sum())
 
 
+def _stack(observations: list) -> np.ndarray | dict:
+    if isinstance(observations[0], dict):
+        return {k: np.stack([o[k] for o in observations]) for k in observations[0]}
+    return np.stack([np.asarray(o) for o in observations])
+
+
 def rollout_lockstep(
     env_id: str,
     policy: Policy,
@@ -56,6 +64,7 @@ def rollout_lockstep(
     *,
     max_steps: int = 500,
     env_kwargs: dict | None = None,
+    demonstrator_kwarg: str = "demonstrator",
     seed: int = 0,
 ) -> list[Rollout]:
     """Run one episode per entry of ``reset_options`` with ``policy``, all episodes in lockstep.
@@ -68,17 +77,19 @@ def rollout_lockstep(
         demonstrators: per episode, whose policy acts (and whose reward is reported).
         max_steps: cut episodes after this many steps.
         env_kwargs: extra arguments of ``gym.make``.
+        demonstrator_kwarg: the env's constructor argument that selects whose true reward it
+            reports (``"demonstrator"`` for CartPole, ``"reward_planner"`` for Mars).
         seed: reset seed of episode ``k`` is ``seed + k``.
     """
     if len(reset_options) != len(demonstrators):
         raise DroidInputError(
             f"demonstrators: expected one per episode ({len(reset_options)}), got {len(demonstrators)}"
         )
-    envs = [gym.make(env_id, demonstrator=int(d), **(env_kwargs or {})) for d in demonstrators]
+    envs = [gym.make(env_id, **{demonstrator_kwarg: int(d)}, **(env_kwargs or {})) for d in demonstrators]
     obs, acts, rews = [], [], []
     for k, (env, options) in enumerate(zip(envs, reset_options)):
         o, _ = env.reset(seed=seed + k, options=options)
-        obs.append([np.asarray(o)])
+        obs.append([o])
         acts.append([])
         rews.append([])
     live = list(range(len(envs)))
@@ -87,12 +98,12 @@ def rollout_lockstep(
     for _ in range(max_steps):
         if not live:
             break
-        batch = np.stack([obs[k][-1] for k in live])
+        batch = _stack([obs[k][-1] for k in live])
         actions = np.asarray(policy(batch, demo[live])).reshape(-1)
         still = []
         for k, a in zip(live, actions):
             o, r, term, trunc, _ = envs[k].step(int(a))
-            obs[k].append(np.asarray(o))
+            obs[k].append(o)
             acts[k].append(int(a))
             rews[k].append(float(r))
             if term:
@@ -103,6 +114,6 @@ def rollout_lockstep(
     for env in envs:
         env.close()
     return [
-        Rollout(np.stack(o), np.asarray(a, dtype=np.int64), np.asarray(r, dtype=np.float64), t)
+        Rollout(_stack(o), np.asarray(a, dtype=np.int64), np.asarray(r, dtype=np.float64), t)
         for o, a, r, t in zip(obs, acts, rews, terminated)
     ]

@@ -88,8 +88,10 @@ class EnsembleMLP(nn.Module):
         self.activation = nn.GELU()
         self.n_members = n_members
 
-    def _layers(self, x: torch.Tensor, member: torch.Tensor | None, grouped: bool) -> torch.Tensor:
+    def _layers(self, x: torch.Tensor, member: torch.Tensor | None, grouped: bool, start: int = 0) -> torch.Tensor:
         for i, layer in enumerate(self.layers):
+            if i < start:
+                continue
             if grouped:
                 x = torch.baddbmm(layer.bias.unsqueeze(1), x, layer.weight)
             else:
@@ -97,6 +99,45 @@ class EnsembleMLP(nn.Module):
             if i < len(self.layers) - 1:
                 x = self.activation(x)
         return x
+
+    def forward_shared(
+        self,
+        shared: torch.Tensor,
+        rows: torch.Tensor,
+        member: torch.Tensor | None = None,
+        rows_loc: torch.Tensor | None = None,
+        rows_scale: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """The MLP on ``cat([shared broadcast over rows, (rows - rows_loc) / rows_scale])``.
+
+        Same function as :meth:`forward` on the concatenation, but the first layer is split into its
+        shared and per-row parts and the standardisation of the rows is folded into the weights, so
+        neither the ``[B, M, d + F]`` concatenation nor a standardised copy of the rows is built
+        (Mars: ``M = 4096`` candidate waypoints per state). Uses the gathered routing.
+
+        Args:
+            shared: ``[B, d]`` inputs common to all rows (the state).
+            rows: ``[B, M, F]`` per-row inputs (the per-action features).
+            member: ``[B]`` member per sample, or ``None``.
+            rows_loc, rows_scale: ``[F]`` standardisation of ``rows`` (optional).
+
+        Returns:
+            ``[B, M, out]``.
+        """
+        first, d = self.layers[0], shared.shape[-1]
+        w_shared, w_rows, bias = first.weight[:, :d], first.weight[:, d:], first.bias
+        if rows_scale is not None:
+            # (r - loc) / scale @ W  ==  r @ (W / scale) - (loc / scale) @ W
+            bias = bias - torch.einsum("f,efh->eh", rows_loc / rows_scale, w_rows)
+            w_rows = w_rows / rows_scale[:, None]
+        if member is None or self.n_members == 1:
+            h = torch.matmul(rows, w_rows[0]) + (shared @ w_shared[0] + bias[0]).unsqueeze(-2)
+        else:
+            base = torch.bmm(shared.unsqueeze(1), w_shared[member]) + bias[member].unsqueeze(1)
+            h = torch.baddbmm(base, rows, w_rows[member])
+        if len(self.layers) == 1:
+            return h
+        return self._layers(self.activation(h), member, grouped=False, start=1)
 
     def forward(self, x: torch.Tensor, member: torch.Tensor | None = None) -> torch.Tensor:
         """``x``: ``[B, M, in]``, ``member``: ``[B]`` int64 or ``None`` -> ``[B, M, out]``."""

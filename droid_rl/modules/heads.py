@@ -25,7 +25,7 @@ import torch
 from tensordict.nn import TensorDictModule
 from torch import nn
 
-from droid_rl.modules.ensemble import EnsembleMLP
+from droid_rl.modules.ensemble import GATHER_MIN_ROWS, EnsembleMLP
 
 __all__ = [
     "LOG_STD_BOUND",
@@ -106,6 +106,8 @@ class PerActionNet(nn.Module):
             return out.reshape(*obs.shape[:-1], self.n_actions, self.n_outputs)
         if action_features is None:
             raise ValueError("action_features: required by a per-action-feature network")
+        if action_features.shape[-2] >= GATHER_MIN_ROWS or member is None or self.n_members == 1:
+            return self.mlp.forward_shared(obs, action_features, member, self.feature_loc, self.feature_scale)
         feats = (action_features - self.feature_loc) / self.feature_scale
         obs = obs.unsqueeze(-2).expand(*feats.shape[:-1], self.obs_dim)
         return self.mlp(torch.cat([obs, feats], dim=-1), member)
