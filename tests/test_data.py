@@ -583,11 +583,6 @@ def test_load_of_a_missing_folder_raises(tmp_path):
         load_demonstrations(tmp_path / "nowhere")
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="io.py load_demonstrations: TensorDict.load_memmap zero-extends a truncated .memmap file "
-    "(on disk) instead of failing, so a damaged folder loads as zero-filled data",
-)
 def test_load_of_a_truncated_tensor_file_raises(tmp_path):
     path = _saved(tmp_path)
     f = path / "data" / "observation.memmap"
@@ -598,3 +593,35 @@ def test_load_of_a_truncated_tensor_file_raises(tmp_path):
             load_demonstrations(path)
     finally:
         assert f.stat().st_size == size  # and loading must not write to the folder
+
+
+def test_episode_must_start_at_step_zero():
+    raw = raw_demos((2, 2), steps=3)
+    raw["step"] = raw["step"] + 5  # consecutive, but not 0, 1, 2, ...
+    with pytest.raises(DemonstrationError, match=r"^step: episode 0 starts at step 5"):
+        make_demonstrations(raw, n_actions=3)
+
+
+def test_done_in_the_middle_of_an_episode_is_refused():
+    raw = raw_demos((2, 2), steps=4)
+    raw["next/done"][1] = True  # episode 0 goes on after step 1
+    with pytest.raises(DemonstrationError, match=r"^next/done: episode 0 is done at step 1"):
+        make_demonstrations(raw, n_actions=3)
+
+
+def test_unknown_key_is_refused_not_dropped():
+    raw = raw_demos((2, 2))
+    raw["next/rewards"] = np.zeros(len(raw["action"]), dtype=np.float32)  # typo of next/reward
+    with pytest.raises(DemonstrationError, match=r"unknown keys \['next/rewards'\]"):
+        make_demonstrations(raw, n_actions=3)
+
+
+def test_load_detects_a_changed_byte(tmp_path):
+    td = make_demonstrations(raw_demos((2, 2)), n_actions=3)
+    save_demonstrations(td, tmp_path / "d", n_actions=3)
+    f = next((tmp_path / "d" / "data").glob("observation.memmap"))
+    data = bytearray(f.read_bytes())
+    data[0] ^= 0xFF  # same size, different content
+    f.write_bytes(bytes(data))
+    with pytest.raises(DemonstrationError, match=r"damaged: files \['observation.memmap'\]"):
+        load_demonstrations(tmp_path / "d")

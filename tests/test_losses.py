@@ -227,12 +227,6 @@ DROID_SWITCHES = list(itertools.product(
 ))
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="droid.py:84 DROIDLoss.out_keys reads list(AVRILLoss.out_keys), but tensordict's "
-    "TensorDictModuleBase.__new__ turns that class-level list into a property as soon as one "
-    "AVRILLoss is instantiated: TypeError 'property' object is not iterable (also breaks repr)",
-)
 def test_droid_out_keys_after_an_avril_loss_exists():
     AVRILLoss(*table_networks())  # any AVRILLoss created earlier in the process
     for distill in [(False, False), (True, False), (False, True), (True, True)]:

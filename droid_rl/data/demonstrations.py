@@ -134,7 +134,10 @@ def make_demonstrations(
     if missing:
         raise DemonstrationError(f"demonstrations: missing required keys {missing} (see docs/schema.md)")
     schema = {**REQUIRED_KEYS, **OPTIONAL_KEYS}
-    fields = {k: _as_tensor(k, v, schema[k]) for k, v in flat.items() if k in schema}
+    unknown = sorted(_name(k) for k in flat if k not in schema)
+    if unknown:  # most often a typo ("next/rewards"); dropping it silently would lose data
+        raise DemonstrationError(f"demonstrations: unknown keys {unknown}; expected keys of docs/schema.md")
+    fields = {k: _as_tensor(k, v, schema[k]) for k, v in flat.items()}
 
     obs = fields[("observation",)]
     if obs.ndim != 2:
@@ -198,7 +201,7 @@ def make_demonstrations(
     term, done = fields[("next", "terminated")], fields[("next", "done")]
     if bool((term & ~done).any()):
         raise DemonstrationError("next/done: must be True wherever next/terminated is True")
-    _check_episodes(fields[("episode",)], fields[("step",)], demo)
+    _check_episodes(fields[("episode",)], fields[("step",)], demo, done)
 
     out = TensorDict({}, batch_size=[n])
     for key, t in fields.items():
@@ -208,12 +211,25 @@ def make_demonstrations(
     return out
 
 
-def _check_episodes(episode: torch.Tensor, step: torch.Tensor, demo: torch.Tensor) -> None:
-    """Steps within an episode are consecutive (in storage order); one demonstrator per episode."""
-    ep, st, dm = episode.numpy(), step.numpy(), demo.numpy()
+def _check_episodes(episode: torch.Tensor, step: torch.Tensor, demo: torch.Tensor, done: torch.Tensor) -> None:
+    """Steps of an episode are ``0, 1, 2, ...`` in storage order, under one demonstrator, and the
+    episode is done at its last transition only."""
+    ep, st, dm, dn = episode.numpy(), step.numpy(), demo.numpy(), done.numpy()
     order = np.argsort(ep, kind="stable")
-    ep_s, st_s, dm_s = ep[order], st[order], dm[order]
+    ep_s, st_s, dm_s, dn_s = ep[order], st[order], dm[order], dn[order]
     same = ep_s[1:] == ep_s[:-1]
+    starts = np.concatenate([[True], ~same])
+    if (st_s[starts] != 0).any():
+        i = int(np.flatnonzero(starts & (st_s != 0))[0])
+        raise DemonstrationError(
+            f"step: episode {int(ep_s[i])} starts at step {int(st_s[i])}; expected steps 0, 1, 2, ..."
+        )
+    if dn_s[:-1][same].any():
+        i = int(np.flatnonzero(same & dn_s[:-1])[0])
+        raise DemonstrationError(
+            f"next/done: episode {int(ep_s[i])} is done at step {int(st_s[i])} but goes on; "
+            "expected done only at an episode's last transition"
+        )
     broken = same & (st_s[1:] != st_s[:-1] + 1)
     if broken.any():
         i = int(np.flatnonzero(broken)[0])

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import shutil
@@ -48,7 +49,8 @@ def save_demonstrations(
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
     try:
         demos.memmap(tmp / "data")
-        meta = {"format": _FORMAT, "n_actions": int(n_actions), "metadata": metadata or {}}
+        meta = {"format": _FORMAT, "n_actions": int(n_actions), "metadata": metadata or {},
+                "files": _digests(tmp / "data")}
         (tmp / _META).write_text(json.dumps(meta, indent=1))
         if path.exists():
             old = path.with_name(f".{path.name}.old")
@@ -61,6 +63,18 @@ def save_demonstrations(
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return path
+
+
+def _digests(folder: Path) -> dict[str, list]:
+    """``relative path -> [size in bytes, sha256]`` of every file under ``folder``."""
+    out = {}
+    for f in sorted(p for p in folder.rglob("*") if p.is_file()):
+        h = hashlib.sha256()
+        with open(f, "rb") as fh:
+            for chunk in iter(lambda: fh.read(1 << 20), b""):
+                h.update(chunk)
+        out[f.relative_to(folder).as_posix()] = [f.stat().st_size, h.hexdigest()]
+    return out
 
 
 def load_demonstrations(path: str | os.PathLike) -> tuple[TensorDict, dict]:
@@ -80,6 +94,15 @@ def load_demonstrations(path: str | os.PathLike) -> tuple[TensorDict, dict]:
         raise DemonstrationError(f"path: {meta_file} is not valid JSON") from err
     if not isinstance(meta, dict) or meta.get("format") != _FORMAT:
         raise DemonstrationError(f"path: {meta_file} has format {meta.get('format')!r}, expected {_FORMAT!r}")
+    # Check every file before tensordict opens it: a truncated memmap would otherwise be padded
+    # with zeros (on disk) and load as plausible-looking data.
+    expected = meta.get("files")
+    if not isinstance(expected, dict) or not (path / "data").is_dir():
+        raise DemonstrationError(f"path: {path} has no file manifest or data folder; not a complete save")
+    found = _digests(path / "data")
+    if found != expected:
+        bad = sorted(k for k in set(found) | set(expected) if found.get(k) != expected.get(k))
+        raise DemonstrationError(f"path: {path} is damaged: files {bad} are missing, changed or truncated")
     try:
         td = TensorDict.load_memmap(path / "data")
     except Exception as err:  # tensordict raises a variety of errors on damaged folders

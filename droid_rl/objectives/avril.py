@@ -30,7 +30,10 @@ from torchrl.objectives import LossModule
 
 from droid_rl.errors import ConfigError
 
-__all__ = ["AVRILLoss", "gaussian_kl_to_standard_normal", "next_key"]
+__all__ = ["AVRIL_LOSS_KEYS", "AVRILLoss", "gaussian_kl_to_standard_normal", "next_key"]
+
+#: The loss entries every AVRIL-type loss returns (summed by trainers).
+AVRIL_LOSS_KEYS = ("loss_policy", "loss_kl", "loss_bellman")
 
 _HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
 
@@ -99,7 +102,7 @@ class AVRILLoss(LossModule):
 
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
-    out_keys = ["loss_policy", "loss_kl", "loss_bellman"]
+    out_keys = list(AVRIL_LOSS_KEYS)
 
     reward_network: TensorDictModule
     value_network: TensorDictModule

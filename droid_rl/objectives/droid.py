@@ -21,7 +21,7 @@ from tensordict.nn import TensorDictModule
 from tensordict.utils import NestedKey
 
 from droid_rl.errors import ConfigError
-from droid_rl.objectives.avril import AVRILLoss
+from droid_rl.objectives.avril import AVRIL_LOSS_KEYS, AVRILLoss
 
 __all__ = ["DROIDLoss"]
 
@@ -81,7 +81,7 @@ class DROIDLoss(AVRILLoss):
 
     @property
     def out_keys(self) -> list[str]:
-        keys = list(AVRILLoss.out_keys)
+        keys = list(AVRIL_LOSS_KEYS)
         if self.reward_distillation:
             keys.append("loss_reward_distillation")
         if self.policy_distillation:

@@ -1,0 +1,245 @@
+"""Mars rover path planning: AVRIL Batch, AVRIL Single, MSRD and DROID on generated sols.
+
+Top to bottom: generate the sol dataset (Mars-like terrains occluded from the rover's mast camera,
+8 synthetic rover planners with known rewards, uneven sols per planner), split into training and
+held-out sols, train each method offline on the same data with the same networks, iterations and
+learning rate (supplement Table 1); the networks score all 4096 candidate waypoints of a state from
+``[state, features(s, a)]``, so they carry over to unseen terrain. Then, for training and held-out
+sols:
+
+- distance from the predicted midpoint to the demonstrated midpoint (m);
+- distance from the final chosen waypoint to the goal (m);
+- undirected Hausdorff distance between the predicted and demonstrated waypoint sets (m);
+- average log-likelihood of the planner's waypoints under its learned policy (nats);
+- return of the learned path under the planner's *true* reward, next to the planner's own;
+- correlation of the learned reward with the true reward at every action of the held-out states.
+
+Rollouts go through ``droid/MarsPathPlanning-v0``, from the sol's start towards its goal.
+
+    python recipes/mars.py --quick --out out/mars
+
+writes ``results.json``, ``report.md``, ``heldout_sol.png`` and the dataset (``data/``) under
+``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+import envs  # noqa: F401  (registers droid/MarsPathPlanning-v0)
+from droid_rl.data import make_demonstrations, make_replay_buffer, save_demonstrations
+from droid_rl.errors import ConfigError
+from droid_rl.evaluation.metrics import (
+    final_distance,
+    hausdorff_distance,
+    midpoint_distance,
+    reward_correlation,
+)
+from droid_rl.evaluation.model import LearnedModel
+from droid_rl.evaluation.rollout import rollout_lockstep
+from droid_rl.methods import PAPER_METHODS, build_loss, get_method, save_method
+from droid_rl.training import make_logger, train_offline
+from envs.mars import generate_demonstrations, generate_sols
+from envs.mars.features import F, FEATURE_NAMES
+from envs.mars.grid import N_ACTIONS, build_grid
+from envs.mars.planners import true_reward
+from envs.mars.render import render_paths
+
+ENV_ID = "droid/MarsPathPlanning-v0"
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--quick", action="store_true", help="fewer sols and iterations (< 5 min on 2 cores)")
+    p.add_argument("--out", type=Path, default=Path("out/mars"), help="output folder")
+    p.add_argument("--seed", type=int, default=0, help="seed of the dataset and of training")
+    p.add_argument("--methods", nargs="+", default=list(PAPER_METHODS), help="methods (keys of METHODS)")
+    p.add_argument("--sols", type=int, default=None, help="number of sols (default 163; quick 48)")
+    p.add_argument("--planners", type=int, default=8, help="number of rover planners")
+    p.add_argument("--iterations", type=int, default=None, help="training iterations (default 1000; quick 100)")
+    p.add_argument("--batch-size", type=int, default=None, help="transitions per step (default 16; quick 8)")
+    p.add_argument("--logger", choices=["csv", "wandb", "none"], default="csv", help="training logger")
+    p.add_argument("--no-progress", action="store_true", help="hide progress bars")
+    args = p.parse_args(argv)
+    for m in args.methods:
+        get_method(m)
+    args.sols = args.sols if args.sols is not None else (48 if args.quick else 163)
+    args.iterations = args.iterations if args.iterations is not None else (100 if args.quick else 1000)
+    args.batch_size = args.batch_size if args.batch_size is not None else (8 if args.quick else 16)
+    if args.planners < 1 or args.sols < 2 * args.planners:
+        raise ConfigError(f"--sols: expected at least 2 per planner ({2 * args.planners}), got {args.sols}")
+    if args.iterations < 1 or args.batch_size < 1:
+        raise ConfigError("--iterations, --batch-size: expected integers >= 1")
+    return args
+
+
+def demonstrated_paths(demos) -> dict[int, dict]:
+    """Per sol: planner, start/mid/end waypoints (m), goal, from the two transitions of the sol."""
+    out = {}
+    obs, nxt = demos["observation"].numpy(), demos[("next", "observation")].numpy()
+    for sol in np.unique(demos["sol"].numpy()):
+        rows = np.flatnonzero(demos["sol"].numpy() == sol)
+        first, second = rows[demos["step"].numpy()[rows] == 0][0], rows[demos["step"].numpy()[rows] == 1][0]
+        out[int(sol)] = {
+            "planner": int(demos["demonstrator"][first]),
+            "rows": [int(first), int(second)],
+            "waypoints": np.stack([obs[first, :2], obs[second, :2], nxt[second, :2]]),
+            "goal": obs[first, 3:5],
+        }
+    return out
+
+
+def evaluate(model: LearnedModel, demos, sols, seed: int) -> list[dict]:
+    """Per-sol metrics of one split (rollouts through the Gymnasium env)."""
+    paths = demonstrated_paths(demos)
+    sol_ids = sorted(paths)
+    who = np.array([paths[s]["planner"] for s in sol_ids])
+    rollouts = rollout_lockstep(
+        ENV_ID,
+        lambda obs, planner: model.act(obs["state"], planner, obs["action_features"]),
+        [{"sol": s} for s in sol_ids], who, max_steps=2, seed=seed,
+        env_kwargs={"dataset": sols}, demonstrator_kwarg="reward_planner",
+    )
+    state, feats, action = demos["observation"], demos["action_features"], demos["action"]
+    logp = model.log_probs(state, demos["demonstrator"], feats)
+    chosen = logp[np.arange(len(logp)), action.numpy()]
+    rows = []
+    for s, planner, r in zip(sol_ids, who, rollouts):
+        demo = paths[s]
+        pred = r.observations["state"][:, :2]  # start, midpoint, end
+        idx = demo["rows"]
+        expert_r = true_reward(feats[idx].numpy(), state[idx].numpy(), int(planner))
+        rows.append({
+            "sol": s,
+            "planner": int(planner),
+            "midpoint_distance_m": midpoint_distance(pred[1:2], demo["waypoints"][1:2]),
+            "final_distance_m": final_distance(pred[-1], demo["goal"]),
+            "hausdorff_m": hausdorff_distance(pred, demo["waypoints"]),
+            "log_likelihood": float(chosen[idx].mean()),
+            "true_return": r.total_reward,
+            "expert_true_return": float(expert_r[np.arange(2), action[idx].numpy()].sum()),
+            "path": pred.tolist(),
+        })
+    return rows
+
+
+def reward_recovery(model: LearnedModel, demos, n_planners: int) -> dict:
+    """Pearson r of learned vs true reward over every action of the given states."""
+    state, feats = demos["observation"].numpy(), demos["action_features"].numpy()
+    per = {}
+    for i in range(n_planners):
+        learned = model.reward(state, i, feats)[0]
+        per[i] = reward_correlation(learned.ravel(), true_reward(feats, state, i).ravel())
+    out = {"per_demonstrator": per, "mean": float(np.nanmean(list(per.values())))}
+    if model.has_task_reward or model.n_members == 1:
+        learned = model.task_reward(state, feats)[0] if model.has_task_reward else model.reward(state, 0, feats)[0]
+        out["task"] = reward_correlation(learned.ravel(), true_reward(feats, state, 0, part="task").ravel())
+    return out
+
+
+METRICS = ("midpoint_distance_m", "final_distance_m", "hausdorff_m", "log_likelihood", "true_return",
+           "expert_true_return")
+
+
+def main(argv=None) -> dict:
+    args = parse_args(argv)
+    args.out.mkdir(parents=True, exist_ok=True)
+    torch.set_num_threads(max(1, torch.get_num_threads()))
+    t0 = time.perf_counter()
+
+    # 1. the sol dataset: terrains, planners, demonstrations (two decisions per sol)
+    sols = generate_sols(args.sols, args.planners, args.seed)
+    data = generate_demonstrations(sols)
+    train = make_demonstrations(data["train"], n_actions=N_ACTIONS, n_demonstrators=args.planners)
+    heldout = make_demonstrations(data["heldout"], n_actions=N_ACTIONS, n_demonstrators=args.planners)
+    save_demonstrations(train, args.out / "data" / "train", n_actions=N_ACTIONS, overwrite=True,
+                        metadata={"seed": args.seed, "sols": args.sols})
+    save_demonstrations(heldout, args.out / "data" / "heldout", n_actions=N_ACTIONS, overwrite=True,
+                        metadata={"seed": args.seed, "sols": args.sols})
+    sols.save(args.out / "data" / "sols.json")
+    print(f"data: {len(sols)} sols ({len(train) // 2} train / {len(heldout) // 2} held-out), "
+          f"{args.planners} planners, {time.perf_counter() - t0:.1f} s")
+
+    obs, feats = train["observation"], train["action_features"].reshape(-1, F)
+    norm = dict(obs_loc=obs.mean(0), obs_scale=obs.std(0).clamp_min(1e-3),
+                feature_loc=feats.mean(0), feature_scale=feats.std(0).clamp_min(1e-3))
+
+    # 2. every method on the same data, networks, iterations and learning rate
+    results = {"config": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
+               "feature_names": list(FEATURE_NAMES), "methods": {}}
+    logger = make_logger(args.logger, log_dir=args.out / "logs", exp_name="mars")
+    for name in args.methods:
+        torch.manual_seed(args.seed)
+        loss = build_loss(name, n_demonstrators=args.planners, obs_dim=9, n_actions=N_ACTIONS, feature_dim=F, **norm)
+        buffer = make_replay_buffer(train, batch_size=args.batch_size, seed=args.seed)
+        t = time.perf_counter()
+        history = train_offline(loss, buffer, iterations=args.iterations, logger=logger,
+                                progress=not args.no_progress, desc=name)
+        train_s = time.perf_counter() - t
+        save_method(args.out / f"{name}.pt", loss, domain="mars", seed=args.seed)
+
+        # 3. evaluation on training and held-out sols
+        model = LearnedModel(loss)
+        res = {"train_seconds": train_s, "final_loss": history[-1]["loss"]}
+        for split_name, split in (("train", train), ("heldout", heldout)):
+            rows = evaluate(model, split, sols, args.seed)
+            res[split_name] = {"sols": rows, "summary": {m: float(np.mean([r[m] for r in rows])) for m in METRICS}}
+        res["reward_recovery"] = reward_recovery(model, heldout, args.planners)
+        results["methods"][name] = res
+        s = res["heldout"]["summary"]
+        print(f"{name:>13}: {train_s:5.1f} s  held-out midpoint {s['midpoint_distance_m']:.1f} m  "
+              f"final {s['final_distance_m']:.1f} m  loglik {s['log_likelihood']:.2f}")
+
+    # 4. one held-out sol: the planner's path against every method's
+    first = sorted(demonstrated_paths(heldout).items())[0]
+    sol_id, demo = first
+    paths = {"expert": demo["waypoints"].tolist()}
+    for name, res in results["methods"].items():
+        paths[name] = next(r["path"] for r in res["heldout"]["sols"] if r["sol"] == sol_id)
+    terrain = sols.terrain(sol_id)
+    render_paths(terrain, build_grid(terrain), paths, args.out / "heldout_sol.png",
+                 title=f"held-out sol {sol_id} (planner {demo['planner']})")
+
+    results["seconds"] = time.perf_counter() - t0
+    (args.out / "results.json").write_text(json.dumps(results, indent=1))
+    report = render_report(results)
+    (args.out / "report.md").write_text(report)
+    print(report)
+    return results
+
+
+def render_report(results: dict) -> str:
+    lines = ["# Mars path planning", "",
+             f"Config: `{json.dumps(results['config'])}`; total {results['seconds']:.0f} s.", ""]
+    for split in ("train", "heldout"):
+        lines += [f"## {'Training' if split == 'train' else 'Held-out'} sols", "",
+                  "| method | midpoint dist. (m) | final dist. to goal (m) | Hausdorff (m) | log-likelihood "
+                  "| true return | planner's true return |", "|---|---|---|---|---|---|---|"]
+        for name, res in results["methods"].items():
+            s = res[split]["summary"]
+            lines.append(f"| {name} | {s['midpoint_distance_m']:.2f} | {s['final_distance_m']:.2f} | "
+                         f"{s['hausdorff_m']:.2f} | {s['log_likelihood']:.3f} | {s['true_return']:.1f} | "
+                         f"{s['expert_true_return']:.1f} |")
+        lines.append("")
+    lines += ["## Reward recovery (Pearson r, every action at the held-out states)", "",
+              "| method | mean over planners | task part |", "|---|---|---|"]
+    for name, res in results["methods"].items():
+        rr = res["reward_recovery"]
+        task = f"{rr['task']:.3f}" if "task" in rr else "n/a"
+        lines.append(f"| {name} | {rr['mean']:.3f} | {task} |")
+    lines += ["", "![held-out sol](heldout_sol.png)"]
+    return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":
+    try:
+        main()
+    except ConfigError as err:
+        sys.exit(f"error: {err}")
