@@ -7,6 +7,7 @@ them; the resulting policy is then rolled out like the imitation policies.
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from typing import Any
 
@@ -84,6 +85,9 @@ def train_cql(
     progress: bool = False,
     logger: Any | None = None,
     desc: str = "cql",
+    checkpoint_dir: str | os.PathLike | None = None,
+    checkpoint_interval: int = 100,
+    resume: bool = True,
 ) -> CQLPolicy:
     """Train offline CQL (distributional, dueling, double Q) on demonstrations with rewards.
 
@@ -98,6 +102,10 @@ def train_cql(
         cql_weight: weight of the conservative regulariser.
         tau: soft target-update rate (TorchRL's ``SoftUpdate``).
         seed: seeds the network initialisation and the sampling.
+        checkpoint_dir, checkpoint_interval, resume: checkpoint / resume the training (see
+            :func:`droid_rl.training.train_offline`); the target network's parameters are in the
+            loss's state dict and the ``SoftUpdate`` state is checkpointed with them, so a resumed
+            run ends bitwise equal to an uninterrupted one on CPU.
     """
     if ("next", "reward") not in demos.keys(include_nested=True):
         raise DemonstrationError("next/reward: required to train CQL; relabel the demonstrations first")
@@ -124,6 +132,12 @@ def train_cql(
     loss = DistributionalCQLLoss(actor, gamma=gamma, cql_weight=cql_weight, double=double)
     updater = SoftUpdate(loss, tau=tau)
     buffer = make_replay_buffer(data, batch_size=min(batch_size, len(data)), seed=seed)
+    # what a resumed run must share with the run that wrote the checkpoints
+    run_config = {"n_actions": n_actions, "batch_size": batch_size, "n_atoms": n_atoms, "dueling": dueling,
+                  "double": double, "gamma": gamma, "cql_weight": cql_weight, "tau": tau,
+                  "hidden": list(hidden), "seed": seed, "n_transitions": len(data)}
     train_offline(loss, buffer, iterations=iterations, lr=lr, progress=progress, logger=logger,
-                  desc=desc, callback=lambda step, losses: updater.step())
+                  desc=desc, callback=lambda step, losses: updater.step(),
+                  checkpoint_dir=checkpoint_dir, checkpoint_interval=checkpoint_interval, resume=resume,
+                  config=run_config, state_objects={"target_updater": updater})
     return CQLPolicy(actor, obs_loc, obs_scale, feature_loc, feature_scale)

@@ -5,8 +5,11 @@ Nothing here queries an environment: every batch comes from a replay buffer of d
 
 from __future__ import annotations
 
+import io
+import math
 import os
 from collections.abc import Callable
+from numbers import Real
 from pathlib import Path
 from typing import Any
 
@@ -15,6 +18,14 @@ from tensordict import TensorDict, TensorDictBase
 from torch import nn
 from tqdm.auto import tqdm
 
+from droid_rl.checkpoint import (
+    Checkpointer,
+    atomic_write_bytes,
+    capture_rng_state,
+    check_plain,
+    check_rng_state,
+    restore_rng_state,
+)
 from droid_rl.errors import CheckpointError, ConfigError
 
 __all__ = [
@@ -61,6 +72,118 @@ def make_logger(kind: str | None = "csv", *, log_dir: str | os.PathLike = "runs"
     raise ConfigError(f"logger: expected 'csv', 'wandb' or 'none', got {kind!r}")
 
 
+def _check_positive_int(name: str, value: Any) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ConfigError(f"{name}: expected a positive integer, got {value!r}")
+    return value
+
+
+def _run_config(loss_module: nn.Module, optimizer: torch.optim.Optimizer, config: dict | None) -> dict[str, Any]:
+    """What must not change between a run and its resumption (compared on resume)."""
+    groups = [{k: v for k, v in g.items() if k != "params"} for g in optimizer.state_dict()["param_groups"]]
+    run = {
+        "loss": type(loss_module).__name__,
+        "optimizer": type(optimizer).__name__,
+        "param_groups": groups,
+        "build": getattr(loss_module, "build_config", None),
+        "user": config,
+    }
+    check_plain(run, "config")
+    # tuples come back from torch.load as tuples and from JSON-ish configs as lists: compare as lists
+    return _listify(run)
+
+
+def _listify(value: Any) -> Any:
+    if isinstance(value, (list, tuple)):
+        return [_listify(v) for v in value]
+    if isinstance(value, dict):
+        return {k: _listify(v) for k, v in value.items()}
+    return value
+
+
+def _state_objects_dicts(state_objects: dict[str, Any]) -> dict[str, Any]:
+    return {name: obj.state_dict() for name, obj in state_objects.items()}
+
+
+def _capture(iteration_history: list, loss_module: nn.Module, optimizer: torch.optim.Optimizer,
+             replay_buffer: Any, state_objects: dict[str, Any], run_config: dict) -> dict[str, Any]:
+    return {
+        "config": run_config,
+        "model": loss_module.state_dict(),
+        "optimizer": optimizer.state_dict(),
+        "rng": capture_rng_state(replay_buffer),
+        "state_objects": _state_objects_dicts(state_objects),
+        "history": iteration_history,
+    }
+
+
+def _check_state_dict(name: str, stored: Any, current: dict[str, torch.Tensor]) -> None:
+    if not isinstance(stored, dict):
+        raise CheckpointError(f"{name}: expected a state dict")
+    if set(stored) != set(current):
+        missing, extra = sorted(set(current) - set(stored)), sorted(set(stored) - set(current))
+        raise CheckpointError(f"{name}: keys differ from the module's (missing {missing[:5]}, unexpected {extra[:5]})")
+    for k, v in current.items():
+        s = stored[k]
+        if not isinstance(s, torch.Tensor) or s.shape != v.shape or s.dtype != v.dtype:
+            got = f"{type(s).__name__} {tuple(s.shape)} {s.dtype}" if isinstance(s, torch.Tensor) else type(s).__name__
+            raise CheckpointError(f"{name}[{k!r}]: expected {tuple(v.shape)} {v.dtype}, got {got}")
+
+
+def _check_optimizer_state(stored: Any, optimizer: torch.optim.Optimizer) -> None:
+    current = optimizer.state_dict()
+    if not isinstance(stored, dict) or not isinstance(stored.get("param_groups"), list) or not isinstance(stored.get("state"), dict):
+        raise CheckpointError("optimizer: expected an optimiser state dict")
+    if [len(g.get("params", [])) for g in stored["param_groups"]] != [len(g["params"]) for g in current["param_groups"]]:
+        raise CheckpointError("optimizer: parameter groups differ from the optimiser's")
+    params = [p for g in optimizer.param_groups for p in g["params"]]
+    for idx, st in stored["state"].items():
+        if not isinstance(idx, int) or not 0 <= idx < len(params) or not isinstance(st, dict):
+            raise CheckpointError(f"optimizer['state'][{idx!r}]: not a state of this optimiser's parameters")
+        for key, v in st.items():
+            if isinstance(v, torch.Tensor) and v.ndim > 0 and v.shape != params[idx].shape:
+                raise CheckpointError(f"optimizer['state'][{idx}][{key!r}]: shape {tuple(v.shape)}, expected {tuple(params[idx].shape)}")
+
+
+def _restore(state: dict[str, Any], loss_module: nn.Module, optimizer: torch.optim.Optimizer, replay_buffer: Any,
+             state_objects: dict[str, Any], run_config: dict, iterations: int) -> tuple[int, list]:
+    """Validate everything in a loaded checkpoint, then restore it; never restores half of it."""
+    stored_config = state.get("config")
+    if stored_config != run_config:
+        raise CheckpointError(
+            "config: the checkpoint was written by a run with a different configuration "
+            f"(stored {stored_config!r}, now {run_config!r}); use another checkpoint_dir or resume=False on an empty one"
+        )
+    iteration = state["iteration"]
+    if not 0 <= iteration <= iterations:
+        raise CheckpointError(f"iterations: the checkpoint is at iteration {iteration}, past iterations={iterations}")
+    _check_state_dict("model", state.get("model"), loss_module.state_dict())
+    _check_optimizer_state(state.get("optimizer"), optimizer)
+    check_rng_state(state.get("rng"), replay_buffer)
+    stored_objects = state.get("state_objects")
+    if not isinstance(stored_objects, dict) or set(stored_objects) != set(state_objects):
+        raise CheckpointError(f"state_objects: the checkpoint holds {sorted(stored_objects or {})}, "
+                              f"this run has {sorted(state_objects)}")
+    history = state.get("history")
+    if not isinstance(history, list) or not all(isinstance(r, dict) for r in history):
+        raise CheckpointError("history: expected a list of logged rows")
+
+    # Everything checked; keep a copy so that an unexpected failure mid-restore rolls back.
+    backup_model = {k: v.clone() for k, v in loss_module.state_dict().items()}
+    backup_optim = optimizer.state_dict()
+    try:
+        loss_module.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+        for name, obj in state_objects.items():
+            obj.load_state_dict(stored_objects[name])
+        restore_rng_state(state["rng"], replay_buffer)
+    except Exception as err:
+        loss_module.load_state_dict(backup_model)
+        optimizer.load_state_dict(backup_optim)
+        raise CheckpointError(f"checkpoint: could not be restored ({type(err).__name__}: {err})") from err
+    return iteration, history
+
+
 def train_offline(
     loss_module: nn.Module,
     replay_buffer: Any,
@@ -73,6 +196,11 @@ def train_offline(
     progress: bool = True,
     desc: str = "train",
     callback: Callable[[int, TensorDictBase], None] | None = None,
+    checkpoint_dir: str | os.PathLike | Checkpointer | None = None,
+    checkpoint_interval: int = 100,
+    resume: bool = True,
+    config: dict[str, Any] | None = None,
+    state_objects: dict[str, Any] | None = None,
 ) -> list[dict[str, float]]:
     """Train ``loss_module`` on batches sampled from ``replay_buffer`` (supplement Table 1 defaults).
 
@@ -87,16 +215,76 @@ def train_offline(
         progress: show a tqdm progress bar.
         desc: progress-bar label (also the logger's scalar prefix).
         callback: called as ``callback(step, losses)`` after every step (e.g. target updates).
+        checkpoint_dir: a folder (or a :class:`~droid_rl.checkpoint.Checkpointer`) to checkpoint
+            into; ``None`` (default) for no checkpoints. A checkpoint holds the loss module's
+            state dict (target parameters included), the optimiser state, every RNG state (torch,
+            the replay buffer's own generator, numpy, Python), the iteration, the logged history,
+            ``state_objects`` and the run configuration; see ``docs/reliability.md``.
+        checkpoint_interval: checkpoint after every this many completed steps, and at the end.
+        resume: continue from the latest valid checkpoint in ``checkpoint_dir`` (a corrupt latest
+            one is skipped with a warning for the previous good one). ``False`` requires a folder
+            without checkpoints, so that no earlier run is overwritten.
+        config: plain data describing the run (method, seed, data ...): stored in each checkpoint
+            and required to be equal on resume, with the optimiser's hyperparameters and the
+            loss's ``build_config``.
+        state_objects: extra objects with ``state_dict()`` / ``load_state_dict()`` whose state
+            is checkpointed with the rest, e.g. ``{"target_updater": SoftUpdate(...)}``.
 
     Returns:
-        The logged history: one ``{"step": .., "loss": .., <entries>}`` dict per logging step.
+        The logged history: one ``{"step": .., "loss": .., <entries>}`` dict per logging step
+        (for a resumed run, the whole run's history, as if it had never stopped).
+
+    Raises:
+        ConfigError: a bad argument (named in the message).
+        CheckpointError: checkpoints that exist but none verifies, a checkpoint of a different
+            run configuration, or existing checkpoints with ``resume=False``.
     """
-    if not isinstance(iterations, int) or iterations < 0:
+    if isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < 0:
         raise ConfigError(f"iterations: expected an integer >= 0, got {iterations!r}")
+    if not isinstance(loss_module, nn.Module):
+        raise ConfigError(f"loss_module: expected a torch.nn.Module (a TorchRL loss), got {type(loss_module).__name__}")
+    if not callable(getattr(replay_buffer, "sample", None)):
+        raise ConfigError(f"replay_buffer: expected an object with sample() (see make_replay_buffer), "
+                          f"got {type(replay_buffer).__name__}")
+    _check_positive_int("log_interval", log_interval)
+    if callback is not None and not callable(callback):
+        raise ConfigError(f"callback: expected a callable (step, losses), got {type(callback).__name__}")
     if optimizer is None:
-        optimizer = torch.optim.Adam(loss_module.parameters(), lr=lr)
+        if isinstance(lr, bool) or not isinstance(lr, Real) or not math.isfinite(lr) or lr <= 0:
+            raise ConfigError(f"lr: expected a finite number > 0, got {lr!r}")
+        params = list(loss_module.parameters())
+        if not params:
+            raise ConfigError("loss_module: has no trainable parameters")
+        optimizer = torch.optim.Adam(params, lr=lr)
+    elif not isinstance(optimizer, torch.optim.Optimizer):
+        raise ConfigError(f"optimizer: expected a torch.optim.Optimizer, got {type(optimizer).__name__}")
+    state_objects = dict(state_objects or {})
+    for name, obj in state_objects.items():
+        if not (callable(getattr(obj, "state_dict", None)) and callable(getattr(obj, "load_state_dict", None))):
+            raise ConfigError(f"state_objects[{name!r}]: expected an object with state_dict() and load_state_dict()")
+
     history: list[dict[str, float]] = []
-    bar = tqdm(range(iterations), desc=desc, disable=not progress, leave=False)
+    start = 0
+    checkpointer = None
+    run_config: dict[str, Any] = {}
+    if checkpoint_dir is not None:
+        if isinstance(checkpoint_dir, Checkpointer):
+            checkpointer = checkpoint_dir
+        else:
+            checkpointer = Checkpointer(checkpoint_dir, interval=_check_positive_int("checkpoint_interval", checkpoint_interval))
+        run_config = _run_config(loss_module, optimizer, config)
+        if resume:
+            state = checkpointer.load_latest()
+            if state is not None:
+                start, history = _restore(state, loss_module, optimizer, replay_buffer, state_objects,
+                                          run_config, iterations)
+        elif checkpointer.checkpoints():
+            raise CheckpointError(
+                f"checkpoint_dir: {checkpointer.directory} already holds checkpoints; pass resume=True to continue "
+                "that run, or use an empty folder (nothing is overwritten)"
+            )
+
+    bar = tqdm(range(start, iterations), desc=desc, disable=not progress, leave=False, initial=start, total=iterations)
     for step in bar:
         batch = replay_buffer.sample()
         losses = loss_module(batch)
@@ -115,6 +303,9 @@ def train_offline(
                 for k, v in row.items():
                     if k != "step":
                         logger.log_scalar(f"{desc}/{k}", v, step=step)
+        if checkpointer is not None and checkpointer.due(step + 1, iterations):
+            checkpointer.save(step + 1, _capture(history, loss_module, optimizer, replay_buffer, state_objects,
+                                                 run_config))
     return history
 
 
@@ -191,16 +382,24 @@ def save_model(path: str | os.PathLike, loss_module: nn.Module, config: dict[str
     """Save a model's weights and the plain config needed to rebuild it.
 
     The file holds only tensors, numbers, strings, lists and dicts, so it loads with
-    ``torch.load(path, weights_only=True)``. It is written to a temporary file and renamed, so a
-    crash never leaves a truncated model at ``path``.
+    ``torch.load(path, weights_only=True)``. It is written to a temporary file, fsync-ed and renamed,
+    so a crash never leaves a truncated model at ``path``, and a save that fails (bad config, bad
+    path, full disk) leaves the file already at ``path`` untouched.
+
+    Raises:
+        ConfigError: ``config`` is not a dict of plain data (the message names the entry), or
+            ``loss_module`` is not a module.
+        CheckpointError: ``path`` is a folder or cannot be written.
     """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    if not isinstance(loss_module, nn.Module):
+        raise ConfigError(f"loss_module: expected a torch.nn.Module, got {type(loss_module).__name__}")
+    if not isinstance(config, dict):
+        raise ConfigError(f"config: expected a dict of plain data, got {type(config).__name__}")
+    check_plain(config, "config")
     payload = {"format": _MODEL_FORMAT, "config": config, "state_dict": loss_module.state_dict()}
-    tmp = path.with_name(f".{path.name}.tmp")
-    torch.save(payload, tmp)
-    os.replace(tmp, path)
-    return path
+    buf = io.BytesIO()
+    torch.save(payload, buf)
+    return atomic_write_bytes(path, buf.getvalue())
 
 
 def load_model(path: str | os.PathLike) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
@@ -218,4 +417,9 @@ def load_model(path: str | os.PathLike) -> tuple[dict[str, Any], dict[str, torch
         raise CheckpointError(f"path: {path} is not a readable droid-rl model ({type(err).__name__}: {err})") from err
     if not isinstance(payload, dict) or payload.get("format") != _MODEL_FORMAT:
         raise CheckpointError(f"path: {path} is not a droid-rl model (expected format {_MODEL_FORMAT!r})")
-    return payload["config"], payload["state_dict"]
+    config, state_dict = payload.get("config"), payload.get("state_dict")
+    if not isinstance(config, dict) or not isinstance(state_dict, dict) or not all(
+        isinstance(v, torch.Tensor) for v in state_dict.values()
+    ):
+        raise CheckpointError(f"path: {path} is a damaged droid-rl model (config or state_dict missing)")
+    return config, state_dict
