@@ -398,12 +398,8 @@ def test_without_enhancement_1_undemonstrated_actions_stay_away_from_the_prior()
 
 
 class ZeroStrategy(nn.Module):
-    """A strategy part that is as close to zero as the head allows.
-
-    Means (and Q values) are exactly 0. The raw log-std is -inf, which the head squashes to
-    ``-LOG_STD_BOUND``: the strategy variance cannot be made exactly 0 through RewardHead, its
-    floor is ``exp(-2 * LOG_STD_BOUND)``.
-    """
+    """A strategy part that contributes nothing: means (and Q values) 0, raw log-std -inf, which
+    the head's one-sided strategy bound maps to sigma_strat = 0 exactly."""
 
     def __init__(self, n_actions, k):
         super().__init__()
@@ -416,19 +412,6 @@ class ZeroStrategy(nn.Module):
         return out
 
 
-class WithVarianceFloor(nn.Module):
-    """AVRIL's reward head with the zero strategy's irreducible variance added:
-    sigma^2 = sigma_task^2 + exp(-2 LOG_STD_BOUND), written independently of RewardHead."""
-
-    def __init__(self, head):
-        super().__init__()
-        self.head = head
-
-    def forward(self, observation, demonstrator):
-        mean, log_std = self.head(observation, demonstrator)
-        return mean, 0.5 * torch.log(torch.exp(2 * log_std) + math.exp(-2 * LOG_STD_BOUND))
-
-
 @pytest.mark.parametrize("kl_all,e2,reduction", list(itertools.product([False, True], [False, True],
                                                                         ["mean", "sum"])))
 def test_droid_with_zero_strategy_matches_avril(kl_all, e2, reduction):
@@ -439,12 +422,8 @@ def test_droid_with_zero_strategy_matches_avril(kl_all, e2, reduction):
                       value_module(QHead(ZeroStrategy(4, 1), task_q)),
                       alpha=0.5, beta=0.5, kl_all_actions=kl_all, enhancement_2=e2, reduction=reduction)
     keys = ["observation", "demonstrator"]
-    avril_plain = AVRILLoss(reward_module(RewardHead(task_r)), value_module(QHead(task_q)),
-                            kl_all_actions=kl_all, enhancement_2=e2, reduction=reduction)
-    avril_floor = AVRILLoss(
-        TensorDictModule(WithVarianceFloor(RewardHead(task_r)), in_keys=keys,
-                         out_keys=["reward_mean", "reward_log_std"]),
-        value_module(QHead(task_q)), kl_all_actions=kl_all, enhancement_2=e2, reduction=reduction)
+    avril = AVRILLoss(reward_module(RewardHead(task_r)), value_module(QHead(task_q)),
+                      kl_all_actions=kl_all, enhancement_2=e2, reduction=reduction)
     b = 6
     g = torch.Generator().manual_seed(2)
     td = TensorDict({
@@ -455,21 +434,19 @@ def test_droid_with_zero_strategy_matches_avril(kl_all, e2, reduction):
                  "action": torch.randint(0, 4, (b,), generator=g),
                  "terminated": torch.tensor([False, True, False, False, True, False]).reshape(b, 1)},
     }, [b])
-    out_d, out_p, out_f = droid(td), avril_plain(td), avril_floor(td)
+    out_d, out_a = droid(td), avril(td)
     # the strategy parts contribute nothing to the regularisers ...
     assert out_d["loss_reward_distillation"].item() == 0.0
     assert out_d["loss_policy_distillation"].item() == 0.0
-    # ... nor to Q: everything that depends on Q and the reward mean is AVRIL's exactly
-    for key in ("loss_policy", "reward_mean", "policy_accuracy", "td_mean"):
-        assert out_d[key].item() == out_p[key].item(), key
-    # and the variance terms are AVRIL's on sigma_task^2 + (the head's floor on sigma_strat^2)
-    for key in ("loss_kl", "loss_bellman", "reward_log_std"):
-        np.testing.assert_allclose(out_d[key].item(), out_f[key].item(), rtol=1e-12, atol=1e-14)
+    # ... and every AVRIL entry is AVRIL's (the variance combination is exact up to rounding)
+    for key in ("loss_policy", "loss_kl", "loss_bellman", "reward_mean", "reward_log_std",
+                "policy_accuracy", "td_mean"):
+        np.testing.assert_allclose(out_d[key].item(), out_a[key].item(), rtol=1e-12, atol=1e-14)
     # gradients on the task networks agree with AVRIL's as well
-    total_d, total_f = loss_total(out_d), loss_total(out_f)
+    total_d, total_a = loss_total(out_d), loss_total(out_a)
     params = list(task_r.parameters()) + list(task_q.parameters())
-    for g_d, g_f in zip(torch.autograd.grad(total_d, params), torch.autograd.grad(total_f, params)):
-        torch.testing.assert_close(g_d, g_f, rtol=1e-10, atol=1e-12)
+    for g_d, g_a in zip(torch.autograd.grad(total_d, params), torch.autograd.grad(total_a, params)):
+        torch.testing.assert_close(g_d, g_a, rtol=1e-10, atol=1e-12)
 
 
 # --------------------------------------------------------------------------------------------------

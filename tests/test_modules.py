@@ -258,6 +258,11 @@ def _squash(raw):
     return LOG_STD_BOUND * np.tanh(raw / LOG_STD_BOUND)
 
 
+def _squash_above(raw):
+    """A strategy part's log-std: bounded above only, B - softplus(B - raw)."""
+    return LOG_STD_BOUND - np.logaddexp(0.0, LOG_STD_BOUND - raw)
+
+
 def test_reward_head_decomposition_by_hand():
     rng = np.random.default_rng(0)
     strat = rng.normal(size=(2, 3, 2)) * [1.0, 4.0]  # [E, A, (mean, raw log std)]
@@ -267,7 +272,7 @@ def test_reward_head_decomposition_by_hand():
     demonstrator = torch.tensor([1, 0, 1])
     mean, log_std, strategy_mean = head(torch.zeros(3, 2), demonstrator)
     d = demonstrator.numpy()
-    sigma2 = np.exp(2 * _squash(task[0, :, 1]))[None] + np.exp(2 * _squash(strat[d, :, 1]))
+    sigma2 = np.exp(2 * _squash(task[0, :, 1]))[None] + np.exp(2 * _squash_above(strat[d, :, 1]))
     np.testing.assert_allclose(mean.numpy(), task[0, :, 0][None] + strat[d, :, 0], rtol=1e-12)
     np.testing.assert_allclose(log_std.numpy(), 0.5 * np.log(sigma2), rtol=1e-12)
     np.testing.assert_allclose(strategy_mean.numpy(), strat[d, :, 0], rtol=1e-12)
@@ -337,7 +342,9 @@ def test_real_heads_decompose_into_their_parts():
     raw_s, raw_t = strat_r(obs, d), task_r(obs)
     torch.testing.assert_close(mean, raw_s[..., 0] + raw_t[..., 0])
     torch.testing.assert_close(s_mean, raw_s[..., 0])
-    var = torch.exp(2 * 5 * torch.tanh(raw_s[..., 1] / 5)) + torch.exp(2 * 5 * torch.tanh(raw_t[..., 1] / 5))
+    # task log-std squashed both ways, strategy log-std bounded above only: 5 - softplus(5 - raw)
+    strat_log_std = 5 - torch.nn.functional.softplus(5 - raw_s[..., 1])
+    var = torch.exp(2 * strat_log_std) + torch.exp(2 * 5 * torch.tanh(raw_t[..., 1] / 5))
     torch.testing.assert_close(torch.exp(2 * log_std), var)
     q, q_s = QHead(strat_q, task_q)(obs, d)
     torch.testing.assert_close(q, strat_q(obs, d)[..., 0] + task_q(obs)[..., 0])

@@ -134,7 +134,15 @@ class RewardHead(nn.Module):
 
     @staticmethod
     def _gaussian(raw: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Mean and log-std squashed into ``(-LOG_STD_BOUND, LOG_STD_BOUND)``."""
         return raw[..., 0], LOG_STD_BOUND * torch.tanh(raw[..., 1] / LOG_STD_BOUND)
+
+    @staticmethod
+    def _strategy_gaussian(raw: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """A strategy part's log-std is bounded above only (``LOG_STD_BOUND - softplus(B - raw)``):
+        the total ``sigma^2 = sigma_task^2 + sigma_strat^2`` is already bounded below by the task
+        part, and a strategy that contributes nothing (``raw = -inf``) is then exactly zero."""
+        return raw[..., 0], LOG_STD_BOUND - torch.nn.functional.softplus(LOG_STD_BOUND - raw[..., 1])
 
     def task_part(self, observation: torch.Tensor, action_features: torch.Tensor | None = None):
         """``(mu_task, log_sigma_task)``, each ``[B, A]`` (requires a task part)."""
@@ -147,9 +155,10 @@ class RewardHead(nn.Module):
         action_features: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, ...]:
         """Returns ``(mean, log_std)`` — plus ``strategy_mean`` when distilled — each ``[B, A]``."""
-        mean, log_std = self._gaussian(self.members(observation, demonstrator, action_features))
+        raw = self.members(observation, demonstrator, action_features)
         if self.task is None:
-            return mean, log_std
+            return self._gaussian(raw)
+        mean, log_std = self._strategy_gaussian(raw)
         task_mean, task_log_std = self.task_part(observation, action_features)
         # sigma^2 = sigma_task^2 + sigma_strat^2, in log space for stability
         total_log_std = 0.5 * torch.logaddexp(2 * task_log_std, 2 * log_std)
