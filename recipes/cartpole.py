@@ -57,6 +57,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--no-downstream", action="store_true", help="skip the downstream CQL stage")
     p.add_argument("--max-steps", type=int, default=None, help="episode length cap (default 500; quick 200)")
     p.add_argument("--logger", choices=["csv", "wandb", "none"], default="csv", help="training logger")
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch intra-op threads (1: CartPole's tiny networks only lose from more)")
     p.add_argument("--no-progress", action="store_true", help="hide progress bars")
     args = p.parse_args(argv)
     for m in args.methods:
@@ -67,8 +69,9 @@ def parse_args(argv=None) -> argparse.Namespace:
         args.cql_iterations = 300 if args.quick else 1000
     if args.max_steps is None:
         args.max_steps = 200 if args.quick else 500
-    if min(args.iterations, args.batch_size, args.cql_iterations) < 1 or args.max_steps < 2:
-        raise ConfigError("--iterations, --batch-size, --cql-iterations: expected >= 1; --max-steps: expected >= 2")
+    if min(args.iterations, args.batch_size, args.cql_iterations, args.threads) < 1 or args.max_steps < 2:
+        raise ConfigError("--iterations, --batch-size, --cql-iterations, --threads: expected >= 1; "
+                          "--max-steps: expected >= 2")
     return args
 
 
@@ -168,6 +171,7 @@ def summarise(split: dict) -> dict:
 def main(argv=None) -> dict:
     args = parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
+    torch.set_num_threads(args.threads)
     t0 = time.perf_counter()
 
     # 1. demonstrations from 4 demonstrators with known rewards (40 train + 20 held-out episodes)

@@ -67,6 +67,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--batch-size", type=int, default=None, help="transitions per step (default 16; quick 8)")
     p.add_argument("--logger", choices=["csv", "wandb", "none"], default="csv", help="training logger")
     p.add_argument("--no-progress", action="store_true", help="hide progress bars")
+    p.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: all cores)")
     args = p.parse_args(argv)
     for m in args.methods:
         get_method(m)
@@ -75,8 +76,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     args.batch_size = args.batch_size if args.batch_size is not None else (8 if args.quick else 16)
     if args.planners < 1 or args.sols < 2 * args.planners:
         raise ConfigError(f"--sols: expected at least 2 per planner ({2 * args.planners}), got {args.sols}")
-    if args.iterations < 1 or args.batch_size < 1:
-        raise ConfigError("--iterations, --batch-size: expected integers >= 1")
+    if args.iterations < 1 or args.batch_size < 1 or (args.threads is not None and args.threads < 1):
+        raise ConfigError("--iterations, --batch-size, --threads: expected integers >= 1")
     return args
 
 
@@ -151,7 +152,8 @@ METRICS = ("midpoint_distance_m", "final_distance_m", "hausdorff_m", "log_likeli
 def main(argv=None) -> dict:
     args = parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
-    torch.set_num_threads(max(1, torch.get_num_threads()))
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
     t0 = time.perf_counter()
 
     # 1. the sol dataset: terrains, planners, demonstrations (two decisions per sol)
