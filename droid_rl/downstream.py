@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
+from numbers import Real
 from typing import Any
 
 import numpy as np
@@ -17,7 +18,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.objectives import SoftUpdate
 
 from droid_rl.data.buffer import make_replay_buffer
-from droid_rl.errors import DemonstrationError
+from droid_rl.errors import ConfigError, DemonstrationError
 from droid_rl.modules.distributional import make_cql_actor
 from droid_rl.objectives.cql import DistributionalCQLLoss
 from droid_rl.training import train_offline
@@ -107,6 +108,9 @@ def train_cql(
             loss's state dict and the ``SoftUpdate`` state is checkpointed with them, so a resumed
             run ends bitwise equal to an uninterrupted one on CPU.
     """
+    # TorchRL's SoftUpdate would reject it with its own message about "eps" (1 - tau)
+    if isinstance(tau, bool) or not isinstance(tau, Real) or not 0.0 < float(tau) <= 1.0:
+        raise ConfigError(f"tau: expected a soft-update rate in (0, 1], got {tau!r}")
     if ("next", "reward") not in demos.keys(include_nested=True):
         raise DemonstrationError("next/reward: required to train CQL; relabel the demonstrations first")
     obs = demos.get("observation")

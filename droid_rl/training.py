@@ -101,6 +101,19 @@ def _listify(value: Any) -> Any:
     return value
 
 
+def _first_difference(a: Any, b: Any, where: str = "") -> tuple[str, Any, Any]:
+    """The first place where two nested configs differ: ``(path, a's value, b's value)``."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        for k in list(a) + [k for k in b if k not in a]:
+            if a.get(k, "<missing>") != b.get(k, "<missing>"):
+                return _first_difference(a.get(k, "<missing>"), b.get(k, "<missing>"), f"{where}[{k!r}]")
+    if isinstance(a, list) and isinstance(b, list) and len(a) == len(b):
+        for i, (x, y) in enumerate(zip(a, b)):
+            if x != y:
+                return _first_difference(x, y, f"{where}[{i}]")
+    return where, a, b
+
+
 def _state_objects_dicts(state_objects: dict[str, Any]) -> dict[str, Any]:
     return {name: obj.state_dict() for name, obj in state_objects.items()}
 
@@ -150,9 +163,10 @@ def _restore(state: dict[str, Any], loss_module: nn.Module, optimizer: torch.opt
     """Validate everything in a loaded checkpoint, then restore it; never restores half of it."""
     stored_config = state.get("config")
     if stored_config != run_config:
+        where, was, now = _first_difference(stored_config, run_config)
         raise CheckpointError(
-            "config: the checkpoint was written by a run with a different configuration "
-            f"(stored {stored_config!r}, now {run_config!r}); use another checkpoint_dir or resume=False on an empty one"
+            f"config: the checkpoint was written by a run with a different configuration (at config{where}: "
+            f"stored {was!r}, now {now!r}); resume with the same settings or use another checkpoint_dir"
         )
     iteration = state["iteration"]
     if not 0 <= iteration <= iterations:

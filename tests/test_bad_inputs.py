@@ -1,0 +1,514 @@
+"""The bad-input sweep of ``docs/bad_inputs.md``: one test per row.
+
+Every row feeds one bad input to a public entry point and asserts that the error is one of the
+project's own ``ValueError`` subclasses (:mod:`droid_rl.errors` or :class:`envs.errors.EnvInputError`)
+and that its message names the offending field. Recipe flags that argparse itself rejects (a wrong
+type or choice) end in argparse's usage error (``SystemExit(2)`` naming the flag), which is what a
+command line should do.
+
+Rows where an entry point still crashes with a raw error from inside numpy / torch / Python (in files
+this sweep does not own) are marked ``xfail(strict=True, raises=<the raw type>)`` with the crash
+site as the reason: they fail for exactly that reason today, and the day they are fixed the strict
+xfail turns into a failure that asks for the mark to be removed.
+
+At the end, tests that nothing already written to disk is damaged by a refused call.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib.util
+import io
+import json
+import re
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from conftest import raw_demos
+from droid_rl.checkpoint import load_checkpoint, save_checkpoint
+from droid_rl.data import load_demonstrations, make_demonstrations, make_replay_buffer, save_demonstrations
+from droid_rl.downstream import train_cql
+from droid_rl.errors import DroidInputError
+from droid_rl.methods import MethodConfig, build_loss, load_method, save_method
+from droid_rl.modules.distributional import make_cql_actor
+from droid_rl.objectives.cql import DistributionalCQLLoss
+from droid_rl.training import load_model, save_model, train_offline
+from envs.cartpole import HeteroCartPoleEnv
+from envs.errors import EnvInputError
+from envs.mars import MarsPathPlanningEnv, Terrain, TerrainParams, action_features, generate_terrain, load_terrain
+from envs.mars.features import pair_features
+
+ROOT = Path(__file__).resolve().parents[1]
+OURS = (DroidInputError, EnvInputError)
+# pytest.raises' own failure ("DID NOT RAISE"): what a silently accepted bad input looks like
+DID_NOT_RAISE = pytest.fail.Exception
+
+
+# --------------------------------------------------------------------------------------------------
+# helpers building the bad inputs
+# --------------------------------------------------------------------------------------------------
+
+
+def _raw(**changes):
+    """Valid CartPole-shaped raw demonstrations with some fields replaced (``None`` removes one)."""
+    raw = raw_demos((2, 2), steps=4, obs_dim=4, n_actions=2, seed=0)
+    for k, v in changes.items():
+        k = k.replace("__", "/")
+        if v is None:
+            raw.pop(k)
+        else:
+            raw[k] = v(raw) if callable(v) else v
+    return raw
+
+
+def _demos(rewards: bool = False):
+    raw = _raw()
+    if rewards:
+        raw["next/reward"] = np.ones(len(raw["action"]), np.float32)
+    return make_demonstrations(raw, n_actions=2)
+
+
+def _loss(method="droid", **kw):
+    args = dict(n_demonstrators=2, obs_dim=4, n_actions=2, hidden=(4,))
+    args.update(kw)
+    return build_loss(method, **args)
+
+
+def _empty_raw():
+    """Every field with zero transitions."""
+    return {k: v[:0] for k, v in _raw().items()}
+
+
+def _saved_demos(tmp: Path) -> Path:
+    return save_demonstrations(_demos(), tmp / "demos", n_actions=2)
+
+
+def _edit_meta(tmp: Path, edit: Callable[[dict], object]) -> Path:
+    path = _saved_demos(tmp)
+    meta_file = path / "droid_rl.json"
+    meta = json.loads(meta_file.read_text())
+    meta_file.write_text(json.dumps(edit(meta)))
+    return path
+
+
+def _npy(tmp: Path, name: str, array: np.ndarray, **savez) -> Path:
+    path = tmp / name
+    if name.endswith(".npz"):
+        np.savez(path, **savez)
+    else:
+        np.save(path, array, allow_pickle=True)
+    return path
+
+
+def _terrain() -> Terrain:
+    return generate_terrain(0, TerrainParams(shape=(32, 32), cell_size=1.0))
+
+
+def _mars_env_reset(options):
+    env = MarsPathPlanningEnv(terrain_params=TerrainParams(shape=(32, 32), cell_size=1.0))
+    return env.reset(seed=0, options=options)
+
+
+def _mars_step(action):
+    env = MarsPathPlanningEnv(terrain_params=TerrainParams(shape=(32, 32), cell_size=1.0))
+    env.reset(seed=0, options={"terrain": _terrain()})
+    return env.step(action)
+
+
+def _cartpole_step(action):
+    env = HeteroCartPoleEnv()
+    env.reset(seed=0)
+    return env.step(action)
+
+
+def _train(**kw):
+    demos = _demos()
+    args = dict(iterations=1, progress=False)
+    args.update(kw)
+    buffer = args.pop("replay_buffer", make_replay_buffer(demos, batch_size=4, seed=0))
+    return train_offline(args.pop("loss_module", _loss()), buffer, **args)
+
+
+def _model_file(tmp: Path, content: bytes | None = None) -> Path:
+    path = tmp / "model.pt"
+    if content is None:
+        save_method(path, _loss())
+    else:
+        path.write_bytes(content)
+    return path
+
+
+def _pickled_object_file(tmp: Path) -> Path:
+    buf = io.BytesIO()
+    torch.save({"format": "droid-rl-model/1", "config": {}, "state_dict": {}, "obj": MethodConfig("x")}, buf)
+    return _model_file(tmp, buf.getvalue())
+
+
+def _mismatched_method_file(tmp: Path) -> Path:
+    """A model file whose config says droid (hidden 4) but whose weights are of hidden 6."""
+    path = tmp / "model.pt"
+    save_model(path, _loss(hidden=(6,)), _loss().build_config)
+    return path
+
+
+def _checkpoint(tmp: Path, damage: Callable[[bytes], bytes]) -> Path:
+    path = tmp / "ckpt-000000001.pt"
+    save_checkpoint(path, {"iteration": 1, "w": torch.arange(100.0)})
+    path.write_bytes(damage(path.read_bytes()))
+    return path
+
+
+def _resume_other_config(tmp: Path):
+    _train(iterations=2, checkpoint_dir=tmp / "ck", checkpoint_interval=1, config={"seed": 0})
+    return _train(iterations=4, checkpoint_dir=tmp / "ck", checkpoint_interval=1, config={"seed": 1})
+
+
+def _resume_false_over_checkpoints(tmp: Path):
+    _train(iterations=2, checkpoint_dir=tmp / "ck", checkpoint_interval=1)
+    return _train(iterations=2, checkpoint_dir=tmp / "ck", checkpoint_interval=1, resume=False)
+
+
+def _cartpole_recipe():
+    spec = importlib.util.spec_from_file_location("cartpole_recipe", ROOT / "recipes" / "cartpole.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+# --------------------------------------------------------------------------------------------------
+# the table
+# --------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Case:
+    """One row of docs/bad_inputs.md.
+
+    Attributes:
+        id: the row's id in the doc.
+        call: makes the bad call (gets a scratch folder).
+        field: regex that the error message must contain (the field it names).
+        error: the expected error type(s).
+        raw: for a row that still crashes raw: ``(raw exception type, "file:line what")``.
+    """
+
+    id: str
+    call: Callable[[Path], object]
+    field: str
+    error: type | tuple[type, ...] = OURS
+    raw: tuple[type, str] | None = None
+
+
+def _ragged(raw):
+    return np.array([[1.0, 2.0, 3.0, 4.0], [1.0]] * 8, dtype=object).tolist()
+
+
+CASES: list[Case] = [
+    # --- demonstration data: make_demonstrations -------------------------------------------------
+    Case("demo-missing-key", lambda t: make_demonstrations(_raw(next__done=None), n_actions=2), r"next/done"),
+    Case("demo-nan-observation", lambda t: make_demonstrations(
+        _raw(observation=lambda r: np.where(np.eye(16, 4, dtype=bool), np.nan, r["observation"]).astype(np.float32)),
+        n_actions=2), r"observation"),
+    Case("demo-inf-reward", lambda t: make_demonstrations(
+        _raw(next__reward=np.full(16, np.inf, np.float32)), n_actions=2), r"next/reward"),
+    Case("demo-action-out-of-range", lambda t: make_demonstrations(_raw(action=np.full(16, 2)), n_actions=2), r"action"),
+    Case("demo-float-action", lambda t: make_demonstrations(_raw(action=np.zeros(16)), n_actions=2), r"action"),
+    Case("demo-string-observation", lambda t: make_demonstrations(
+        _raw(observation=np.full((16, 4), "a")), n_actions=2), r"observation"),
+    Case("demo-ragged-observation", lambda t: make_demonstrations(_raw(observation=_ragged), n_actions=2),
+         r"observation", raw=(ValueError, "droid_rl/data/demonstrations.py:77 np.asarray(value) on a ragged list "
+                                          "(numpy 'inhomogeneous shape'); only TypeError is caught")),
+    Case("demo-observation-rank", lambda t: make_demonstrations(_raw(observation=np.zeros(16, np.float32)), n_actions=2),
+         r"observation"),
+    Case("demo-next-observation-shape", lambda t: make_demonstrations(
+        _raw(next__observation=np.zeros((16, 3), np.float32)), n_actions=2), r"next/observation"),
+    Case("demo-demonstrator-gap", lambda t: make_demonstrations(
+        _raw(demonstrator=lambda r: r["demonstrator"] * 2), n_actions=2), r"demonstrator"),
+    Case("demo-negative-demonstrator", lambda t: make_demonstrations(
+        _raw(demonstrator=lambda r: r["demonstrator"] - 1), n_actions=2), r"demonstrator"),
+    Case("demo-steps-not-consecutive", lambda t: make_demonstrations(
+        _raw(step=lambda r: r["step"] * 2), n_actions=2), r"step"),
+    Case("demo-episode-mixes-demonstrators", lambda t: make_demonstrations(
+        _raw(demonstrator=np.array([0, 1] * 8)), n_actions=2), r"demonstrator"),
+    Case("demo-terminated-not-done", lambda t: make_demonstrations(
+        _raw(next__done=np.zeros(16, bool)), n_actions=2), r"next/done"),
+    Case("demo-features-without-next", lambda t: make_demonstrations(
+        _raw(action_features=np.zeros((16, 2, 3), np.float32)), n_actions=2), r"next/action_features"),
+    Case("demo-empty", lambda t: make_demonstrations(_empty_raw(), n_actions=2), r"empty|observation"),
+    Case("demo-not-a-mapping", lambda t: make_demonstrations([1, 2, 3], n_actions=2), r"demonstrations"),
+    Case("demo-n-actions-zero", lambda t: make_demonstrations(_raw(), n_actions=0), r"n_actions"),
+    # --- demonstration folders: save/load_demonstrations -----------------------------------------
+    Case("save-demos-existing-folder", lambda t: save_demonstrations(_demos(), _saved_demos(t), n_actions=2), r"path"),
+    Case("load-demos-not-a-folder", lambda t: load_demonstrations(t / "nothing"), r"path"),
+    Case("load-demos-bad-json", lambda t: (lambda p: ((p / "droid_rl.json").write_text("{not json"),
+                                                      load_demonstrations(p)))(_saved_demos(t)), r"path"),
+    Case("load-demos-wrong-format", lambda t: load_demonstrations(_edit_meta(t, lambda m: {**m, "format": "x"})), r"path"),
+    Case("load-demos-meta-not-a-dict", lambda t: load_demonstrations(_edit_meta(t, lambda m: [m])), r"path",
+         raw=(AttributeError, "droid_rl/data/io.py:96 meta.get('format') in the error message of a non-dict meta")),
+    Case("load-demos-meta-without-n-actions", lambda t: load_demonstrations(
+        _edit_meta(t, lambda m: {k: v for k, v in m.items() if k != "n_actions"})), r"n_actions",
+         raw=(KeyError, "droid_rl/data/io.py:110 int(meta['n_actions'])")),
+    Case("load-demos-truncated-data", lambda t: (lambda p: (
+        [f.write_bytes(f.read_bytes()[:-4]) for f in sorted((p / "data").rglob("*.memmap"))[:1]],
+        load_demonstrations(p)))(_saved_demos(t)), r"path"),
+    # --- terrain files: load_terrain / generator ------------------------------------------------
+    Case("terrain-missing-file", lambda t: load_terrain(t / "none.npy", 1.0), r"path"),
+    Case("terrain-wrong-suffix", lambda t: (lambda p: (p.write_text("1 2"), load_terrain(p, 1.0)))(t / "h.txt"), r"path"),
+    Case("terrain-npy-without-cell-size", lambda t: load_terrain(_npy(t, "h.npy", np.zeros((16, 16)))), r"cell_size"),
+    Case("terrain-negative-cell-size", lambda t: load_terrain(_npy(t, "h.npy", np.zeros((16, 16))), -1.0), r"cell_size"),
+    Case("terrain-npz-two-arrays", lambda t: load_terrain(
+        _npy(t, "h.npz", None, a=np.zeros((16, 16)), b=np.zeros((16, 16))), 1.0), r"heights|path"),
+    Case("terrain-corrupt-npy", lambda t: (lambda p: (p.write_bytes(b"\x93NUMPY garbage"), load_terrain(p, 1.0)))(
+        t / "h.npy"), r"path"),
+    Case("terrain-pickled-object-npy", lambda t: load_terrain(
+        _npy(t, "h.npy", np.array([{"a": 1}], dtype=object)), 1.0), r"path"),
+    Case("terrain-1d-array", lambda t: load_terrain(_npy(t, "h.npy", np.zeros(64)), 1.0), r"heights"),
+    Case("terrain-all-nan", lambda t: load_terrain(_npy(t, "h.npy", np.full((16, 16), np.nan)), 1.0), r"heights"),
+    Case("terrain-inf-height", lambda t: load_terrain(_npy(t, "h.npy", np.where(np.eye(16) > 0, np.inf, 0.0)), 1.0),
+         r"heights"),
+    Case("terrain-too-small", lambda t: load_terrain(_npy(t, "h.npy", np.zeros((4, 4))), 1.0), r"heights"),
+    Case("terrain-geotiff-unreadable", lambda t: (lambda p: (p.write_bytes(b"garbage"), load_terrain(p)))(t / "h.tif"),
+         r"GeoTIFF"),
+    Case("terrain-params-shape", lambda t: TerrainParams(shape=(4, 4)), r"shape"),
+    Case("terrain-generator-string-seed", lambda t: generate_terrain("abc", TerrainParams(shape=(16, 16))), r"seed",
+         raw=(TypeError, "envs/mars/terrain.py generate_terrain -> np.random.default_rng('abc') "
+                         "(numpy/random/bit_generator.pyx SeedSequence)")),
+    # --- Mars features ---------------------------------------------------------------------------
+    Case("features-current-outside", lambda t: action_features(_terrain(), (100.0, 1.0), (5.0, 5.0)), r"current"),
+    Case("features-goal-nan", lambda t: action_features(_terrain(), (1.0, 1.0), (np.nan, 5.0)), r"goal"),
+    Case("features-n-samples-one", lambda t: action_features(_terrain(), (1.0, 1.0), (5.0, 5.0), n_samples=1),
+         r"n_samples"),
+    Case("features-n-samples-string", lambda t: action_features(_terrain(), (1.0, 1.0), (5.0, 5.0), n_samples="x"),
+         r"n_samples", raw=(ValueError, "envs/mars/features.py:244 int(n_samples) in _check_n_samples")),
+    Case("features-negative-ref-distance", lambda t: action_features(_terrain(), (1.0, 1.0), (5.0, 5.0),
+                                                                      ref_distance=-1.0), r"ref_distance"),
+    Case("pair-features-current-nan", lambda t: pair_features(_terrain(), np.array([[np.nan, 1.0]]),
+                                                              np.array([[1.0, 1.0]]), (5.0, 5.0)), r"current",
+         raw=(IndexError, "envs/mars/features.py:129 fields.valid[idx] with idx from NaN cast to intp "
+                          "(current / candidates are not validated)")),
+    Case("pair-features-current-outside", lambda t: pair_features(_terrain(), np.array([[-50.0, 1.0]]),
+                                                                  np.array([[1.0, 1.0]]), (5.0, 5.0)), r"current",
+         raw=(DID_NOT_RAISE, "envs/mars/features.py pair_features: no check_inside on current / candidates; "
+                             "negative cells wrap around and give silently wrong features")),
+    # --- env options: HeteroCartPole -------------------------------------------------------------
+    Case("cartpole-unknown-option", lambda t: HeteroCartPoleEnv().reset(options={"foo": 1}), r"options"),
+    Case("cartpole-initial-state-length", lambda t: HeteroCartPoleEnv().reset(options={"initial_state": [0, 0, 0]}),
+         r"initial_state"),
+    Case("cartpole-initial-state-nan", lambda t: HeteroCartPoleEnv().reset(
+        options={"initial_state": [0, 0, np.nan, 0]}), r"initial_state"),
+    Case("cartpole-initial-state-outside", lambda t: HeteroCartPoleEnv().reset(
+        options={"initial_state": [0, 0, 1.0, 0]}), r"initial_state"),
+    Case("cartpole-negative-demonstrator", lambda t: HeteroCartPoleEnv(demonstrator=-1), r"demonstrator"),
+    Case("cartpole-max-episode-steps-zero", lambda t: HeteroCartPoleEnv(max_episode_steps=0), r"max_episode_steps"),
+    Case("cartpole-action-out-of-range", lambda t: _cartpole_step(2), r"action"),
+    Case("cartpole-low-above-high", lambda t: HeteroCartPoleEnv().reset(options={"low": 1.0, "high": -1.0}), r"low",
+         raw=(ValueError, "envs/cartpole/env.py reset passes low/high unchecked to gymnasium "
+                          "(gymnasium/envs/classic_control/utils.py:42 'Lower bound ...')")),
+    # --- env options: Mars -----------------------------------------------------------------------
+    Case("mars-unknown-option", lambda t: _mars_env_reset({"foo": 1}), r"options"),
+    Case("mars-sol-without-dataset", lambda t: _mars_env_reset({"sol": 0}), r"sol"),
+    Case("mars-terrain-not-a-terrain", lambda t: _mars_env_reset({"terrain": np.zeros((16, 16))}), r"terrain"),
+    Case("mars-start-outside", lambda t: _mars_env_reset({"terrain": _terrain(), "start": (100.0, 1.0),
+                                                          "goal": (5.0, 5.0)}), r"start"),
+    Case("mars-start-equals-goal", lambda t: _mars_env_reset({"terrain": _terrain(), "start": (5.0, 5.0),
+                                                              "goal": (5.0, 5.0)}), r"start"),
+    Case("mars-planner-out-of-range", lambda t: _mars_env_reset({"terrain": _terrain(), "planner": 99}), r"planner"),
+    Case("mars-action-out-of-range", lambda t: _mars_step(4096), r"action"),
+    Case("mars-render-mode", lambda t: MarsPathPlanningEnv(render_mode="human"), r"render_mode"),
+    Case("mars-min-start-goal-frac-string", lambda t: MarsPathPlanningEnv(min_start_goal_frac="abc"),
+         r"min_start_goal_frac", raw=(ValueError, "envs/mars/env.py:109 float(min_start_goal_frac)")),
+    # --- configs: build_loss / methods -----------------------------------------------------------
+    Case("method-unknown-name", lambda t: _loss(method="dorid"), r"method"),
+    Case("method-unhashable-name", lambda t: _loss(method=["droid"]), r"method",
+         raw=(TypeError, "droid_rl/methods.py:87 'method not in METHODS' with a list (unhashable)")),
+    Case("build-n-demonstrators-zero", lambda t: _loss(n_demonstrators=0), r"n_demonstrators"),
+    Case("build-obs-dim-zero", lambda t: _loss(obs_dim=0), r"obs_dim",
+         raw=(ZeroDivisionError, "droid_rl/modules/ensemble.py:43 reset_parameters 1/sqrt(in_features=0)")),
+    Case("build-negative-hidden", lambda t: _loss(hidden=(-3,)), r"hidden",
+         raw=(RuntimeError, "droid_rl/modules/ensemble.py:38 torch.empty with a negative size")),
+    Case("build-gamma-above-one", lambda t: _loss(gamma=1.5), r"gamma"),
+    Case("build-obs-loc-wrong-size", lambda t: _loss(obs_loc=torch.zeros(3)), r"obs_loc",
+         raw=(ValueError, "droid_rl/modules/heads.py:49 _buffer raises a plain ValueError "
+                          "'normaliser: expected 4 values' (not ours, names no field)")),
+    Case("build-obs-scale-zero", lambda t: _loss(obs_scale=torch.zeros(4)), r"obs_scale",
+         raw=(DID_NOT_RAISE, "droid_rl/modules/heads.py PerActionNet: obs_scale 0 accepted; inputs become "
+                             "inf/NaN at the first forward")),
+    Case("method-pooled-with-distillation", lambda t: MethodConfig("x", per_demonstrator=False,
+                                                                   reward_distillation=True), r"distillation"),
+    Case("method-negative-alpha", lambda t: _loss(method=MethodConfig("x", alpha=-1.0)), r"alpha"),
+    Case("loss-demonstrator-beyond-n", lambda t: _loss()(make_demonstrations(
+        raw_demos((1, 1, 1), steps=4, obs_dim=4, n_actions=2), n_actions=2)), r"demonstrator",
+         raw=(IndexError, "droid_rl/modules/ensemble.py:154 index_copy_ with a member id >= n_members")),
+    Case("loss-observation-width", lambda t: _loss()(make_demonstrations(
+        raw_demos((2, 2), steps=4, obs_dim=3, n_actions=2), n_actions=2)), r"observation",
+         raw=(RuntimeError, "droid_rl/modules/heads.py:103 (observation - obs_loc) size mismatch")),
+    # --- configs: train_offline ------------------------------------------------------------------
+    Case("train-negative-iterations", lambda t: _train(iterations=-1), r"iterations"),
+    Case("train-negative-lr", lambda t: _train(lr=-1.0), r"lr"),
+    Case("train-log-interval-zero", lambda t: _train(log_interval=0), r"log_interval"),
+    Case("train-no-replay-buffer", lambda t: _train(replay_buffer=None), r"replay_buffer"),
+    Case("train-optimizer-not-an-optimizer", lambda t: _train(optimizer="adam"), r"optimizer"),
+    Case("train-checkpoint-interval-zero", lambda t: _train(checkpoint_dir=t / "ck", checkpoint_interval=0),
+         r"checkpoint_interval"),
+    Case("train-config-not-plain", lambda t: _train(checkpoint_dir=t / "ck", config={"out": Path("x")}), r"config"),
+    # --- configs: make_replay_buffer -------------------------------------------------------------
+    Case("buffer-unknown-sampling", lambda t: make_replay_buffer(_demos(), sampling="x"), r"sampling"),
+    Case("buffer-batch-size-zero", lambda t: make_replay_buffer(_demos(), batch_size=0), r"batch_size"),
+    Case("buffer-string-seed", lambda t: make_replay_buffer(_demos(), seed="abc"), r"seed",
+         raw=(ValueError, "droid_rl/data/buffer.py:79 int(seed)")),
+    Case("buffer-unvalidated-dict", lambda t: make_replay_buffer(_raw(), batch_size=4), r"demos",
+         raw=(AttributeError, "droid_rl/data/buffer.py:82 demos.shape on a dict")),
+    # --- configs: CQL ----------------------------------------------------------------------------
+    Case("cql-actor-zero-atoms", lambda t: make_cql_actor(4, 2, n_atoms=0), r"n_atoms"),
+    Case("cql-actor-empty-support", lambda t: make_cql_actor(4, 2, v_min=1.0, v_max=1.0), r"v_min"),
+    Case("cql-actor-no-hidden-layers", lambda t: make_cql_actor(4, 2, hidden=[]), r"hidden"),
+    Case("cql-gamma-above-one", lambda t: DistributionalCQLLoss(make_cql_actor(4, 2, n_atoms=5), gamma=2.0), r"gamma"),
+    Case("cql-negative-weight", lambda t: DistributionalCQLLoss(make_cql_actor(4, 2, n_atoms=5), cql_weight=-1.0),
+         r"cql_weight"),
+    Case("cql-unknown-loss-function", lambda t: DistributionalCQLLoss(make_cql_actor(4, 2, n_atoms=5),
+                                                                      loss_function="huber"), r"loss_function"),
+    Case("cql-value-network-not-an-actor", lambda t: DistributionalCQLLoss(nn.Linear(2, 2)), r"value_network"),
+    Case("cql-forward-without-reward", lambda t: DistributionalCQLLoss(make_cql_actor(4, 2, n_atoms=5))(_demos()),
+         r"reward"),
+    Case("train-cql-without-reward", lambda t: train_cql(_demos(), n_actions=2, iterations=1), r"next/reward"),
+    Case("train-cql-tau-above-one", lambda t: train_cql(_demos(rewards=True), n_actions=2, iterations=1, tau=2.0),
+         r"tau"),
+    # --- recipe flags: recipes/cartpole.py parse_args (ConfigError rows) --------------------------
+    Case("recipe-unknown-method", lambda t: _cartpole_recipe().parse_args(["--methods", "foo"]), r"method"),
+    Case("recipe-iterations-zero", lambda t: _cartpole_recipe().parse_args(["--iterations", "0"]), r"--iterations"),
+    Case("recipe-batch-size-zero", lambda t: _cartpole_recipe().parse_args(["--batch-size", "0"]), r"--batch-size"),
+    Case("recipe-max-steps-one", lambda t: _cartpole_recipe().parse_args(["--max-steps", "1"]), r"--max-steps"),
+    Case("recipe-cql-iterations-zero", lambda t: _cartpole_recipe().parse_args(["--cql-iterations", "0"]),
+         r"--cql-iterations"),
+    # --- checkpoints and model files -------------------------------------------------------------
+    Case("model-missing-file", lambda t: load_model(t / "none.pt"), r"path"),
+    Case("model-garbage-bytes", lambda t: load_model(_model_file(t, b"not a model")), r"path"),
+    Case("model-truncated", lambda t: load_model((lambda p: (p.write_bytes(p.read_bytes()[:200]), p)[1])(
+        _model_file(t))), r"path"),
+    Case("model-pickled-object", lambda t: load_model(_pickled_object_file(t)), r"path"),
+    Case("method-file-weights-do-not-match", lambda t: load_method(_mismatched_method_file(t)), r"path"),
+    Case("save-model-config-with-function", lambda t: save_model(t / "m.pt", _loss(), {"f": print}), r"config"),
+    Case("save-model-onto-a-folder", lambda t: save_model(t, _loss(), {}), r"path"),
+    Case("checkpoint-truncated", lambda t: load_checkpoint(_checkpoint(t, lambda b: b[:-10])), r"path"),
+    Case("checkpoint-bit-flip", lambda t: load_checkpoint(_checkpoint(t, lambda b: b[:-5] + bytes([b[-5] ^ 4]) + b[-4:])),
+         r"path"),
+    Case("checkpoint-not-a-checkpoint", lambda t: load_checkpoint(_model_file(t)), r"path"),
+    Case("resume-with-another-config", _resume_other_config, r"config"),
+    Case("resume-false-over-checkpoints", _resume_false_over_checkpoints, r"checkpoint_dir"),
+]
+
+#: argparse rows: the flag is rejected by argparse itself (usage error, exit status 2).
+ARGPARSE_CASES: list[tuple[str, list[str], str]] = [
+    ("recipe-unknown-logger", ["--logger", "foo"], "--logger"),
+    ("recipe-non-integer-iterations", ["--iterations", "abc"], "--iterations"),
+    ("recipe-non-integer-seed", ["--seed", "1.5"], "--seed"),
+]
+
+
+def _param(case: Case):
+    marks = []
+    if case.raw is not None:
+        raw_type, where = case.raw
+        marks.append(pytest.mark.xfail(strict=True, raises=raw_type, reason=f"raw crash: {where}"))
+    return pytest.param(case, id=case.id, marks=marks)
+
+
+@pytest.mark.parametrize("case", [_param(c) for c in CASES])
+def test_bad_input_raises_our_error_naming_the_field(case: Case, tmp_path):
+    with pytest.raises(case.error) as info:
+        case.call(tmp_path)
+    err = info.value
+    assert isinstance(err, ValueError), f"{type(err).__name__} is not one of our ValueError subclasses"
+    assert re.search(case.field, str(err)), f"message does not name {case.field!r}: {err}"
+    # the error was raised by our code, not passed up from inside torch / numpy
+    assert type(err).__module__.split(".")[0] in ("droid_rl", "envs")
+
+
+@pytest.mark.parametrize("case_id, argv, flag", ARGPARSE_CASES, ids=[c[0] for c in ARGPARSE_CASES])
+def test_bad_recipe_flag_gives_a_usage_error_naming_the_flag(case_id, argv, flag, capsys):
+    recipe = _cartpole_recipe()
+    with pytest.raises(SystemExit) as info:
+        recipe.parse_args(argv)
+    assert info.value.code == 2
+    err = capsys.readouterr().err
+    assert f"argument {flag}" in err and "Traceback" not in err
+
+
+def test_the_doc_lists_every_row_and_the_counts_match():
+    """docs/bad_inputs.md and this file describe the same sweep."""
+    doc = (ROOT / "docs" / "bad_inputs.md").read_text()
+    ids = [c.id for c in CASES] + [c[0] for c in ARGPARSE_CASES]
+    assert len(ids) == len(set(ids)) >= 25
+    missing = [i for i in ids if f"`{i}`" not in doc]
+    assert not missing, f"rows missing from docs/bad_inputs.md: {missing}"
+    raw = [c.id for c in CASES if c.raw is not None]
+    for i in raw:  # every raw crash is marked as such in the doc
+        row = next(line for line in doc.splitlines() if f"`{i}`" in line)
+        assert "raw" in row.lower() or "silently" in row.lower(), row
+
+
+# --------------------------------------------------------------------------------------------------
+# nothing already on disk is damaged
+# --------------------------------------------------------------------------------------------------
+
+
+def _snapshot(folder: Path) -> dict[str, str]:
+    return {p.relative_to(folder).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def test_refused_save_demonstrations_leaves_the_existing_folder_intact(tmp_path):
+    path = _saved_demos(tmp_path)
+    before = _snapshot(path)
+    with pytest.raises(DroidInputError, match="path"):
+        save_demonstrations(_demos(), path, n_actions=2)  # exists, no overwrite
+    bad = _raw(action=np.full(16, 5))
+    with pytest.raises(DroidInputError, match="action"):
+        save_demonstrations(bad, path, n_actions=2, overwrite=True)  # invalid data: refused before writing
+    assert _snapshot(path) == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["demos"]  # no temporary folder left
+    demos, _ = load_demonstrations(path)
+    assert torch.equal(demos["action"], _demos()["action"])
+
+
+def test_failed_save_model_leaves_the_old_model_file_intact(tmp_path):
+    torch.manual_seed(0)
+    good = _loss()
+    path = save_method(tmp_path / "model.pt", good)
+    before = path.read_bytes()
+    with pytest.raises(DroidInputError, match="config"):
+        save_model(path, _loss(), {"f": print})
+    with pytest.raises(DroidInputError, match="config"):
+        save_model(path, _loss(), {"array": np.ones(3)})
+    assert path.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["model.pt"]  # no temporary file left
+    loaded = load_method(path)
+    assert all(torch.equal(a, b) for a, b in zip(loaded.state_dict().values(), good.state_dict().values()))
+
+
+def test_refused_saves_onto_a_folder_leave_it_intact(tmp_path):
+    folder = tmp_path / "runs"
+    folder.mkdir()
+    (folder / "keep.txt").write_text("keep")
+    with pytest.raises(DroidInputError, match="path"):
+        save_model(folder, _loss(), {})
+    with pytest.raises(DroidInputError, match="path"):
+        save_checkpoint(folder, {"iteration": 1})
+    assert _snapshot(folder) == {"keep.txt": hashlib.sha256(b"keep").hexdigest()}
+
+
+def test_loading_damaged_files_does_not_modify_them(tmp_path):
+    """Refusing a file is read-only: the evidence stays on disk for the user to inspect."""
+    ckpt = _checkpoint(tmp_path, lambda b: b[:-10])
+    model = _model_file(tmp_path, b"not a model")
+    before = _snapshot(tmp_path)
+    for load, path in ((load_checkpoint, ckpt), (load_model, model)):
+        with pytest.raises(DroidInputError):
+            load(path)
+    assert _snapshot(tmp_path) == before
