@@ -1,1 +1,391 @@
-def main(): pass
+"""``droid-rl``: the command-line tool (console script ``droid-rl = droid_rl.cli:main``).
+
+Subcommands:
+
+- ``recommend``: a planner-style path for a sol or a real elevation file, with top-k alternatives,
+  Shapley attributions and the reward-uncertainty map, written as PNG + JSON;
+- ``check-attributions``: how often the feature group a synthetic planner truly weighs most ranks
+  first in its learned reward (Shapley), on generated sols;
+- ``train``: front for the recipes (``recipes/<domain>.py``, e.g. ``cartpole``, ``mars``);
+- ``benchmark``: front for ``recipes/benchmark.py``.
+
+Bad input prints one line ``error: ...`` on stderr and exits with status 2 (no traceback).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import os
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from droid_rl.errors import ConfigError, DroidInputError
+from envs.errors import EnvInputError
+
+__all__ = ["main", "build_parser"]
+
+#: Where ``train`` / ``benchmark`` look for recipe files (override with ``DROID_RL_RECIPES``).
+RECIPES_DIR = Path(__file__).resolve().parents[1] / "recipes"
+
+
+class _UsageError(Exception):
+    """A command-line usage error (argparse's, made one line and exit status 2)."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):  # argparse would print the usage block and exit
+        raise _UsageError(f"{message} (see '{self.prog} --help')")
+
+
+def _point(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of metres, got {text!r}") from None
+    if not np.isfinite(v):
+        raise argparse.ArgumentTypeError(f"expected a finite number of metres, got {text!r}")
+    return v
+
+
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return v
+
+
+def _planner(text: str) -> int | str:
+    if text.strip().lower() == "task":
+        return "task"
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected a planner id (0, 1, ...) or 'task', got {text!r}") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"expected a planner id >= 0 or 'task', got {text!r}")
+    return v
+
+
+# ---- recommend -------------------------------------------------------------------------------
+
+def _add_dataset_args(p: argparse.ArgumentParser, n_sols: int = 163, cells: int = 256) -> None:
+    g = p.add_argument_group("generated sols (the synthetic dataset of envs.mars)")
+    g.add_argument("--dataset", type=Path, default=None,
+                   help="a sol dataset JSON written by SolDataset.save (e.g. by recipes/mars.py); "
+                        "default: regenerate from --seed/--n-sols/--n-planners/--terrain-*")
+    g.add_argument("--seed", type=int, default=0, help="dataset seed (default 0, as the recipes)")
+    g.add_argument("--n-sols", type=_positive_int, default=n_sols,
+                   help=f"sols in the dataset ({n_sols})")
+    g.add_argument("--n-planners", type=_positive_int, default=8, help="planners (8)")
+    g.add_argument("--terrain-cells", type=_positive_int, default=cells,
+                   help=f"side of a generated height map in cells ({cells})")
+    g.add_argument("--terrain-cell-size", type=float, default=0.5,
+                   help="metres per cell of a generated height map (0.5)")
+
+
+def _sols(args):
+    from envs.mars import SolDataset, TerrainParams, generate_sols
+
+    if args.dataset is not None:
+        return SolDataset.load(args.dataset)
+    params = TerrainParams(shape=(args.terrain_cells, args.terrain_cells),
+                           cell_size=args.terrain_cell_size)
+    return generate_sols(args.n_sols, args.n_planners, args.seed, terrain_params=params)
+
+
+def _load_model(args, out: Path, log):
+    from droid_rl.methods import load_method, save_method
+
+    if args.model is not None:
+        loss = load_method(args.model)
+        return loss, {"model": str(args.model), "method": loss.method.name}
+    from droid_rl.explain.quick import train_mars_model
+
+    log(f"no --model: training a quick DROID model ({args.quick_sols} small sols, "
+        f"{args.quick_iterations} steps); use a recipe-trained model for real planning")
+    loss, _ = train_mars_model(n_sols=args.quick_sols, seed=args.quick_seed,
+                               iterations=args.quick_iterations, batch_size=args.quick_batch_size,
+                               log=log)
+    path = save_method(out / "quick_model.pt", loss, domain="mars", quick=True)
+    return loss, {"model": str(path), "method": loss.method.name, "quick_model": True}
+
+
+def _cmd_recommend(args) -> int:
+    from envs.mars import build_grid, default_planners, demonstrate, load_terrain
+    from droid_rl.explain import recommend_path, write_report
+
+    log = (lambda *a: None) if args.quiet else (lambda *a: print(*a, flush=True))
+    if (args.sol is None) == (args.terrain is None):
+        raise ConfigError("give exactly one of --sol ID (a generated sol) or --terrain FILE "
+                          "(a real elevation model)")
+    out = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    t = time.perf_counter()
+    expert = None
+    if args.sol is not None:
+        sols = _sols(args)
+        sol = sols.sol(args.sol)
+        terrain = sols.terrain(sol.sol)
+        start = tuple(args.start) if args.start else sol.start
+        goal = tuple(args.goal) if args.goal else sol.goal
+        source = {"kind": "generated sol", "sol": sol.sol, "sol_planner": sol.planner,
+                  "split": sol.split, "dataset_seed": sols.seed}
+    else:
+        if args.start is None or args.goal is None:
+            raise ConfigError("--terrain needs --start X Y and --goal X Y (metres)")
+        terrain = load_terrain(args.terrain, args.cell_size)
+        start, goal = tuple(args.start), tuple(args.goal)
+        source = {"kind": "elevation file", "path": str(args.terrain)}
+    grid = build_grid(terrain)
+    loss, model_info = _load_model(args, out, log)
+    rec = recommend_path(loss, terrain, start, goal, args.planner, k=args.k, part=args.part,
+                         grid=grid)
+    if args.sol is not None:
+        # The synthetic planner's own (Boltzmann-sampled) path, for comparison: the requested
+        # planner when it is one of the dataset's, else the sol's planner.
+        planners = default_planners(sols.n_planners)
+        who = args.planner if isinstance(args.planner, int) and args.planner < len(planners) \
+            else sol.planner
+        rng = np.random.default_rng(np.random.SeedSequence([sols.seed, sol.sol, 2]))
+        demo = demonstrate(terrain, start, goal, planners[who], rng, grid=grid)
+        rec.expert = demo.waypoints
+        source["expert_planner"] = int(who)
+        source["expert_planner_name"] = planners[who].name
+    rec.meta = {"terrain": {"name": terrain.name, "shape": list(terrain.shape),
+                            "cell_size_m": terrain.cell_size,
+                            "unknown_fraction": terrain.unknown_fraction, "source": source},
+                "model": model_info}
+    files = write_report(rec, terrain, out, grid=grid)
+    p = rec.path
+    log(f"recommended path (planner {rec.planner}): start ({p[0, 0]:.1f}, {p[0, 1]:.1f}) -> "
+        f"midpoint ({p[1, 0]:.1f}, {p[1, 1]:.1f}) -> end ({p[2, 0]:.1f}, {p[2, 1]:.1f}) m")
+    top = sorted(rec.attribution.total.items(), key=lambda kv: -abs(kv[1]))[:3]
+    log("largest attributions (" + rec.part + " reward, nats): "
+        + ", ".join(f"{g} {v:+.2f}" for g, v in top))
+    log(f"wrote {', '.join(str(f) for f in files.values())} ({time.perf_counter() - t:.1f} s)")
+    return 0
+
+
+# ---- check-attributions ----------------------------------------------------------------------
+
+def _eval_states(sols, ids, log):
+    """Step-0 states at each sol's start and step-1 states halfway to the goal: ``[B, 9]``,
+    ``[B, 4096, 13]``."""
+    from droid_rl.explain import make_query
+
+    obs, feats = [], []
+    for i in ids:
+        s = sols.sol(int(i))
+        terrain = sols.terrain(s.sol)
+        start, goal = np.array(s.start), np.array(s.goal)
+        for step, cur in ((0, start), (1, 0.5 * (start + goal))):
+            q = make_query(terrain, cur, goal, step=step, start=start)
+            obs.append(q.state)
+            feats.append(q.features)
+    log(f"evaluation: {len(obs)} states from {len(ids)} sols")
+    return np.stack(obs), np.stack(feats)
+
+
+def _cmd_check(args) -> int:
+    from droid_rl.explain import ground_truth_check
+    from droid_rl.explain.quick import train_mars_model
+    from droid_rl.methods import load_method, save_method
+    from envs.mars import TerrainParams, generate_sols
+
+    log = (lambda *a: None) if args.quiet else (lambda *a: print(*a, flush=True))
+    out = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    params = TerrainParams(shape=(args.terrain_cells, args.terrain_cells),
+                           cell_size=args.terrain_cell_size)
+    if args.model is not None:
+        loss = load_method(args.model)
+        sols = _sols(args)
+        model_info = {"model": str(args.model), "method": loss.method.name}
+    else:
+        loss, data = train_mars_model(n_sols=args.n_sols, n_planners=args.n_planners,
+                                      seed=args.seed, terrain_params=params, method=args.method,
+                                      iterations=args.iterations, batch_size=args.batch_size,
+                                      lr=args.lr, progress=not args.quiet, log=log)
+        sols = data["sols"]
+        path = save_method(out / f"{args.method}_check.pt", loss, domain="mars", seed=args.seed)
+        model_info = {"model": str(path), "method": args.method, "trained": {
+            k: getattr(args, k) for k in ("n_sols", "n_planners", "seed", "iterations",
+                                          "batch_size", "lr", "terrain_cells",
+                                          "terrain_cell_size")}}
+    ids = sols.split_ids("heldout")[: args.eval_sols]
+    obs, feats = _eval_states(sols, ids, log)
+    res = ground_truth_check(loss, obs, feats, n_candidates=args.n_candidates, seed=args.seed)
+    res["model"] = model_info
+    res["eval_sols"] = [int(i) for i in ids]
+    log(f"{'planner':>18}  {'true top':>12}  {'learned top':>12}  rank of true top")
+    for p, row in res["planners"].items():
+        log(f"{row['name']:>18}  {str(row['true_top']):>12}  {str(row['learned_top']):>12}  "
+            f"{row['true_top_rank']}")
+    log(f"truly most-weighted group ranked first for {res['hits']} of {res['n_scored']} planners "
+        f"({res['part']} reward)")
+    (out / "attribution_check.json").write_text(json.dumps(res, indent=1, default=str))
+    log(f"wrote {out / 'attribution_check.json'}")
+    return 0
+
+
+# ---- train / benchmark -----------------------------------------------------------------------
+
+def _recipes_dir() -> Path:
+    return Path(os.environ.get("DROID_RL_RECIPES", RECIPES_DIR))
+
+
+def _run_recipe(name: str, argv: Sequence[str]) -> int:
+    path = _recipes_dir() / f"{name}.py"
+    if not path.is_file():
+        raise ConfigError(f"recipe {name!r} not found: no file {path} (recipes live in the "
+                          "repository's recipes/ folder; set DROID_RL_RECIPES to point elsewhere)")
+    # recipes/ is not a package: load the file as a module under a private name.
+    spec = importlib.util.spec_from_file_location(f"_droid_rl_recipe_{name}", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    if not callable(getattr(module, "main", None)):
+        raise ConfigError(f"recipe {path} has no main(argv) function")
+    module.main(list(argv))
+    return 0
+
+
+def _recipe_names() -> list[str]:
+    d = _recipes_dir()
+    return sorted(p.stem for p in d.glob("*.py") if p.stem != "benchmark") if d.is_dir() else []
+
+
+def _cmd_train(args) -> int:
+    return _run_recipe(args.domain, args.recipe_args)
+
+
+def _cmd_benchmark(args) -> int:
+    return _run_recipe("benchmark", args.recipe_args)
+
+
+# ---- parser ----------------------------------------------------------------------------------
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``droid-rl`` argument parser (subcommands recommend, check-attributions, train,
+    benchmark)."""
+    p = _Parser(prog="droid-rl", description="DROID: per-planner rewards and policies learned from "
+                "heterogeneous demonstrations; recommend and explain rover paths.")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    sub.required = True
+
+    r = sub.add_parser(
+        "recommend", help="recommend a path with alternatives and explanations (PNG + JSON)",
+        description="Recommend a three-waypoint path (start -> midpoint -> end) in a planner's "
+        "learned style: greedy midpoint, then greedy end, with the top-k alternatives at both "
+        "decisions, Shapley attributions of the path's learned reward to feature groups and the "
+        "reward-uncertainty map. Writes topk_start.png, topk_midpoint.png, uncertainty.png, "
+        "attribution.png and recommendation.json into --out.")
+    src = r.add_argument_group("terrain (exactly one of --sol / --terrain)")
+    src.add_argument("--sol", type=int, default=None,
+                     help="id of a generated sol: its occluded terrain, start and goal (and the "
+                          "synthetic expert's path for comparison)")
+    src.add_argument("--terrain", type=Path, default=None,
+                     help="a real elevation model: .npy / .npz height map in metres with NaN for "
+                          "missing data (or a GeoTIFF with rasterio installed)")
+    src.add_argument("--cell-size", type=float, default=None,
+                     help="metres per cell of --terrain (required for .npy; .npz may store it)")
+    r.add_argument("--start", nargs=2, type=_point, metavar=("X", "Y"), default=None,
+                   help="start (x, y) in metres in the terrain frame (x along columns, y along "
+                        "rows); required with --terrain, default the sol's start")
+    r.add_argument("--goal", nargs=2, type=_point, metavar=("X", "Y"), default=None,
+                   help="goal (x, y) in metres; required with --terrain, default the sol's goal")
+    r.add_argument("--planner", type=_planner, default="task",
+                   help="whose style: a planner (demonstrator) id of the model, or 'task' for the "
+                        "shared task part alone (default; needs a distilling method)")
+    r.add_argument("--model", type=Path, default=None,
+                   help="a trained Mars model (.pt from droid_rl.methods.save_method, e.g. by "
+                        "recipes/mars.py); default: train a quick small model (see --quick-*)")
+    r.add_argument("--k", type=_positive_int, default=10,
+                   help="alternatives listed per decision (default 10)")
+    r.add_argument("--part", choices=["auto", "total", "strategy", "task"], default="auto",
+                   help="reward part explained and mapped: auto = the planner's strategy part when "
+                        "the model distils rewards (task part for 'task'), else the total")
+    r.add_argument("--out", type=Path, default=Path("out/recommend"),
+                   help="output folder (default out/recommend)")
+    r.add_argument("--quiet", action="store_true", help="print nothing but errors")
+    q = r.add_argument_group("quick model (only without --model)")
+    q.add_argument("--quick-sols", type=_positive_int, default=16,
+                   help="generated sols on 64x64-cell terrains (default 16)")
+    q.add_argument("--quick-iterations", type=int, default=40,
+                   help="training steps (default 40; ~10 s on 2 cores)")
+    q.add_argument("--quick-batch-size", type=_positive_int, default=8,
+                   help="transitions per step (default 8)")
+    q.add_argument("--quick-seed", type=int, default=0, help="seed of the quick model's data")
+    _add_dataset_args(r)
+    r.set_defaults(func=_cmd_recommend)
+
+    c = sub.add_parser(
+        "check-attributions",
+        help="measure how often a planner's truly most-weighted feature group ranks first",
+        description="For every synthetic planner, rank the feature groups by mean |Shapley value| "
+        "of its learned reward (strategy part for distilling methods) and of its true reward, on "
+        "the same held-out states and candidates, and count how often the true top group is also "
+        "the learned top group. Trains a model on generated sols unless --model is given. Writes "
+        "attribution_check.json into --out.")
+    c.add_argument("--model", type=Path, default=None,
+                   help="a trained Mars model; its dataset is regenerated from the dataset options "
+                        "(or --dataset) for the held-out states")
+    c.add_argument("--method", default="droid", help="method to train without --model (droid)")
+    c.add_argument("--iterations", type=int, default=400, help="training steps (400)")
+    c.add_argument("--batch-size", type=_positive_int, default=16, help="batch size (16)")
+    c.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate (1e-3)")
+    c.add_argument("--eval-sols", type=_positive_int, default=16,
+                   help="held-out sols to evaluate on (2 states each; default 16)")
+    c.add_argument("--n-candidates", type=_positive_int, default=256,
+                   help="candidate waypoints explained per state (default 256 of 4096)")
+    c.add_argument("--out", type=Path, default=Path("out/attribution_check"),
+                   help="output folder (default out/attribution_check)")
+    c.add_argument("--quiet", action="store_true", help="print nothing but errors")
+    _add_dataset_args(c, n_sols=64, cells=128)
+    c.set_defaults(func=_cmd_check)
+
+    names = ", ".join(_recipe_names()) or "none found"
+    t = sub.add_parser(
+        "train", help="run a training recipe (recipes/<domain>.py)",
+        description=f"Run recipes/<DOMAIN>.py's main() with the remaining arguments (available: "
+        f"{names}). Example: droid-rl train cartpole --quick --out out/cartpole. "
+        "Use 'droid-rl train DOMAIN --help' for the recipe's own options.")
+    t.add_argument("domain", help=f"recipe name: {names}")
+    t.add_argument("recipe_args", nargs=argparse.REMAINDER,
+                   help="arguments passed on to the recipe unchanged")
+    t.set_defaults(func=_cmd_train)
+
+    b = sub.add_parser(
+        "benchmark", help="run recipes/benchmark.py",
+        description="Run recipes/benchmark.py's main() with the remaining arguments.")
+    b.add_argument("recipe_args", nargs=argparse.REMAINDER,
+                   help="arguments passed on to the benchmark recipe unchanged")
+    b.set_defaults(func=_cmd_benchmark)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run ``droid-rl``; returns the exit status (0 ok, 2 bad input or usage)."""
+    parser = build_parser()
+    try:
+        args = parser.parse_args(None if argv is None else list(argv))
+        return int(args.func(args) or 0)
+    except (_UsageError, DroidInputError, EnvInputError) as err:
+        msg = " ".join(str(err).split())  # one line, whatever the message held
+        print(f"error: {msg}", file=sys.stderr)
+        return 2
+    except SystemExit as err:  # --help (0) or a recipe's own argparse error (2)
+        return err.code if isinstance(err.code, int) else (0 if err.code is None else 2)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,182 @@
+"""Shared plumbing of the explain tools: a Mars query state, planner selection, reward/Q access.
+
+A *query* is one decision of the three-waypoint problem: the rover is at ``current`` (the start at
+step 0, the midpoint at step 1), heading for ``goal``; every one of the 4096 grid waypoints is a
+candidate next waypoint. Features are relative to the *episode's* direct start-goal distance
+(``d_ref = |start - goal|``, :mod:`envs.mars.features`), so a midpoint query needs the start too.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Union
+
+import numpy as np
+import torch
+
+from droid_rl.errors import DroidInputError
+from droid_rl.evaluation.model import LearnedModel
+from envs.mars import FEATURE_NAMES, N_ACTIONS, Terrain, WaypointGrid, action_features, build_grid
+from envs.mars import make_state
+from envs.mars.terrain import check_inside
+
+#: A planner id (demonstrator index of the model) or ``"task"`` for the shared task part alone.
+PlannerSpec = Union[int, str]
+#: Reward parts the tools can look at.
+PARTS = ("auto", "total", "strategy", "task")
+
+
+@dataclass(frozen=True)
+class Query:
+    """One decision: state and the features of every candidate waypoint.
+
+    Attributes:
+        terrain, grid: the (occluded) terrain and its 64x64 waypoint grid.
+        start, current, goal: ``[2]`` metres; ``current == start`` at step 0.
+        step: 0 (choose the midpoint) or 1 (choose the end).
+        state: ``[9]`` float32 state (:mod:`envs.mars.state`).
+        features: ``[4096, 13]`` float32 action features (:data:`envs.mars.FEATURE_NAMES`).
+        ref_distance: ``d_ref`` metres (the episode's direct start-goal distance).
+    """
+
+    terrain: Terrain
+    grid: WaypointGrid
+    start: np.ndarray
+    current: np.ndarray
+    goal: np.ndarray
+    step: int
+    state: np.ndarray
+    features: np.ndarray
+    ref_distance: float
+
+
+def make_query(terrain: Terrain, current: object, goal: object, *, step: int = 0,
+               start: object | None = None, grid: WaypointGrid | None = None) -> Query:
+    """Build the state and the per-candidate features of one decision.
+
+    Args:
+        terrain: height map (NaN = unknown), positions in metres.
+        current: ``(x, y)`` where the rover is.
+        goal: ``(x, y)`` the episode's goal.
+        step: 0 at the start, 1 at the midpoint.
+        start: the episode's start (sets ``d_ref``); default ``current`` (right for step 0).
+        grid: the terrain's waypoint grid (default :func:`envs.mars.build_grid`).
+
+    Raises:
+        EnvInputError: a point outside the terrain; DroidInputError: a bad step.
+    """
+    if isinstance(step, bool) or step not in (0, 1):
+        raise DroidInputError(f"step: expected 0 (at the start) or 1 (at the midpoint), got {step!r}")
+    grid = build_grid(terrain) if grid is None else grid
+    c = np.array(check_inside(terrain, current, "current"))
+    g = np.array(check_inside(terrain, goal, "goal"))
+    s = c if start is None else np.array(check_inside(terrain, start, "start"))
+    ref = max(float(np.hypot(*(g - s))), terrain.cell_size)
+    feats = action_features(terrain, c, g, grid=grid, ref_distance=ref)
+    state = make_state(terrain, grid, c, g, step)
+    return Query(terrain, grid, s, c, g, int(step), state, feats, ref)
+
+
+def as_model(model) -> LearnedModel:
+    """A :class:`LearnedModel` for a Mars method (a loss from ``build_loss`` is wrapped).
+
+    Raises:
+        DroidInputError: the model is not a Mars model (per-action features, 4096 actions).
+    """
+    m = model if isinstance(model, LearnedModel) else LearnedModel(model)
+    members = m.q_head.members
+    if getattr(members, "feature_dim", None) != len(FEATURE_NAMES) or members.n_actions != N_ACTIONS:
+        raise DroidInputError(
+            f"model: expected a Mars model (state + {len(FEATURE_NAMES)} action features, "
+            f"{N_ACTIONS} actions), got feature_dim={getattr(members, 'feature_dim', None)}, "
+            f"n_actions={members.n_actions}")
+    return m
+
+
+def check_planner(model: LearnedModel, planner: PlannerSpec) -> PlannerSpec:
+    """Validate a planner spec: an id in ``0..N-1`` or ``"task"`` (needs a distilled model)."""
+    if isinstance(planner, str):
+        if planner.strip().lower() == "task":
+            if not (model.has_task_policy or model.has_task_reward):
+                raise DroidInputError(
+                    "planner: 'task' needs a method with a shared task part (e.g. droid, msrd); "
+                    "this model has none")
+            return "task"
+        try:
+            planner = int(planner)
+        except ValueError:
+            raise DroidInputError(f"planner: expected an id or 'task', got {planner!r}") from None
+    if isinstance(planner, (bool, np.bool_)) or not isinstance(planner, (int, np.integer)):
+        raise DroidInputError(f"planner: expected an id or 'task', got {planner!r}")
+    n = model.n_members
+    method = getattr(model.loss, "method", None)
+    pooled = method is not None and not method.per_demonstrator  # AVRIL Batch: same for everyone
+    if pooled and int(planner) < 0:
+        raise DroidInputError(f"planner: expected an id >= 0 or 'task', got {planner}")
+    if not pooled and not 0 <= int(planner) < n:
+        raise DroidInputError(f"planner: expected an id in 0..{n - 1} or 'task', got {planner}")
+    return int(planner)
+
+
+def resolve_part(model: LearnedModel, planner: PlannerSpec, part: str) -> str:
+    """Turn ``"auto"`` into a concrete part and check the model has it.
+
+    ``"auto"``: ``"task"`` for the task planner, ``"strategy"`` when the model distils rewards
+    (the planner's own style, what the supplement's Figure 4 shows), else ``"total"``.
+    """
+    if part not in PARTS:
+        raise DroidInputError(f"part: expected one of {list(PARTS)}, got {part!r}")
+    if planner == "task":
+        if part not in ("auto", "task", "total"):
+            raise DroidInputError(f"part: the task planner has only the 'task' part, got {part!r}")
+        if not model.has_task_reward:
+            raise DroidInputError("part: this model has no task reward (no reward distillation)")
+        return "task"
+    if part == "auto":
+        return "strategy" if model.has_task_reward else "total"
+    if part in ("strategy", "task") and not model.has_task_reward:
+        raise DroidInputError(f"part: {part!r} needs a reward-distilling method (droid, msrd, ...); "
+                              "use 'total'")
+    return part
+
+
+@torch.no_grad()
+def reward_part(model: LearnedModel, planner: PlannerSpec, part: str, observation: torch.Tensor,
+                features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Posterior ``(mean, log_std)`` of a reward part, each ``[B, M]`` (torch, no gradient).
+
+    Args:
+        planner: checked planner spec; part: a resolved part (not ``"auto"``).
+        observation: ``[B, 9]``; features: ``[B, M, 13]`` for any number ``M`` of candidates
+            (the per-action networks share weights across actions, so ``M`` need not be 4096).
+    """
+    head = model.reward_head
+    if part == "task":
+        return head.task_part(observation, features)
+    demo = torch.full((observation.shape[0],), 0 if planner == "task" else int(planner),
+                      dtype=torch.int64)
+    if model.n_members == 1:
+        demo = torch.zeros_like(demo)  # a pooled model answers the same for everyone
+    if part == "strategy":
+        # The per-demonstrator member of a distilled head *is* the strategy part.
+        return head._gaussian(head.members(observation, demo, features))
+    out = head(observation, demo, features)
+    return out[0], out[1]
+
+
+@torch.no_grad()
+def q_part(model: LearnedModel, planner: PlannerSpec, observation: torch.Tensor,
+           features: torch.Tensor) -> torch.Tensor:
+    """``Q_i(s, .)`` (or ``Q_task`` for ``"task"``), ``[B, M]``."""
+    if planner == "task":
+        if not model.has_task_policy:
+            raise DroidInputError("planner: 'task' needs a policy-distilling method (droid, ...)")
+        return model.q_head.task_part(observation, features)
+    demo = torch.full((observation.shape[0],), int(planner) if model.n_members > 1 else 0,
+                      dtype=torch.int64)
+    return model.q_head(observation, demo, features)[0]
+
+
+def tensor(x) -> torch.Tensor:
+    """float32 tensor view of an array."""
+    return torch.as_tensor(np.asarray(x, dtype=np.float32))

@@ -1,0 +1,158 @@
+"""A recommended three-waypoint path with its alternatives and its explanation, as one report.
+
+The path is the planner's greedy policy (supplement Eq. 2): from the start the midpoint
+``argmax_a Q_i(s_0, a)``, then from the midpoint the end ``argmax_a Q_i(s_1, a)``. At both decisions
+the top-k alternatives are kept; the path's learned score is explained with Shapley values
+(:func:`~droid_rl.explain.shapley.attribute_path`) and the reward uncertainty of the first decision
+is mapped (:mod:`~droid_rl.explain.uncertainty`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from droid_rl.explain._common import PlannerSpec, as_model, check_planner, make_query, resolve_part
+from droid_rl.explain.shapley import PathAttribution, attribute_path
+from droid_rl.explain.topk import TopK, render_top_k, top_k_from_query
+from droid_rl.explain.uncertainty import UncertaintyMap, render_uncertainty, uncertainty_from_query
+from envs.mars import Terrain, WaypointGrid, build_grid
+
+__all__ = ["Recommendation", "recommend_path", "write_report", "attribution_figure"]
+
+
+@dataclass
+class Recommendation:
+    """Everything ``droid-rl recommend`` reports.
+
+    Attributes:
+        planner: id or ``"task"``; part: the reward part explained.
+        path: ``[3, 2]`` start, midpoint, end (metres); heights: ``[3]`` IDW heights.
+        actions: ``[2]`` midpoint and end action indices.
+        top_k: the two decisions' :class:`~droid_rl.explain.topk.TopK`.
+        attribution: :class:`~droid_rl.explain.shapley.PathAttribution` of the path.
+        uncertainty: :class:`~droid_rl.explain.uncertainty.UncertaintyMap` of the first decision.
+        expert: optional ``[3, 2]`` expert path for comparison.
+    """
+
+    planner: PlannerSpec
+    part: str
+    goal: np.ndarray
+    path: np.ndarray
+    heights: np.ndarray
+    actions: np.ndarray
+    top_k: list[TopK]
+    attribution: PathAttribution
+    uncertainty: UncertaintyMap
+    expert: np.ndarray | None = None
+    meta: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        out = {
+            "planner": self.planner,
+            "part": self.part,
+            "goal_m": self.goal.tolist(),
+            "path": [{"name": n, "x_m": float(p[0]), "y_m": float(p[1]), "height_m": float(h),
+                      **({"action": int(a)} if a is not None else {})}
+                     for n, p, h, a in zip(("start", "midpoint", "end"), self.path, self.heights,
+                                           (None, *self.actions))],
+            "end_to_goal_m": float(np.hypot(*(self.path[2] - self.goal))),
+            "top_k": [t.to_dict() for t in self.top_k],
+            "attribution": self.attribution.to_dict(),
+            "uncertainty": self.uncertainty.summary(),
+            **self.meta,
+        }
+        if self.expert is not None:
+            out["expert_path_m"] = self.expert.tolist()
+        return out
+
+
+def recommend_path(model, terrain: Terrain, start: object, goal: object, planner: PlannerSpec, *,
+                   k: int = 10, part: str = "auto", grid: WaypointGrid | None = None,
+                   expert: np.ndarray | None = None) -> Recommendation:
+    """Greedy midpoint then end under ``planner``'s learned Q, with top-k, Shapley and uncertainty.
+
+    Args:
+        model: a trained Mars method; terrain: as the rover knows it (metres, NaN = unknown).
+        start, goal: ``(x, y)`` metres. planner: demonstrator id or ``"task"``.
+        k: alternatives per decision. part: reward part to explain (see
+            :func:`~droid_rl.explain._common.resolve_part`).
+        expert: an optional ``[3, 2]`` expert path, kept for the figures and the report.
+    """
+    m = as_model(model)
+    planner = check_planner(m, planner)
+    part = resolve_part(m, planner, part)
+    grid = build_grid(terrain) if grid is None else grid
+    q0 = make_query(terrain, start, goal, step=0, grid=grid)
+    t0 = top_k_from_query(m, q0, planner, k)
+    mid = grid.xy[t0.greedy_action]
+    q1 = make_query(terrain, mid, goal, step=1, start=q0.start, grid=grid)
+    t1 = top_k_from_query(m, q1, planner, k)
+    end = grid.xy[t1.greedy_action]
+    path = np.stack([q0.start, mid, end])
+    att = attribute_path(m, terrain, path, planner, goal=q0.goal, part=part)
+    unc = uncertainty_from_query(m, q0, planner, part)
+    return Recommendation(planner, part, q0.goal, path, grid.height_at(path),
+                          np.array([t0.greedy_action, t1.greedy_action], dtype=np.int64),
+                          [t0, t1], att, unc, None if expert is None else np.asarray(expert))
+
+
+def attribution_figure(att: PathAttribution, title: str | None = None):
+    """Bar chart of the path's Shapley values per feature group, one bar set per decision."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    groups = list(att.groups)
+    y = np.arange(len(groups))
+    fig, ax = plt.subplots(figsize=(7, 4))
+    h = 0.38
+    for j, s in enumerate(att.steps):
+        ax.barh(y + (j - 0.5) * h, [s["values"][g] for g in groups], height=h,
+                label=f"step {s['step']} ({'midpoint' if s['step'] == 0 else 'end'})")
+    ax.axvline(0, color="k", lw=0.8)
+    ax.set_yticks(y, groups)
+    ax.invert_yaxis()
+    ax.set_xlabel(f"Shapley value of the {att.part} reward (nats vs the average candidate)")
+    ax.legend(fontsize=8)
+    ax.set_title(title or f"Why this path: score {att.score:.2f} vs baseline {att.baseline_score:.2f}")
+    fig.tight_layout()
+    return fig
+
+
+def write_report(rec: Recommendation, terrain: Terrain, out: str | Path, *,
+                 grid: WaypointGrid | None = None) -> dict[str, Path]:
+    """Write the PNGs and ``recommendation.json`` into ``out``; returns ``{name: path}``.
+
+    Files: ``topk_start.png`` and ``topk_midpoint.png`` (Figure-3 style, top-k of each decision),
+    ``uncertainty.png`` (Figure-4 style), ``attribution.png`` (Shapley bars),
+    ``recommendation.json`` (:meth:`Recommendation.to_dict` plus a ``files`` entry).
+    """
+    import json
+
+    import matplotlib.pyplot as plt
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    grid = build_grid(terrain) if grid is None else grid
+    files = {
+        "topk_start": render_top_k(terrain, grid, rec.top_k[0], out / "topk_start.png",
+                                   chosen=rec.path, expert=rec.expert),
+        "topk_midpoint": render_top_k(terrain, grid, rec.top_k[1], out / "topk_midpoint.png",
+                                      chosen=rec.path, expert=rec.expert),
+        "uncertainty": render_uncertainty(terrain, rec.uncertainty, out / "uncertainty.png"),
+    }
+    fig = attribution_figure(rec.attribution)
+    try:
+        fig.savefig(out / "attribution.png", dpi=90)
+    finally:
+        plt.close(fig)
+    files["attribution"] = out / "attribution.png"
+    report = rec.to_dict()
+    report["files"] = {k: v.name for k, v in files.items()}
+    (out / "recommendation.json").write_text(json.dumps(report, indent=1))
+    files["json"] = out / "recommendation.json"
+    return files
