@@ -377,7 +377,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Run ``droid-rl``; returns the exit status (0 ok, 2 bad input or usage)."""
     parser = build_parser()
     try:
-        args = parser.parse_args(None if argv is None else list(argv))
+        args, extra = parser.parse_known_args(None if argv is None else list(argv))
+        if extra and args.command not in ("train", "benchmark"):
+            parser.error(f"unrecognized arguments: {' '.join(extra)}")
+        if extra:  # REMAINDER does not take options that come first: pass them on as well
+            args.recipe_args = [*extra, *args.recipe_args]
         return int(args.func(args) or 0)
     except (_UsageError, DroidInputError, EnvInputError) as err:
         msg = " ".join(str(err).split())  # one line, whatever the message held
