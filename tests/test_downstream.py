@@ -1,0 +1,133 @@
+"""Reward relabelling and downstream CQL training (issue 4)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.objectives import SoftUpdate
+
+from conftest import raw_demos
+from droid_rl.data import RewardRelabel, learned_reward_fn, make_demonstrations, make_replay_buffer, relabel_rewards
+from droid_rl.downstream import CQLPolicy, return_support, train_cql
+from droid_rl.errors import DemonstrationError, DroidInputError
+from droid_rl.evaluation.model import LearnedModel
+from droid_rl.methods import build_loss
+from droid_rl.modules import make_cql_actor
+from droid_rl.objectives import DistributionalCQLLoss
+from droid_rl.training import make_offline_trainer
+
+
+def demos(features=None):
+    return make_demonstrations(raw_demos((3, 2), steps=4, obs_dim=3, n_actions=3, features=features),
+                               n_actions=3)
+
+
+@pytest.mark.parametrize("features", [None, 5])
+def test_relabel_writes_exactly_the_posterior_mean_of_each_own_demonstrator(features):
+    torch.manual_seed(0)
+    td = demos(features)
+    loss = build_loss("droid", n_demonstrators=2, obs_dim=3, n_actions=3, feature_dim=features)
+    model = LearnedModel(loss)
+    out = relabel_rewards(td, learned_reward_fn(model, "own"))
+    feats = td.get("action_features", None)
+    with torch.no_grad():
+        mean = loss.reward_network.module(td["observation"], td["demonstrator"],
+                                          *([] if feats is None else [feats]))[0]
+    expected = mean.gather(-1, td["action"].unsqueeze(-1))
+    assert out["next", "reward"].shape == (len(td), 1)
+    torch.testing.assert_close(out["next", "reward"], expected)
+    assert ("next", "reward") not in td.keys(include_nested=True)  # the input is not modified
+
+
+def test_relabel_with_a_fixed_demonstrator_and_with_the_task_part():
+    torch.manual_seed(1)
+    td = demos()
+    model = LearnedModel(build_loss("droid", n_demonstrators=2, obs_dim=3, n_actions=3))
+    obs, act = td["observation"].numpy(), td["action"].numpy()
+    for who in (0, 1):
+        got = relabel_rewards(td, learned_reward_fn(model, who))["next", "reward"][:, 0].numpy()
+        np.testing.assert_allclose(got, model.reward(obs, who)[0][np.arange(len(act)), act], rtol=1e-6)
+    r0 = relabel_rewards(td, learned_reward_fn(model, 0))["next", "reward"]
+    r1 = relabel_rewards(td, learned_reward_fn(model, 1))["next", "reward"]
+    assert not torch.allclose(r0, r1)  # demonstrators' rewards differ
+    task = relabel_rewards(td, learned_reward_fn(model, "task"))["next", "reward"][:, 0].numpy()
+    np.testing.assert_allclose(task, model.task_reward(obs)[0][np.arange(len(act)), act], rtol=1e-6)
+
+
+def test_task_relabel_needs_reward_distillation_and_bad_choice_is_refused():
+    model = LearnedModel(build_loss("avril_single", n_demonstrators=2, obs_dim=3, n_actions=3))
+    with pytest.raises(DroidInputError, match="demonstrator"):
+        learned_reward_fn(model, "task")
+    with pytest.raises(DroidInputError, match="demonstrator"):
+        learned_reward_fn(model, -1)
+
+
+def test_relabel_transform_on_a_replay_buffer_matches_the_function():
+    torch.manual_seed(2)
+    td = demos()
+    model = LearnedModel(build_loss("msrd", n_demonstrators=2, obs_dim=3, n_actions=3))
+    fn = learned_reward_fn(model, "own")
+    buffer = make_replay_buffer(td, batch_size=7, seed=0)
+    buffer.append_transform(RewardRelabel(fn))
+    batch = buffer.sample()
+    again = relabel_rewards(batch.exclude(("next", "reward")), fn)
+    torch.testing.assert_close(batch["next", "reward"], again["next", "reward"])
+
+
+def test_return_support_covers_every_discounted_return():
+    lo, hi = return_support(torch.tensor([-1.0, 0.5, 2.0]), gamma=0.9)
+    assert lo <= -1.0 / 0.1 and hi >= 2.0 / 0.1
+    lo, hi = return_support(torch.tensor([0.2, 0.3]), gamma=0.99)
+    assert lo <= 0.0 <= 0.3 / 0.01 <= hi  # 0 (terminal cut-off) is always inside
+
+
+def test_train_cql_needs_rewards():
+    with pytest.raises(DemonstrationError, match="next/reward"):
+        train_cql(demos(), n_actions=3, iterations=1)
+
+
+def _learnable(n=64):
+    """Action 1 pays 1, action 0 pays 0, in every state: CQL must learn to prefer action 1."""
+    g = np.random.default_rng(0)
+    raw = raw_demos((4, 4), steps=n // 8, obs_dim=3, n_actions=2)
+    raw["action"] = g.integers(0, 2, len(raw["action"]))
+    raw["next/reward"] = raw["action"].astype(np.float32)
+    return make_demonstrations(raw, n_actions=2)
+
+
+def test_train_cql_learns_the_better_action_and_is_reproducible():
+    # cql_weight=0 isolates the distributional double-Q machinery of train_cql (standardisation,
+    # support, target updates); the conservative term itself is tested in test_cql.py
+    td = _learnable()
+    kwargs = dict(n_actions=2, iterations=300, lr=3e-3, batch_size=32, n_atoms=51, gamma=0.5,
+                  cql_weight=0.0, seed=0)
+    policy = train_cql(td, **kwargs)
+    assert isinstance(policy, CQLPolicy)
+    obs = np.random.default_rng(1).normal(size=(50, 3))
+    assert (policy.act(obs) == 1).mean() > 0.95
+    again = train_cql(td, **kwargs)
+    for a, b in zip(policy.actor.state_dict().values(), again.actor.state_dict().values()):
+        assert torch.equal(a, b)
+    # the reward decides: paying for action 0 instead flips the policy
+    flipped = td.clone()
+    flipped["next", "reward"] = 1 - td["next", "reward"]
+    assert (train_cql(flipped, **kwargs).act(obs) == 0).mean() > 0.95
+
+
+def test_cql_runs_inside_torchrl_trainer_with_target_updates():
+    td = _learnable()
+    actor = make_cql_actor(3, 2, n_atoms=11, v_min=-1.0, v_max=101.0)
+    loss = DistributionalCQLLoss(actor)
+    updater = SoftUpdate(loss, tau=0.5)
+    trainer = make_offline_trainer(loss, make_replay_buffer(td, batch_size=16, seed=0), iterations=6, lr=1e-2)
+    trainer.register_op("post_optim", updater.step)
+    online0 = [p.detach().clone() for p in loss.value_network_params.values(True, True)]
+    target0 = [p.detach().clone() for p in loss.target_value_network_params.values(True, True)]
+    trainer.train()
+    assert trainer._optim_count == 6
+    online = list(loss.value_network_params.values(True, True))
+    target = list(loss.target_value_network_params.values(True, True))
+    assert any(not torch.equal(a, b) for a, b in zip(online0, online))  # the trainer optimised
+    assert any(not torch.equal(a, b) for a, b in zip(target0, target))  # and the target followed
