@@ -1,0 +1,82 @@
+"""The recipes end to end on tiny configurations, and every method preset on Mars-shaped input."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from droid_rl.errors import ConfigError
+from droid_rl.methods import METHODS, build_loss
+from droid_rl.training import total_loss
+
+RECIPES = Path(__file__).resolve().parents[1] / "recipes"
+
+
+def load_recipe(name: str):
+    spec = importlib.util.spec_from_file_location(f"recipe_{name}", RECIPES / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_cartpole_recipe_end_to_end(tmp_path):
+    recipe = load_recipe("cartpole")
+    results = recipe.main(["--out", str(tmp_path), "--max-steps", "20", "--iterations", "5",
+                           "--cql-iterations", "2", "--methods", "avril_batch", "droid",
+                           "--logger", "none", "--no-progress"])
+    saved = json.loads((tmp_path / "results.json").read_text())
+    assert set(saved["methods"]) == {"avril_batch", "droid"} == set(results["methods"])
+    for res in saved["methods"].values():
+        for split, n_episodes in (("train", 40), ("heldout", 20)):
+            assert len(res[split]["episodes"]) == n_episodes
+            assert -1e9 < res[split]["summary"]["log_likelihood"] < 0
+        assert set(res["downstream"]) == {"0", "1", "2", "3"}
+    assert set(saved["downstream_true_reward"]) == {"0", "1", "2", "3"}
+    report = (tmp_path / "report.md").read_text()
+    assert "| droid |" in report and "Downstream CQL" in report
+    assert (tmp_path / "droid.pt").is_file()
+
+
+def test_mars_recipe_end_to_end(tmp_path):
+    recipe = load_recipe("mars")
+    recipe.main(["--out", str(tmp_path), "--sols", "16", "--iterations", "2", "--batch-size", "2",
+                 "--methods", "avril_single", "droid", "--logger", "none", "--no-progress"])
+    saved = json.loads((tmp_path / "results.json").read_text())
+    n_held = len(saved["methods"]["droid"]["heldout"]["sols"])
+    assert n_held >= 8  # at least one held-out sol per planner
+    for res in saved["methods"].values():
+        for row in res["heldout"]["sols"]:
+            assert len(row["path"]) == 3 and row["midpoint_distance_m"] >= 0 and row["final_distance_m"] >= 0
+    assert (tmp_path / "heldout_sol.png").stat().st_size > 10_000
+    assert (tmp_path / "data" / "train" / "droid_rl.json").is_file()
+
+
+@pytest.mark.parametrize("argv", [["--methods", "dorid"], ["--sols", "3"], ["--iterations", "0"]])
+def test_mars_recipe_flags_are_checked(argv):
+    with pytest.raises(ConfigError):
+        load_recipe("mars").parse_args(argv)
+
+
+@pytest.mark.parametrize("name", sorted(METHODS))
+def test_every_method_runs_on_mars_shaped_input(name):
+    torch.manual_seed(0)
+    b, a, f = 3, 4096, 13
+    loss = build_loss(name, n_demonstrators=8, obs_dim=9, n_actions=a, feature_dim=f)
+
+    def state():
+        return {"observation": torch.randn(b, 9), "action_features": torch.randn(b, a, f),
+                "action": torch.randint(0, a, (b,))}
+
+    td = TensorDict({**state(), "demonstrator": torch.tensor([0, 3, 7]),
+                     "next": {**state(), "terminated": torch.tensor([[False], [True], [True]])}}, [b])
+    out = loss(td)
+    total = total_loss(out)
+    total.backward()
+    assert torch.isfinite(total)
+    grads = [p.grad for p in loss.parameters() if p.requires_grad]
+    assert any(g is not None and g.abs().sum() > 0 for g in grads)
