@@ -59,13 +59,28 @@ class CQLPolicy:
         return out
 
     @torch.no_grad()
-    def act(self, observation, action_features=None) -> np.ndarray:
-        """Greedy actions for a batch: ``observation [B, d]`` (``action_features [B, A, F]``) -> ``[B]``."""
+    def _run(self, observation, action_features) -> TensorDictBase:
         td = TensorDict({"observation": torch.as_tensor(np.asarray(observation), dtype=torch.float32)},
                         batch_size=[len(observation)])
         if action_features is not None:
             td.set("action_features", torch.as_tensor(np.asarray(action_features), dtype=torch.float32))
-        return self.actor(self._standardise(td)).get("action").numpy()
+        return self.actor(self._standardise(td))
+
+    def act(self, observation, action_features=None) -> np.ndarray:
+        """Greedy actions for a batch: ``observation [B, d]`` (``action_features [B, A, F]``) -> ``[B]``."""
+        return self._run(observation, action_features).get("action").numpy()
+
+    def q_values(self, observation, action_features=None) -> np.ndarray:
+        """Expected returns ``E[Z(s, .)]``, ``[B, A]``."""
+        value = self._run(observation, action_features).get("action_value")
+        support = getattr(self.actor, "support", None)
+        if support is None:  # one atom: the values themselves
+            return value.numpy()
+        return (value.exp() * support.unsqueeze(-1)).sum(-2).numpy()  # value: log-probs [B, atoms, A]
+
+    def log_probs(self, observation, action_features=None) -> np.ndarray:
+        """``log softmax(E[Z(s, .)])``, ``[B, A]``: the policy's likelihood of actions."""
+        return torch.log_softmax(torch.from_numpy(self.q_values(observation, action_features)), -1).numpy()
 
 
 def train_cql(

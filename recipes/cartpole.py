@@ -5,8 +5,9 @@ train each method offline on the same data with the same networks, iterations an
 (supplement Table 1), then evaluate on the training and held-out demonstrations:
 
 - average log-likelihood of the experts' actions under each demonstrator's learned policy;
-- return of the learned greedy policy under the demonstrator's *true* reward, rolled out from the
-  expert episode's initial state, and its episode length;
+- for the learned greedy policy rolled out from the expert episode's initial state: Fréchet,
+  KDE-KL and Hausdorff distances to the expert trajectory, return under the demonstrator's *true*
+  reward and episode length (``droid_rl.evaluation.cartpole``);
 - correlation of the learned reward with the true reward at every action of the held-out states
   (per demonstrator, and for the task part where the method has one);
 - downstream (reward generalisability): for each demonstrator ``i``, all training demonstrations
@@ -35,12 +36,11 @@ import envs  # noqa: F401  (registers droid/HeteroCartPole-v0)
 from droid_rl.data import learned_reward_fn, make_demonstrations, make_replay_buffer, relabel_rewards
 from droid_rl.downstream import train_cql
 from droid_rl.errors import ConfigError
-from droid_rl.evaluation.metrics import reward_correlation
+from droid_rl.evaluation.cartpole import METRICS, episode_metrics, reward_recovery
 from droid_rl.evaluation.model import LearnedModel
-from droid_rl.evaluation.rollout import rollout_lockstep
 from droid_rl.methods import PAPER_METHODS, build_loss, get_method, save_method
 from droid_rl.training import make_logger, train_offline
-from envs.cartpole import generate_demonstrations, initial_states, true_reward
+from envs.cartpole import generate_demonstrations, true_reward
 
 ENV_ID = "droid/HeteroCartPole-v0"
 
@@ -75,97 +75,31 @@ def parse_args(argv=None) -> argparse.Namespace:
     return args
 
 
-def episode_log_likelihood(model: LearnedModel, demos) -> dict[int, float]:
-    """Average log-likelihood of the expert's actions per episode (nats)."""
-    logp = model.log_probs(demos["observation"], demos["demonstrator"])
-    chosen = logp[np.arange(len(logp)), demos["action"].numpy()]
-    episodes = demos["episode"].numpy()
-    return {int(e): float(chosen[episodes == e].mean()) for e in np.unique(episodes)}
-
-
-def reward_recovery(model: LearnedModel, demos, n_demonstrators: int) -> dict:
-    """Pearson correlation of learned and true reward at every action of the given states."""
-    states = demos["observation"].numpy()
-    per_demo = {}
-    for i in range(n_demonstrators):
-        learned, _ = model.reward(states, i)
-        per_demo[i] = reward_correlation(learned.ravel(), true_reward(states, i).ravel())
-    out = {"per_demonstrator": per_demo, "mean": float(np.nanmean(list(per_demo.values())))}
-    if model.has_task_reward or model.n_members == 1:
-        learned = model.task_reward(states)[0] if model.has_task_reward else model.reward(states, 0)[0]
-        out["task"] = reward_correlation(learned.ravel(), true_reward(states, 0, part="task").ravel())
-    return out
-
-
-def evaluate(model: LearnedModel, demos, starts: dict, max_steps: int, seed: int) -> dict:
-    """Per-episode metrics on one split."""
-    episodes = np.unique(demos["episode"].numpy())
-    demo_of = {int(e): int(demos["demonstrator"][demos["episode"] == e][0]) for e in episodes}
-    loglik = episode_log_likelihood(model, demos)
-    rollouts = rollout_lockstep(
-        ENV_ID,
-        lambda obs, who: model.act(obs, who),
-        [{"initial_state": starts[int(e)]} for e in episodes],
-        [demo_of[int(e)] for e in episodes],
-        max_steps=max_steps,
-        env_kwargs={"max_episode_steps": max_steps},
-        seed=seed,
-    )
-    expert_return = {}
-    for e in episodes:
-        sel = demos["episode"] == e
-        s, a = demos["observation"][sel].numpy(), demos["action"][sel].numpy()
-        expert_return[int(e)] = float(true_reward(s, demo_of[int(e)])[np.arange(len(a)), a].sum())
-    return {
-        "episodes": [
-            {
-                "episode": int(e),
-                "demonstrator": demo_of[int(e)],
-                "log_likelihood": loglik[int(e)],
-                "true_return": r.total_reward,
-                "expert_true_return": expert_return[int(e)],
-                "length": r.length,
-            }
-            for e, r in zip(episodes, rollouts)
-        ]
-    }
-
-
 def downstream(reward_for, train, heldout, starts, n_demo: int, args) -> dict:
-    """Per demonstrator ``i``: CQL on all training data relabelled with ``reward_for(i)``.
-
-    The policy is rolled out from the initial states of ``i``'s held-out episodes and compared with
-    the expert's episodes (length, and return under ``i``'s true reward).
-    """
+    """Per demonstrator ``i``: CQL on all training data relabelled with ``reward_for(i)``, rolled out
+    from the initial states of ``i``'s held-out episodes and compared with the expert's."""
     out = {}
     for i in range(n_demo):
         policy = train_cql(relabel_rewards(train, reward_for(i)), n_actions=2,
                            iterations=args.cql_iterations, seed=args.seed)
-        mine = heldout[heldout["demonstrator"] == i]
-        episodes = np.unique(mine["episode"].numpy())
-        rollouts = rollout_lockstep(
-            ENV_ID, lambda obs, who: policy.act(obs), [{"initial_state": starts[int(e)]} for e in episodes],
-            [i] * len(episodes), max_steps=args.max_steps, env_kwargs={"max_episode_steps": args.max_steps},
-            seed=args.seed,
-        )
-        expert_len, expert_ret = [], []
-        for e in episodes:
-            ep = mine[mine["episode"] == e]
-            s, a = ep["observation"].numpy(), ep["action"].numpy()
-            expert_len.append(len(a))
-            expert_ret.append(float(true_reward(s, i)[np.arange(len(a)), a].sum()))
-        length = float(np.mean([r.length for r in rollouts]))
-        ret = float(np.mean([r.total_reward for r in rollouts]))
-        out[i] = {"length": length, "true_return": ret, "expert_length": float(np.mean(expert_len)),
-                  "expert_true_return": float(np.mean(expert_ret)),
-                  "length_ratio": length / float(np.mean(expert_len)),
-                  "return_ratio": ret / float(np.mean(expert_ret))}
+        rows = episode_metrics(lambda obs, who: policy.act(obs), lambda obs, who: policy.log_probs(obs),
+                               heldout, starts, max_steps=args.max_steps, seed=args.seed, demonstrators=[i])
+        length, expert_length = np.mean([r["length"] for r in rows]), expert_length_of(heldout, i)
+        ret, expert_ret = np.mean([r["true_return"] for r in rows]), np.mean([r["expert_true_return"] for r in rows])
+        out[i] = {"length": float(length), "true_return": float(ret), "expert_length": expert_length,
+                  "expert_true_return": float(expert_ret), "length_ratio": float(length / expert_length),
+                  "return_ratio": float(ret / expert_ret)}
     return out
 
 
-def summarise(split: dict) -> dict:
-    rows = split["episodes"]
-    return {k: float(np.mean([r[k] for r in rows])) for k in ("log_likelihood", "true_return", "expert_true_return", "length")}
+def expert_length_of(demos, i: int) -> float:
+    """Mean episode length of demonstrator ``i``'s episodes."""
+    mine = demos["episode"][demos["demonstrator"] == i].numpy()
+    return float(np.mean(np.unique(mine, return_counts=True)[1]))
+
+
+def summarise(rows: list[dict]) -> dict:
+    return {k: float(np.mean([r[k] for r in rows])) for k in (*METRICS, "expert_true_return", "length")}
 
 
 def main(argv=None) -> dict:
@@ -203,8 +137,8 @@ def main(argv=None) -> dict:
         model = LearnedModel(loss)
         res = {"train_seconds": train_s, "final_loss": history[-1]["loss"]}
         for split_name, split in (("train", train), ("heldout", heldout)):
-            res[split_name] = evaluate(model, split, starts, args.max_steps, args.seed)
-            res[split_name]["summary"] = summarise(res[split_name])
+            rows = episode_metrics(model.act, model.log_probs, split, starts, max_steps=args.max_steps, seed=args.seed)
+            res[split_name] = {"episodes": rows, "summary": summarise(rows)}
         res["reward_recovery"] = reward_recovery(model, heldout, n_demo)
         results["methods"][name] = res
         s = res["heldout"]["summary"]
@@ -238,12 +172,13 @@ def render_report(results: dict) -> str:
              f"Config: `{json.dumps(results['config'])}`; total {results['seconds']:.0f} s.", ""]
     for split in ("train", "heldout"):
         lines += [f"## {'Training' if split == 'train' else 'Held-out'} demonstrations", "",
-                  "| method | log-likelihood | true return | expert true return | episode length |",
-                  "|---|---|---|---|---|"]
+                  "| method | log-likelihood | KL | Fréchet | Hausdorff | true return | expert true return "
+                  "| episode length |", "|---|---|---|---|---|---|---|---|"]
         for name, res in results["methods"].items():
             s = res[split]["summary"]
-            lines.append(f"| {name} | {s['log_likelihood']:.3f} | {s['true_return']:.1f} | "
-                         f"{s['expert_true_return']:.1f} | {s['length']:.0f} |")
+            lines.append(f"| {name} | {s['log_likelihood']:.3f} | {s['kl']:.2f} | {s['frechet']:.3f} | "
+                         f"{s['hausdorff']:.3f} | {s['true_return']:.1f} | {s['expert_true_return']:.1f} | "
+                         f"{s['length']:.0f} |")
         lines.append("")
     lines += ["## Reward recovery (Pearson r, every action at the held-out states)", "",
               "| method | mean over demonstrators | task part |", "|---|---|---|"]

@@ -36,20 +36,13 @@ import torch
 import envs  # noqa: F401  (registers droid/MarsPathPlanning-v0)
 from droid_rl.data import make_demonstrations, make_replay_buffer, save_demonstrations
 from droid_rl.errors import ConfigError
-from droid_rl.evaluation.metrics import (
-    final_distance,
-    hausdorff_distance,
-    midpoint_distance,
-    reward_correlation,
-)
+from droid_rl.evaluation.mars import METRICS, demonstrated_paths, reward_recovery, sol_metrics
 from droid_rl.evaluation.model import LearnedModel
-from droid_rl.evaluation.rollout import rollout_lockstep
 from droid_rl.methods import PAPER_METHODS, build_loss, get_method, save_method
 from droid_rl.training import make_logger, train_offline
 from envs.mars import generate_demonstrations, generate_sols
 from envs.mars.features import F, FEATURE_NAMES
 from envs.mars.grid import N_ACTIONS, build_grid
-from envs.mars.planners import true_reward
 from envs.mars.render import render_paths
 
 ENV_ID = "droid/MarsPathPlanning-v0"
@@ -81,72 +74,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     return args
 
 
-def demonstrated_paths(demos) -> dict[int, dict]:
-    """Per sol: planner, start/mid/end waypoints (m), goal, from the two transitions of the sol."""
-    out = {}
-    obs, nxt = demos["observation"].numpy(), demos[("next", "observation")].numpy()
-    for sol in np.unique(demos["sol"].numpy()):
-        rows = np.flatnonzero(demos["sol"].numpy() == sol)
-        first, second = rows[demos["step"].numpy()[rows] == 0][0], rows[demos["step"].numpy()[rows] == 1][0]
-        out[int(sol)] = {
-            "planner": int(demos["demonstrator"][first]),
-            "rows": [int(first), int(second)],
-            "waypoints": np.stack([obs[first, :2], obs[second, :2], nxt[second, :2]]),
-            "goal": obs[first, 3:5],
-        }
-    return out
-
-
-def evaluate(model: LearnedModel, demos, sols, seed: int) -> list[dict]:
-    """Per-sol metrics of one split (rollouts through the Gymnasium env)."""
-    paths = demonstrated_paths(demos)
-    sol_ids = sorted(paths)
-    who = np.array([paths[s]["planner"] for s in sol_ids])
-    rollouts = rollout_lockstep(
-        ENV_ID,
-        lambda obs, planner: model.act(obs["state"], planner, obs["action_features"]),
-        [{"sol": s} for s in sol_ids], who, max_steps=2, seed=seed,
-        env_kwargs={"dataset": sols}, demonstrator_kwarg="reward_planner",
-    )
-    state, feats, action = demos["observation"], demos["action_features"], demos["action"]
-    logp = model.log_probs(state, demos["demonstrator"], feats)
-    chosen = logp[np.arange(len(logp)), action.numpy()]
-    rows = []
-    for s, planner, r in zip(sol_ids, who, rollouts):
-        demo = paths[s]
-        pred = r.observations["state"][:, :2]  # start, midpoint, end
-        idx = demo["rows"]
-        expert_r = true_reward(feats[idx].numpy(), state[idx].numpy(), int(planner))
-        rows.append({
-            "sol": s,
-            "planner": int(planner),
-            "midpoint_distance_m": midpoint_distance(pred[1:2], demo["waypoints"][1:2]),
-            "final_distance_m": final_distance(pred[-1], demo["goal"]),
-            "hausdorff_m": hausdorff_distance(pred, demo["waypoints"]),
-            "log_likelihood": float(chosen[idx].mean()),
-            "true_return": r.total_reward,
-            "expert_true_return": float(expert_r[np.arange(2), action[idx].numpy()].sum()),
-            "path": pred.tolist(),
-        })
-    return rows
-
-
-def reward_recovery(model: LearnedModel, demos, n_planners: int) -> dict:
-    """Pearson r of learned vs true reward over every action of the given states."""
-    state, feats = demos["observation"].numpy(), demos["action_features"].numpy()
-    per = {}
-    for i in range(n_planners):
-        learned = model.reward(state, i, feats)[0]
-        per[i] = reward_correlation(learned.ravel(), true_reward(feats, state, i).ravel())
-    out = {"per_demonstrator": per, "mean": float(np.nanmean(list(per.values())))}
-    if model.has_task_reward or model.n_members == 1:
-        learned = model.task_reward(state, feats)[0] if model.has_task_reward else model.reward(state, 0, feats)[0]
-        out["task"] = reward_correlation(learned.ravel(), true_reward(feats, state, 0, part="task").ravel())
-    return out
-
-
-METRICS = ("midpoint_distance_m", "final_distance_m", "hausdorff_m", "log_likelihood", "true_return",
-           "expert_true_return")
+SUMMARY = (*METRICS, "expert_true_return")
 
 
 def main(argv=None) -> dict:
@@ -191,13 +119,13 @@ def main(argv=None) -> dict:
         model = LearnedModel(loss)
         res = {"train_seconds": train_s, "final_loss": history[-1]["loss"]}
         for split_name, split in (("train", train), ("heldout", heldout)):
-            rows = evaluate(model, split, sols, args.seed)
-            res[split_name] = {"sols": rows, "summary": {m: float(np.mean([r[m] for r in rows])) for m in METRICS}}
+            rows = sol_metrics(model.act, model.log_probs, split, sols, seed=args.seed)
+            res[split_name] = {"sols": rows, "summary": {m: float(np.mean([r[m] for r in rows])) for m in SUMMARY}}
         res["reward_recovery"] = reward_recovery(model, heldout, args.planners)
         results["methods"][name] = res
         s = res["heldout"]["summary"]
-        print(f"{name:>13}: {train_s:5.1f} s  held-out midpoint {s['midpoint_distance_m']:.1f} m  "
-              f"final {s['final_distance_m']:.1f} m  loglik {s['log_likelihood']:.2f}")
+        print(f"{name:>13}: {train_s:5.1f} s  held-out midpoint {s['midpoint_distance']:.1f} m  "
+              f"final {s['final_distance']:.1f} m  loglik {s['log_likelihood']:.2f}")
 
     # 4. one held-out sol: the planner's path against every method's
     first = sorted(demonstrated_paths(heldout).items())[0]
@@ -226,8 +154,8 @@ def render_report(results: dict) -> str:
                   "| true return | planner's true return |", "|---|---|---|---|---|---|---|"]
         for name, res in results["methods"].items():
             s = res[split]["summary"]
-            lines.append(f"| {name} | {s['midpoint_distance_m']:.2f} | {s['final_distance_m']:.2f} | "
-                         f"{s['hausdorff_m']:.2f} | {s['log_likelihood']:.3f} | {s['true_return']:.1f} | "
+            lines.append(f"| {name} | {s['midpoint_distance']:.2f} | {s['final_distance']:.2f} | "
+                         f"{s['hausdorff']:.2f} | {s['log_likelihood']:.3f} | {s['true_return']:.1f} | "
                          f"{s['expert_true_return']:.1f} |")
         lines.append("")
     lines += ["## Reward recovery (Pearson r, every action at the held-out states)", "",

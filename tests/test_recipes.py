@@ -51,7 +51,7 @@ def test_mars_recipe_end_to_end(tmp_path):
     assert n_held >= 8  # at least one held-out sol per planner
     for res in saved["methods"].values():
         for row in res["heldout"]["sols"]:
-            assert len(row["path"]) == 3 and row["midpoint_distance_m"] >= 0 and row["final_distance_m"] >= 0
+            assert len(row["path"]) == 3 and row["midpoint_distance"] >= 0 and row["final_distance"] >= 0
     assert (tmp_path / "heldout_sol.png").stat().st_size > 10_000
     assert (tmp_path / "data" / "train" / "droid_rl.json").is_file()
 
