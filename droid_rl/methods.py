@@ -84,7 +84,7 @@ def get_method(method: str | MethodConfig) -> MethodConfig:
     """Look a method up by name (or pass a :class:`MethodConfig` through)."""
     if isinstance(method, MethodConfig):
         return method
-    if method not in METHODS:
+    if not isinstance(method, str) or method not in METHODS:
         raise ConfigError(f"method: expected one of {sorted(METHODS)}, got {method!r}")
     return METHODS[method]
 
@@ -121,8 +121,14 @@ def build_loss(
         hold the method's networks, with ``loss.method`` set to the config.
     """
     cfg = get_method(method)
-    if not isinstance(n_demonstrators, int) or n_demonstrators < 1:
-        raise ConfigError(f"n_demonstrators: expected a positive integer, got {n_demonstrators!r}")
+    sizes = {"n_demonstrators": n_demonstrators, "obs_dim": obs_dim, "n_actions": n_actions}
+    if feature_dim is not None:
+        sizes["feature_dim"] = feature_dim
+    for key, value in sizes.items():
+        if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+            raise ConfigError(f"{key}: expected a positive integer, got {value!r}")
+    if not all(isinstance(h, int) and not isinstance(h, bool) and h >= 1 for h in hidden):
+        raise ConfigError(f"hidden: expected positive integer widths, got {tuple(hidden)!r}")
     members = n_demonstrators if cfg.per_demonstrator else 1
     net_kwargs = dict(
         feature_dim=feature_dim, hidden=tuple(hidden), obs_loc=obs_loc, obs_scale=obs_scale,

@@ -222,8 +222,7 @@ CASES: list[Case] = [
     Case("demo-string-observation", lambda t: make_demonstrations(
         _raw(observation=np.full((16, 4), "a")), n_actions=2), r"observation"),
     Case("demo-ragged-observation", lambda t: make_demonstrations(_raw(observation=_ragged), n_actions=2),
-         r"observation", raw=(ValueError, "droid_rl/data/demonstrations.py:77 np.asarray(value) on a ragged list "
-                                          "(numpy 'inhomogeneous shape'); only TypeError is caught")),
+         r"observation"),
     Case("demo-observation-rank", lambda t: make_demonstrations(_raw(observation=np.zeros(16, np.float32)), n_actions=2),
          r"observation"),
     Case("demo-next-observation-shape", lambda t: make_demonstrations(
@@ -249,11 +248,9 @@ CASES: list[Case] = [
     Case("load-demos-bad-json", lambda t: (lambda p: ((p / "droid_rl.json").write_text("{not json"),
                                                       load_demonstrations(p)))(_saved_demos(t)), r"path"),
     Case("load-demos-wrong-format", lambda t: load_demonstrations(_edit_meta(t, lambda m: {**m, "format": "x"})), r"path"),
-    Case("load-demos-meta-not-a-dict", lambda t: load_demonstrations(_edit_meta(t, lambda m: [m])), r"path",
-         raw=(AttributeError, "droid_rl/data/io.py:96 meta.get('format') in the error message of a non-dict meta")),
+    Case("load-demos-meta-not-a-dict", lambda t: load_demonstrations(_edit_meta(t, lambda m: [m])), r"path"),
     Case("load-demos-meta-without-n-actions", lambda t: load_demonstrations(
-        _edit_meta(t, lambda m: {k: v for k, v in m.items() if k != "n_actions"})), r"n_actions",
-         raw=(KeyError, "droid_rl/data/io.py:110 int(meta['n_actions'])")),
+        _edit_meta(t, lambda m: {k: v for k, v in m.items() if k != "n_actions"})), r"n_actions"),
     Case("load-demos-truncated-data", lambda t: (lambda p: (
         [f.write_bytes(f.read_bytes()[:-4]) for f in sorted((p / "data").rglob("*.memmap"))[:1]],
         load_demonstrations(p)))(_saved_demos(t)), r"path"),
@@ -276,26 +273,20 @@ CASES: list[Case] = [
     Case("terrain-geotiff-unreadable", lambda t: (lambda p: (p.write_bytes(b"garbage"), load_terrain(p)))(t / "h.tif"),
          r"GeoTIFF"),
     Case("terrain-params-shape", lambda t: TerrainParams(shape=(4, 4)), r"shape"),
-    Case("terrain-generator-string-seed", lambda t: generate_terrain("abc", TerrainParams(shape=(16, 16))), r"seed",
-         raw=(TypeError, "envs/mars/terrain.py generate_terrain -> np.random.default_rng('abc') "
-                         "(numpy/random/bit_generator.pyx SeedSequence)")),
+    Case("terrain-generator-string-seed", lambda t: generate_terrain("abc", TerrainParams(shape=(16, 16))), r"seed"),
     # --- Mars features ---------------------------------------------------------------------------
     Case("features-current-outside", lambda t: action_features(_terrain(), (100.0, 1.0), (5.0, 5.0)), r"current"),
     Case("features-goal-nan", lambda t: action_features(_terrain(), (1.0, 1.0), (np.nan, 5.0)), r"goal"),
     Case("features-n-samples-one", lambda t: action_features(_terrain(), (1.0, 1.0), (5.0, 5.0), n_samples=1),
          r"n_samples"),
     Case("features-n-samples-string", lambda t: action_features(_terrain(), (1.0, 1.0), (5.0, 5.0), n_samples="x"),
-         r"n_samples", raw=(ValueError, "envs/mars/features.py:244 int(n_samples) in _check_n_samples")),
+         r"n_samples"),
     Case("features-negative-ref-distance", lambda t: action_features(_terrain(), (1.0, 1.0), (5.0, 5.0),
                                                                       ref_distance=-1.0), r"ref_distance"),
     Case("pair-features-current-nan", lambda t: pair_features(_terrain(), np.array([[np.nan, 1.0]]),
-                                                              np.array([[1.0, 1.0]]), (5.0, 5.0)), r"current",
-         raw=(IndexError, "envs/mars/features.py:129 fields.valid[idx] with idx from NaN cast to intp "
-                          "(current / candidates are not validated)")),
+                                                              np.array([[1.0, 1.0]]), (5.0, 5.0)), r"current"),
     Case("pair-features-current-outside", lambda t: pair_features(_terrain(), np.array([[-50.0, 1.0]]),
-                                                                  np.array([[1.0, 1.0]]), (5.0, 5.0)), r"current",
-         raw=(DID_NOT_RAISE, "envs/mars/features.py pair_features: no check_inside on current / candidates; "
-                             "negative cells wrap around and give silently wrong features")),
+                                                                  np.array([[1.0, 1.0]]), (5.0, 5.0)), r"current"),
     # --- env options: HeteroCartPole -------------------------------------------------------------
     Case("cartpole-unknown-option", lambda t: HeteroCartPoleEnv().reset(options={"foo": 1}), r"options"),
     Case("cartpole-initial-state-length", lambda t: HeteroCartPoleEnv().reset(options={"initial_state": [0, 0, 0]}),
@@ -307,9 +298,7 @@ CASES: list[Case] = [
     Case("cartpole-negative-demonstrator", lambda t: HeteroCartPoleEnv(demonstrator=-1), r"demonstrator"),
     Case("cartpole-max-episode-steps-zero", lambda t: HeteroCartPoleEnv(max_episode_steps=0), r"max_episode_steps"),
     Case("cartpole-action-out-of-range", lambda t: _cartpole_step(2), r"action"),
-    Case("cartpole-low-above-high", lambda t: HeteroCartPoleEnv().reset(options={"low": 1.0, "high": -1.0}), r"low",
-         raw=(ValueError, "envs/cartpole/env.py reset passes low/high unchecked to gymnasium "
-                          "(gymnasium/envs/classic_control/utils.py:42 'Lower bound ...')")),
+    Case("cartpole-low-above-high", lambda t: HeteroCartPoleEnv().reset(options={"low": 1.0, "high": -1.0}), r"low"),
     # --- env options: Mars -----------------------------------------------------------------------
     Case("mars-unknown-option", lambda t: _mars_env_reset({"foo": 1}), r"options"),
     Case("mars-sol-without-dataset", lambda t: _mars_env_reset({"sol": 0}), r"sol"),
@@ -322,32 +311,23 @@ CASES: list[Case] = [
     Case("mars-action-out-of-range", lambda t: _mars_step(4096), r"action"),
     Case("mars-render-mode", lambda t: MarsPathPlanningEnv(render_mode="human"), r"render_mode"),
     Case("mars-min-start-goal-frac-string", lambda t: MarsPathPlanningEnv(min_start_goal_frac="abc"),
-         r"min_start_goal_frac", raw=(ValueError, "envs/mars/env.py:109 float(min_start_goal_frac)")),
+         r"min_start_goal_frac"),
     # --- configs: build_loss / methods -----------------------------------------------------------
     Case("method-unknown-name", lambda t: _loss(method="dorid"), r"method"),
-    Case("method-unhashable-name", lambda t: _loss(method=["droid"]), r"method",
-         raw=(TypeError, "droid_rl/methods.py:87 'method not in METHODS' with a list (unhashable)")),
+    Case("method-unhashable-name", lambda t: _loss(method=["droid"]), r"method"),
     Case("build-n-demonstrators-zero", lambda t: _loss(n_demonstrators=0), r"n_demonstrators"),
-    Case("build-obs-dim-zero", lambda t: _loss(obs_dim=0), r"obs_dim",
-         raw=(ZeroDivisionError, "droid_rl/modules/ensemble.py:43 reset_parameters 1/sqrt(in_features=0)")),
-    Case("build-negative-hidden", lambda t: _loss(hidden=(-3,)), r"hidden",
-         raw=(RuntimeError, "droid_rl/modules/ensemble.py:38 torch.empty with a negative size")),
+    Case("build-obs-dim-zero", lambda t: _loss(obs_dim=0), r"obs_dim"),
+    Case("build-negative-hidden", lambda t: _loss(hidden=(-3,)), r"hidden"),
     Case("build-gamma-above-one", lambda t: _loss(gamma=1.5), r"gamma"),
-    Case("build-obs-loc-wrong-size", lambda t: _loss(obs_loc=torch.zeros(3)), r"obs_loc",
-         raw=(ValueError, "droid_rl/modules/heads.py:49 _buffer raises a plain ValueError "
-                          "'normaliser: expected 4 values' (not ours, names no field)")),
-    Case("build-obs-scale-zero", lambda t: _loss(obs_scale=torch.zeros(4)), r"obs_scale",
-         raw=(DID_NOT_RAISE, "droid_rl/modules/heads.py PerActionNet: obs_scale 0 accepted; inputs become "
-                             "inf/NaN at the first forward")),
+    Case("build-obs-loc-wrong-size", lambda t: _loss(obs_loc=torch.zeros(3)), r"obs_loc"),
+    Case("build-obs-scale-zero", lambda t: _loss(obs_scale=torch.zeros(4)), r"obs_scale"),
     Case("method-pooled-with-distillation", lambda t: MethodConfig("x", per_demonstrator=False,
                                                                    reward_distillation=True), r"distillation"),
     Case("method-negative-alpha", lambda t: _loss(method=MethodConfig("x", alpha=-1.0)), r"alpha"),
     Case("loss-demonstrator-beyond-n", lambda t: _loss()(make_demonstrations(
-        raw_demos((1, 1, 1), steps=4, obs_dim=4, n_actions=2), n_actions=2)), r"demonstrator",
-         raw=(IndexError, "droid_rl/modules/ensemble.py:154 index_copy_ with a member id >= n_members")),
+        raw_demos((1, 1, 1), steps=4, obs_dim=4, n_actions=2), n_actions=2)), r"demonstrator"),
     Case("loss-observation-width", lambda t: _loss()(make_demonstrations(
-        raw_demos((2, 2), steps=4, obs_dim=3, n_actions=2), n_actions=2)), r"observation",
-         raw=(RuntimeError, "droid_rl/modules/heads.py:103 (observation - obs_loc) size mismatch")),
+        raw_demos((2, 2), steps=4, obs_dim=3, n_actions=2), n_actions=2)), r"observation"),
     # --- configs: train_offline ------------------------------------------------------------------
     Case("train-negative-iterations", lambda t: _train(iterations=-1), r"iterations"),
     Case("train-negative-lr", lambda t: _train(lr=-1.0), r"lr"),
@@ -360,10 +340,8 @@ CASES: list[Case] = [
     # --- configs: make_replay_buffer -------------------------------------------------------------
     Case("buffer-unknown-sampling", lambda t: make_replay_buffer(_demos(), sampling="x"), r"sampling"),
     Case("buffer-batch-size-zero", lambda t: make_replay_buffer(_demos(), batch_size=0), r"batch_size"),
-    Case("buffer-string-seed", lambda t: make_replay_buffer(_demos(), seed="abc"), r"seed",
-         raw=(ValueError, "droid_rl/data/buffer.py:79 int(seed)")),
-    Case("buffer-unvalidated-dict", lambda t: make_replay_buffer(_raw(), batch_size=4), r"demos",
-         raw=(AttributeError, "droid_rl/data/buffer.py:82 demos.shape on a dict")),
+    Case("buffer-string-seed", lambda t: make_replay_buffer(_demos(), seed="abc"), r"seed"),
+    Case("buffer-unvalidated-dict", lambda t: make_replay_buffer(_raw(), batch_size=4), r"demos"),
     # --- configs: CQL ----------------------------------------------------------------------------
     Case("cql-actor-zero-atoms", lambda t: make_cql_actor(4, 2, n_atoms=0), r"n_atoms"),
     Case("cql-actor-empty-support", lambda t: make_cql_actor(4, 2, v_min=1.0, v_max=1.0), r"v_min"),

@@ -8,6 +8,8 @@ from collections import Counter
 import numpy as np
 import pytest
 import torch
+
+from droid_rl.errors import ConfigError
 from tensordict import TensorDict
 from torch import nn
 from torch.utils._python_dispatch import TorchDispatchMode
@@ -222,8 +224,10 @@ def test_per_action_net_needs_features_and_checks_normalisers():
     net = PerActionNet(1, 2, 3, 1, feature_dim=2, hidden=(4,))
     with pytest.raises(ValueError, match="action_features"):
         net(torch.zeros(2, 2), None, None)
-    with pytest.raises(ValueError, match="normaliser"):
+    with pytest.raises(ConfigError, match="^obs_loc: expected 2 values"):
         PerActionNet(1, 2, 3, 1, obs_loc=torch.zeros(3))
+    with pytest.raises(ConfigError, match="^obs_scale: expected finite values > 0"):
+        PerActionNet(1, 2, 3, 1, obs_scale=torch.tensor([1.0, 0.0]))
 
 
 def test_normalisers_travel_with_the_state_dict():

@@ -73,6 +73,11 @@ def make_replay_buffer(
         raise ConfigError(f"sampling: expected 'uniform' or 'balanced', got {sampling!r}")
     if not isinstance(batch_size, int) or batch_size < 1:
         raise ConfigError(f"batch_size: expected a positive integer, got {batch_size!r}")
+    if not isinstance(demos, TensorDictBase) or demos.batch_dims != 1:
+        raise ConfigError(f"demos: expected a validated TensorDict of batch [T] (see make_demonstrations), "
+                          f"got {type(demos).__name__}")
+    if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int,)) or seed < 0):
+        raise ConfigError(f"seed: expected an integer >= 0 or None, got {seed!r}")
     sampler = BalancedSampler(demos.get("demonstrator")) if sampling == "balanced" else None
     generator = None
     if seed is not None:

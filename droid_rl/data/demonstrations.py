@@ -75,10 +75,8 @@ def _as_tensor(key: tuple[str, ...], value: Any, kind: str) -> torch.Tensor:
     else:
         try:
             arr = torch.from_numpy(np.ascontiguousarray(np.asarray(value)))
-        except TypeError as err:  # object arrays, strings, ...
-            raise DemonstrationError(
-                f"{name}: expected a numeric array, got {np.asarray(value).dtype}"
-            ) from err
+        except (TypeError, ValueError) as err:  # object / ragged arrays, strings, ...
+            raise DemonstrationError(f"{name}: expected a rectangular numeric array ({err})") from err
     if kind == "float":
         if not (arr.is_floating_point() or arr.dtype in (torch.int32, torch.int64)):
             raise DemonstrationError(f"{name}: expected a floating-point array, got {arr.dtype}")

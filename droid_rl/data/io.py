@@ -93,7 +93,11 @@ def load_demonstrations(path: str | os.PathLike) -> tuple[TensorDict, dict]:
     except (json.JSONDecodeError, UnicodeDecodeError) as err:
         raise DemonstrationError(f"path: {meta_file} is not valid JSON") from err
     if not isinstance(meta, dict) or meta.get("format") != _FORMAT:
-        raise DemonstrationError(f"path: {meta_file} has format {meta.get('format')!r}, expected {_FORMAT!r}")
+        found = meta.get("format") if isinstance(meta, dict) else type(meta).__name__
+        raise DemonstrationError(f"path: {meta_file} has format {found!r}, expected {_FORMAT!r}")
+    n_actions = meta.get("n_actions")
+    if not isinstance(n_actions, int) or isinstance(n_actions, bool) or n_actions < 1:
+        raise DemonstrationError(f"n_actions: {meta_file} must give a positive integer n_actions, got {n_actions!r}")
     # Check every file before tensordict opens it: a truncated memmap would otherwise be padded
     # with zeros (on disk) and load as plausible-looking data.
     expected = meta.get("files")
@@ -107,5 +111,5 @@ def load_demonstrations(path: str | os.PathLike) -> tuple[TensorDict, dict]:
         td = TensorDict.load_memmap(path / "data")
     except Exception as err:  # tensordict raises a variety of errors on damaged folders
         raise DemonstrationError(f"path: {path / 'data'} could not be read ({err})") from err
-    demos = make_demonstrations(td.to_tensordict(), n_actions=int(meta["n_actions"]))
+    demos = make_demonstrations(td.to_tensordict(), n_actions=n_actions)
     return demos, meta

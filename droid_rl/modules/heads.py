@@ -25,6 +25,7 @@ import torch
 from tensordict.nn import TensorDictModule
 from torch import nn
 
+from droid_rl.errors import ConfigError, DroidInputError
 from droid_rl.modules.ensemble import GATHER_MIN_ROWS, EnsembleMLP
 
 __all__ = [
@@ -41,12 +42,18 @@ __all__ = [
 LOG_STD_BOUND = 5.0
 
 
-def _buffer(value: torch.Tensor | None, size: int, fill: float) -> torch.Tensor:
+def _buffer(value: torch.Tensor | None, size: int, fill: float, name: str) -> torch.Tensor:
+    """A standardisation vector: ``size`` finite numbers (positive for a scale)."""
     if value is None:
         return torch.full((size,), fill)
-    value = torch.as_tensor(value, dtype=torch.float32).flatten()
+    try:
+        value = torch.as_tensor(value, dtype=torch.float32).flatten()
+    except (TypeError, ValueError, RuntimeError) as err:
+        raise ConfigError(f"{name}: expected {size} numbers ({err})") from err
     if value.numel() != size:
-        raise ValueError(f"normaliser: expected {size} values, got {value.numel()}")
+        raise ConfigError(f"{name}: expected {size} values, got {value.numel()}")
+    if not bool(torch.isfinite(value).all()) or (name.endswith("scale") and not bool((value > 0).all())):
+        raise ConfigError(f"{name}: expected finite values{' > 0' if name.endswith('scale') else ''}")
     return value.clone()
 
 
@@ -84,13 +91,13 @@ class PerActionNet(nn.Module):
         super().__init__()
         self.n_members, self.obs_dim, self.n_actions = n_members, obs_dim, n_actions
         self.n_outputs, self.feature_dim = n_outputs, feature_dim
-        self.register_buffer("obs_loc", _buffer(obs_loc, obs_dim, 0.0))
-        self.register_buffer("obs_scale", _buffer(obs_scale, obs_dim, 1.0))
+        self.register_buffer("obs_loc", _buffer(obs_loc, obs_dim, 0.0, "obs_loc"))
+        self.register_buffer("obs_scale", _buffer(obs_scale, obs_dim, 1.0, "obs_scale"))
         if feature_dim is None:
             self.mlp = EnsembleMLP(n_members, obs_dim, n_actions * n_outputs, hidden)
         else:
-            self.register_buffer("feature_loc", _buffer(feature_loc, feature_dim, 0.0))
-            self.register_buffer("feature_scale", _buffer(feature_scale, feature_dim, 1.0))
+            self.register_buffer("feature_loc", _buffer(feature_loc, feature_dim, 0.0, "feature_loc"))
+            self.register_buffer("feature_scale", _buffer(feature_scale, feature_dim, 1.0, "feature_scale"))
             self.mlp = EnsembleMLP(n_members, obs_dim + feature_dim, n_outputs, hidden)
 
     def forward(
@@ -100,6 +107,17 @@ class PerActionNet(nn.Module):
         action_features: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """``observation [B, d]``, ``member [B]``, ``action_features [B, A, F]`` -> ``[B, A, k]``."""
+        if observation.shape[-1] != self.obs_dim:
+            raise DroidInputError(f"observation: expected [B, {self.obs_dim}], got {list(observation.shape)}")
+        if member is not None and self.n_members > 1 and member.numel() and \
+                (int(member.min()) < 0 or int(member.max()) >= self.n_members):
+            raise DroidInputError(f"demonstrator: ids must lie in 0..{self.n_members - 1}, got "
+                                  f"[{int(member.min())}, {int(member.max())}]")
+        # any number of candidate rows is fine (weights are shared across actions); the width is not
+        if action_features is not None and self.feature_dim is not None and (
+                action_features.ndim != observation.ndim + 1 or action_features.shape[-1] != self.feature_dim):
+            raise DroidInputError(f"action_features: expected [B, n_actions, {self.feature_dim}], "
+                                  f"got {list(action_features.shape)}")
         obs = (observation - self.obs_loc) / self.obs_scale
         if self.feature_dim is None:
             out = self.mlp(obs.unsqueeze(-2), member)  # [B, 1, A*k]

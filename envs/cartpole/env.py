@@ -110,6 +110,14 @@ class HeteroCartPoleEnv(CartPoleEnv):
             initial = check_initial_state(initial)
         if "demonstrator" in options:
             self.demonstrator = _check_optional_demonstrator(options.pop("demonstrator"))
+        bounds = {k: options[k] for k in ("low", "high") if k in options}
+        for key, value in bounds.items():
+            if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)) \
+                    or not np.isfinite(value):
+                raise EnvInputError(f"{key} must be a finite number, got {value!r}")
+        if float(bounds.get("low", -0.05)) >= float(bounds.get("high", 0.05)):
+            raise EnvInputError(f"low must be below high, got low={bounds.get('low', -0.05)!r}, "
+                                f"high={bounds.get('high', 0.05)!r}")
         # The parent seeds np_random and draws the usual state; an explicit state then replaces it
         # (the draw still happens, so seeding behaves the same with or without initial_state).
         obs, info = super().reset(seed=seed, options=options or None)

@@ -44,6 +44,7 @@ from envs.mars.features import (
     N_SAMPLES,
     F,
     FeatureCache,
+    _check_n_samples,
     action_features,
 )
 from envs.mars.grid import N_ACTIONS, build_grid, check_action
@@ -63,6 +64,14 @@ _OPTIONS = {"sol", "terrain", "start", "goal", "planner", "occlude"}
 #: Finite stand-ins for "unbounded" (checkers warn on infinite Box bounds): metres and percent.
 _BIG_M = 1e7
 _BIG_PCT = 1e9
+
+
+def _number(value: object, name: str, low: float, high: float) -> float:
+    """A finite number in ``[low, high]``, else EnvInputError naming ``name``."""
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) \
+            or not np.isfinite(value) or not low <= float(value) <= high:
+        raise EnvInputError(f"{name} must be a number in [{low}, {high}], got {value!r}")
+    return float(value)
 
 
 def _feature_high() -> np.ndarray:
@@ -106,9 +115,9 @@ class MarsPathPlanningEnv(gym.Env):
         self.planners = tuple(planners)
         self.reward_planner = (None if reward_planner is None
                                else resolve_planner(reward_planner, self.planners))
-        self.min_start_goal_frac = float(min_start_goal_frac)
-        self.n_samples = int(n_samples)
-        self.mast_height = float(mast_height)
+        self.min_start_goal_frac = _number(min_start_goal_frac, "min_start_goal_frac", 0.0, 1.0)
+        self.n_samples = _check_n_samples(n_samples)
+        self.mast_height = _number(mast_height, "mast_height", 0.0, np.inf)
         self.render_mode = render_mode
         self.cache = DEFAULT_CACHE if cache is None else cache
         self.action_space = spaces.Discrete(N_ACTIONS)

@@ -241,7 +241,8 @@ def end_point_pass(terrain: Terrain, grid: WaypointGrid, p: object, n_samples: i
 
 
 def _check_n_samples(n_samples: object) -> int:
-    if isinstance(n_samples, bool) or int(n_samples) != n_samples or int(n_samples) < 2:
+    if isinstance(n_samples, bool) or not isinstance(n_samples, (int, np.integer, float)) \
+            or not np.isfinite(n_samples) or int(n_samples) != n_samples or int(n_samples) < 2:
         raise EnvInputError(f"n_samples must be an integer >= 2, got {n_samples!r}")
     return int(n_samples)
 
@@ -320,6 +321,22 @@ def _check_ref(terrain: Terrain, ref_distance: object, direct: float) -> float:
     return max(ref, terrain.cell_size)
 
 
+def _inside_points(terrain: Terrain, points: object, name: str) -> np.ndarray:
+    """``points`` as finite ``[2]`` / ``[M, 2]`` metres inside the terrain, else EnvInputError."""
+    try:
+        p = np.asarray(points, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise EnvInputError(f"{name} must be (x, y) points in metres, got {points!r}") from None
+    if p.shape[-1:] != (2,) or p.ndim > 2 or not np.all(np.isfinite(p)):
+        raise EnvInputError(f"{name} must be finite (x, y) points of shape [2] or [M, 2], got shape {list(p.shape)}")
+    h, w = terrain.heights.shape
+    xmax, ymax = w * terrain.cell_size, h * terrain.cell_size
+    flat = p.reshape(-1, 2)
+    if np.any((flat < 0) | (flat > [xmax, ymax])):
+        raise EnvInputError(f"{name} must lie inside the terrain [0, {xmax}] x [0, {ymax}] m")
+    return p
+
+
 def pair_features(terrain: Terrain, current: np.ndarray, candidates: np.ndarray, goal: object, *,
                   ref_distance: float | None = None, n_samples: int = N_SAMPLES,
                   cache: FeatureCache | None = None) -> np.ndarray:
@@ -336,8 +353,11 @@ def pair_features(terrain: Terrain, current: np.ndarray, candidates: np.ndarray,
     """
     cache = DEFAULT_CACHE if cache is None else cache
     n_samples = _check_n_samples(n_samples)
-    c = np.asarray(current, dtype=np.float64)
-    a = np.asarray(candidates, dtype=np.float64).reshape(-1, 2)
+    c = _inside_points(terrain, current, "current")
+    a = _inside_points(terrain, candidates, "candidates").reshape(-1, 2)
+    if c.ndim == 2 and c.shape[0] not in (1, a.shape[0]):
+        raise EnvInputError(f"current must be [2] or [{a.shape[0]}, 2] like candidates, got {list(c.shape)}")
+    c = c.reshape(-1, 2) if c.ndim == 2 else c
     g = np.array(check_inside(terrain, goal, "goal"))
     fields = cache.fields(terrain)
     s1 = segment_pass(fields, c, a, n_samples)

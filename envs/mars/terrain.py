@@ -260,6 +260,9 @@ def generate_terrain(seed: int | np.random.Generator | None = 0,
         :class:`Terrain` with ``params.shape`` cells of ``params.cell_size`` metres.
     """
     p = params or TerrainParams()
+    if not (seed is None or isinstance(seed, (np.random.Generator, int, np.integer))) or isinstance(seed, bool) \
+            or (isinstance(seed, (int, np.integer)) and seed < 0):
+        raise EnvInputError(f"seed must be an integer >= 0, a numpy Generator or None, got {seed!r}")
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
     rows, cols = p.shape
     cell = float(p.cell_size)
