@@ -372,6 +372,9 @@ def make_offline_trainer(
     """
     from torchrl.trainers import Trainer
 
+    iterations = _check_positive_int("iterations", iterations)
+    if not hasattr(replay_buffer, "sample"):
+        raise ConfigError(f"replay_buffer: expected an object with sample(), got {type(replay_buffer).__name__}")
     trainer = Trainer(
         collector=OfflineCollector(iterations),
         total_frames=iterations,

@@ -173,8 +173,6 @@ def test_trainer_step_is_the_train_offline_step():
     assert _same_state(_state(a), _state(b))  # same objective (sum of loss_*), same Adam, same batches
 
 
-@pytest.mark.xfail(strict=True, reason="training.py make_offline_trainer does not validate iterations: "
-                   "-1 builds a Trainer that silently runs 0 steps instead of raising ConfigError")
 def test_make_offline_trainer_refuses_negative_iterations():
     demos = learnable_demos(n_episodes=2, steps=2)
     loss = build_loss("msrd", n_demonstrators=2, obs_dim=OBS, n_actions=ACT, hidden=(4,))
