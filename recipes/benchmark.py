@@ -1,0 +1,722 @@
+"""The paper's experimental protocol (SPEC §6, supplement §§2-3): every method, three experiments,
+Friedman/Nemenyi and PERMANOVA statistics, one report.
+
+Top to bottom, for each domain (CartPole, Mars path planning) and seed:
+
+1. generate the demonstrations (known per-demonstrator rewards) and split them into training and
+   held-out demonstrations;
+2. train every method offline with the same networks, iterations, learning rate, batch and data:
+   AVRIL Batch, AVRIL Single, MSRD, DROID, and on Mars also Ablations 1-6 (supplement §3.2.7);
+3. Experiment 1, *diverse demonstration modelling*: each method's per-demonstrator policy rolled out
+   against every training demonstration (same initial state / same sol), scored with the domain's
+   metric functions (``droid_rl.evaluation.cartpole.episode_metrics`` / ``mars.sol_metrics``);
+4. Experiment 2, *policy transferability*: the same on the held-out demonstrations;
+5. reward recovery: correlation of the learned and true rewards at the held-out states;
+6. Experiment 3, *reward generalisability* (paper methods only): for each demonstrator ``i``, offline
+   CQL on the training data relabelled with the method's learned reward of ``i``, scored on ``i``'s
+   held-out demonstrations with the same metric functions. CQL on the *true* reward of ``i`` is run
+   too, as a reference row (not part of the tests);
+
+then, per domain, pooling seeds (a block is one ``(seed, demonstration)``):
+
+7. the Friedman test per experiment and metric with demonstrations as blocks, and the Nemenyi
+   post-hoc test of DROID against each baseline (APA tables like supplement Tables 2-3), and of
+   DROID against each ablation (experiments 1-2 on Mars, like Tables 4-5);
+8. Shapiro-Wilk and Levene checks of the parametric assumptions;
+9. the heterogeneity of the demonstrators: pairwise PERMANOVA (Holm) on path features;
+10. ``results.json`` (every metric of every demonstration, method, experiment, domain, seed),
+    ``report.md`` (tables and a plain-words summary generated from the statistics) and
+    ``figures/*.png``.
+
+    python recipes/benchmark.py --quick --out out/benchmark
+
+Choices the issue leaves open are explained in ``docs/protocol.md``.
+"""
+
+from __future__ import annotations
+
+import os
+
+# scikit-bio's PERMANOVA runs OpenMP loops that crawl when other processes share the cores; its
+# bundled OpenMP runtime reads this once, when skbio is first imported (below, via droid_rl.stats).
+os.environ["OMP_NUM_THREADS"] = "1"
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import matplotlib  # noqa: E402
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+from tqdm.auto import tqdm  # noqa: E402
+
+import envs  # noqa: E402,F401  (registers the two environments)
+from droid_rl.data import learned_reward_fn, make_demonstrations, make_replay_buffer, relabel_rewards  # noqa: E402
+from droid_rl.downstream import train_cql  # noqa: E402
+from droid_rl.errors import ConfigError, DroidInputError  # noqa: E402
+from droid_rl.evaluation import cartpole as cartpole_eval  # noqa: E402
+from droid_rl.evaluation import mars as mars_eval  # noqa: E402
+from droid_rl.evaluation.model import LearnedModel  # noqa: E402
+from droid_rl.methods import ABLATIONS, PAPER_METHODS, build_loss  # noqa: E402
+from droid_rl.stats import apa_table, compare_methods, homoscedasticity, normality, permanova_pairwise  # noqa: E402
+from droid_rl.training import train_offline  # noqa: E402
+
+DOMAINS = ("cartpole", "mars")
+DOMAIN_LABEL = {"cartpole": "CartPole", "mars": "Mars Path Planning"}
+# experiment key -> the paper's name; experiments 1 and 2 score the imitation policies, 3 the CQL ones
+EXPERIMENTS = {
+    "diverse_demonstration_modelling": "Diverse Demonstration Modelling",
+    "policy_transferability": "Policy Transferability",
+    "reward_generalisability": "Reward Generalisability",
+}
+EXP1, EXP2, EXP3 = EXPERIMENTS
+REFERENCE = "droid"
+TRUE_REWARD = "true_reward"  # experiment 3's reference row: CQL on the ground-truth reward
+LABEL = {"avril_batch": "AVRIL Batch", "avril_single": "AVRIL Single", "msrd": "MSRD", "droid": "DROID",
+         TRUE_REWARD: "true reward", **{a: f"Ablation {a.split('_')[1]}" for a in ABLATIONS}}
+# the tested metrics per domain, in the order of supplement Tables 2 and 3 (true return: beyond the paper)
+METRICS = {"cartpole": ("kl", "frechet", "hausdorff", "log_likelihood", "true_return"),
+           "mars": ("hausdorff", "midpoint_distance", "final_distance", "log_likelihood", "true_return")}
+HIGHER_IS_BETTER = {"cartpole": cartpole_eval.HIGHER_IS_BETTER, "mars": mars_eval.HIGHER_IS_BETTER}
+METRIC_LABEL = {"kl": "KL Divergence", "frechet": "Fréchet Distance", "hausdorff": "Undirected Hausdorff",
+                "log_likelihood": "Log Likelihood", "true_return": "True Return",
+                "midpoint_distance": "Distance from Waypoint", "final_distance": "Final Distance"}
+# recorded besides the tested metrics (context, not tested)
+EXTRA = {"cartpole": ("expert_true_return", "length"), "mars": ("expert_true_return",)}
+
+
+# ------------------------------------------------------------------------------------------------
+# configuration
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--quick", action="store_true", help="small sizes and few iterations (a few minutes on 2 cores)")
+    p.add_argument("--out", type=Path, default=Path("out/benchmark"), help="output folder")
+    p.add_argument("--domains", nargs="+", choices=DOMAINS, default=list(DOMAINS))
+    p.add_argument("--seeds", nargs="+", type=int, default=None, help="seeds (default 0 1 2; quick 0)")
+    p.add_argument("--no-ablations", action="store_true", help="Mars: skip Ablations 1-6")
+    g = p.add_argument_group("CartPole sizes (defaults: full / quick)")
+    g.add_argument("--cartpole-train", type=int, default=40, help="training episodes (40)")
+    g.add_argument("--cartpole-heldout", type=int, default=20, help="held-out episodes (20)")
+    g.add_argument("--cartpole-max-steps", type=int, default=None, help="episode length cap (500 / 200)")
+    g.add_argument("--cartpole-iterations", type=int, default=None, help="training iterations (1000 / 500)")
+    g.add_argument("--cartpole-batch-size", type=int, default=256, help="transitions per step (256)")
+    g.add_argument("--cartpole-cql-iterations", type=int, default=None, help="downstream CQL iterations (1000 / 300)")
+    g = p.add_argument_group("Mars sizes (defaults: full / quick)")
+    g.add_argument("--mars-sols", type=int, default=None, help="sols (163 / 32)")
+    g.add_argument("--mars-planners", type=int, default=None, help="rover planners (8 / 4)")
+    g.add_argument("--mars-iterations", type=int, default=None, help="training iterations (1000 / 50)")
+    g.add_argument("--mars-batch-size", type=int, default=None, help="transitions per step (16 / 8)")
+    g.add_argument("--mars-cql-iterations", type=int, default=None, help="downstream CQL iterations (1000 / 10)")
+    g.add_argument("--mars-cql-batch-size", type=int, default=None, help="downstream CQL batch (16 / 8)")
+    p.add_argument("--permutations", type=int, default=None, help="PERMANOVA permutations (999 / 199)")
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch intra-op threads (1: measured faster on shared cores for these networks)")
+    p.add_argument("--no-progress", action="store_true", help="hide progress bars")
+    a = p.parse_args(argv)
+
+    def pick(value, full, quick):
+        return value if value is not None else (quick if a.quick else full)
+
+    a.seeds = pick(a.seeds, [0, 1, 2], [0])
+    a.cartpole_max_steps = pick(a.cartpole_max_steps, 500, 200)
+    a.cartpole_iterations = pick(a.cartpole_iterations, 1000, 500)
+    a.cartpole_cql_iterations = pick(a.cartpole_cql_iterations, 1000, 300)
+    a.mars_sols = pick(a.mars_sols, 163, 32)
+    a.mars_planners = pick(a.mars_planners, 8, 4)
+    a.mars_iterations = pick(a.mars_iterations, 1000, 50)
+    a.mars_batch_size = pick(a.mars_batch_size, 16, 8)
+    a.mars_cql_iterations = pick(a.mars_cql_iterations, 1000, 10)
+    a.mars_cql_batch_size = pick(a.mars_cql_batch_size, 16, 8)
+    a.permutations = pick(a.permutations, 999, 199)
+    positive = ("cartpole_iterations", "cartpole_batch_size", "cartpole_cql_iterations", "mars_iterations",
+                "mars_batch_size", "mars_cql_iterations", "mars_cql_batch_size", "permutations", "threads")
+    for name in positive:
+        if getattr(a, name) < 1:
+            raise ConfigError(f"--{name.replace('_', '-')}: expected an integer >= 1, got {getattr(a, name)}")
+    if a.cartpole_max_steps < 2:
+        raise ConfigError("--cartpole-max-steps: expected >= 2")
+    if min(a.cartpole_train, a.cartpole_heldout) < 8:
+        raise ConfigError("--cartpole-train/--cartpole-heldout: expected >= 8 (2 per demonstrator)")
+    if a.mars_planners < 2 or a.mars_sols < 2 * a.mars_planners:
+        raise ConfigError(f"--mars-planners >= 2 and --mars-sols >= 2 * planners, got "
+                          f"{a.mars_planners} planners, {a.mars_sols} sols")
+    if len(set(a.seeds)) != len(a.seeds) or min(a.seeds) < 0:
+        raise ConfigError(f"--seeds: expected distinct integers >= 0, got {a.seeds}")
+    return a
+
+
+def methods_of(domain: str, args) -> list[str]:
+    """Experiments 1-2: the paper methods, plus the ablations on Mars (supplement Tables 4-5)."""
+    if domain == "mars" and not args.no_ablations:
+        return [*PAPER_METHODS, *ABLATIONS]
+    return list(PAPER_METHODS)
+
+
+# ------------------------------------------------------------------------------------------------
+# one domain and seed: data, training, the three experiments
+
+
+def train_method(name: str, net_kwargs: dict, train, *, iterations: int, batch_size: int, seed: int) -> LearnedModel:
+    """One method, trained exactly like every other one (networks, data, iterations, lr, batch, seed)."""
+    torch.manual_seed(seed)
+    loss = build_loss(name, **net_kwargs)
+    buffer = make_replay_buffer(train, batch_size=min(batch_size, len(train)), seed=seed)
+    train_offline(loss, buffer, iterations=iterations, progress=False)
+    return LearnedModel(loss)
+
+
+def to_records(rows: list[dict], *, domain: str, seed: int, experiment: str, method: str) -> list[dict]:
+    """Flatten metric rows (one per demonstration) into ``results.json`` records."""
+    demo_key, who_key = ("episode", "demonstrator") if domain == "cartpole" else ("sol", "planner")
+    return [{"domain": domain, "seed": seed, "experiment": experiment, "method": method,
+             "demonstration": int(r[demo_key]), "demonstrator": int(r[who_key]), "metric": m, "value": float(r[m])}
+            for r in rows for m in (*METRICS[domain], *EXTRA[domain])]
+
+
+def recovery_records(rr: dict, *, domain: str, seed: int, method: str) -> list[dict]:
+    out = [{"domain": domain, "seed": seed, "method": method, "demonstrator": int(i), "value": float(v)}
+           for i, v in sorted(rr["per_demonstrator"].items())]
+    if "task" in rr:
+        out.append({"domain": domain, "seed": seed, "method": method, "demonstrator": "task",
+                    "value": float(rr["task"])})
+    return out
+
+
+def run_cartpole(seed: int, args) -> dict:
+    """CartPole, one seed: every method, experiments 1-3, reward recovery, heterogeneity features."""
+    from envs.cartpole import true_reward
+
+    data = generate_cartpole(seed, args)
+    train, heldout, starts = data["train"], data["heldout"], data["initial_state"]
+    n_demo = int(train["demonstrator"].max()) + 1
+    obs = train["observation"]
+    net = dict(n_demonstrators=n_demo, obs_dim=4, n_actions=2, obs_loc=obs.mean(0), obs_scale=obs.std(0).clamp_min(1e-3))
+    evaluate = dict(max_steps=args.cartpole_max_steps, seed=seed)
+    records, recovery, models = [], [], {}
+
+    for name in tqdm(methods_of("cartpole", args), desc=f"cartpole seed {seed}: methods", disable=args.no_progress):
+        model = models[name] = train_method(name, net, train, iterations=args.cartpole_iterations,
+                                            batch_size=args.cartpole_batch_size, seed=seed)
+        for experiment, split in ((EXP1, train), (EXP2, heldout)):
+            rows = cartpole_eval.episode_metrics(model.act, model.log_probs, split, starts, **evaluate)
+            records += to_records(rows, domain="cartpole", seed=seed, experiment=experiment, method=name)
+        recovery += recovery_records(cartpole_eval.reward_recovery(model, heldout, n_demo),
+                                     domain="cartpole", seed=seed, method=name)
+
+    # experiment 3: per demonstrator, CQL on the training data relabelled with that demonstrator's reward
+    reward_of = {name: (lambda i, m=models[name]: learned_reward_fn(m, i)) for name in PAPER_METHODS}
+    reward_of[TRUE_REWARD] = lambda i: (lambda obs, who, feats: true_reward(obs, i))
+    jobs = [(name, i) for name in reward_of for i in range(n_demo)]
+    for name, i in tqdm(jobs, desc=f"cartpole seed {seed}: downstream CQL", disable=args.no_progress):
+        policy = train_cql(relabel_rewards(train, reward_of[name](i)), n_actions=2,
+                           iterations=args.cartpole_cql_iterations, batch_size=args.cartpole_batch_size, seed=seed)
+        rows = cartpole_eval.episode_metrics(lambda o, w: policy.act(o), lambda o, w: policy.log_probs(o),
+                                             heldout, starts, demonstrators=[i], **evaluate)
+        records += to_records(rows, domain="cartpole", seed=seed, experiment=EXP3, method=name)
+
+    return {"records": records, "recovery": recovery, "features": cartpole_features(train, heldout)}
+
+
+def generate_cartpole(seed: int, args) -> dict:
+    from envs.cartpole import generate_demonstrations
+
+    raw = generate_demonstrations(n_train=args.cartpole_train, n_heldout=args.cartpole_heldout, seed=seed,
+                                  max_steps=args.cartpole_max_steps)
+    return {"train": make_demonstrations(raw["train"], n_actions=2),
+            "heldout": make_demonstrations(raw["heldout"], n_actions=2), "initial_state": raw["initial_state"]}
+
+
+def cartpole_features(*splits) -> tuple[np.ndarray, np.ndarray]:
+    """Per episode: mean and standard deviation of each state dimension (8 features), and its
+    demonstrator. CartPole has no "path features"; these summarise where and how much the expert
+    moves (cart position, velocity, pole angle, angular velocity), which is what tells the
+    demonstrators' strategies apart."""
+    x, groups = [], []
+    for demos in splits:
+        obs, episode, who = demos["observation"].numpy(), demos["episode"].numpy(), demos["demonstrator"].numpy()
+        for e in np.unique(episode):
+            sel = episode == e
+            x.append(np.concatenate([obs[sel].mean(0), obs[sel].std(0)]))
+            groups.append(int(who[sel][0]))
+    return np.stack(x), np.array(groups)
+
+
+def run_mars(seed: int, args) -> dict:
+    """Mars, one seed: every method (with the ablations), experiments 1-3, reward recovery, features."""
+    from envs.mars import generate_demonstrations, generate_sols
+    from envs.mars.features import F
+    from envs.mars.grid import N_ACTIONS
+    from envs.mars.planners import true_reward
+
+    sols = generate_sols(args.mars_sols, args.mars_planners, seed)
+    raw = generate_demonstrations(sols)
+    train = make_demonstrations(raw["train"], n_actions=N_ACTIONS, n_demonstrators=args.mars_planners)
+    heldout = make_demonstrations(raw["heldout"], n_actions=N_ACTIONS, n_demonstrators=args.mars_planners)
+    obs, feats = train["observation"], train["action_features"].reshape(-1, F)
+    net = dict(n_demonstrators=args.mars_planners, obs_dim=9, n_actions=N_ACTIONS, feature_dim=F,
+               obs_loc=obs.mean(0), obs_scale=obs.std(0).clamp_min(1e-3),
+               feature_loc=feats.mean(0), feature_scale=feats.std(0).clamp_min(1e-3))
+    records, recovery, models, paths = [], [], {}, {}
+
+    for name in tqdm(methods_of("mars", args), desc=f"mars seed {seed}: methods", disable=args.no_progress):
+        model = models[name] = train_method(name, net, train, iterations=args.mars_iterations,
+                                            batch_size=args.mars_batch_size, seed=seed)
+        for experiment, split in ((EXP1, train), (EXP2, heldout)):
+            rows = mars_eval.sol_metrics(model.act, model.log_probs, split, sols, seed=seed)
+            records += to_records(rows, domain="mars", seed=seed, experiment=experiment, method=name)
+            if experiment == EXP2:
+                paths[name] = {int(r["sol"]): r["path"] for r in rows}
+        recovery += recovery_records(mars_eval.reward_recovery(model, heldout, args.mars_planners),
+                                     domain="mars", seed=seed, method=name)
+
+    reward_of = {name: (lambda i, m=models[name]: learned_reward_fn(m, i)) for name in PAPER_METHODS}
+    reward_of[TRUE_REWARD] = lambda i: (lambda obs, who, f: true_reward(f, obs, i))
+    jobs = [(name, i) for name in reward_of for i in range(args.mars_planners)]
+    for name, i in tqdm(jobs, desc=f"mars seed {seed}: downstream CQL", disable=args.no_progress):
+        policy = train_cql(relabel_rewards(train, reward_of[name](i)), n_actions=N_ACTIONS,
+                           iterations=args.mars_cql_iterations, batch_size=args.mars_cql_batch_size, seed=seed)
+        rows = mars_eval.sol_metrics(lambda s, p, f: policy.act(s, f), lambda s, p, f: policy.log_probs(s, f),
+                                     heldout, sols, seed=seed, planners=[i])
+        records += to_records(rows, domain="mars", seed=seed, experiment=EXP3, method=name)
+
+    x_train, g_train = mars_eval.path_features(train)
+    x_held, g_held = mars_eval.path_features(heldout)
+    return {"records": records, "recovery": recovery,
+            "features": (np.concatenate([x_train, x_held]), np.concatenate([g_train, g_held])),
+            "sol_figure": {"sols": sols, "heldout": heldout, "paths": paths}}
+
+
+# ------------------------------------------------------------------------------------------------
+# statistics
+
+
+def block_table(records: list[dict], domain: str, experiment: str, metric: str, methods: list[str]):
+    """``[n_blocks, n_methods]`` table of one metric, a block per ``(seed, demonstration)`` that every
+    method has a finite value for; the number of blocks dropped for a non-finite value."""
+    cell = {(r["seed"], r["demonstration"], r["method"]): r["value"] for r in records
+            if r["domain"] == domain and r["experiment"] == experiment and r["metric"] == metric}
+    blocks = sorted({(s, d) for s, d, _ in cell})
+    rows = [[cell.get((s, d, m), np.nan) for m in methods] for s, d in blocks]
+    table = np.asarray(rows, dtype=float).reshape(len(blocks), len(methods))
+    keep = np.isfinite(table).all(axis=1)
+    return table[keep], int((~keep).sum())
+
+
+def compare(records, domain: str, experiment: str, methods: list[str]) -> tuple[dict, dict, list[str]]:
+    """Friedman + Nemenyi (DROID vs each other method) per metric of one experiment.
+
+    Returns ``(comparisons, tables, notes)``: metric -> MetricComparison (a metric whose test is
+    undefined — fewer than 3 blocks, or every block tied — is left out and explained in ``notes``),
+    metric -> its block table, and the notes.
+    """
+    comparisons, tables, notes = {}, {}, []
+    for metric in METRICS[domain]:
+        table, dropped = block_table(records, domain, experiment, metric, methods)
+        tables[metric] = table
+        if dropped:
+            notes.append(f"{METRIC_LABEL[metric]}: {dropped} block(s) with a non-finite value left out")
+        try:
+            comparisons[metric] = compare_methods(table, [LABEL[m] for m in methods], reference=LABEL[REFERENCE],
+                                                  higher_is_better=HIGHER_IS_BETTER[domain][metric])
+        except DroidInputError as err:
+            notes.append(f"{METRIC_LABEL[metric]}: not tested ({err})")
+    return comparisons, tables, notes
+
+
+def verdict(comparison, baseline_label: str) -> str:
+    """'win' / 'tie' / 'loss' of DROID against one baseline: significant post-hoc test after a
+    significant Friedman test, in DROID's favour or not; everything else is a tie."""
+    post = comparison.posthoc[baseline_label]
+    if not (comparison.friedman.significant and post.significant):
+        return "tie"
+    return "win" if post.statistic > 0 else "loss"
+
+
+def assumption_rows(tables: dict, methods: list[str]) -> list[dict]:
+    """Shapiro-Wilk per method sample and Levene across methods, for each metric's block table."""
+    out = []
+    for metric, table in tables.items():
+        if len(table) < 3:
+            continue
+        shapiro = []
+        for j in range(table.shape[1]):
+            try:
+                shapiro.append(normality(table[:, j]))
+            except DroidInputError:  # a constant sample: Shapiro-Wilk is undefined
+                pass
+        try:
+            levene = homoscedasticity(list(table.T))
+        except DroidInputError:
+            levene = None
+        out.append({"metric": metric, "n_samples": len(shapiro),
+                    "non_normal": sum(c.rejected for c in shapiro),
+                    "min_shapiro_p": min((c.p_value for c in shapiro), default=float("nan")),
+                    "levene_p": levene.p_value if levene else float("nan"),
+                    "levene_rejected": bool(levene and levene.rejected)})
+    return out
+
+
+def analyse(domain: str, runs: list[dict], args) -> dict:
+    """Every statistic of one domain, from the pooled records of its seeds."""
+    records = [r for run in runs for r in run["records"]]
+    paper = list(PAPER_METHODS)
+    out = {"paper": {}, "ablation": {}, "tables": {}, "notes": [], "assumptions": {}}
+    for experiment in EXPERIMENTS:
+        comps, tables, notes = compare(records, domain, experiment, paper)
+        out["paper"][experiment], out["tables"][(experiment, "paper")] = comps, tables
+        out["notes"] += [f"{EXPERIMENTS[experiment]}: {n}" for n in notes]
+        out["assumptions"][experiment] = assumption_rows(tables, paper)
+    ablations = [m for m in methods_of(domain, args) if m not in PAPER_METHODS]
+    if ablations:
+        for experiment in (EXP1, EXP2):
+            comps, tables, notes = compare(records, domain, experiment, [*ablations, REFERENCE])
+            out["ablation"][experiment], out["tables"][(experiment, "ablation")] = comps, tables
+            out["notes"] += [f"ablations, {EXPERIMENTS[experiment]}: {n}" for n in notes]
+    x = np.concatenate([run["features"][0] for run in runs])
+    groups = np.concatenate([run["features"][1] for run in runs])
+    out["heterogeneity"] = permanova_pairwise(x, groups, permutations=args.permutations, seed=args.seeds[0])
+    out["records"] = records
+    return out
+
+
+# ------------------------------------------------------------------------------------------------
+# figures
+
+
+def bar_chart(stats: dict, domain: str, kind: str, methods: list[str], experiments: list[str], path: Path) -> None:
+    """Mean ± s.e.m. over blocks of each metric per method (supplement Figures 1-2); a star over each
+    method whose Nemenyi test against DROID is significant (after a significant Friedman test)."""
+    metrics = METRICS[domain]
+    fig, axes = plt.subplots(len(experiments), len(metrics), figsize=(3.2 * len(metrics), 2.8 * len(experiments)),
+                             squeeze=False)
+    colours = ["tab:red" if m == REFERENCE else "tab:grey" if m.startswith("ablation") else "tab:blue" for m in methods]
+    for row, experiment in enumerate(experiments):
+        comps, tables = stats[kind][experiment], stats["tables"][(experiment, kind)]
+        for col, metric in enumerate(metrics):
+            ax, table = axes[row, col], tables[metric]
+            if len(table) == 0:
+                ax.set_axis_off()
+                continue
+            mean = table.mean(0)
+            sem = table.std(0, ddof=1) / np.sqrt(len(table)) if len(table) > 1 else np.zeros(len(methods))
+            xs = np.arange(len(methods))
+            ax.bar(xs, mean, yerr=sem, color=colours, capsize=3)
+            comp = comps.get(metric)
+            lo, hi = ax.get_ylim()
+            ax.set_ylim(lo, hi + 0.15 * (hi - lo))  # headroom for the stars, above positive and negative bars
+            for j, m in enumerate(methods):
+                if comp is not None and m != REFERENCE and verdict(comp, LABEL[m]) != "tie":
+                    ax.annotate("*", (j, 0.99), xycoords=("data", "axes fraction"), ha="center", va="top",
+                                fontsize=14)
+            ax.set_xticks(xs, [LABEL[m] for m in methods], rotation=60, ha="right", fontsize=7)
+            arrow = "↑" if HIGHER_IS_BETTER[domain][metric] else "↓"
+            ax.set_title(f"{METRIC_LABEL[metric]} {arrow}", fontsize=9)
+            if col == 0:
+                ax.set_ylabel(EXPERIMENTS[experiment], fontsize=8)
+    fig.suptitle(f"{DOMAIN_LABEL[domain]}: mean ± s.e.m. over (seed, demonstration); "
+                 f"* = significantly different from DROID (Friedman + Nemenyi, α = 0.05)", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def heterogeneity_figure(result, domain: str, path: Path) -> None:
+    """Heat map of the Holm-adjusted pairwise PERMANOVA p-values between demonstrators."""
+    p = result.p_adjusted.to_numpy()
+    fig, ax = plt.subplots(figsize=(1.0 + 0.6 * len(p), 0.6 + 0.6 * len(p)))
+    im = ax.imshow(p, vmin=0, vmax=1, cmap="viridis_r")
+    for i in range(len(p)):
+        for j in range(len(p)):
+            if i != j:
+                ax.text(j, i, f"{p[i, j]:.3f}" + ("*" if p[i, j] < result.alpha else ""), ha="center",
+                        va="center", fontsize=7, color="white" if p[i, j] < 0.5 else "black")
+    who = "planner" if domain == "mars" else "demonstrator"
+    ax.set_xticks(range(len(p)), result.labels)
+    ax.set_yticks(range(len(p)), result.labels)
+    ax.set_xlabel(who)
+    ax.set_ylabel(who)
+    ax.set_title(f"{DOMAIN_LABEL[domain]}: PERMANOVA p (Holm); * < {result.alpha:g}", fontsize=9)
+    fig.colorbar(im, ax=ax, shrink=0.8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def sol_figures(sol_figure: dict, seed: int, figures: Path) -> list[Path]:
+    """The first held-out sol with the planner's path and every method's (experiment 2) path:
+    the paper methods in one figure, DROID and the ablations in another."""
+    from envs.mars.grid import build_grid
+    from envs.mars.render import render_paths
+
+    sol_id, demo = sorted(mars_eval.demonstrated_paths(sol_figure["heldout"]).items())[0]
+    terrain = sol_figure["sols"].terrain(sol_id)
+    grid = build_grid(terrain)
+    groups = {"mars_sol.png": [m for m in PAPER_METHODS if m in sol_figure["paths"]],
+              "mars_sol_ablations.png": [m for m in (REFERENCE, *ABLATIONS[:4]) if m in sol_figure["paths"]],
+              "mars_sol_ablations_5_6.png": [m for m in (REFERENCE, *ABLATIONS[4:]) if m in sol_figure["paths"]]}
+    written = []
+    for filename, names in groups.items():
+        if filename != "mars_sol.png" and len(names) < 2:
+            continue  # no ablations were run
+        # render_paths has six distinct colours: the expert plus at most five methods per figure
+        paths = {"planner (expert)": demo["waypoints"].tolist(), **{LABEL[m]: sol_figure["paths"][m][sol_id] for m in names}}
+        written.append(render_paths(terrain, grid, paths, figures / filename,
+                                    title=f"seed {seed}, held-out sol {sol_id} (planner {demo['planner']})"))
+    return written
+
+
+# ------------------------------------------------------------------------------------------------
+# report
+
+
+def fmt(x: float, d: int = 3) -> str:
+    return "n/a" if not np.isfinite(x) else f"{x:.{d}f}"
+
+
+def num(x: float) -> str:
+    """Three decimals, or four significant digits for large values (CartPole KL can reach 1e5)."""
+    return f"{x:.3f}" if abs(x) < 1000 else f"{x:.4g}"
+
+
+def means_table(stats: dict, domain: str, experiment: str, kind: str, methods: list[str]) -> list[str]:
+    """Mean ± s.e.m. per method and metric (best mean in bold), like supplement Tables 4-5."""
+    tables = stats["tables"][(experiment, kind)]
+    head = "| Method | " + " | ".join(f"{METRIC_LABEL[m]} {'↑' if HIGHER_IS_BETTER[domain][m] else '↓'}"
+                                       for m in METRICS[domain]) + " |"
+    lines = [head, "|:---|" + "---:|" * len(METRICS[domain])]
+    cells = {}
+    for metric in METRICS[domain]:
+        t = tables[metric]
+        if len(t) == 0:
+            continue
+        mean = t.mean(0)
+        sem = t.std(0, ddof=1) / np.sqrt(len(t)) if len(t) > 1 else np.zeros(len(methods))
+        best = int(np.argmax(mean) if HIGHER_IS_BETTER[domain][metric] else np.argmin(mean))
+        for j in range(len(methods)):
+            text = f"{num(mean[j])} ± {num(sem[j])}"
+            cells[(j, metric)] = f"**{text}**" if j == best else text
+    for j, m in enumerate(methods):
+        lines.append(f"| {LABEL[m]} | " + " | ".join(cells.get((j, metric), "—") for metric in METRICS[domain]) + " |")
+    return lines
+
+
+def summary_lines(domain: str, stats: dict) -> list[str]:
+    """The plain-words summary of one domain, generated from the tests: a win / tie / loss grid and
+    the list of every significant win and loss."""
+    het = stats["heterogeneity"]
+    n_pairs = len(het.labels) * (len(het.labels) - 1) // 2
+    n_sig = int(np.triu(het.significant.to_numpy(), 1).sum())
+    who = "planner" if domain == "mars" else "demonstrator"
+    lines = [f"**{DOMAIN_LABEL[domain]}.** Heterogeneity: {n_sig} of {n_pairs} {who} pairs differ significantly "
+             "(pairwise PERMANOVA, Holm)" + (" — the demonstrators are heterogeneous." if n_sig else
+                                             " — no evidence here that the demonstrators differ."), "",
+             "| Experiment | DROID vs | " + " | ".join(METRIC_LABEL[m] for m in METRICS[domain]) + " |",
+             "|:---|:---|" + ":---:|" * len(METRICS[domain])]
+    total, wins, losses = {"win": 0, "tie": 0, "loss": 0}, [], []
+    for kind, methods, experiments in (("paper", PAPER_METHODS, list(EXPERIMENTS)), ("ablation", ABLATIONS, [EXP1, EXP2])):
+        for experiment in experiments:
+            comps = stats[kind].get(experiment)
+            if not comps:
+                continue
+            for m in (m for m in methods if m != REFERENCE):
+                cells = []
+                for metric in METRICS[domain]:
+                    if metric not in comps:
+                        cells.append("—")
+                        continue
+                    v = verdict(comps[metric], LABEL[m])
+                    total[v] += 1
+                    where = f"{METRIC_LABEL[metric]} ({EXPERIMENTS[experiment]}, vs {LABEL[m]})"
+                    (wins if v == "win" else losses if v == "loss" else []).append(where)
+                    cells.append({"win": "win", "tie": "tie", "loss": "**loss**"}[v])
+                lines.append(f"| {EXPERIMENTS[experiment]} | {LABEL[m]} | " + " | ".join(cells) + " |")
+    lines += ["", f"DROID wins {total['win']}, ties {total['tie']} and loses {total['loss']} of {sum(total.values())} "
+              "comparisons (win / loss: significant Nemenyi test after a significant Friedman test, in DROID's "
+              "favour / against it; tie: either test not significant)."]
+    lines.append("Significantly better: " + ("; ".join(wins) if wins else "nowhere") + ".")
+    lines.append("Significantly worse: " + ("; ".join(losses) if losses else "nowhere") + ".")
+    if n_sig and total["win"] <= total["loss"]:
+        lines.append("DROID does not beat the other methods here although the demonstrators are heterogeneous; "
+                     "docs/protocol.md discusses what limits this run.")
+    return lines + [""]
+
+
+def render_report(domains_stats: dict, recovery: list[dict], args, seconds: dict, figures: list[str]) -> str:
+    lines = ["# DROID benchmark: the paper's protocol", "",
+             f"Mode: {mode_of(args)}; seeds {args.seeds}; "
+             f"run time {seconds['total']:.0f} s ({', '.join(f'{k} {v:.0f} s' for k, v in seconds.items() if k != 'total')}).",
+             "", "Sizes: " + ", ".join(f"`{k}={v}`" for k, v in config_of(args).items() if k not in ("quick", "seeds")), "",
+             "Blocks are (seed, demonstration) pairs: the seeds' demonstrations are pooled into one Friedman "
+             "test per experiment and metric. Experiment 3 scores, for each held-out demonstration, the CQL "
+             "policy trained on its own demonstrator's learned reward.", ""]
+    summary = ["## Summary (generated from the tests, α = 0.05)", ""]
+    for domain, stats in domains_stats.items():
+        summary += summary_lines(domain, stats)
+    lines += summary
+
+    for domain, stats in domains_stats.items():
+        lines += [f"## {DOMAIN_LABEL[domain]}", ""]
+        paper_results = {f"{EXPERIMENTS[e]}": stats["paper"][e] for e in EXPERIMENTS if stats["paper"][e]}
+        if paper_results:
+            lines += [apa_table({k: {METRIC_LABEL[m]: c for m, c in v.items()} for k, v in paper_results.items()},
+                                title=f"{DOMAIN_LABEL[domain]}: DROID vs baselines (cf. supplement Tables 2-3)"), ""]
+        for experiment in EXPERIMENTS:
+            lines += [f"Means ± s.e.m., {EXPERIMENTS[experiment]}:", ""]
+            lines += means_table(stats, domain, experiment, "paper", list(PAPER_METHODS)) + [""]
+        exp3 = [r for r in stats["records"] if r["experiment"] == EXP3 and r["method"] == TRUE_REWARD]
+        if exp3:
+            lines += ["Reference (not tested): CQL on the *true* reward of each demonstrator, held-out: "
+                      + ", ".join(f"{METRIC_LABEL[m]} {np.mean([r['value'] for r in exp3 if r['metric'] == m]):.3f}"
+                                  for m in METRICS[domain]) + ".", ""]
+        if stats["ablation"]:
+            methods = [*ABLATIONS, REFERENCE]
+            lines += [apa_table({EXPERIMENTS[e]: {METRIC_LABEL[m]: c for m, c in v.items()}
+                                 for e, v in stats["ablation"].items() if v},
+                                title=f"{DOMAIN_LABEL[domain]}: DROID vs ablations (cf. supplement Tables 4-5)",
+                                first_column="Ablation"), ""]
+            for experiment in (EXP1, EXP2):
+                lines += [f"Ablation means ± s.e.m., {EXPERIMENTS[experiment]} (bold: best; cf. Tables 4-5):", ""]
+                lines += means_table(stats, domain, experiment, "ablation", methods) + [""]
+        if stats["notes"]:
+            lines += ["Notes: " + "; ".join(stats["notes"]) + ".", ""]
+
+        lines += [f"### Assumption checks ({DOMAIN_LABEL[domain]}, paper methods)", "",
+                  "| Experiment | Metric | Shapiro–Wilk: non-normal samples | min p | Levene p |",
+                  "|:---|:---|---:|---:|---:|"]
+        n_tests = n_nonnormal = n_lev = n_lev_rej = 0
+        for experiment, rows in stats["assumptions"].items():
+            for r in rows:
+                n_tests += r["n_samples"]
+                n_nonnormal += r["non_normal"]
+                n_lev += int(np.isfinite(r["levene_p"]))
+                n_lev_rej += int(r["levene_rejected"])
+                lines.append(f"| {EXPERIMENTS[experiment]} | {METRIC_LABEL[r['metric']]} | "
+                             f"{r['non_normal']} / {r['n_samples']} | {fmt(r['min_shapiro_p'], 4)} | "
+                             f"{fmt(r['levene_p'], 4)} |")
+        lines += ["", f"Shapiro–Wilk rejects normality for {n_nonnormal} of {n_tests} method samples and Levene "
+                  f"rejects equal variances for {n_lev_rej} of {n_lev} metric families"
+                  + (": the parametric ANOVA assumptions do not hold throughout, hence the non-parametric "
+                     "Friedman test (supplement §3)." if n_nonnormal + n_lev_rej else
+                     ": no violation detected at this size; the non-parametric tests remain valid."), ""]
+
+        het = stats["heterogeneity"]
+        who = "planner" if domain == "mars" else "demonstrator"
+        feats = ("path features (the 13 features of the chosen midpoint and of the chosen end waypoint)"
+                 if domain == "mars" else "per-episode mean and standard deviation of each state dimension")
+        lines += [f"### Heterogeneity ({DOMAIN_LABEL[domain]})", "",
+                  f"Pairwise PERMANOVA ({het.permutations} permutations, Euclidean distance on standardised {feats}) "
+                  f"between {who}s over every demonstration of every seed; Holm-adjusted p-values (* < {het.alpha:g}).", "",
+                  f"| {who} | " + " | ".join(het.labels) + " |", "|---|" + "---:|" * len(het.labels)]
+        p = het.p_adjusted.to_numpy()
+        for i, a in enumerate(het.labels):
+            lines.append(f"| {a} | " + " | ".join("—" if i == j else f"{p[i, j]:.3f}" + ("*" if p[i, j] < het.alpha else "")
+                                                for j in range(len(het.labels))) + " |")
+        lines.append("")
+
+        lines += [f"### Reward recovery ({DOMAIN_LABEL[domain]})", "",
+                  "Pearson r between learned (posterior mean) and true rewards at every action of the held-out "
+                  "states; mean over seeds (± s.d. over seeds where there are several).", "",
+                  f"| Method | mean over {who}s | task part |", "|:---|---:|---:|"]
+        for m in methods_of(domain, args):
+            rows = [r for r in recovery if r["domain"] == domain and r["method"] == m]
+            per_seed = [np.nanmean([r["value"] for r in rows if r["seed"] == s and r["demonstrator"] != "task"])
+                        for s in args.seeds]
+            task = [r["value"] for r in rows if r["demonstrator"] == "task"]
+            spread = f" ± {np.std(per_seed, ddof=1):.3f}" if len(per_seed) > 1 else ""
+            lines.append(f"| {LABEL[m]} | {fmt(float(np.mean(per_seed)))}{spread} | "
+                         f"{fmt(float(np.nanmean(task))) if task else 'n/a'} |")
+        lines.append("")
+
+    lines += ["## Figures", ""] + [f"![{Path(f).stem}](figures/{Path(f).name})" for f in figures] + [""]
+    return "\n".join(lines)
+
+
+def mode_of(args) -> str:
+    """"quick" or "full", and which sizes were overridden (a report must not pass for another size)."""
+    base = config_of(parse_args(["--quick"] if args.quick else []))
+    changed = [k for k, v in config_of(args).items() if k not in ("domains", "seeds") and base[k] != v]
+    return ("quick" if args.quick else "full") + (f" with overrides ({', '.join(changed)})" if changed else "")
+
+
+def config_of(args) -> dict:
+    """The settings that determine the results (not the output folder or the display)."""
+    skip = ("out", "no_progress")
+    return {k: v for k, v in vars(args).items() if k not in skip}
+
+
+# ------------------------------------------------------------------------------------------------
+
+
+def main(argv=None) -> dict:
+    args = parse_args(argv)
+    torch.set_num_threads(args.threads)
+    figures_dir = args.out / "figures"
+    figures_dir.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    seconds, runs = {}, {}
+
+    for domain in args.domains:
+        t = time.perf_counter()
+        run = run_cartpole if domain == "cartpole" else run_mars
+        runs[domain] = [run(seed, args) for seed in args.seeds]
+        seconds[domain] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    stats = {domain: analyse(domain, runs[domain], args) for domain in args.domains}
+    figures = []
+    for domain, st in stats.items():
+        path = figures_dir / f"{domain}_methods.png"
+        bar_chart(st, domain, "paper", list(PAPER_METHODS), list(EXPERIMENTS), path)
+        figures.append(path)
+        if st["ablation"]:
+            path = figures_dir / f"{domain}_ablations.png"
+            bar_chart(st, domain, "ablation", [*ABLATIONS, REFERENCE], [EXP1, EXP2], path)
+            figures.append(path)
+        path = figures_dir / f"{domain}_heterogeneity.png"
+        heterogeneity_figure(st["heterogeneity"], domain, path)
+        figures.append(path)
+    if "mars" in runs:
+        figures += sol_figures(runs["mars"][0]["sol_figure"], args.seeds[0], figures_dir)
+    seconds["statistics and figures"] = time.perf_counter() - t
+    seconds["total"] = time.perf_counter() - t0
+
+    records = [r for d in args.domains for run in runs[d] for r in run["records"]]
+    recovery = [r for d in args.domains for run in runs[d] for r in run["recovery"]]
+    results = {
+        "config": config_of(args),
+        "experiments": EXPERIMENTS,
+        "metrics": {d: {m: {"label": METRIC_LABEL[m], "higher_is_better": HIGHER_IS_BETTER[d][m]}
+                        for m in METRICS[d]} for d in args.domains},
+        "records": records,
+        "reward_recovery": recovery,
+        "heterogeneity": {d: {"labels": list(st["heterogeneity"].labels),
+                              "p_adjusted": st["heterogeneity"].p_adjusted.to_numpy().tolist(),
+                              "p_raw": st["heterogeneity"].p_raw.to_numpy().tolist(),
+                              "statistic": st["heterogeneity"].statistic.to_numpy().tolist()}
+                          for d, st in stats.items()},
+    }
+    # timings live apart from the results, so two runs with the same seed give identical results.json
+    (args.out / "results.json").write_text(json.dumps(results, indent=1))
+    (args.out / "timings.json").write_text(json.dumps(seconds, indent=1))
+    report = render_report(stats, recovery, args, seconds, [str(f) for f in figures])
+    (args.out / "report.md").write_text(report)
+    latex = [apa_table({EXPERIMENTS[e]: {METRIC_LABEL[m]: c for m, c in v.items()} for e, v in st[kind].items() if v},
+                       fmt="latex", title=f"{DOMAIN_LABEL[d]} ({kind})")
+             for d, st in stats.items() for kind in ("paper", "ablation") if any(st[kind].values())]
+    (args.out / "tables.tex").write_text("\n".join(latex))
+    print(report)
+    return results
+
+
+if __name__ == "__main__":
+    try:
+        main()
+    except ConfigError as err:
+        sys.exit(f"error: {err}")
