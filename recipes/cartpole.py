@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import sys
 import time
 from pathlib import Path
@@ -43,6 +44,10 @@ from droid_rl.training import make_logger, train_offline
 from envs.cartpole import generate_demonstrations, true_reward
 
 ENV_ID = "droid/HeteroCartPole-v0"
+
+
+# TorchRL announces every replay-buffer storage at INFO level; keep the recipe's output readable
+logging.getLogger("torchrl").setLevel(logging.WARNING)
 
 
 def parse_args(argv=None) -> argparse.Namespace:

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import sys
 import time
 from pathlib import Path
@@ -46,6 +47,10 @@ from envs.mars.grid import N_ACTIONS, build_grid
 from envs.mars.render import render_paths
 
 ENV_ID = "droid/MarsPathPlanning-v0"
+
+
+# TorchRL announces every replay-buffer storage at INFO level; keep the recipe's output readable
+logging.getLogger("torchrl").setLevel(logging.WARNING)
 
 
 def parse_args(argv=None) -> argparse.Namespace:
