@@ -87,7 +87,7 @@ def _same_dim(p: np.ndarray, q: np.ndarray, p_name: str, q_name: str) -> None:
         )
 
 
-def _vector(x: object, name: str, *, min_len: int = 1) -> np.ndarray:
+def finite_vector(x: object, name: str, *, min_len: int = 1) -> np.ndarray:
     """``x`` as a finite float array [n]."""
     try:
         arr = np.asarray(x, dtype=float)
@@ -390,8 +390,8 @@ def final_distance(final_waypoint: np.ndarray, goal: np.ndarray) -> float:
     Returns:
         The Euclidean distance, in the unit of the coordinates.
     """
-    final = _vector(final_waypoint, "final_waypoint")
-    target = _vector(goal, "goal")
+    final = finite_vector(final_waypoint, "final_waypoint")
+    target = finite_vector(goal, "goal")
     if final.shape != target.shape:
         raise DroidInputError(
             "final_waypoint and goal: expected the same shape [2], "
@@ -425,8 +425,8 @@ def reward_correlation(
     """
     if method not in ("pearson", "spearman"):
         raise DroidInputError(f"method: expected 'pearson' or 'spearman', got {method!r}")
-    x = _vector(learned, "learned", min_len=2)
-    y = _vector(true, "true", min_len=2)
+    x = finite_vector(learned, "learned", min_len=2)
+    y = finite_vector(true, "true", min_len=2)
     if x.shape != y.shape:
         raise DroidInputError(
             f"learned and true: expected the same shape [n], got {x.shape} and {y.shape}"

@@ -13,6 +13,7 @@ import numpy as np
 from scipy import stats
 
 from droid_rl.errors import DroidInputError
+from droid_rl.evaluation.metrics import finite_vector
 from droid_rl.stats._validation import check_alpha
 
 __all__ = ["AssumptionCheck", "homoscedasticity", "normality"]
@@ -40,22 +41,6 @@ class AssumptionCheck:
         return bool(self.p_value < self.alpha)
 
 
-def _sample(x: object, name: str, min_len: int) -> np.ndarray:
-    try:
-        arr = np.asarray(x, dtype=float)
-    except (TypeError, ValueError) as exc:
-        raise DroidInputError(
-            f"{name}: expected a numeric array of shape [n], got {type(x).__name__}"
-        ) from exc
-    if arr.ndim != 1 or arr.shape[0] < min_len:
-        raise DroidInputError(
-            f"{name}: expected shape [n] with n >= {min_len}, got shape {arr.shape}"
-        )
-    if not np.all(np.isfinite(arr)):
-        raise DroidInputError(f"{name}: expected finite values, found NaN or inf")
-    return arr
-
-
 def normality(x: np.ndarray, *, alpha: float = 0.05) -> AssumptionCheck:
     """Shapiro–Wilk test that ``x`` [n] (n >= 3) comes from a normal distribution.
 
@@ -63,7 +48,7 @@ def normality(x: np.ndarray, *, alpha: float = 0.05) -> AssumptionCheck:
         :class:`AssumptionCheck` with W and its p-value; ``rejected`` means "not normal".
     """
     alpha = check_alpha(alpha)
-    arr = _sample(x, "x", 3)
+    arr = finite_vector(x, "x", min_len=3)
     if np.ptp(arr) == 0:
         raise DroidInputError(
             "x: expected values that are not all equal (Shapiro–Wilk is undefined)"
@@ -97,7 +82,7 @@ def homoscedasticity(
             "groups: expected a sequence of 1-D samples, got an ndarray "
             "(for a [n_blocks, n_methods] table pass list(table.T))"
         )
-    samples = [_sample(g, f"groups[{i}]", 2) for i, g in enumerate(groups)]
+    samples = [finite_vector(g, f"groups[{i}]", min_len=2) for i, g in enumerate(groups)]
     if len(samples) < 2:
         raise DroidInputError(f"groups: expected at least 2 groups, got {len(samples)}")
     res = stats.levene(*samples, center=center)
