@@ -196,3 +196,23 @@ def test_action_mapping():
     for bad in (-1, 4096, 1.5, "3", None, True):
         with pytest.raises(EnvInputError):
             check_action(bad)
+
+
+def test_geotiff_loads_heights_cell_size_and_nodata(tmp_path):
+    rasterio = pytest.importorskip("rasterio")
+    from rasterio.transform import from_origin
+
+    heights = np.arange(20 * 24, dtype=np.float32).reshape(20, 24) / 10.0
+    heights[3, 4] = -9999.0  # the file's no-data marker
+    path = tmp_path / "dem.tif"
+    with rasterio.open(path, "w", driver="GTiff", height=20, width=24, count=1, dtype="float32",
+                       transform=from_origin(500000.0, 4000000.0, 0.5, 0.5), nodata=-9999.0) as dst:
+        dst.write(heights, 1)
+    terrain = load_terrain(path)
+    assert terrain.heights.shape == (20, 24)
+    assert terrain.cell_size == 0.5  # from the geotransform
+    assert np.isnan(terrain.heights[3, 4])  # no-data became unknown
+    known = ~np.isnan(terrain.heights)
+    assert known.sum() == 20 * 24 - 1
+    # rows may be flipped into the terrain's y-up frame; the set of known heights is preserved
+    np.testing.assert_allclose(np.sort(terrain.heights[known]), np.sort(heights[heights != -9999.0]), rtol=1e-6)
