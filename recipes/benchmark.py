@@ -43,6 +43,8 @@ os.environ["OMP_NUM_THREADS"] = "1"
 
 import argparse  # noqa: E402
 import json  # noqa: E402
+import random  # noqa: E402
+import re  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -64,7 +66,7 @@ from droid_rl.evaluation import mars as mars_eval  # noqa: E402
 from droid_rl.evaluation.model import LearnedModel  # noqa: E402
 from droid_rl.methods import ABLATIONS, PAPER_METHODS, build_loss  # noqa: E402
 from droid_rl.stats import apa_table, compare_methods, homoscedasticity, normality, permanova_pairwise  # noqa: E402
-from droid_rl.training import train_offline  # noqa: E402
+from droid_rl.training import make_logger, train_offline  # noqa: E402
 
 DOMAINS = ("cartpole", "mars")
 DOMAIN_LABEL = {"cartpole": "CartPole", "mars": "Mars Path Planning"}
@@ -88,6 +90,10 @@ METRIC_LABEL = {"kl": "KL Divergence", "frechet": "Fréchet Distance", "hausdorf
                 "midpoint_distance": "Distance from Waypoint", "final_distance": "Final Distance"}
 # recorded besides the tested metrics (context, not tested)
 EXTRA = {"cartpole": ("expert_true_return", "length"), "mars": ("expert_true_return",)}
+BACKENDS = ("local", "ray")
+LOGGERS = ("none", "csv", "wandb")
+# "auto", "host:port" (a head node's GCS) or "ray://host:port" (Ray Client); host: a name or an IPv4 address
+RAY_ADDRESS = re.compile(r"auto|(ray://)?[A-Za-z0-9]([A-Za-z0-9.-]*[A-Za-z0-9])?:\d{1,5}")
 
 
 # ------------------------------------------------------------------------------------------------
@@ -119,6 +125,18 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--threads", type=int, default=1,
                    help="torch intra-op threads (1: measured faster on shared cores for these networks)")
     p.add_argument("--no-progress", action="store_true", help="hide progress bars")
+    g = p.add_argument_group("execution and tracking (never change results.json)")
+    g.add_argument("--backend", choices=BACKENDS, default="local",
+                   help="local: one process, one unit after another (default); ray: every (domain, seed) "
+                        "unit as a Ray task (needs the ray extra; docs/scale_out.md)")
+    g.add_argument("--address", default=None,
+                   help="--backend ray: an existing cluster ('auto', 'host:6379' or 'ray://host:10001'); "
+                        "default: start a local Ray with --ray-cpus CPUs")
+    g.add_argument("--ray-cpus", type=int, default=None,
+                   help="--backend ray without --address: CPUs of the local Ray (default: this machine's)")
+    g.add_argument("--logger", choices=LOGGERS, default="none",
+                   help="training curves (and for wandb the metrics, report tables and figures): "
+                        "csv under OUT/logs, wandb under OUT/wandb (offline unless WANDB_MODE says otherwise)")
     a = p.parse_args(argv)
 
     def pick(value, full, quick):
@@ -149,6 +167,18 @@ def parse_args(argv=None) -> argparse.Namespace:
                           f"{a.mars_planners} planners, {a.mars_sols} sols")
     if len(set(a.seeds)) != len(a.seeds) or min(a.seeds) < 0:
         raise ConfigError(f"--seeds: expected distinct integers >= 0, got {a.seeds}")
+    if a.backend != "ray" and (a.address is not None or a.ray_cpus is not None):
+        raise ConfigError("--address/--ray-cpus: only with --backend ray")
+    if a.address is not None:
+        a.address = a.address.strip()
+        if not RAY_ADDRESS.fullmatch(a.address):
+            raise ConfigError(f"--address: expected 'auto', 'host:port' or 'ray://host:port', got {a.address!r}")
+    if a.ray_cpus is not None and a.address is not None:
+        raise ConfigError("--ray-cpus: only for a local Ray (an existing cluster has its own CPUs)")
+    if a.ray_cpus is not None and a.ray_cpus < 1:
+        raise ConfigError(f"--ray-cpus: expected an integer >= 1, got {a.ray_cpus}")
+    if a.address is not None and a.address != "auto" and not 1 <= int(a.address.rsplit(":", 1)[1]) <= 65535:
+        raise ConfigError(f"--address: port out of range in {a.address!r}")
     return a
 
 
@@ -163,12 +193,35 @@ def methods_of(domain: str, args) -> list[str]:
 # one domain and seed: data, training, the three experiments
 
 
-def train_method(name: str, net_kwargs: dict, train, *, iterations: int, batch_size: int, seed: int) -> LearnedModel:
+class CurveRecorder:
+    """A stand-in TorchRL logger that keeps the training curves in memory: a unit returns them with
+    its results (from a Ray worker too) and :func:`log_curves` replays them into the real logger.
+    Recording never touches an RNG, so results do not depend on ``--logger``."""
+
+    def __init__(self):
+        self.rows: list[tuple[str, int, float]] = []
+        self.prefix = ""
+
+    def log_scalar(self, name: str, value: float, step: int | None = None) -> None:
+        self.rows.append((f"{self.prefix}/{name}", int(step or 0), float(value)))
+
+
+def seed_unit(seed: int) -> None:
+    """Every global RNG a unit may touch, seeded from the unit's own seed: a unit's results depend on
+    its inputs only, not on which units ran before it in the same process (local backend, or a
+    reused Ray worker)."""
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+def train_method(name: str, net_kwargs: dict, train, *, iterations: int, batch_size: int, seed: int,
+                 logger=None) -> LearnedModel:
     """One method, trained exactly like every other one (networks, data, iterations, lr, batch, seed)."""
     torch.manual_seed(seed)
     loss = build_loss(name, **net_kwargs)
     buffer = make_replay_buffer(train, batch_size=min(batch_size, len(train)), seed=seed)
-    train_offline(loss, buffer, iterations=iterations, progress=False)
+    train_offline(loss, buffer, iterations=iterations, progress=False, logger=logger, desc="train")
     return LearnedModel(loss)
 
 
@@ -199,11 +252,12 @@ def run_cartpole(seed: int, args) -> dict:
     obs = train["observation"]
     net = dict(n_demonstrators=n_demo, obs_dim=4, n_actions=2, obs_loc=obs.mean(0), obs_scale=obs.std(0).clamp_min(1e-3))
     evaluate = dict(max_steps=args.cartpole_max_steps, seed=seed)
-    records, recovery, models = [], [], {}
+    records, recovery, models, curves = [], [], {}, CurveRecorder()
 
     for name in tqdm(methods_of("cartpole", args), desc=f"cartpole seed {seed}: methods", disable=args.no_progress):
+        curves.prefix = f"cartpole/seed{seed}/{name}"
         model = models[name] = train_method(name, net, train, iterations=args.cartpole_iterations,
-                                            batch_size=args.cartpole_batch_size, seed=seed)
+                                            batch_size=args.cartpole_batch_size, seed=seed, logger=curves)
         for experiment, split in ((EXP1, train), (EXP2, heldout)):
             rows = cartpole_eval.episode_metrics(model.act, model.log_probs, split, starts, **evaluate)
             records += to_records(rows, domain="cartpole", seed=seed, experiment=experiment, method=name)
@@ -215,13 +269,16 @@ def run_cartpole(seed: int, args) -> dict:
     reward_of[TRUE_REWARD] = lambda i: (lambda obs, who, feats: true_reward(obs, i))
     jobs = [(name, i) for name in reward_of for i in range(n_demo)]
     for name, i in tqdm(jobs, desc=f"cartpole seed {seed}: downstream CQL", disable=args.no_progress):
+        curves.prefix = f"cartpole/seed{seed}/{name}/demonstrator{i}"
         policy = train_cql(relabel_rewards(train, reward_of[name](i)), n_actions=2,
-                           iterations=args.cartpole_cql_iterations, batch_size=args.cartpole_batch_size, seed=seed)
+                           iterations=args.cartpole_cql_iterations, batch_size=args.cartpole_batch_size, seed=seed,
+                           logger=curves)
         rows = cartpole_eval.episode_metrics(lambda o, w: policy.act(o), lambda o, w: policy.log_probs(o),
                                              heldout, starts, demonstrators=[i], **evaluate)
         records += to_records(rows, domain="cartpole", seed=seed, experiment=EXP3, method=name)
 
-    return {"records": records, "recovery": recovery, "features": cartpole_features(train, heldout)}
+    return {"records": records, "recovery": recovery, "features": cartpole_features(train, heldout),
+            "curves": curves.rows}
 
 
 def generate_cartpole(seed: int, args) -> dict:
@@ -263,11 +320,12 @@ def run_mars(seed: int, args) -> dict:
     net = dict(n_demonstrators=args.mars_planners, obs_dim=9, n_actions=N_ACTIONS, feature_dim=F,
                obs_loc=obs.mean(0), obs_scale=obs.std(0).clamp_min(1e-3),
                feature_loc=feats.mean(0), feature_scale=feats.std(0).clamp_min(1e-3))
-    records, recovery, models, paths = [], [], {}, {}
+    records, recovery, models, paths, curves = [], [], {}, {}, CurveRecorder()
 
     for name in tqdm(methods_of("mars", args), desc=f"mars seed {seed}: methods", disable=args.no_progress):
+        curves.prefix = f"mars/seed{seed}/{name}"
         model = models[name] = train_method(name, net, train, iterations=args.mars_iterations,
-                                            batch_size=args.mars_batch_size, seed=seed)
+                                            batch_size=args.mars_batch_size, seed=seed, logger=curves)
         for experiment, split in ((EXP1, train), (EXP2, heldout)):
             rows = mars_eval.sol_metrics(model.act, model.log_probs, split, sols, seed=seed)
             records += to_records(rows, domain="mars", seed=seed, experiment=experiment, method=name)
@@ -280,8 +338,10 @@ def run_mars(seed: int, args) -> dict:
     reward_of[TRUE_REWARD] = lambda i: (lambda obs, who, f: true_reward(f, obs, i))
     jobs = [(name, i) for name in reward_of for i in range(args.mars_planners)]
     for name, i in tqdm(jobs, desc=f"mars seed {seed}: downstream CQL", disable=args.no_progress):
+        curves.prefix = f"mars/seed{seed}/{name}/planner{i}"
         policy = train_cql(relabel_rewards(train, reward_of[name](i)), n_actions=N_ACTIONS,
-                           iterations=args.mars_cql_iterations, batch_size=args.mars_cql_batch_size, seed=seed)
+                           iterations=args.mars_cql_iterations, batch_size=args.mars_cql_batch_size, seed=seed,
+                           logger=curves)
         rows = mars_eval.sol_metrics(lambda s, p, f: policy.act(s, f), lambda s, p, f: policy.log_probs(s, f),
                                      heldout, sols, seed=seed, planners=[i])
         records += to_records(rows, domain="mars", seed=seed, experiment=EXP3, method=name)
@@ -290,7 +350,153 @@ def run_mars(seed: int, args) -> dict:
     x_held, g_held = mars_eval.path_features(heldout)
     return {"records": records, "recovery": recovery,
             "features": (np.concatenate([x_train, x_held]), np.concatenate([g_train, g_held])),
-            "sol_figure": {"sols": sols, "heldout": heldout, "paths": paths}}
+            "sol_figure": {"sols": sols, "heldout": heldout, "paths": paths}, "curves": curves.rows}
+
+
+# ------------------------------------------------------------------------------------------------
+# execution: the sweep's independent units, one after another or as Ray tasks
+
+
+def units_of(args) -> list[tuple[str, int]]:
+    """The sweep's independent units, in the order their results are gathered: one per (domain,
+    seed), which holds the data, the training of every method, experiments 1-3 and reward recovery
+    (experiment 3 needs every method's learned rewards of that domain and seed)."""
+    return [(domain, seed) for domain in args.domains for seed in args.seeds]
+
+
+def run_unit(domain: str, seed: int, args) -> dict:
+    """One (domain, seed) unit; its result depends on ``(domain, seed, args)`` only."""
+    torch.set_num_threads(args.threads)
+    seed_unit(seed)
+    t = time.perf_counter()
+    out = (run_cartpole if domain == "cartpole" else run_mars)(seed, args)
+    out["seconds"] = time.perf_counter() - t
+    return out
+
+
+def run_local(units, args) -> list[dict]:
+    return [run_unit(domain, seed, args) for domain, seed in units]
+
+
+def run_ray(units, args) -> list[dict]:
+    """Every unit as a Ray task (1 CPU each) on a local Ray or the cluster at ``--address``;
+    ``ray.get`` returns the results in submission order, so the report is built exactly as locally."""
+    try:
+        import ray
+    except ImportError as err:
+        raise ConfigError("--backend ray: Ray is not installed; install the ray extra: "
+                          "pip install 'droid-rl[ray]' (or pip install 'ray>=2.9')") from err
+    import logging
+
+    started_here = not ray.is_initialized()
+    if started_here:
+        # the workers read OMP_NUM_THREADS when torch / scikit-bio load, as this process did above
+        runtime_env = {"env_vars": {"OMP_NUM_THREADS": "1", "TQDM_DISABLE": "1"}}
+        common = dict(logging_level=logging.WARNING, log_to_driver=False, runtime_env=runtime_env)
+        try:
+            if args.address is None:
+                ray.init(num_cpus=args.ray_cpus or os.cpu_count() or 1, include_dashboard=False, **common)
+            else:
+                ray.init(address=args.address, **common)
+        except Exception as err:  # ConnectionError, RuntimeError, ValueError: Ray's own wording follows
+            where = f"the Ray cluster at --address {args.address!r}" if args.address else "a local Ray"
+            raise ConfigError(f"--backend ray: could not start or join {where} "
+                              f"({type(err).__name__}: {err})") from err
+    try:
+        module = sys.modules.get(__name__)
+        if module is not None and __name__ != "__main__":
+            # the recipe is no installed module: ship its functions to the workers by value
+            ray.cloudpickle.register_pickle_by_value(module)
+        task = ray.remote(num_cpus=1, max_retries=0)(run_unit)
+        return ray.get([task.remote(domain, seed, args) for domain, seed in units])
+    finally:
+        if started_here:
+            ray.shutdown()
+
+
+# ------------------------------------------------------------------------------------------------
+# tracking: training curves (csv / wandb), and for wandb the metrics, the report tables and figures
+
+
+def make_tracker(args):
+    """The ``--logger`` (``droid_rl.training.make_logger``), made before the sweep so that a missing
+    wandb fails fast; ``None`` for ``--logger none``."""
+    if args.logger == "none":
+        return None
+    log_dir = args.out / ("wandb" if args.logger == "wandb" else "logs")
+    logger = make_logger(args.logger, log_dir=log_dir, exp_name="benchmark")
+    if args.logger == "wandb":
+        logger.log_hparams(json.loads(json.dumps(config_of(args), default=str)))
+    return logger
+
+
+def log_curves(logger, runs: dict) -> int:
+    """Replay the units' training curves into the logger (``domain/seed/method[/demonstrator]/...``)."""
+    n = 0
+    for domain_runs in runs.values():
+        for run in domain_runs:
+            for name, step, value in run["curves"]:
+                logger.log_scalar(name, value, step=step)
+                n += 1
+    return n
+
+
+def metric_means(records: list[dict]) -> list[tuple]:
+    """(domain, experiment, method, metric, mean, s.e.m., n) over every seed and demonstration."""
+    cells: dict[tuple, list[float]] = {}
+    for r in records:
+        cells.setdefault((r["domain"], r["experiment"], r["method"], r["metric"]), []).append(r["value"])
+    out = []
+    for key, values in cells.items():
+        v = np.asarray(values, dtype=float)
+        v = v[np.isfinite(v)]
+        sem = float(v.std(ddof=1) / np.sqrt(len(v))) if len(v) > 1 else 0.0
+        out.append((*key, float(v.mean()) if len(v) else float("nan"), sem, int(len(v))))
+    return out
+
+
+def comparison_rows(stats: dict) -> list[tuple]:
+    """The report's DROID-vs tables as rows: Friedman and Nemenyi per domain, kind, experiment, metric."""
+    rows = []
+    for domain, st in stats.items():
+        for kind in ("paper", "ablation"):
+            for experiment, comps in st[kind].items():
+                for metric, c in comps.items():
+                    for baseline, post in c.posthoc.items():
+                        rows.append((domain, kind, experiment, metric, baseline, float(c.friedman.statistic),
+                                     float(c.friedman.p_value), bool(c.friedman.significant),
+                                     float(post.statistic), float(post.p_value), bool(post.significant),
+                                     verdict(c, baseline)))
+    return rows
+
+
+def log_wandb_summary(logger, results: dict, stats: dict, report: str, figures: list[Path], out: Path) -> None:
+    """The final metrics (run summary + a table), the report tables (tables + the report as HTML)
+    and the figures (images) of a ``--logger wandb`` run; then the run is finished."""
+    import html
+
+    import wandb
+
+    run = logger.experiment
+    means = metric_means(results["records"])
+    for domain, experiment, method, metric, mean, _, _ in means:
+        run.summary[f"final/{domain}/{experiment}/{method}/{metric}"] = mean
+    for r in results["reward_recovery"]:
+        run.summary[f"reward_recovery/{r['domain']}/seed{r['seed']}/{r['method']}/{r['demonstrator']}"] = r["value"]
+    payload = {
+        "tables/metric_means": wandb.Table(
+            columns=["domain", "experiment", "method", "metric", "mean", "sem", "n"], data=[list(m) for m in means]),
+        "tables/comparisons": wandb.Table(
+            columns=["domain", "kind", "experiment", "metric", "versus", "friedman_chi2", "friedman_p",
+                     "friedman_significant", "nemenyi_statistic", "nemenyi_p", "nemenyi_significant", "verdict"],
+            data=[list(r) for r in comparison_rows(stats)]),
+        "report": wandb.Html(f"<pre>{html.escape(report)}</pre>"),
+        **{f"figures/{Path(f).stem}": wandb.Image(str(f)) for f in figures},
+    }
+    run.log(payload)
+    for name in ("report.md", "results.json", "tables.tex"):
+        run.save(str(out / name), base_path=str(out), policy="now")
+    run.finish()
 
 
 # ------------------------------------------------------------------------------------------------
@@ -647,7 +853,7 @@ def mode_of(args) -> str:
 
 def config_of(args) -> dict:
     """The settings that determine the results (not the output folder or the display)."""
-    skip = ("out", "no_progress")
+    skip = ("out", "no_progress", "backend", "address", "ray_cpus", "logger")
     return {k: v for k, v in vars(args).items() if k not in skip}
 
 
@@ -659,14 +865,17 @@ def main(argv=None) -> dict:
     torch.set_num_threads(args.threads)
     figures_dir = args.out / "figures"
     figures_dir.mkdir(parents=True, exist_ok=True)
+    logger = make_tracker(args)
     t0 = time.perf_counter()
-    seconds, runs = {}, {}
+    seconds, runs = {}, {d: [] for d in args.domains}
 
-    for domain in args.domains:
-        t = time.perf_counter()
-        run = run_cartpole if domain == "cartpole" else run_mars
-        runs[domain] = [run(seed, args) for seed in args.seeds]
-        seconds[domain] = time.perf_counter() - t
+    units = units_of(args)
+    outputs = (run_ray if args.backend == "ray" else run_local)(units, args)
+    for (domain, _), output in zip(units, outputs):
+        runs[domain].append(output)
+    for domain in args.domains:  # CPU seconds of the domain's units (wall time, for the local backend)
+        seconds[domain] = sum(run["seconds"] for run in runs[domain])
+    seconds[f"sweep ({args.backend})"] = time.perf_counter() - t0
 
     t = time.perf_counter()
     stats = {domain: analyse(domain, runs[domain], args) for domain in args.domains}
@@ -711,6 +920,11 @@ def main(argv=None) -> dict:
                        fmt="latex", title=f"{DOMAIN_LABEL[d]} ({kind})")
              for d, st in stats.items() for kind in ("paper", "ablation") if any(st[kind].values())]
     (args.out / "tables.tex").write_text("\n".join(latex))
+    if logger is not None:
+        n_points = log_curves(logger, runs)
+        if args.logger == "wandb":
+            log_wandb_summary(logger, results, stats, report, figures, args.out)
+        print(f"logged {n_points} training-curve points to {logger.log_dir}", file=sys.stderr)
     print(report)
     return results
 
