@@ -378,6 +378,18 @@ def run_local(units, args) -> list[dict]:
     return [run_unit(domain, seed, args) for domain, seed in units]
 
 
+def check_reachable(address: str, timeout: float = 5.0) -> None:
+    """Fail fast on a ``host:port`` where nothing listens (Ray itself retries for minutes)."""
+    import socket
+
+    host, port = address.removeprefix("ray://").rsplit(":", 1)
+    try:
+        socket.create_connection((host, int(port)), timeout=timeout).close()
+    except OSError as err:
+        raise ConfigError(f"--address {address!r}: no Ray head node answers there ({err}); start one with "
+                          "'ray start --head' (docs/scale_out.md) or check the host and port") from err
+
+
 def run_ray(units, args) -> list[dict]:
     """Every unit as a Ray task (1 CPU each) on a local Ray or the cluster at ``--address``;
     ``ray.get`` returns the results in submission order, so the report is built exactly as locally."""
@@ -389,6 +401,8 @@ def run_ray(units, args) -> list[dict]:
     import logging
 
     started_here = not ray.is_initialized()
+    if started_here and args.address not in (None, "auto"):
+        check_reachable(args.address)
     if started_here:
         # the workers read OMP_NUM_THREADS when torch / scikit-bio load, as this process did above
         runtime_env = {"env_vars": {"OMP_NUM_THREADS": "1", "TQDM_DISABLE": "1"}}
@@ -424,6 +438,8 @@ def make_tracker(args):
     if args.logger == "none":
         return None
     log_dir = args.out / ("wandb" if args.logger == "wandb" else "logs")
+    if args.logger == "wandb":
+        os.environ.setdefault("WANDB_SILENT", "true")  # no run summary of every key on the console
     logger = make_logger(args.logger, log_dir=log_dir, exp_name="benchmark")
     if args.logger == "wandb":
         logger.log_hparams(json.loads(json.dumps(config_of(args), default=str)))
