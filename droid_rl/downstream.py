@@ -26,14 +26,24 @@ from droid_rl.training import train_offline
 __all__ = ["CQLPolicy", "return_support", "train_cql"]
 
 
-def return_support(rewards: torch.Tensor, gamma: float, margin: float = 0.1) -> tuple[float, float]:
+def return_support(
+    rewards: torch.Tensor, gamma: float, horizon: int | None = None, margin: float = 0.1
+) -> tuple[float, float]:
     """A C51 support ``(v_min, v_max)`` covering every discounted return the rewards allow.
 
-    Returns lie in ``[min(r, 0), max(r, 0)] / (1 - gamma)`` (0 included for terminal cut-offs),
-    widened by ``margin`` of the range.
+    A return of at most ``horizon`` steps lies in ``[min(r, 0), max(r, 0)] * sum_{t<H} gamma^t``
+    (0 included for terminal cut-offs); without a horizon the infinite sum ``1 / (1 - gamma)``
+    is used. The range is widened by ``margin`` of itself. A tight support matters: Mars
+    episodes are 2 steps, and a 1 / (1 - gamma) support would put every return on one or two atoms.
     """
-    lo = min(float(rewards.min()), 0.0) / (1 - gamma)
-    hi = max(float(rewards.max()), 0.0) / (1 - gamma)
+    if horizon is None:
+        if gamma >= 1:
+            raise ConfigError("horizon: required when gamma = 1 (the undiscounted return is unbounded)")
+        scale = 1.0 / (1.0 - gamma)
+    else:
+        scale = float(horizon) if gamma == 1 else (1.0 - gamma**horizon) / (1.0 - gamma)
+    lo = min(float(rewards.min()), 0.0) * scale
+    hi = max(float(rewards.max()), 0.0) * scale
     pad = margin * max(hi - lo, 1e-3)
     return lo - pad, hi + pad
 
@@ -145,7 +155,9 @@ def train_cql(
         data.set(("next", "action_features"), (demos.get(("next", "action_features")) - feature_loc) / feature_scale)
 
     torch.manual_seed(seed)
-    v_min, v_max = return_support(demos.get(("next", "reward")), gamma)
+    # the longest remaining episode bounds every return (Mars: 2 steps; CartPole: up to 500)
+    horizon = int(demos.get("step").max()) + 1
+    v_min, v_max = return_support(demos.get(("next", "reward")), gamma, horizon)
     actor = make_cql_actor(obs.shape[-1], n_actions, feature_dim=feature_dim, n_atoms=n_atoms,
                            v_min=v_min, v_max=v_max, dueling=dueling, hidden=hidden)
     loss = DistributionalCQLLoss(actor, gamma=gamma, cql_weight=cql_weight, double=double)

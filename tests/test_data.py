@@ -625,3 +625,11 @@ def test_load_detects_a_changed_byte(tmp_path):
     f.write_bytes(bytes(data))
     with pytest.raises(DemonstrationError, match=r"damaged: files \['observation.memmap'\]"):
         load_demonstrations(tmp_path / "d")
+
+
+def test_episode_that_never_ends_is_refused():
+    raw = raw_demos((2, 2), steps=3)
+    last = np.flatnonzero(raw["episode"] == 1)[-1]
+    raw["next/done"][last] = raw["next/terminated"][last] = False  # episode 1 is never done
+    with pytest.raises(DemonstrationError, match=r"^next/done: episode 1 never ends"):
+        make_demonstrations(raw, n_actions=3)

@@ -11,7 +11,7 @@ from torchrl.objectives import SoftUpdate
 from conftest import raw_demos
 from droid_rl.data import RewardRelabel, learned_reward_fn, make_demonstrations, make_replay_buffer, relabel_rewards
 from droid_rl.downstream import CQLPolicy, return_support, train_cql
-from droid_rl.errors import DemonstrationError, DroidInputError
+from droid_rl.errors import ConfigError, DemonstrationError, DroidInputError
 from droid_rl.evaluation.model import LearnedModel
 from droid_rl.methods import build_loss
 from droid_rl.modules import make_cql_actor
@@ -81,6 +81,13 @@ def test_return_support_covers_every_discounted_return():
     assert lo <= -1.0 / 0.1 and hi >= 2.0 / 0.1
     lo, hi = return_support(torch.tensor([0.2, 0.3]), gamma=0.99)
     assert lo <= 0.0 <= 0.3 / 0.01 <= hi  # 0 (terminal cut-off) is always inside
+    # a known horizon gives a tight support: 2-step returns of rewards in [-5, 1]
+    lo, hi = return_support(torch.tensor([-5.0, 1.0]), gamma=0.99, horizon=2)
+    assert -5 * 1.99 - 2 < lo <= -5 * 1.99 and 1.99 <= hi < 1.99 + 2
+    lo, hi = return_support(torch.tensor([1.0]), gamma=1.0, horizon=3)
+    assert lo <= 0 and 3.0 <= hi < 4.0
+    with pytest.raises(ConfigError, match="horizon"):
+        return_support(torch.tensor([1.0]), gamma=1.0)
 
 
 def test_train_cql_needs_rewards():

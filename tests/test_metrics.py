@@ -134,8 +134,13 @@ def test_kl_of_separated_distributions_is_large() -> None:
     rng = np.random.default_rng(2)
     p = rng.standard_normal((300, 2))
     q = rng.standard_normal((300, 2)) + np.array([10.0, 0.0])
-    # True KL between N(0, I) and N((10, 0), I) is |Δμ|² / 2 = 50 nats.
-    assert kde_kl_divergence(p, q) > 20.0
+    # True KL between N(0, I) and N((10, 0), I) is |Δμ|² / 2 = 50 nats. The shared-kernel estimate
+    # is the KL of the two kernel-smoothed densities in pooled units (kernel width ~ pooled spread
+    # / 3), so for far-apart sets it saturates below the truth; it must still stand far above the
+    # estimate for two draws of one distribution.
+    same = kde_kl_divergence(p, rng.standard_normal((300, 2)))
+    separated = kde_kl_divergence(p, q)
+    assert separated > 10.0 and separated > 20 * abs(same)
 
 
 def test_kl_matches_gaussian_closed_form() -> None:
@@ -167,9 +172,9 @@ def test_kl_degenerate_inputs_stay_finite_and_deterministic() -> None:
     for p_states, q_states in [(few, q), (q, few), (flat, wide)]:
         value = kde_kl_divergence(p_states, q_states)
         assert math.isfinite(value)
-        assert value == kde_kl_divergence(p_states, q_states)  # seeded jitter: reproducible
-    # A point mass in a direction where Q spreads has infinite true KL: the estimate is large.
-    assert kde_kl_divergence(flat, wide) > 2.0
+        assert value == kde_kl_divergence(p_states, q_states)  # deterministic
+    # A point mass in a direction where Q spreads has infinite true KL: the estimate is clearly > 0.
+    assert kde_kl_divergence(flat, wide) > 0.5
     # Two copies of the same single state: the same distribution, KL 0.
     point = np.array([[1.0, 2.0], [1.0, 2.0]])
     assert kde_kl_divergence(point, point) == 0.0
@@ -180,8 +185,21 @@ def test_kl_rejects_bad_input() -> None:
         kde_kl_divergence(np.zeros((1, 2)), np.zeros((5, 2)))
     with pytest.raises(DroidInputError, match="finite"):
         kde_kl_divergence(np.array([[0.0], [np.nan]]), np.zeros((5, 1)))
-    with pytest.raises(DroidInputError, match="jitter"):
-        kde_kl_divergence(np.zeros((5, 1)), np.zeros((5, 1)), jitter=0.0)
+    with pytest.raises(DroidInputError, match="bw_method"):
+        kde_kl_divergence(np.zeros((5, 1)), np.zeros((5, 1)), bw_method=0.0)
+
+
+def test_kl_of_a_displaced_tight_rollout_is_moderate_not_thousands_of_nats() -> None:
+    # The expert wanders around x = -1; a steady rollout stays near x = 0 with a tiny spread. With a
+    # per-set bandwidth the estimate explodes like (distance / rollout spread)^2; with one shared
+    # kernel it stays on the scale of the separation in pooled standard deviations.
+    rng = np.random.default_rng(0)
+    expert = np.column_stack([-1 + 0.1 * rng.standard_normal(300), 0.05 * rng.standard_normal(300)])
+    rollout = np.column_stack([0.003 * rng.standard_normal(300), 0.05 * rng.standard_normal(300)])
+    value = kde_kl_divergence(expert, rollout)
+    assert 1.0 < value < 100.0
+    near = np.column_stack([-0.9 + 0.1 * rng.standard_normal(300), 0.05 * rng.standard_normal(300)])
+    assert kde_kl_divergence(expert, near) < value  # and it still orders by distance
 
 
 # ------------------------------------------------------------------------------ log-likelihood

@@ -394,3 +394,9 @@ def test_feature_networks_read_the_features_key():
     r = reward_module(RewardHead(PerActionNet(1, 3, 5, 2, feature_dim=2)), out_prefix="r")
     assert r.in_keys == ["observation", "demonstrator", "action_features"]
     assert r.out_keys == ["r_mean", "r_log_std"]
+
+
+def test_ensemble_accepts_an_empty_batch():
+    mlp = EnsembleMLP(4, 3, 2, hidden=(5,))
+    out = mlp(torch.zeros(0, 1, 3), torch.zeros(0, dtype=torch.long))
+    assert out.shape == (0, 1, 2)

@@ -222,6 +222,13 @@ def _check_episodes(episode: torch.Tensor, step: torch.Tensor, demo: torch.Tenso
         raise DemonstrationError(
             f"step: episode {int(ep_s[i])} starts at step {int(st_s[i])}; expected steps 0, 1, 2, ..."
         )
+    ends = np.concatenate([~same, [True]])
+    if not dn_s[ends].all():
+        i = int(np.flatnonzero(ends & ~dn_s)[0])
+        raise DemonstrationError(
+            f"next/done: episode {int(ep_s[i])} never ends (its last transition, step {int(st_s[i])}, "
+            "is not done); expected done at every episode's last transition"
+        )
     if dn_s[:-1][same].any():
         i = int(np.flatnonzero(same & dn_s[:-1])[0])
         raise DemonstrationError(

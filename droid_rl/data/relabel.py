@@ -73,6 +73,7 @@ class RewardRelabel(Transform):
     """
 
     def __init__(self, reward_fn: RewardFn) -> None:
+        # action_features is read too when present (Mars)
         super().__init__(in_keys=["observation", "action", "demonstrator"], out_keys=[("next", "reward")])
         self.reward_fn = reward_fn
 

@@ -177,25 +177,11 @@ def _whiten_pooled(p: np.ndarray, q: np.ndarray, rel_tol: float) -> tuple[np.nda
     return (p - centre) @ basis, (q - centre) @ basis
 
 
-def _kde(x: np.ndarray, bw_method: str | float, jitter: float, seed: int) -> stats.gaussian_kde:
-    """A ``gaussian_kde`` of whitened samples x [n, r], regularised when x is degenerate.
-
-    Degenerate means fewer points than needed for a full-rank covariance (n <= r) or a direction
-    in which x spreads less than ``jitter`` (pooled units). Then the points are replicated up to
-    r + 2 of them and perturbed by N(0, jitter²) noise from a fresh generator seeded with ``seed``
-    (so the estimate is deterministic, and identical inputs receive identical noise).
-    """
-    n, r = x.shape
-    degenerate = n <= r
-    if not degenerate:
-        min_var = float(linalg.eigvalsh(np.atleast_2d(np.cov(x, rowvar=False))).min())
-        degenerate = min_var < jitter**2
-    if degenerate:
-        rng = np.random.default_rng(seed)
-        reps = max(1, math.ceil((r + 2) / n))
-        x = np.repeat(x, reps, axis=0)
-        x = x + jitter * rng.standard_normal(x.shape)
-    return stats.gaussian_kde(x.T, bw_method=bw_method)
+def _log_kde(x: np.ndarray, samples: np.ndarray, h: float) -> np.ndarray:
+    """``log`` of an isotropic Gaussian KDE of ``samples`` [n, r] at ``x`` [k, r], up to the
+    normalising constant ``-(r/2) log(2 pi h^2)`` (which cancels in a ratio with the same h)."""
+    d2 = cdist(x, samples, "sqeuclidean")
+    return special.logsumexp(-d2 / (2 * h * h), axis=1) - math.log(len(samples))
 
 
 def kde_kl_divergence(
@@ -203,32 +189,27 @@ def kde_kl_divergence(
     q_states: np.ndarray,
     *,
     bw_method: str | float = "scott",
-    jitter: float = 1e-3,
-    seed: int = 0,
 ) -> float:
     """KL(P || Q) between the state distributions of two trajectories, by Gaussian KDE.
 
-    Each sample set is smoothed with :class:`scipy.stats.gaussian_kde` and the divergence is the
-    Monte Carlo (resubstitution) estimate over P's own samples::
+    Both sample sets are smoothed with the *same* isotropic Gaussian kernel in the pooled, whitened
+    coordinates, and the divergence is the resubstitution estimate over P's samples::
 
         KL(P || Q) ≈ mean_i [ log p̂(x_i) − log q̂(x_i) ],   x_i = p_states[i].
 
-    Degenerate data — a state dimension that is constant (CartPole trajectories that never move
-    in some coordinate), fewer points than dimensions — makes a KDE's covariance singular, and
-    ``gaussian_kde`` would fail. The choices made here, all deterministic:
+    Why one shared kernel: with a bandwidth per set (``gaussian_kde``'s default), a rollout that is
+    tight and displaced from the expert gives a Gaussian-tail ``log q̂`` that grows with the
+    squared distance over *its own* spread — thousands of nats that mostly measure how steady the
+    rollout is. A shared kernel compares the two sets at one resolution.
 
-    1. Both sets are expressed in the principal directions of the *pooled* samples, whitened to
-       unit pooled variance; directions with zero pooled variance (relative tolerance 1e-12) are
-       dropped. Both sets are the same constant there, so they contribute exactly 0 to the KL,
-       and the KDE's affine equivariance means the kept coordinates give the same KL as the
-       originals (whitening only improves conditioning). If nothing is left, both trajectories are
-       the same single state and the result is 0.0.
-    2. A set that is still degenerate (n <= r kept dimensions, or spread below ``jitter`` pooled
-       standard deviations in some direction) is replicated to at least r + 2 points and perturbed
-       with N(0, jitter²) noise drawn from ``numpy.random.default_rng(seed)``. The densities are
-       still evaluated at P's original samples. When P really is a point mass in a direction
-       where Q varies, the true KL is infinite; the result is then finite but large, and its size
-       grows like log(1 / jitter).
+    1. Both sets are expressed in the principal directions of the pooled samples, whitened to unit
+       pooled variance; directions with zero pooled variance (relative tolerance 1e-12) are
+       dropped (both sets are the same constant there, contributing exactly 0). If nothing is
+       left, both trajectories are the same single state and the result is 0.0.
+    2. The kernel's standard deviation is Scott's rule for the pooled set,
+       ``h = (n + m) ** (-1 / (r + 4))`` in those unit-variance coordinates (``bw_method="scott"``),
+       or the given positive factor. Degenerate sets (few points, a constant direction in one
+       set only) need no special handling: no per-set covariance is estimated.
 
     The estimate is not clipped: for two samples of nearly the same distribution it can be
     slightly negative, which keeps the ordering information the Friedman test ranks on.
@@ -236,9 +217,7 @@ def kde_kl_divergence(
     Args:
         p_states: states visited by trajectory P, shape [n, d] (or [n]); n >= 2.
         q_states: states visited by trajectory Q, shape [m, d] (or [m]); m >= 2, same d.
-        bw_method: bandwidth rule passed to ``gaussian_kde`` ("scott", "silverman" or a factor).
-        jitter: noise scale, in pooled standard deviations, used only for degenerate sets (> 0).
-        seed: seed of that noise.
+        bw_method: ``"scott"`` or a positive kernel standard deviation in pooled standard deviations.
 
     Returns:
         The KL divergence estimate in nats (finite); exactly 0.0 when the two sets are identical.
@@ -246,26 +225,20 @@ def kde_kl_divergence(
     p = _points(p_states, "p_states", min_points=2)
     q = _points(q_states, "q_states", min_points=2)
     _same_dim(p, q, "p_states", "q_states")
-    if not (isinstance(jitter, (int, float)) and jitter > 0 and math.isfinite(jitter)):
-        raise DroidInputError(f"jitter: expected a finite float > 0, got {jitter!r}")
-    valid_rule = isinstance(bw_method, str) and bw_method in ("scott", "silverman")
     valid_factor = (
         isinstance(bw_method, (int, float))
         and not isinstance(bw_method, bool)
         and math.isfinite(bw_method)
         and bw_method > 0
     )
-    if not (valid_rule or valid_factor):
-        raise DroidInputError(
-            f"bw_method: expected 'scott', 'silverman' or a positive float factor, got {bw_method!r}"
-        )
+    if not (bw_method == "scott" or valid_factor):
+        raise DroidInputError(f"bw_method: expected 'scott' or a positive float, got {bw_method!r}")
     pw, qw = _whiten_pooled(p, q, rel_tol=1e-12)
-    if pw.shape[1] == 0:
+    r = pw.shape[1]
+    if r == 0:
         return 0.0
-    kde_p = _kde(pw, bw_method, jitter, seed)
-    kde_q = _kde(qw, bw_method, jitter, seed)
-    log_ratio = kde_p.logpdf(pw.T) - kde_q.logpdf(pw.T)
-    return float(np.mean(log_ratio))
+    h = (len(pw) + len(qw)) ** (-1.0 / (r + 4)) if bw_method == "scott" else float(bw_method)
+    return float(np.mean(_log_kde(pw, pw, h) - _log_kde(pw, qw, h)))
 
 
 def average_log_likelihood(

@@ -141,7 +141,7 @@ class EnsembleMLP(nn.Module):
 
     def forward(self, x: torch.Tensor, member: torch.Tensor | None = None) -> torch.Tensor:
         """``x``: ``[B, M, in]``, ``member``: ``[B]`` int64 or ``None`` -> ``[B, M, out]``."""
-        if member is None or self.n_members == 1 or x.shape[1] >= GATHER_MIN_ROWS:
+        if member is None or self.n_members == 1 or x.shape[1] >= GATHER_MIN_ROWS or x.shape[0] == 0:
             return self._layers(x, member, grouped=False)
         n, rows = x.shape[0], x.shape[1]
         counts = torch.bincount(member, minlength=self.n_members)

@@ -37,8 +37,9 @@ __all__ = [
     "value_module",
 ]
 
-# log sigma is squashed to (-5, 5): sigma^-2 <= e^10 keeps the Bellman likelihood and the KL finite
-# in float32, while log sigma = 0 (the N(0, 1) prior, Enhancement 1) sits in the linear middle.
+# log sigma is squashed to (-5, 5) (a distilled total, 0.5 log(sigma_t^2 + sigma_s^2), to at most
+# 5 + 0.5 log 2): sigma^-2 <= e^10 keeps the Bellman likelihood and the KL finite in float32, while
+# log sigma = 0 (the N(0, 1) prior, Enhancement 1) sits in the linear middle.
 LOG_STD_BOUND = 5.0
 
 

@@ -290,6 +290,7 @@ class DistributionalCQLLoss(LossModule):
         keys = {
             unravel_key(self.tensor_keys.action),
             unravel_key(("next", self.tensor_keys.reward)),
+            # done is required as in TorchRL's DiscreteCQLLoss, though only terminated stops bootstrapping
             unravel_key(("next", self.tensor_keys.done)),
             unravel_key(("next", self.tensor_keys.terminated)),
             *[unravel_key(k) for k in self.value_network.in_keys],
