@@ -215,6 +215,39 @@ def seed_unit(seed: int) -> None:
     torch.manual_seed(seed)
 
 
+def single_threaded_blas() -> None:
+    """numpy's and scipy's BLAS on one thread in this process, whatever ``OMP_NUM_THREADS`` was when
+    they loaded: a multi-threaded BLAS sums in another order and changes the last digit of, e.g., the
+    reward correlations, so a unit run inside another program (a test, a notebook) that loaded numpy
+    first would not match a Ray worker. threadpoolctl where installed; otherwise OpenBLAS's own
+    setter, found among the loaded libraries (Linux); elsewhere the environment variable is all."""
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:
+        pass
+    else:
+        threadpool_limits(1)
+        return
+    import ctypes
+
+    try:
+        maps = Path("/proc/self/maps").read_text().splitlines()
+    except OSError:
+        return
+    libs = {line.split()[-1] for line in maps if "openblas" in line.rsplit("/", 1)[-1].lower()}
+    for path in sorted(libs):
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for symbol in ("openblas_set_num_threads", "scipy_openblas_set_num_threads",
+                       "scipy_openblas_set_num_threads64_", "openblas_set_num_threads64_"):
+            setter = getattr(lib, symbol, None)
+            if setter is not None:
+                setter(1)
+                break
+
+
 def train_method(name: str, net_kwargs: dict, train, *, iterations: int, batch_size: int, seed: int,
                  logger=None) -> LearnedModel:
     """One method, trained exactly like every other one (networks, data, iterations, lr, batch, seed)."""
@@ -367,6 +400,7 @@ def units_of(args) -> list[tuple[str, int]]:
 def run_unit(domain: str, seed: int, args) -> dict:
     """One (domain, seed) unit; its result depends on ``(domain, seed, args)`` only."""
     torch.set_num_threads(args.threads)
+    single_threaded_blas()
     seed_unit(seed)
     t = time.perf_counter()
     out = (run_cartpole if domain == "cartpole" else run_mars)(seed, args)
