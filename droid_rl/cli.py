@@ -131,7 +131,6 @@ def _cmd_recommend(args) -> int:
     out = args.out
     out.mkdir(parents=True, exist_ok=True)
     t = time.perf_counter()
-    expert = None
     if args.sol is not None:
         sols = _sols(args)
         sol = sols.sol(args.sol)
@@ -200,7 +199,7 @@ def _cmd_check(args) -> int:
     from droid_rl.explain import ground_truth_check
     from droid_rl.explain.quick import train_mars_model
     from droid_rl.methods import load_method, save_method
-    from envs.mars import TerrainParams, generate_sols
+    from envs.mars import TerrainParams
 
     log = (lambda *a: None) if args.quiet else (lambda *a: print(*a, flush=True))
     out = args.out

@@ -18,7 +18,7 @@ from torch import nn
 
 from droid_rl.errors import ConfigError
 from droid_rl.methods import METHODS, MethodConfig, build_loss
-from droid_rl.modules import LOG_STD_BOUND, PerActionNet, QHead, RewardHead, reward_module, value_module
+from droid_rl.modules import PerActionNet, QHead, RewardHead, reward_module, value_module
 from droid_rl.objectives import AVRILLoss, DROIDLoss
 
 # --------------------------------------------------------------------------------------------------
@@ -421,7 +421,6 @@ def test_droid_with_zero_strategy_matches_avril(kl_all, e2, reduction):
     droid = DROIDLoss(reward_module(RewardHead(ZeroStrategy(4, 2), task_r)),
                       value_module(QHead(ZeroStrategy(4, 1), task_q)),
                       alpha=0.5, beta=0.5, kl_all_actions=kl_all, enhancement_2=e2, reduction=reduction)
-    keys = ["observation", "demonstrator"]
     avril = AVRILLoss(reward_module(RewardHead(task_r)), value_module(QHead(task_q)),
                       kl_all_actions=kl_all, enhancement_2=e2, reduction=reduction)
     b = 6

@@ -17,7 +17,6 @@ from envs.mars import (
     default_planners,
     demonstrate,
     generate_terrain,
-    make_state,
     occlude,
     soft_q0,
     true_reward,
@@ -126,7 +125,7 @@ def test_planners_differ_more_between_than_within(sols):
     cols = [I[n] for n in FEATURE_NAMES if n.startswith("seg1") or n == "turn_deg"]
     f_stats, expect = [], {}
     for j, (t, grid, s, g) in enumerate(sols):
-        groups, means = [], []
+        groups = []
         for k in range(len(PLANNERS)):
             sq = soft_q0(t, s, g, k, grid=grid, top_k=8, cache=cache)
             p = softmax(sq.q0)

@@ -11,7 +11,6 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import raw_demos
 from droid_rl.data import make_demonstrations, make_replay_buffer
 from droid_rl.errors import CheckpointError, ConfigError
 from droid_rl.methods import METHODS, build_loss, get_method, load_method, save_method
