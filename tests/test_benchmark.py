@@ -19,7 +19,7 @@ TINY = ["--seeds", "0", "--no-progress",
         "--cartpole-train", "8", "--cartpole-heldout", "8", "--cartpole-max-steps", "30",
         "--cartpole-iterations", "3", "--cartpole-cql-iterations", "2",
         "--mars-sols", "10", "--mars-planners", "2", "--mars-iterations", "3", "--mars-batch-size", "4",
-        "--mars-cql-iterations", "2", "--mars-cql-batch-size", "4", "--permutations", "49"]
+        "--mars-cql-iterations", "2", "--mars-cql-batch-size", "4", "--permutations", "149"]
 
 
 def load_benchmark():

@@ -393,3 +393,13 @@ def test_permanova_rejects_bad_input(planner_features) -> None:
         permanova_pairwise(bad, groups)
     with pytest.raises(DroidInputError, match="permutations"):
         permanova_pairwise(features, groups, permutations=0)
+
+
+def test_permanova_refuses_too_few_permutations_for_holm() -> None:
+    # 8 groups = 28 pairs: with 499 permutations the smallest Holm-adjusted p is 28/500 = 0.056,
+    # so no pair could be significant at 0.05 — a silent loss of power, refused instead.
+    rng = np.random.default_rng(0)
+    x = rng.standard_normal((80, 3))
+    groups = np.repeat(np.arange(8), 10)
+    with pytest.raises(DroidInputError, match="permutations: with 28 pairs"):
+        permanova_pairwise(x, groups, permutations=499)

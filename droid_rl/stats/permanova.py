@@ -126,6 +126,15 @@ def permanova_pairwise(
         raise DroidInputError("features: every sample is identical; PERMANOVA is undefined")
 
     pairs = list(combinations(range(len(labels)), 2))
+    # A permutation p-value is at least 1 / (permutations + 1), and Holm multiplies the smallest by
+    # the number of pairs: below this many permutations no pair could ever come out significant.
+    floor = len(pairs) / (permutations + 1)
+    if floor >= alpha:
+        raise DroidInputError(
+            f"permutations: with {len(pairs)} pairs the Holm-adjusted p-values cannot fall below "
+            f"{len(pairs)}/(permutations + 1) = {floor:.3g} >= alpha = {alpha}; use at least "
+            f"{int(np.ceil(len(pairs) / alpha))} permutations"
+        )
     children = np.random.SeedSequence(seed).spawn(len(pairs))
     raw = np.empty(len(pairs))
     fstat = np.empty(len(pairs))
