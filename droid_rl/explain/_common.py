@@ -180,3 +180,17 @@ def q_part(model: LearnedModel, planner: PlannerSpec, observation: torch.Tensor,
 def tensor(x) -> torch.Tensor:
     """float32 tensor view of an array."""
     return torch.as_tensor(np.asarray(x, dtype=np.float32))
+
+
+def save_figure(fig, path_png, dpi: int = 90):
+    """Write a matplotlib figure to a PNG, always closing it; returns the path."""
+    from pathlib import Path
+
+    import matplotlib.pyplot as plt
+
+    path_png = Path(path_png)
+    try:
+        fig.savefig(path_png, dpi=dpi)
+    finally:
+        plt.close(fig)
+    return path_png

@@ -23,6 +23,7 @@ from droid_rl.explain._common import (
     check_planner,
     make_query,
     q_part,
+    save_figure,
     tensor,
 )
 from envs.mars import FEATURE_NAMES, Terrain, WaypointGrid, paths_figure
@@ -167,12 +168,4 @@ def top_k_figure(terrain: Terrain, grid: WaypointGrid, top: TopK, *,
 def render_top_k(terrain: Terrain, grid: WaypointGrid, top: TopK, path_png: str | Path,
                  **kwargs) -> Path:
     """Write :func:`top_k_figure` to a PNG and return its path."""
-    import matplotlib.pyplot as plt
-
-    fig = top_k_figure(terrain, grid, top, **kwargs)
-    path_png = Path(path_png)
-    try:
-        fig.savefig(path_png, dpi=90)
-    finally:
-        plt.close(fig)
-    return path_png
+    return save_figure(top_k_figure(terrain, grid, top, **kwargs), path_png)

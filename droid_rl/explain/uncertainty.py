@@ -33,6 +33,7 @@ from droid_rl.explain._common import (
     make_query,
     resolve_part,
     reward_part,
+    save_figure,
     tensor,
 )
 from envs.mars import Terrain, WaypointGrid
@@ -140,13 +141,5 @@ def uncertainty_figure(terrain: Terrain, umap: UncertaintyMap, *,
 def render_uncertainty(terrain: Terrain, umap: UncertaintyMap, path_png: str | Path,
                        **kwargs) -> Path:
     """Write :func:`uncertainty_figure` to a PNG and return its path."""
-    import matplotlib.pyplot as plt
-
-    fig = uncertainty_figure(terrain, umap, **kwargs)
-    path_png = Path(path_png)
-    try:
-        fig.savefig(path_png, dpi=90)
-    finally:
-        plt.close(fig)
-    return path_png
+    return save_figure(uncertainty_figure(terrain, umap, **kwargs), path_png)
 
