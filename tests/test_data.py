@@ -14,7 +14,6 @@ import torch
 from conftest import raw_demos
 from droid_rl.data import (
     BalancedSampler,
-    demonstrator_count,
     load_demonstrations,
     make_demonstrations,
     make_replay_buffer,
@@ -58,7 +57,7 @@ def test_valid_arrays_become_schema_tensordict():
     np.testing.assert_array_equal(td["observation"].numpy(), raw["observation"])
     np.testing.assert_array_equal(td["next", "action"].numpy(), raw["next/action"])
     np.testing.assert_array_equal(td["next", "terminated"].numpy()[:, 0], raw["next/terminated"])
-    assert demonstrator_count(td) == 2
+    assert set(td["demonstrator"].tolist()) == {0, 1}
 
 
 def test_valid_inputs_in_other_forms_give_the_same_tensordict():

@@ -1,7 +1,7 @@
 """Offline heterogeneous demonstrations: validation, splitting, replay buffers, storage, relabelling."""
 
 from droid_rl.data.buffer import BalancedSampler, make_replay_buffer
-from droid_rl.data.demonstrations import demonstrator_count, make_demonstrations
+from droid_rl.data.demonstrations import make_demonstrations
 from droid_rl.data.io import load_demonstrations, save_demonstrations
 from droid_rl.data.relabel import RewardRelabel, learned_reward_fn, relabel_rewards
 from droid_rl.data.split import split_by_episode
@@ -11,7 +11,6 @@ __all__ = [
     "RewardRelabel",
     "learned_reward_fn",
     "relabel_rewards",
-    "demonstrator_count",
     "load_demonstrations",
     "make_demonstrations",
     "make_replay_buffer",

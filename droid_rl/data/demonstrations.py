@@ -17,7 +17,7 @@ from tensordict import TensorDict, TensorDictBase
 
 from droid_rl.errors import DemonstrationError
 
-__all__ = ["REQUIRED_KEYS", "OPTIONAL_KEYS", "make_demonstrations", "demonstrator_count"]
+__all__ = ["REQUIRED_KEYS", "OPTIONAL_KEYS", "make_demonstrations"]
 
 # key -> (kind, trailing shape description). kind: "float" | "int" | "bool".
 REQUIRED_KEYS: dict[tuple[str, ...], str] = {
@@ -250,7 +250,3 @@ def _check_episodes(episode: torch.Tensor, step: torch.Tensor, demo: torch.Tenso
             f"{int(dm_s[i + 1])}; expected one demonstrator per episode"
         )
 
-
-def demonstrator_count(demos: TensorDictBase) -> int:
-    """Number of demonstrators ``N`` of a validated set (``max(id) + 1``)."""
-    return int(demos.get("demonstrator").max()) + 1
