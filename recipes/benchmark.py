@@ -43,6 +43,7 @@ os.environ["OMP_NUM_THREADS"] = "1"
 
 import argparse  # noqa: E402
 import json  # noqa: E402
+import math  # noqa: E402
 import random  # noqa: E402
 import re  # noqa: E402
 import sys  # noqa: E402
@@ -121,6 +122,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     g.add_argument("--mars-batch-size", type=int, default=None, help="transitions per step (16 / 8)")
     g.add_argument("--mars-cql-iterations", type=int, default=None, help="downstream CQL iterations (1000 / 10)")
     g.add_argument("--mars-cql-batch-size", type=int, default=None, help="downstream CQL batch (16 / 8)")
+    p.add_argument("--lr", type=float, default=1e-4,
+                   help="Adam learning rate of every method, baselines and DROID alike (Table 1: 1e-4)")
+    p.add_argument("--cql-lr", type=float, default=1e-4, help="Adam learning rate of the downstream CQL (1e-4)")
     p.add_argument("--permutations", type=int, default=None, help="PERMANOVA permutations (999 / 199)")
     p.add_argument("--threads", type=int, default=1,
                    help="torch intra-op threads (1: measured faster on shared cores for these networks)")
@@ -158,6 +162,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     for name in positive:
         if getattr(a, name) < 1:
             raise ConfigError(f"--{name.replace('_', '-')}: expected an integer >= 1, got {getattr(a, name)}")
+    for name in ("lr", "cql_lr"):
+        if not math.isfinite(getattr(a, name)) or getattr(a, name) <= 0:
+            raise ConfigError(f"--{name.replace('_', '-')}: expected a finite number > 0, got {getattr(a, name)}")
     if a.cartpole_max_steps < 2:
         raise ConfigError("--cartpole-max-steps: expected >= 2")
     if min(a.cartpole_train, a.cartpole_heldout) < 8:
@@ -249,12 +256,12 @@ def single_threaded_blas() -> None:
 
 
 def train_method(name: str, net_kwargs: dict, train, *, iterations: int, batch_size: int, seed: int,
-                 logger=None) -> LearnedModel:
+                 lr: float = 1e-4, logger=None) -> LearnedModel:
     """One method, trained exactly like every other one (networks, data, iterations, lr, batch, seed)."""
     torch.manual_seed(seed)
     loss = build_loss(name, **net_kwargs)
     buffer = make_replay_buffer(train, batch_size=min(batch_size, len(train)), seed=seed)
-    train_offline(loss, buffer, iterations=iterations, progress=False, logger=logger, desc="train")
+    train_offline(loss, buffer, iterations=iterations, lr=lr, progress=False, logger=logger, desc="train")
     return LearnedModel(loss)
 
 
@@ -290,7 +297,8 @@ def run_cartpole(seed: int, args) -> dict:
     for name in tqdm(methods_of("cartpole", args), desc=f"cartpole seed {seed}: methods", disable=args.no_progress):
         curves.prefix = f"cartpole/seed{seed}/{name}"
         model = models[name] = train_method(name, net, train, iterations=args.cartpole_iterations,
-                                            batch_size=args.cartpole_batch_size, seed=seed, logger=curves)
+                                            batch_size=args.cartpole_batch_size, seed=seed, lr=args.lr,
+                                            logger=curves)
         for experiment, split in ((EXP1, train), (EXP2, heldout)):
             rows = cartpole_eval.episode_metrics(model.act, model.log_probs, split, starts, **evaluate)
             records += to_records(rows, domain="cartpole", seed=seed, experiment=experiment, method=name)
@@ -305,7 +313,7 @@ def run_cartpole(seed: int, args) -> dict:
         curves.prefix = f"cartpole/seed{seed}/{name}/demonstrator{i}"
         policy = train_cql(relabel_rewards(train, reward_of[name](i)), n_actions=2,
                            iterations=args.cartpole_cql_iterations, batch_size=args.cartpole_batch_size, seed=seed,
-                           logger=curves)
+                           lr=args.cql_lr, logger=curves)
         rows = cartpole_eval.episode_metrics(lambda o, w: policy.act(o), lambda o, w: policy.log_probs(o),
                                              heldout, starts, demonstrators=[i], **evaluate)
         records += to_records(rows, domain="cartpole", seed=seed, experiment=EXP3, method=name)
@@ -358,7 +366,7 @@ def run_mars(seed: int, args) -> dict:
     for name in tqdm(methods_of("mars", args), desc=f"mars seed {seed}: methods", disable=args.no_progress):
         curves.prefix = f"mars/seed{seed}/{name}"
         model = models[name] = train_method(name, net, train, iterations=args.mars_iterations,
-                                            batch_size=args.mars_batch_size, seed=seed, logger=curves)
+                                            batch_size=args.mars_batch_size, seed=seed, lr=args.lr, logger=curves)
         for experiment, split in ((EXP1, train), (EXP2, heldout)):
             rows = mars_eval.sol_metrics(model.act, model.log_probs, split, sols, seed=seed)
             records += to_records(rows, domain="mars", seed=seed, experiment=experiment, method=name)
@@ -374,7 +382,7 @@ def run_mars(seed: int, args) -> dict:
         curves.prefix = f"mars/seed{seed}/{name}/planner{i}"
         policy = train_cql(relabel_rewards(train, reward_of[name](i)), n_actions=N_ACTIONS,
                            iterations=args.mars_cql_iterations, batch_size=args.mars_cql_batch_size, seed=seed,
-                           logger=curves)
+                           lr=args.cql_lr, logger=curves)
         rows = mars_eval.sol_metrics(lambda s, p, f: policy.act(s, f), lambda s, p, f: policy.log_probs(s, f),
                                      heldout, sols, seed=seed, planners=[i])
         records += to_records(rows, domain="mars", seed=seed, experiment=EXP3, method=name)

@@ -111,7 +111,27 @@ def test_same_seed_gives_identical_results(benchmark, tiny_run, tmp_path):
 
 
 @pytest.mark.parametrize("argv", [["--mars-sols", "3"], ["--cartpole-iterations", "0"], ["--seeds", "1", "1"],
-                                  ["--cartpole-train", "4"]])
+                                  ["--cartpole-train", "4"], ["--lr", "0"], ["--lr", "inf"], ["--cql-lr=-1e-4"]])
 def test_flags_are_checked(benchmark, argv):
     with pytest.raises(ConfigError):
         benchmark.parse_args(argv)
+
+
+def test_lr_reaches_every_method_and_cql(benchmark, monkeypatch):
+    """--lr is the learning rate of every method alike, --cql-lr that of the downstream CQL."""
+    seen = {"methods": set(), "cql": set()}
+    real_offline, real_cql = benchmark.train_offline, benchmark.train_cql
+
+    def spy_offline(*a, lr, **k):
+        seen["methods"].add(lr)
+        return real_offline(*a, lr=lr, **k)
+
+    def spy_cql(*a, lr, **k):
+        seen["cql"].add(lr)
+        return real_cql(*a, lr=lr, **k)
+
+    monkeypatch.setattr(benchmark, "train_offline", spy_offline)
+    monkeypatch.setattr(benchmark, "train_cql", spy_cql)
+    args = benchmark.parse_args([*TINY, "--lr", "3e-3", "--cql-lr", "2e-4"])
+    benchmark.run_unit("cartpole", 0, args)
+    assert seen == {"methods": {3e-3}, "cql": {2e-4}}
