@@ -266,7 +266,9 @@ def test_double_q_distributional_online_picks_target_evaluates():
 
     loss.double = False  # plain C51: the target network picks (action 1) and evaluates
     m_single, next_single = loss.value_target(data)
-    assert (next_single == 1).all()
+    live = nt.bool()
+    assert live.any() and (~live).any()
+    assert (next_single[live] == 1).all() and (next_single[~live] == 0).all()  # terminal s': not evaluated
     torch.testing.assert_close(
         m_single, categorical_projection(p_target[1].expand(16, 5), reward, nt, 0.5, z)
     )
@@ -285,8 +287,50 @@ def test_double_q_scalar_online_picks_target_evaluates():
     torch.testing.assert_close(y, r + 0.9 * nt * -1.0)
     loss.double = False
     y, a = loss.value_target(data)
-    assert (a == 1).all()
+    live = nt.bool()
+    assert live.any() and (~live).any()
+    assert (a[live] == 1).all() and (a[~live] == 0).all()
     torch.testing.assert_close(y, r + 0.9 * nt * 3.0)
+
+
+@pytest.mark.parametrize("n_atoms,dueling", [(1, False), (11, True)])
+@pytest.mark.parametrize("feature_dim", [None, 3])
+@pytest.mark.parametrize("terminal", ["some", "all", "none"])
+def test_target_skips_terminal_rows_exactly(n_atoms, dueling, feature_dim, terminal):
+    """The networks run on non-terminal s' only; the target equals one computed on every row."""
+    torch.manual_seed(0)
+    n_actions = 4
+    actor = make_cql_actor(3, n_actions, feature_dim=feature_dim, n_atoms=n_atoms, v_min=-3.0, v_max=3.0,
+                           dueling=dueling, hidden=(8,))
+    loss = DistributionalCQLLoss(actor, gamma=0.9, double=True)
+    with torch.no_grad():  # a target network unlike the online one
+        for p in loss.target_value_network_params.values(True, True):
+            p.add_(0.3 * torch.randn_like(p))
+    data = make_batch(12, 3, n_actions, seed=5, features=feature_dim)
+    done = {"some": torch.arange(12) % 3 == 0, "all": torch.ones(12, dtype=torch.bool),
+            "none": torch.zeros(12, dtype=torch.bool)}[terminal]
+    data["next", "terminated"] = done.unsqueeze(-1)
+    data["next", "done"] = done.unsqueeze(-1)
+    y, a = loss.value_target(data)
+
+    # reference: both networks on every row, terminal rows masked only afterwards
+    def values(params):
+        td = data["next"].select(*loss.value_network.in_keys).clone()
+        with params.to_module(loss.value_network):
+            return loss.value_network(td)["action_value"]
+    with torch.no_grad():
+        target_av, online_av = values(loss.target_value_network_params), values(loss.value_network_params)
+    r, nt = data["next", "reward"].squeeze(-1), (~done).float()
+    if n_atoms == 1:
+        pick = online_av.argmax(-1)
+        expect = r + 0.9 * nt * target_av.gather(-1, pick.unsqueeze(-1)).squeeze(-1)
+    else:
+        z = loss.support
+        pick = (online_av.exp().transpose(-1, -2) @ z).argmax(-1)
+        probs = target_av.exp().transpose(-1, -2)[torch.arange(12), pick]
+        expect = categorical_projection(probs, r, nt, 0.9, z)
+    torch.testing.assert_close(y, expect)
+    assert (a[~done] == pick[~done]).all() and (a[done] == 0).all()
 
 
 # --- dueling -----------------------------------------------------------------------------------

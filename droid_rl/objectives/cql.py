@@ -400,19 +400,14 @@ class DistributionalCQLLoss(LossModule):
         current = tensordict.select(*self.value_network.in_keys)
         return self._action_values(current, self.value_network_params)
 
-    def _next_values(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor | None]:
+    def _next_values(self, next_td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor | None]:
         """``(target-network action values at s', online ones or None)``, no grad."""
         in_keys = self.value_network.in_keys
-        next_td = tensordict.get("next")
         with torch.no_grad():
-            target = self._action_values(
-                next_td.select(*in_keys), self._cached_detached_target_value_params
-            )
+            target = self._action_values(next_td.select(*in_keys), self._cached_detached_target_value_params)
             online_next = None
             if self.double and self.delay_value:
-                online_next = self._action_values(
-                    next_td.select(*in_keys), self._cached_detached_value_params
-                )
+                online_next = self._action_values(next_td.select(*in_keys), self._cached_detached_value_params)
         return target, online_next
 
     @staticmethod
@@ -426,7 +421,8 @@ class DistributionalCQLLoss(LossModule):
         Returns:
             ``(target, next_action)``: ``target`` is the projected distribution ``[B, n_atoms]``
             (distributional) or the scalar TD(0) target ``[B]``; ``next_action`` ``[B]`` is ``a*``
-            (picked by the online network when ``double`` and ``delay_value``, else by the target).
+            (picked by the online network when ``double`` and ``delay_value``, else by the target;
+            0 where ``s'`` is terminal, which is not evaluated).
         """
         _, reward, terminated = self._read_inputs(tensordict)
         return self._value_target(tensordict, reward, terminated)
@@ -437,26 +433,42 @@ class DistributionalCQLLoss(LossModule):
         reward: torch.Tensor,
         terminated: torch.Tensor,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        target_av, online_av = self._next_values(tensordict)
         not_terminal = (~terminated.bool()).to(reward.dtype)
+        # A terminal s' contributes nothing to the target, so the networks run on the live rows
+        # only: half of every Mars batch (2-step episodes), where each row is 4096 actions wide.
+        # Terminal rows get a = 0 and, distributionally, any distribution (all its atoms project
+        # onto clip(r)).
+        live = not_terminal.bool()
+        batch = live.shape[0]
+        next_action = torch.zeros(batch, dtype=torch.long, device=reward.device)
         with torch.no_grad():
             if self.distributional:
-                target_log_p = self._actions_first(target_av)  # [B, A, n_atoms]
-                target_q = target_log_p.exp() @ self.support  # [B, A]
-                if online_av is None:
-                    pick_from = target_q
-                else:
-                    pick_from = self._actions_first(online_av).exp() @ self.support
-                next_action = pick_from.argmax(-1)
-                rows = torch.arange(next_action.shape[0], device=next_action.device)
-                next_probs = target_log_p[rows, next_action].exp()  # [B, n_atoms]
-                target = categorical_projection(
-                    next_probs, reward, not_terminal, self.gamma, self.support
-                )
+                n_atoms = self.support.numel()
+                next_probs = torch.full((batch, n_atoms), 1.0 / n_atoms, dtype=reward.dtype, device=reward.device)
             else:
-                pick_from = online_av if online_av is not None else target_av
-                next_action = pick_from.argmax(-1)
-                next_value = target_av.gather(-1, next_action.unsqueeze(-1)).squeeze(-1)
+                next_value = torch.zeros_like(reward)
+            if live.any():
+                next_td = tensordict.get("next")
+                all_live = bool(live.all())
+                target_av, online_av = self._next_values(next_td if all_live else next_td[live])
+                if self.distributional:
+                    target_log_p = self._actions_first(target_av)  # [L, A, n_atoms]
+                    target_q = target_log_p.exp() @ self.support  # [L, A]
+                    if online_av is None:
+                        pick_from = target_q
+                    else:
+                        pick_from = self._actions_first(online_av).exp() @ self.support
+                    picked = pick_from.argmax(-1)
+                    rows = torch.arange(picked.shape[0], device=picked.device)
+                    next_probs[live] = target_log_p[rows, picked].exp()  # [L, n_atoms]
+                else:
+                    pick_from = online_av if online_av is not None else target_av
+                    picked = pick_from.argmax(-1)
+                    next_value[live] = target_av.gather(-1, picked.unsqueeze(-1)).squeeze(-1)
+                next_action[live] = picked
+            if self.distributional:
+                target = categorical_projection(next_probs, reward, not_terminal, self.gamma, self.support)
+            else:
                 target = reward + self.gamma * not_terminal * next_value
         return target, next_action
 
