@@ -703,3 +703,56 @@ def test_set_keys_on_avril_loss_with_a_terminal_key():
     loss.set_keys(terminated="flag")
     assert ("next", "flag") in loss.in_keys and ("next", "terminated") not in loss.in_keys
     assert_matches(loss(td), reference(gamma=0.99, mask=False, next_action="expected"))
+
+
+# --- the terminal mask skips the next-state network on terminal rows, exactly -------------------
+
+
+def _full_evaluation(loss, batch):
+    """The unskipped computation: the value network on every next state, masked afterwards."""
+    td = batch.clone(False)
+    loss.reward_network(td)
+    loss.value_network(td)
+    nxt = loss._next_tensordict(batch)
+    loss.value_network(nxt)
+    return loss._avril_terms(td, nxt, None)
+
+
+@pytest.mark.parametrize("method", ["droid", "ablation_2", "ablation_4"])  # presets with Enhancement 2
+@pytest.mark.parametrize("features", [None, 3])
+@pytest.mark.parametrize("terminal", ["some", "all"])
+def test_terminal_rows_skip_the_next_state_network_exactly(method, features, terminal):
+    torch.manual_seed(0)
+    b, n_actions, n_demo = 10, 5, 3
+    kw = dict(feature_dim=features) if features else {}
+    loss = build_loss(method, n_demonstrators=n_demo, obs_dim=4, n_actions=n_actions, hidden=(8, 8), **kw)
+    assert loss.terminal_mask
+    done = torch.arange(b) % 2 == 0 if terminal == "some" else torch.ones(b, dtype=torch.bool)
+    data = {"observation": torch.randn(b, 4), "action": torch.randint(0, n_actions, (b,)),
+            "demonstrator": torch.arange(b) % n_demo,
+            ("next", "observation"): torch.randn(b, 4), ("next", "action"): torch.randint(0, n_actions, (b,)),
+            ("next", "terminated"): done.unsqueeze(-1), ("next", "done"): done.unsqueeze(-1)}
+    if features:
+        data["action_features"] = torch.randn(b, n_actions, features)
+        data[("next", "action_features")] = torch.randn(b, n_actions, features)
+    batch = TensorDict(data, batch_size=[b])
+
+    rows = []
+    hook = loss.value_network.register_forward_hook(lambda m, args, out: rows.append(out.batch_size[0]))
+    out = loss(batch)
+    hook.remove()
+    assert rows == ([b, b // 2] if terminal == "some" else [b])  # s, then the live s' only
+    total = sum(v for k, v in out.items() if k.startswith("loss_"))
+    grads = torch.autograd.grad(total, list(loss.parameters()), allow_unused=True)
+
+    losses, _ = _full_evaluation(loss, batch)
+    # the distillation terms see the state only, which the skip does not touch
+    ref_total = sum(v for k, v in loss(batch).items() if k.endswith("_distillation"))
+    ref_total = ref_total + sum(loss._reduce(v) for v in losses.values())
+    torch.testing.assert_close(total, ref_total)
+    ref_grads = torch.autograd.grad(ref_total, list(loss.parameters()), allow_unused=True)
+    for g, r in zip(grads, ref_grads):
+        if g is None or r is None:
+            assert g is None and r is None
+        else:
+            torch.testing.assert_close(g, r)

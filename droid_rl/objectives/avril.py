@@ -163,17 +163,34 @@ class AVRILLoss(LossModule):
             nxt.set(key, tensordict.get(key))
         return nxt
 
-    def _evaluate(self, tensordict: TensorDictBase) -> tuple[TensorDictBase, TensorDictBase]:
-        """Run the networks at the state and the next state."""
+    def _evaluate(
+        self, tensordict: TensorDictBase
+    ) -> tuple[TensorDictBase, TensorDictBase, torch.Tensor | None]:
+        """Run the networks at the state and the next state.
+
+        Returns ``(td, nxt, live)``. With the terminal mask on, the value network runs only on the
+        non-terminal next states (their values are multiplied by 0 otherwise): ``nxt`` then holds
+        those rows and ``live`` ``[B]`` marks them; ``live`` is ``None`` when ``nxt`` has every row.
+        On Mars half the next states are terminal and each is 4096 actions wide.
+        """
         td = tensordict.clone(False)
         self.reward_network(td)
         self.value_network(td)
         nxt = self._next_tensordict(tensordict)
-        self.value_network(nxt)
-        return td, nxt
+        live = None
+        if self.terminal_mask:
+            mask = ~tensordict.get(next_key(self.tensor_keys.terminated)).reshape(-1).bool()
+            if not bool(mask.all()):
+                live, nxt = mask, nxt[mask]
+        if nxt.batch_size[0] > 0:
+            self.value_network(nxt)
+        return td, nxt, live
 
-    def _avril_terms(self, td: TensorDictBase, nxt: TensorDictBase):
-        """Per-sample AVRIL loss terms and diagnostics: two dicts of ``[B]`` tensors."""
+    def _avril_terms(self, td: TensorDictBase, nxt: TensorDictBase, live: torch.Tensor | None = None):
+        """Per-sample AVRIL loss terms and diagnostics: two dicts of ``[B]`` tensors.
+
+        ``nxt`` holds the next states marked by ``live`` (every row when ``None``), see ``_evaluate``.
+        """
         keys = self.tensor_keys
         action = td.get(keys.action).long().reshape(-1, 1)
         q = td.get(keys.action_value)  # [B, A]
@@ -188,13 +205,20 @@ class AVRILLoss(LossModule):
         else:
             kl = gaussian_kl_to_standard_normal(mean_a, log_std_a)
 
-        q_next = nxt.get(keys.action_value)
-        if self.next_action == "demonstrated":
-            next_action = td.get(next_key(keys.action)).long().reshape(-1, 1)
-            v_next = q_next.gather(-1, next_action).squeeze(-1)
+        if live is not None and nxt.batch_size[0] == 0:  # every next state is terminal
+            v_next = q.new_zeros(q.shape[0])
         else:
-            pi_next = torch.softmax(self.inverse_temperature * q_next, dim=-1)
-            v_next = (pi_next * q_next).sum(-1)
+            q_next = nxt.get(keys.action_value)
+            if self.next_action == "demonstrated":
+                next_action = td.get(next_key(keys.action)).long().reshape(-1, 1)
+                if live is not None:
+                    next_action = next_action[live]
+                v_next = q_next.gather(-1, next_action).squeeze(-1)
+            else:
+                pi_next = torch.softmax(self.inverse_temperature * q_next, dim=-1)
+                v_next = (pi_next * q_next).sum(-1)
+            if live is not None:  # terminal rows: 0, as the mask below would make them
+                v_next = v_next.new_zeros(q.shape[0]).index_copy(0, live.nonzero().squeeze(-1), v_next)
         if self.terminal_mask:
             not_terminal = (~td.get(next_key(keys.terminated)).reshape(-1)).to(v_next.dtype)
             v_next = v_next * not_terminal
@@ -213,8 +237,7 @@ class AVRILLoss(LossModule):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         """Compute the AVRIL loss on a batch of demonstrated transitions (batch ``[B]``)."""
-        td, nxt = self._evaluate(tensordict)
-        return self._output(*self._avril_terms(td, nxt))
+        return self._output(*self._avril_terms(*self._evaluate(tensordict)))
 
     def _output(self, losses: dict[str, torch.Tensor], diagnostics: dict[str, torch.Tensor]) -> TensorDict:
         out = {f"loss_{k}": self._reduce(v) for k, v in losses.items()}

@@ -90,8 +90,8 @@ class DROIDLoss(AVRILLoss):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         """The DROID loss on a batch of demonstrated transitions (batch ``[B]``)."""
-        td, nxt = self._evaluate(tensordict)
-        losses, diagnostics = self._avril_terms(td, nxt)
+        td, nxt, live = self._evaluate(tensordict)
+        losses, diagnostics = self._avril_terms(td, nxt, live)
         if self.reward_distillation:
             losses["reward_distillation"] = (
                 self.alpha * td.get(self.tensor_keys.reward_strategy_mean).pow(2).mean(-1)
