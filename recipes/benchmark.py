@@ -282,46 +282,6 @@ def recovery_records(rr: dict, *, domain: str, seed: int, method: str) -> list[d
     return out
 
 
-def run_cartpole(seed: int, args) -> dict:
-    """CartPole, one seed: every method, experiments 1-3, reward recovery, heterogeneity features."""
-    from envs.cartpole import true_reward
-
-    data = generate_cartpole(seed, args)
-    train, heldout, starts = data["train"], data["heldout"], data["initial_state"]
-    n_demo = int(train["demonstrator"].max()) + 1
-    obs = train["observation"]
-    net = dict(n_demonstrators=n_demo, obs_dim=4, n_actions=2, obs_loc=obs.mean(0), obs_scale=obs.std(0).clamp_min(1e-3))
-    evaluate = dict(max_steps=args.cartpole_max_steps, seed=seed)
-    records, recovery, models, curves = [], [], {}, CurveRecorder()
-
-    for name in tqdm(methods_of("cartpole", args), desc=f"cartpole seed {seed}: methods", disable=args.no_progress):
-        curves.prefix = f"cartpole/seed{seed}/{name}"
-        model = models[name] = train_method(name, net, train, iterations=args.cartpole_iterations,
-                                            batch_size=args.cartpole_batch_size, seed=seed, lr=args.lr,
-                                            logger=curves)
-        for experiment, split in ((EXP1, train), (EXP2, heldout)):
-            rows = cartpole_eval.episode_metrics(model.act, model.log_probs, split, starts, **evaluate)
-            records += to_records(rows, domain="cartpole", seed=seed, experiment=experiment, method=name)
-        recovery += recovery_records(cartpole_eval.reward_recovery(model, heldout, n_demo),
-                                     domain="cartpole", seed=seed, method=name)
-
-    # experiment 3: per demonstrator, CQL on the training data relabelled with that demonstrator's reward
-    reward_of = {name: (lambda i, m=models[name]: learned_reward_fn(m, i)) for name in PAPER_METHODS}
-    reward_of[TRUE_REWARD] = lambda i: (lambda obs, who, feats: true_reward(obs, i))
-    jobs = [(name, i) for name in reward_of for i in range(n_demo)]
-    for name, i in tqdm(jobs, desc=f"cartpole seed {seed}: downstream CQL", disable=args.no_progress):
-        curves.prefix = f"cartpole/seed{seed}/{name}/demonstrator{i}"
-        policy = train_cql(relabel_rewards(train, reward_of[name](i)), n_actions=2,
-                           iterations=args.cartpole_cql_iterations, batch_size=args.cartpole_batch_size, seed=seed,
-                           lr=args.cql_lr, logger=curves)
-        rows = cartpole_eval.episode_metrics(lambda o, w: policy.act(o), lambda o, w: policy.log_probs(o),
-                                             heldout, starts, demonstrators=[i], **evaluate)
-        records += to_records(rows, domain="cartpole", seed=seed, experiment=EXP3, method=name)
-
-    return {"records": records, "recovery": recovery, "features": cartpole_features(train, heldout),
-            "curves": curves.rows}
-
-
 def generate_cartpole(seed: int, args) -> dict:
     from envs.cartpole import generate_demonstrations
 
@@ -346,12 +306,20 @@ def cartpole_features(*splits) -> tuple[np.ndarray, np.ndarray]:
     return np.stack(x), np.array(groups)
 
 
-def run_mars(seed: int, args) -> dict:
-    """Mars, one seed: every method (with the ablations), experiments 1-3, reward recovery, features."""
+def prepare(domain: str, seed: int, args) -> dict:
+    """A unit's data: the demonstrations, the network sizes and input standardisation every method
+    shares, the heterogeneity features and (Mars) the sols."""
+    if domain == "cartpole":
+        data = generate_cartpole(seed, args)
+        train, heldout = data["train"], data["heldout"]
+        obs = train["observation"]
+        data["net"] = dict(n_demonstrators=n_demonstrators(domain, args), obs_dim=4, n_actions=2,
+                           obs_loc=obs.mean(0), obs_scale=obs.std(0).clamp_min(1e-3))
+        data["features"] = cartpole_features(train, heldout)
+        return data
     from envs.mars import generate_demonstrations, generate_sols
     from envs.mars.features import F
     from envs.mars.grid import N_ACTIONS
-    from envs.mars.planners import true_reward
 
     sols = generate_sols(args.mars_sols, args.mars_planners, seed)
     raw = generate_demonstrations(sols)
@@ -361,59 +329,135 @@ def run_mars(seed: int, args) -> dict:
     net = dict(n_demonstrators=args.mars_planners, obs_dim=9, n_actions=N_ACTIONS, feature_dim=F,
                obs_loc=obs.mean(0), obs_scale=obs.std(0).clamp_min(1e-3),
                feature_loc=feats.mean(0), feature_scale=feats.std(0).clamp_min(1e-3))
-    records, recovery, models, paths, curves = [], [], {}, {}, CurveRecorder()
-
-    for name in tqdm(methods_of("mars", args), desc=f"mars seed {seed}: methods", disable=args.no_progress):
-        curves.prefix = f"mars/seed{seed}/{name}"
-        model = models[name] = train_method(name, net, train, iterations=args.mars_iterations,
-                                            batch_size=args.mars_batch_size, seed=seed, lr=args.lr, logger=curves)
-        for experiment, split in ((EXP1, train), (EXP2, heldout)):
-            rows = mars_eval.sol_metrics(model.act, model.log_probs, split, sols, seed=seed)
-            records += to_records(rows, domain="mars", seed=seed, experiment=experiment, method=name)
-            if experiment == EXP2:
-                paths[name] = {int(r["sol"]): r["path"] for r in rows}
-        recovery += recovery_records(mars_eval.reward_recovery(model, heldout, args.mars_planners),
-                                     domain="mars", seed=seed, method=name)
-
-    reward_of = {name: (lambda i, m=models[name]: learned_reward_fn(m, i)) for name in PAPER_METHODS}
-    reward_of[TRUE_REWARD] = lambda i: (lambda obs, who, f: true_reward(f, obs, i))
-    jobs = [(name, i) for name in reward_of for i in range(args.mars_planners)]
-    for name, i in tqdm(jobs, desc=f"mars seed {seed}: downstream CQL", disable=args.no_progress):
-        curves.prefix = f"mars/seed{seed}/{name}/planner{i}"
-        policy = train_cql(relabel_rewards(train, reward_of[name](i)), n_actions=N_ACTIONS,
-                           iterations=args.mars_cql_iterations, batch_size=args.mars_cql_batch_size, seed=seed,
-                           lr=args.cql_lr, logger=curves)
-        rows = mars_eval.sol_metrics(lambda s, p, f: policy.act(s, f), lambda s, p, f: policy.log_probs(s, f),
-                                     heldout, sols, seed=seed, planners=[i])
-        records += to_records(rows, domain="mars", seed=seed, experiment=EXP3, method=name)
-
     x_train, g_train = mars_eval.path_features(train)
     x_held, g_held = mars_eval.path_features(heldout)
-    return {"records": records, "recovery": recovery,
-            "features": (np.concatenate([x_train, x_held]), np.concatenate([g_train, g_held])),
-            "sol_figure": {"sols": sols, "heldout": heldout, "paths": paths}, "curves": curves.rows}
+    return {"sols": sols, "train": train, "heldout": heldout, "net": net,
+            "features": (np.concatenate([x_train, x_held]), np.concatenate([g_train, g_held]))}
+
+
+def n_demonstrators(domain: str, args) -> int:
+    return 4 if domain == "cartpole" else args.mars_planners  # envs.cartpole's 4 demonstrators
+
+
+def method_job(domain: str, seed: int, name: str, data: dict, args) -> dict:
+    """Train one method; experiments 1-2 and reward recovery. Returns its records, the model (for
+    experiment 3) and (Mars) its held-out paths."""
+    curves = CurveRecorder()
+    curves.prefix = f"{domain}/seed{seed}/{name}"
+    train, heldout = data["train"], data["heldout"]
+    its, batch = ((args.cartpole_iterations, args.cartpole_batch_size) if domain == "cartpole"
+                  else (args.mars_iterations, args.mars_batch_size))
+    model = train_method(name, data["net"], train, iterations=its, batch_size=batch, seed=seed, lr=args.lr,
+                         logger=curves)
+    records, paths = [], {}
+    for experiment, split in ((EXP1, train), (EXP2, heldout)):
+        if domain == "cartpole":
+            rows = cartpole_eval.episode_metrics(model.act, model.log_probs, split, data["initial_state"],
+                                                 max_steps=args.cartpole_max_steps, seed=seed)
+        else:
+            rows = mars_eval.sol_metrics(model.act, model.log_probs, split, data["sols"], seed=seed)
+            if experiment == EXP2:
+                paths = {int(r["sol"]): r["path"] for r in rows}
+        records += to_records(rows, domain=domain, seed=seed, experiment=experiment, method=name)
+    evaluation = cartpole_eval if domain == "cartpole" else mars_eval
+    recovery = recovery_records(evaluation.reward_recovery(model, heldout, n_demonstrators(domain, args)),
+                                domain=domain, seed=seed, method=name)
+    return {"records": records, "recovery": recovery, "model": model, "paths": paths, "curves": curves.rows}
+
+
+def cql_job(domain: str, seed: int, name: str, i: int, data: dict, method: dict | None, args) -> dict:
+    """Experiment 3 for one (method, demonstrator): CQL on every training transition relabelled with
+    the method's learned reward of demonstrator ``i`` (``method["model"]``, from :func:`method_job`;
+    the true reward for ``TRUE_REWARD``, with ``method=None``), scored on ``i``'s held-out
+    demonstrations."""
+    curves = CurveRecorder()
+    who = "demonstrator" if domain == "cartpole" else "planner"
+    curves.prefix = f"{domain}/seed{seed}/{name}/{who}{i}"
+    train, heldout = data["train"], data["heldout"]
+    if name == TRUE_REWARD and domain == "cartpole":
+        from envs.cartpole import true_reward
+
+        reward = lambda obs, who, feats: true_reward(obs, i)  # noqa: E731
+    elif name == TRUE_REWARD:
+        from envs.mars.planners import true_reward
+
+        reward = lambda obs, who, f: true_reward(f, obs, i)  # noqa: E731
+    else:
+        reward = learned_reward_fn(method["model"], i)
+    if domain == "cartpole":
+        policy = train_cql(relabel_rewards(train, reward), n_actions=2, iterations=args.cartpole_cql_iterations,
+                           batch_size=args.cartpole_batch_size, seed=seed, lr=args.cql_lr, logger=curves)
+        rows = cartpole_eval.episode_metrics(lambda o, w: policy.act(o), lambda o, w: policy.log_probs(o),
+                                             heldout, data["initial_state"], demonstrators=[i],
+                                             max_steps=args.cartpole_max_steps, seed=seed)
+    else:
+        from envs.mars.grid import N_ACTIONS
+
+        policy = train_cql(relabel_rewards(train, reward), n_actions=N_ACTIONS, iterations=args.mars_cql_iterations,
+                           batch_size=args.mars_cql_batch_size, seed=seed, lr=args.cql_lr, logger=curves)
+        rows = mars_eval.sol_metrics(lambda s, p, f: policy.act(s, f), lambda s, p, f: policy.log_probs(s, f),
+                                     heldout, data["sols"], seed=seed, planners=[i])
+    return {"records": to_records(rows, domain=domain, seed=seed, experiment=EXP3, method=name),
+            "curves": curves.rows}
 
 
 # ------------------------------------------------------------------------------------------------
-# execution: the sweep's independent units, one after another or as Ray tasks
+# execution: the sweep's jobs, one after another or as Ray tasks
 
 
 def units_of(args) -> list[tuple[str, int]]:
-    """The sweep's independent units, in the order their results are gathered: one per (domain,
-    seed), which holds the data, the training of every method, experiments 1-3 and reward recovery
-    (experiment 3 needs every method's learned rewards of that domain and seed)."""
+    """The sweep's units, in the order their results are gathered: one per (domain, seed). A unit is
+    a small graph of jobs: its data, then one job per method (training, experiments 1-2, reward
+    recovery), then one job per (paper method or true reward, demonstrator) for experiment 3, which
+    needs that method's model."""
     return [(domain, seed) for domain in args.domains for seed in args.seeds]
 
 
-def run_unit(domain: str, seed: int, args) -> dict:
-    """One (domain, seed) unit; its result depends on ``(domain, seed, args)`` only."""
+def cql_jobs_of(domain: str, args) -> list[tuple[str, int]]:
+    return [(name, i) for name in (*PAPER_METHODS, TRUE_REWARD) for i in range(n_demonstrators(domain, args))]
+
+
+def run_job(kind: str, domain: str, seed: int, *job_args) -> dict:
+    """One job; its result depends on its arguments only. Every global RNG is seeded from the seed,
+    torch's threads are set and numpy's BLAS is pinned to one thread before it starts, whichever
+    jobs ran before it in the same process (local backend, or a reused Ray worker)."""
+    args = job_args[-1]
     torch.set_num_threads(args.threads)
     single_threaded_blas()
     seed_unit(seed)
     t = time.perf_counter()
-    out = (run_cartpole if domain == "cartpole" else run_mars)(seed, args)
+    job = {"prepare": prepare, "method": method_job, "cql": cql_job}[kind]
+    out = job(domain, seed, *job_args)
     out["seconds"] = time.perf_counter() - t
     return out
+
+
+def assemble(domain: str, args, data: dict, methods: list[dict], cqls: list[dict]) -> dict:
+    """A unit's output from its jobs' results, in a fixed order: the methods' records, then
+    experiment 3's. ``seconds`` adds up the jobs' run times."""
+    jobs = [*methods, *cqls]
+    output = {"records": [r for out in jobs for r in out["records"]],
+              "recovery": [r for out in methods for r in out["recovery"]],
+              "features": data["features"], "curves": [c for out in jobs for c in out["curves"]],
+              "seconds": data["seconds"] + sum(out["seconds"] for out in jobs)}
+    if domain == "mars":
+        names = methods_of(domain, args)
+        output["sol_figure"] = {"sols": data["sols"], "heldout": data["heldout"],
+                                "paths": {name: out["paths"] for name, out in zip(names, methods)}}
+    return output
+
+
+def run_unit(domain: str, seed: int, args) -> dict:
+    """One (domain, seed) unit, its jobs one after another in this process."""
+    names = methods_of(domain, args)
+    data = run_job("prepare", domain, seed, args)
+    methods = [run_job("method", domain, seed, name, data, args)
+               for name in tqdm(names, desc=f"{domain} seed {seed}: methods", disable=args.no_progress)]
+    method_of = dict(zip(names, methods))
+    jobs = cql_jobs_of(domain, args)
+    cqls = [run_job("cql", domain, seed, name, i, data, method_of.get(name), args)
+            for name, i in tqdm(jobs, desc=f"{domain} seed {seed}: downstream CQL", disable=args.no_progress)]
+    return assemble(domain, args, data, methods, cqls)
 
 
 def run_local(units, args) -> list[dict]:
@@ -433,8 +477,9 @@ def check_reachable(address: str, timeout: float = 5.0) -> None:
 
 
 def run_ray(units, args) -> list[dict]:
-    """Every unit as a Ray task (1 CPU each) on a local Ray or the cluster at ``--address``;
-    ``ray.get`` returns the results in submission order, so the report is built exactly as locally."""
+    """Every job of every unit as a Ray task (1 CPU each) on a local Ray or the cluster at
+    ``--address``; ``ray.get`` returns the results in submission order and :func:`assemble` builds
+    each unit's output as :func:`run_unit` does, so the report is built exactly as locally."""
     try:
         import ray
     except ImportError as err:
@@ -463,8 +508,20 @@ def run_ray(units, args) -> list[dict]:
         if module is not None and __name__ != "__main__":
             # the recipe is no installed module: ship its functions to the workers by value
             ray.cloudpickle.register_pickle_by_value(module)
-        task = ray.remote(num_cpus=1, max_retries=0)(run_unit)
-        return ray.get([task.remote(domain, seed, args) for domain, seed in units])
+        task = ray.remote(num_cpus=1, max_retries=0)(run_job)
+        # every job of every unit is submitted at once; a job waits only for the results it takes
+        # (its unit's data and, for experiment 3, its method's model), so Ray runs whatever is ready
+        submitted = []
+        for domain, seed in units:
+            data = task.remote("prepare", domain, seed, args)
+            names = methods_of(domain, args)
+            methods = [task.remote("method", domain, seed, name, data, args) for name in names]
+            method_of = dict(zip(names, methods))
+            cqls = [task.remote("cql", domain, seed, name, i, data, method_of.get(name), args)
+                    for name, i in cql_jobs_of(domain, args)]
+            submitted.append((domain, data, methods, cqls))
+        return [assemble(domain, args, ray.get(data), ray.get(methods), ray.get(cqls))
+                for domain, data, methods, cqls in submitted]
     finally:
         if started_here:
             ray.shutdown()
