@@ -108,6 +108,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--domains", nargs="+", choices=DOMAINS, default=list(DOMAINS))
     p.add_argument("--seeds", nargs="+", type=int, default=None, help="seeds (default 0 1 2; quick 0)")
     p.add_argument("--no-ablations", action="store_true", help="Mars: skip Ablations 1-6")
+    p.add_argument("--cartpole-ablations", action="store_true",
+                   help="CartPole: run Ablations 1-6 as well (experiments 1-2; beyond the paper, which has them on Mars)")
     g = p.add_argument_group("CartPole sizes (defaults: full / quick)")
     g.add_argument("--cartpole-train", type=int, default=40, help="training episodes (40)")
     g.add_argument("--cartpole-heldout", type=int, default=20, help="held-out episodes (20)")
@@ -190,8 +192,9 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 
 def methods_of(domain: str, args) -> list[str]:
-    """Experiments 1-2: the paper methods, plus the ablations on Mars (supplement Tables 4-5)."""
-    if domain == "mars" and not args.no_ablations:
+    """Experiments 1-2: the paper methods, plus the ablations on Mars (supplement Tables 4-5) and,
+    with ``--cartpole-ablations``, on CartPole."""
+    if (domain == "mars" and not args.no_ablations) or (domain == "cartpole" and args.cartpole_ablations):
         return [*PAPER_METHODS, *ABLATIONS]
     return list(PAPER_METHODS)
 

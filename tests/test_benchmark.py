@@ -135,3 +135,14 @@ def test_lr_reaches_every_method_and_cql(benchmark, monkeypatch):
     args = benchmark.parse_args([*TINY, "--lr", "3e-3", "--cql-lr", "2e-4"])
     benchmark.run_unit("cartpole", 0, args)
     assert seen == {"methods": {3e-3}, "cql": {2e-4}}
+
+
+def test_cartpole_ablations_flag(benchmark, tmp_path):
+    """--cartpole-ablations adds Ablations 1-6 to CartPole's experiments 1-2 and its ablation table."""
+    results = benchmark.main(["--out", str(tmp_path), "--domains", "cartpole", "--cartpole-ablations", *TINY])
+    methods = {(r["experiment"], r["method"]) for r in results["records"] if r["domain"] == "cartpole"}
+    for a in ABLATIONS:
+        assert ("diverse_demonstration_modelling", a) in methods and ("policy_transferability", a) in methods
+        assert ("reward_generalisability", a) not in methods
+    assert "CartPole: DROID vs ablations" in (tmp_path / "report.md").read_text()
+    assert (tmp_path / "figures" / "cartpole_ablations.png").exists()
