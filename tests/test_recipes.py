@@ -80,3 +80,20 @@ def test_every_method_runs_on_mars_shaped_input(name):
     assert torch.isfinite(total)
     grads = [p.grad for p in loss.parameters() if p.requires_grad]
     assert any(g is not None and g.abs().sum() > 0 for g in grads)
+
+
+def test_enhancement2_recipe_sets_each_part_as_labelled(tmp_path):
+    recipe = load_recipe("enhancement2")
+    rows = recipe.main(["--seeds", "0", "--iterations", "3", "--train", "8", "--heldout", "8",
+                        "--max-steps", "20", "--out", str(tmp_path)])
+    assert [r["variant"] for r in rows] == list(recipe.VARIANTS)
+    settings = {r["variant"]: (r["gamma"], r["next_action"]) for r in rows}
+    assert settings["AVRIL Single"] == (1.0, "demonstrated")
+    assert settings["DROID (gamma 0.99, expected next value)"] == (0.99, "expected")
+    assert settings["DROID, gamma 0.99, demonstrated next action"] == (0.99, "demonstrated")
+    assert settings["DROID, gamma 1, expected next value"] == (1.0, "expected")
+    assert settings["DROID, gamma 1, demonstrated next action"] == (1.0, "demonstrated")
+    for r in rows:
+        assert -10 < r["train_log_likelihood"] < 0 and 0 < r["heldout_true_return"] <= 20
+    saved = json.loads((tmp_path / "enhancement2.json").read_text())
+    assert saved["rows"] == json.loads(json.dumps(rows))
