@@ -442,7 +442,9 @@ def assemble(domain: str, args, data: dict, methods: list[dict], cqls: list[dict
     output = {"records": [r for out in jobs for r in out["records"]],
               "recovery": [r for out in methods for r in out["recovery"]],
               "features": data["features"], "curves": [c for out in jobs for c in out["curves"]],
-              "seconds": data["seconds"] + sum(out["seconds"] for out in jobs)}
+              "seconds": data["seconds"] + sum(out["seconds"] for out in jobs),
+              "stage_seconds": {"data": data["seconds"], "methods": sum(out["seconds"] for out in methods),
+                                "downstream CQL": sum(out["seconds"] for out in cqls)}}
     if domain == "mars":
         names = methods_of(domain, args)
         output["sol_figure"] = {"sols": data["sols"], "heldout": data["heldout"],
@@ -994,6 +996,9 @@ def main(argv=None) -> dict:
     for domain in args.domains:  # CPU seconds of the domain's units (wall time, for the local backend)
         seconds[domain] = sum(run["seconds"] for run in runs[domain])
     seconds[f"sweep ({args.backend})"] = time.perf_counter() - t0
+    # where the time goes, per domain and stage (summed over seeds): timings.json only, not the report
+    stages = {f"{domain}: {stage}": sum(run["stage_seconds"][stage] for run in runs[domain])
+              for domain in args.domains for stage in runs[domain][0]["stage_seconds"]}
 
     t = time.perf_counter()
     stats = {domain: analyse(domain, runs[domain], args) for domain in args.domains}
@@ -1031,7 +1036,7 @@ def main(argv=None) -> dict:
     }
     # timings live apart from the results, so two runs with the same seed give identical results.json
     (args.out / "results.json").write_text(json.dumps(results, indent=1))
-    (args.out / "timings.json").write_text(json.dumps(seconds, indent=1))
+    (args.out / "timings.json").write_text(json.dumps({**seconds, **stages}, indent=1))
     report = render_report(stats, recovery, args, seconds, [str(f) for f in figures])
     (args.out / "report.md").write_text(report)
     latex = [apa_table({EXPERIMENTS[e]: {METRIC_LABEL[m]: c for m, c in v.items()} for e, v in st[kind].items() if v},
