@@ -97,3 +97,14 @@ def test_enhancement2_recipe_sets_each_part_as_labelled(tmp_path):
         assert -10 < r["train_log_likelihood"] < 0 and 0 < r["heldout_true_return"] <= 20
     saved = json.loads((tmp_path / "enhancement2.json").read_text())
     assert saved["rows"] == json.loads(json.dumps(rows))
+
+
+def test_enhancement1_recipe_compares_sum_and_mean(tmp_path):
+    recipe = load_recipe("enhancement1")
+    rows = recipe.main(["--sols", "8", "--planners", "2", "--iterations", "2", "--batch-size", "4",
+                        "--out", str(tmp_path)])
+    assert [r["kl_action_reduction"] for r in rows] == ["sum", "mean"]
+    for r in rows:
+        assert -1 <= r["reward_r_mean"] <= 1 and r["log_likelihood"] < 0 and r["final_distance"] >= 0
+    assert rows[0] != rows[1]  # the two differ only in the KL's reduction, which changes training
+    assert json.loads((tmp_path / "enhancement1.json").read_text())["rows"] == rows

@@ -61,6 +61,9 @@ class AVRILLoss(LossModule):
 
     Keyword Args:
         kl_all_actions: Enhancement 1: KL on every action at the demonstrated state.
+        kl_action_reduction: how Enhancement 1 combines the per-action KLs: ``"sum"`` (SPEC §2,
+            the default) or ``"mean"`` (the sum divided by ``A``; at Mars's 4096 actions the sum is
+            hundreds of times the policy NLL).
         enhancement_2: shorthand setting ``gamma=0.99``, ``terminal_mask=True``,
             ``next_action="expected"``; ``False`` sets the reference ``gamma=1``, no mask,
             ``"demonstrated"``. Explicit values of the three parts override it.
@@ -113,6 +116,7 @@ class AVRILLoss(LossModule):
         value_network: TensorDictModule,
         *,
         kl_all_actions: bool = False,
+        kl_action_reduction: str = "sum",
         enhancement_2: bool = False,
         gamma: float | None = None,
         terminal_mask: bool | None = None,
@@ -125,6 +129,9 @@ class AVRILLoss(LossModule):
         self.reward_network = reward_network
         self.value_network = value_network
         self.kl_all_actions = bool(kl_all_actions)
+        if kl_action_reduction not in ("sum", "mean"):
+            raise ConfigError(f"kl_action_reduction: expected 'sum' or 'mean', got {kl_action_reduction!r}")
+        self.kl_action_reduction = kl_action_reduction
         self.gamma = float(gamma if gamma is not None else (0.99 if enhancement_2 else 1.0))
         self.terminal_mask = bool(terminal_mask if terminal_mask is not None else enhancement_2)
         self.next_action = next_action or ("expected" if enhancement_2 else "demonstrated")
@@ -201,7 +208,8 @@ class AVRILLoss(LossModule):
 
         mean_a, log_std_a = mean.gather(-1, action).squeeze(-1), log_std.gather(-1, action).squeeze(-1)
         if self.kl_all_actions:
-            kl = gaussian_kl_to_standard_normal(mean, log_std).sum(-1)
+            kl = gaussian_kl_to_standard_normal(mean, log_std)
+            kl = kl.sum(-1) if self.kl_action_reduction == "sum" else kl.mean(-1)
         else:
             kl = gaussian_kl_to_standard_normal(mean_a, log_std_a)
 
