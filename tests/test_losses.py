@@ -760,18 +760,14 @@ def test_terminal_rows_skip_the_next_state_network_exactly(method, features, ter
 
 def test_kl_action_reduction_mean_divides_the_enhancement_1_term_by_the_action_count():
     torch.manual_seed(0)
-    losses = {r: build_loss("droid", n_demonstrators=2, obs_dim=4, n_actions=5, hidden=(8,)) for r in ("sum", "mean")}
+    losses = {r: build_loss("droid", n_demonstrators=N_DEMO, obs_dim=OBS, n_actions=ACT, hidden=(8,))
+              for r in ("sum", "mean")}
     losses["mean"].load_state_dict(losses["sum"].state_dict())
     losses["mean"].kl_action_reduction = "mean"
-    b = 6
-    batch = TensorDict({"observation": torch.randn(b, 4), "action": torch.randint(0, 5, (b,)),
-                        "demonstrator": torch.arange(b) % 2, ("next", "observation"): torch.randn(b, 4),
-                        ("next", "action"): torch.randint(0, 5, (b,)),
-                        ("next", "terminated"): torch.zeros(b, 1, dtype=torch.bool),
-                        ("next", "done"): torch.zeros(b, 1, dtype=torch.bool)}, batch_size=[b])
+    batch = _method_batch([0, 1, 2, 0, 1, 2])
     out = {r: loss(batch) for r, loss in losses.items()}
     assert out["sum"]["loss_kl"] > 0
-    torch.testing.assert_close(out["mean"]["loss_kl"], out["sum"]["loss_kl"] / 5)
+    torch.testing.assert_close(out["mean"]["loss_kl"], out["sum"]["loss_kl"] / ACT)
     for k in ("loss_policy", "loss_bellman"):
         torch.testing.assert_close(out["mean"][k], out["sum"][k])
     with pytest.raises(ConfigError, match="kl_action_reduction"):
