@@ -42,12 +42,14 @@ import os
 os.environ["OMP_NUM_THREADS"] = "1"
 
 import argparse  # noqa: E402
+import hashlib  # noqa: E402
 import json  # noqa: E402
 import math  # noqa: E402
 import random  # noqa: E402
 import re  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
+import warnings  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import matplotlib  # noqa: E402
@@ -59,9 +61,10 @@ import torch  # noqa: E402
 from tqdm.auto import tqdm  # noqa: E402
 
 import envs  # noqa: E402,F401  (registers the two environments)
+from droid_rl.checkpoint import load_checkpoint, save_checkpoint  # noqa: E402
 from droid_rl.data import learned_reward_fn, make_demonstrations, make_replay_buffer, relabel_rewards  # noqa: E402
 from droid_rl.downstream import train_cql  # noqa: E402
-from droid_rl.errors import ConfigError, DroidInputError  # noqa: E402
+from droid_rl.errors import CheckpointError, ConfigError, DroidInputError  # noqa: E402
 from droid_rl.evaluation import cartpole as cartpole_eval  # noqa: E402
 from droid_rl.evaluation import mars as mars_eval  # noqa: E402
 from droid_rl.evaluation.model import LearnedModel  # noqa: E402
@@ -132,6 +135,10 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="torch intra-op threads (1: measured faster on shared cores for these networks)")
     p.add_argument("--no-progress", action="store_true", help="hide progress bars")
     g = p.add_argument_group("execution and tracking (never change results.json)")
+    g.add_argument("--cache", type=Path, default=None,
+                   help="keep every finished job (a method, a downstream CQL run) in this folder and reuse "
+                        "it on a rerun with the same settings and code: a stopped sweep resumes where it "
+                        "stopped (default: no cache)")
     g.add_argument("--backend", choices=BACKENDS, default="local",
                    help="local: one process, one unit after another (default); ray: every (domain, seed) "
                         "unit as a Ray task (needs the ray extra; docs/scale_out.md)")
@@ -144,6 +151,11 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="training curves (and for wandb the metrics, report tables and figures): "
                         "csv under OUT/logs, wandb under OUT/wandb (offline unless WANDB_MODE says otherwise)")
     a = p.parse_args(argv)
+    if a.cache is not None:
+        if a.cache.exists() and not a.cache.is_dir():
+            raise ConfigError(f"--cache: {a.cache} is a file; expected a folder (it is created if missing)")
+        a.cache = a.cache.resolve()  # Ray workers need not share the driver's working directory
+    a.code = code_fingerprint() if a.cache is not None else None
 
     def pick(value, full, quick):
         return value if value is not None else (quick if a.quick else full)
@@ -427,12 +439,104 @@ def run_job(kind: str, domain: str, seed: int, *job_args) -> dict:
     args = job_args[-1]
     torch.set_num_threads(args.threads)
     single_threaded_blas()
+    path = cache_path(kind, domain, seed, job_args) if kind != "prepare" else None
+    if path is not None and path.exists():
+        out = load_job(path, kind, job_args)
+        if out is not None:
+            return out
     seed_unit(seed)
     t = time.perf_counter()
     job = {"prepare": prepare, "method": method_job, "cql": cql_job}[kind]
     out = job(domain, seed, *job_args)
     out["seconds"] = time.perf_counter() - t
+    out["cached"] = False
+    if path is not None:
+        save_job(path, kind, out)
     return out
+
+
+# ------------------------------------------------------------------------------------------------
+# the job cache (--cache): finished jobs on disk, so that a stopped sweep resumes where it stopped
+
+
+def code_fingerprint() -> str:
+    """SHA-256 of everything a job's result may depend on besides its settings: the sources of
+    ``droid_rl``, ``envs`` and this recipe, and the numerical libraries' versions. Any edit to the
+    code starts a fresh set of cache entries rather than mixing results of two versions."""
+    import scipy
+    import tensordict
+    import torchrl
+
+    import droid_rl
+
+    h = hashlib.sha256()
+    for name, lib in (("torch", torch), ("numpy", np), ("scipy", scipy), ("tensordict", tensordict),
+                      ("torchrl", torchrl)):
+        h.update(f"{name}={lib.__version__}\n".encode())
+    roots = [Path(droid_rl.__file__).parent, Path(envs.__file__).parent]
+    files = [f for root in roots for f in sorted(root.rglob("*.py"))] + [Path(__file__)]
+    for f in files:
+        h.update(f.name.encode() + b"\0" + f.read_bytes() + b"\0")
+    return h.hexdigest()
+
+
+def job_settings(kind: str, domain: str, args) -> dict:
+    """The settings a ``kind`` job of ``domain`` depends on: :func:`config_of` without the sweep's
+    extent (domains, seeds, which presets run), the statistics' permutations, the other domain's
+    sizes and, for a method, the downstream CQL's (a rerun with other CQL settings reuses the
+    trained methods)."""
+    other = "mars_" if domain == "cartpole" else "cartpole_"
+    extent = ("domains", "seeds", "no_ablations", "cartpole_ablations", "permutations")  # not in any job
+    return {k: v for k, v in config_of(args).items()
+            if k not in extent and not k.startswith(other) and not (kind == "method" and "cql" in k)}
+
+
+def cache_path(kind: str, domain: str, seed: int, job_args: tuple) -> Path | None:
+    """``CACHE/<domain>/seed<seed>/<kind>-<method>[-<demonstrator>]-<key>.pt``, or ``None`` without
+    ``--cache``. The key hashes the job, its settings and :func:`code_fingerprint` (taken once, by
+    :func:`parse_args`, so that Ray workers elsewhere need not see this file)."""
+    args = job_args[-1]
+    if args.cache is None:
+        return None
+    name = job_args[0]
+    who = [job_args[1]] if kind == "cql" else []
+    job = {"kind": kind, "domain": domain, "seed": seed, "name": name, "demonstrator": who,
+           "settings": job_settings(kind, domain, args), "code": args.code}
+    key = hashlib.sha256(json.dumps(job, sort_keys=True, default=str).encode()).hexdigest()[:20]
+    label = "-".join([kind, name, *map(str, who), key])
+    return args.cache / domain / f"seed{seed}" / f"{label}.pt"
+
+
+def save_job(path: Path, kind: str, out: dict) -> None:
+    """Write a finished job atomically (a droid-rl checkpoint file: checksummed, plain data, loaded
+    without pickled code). A method's model is kept as its loss's state dict."""
+    keep = {k: v for k, v in out.items() if k != "model"}
+    if kind == "method":
+        keep["model_state"] = dict(out["model"].loss.state_dict())
+    save_checkpoint(path, {"job": keep})
+
+
+def load_job(path: Path, kind: str, job_args: tuple) -> dict | None:
+    """A cached job's result, or ``None`` (with a warning) when the file is damaged, so the job runs
+    again and replaces it. A method's model is rebuilt from its preset and the unit's network sizes."""
+    try:
+        out = load_checkpoint(path)["job"]
+        if kind == "method":
+            name, data = job_args[0], job_args[1]
+            loss = build_loss(name, **data["net"])
+            loss.load_state_dict(out.pop("model_state"))
+            out["model"] = LearnedModel(loss)
+    except (CheckpointError, KeyError, RuntimeError) as err:
+        warnings.warn(f"--cache: ignoring the damaged entry {path} ({err}); running the job again",
+                      CacheWarning, stacklevel=2)
+        return None
+    out["curves"] = [tuple(c) for c in out["curves"]]
+    out["cached"] = True
+    return out
+
+
+class CacheWarning(UserWarning):
+    """A ``--cache`` entry could not be read and its job runs again."""
 
 
 def assemble(domain: str, args, data: dict, methods: list[dict], cqls: list[dict]) -> dict:
@@ -443,6 +547,7 @@ def assemble(domain: str, args, data: dict, methods: list[dict], cqls: list[dict
               "recovery": [r for out in methods for r in out["recovery"]],
               "features": data["features"], "curves": [c for out in jobs for c in out["curves"]],
               "seconds": data["seconds"] + sum(out["seconds"] for out in jobs),
+              "cached_jobs": sum(out["cached"] for out in jobs), "jobs": len(jobs),
               "stage_seconds": {"data": data["seconds"], "methods": sum(out["seconds"] for out in methods),
                                 "downstream CQL": sum(out["seconds"] for out in cqls)}}
     if domain == "mars":
@@ -874,10 +979,14 @@ def summary_lines(domain: str, stats: dict) -> list[str]:
     return lines + [""]
 
 
-def render_report(domains_stats: dict, recovery: list[dict], args, seconds: dict, figures: list[str]) -> str:
+def render_report(domains_stats: dict, recovery: list[dict], args, seconds: dict, figures: list[str],
+                  cached: int = 0) -> str:
+    reused = (f" {cached} jobs were read from the cache: the domains' times include those jobs' times as "
+              "measured when they ran." if cached else "")
     lines = ["# DROID benchmark: the paper's protocol", "",
              f"Mode: {mode_of(args)}; seeds {args.seeds}; "
-             f"run time {seconds['total']:.0f} s ({', '.join(f'{k} {v:.0f} s' for k, v in seconds.items() if k != 'total')}).",
+             f"run time {seconds['total']:.0f} s ({', '.join(f'{k} {v:.0f} s' for k, v in seconds.items() if k != 'total')})."
+             + reused,
              "", "Sizes: " + ", ".join(f"`{k}={v}`" for k, v in config_of(args).items() if k not in ("quick", "seeds")), "",
              "Blocks are (seed, demonstration) pairs: the seeds' demonstrations are pooled into one Friedman "
              "test per experiment and metric. Experiment 3 scores, for each held-out demonstration, the CQL "
@@ -973,7 +1082,7 @@ def mode_of(args) -> str:
 
 def config_of(args) -> dict:
     """The settings that determine the results (not the output folder or the display)."""
-    skip = ("out", "no_progress", "backend", "address", "ray_cpus", "logger")
+    skip = ("out", "no_progress", "backend", "address", "ray_cpus", "logger", "cache", "code")
     return {k: v for k, v in vars(args).items() if k not in skip}
 
 
@@ -996,6 +1105,10 @@ def main(argv=None) -> dict:
     for domain in args.domains:  # CPU seconds of the domain's units (wall time, for the local backend)
         seconds[domain] = sum(run["seconds"] for run in runs[domain])
     seconds[f"sweep ({args.backend})"] = time.perf_counter() - t0
+    cached = sum(run["cached_jobs"] for d in args.domains for run in runs[d])
+    if args.cache is not None:  # a cached job's seconds are those measured when it ran
+        print(f"--cache: {cached} of {sum(run['jobs'] for d in args.domains for run in runs[d])} jobs "
+              f"read from {args.cache}", file=sys.stderr)
     # where the time goes, per domain and stage (summed over seeds): timings.json only, not the report
     stages = {f"{domain}: {stage}": sum(run["stage_seconds"][stage] for run in runs[domain])
               for domain in args.domains for stage in runs[domain][0]["stage_seconds"]}
@@ -1036,8 +1149,8 @@ def main(argv=None) -> dict:
     }
     # timings live apart from the results, so two runs with the same seed give identical results.json
     (args.out / "results.json").write_text(json.dumps(results, indent=1))
-    (args.out / "timings.json").write_text(json.dumps({**seconds, **stages}, indent=1))
-    report = render_report(stats, recovery, args, seconds, [str(f) for f in figures])
+    (args.out / "timings.json").write_text(json.dumps({**seconds, **stages, "jobs from the cache": cached}, indent=1))
+    report = render_report(stats, recovery, args, seconds, [str(f) for f in figures], cached)
     (args.out / "report.md").write_text(report)
     latex = [apa_table({EXPERIMENTS[e]: {METRIC_LABEL[m]: c for m, c in v.items()} for e, v in st[kind].items() if v},
                        fmt="latex", title=f"{DOMAIN_LABEL[d]} ({kind})")

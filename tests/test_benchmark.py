@@ -146,3 +146,104 @@ def test_cartpole_ablations_flag(benchmark, tmp_path):
         assert ("reward_generalisability", a) not in methods
     assert "CartPole: DROID vs ablations" in (tmp_path / "report.md").read_text()
     assert (tmp_path / "figures" / "cartpole_ablations.png").exists()
+
+
+# ------------------------------------------------------------------------------------------ --cache
+
+
+def count_training(benchmark, monkeypatch) -> dict:
+    """Spy on the training functions: how many methods and CQL runs actually train."""
+    calls = {"methods": 0, "cql": 0}
+    real_offline, real_cql = benchmark.train_offline, benchmark.train_cql
+
+    def spy_offline(*a, **k):
+        calls["methods"] += 1
+        return real_offline(*a, **k)
+
+    def spy_cql(*a, **k):
+        calls["cql"] += 1
+        return real_cql(*a, **k)
+
+    monkeypatch.setattr(benchmark, "train_offline", spy_offline)
+    monkeypatch.setattr(benchmark, "train_cql", spy_cql)
+    return calls
+
+
+def test_cache_resumes_with_identical_results(benchmark, tiny_run, tmp_path, monkeypatch):
+    """A sweep with --cache writes the same results.json as one without; a rerun reads every job
+    back without training, and one stopped part-way (entries missing) redoes only the missing jobs."""
+    cache = tmp_path / "cache"
+    calls = count_training(benchmark, monkeypatch)
+    benchmark.main(["--out", str(tmp_path / "a"), "--cache", str(cache), *TINY])
+    expected = (tiny_run / "results.json").read_bytes()
+    assert (tmp_path / "a" / "results.json").read_bytes() == expected
+    # CartPole: 4 methods + 5 x 4 CQL; Mars (2 planners): 10 methods + 5 x 2 CQL
+    assert calls == {"methods": 14, "cql": 30}
+    entries = sorted(cache.rglob("*.pt"))
+    assert len(entries) == 44
+
+    calls.update(methods=0, cql=0)
+    benchmark.main(["--out", str(tmp_path / "b"), "--cache", str(cache), *TINY])
+    assert calls == {"methods": 0, "cql": 0}
+    assert (tmp_path / "b" / "results.json").read_bytes() == expected
+    timings = json.loads((tmp_path / "b" / "timings.json").read_text())
+    assert timings["jobs from the cache"] == 44
+    assert "44 jobs were read from the cache" in (tmp_path / "b" / "report.md").read_text()
+
+    # as if stopped part-way: DROID's Mars model and two of the CQL runs never finished
+    gone = [p for p in entries if p.parent.parent.name == "mars" and p.name.startswith("method-droid-")]
+    gone += [p for p in entries if p.name.startswith("cql-msrd-")][:2]
+    assert len(gone) == 3
+    for p in gone:
+        p.unlink()
+    calls.update(methods=0, cql=0)
+    benchmark.main(["--out", str(tmp_path / "c"), "--cache", str(cache), *TINY])
+    assert calls == {"methods": 1, "cql": 2}
+    assert (tmp_path / "c" / "results.json").read_bytes() == expected
+
+
+def test_cache_damaged_entry_runs_again(benchmark, tiny_run, tmp_path, monkeypatch):
+    """A flipped byte in a cache entry is noticed (checksum), warned about, and the job reruns and
+    replaces the entry: never a result read from a damaged file."""
+    cache = tmp_path / "cache"
+    argv = ["--domains", "cartpole", "--cache", str(cache), *TINY]
+    benchmark.main(["--out", str(tmp_path / "a"), *argv])
+    victim = next(cache.rglob("method-droid-*.pt"))
+    raw = bytearray(victim.read_bytes())
+    raw[-100] ^= 0xFF
+    victim.write_bytes(bytes(raw))
+    calls = count_training(benchmark, monkeypatch)
+    with pytest.warns(benchmark.CacheWarning, match="damaged"):
+        benchmark.main(["--out", str(tmp_path / "b"), *argv])
+    assert calls == {"methods": 1, "cql": 0}
+    assert (tmp_path / "b" / "results.json").read_bytes() == (tmp_path / "a" / "results.json").read_bytes()
+    assert benchmark.load_job(victim, "method", ("droid", benchmark.prepare("cartpole", 0,
+                              benchmark.parse_args(argv)), None)) is not None  # rewritten whole
+
+
+def test_cache_keys_follow_the_settings_a_job_depends_on(benchmark, tmp_path, monkeypatch):
+    """Other CQL settings reuse the trained methods but not the CQL runs; the other domain's sizes,
+    the permutations and the seed list touch no entry; a code change (fingerprint) touches every one."""
+    cache = tmp_path / "cache"
+    base = ["--domains", "cartpole", "--cache", str(cache), *TINY]
+    benchmark.main(["--out", str(tmp_path / "a"), *base])
+    calls = count_training(benchmark, monkeypatch)
+    benchmark.main(["--out", str(tmp_path / "b"), *base, "--cartpole-cql-iterations", "3",
+                    "--mars-iterations", "7", "--permutations", "199"])
+    assert calls == {"methods": 0, "cql": 20}
+
+    args = benchmark.parse_args(base)
+    data = {"net": {}}
+    key = benchmark.cache_path("method", "cartpole", 0, ("droid", data, args))
+    assert key == benchmark.cache_path("method", "cartpole", 0, ("droid", data, benchmark.parse_args(base)))
+    assert key != benchmark.cache_path("method", "cartpole", 1, ("droid", data, args))
+    assert key != benchmark.cache_path("method", "cartpole", 0, ("droid", data, benchmark.parse_args([*base, "--lr", "1e-3"])))
+    args.code = "0" * 64
+    assert key != benchmark.cache_path("method", "cartpole", 0, ("droid", data, args))
+    assert benchmark.cache_path("method", "cartpole", 0, ("droid", data, benchmark.parse_args(TINY))) is None
+
+
+def test_cache_must_be_a_folder(benchmark, tmp_path):
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(ConfigError, match="--cache"):
+        benchmark.parse_args(["--cache", str(tmp_path / "file")])
