@@ -108,3 +108,63 @@ def test_enhancement1_recipe_compares_sum_and_mean(tmp_path):
         assert -1 <= r["reward_r_mean"] <= 1 and r["log_likelihood"] < 0 and r["final_distance"] >= 0
     assert rows[0] != rows[1]  # the two differ only in the KL's reduction, which changes training
     assert json.loads((tmp_path / "enhancement1.json").read_text())["rows"] == rows
+
+
+@pytest.fixture(scope="module")
+def shaping_paths():
+    """Tiny held-out Mars sols with 6 sampled midpoints each (recipes/reward_shaping.py)."""
+    from droid_rl.data import make_demonstrations
+    from envs.mars import generate_demonstrations, generate_sols
+    from envs.mars.grid import N_ACTIONS
+
+    recipe = load_recipe("reward_shaping")
+    sols = generate_sols(10, 2, 0)
+    heldout = make_demonstrations(generate_demonstrations(sols)["heldout"], n_actions=N_ACTIONS, n_demonstrators=2)
+    return recipe, recipe.sol_paths(heldout, sols, 6, seed=0)
+
+
+def test_return_correlation_is_invariant_to_shaping_but_not_to_other_changes(shaping_paths):
+    """A potential-shaped true reward (potential: distance to the goal, 0 at the terminal state) has a
+    lower step r but a return r of 1; a reward that differs otherwise does not reach 1."""
+    import numpy as np
+
+    from droid_rl.evaluation.metrics import reward_correlation
+    from envs.mars.planners import true_reward
+
+    recipe, paths = shaping_paths
+    assert len(paths) >= 2 and all(p["f1"].shape == (6, 4096, p["f0"].shape[-1]) for p in paths)
+    c = 0.5  # nats per metre, large next to the rewards' scale
+
+    def true(s, f):
+        return true_reward(f, s, 0)
+
+    def shaped(s, f):
+        # Φ(s) = c · distance to the goal (state[7]). After step 0 the rover stands at the chosen
+        # waypoint a, at goal_distance_pct(a) · d_ref / 100 from the goal, with d_ref = s0's distance.
+        step, dist = s[:, 6:7], s[:, 7:8]
+        phi_next = np.where(step == 0, c * f[..., 1] * dist / 100.0, 0.0)
+        return true(s, f) + phi_next - c * dist
+
+    def other_planner(s, f):
+        return true_reward(f, s, 1)
+
+    assert recipe.return_correlation(true, true, paths) == pytest.approx(1.0, abs=1e-9)
+    assert recipe.return_correlation(shaped, true, paths) == pytest.approx(1.0, abs=1e-6)
+    s0 = np.stack([p["s0"] for p in paths])
+    f0 = np.stack([p["f0"] for p in paths])
+    assert reward_correlation(shaped(s0, f0).ravel(), true(s0, f0).ravel()) < 0.9  # shaping hurts step r
+    assert recipe.return_correlation(lambda s, f: 3.0 * true(s, f) + 7.0, true, paths) == pytest.approx(1.0, abs=1e-9)
+    assert recipe.return_correlation(other_planner, true, paths) < 0.99
+    assert recipe.return_correlation(lambda s, f: -true(s, f), true, paths) == pytest.approx(-1.0, abs=1e-9)
+
+
+def test_reward_shaping_recipe_end_to_end(tmp_path):
+    recipe = load_recipe("reward_shaping")
+    rows = recipe.main(["--sols", "10", "--planners", "2", "--iterations", "2", "--midpoints", "3",
+                        "--methods", "avril_single", "droid", "--out", str(tmp_path)])
+    saved = json.loads((tmp_path / "reward_shaping.json").read_text())
+    assert [r["method"] for r in rows] == [r["method"] for r in saved["rows"]] == ["avril_single", "droid"]
+    for row in saved["rows"]:
+        assert set(row["per_planner"]) == {"0", "1"}
+        for v in row["per_planner"].values():
+            assert -1.0 <= v["step_r"] <= 1.0 and -1.0 <= v["return_r"] <= 1.0

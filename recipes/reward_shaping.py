@@ -1,0 +1,158 @@
+"""Is a learned Mars reward wrong, or only shaped? Step-reward vs path-return correlation.
+
+The benchmark's reward recovery (``droid_rl.evaluation.mars.reward_recovery``) is the Pearson r of
+learned and true rewards at every action of the held-out states. An AVRIL-type reward is identified
+only up to potential shaping, ``R'(s, a) = R(s, a) + Φ(s') − Φ(s)`` (SPEC §6), and on Mars the next
+state ``s'`` is the chosen waypoint, so ``Φ(s')`` differs from action to action: a perfectly shaped
+reward can have a low, even negative, step r. Over a whole episode shaping telescopes. A Mars
+episode is ``start → midpoint m → end w`` with the terminal state's potential 0, so the return of
+the path ``(m, w)`` is
+
+    G'(m, w) = R'(s0, m) + R'(s1(m), w) = G(m, w) − Φ(s0),
+
+the same for every path of a sol up to one constant. The *return r* below is the Pearson r, pooled
+over the held-out sols, of learned and true path returns centred per sol. It is exactly invariant
+to shaping (and to positive scaling), so a method with a low step r and a high return r learned the
+right preferences over paths, only shaped; a low return r means it did not.
+
+Paths: for each held-out sol, ``--midpoints`` midpoints drawn uniformly from the 4096 waypoints,
+and for each of them every one of the 4096 end waypoints (undiscounted returns, like the benchmark's
+``true_return``). Both correlations use the learned reward's posterior mean of the sol's own planner.
+
+    python recipes/reward_shaping.py [--sols 48] [--planners 8] [--iterations 300] [--midpoints 32]
+                                     [--methods avril_batch avril_single msrd droid] [--seed 0] [--out DIR]
+
+Prints one row per method (step r and return r, mean over the planners) and writes
+``DIR/reward_shaping.json`` with the per-planner values.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections.abc import Callable
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+import envs  # noqa: F401  (registers droid/MarsPathPlanning-v0)
+from droid_rl.data import make_demonstrations, make_replay_buffer
+from droid_rl.evaluation import LearnedModel
+from droid_rl.evaluation import mars as mars_eval
+from droid_rl.evaluation.metrics import reward_correlation
+from droid_rl.methods import METHODS, PAPER_METHODS, build_loss
+from droid_rl.training import train_offline
+from envs.mars import generate_demonstrations, generate_sols
+from envs.mars.features import F
+from envs.mars.grid import N_ACTIONS
+from envs.mars.planners import true_reward
+
+# reward(state [k, 9], action_features [k, A, F]) -> rewards [k, A]
+RewardFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+
+def sol_paths(heldout, sols, n_midpoints: int, seed: int) -> list[dict]:
+    """Per held-out sol: its planner, the start state and features ``s0 [9]``, ``f0 [A, F]``, the
+    sampled midpoints ``m [K]`` and the states and features they lead to, ``s1 [K, 9]``,
+    ``f1 [K, A, F]`` (through the env, so ``s1`` is what a rollout would see)."""
+    env = gym.make(mars_eval.ENV_ID, dataset=sols).unwrapped
+    rng = np.random.default_rng(seed)
+    out = []
+    for sol, demo in sorted(mars_eval.demonstrated_paths(heldout).items()):
+        m = rng.choice(N_ACTIONS, size=n_midpoints, replace=False)
+        obs0, _ = env.reset(options={"sol": sol})
+        s1, f1 = [], []
+        for a in m:
+            env.reset(options={"sol": sol})
+            obs1, *_ = env.step(int(a))
+            s1.append(obs1["state"])
+            f1.append(obs1["action_features"])
+        out.append({"sol": sol, "planner": demo["planner"], "s0": obs0["state"], "f0": obs0["action_features"],
+                    "m": m, "s1": np.stack(s1), "f1": np.stack(f1)})
+    return out
+
+
+def path_returns(reward: RewardFn, path: dict) -> np.ndarray:
+    """Undiscounted returns ``R(s0, m) + R(s1(m), w)`` of the sol's sampled paths, ``[K, A]``."""
+    r0 = reward(path["s0"][None], path["f0"][None])[0]  # [A]
+    r1 = reward(path["s1"], path["f1"])  # [K, A]
+    return r0[path["m"]][:, None] + r1
+
+
+def return_correlation(learned: RewardFn, true: RewardFn, paths: list[dict]) -> float:
+    """Pearson r of learned and true path returns, each centred per sol, pooled over the sols.
+
+    Invariant to potential shaping with a zero terminal potential (each sol's ``Φ(s0)`` is removed
+    by the centring) and to positive scaling; NaN when either side is constant.
+    """
+    lhs, rhs = [], []
+    for path in paths:
+        g_learned, g_true = path_returns(learned, path), path_returns(true, path)
+        lhs.append((g_learned - g_learned.mean()).ravel())
+        rhs.append((g_true - g_true.mean()).ravel())
+    return reward_correlation(np.concatenate(lhs), np.concatenate(rhs))
+
+
+def main(argv=None) -> list[dict]:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--sols", type=int, default=48)
+    p.add_argument("--planners", type=int, default=8)
+    p.add_argument("--iterations", type=int, default=300)
+    p.add_argument("--batch-size", type=int, default=16)
+    p.add_argument("--midpoints", type=int, default=32, help="midpoints sampled per held-out sol")
+    p.add_argument("--methods", nargs="+", choices=sorted(METHODS), default=list(PAPER_METHODS))
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", type=Path, default=Path("out/reward_shaping"))
+    args = p.parse_args(argv)
+    if args.planners < 2 or args.sols < 2 * args.planners or min(args.iterations, args.batch_size) < 1:
+        p.error("expected --planners >= 2, --sols >= 2 * planners, --iterations and --batch-size >= 1")
+    if not 2 <= args.midpoints <= N_ACTIONS:
+        p.error(f"expected 2 <= --midpoints <= {N_ACTIONS}")
+    torch.set_num_threads(1)
+
+    # 1. data, split and the network sizes every method shares (as recipes/benchmark.py does)
+    sols = generate_sols(args.sols, args.planners, args.seed)
+    raw = generate_demonstrations(sols)
+    train, heldout = (make_demonstrations(raw[k], n_actions=N_ACTIONS, n_demonstrators=args.planners)
+                      for k in ("train", "heldout"))
+    obs, feats = train["observation"], train["action_features"].reshape(-1, F)
+    net = dict(n_demonstrators=args.planners, obs_dim=9, n_actions=N_ACTIONS, feature_dim=F,
+               obs_loc=obs.mean(0), obs_scale=obs.std(0).clamp_min(1e-3),
+               feature_loc=feats.mean(0), feature_scale=feats.std(0).clamp_min(1e-3))
+    # 2. the held-out sols' sampled paths, shared by every method
+    paths = sol_paths(heldout, sols, args.midpoints, args.seed)
+
+    rows = []
+    for name in args.methods:
+        # 3. train the method exactly as the benchmark does
+        torch.manual_seed(args.seed)
+        loss = build_loss(name, **net)
+        buffer = make_replay_buffer(train, batch_size=args.batch_size, seed=args.seed)
+        train_offline(loss, buffer, iterations=args.iterations, progress=False)
+        model = LearnedModel(loss)
+        # 4. step r (the benchmark's reward recovery) and return r, per planner
+        step_r = mars_eval.reward_recovery(model, heldout, args.planners)["per_demonstrator"]
+        row = {"method": name, "per_planner": {}}
+        for i in range(args.planners):
+            def learned(s, f, i=i):
+                return model.reward(s, np.full(len(s), i), f)[0]
+
+            def true(s, f, i=i):
+                return true_reward(f, s, i)
+
+            row["per_planner"][i] = {"step_r": step_r[i], "return_r": return_correlation(learned, true, paths)}
+        for key in ("step_r", "return_r"):
+            row[key] = float(np.nanmean([v[key] for v in row["per_planner"].values()]))
+        rows.append(row)
+        print(f"{name:14s} step r {row['step_r']:+.3f}   return r {row['return_r']:+.3f}", flush=True)
+
+    args.out.mkdir(parents=True, exist_ok=True)
+    config = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}
+    (args.out / "reward_shaping.json").write_text(json.dumps({"config": config, "rows": rows}, indent=1))
+    return rows
+
+
+if __name__ == "__main__":
+    main()
