@@ -22,8 +22,13 @@ and for each of them every one of the 4096 end waypoints (undiscounted returns, 
     python recipes/reward_shaping.py [--sols 48] [--planners 8] [--iterations 300] [--midpoints 32]
                                      [--methods avril_batch avril_single msrd droid] [--seed 0] [--out DIR]
 
-Prints one row per method (step r and return r, mean over the planners) and writes
-``DIR/reward_shaping.json`` with the per-planner values.
+Also, per planner, where the learned reward ranks the planner's own demonstrated path among the
+sampled paths of its sol (fraction of sampled paths with a lower return; the same for the true
+reward, for comparison): a reward can rank what was demonstrated high and still extrapolate wrongly
+to the paths nobody drove.
+
+Prints one row per method (means over the planners) and writes ``DIR/reward_shaping.json`` with the
+per-planner values.
 """
 
 from __future__ import annotations
@@ -56,9 +61,11 @@ RewardFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
 def sol_paths(heldout, sols, n_midpoints: int, seed: int) -> list[dict]:
     """Per held-out sol: its planner, the start state and features ``s0 [9]``, ``f0 [A, F]``, the
     sampled midpoints ``m [K]`` and the states and features they lead to, ``s1 [K, 9]``,
-    ``f1 [K, A, F]`` (through the env, so ``s1`` is what a rollout would see)."""
+    ``f1 [K, A, F]`` (through the env, so ``s1`` is what a rollout would see), and the demonstrated
+    path's two states, features and actions (``demo_states [2, 9]``, ...)."""
     env = gym.make(mars_eval.ENV_ID, dataset=sols).unwrapped
     rng = np.random.default_rng(seed)
+    state, feats, action = (heldout[k].numpy() for k in ("observation", "action_features", "action"))
     out = []
     for sol, demo in sorted(mars_eval.demonstrated_paths(heldout).items()):
         m = rng.choice(N_ACTIONS, size=n_midpoints, replace=False)
@@ -69,8 +76,10 @@ def sol_paths(heldout, sols, n_midpoints: int, seed: int) -> list[dict]:
             obs1, *_ = env.step(int(a))
             s1.append(obs1["state"])
             f1.append(obs1["action_features"])
+        rows = demo["rows"]
         out.append({"sol": sol, "planner": demo["planner"], "s0": obs0["state"], "f0": obs0["action_features"],
-                    "m": m, "s1": np.stack(s1), "f1": np.stack(f1)})
+                    "m": m, "s1": np.stack(s1), "f1": np.stack(f1), "demo_states": state[rows],
+                    "demo_features": feats[rows], "demo_actions": action[rows]})
     return out
 
 
@@ -79,6 +88,18 @@ def path_returns(reward: RewardFn, path: dict) -> np.ndarray:
     r0 = reward(path["s0"][None], path["f0"][None])[0]  # [A]
     r1 = reward(path["s1"], path["f1"])  # [K, A]
     return r0[path["m"]][:, None] + r1
+
+
+def demonstrated_rank(reward: RewardFn, paths: list[dict]) -> float:
+    """Where ``reward`` puts each sol's demonstrated path among its sampled paths: the fraction of
+    sampled paths with a lower return, averaged over the sols (1 = above every sampled path; 0.5 =
+    no better than a random path). Invariant to shaping too: ``Φ(s0)`` is common to all paths."""
+    ranks = []
+    for path in paths:
+        s, f, a = path["demo_states"], path["demo_features"], path["demo_actions"]
+        g_demo = float(sum(reward(s[t][None], f[t][None])[0][a[t]] for t in range(2)))
+        ranks.append(float((path_returns(reward, path) < g_demo).mean()))
+    return float(np.mean(ranks))
 
 
 def return_correlation(learned: RewardFn, true: RewardFn, paths: list[dict]) -> float:
@@ -142,11 +163,15 @@ def main(argv=None) -> list[dict]:
             def true(s, f, i=i):
                 return true_reward(f, s, i)
 
-            row["per_planner"][i] = {"step_r": step_r[i], "return_r": return_correlation(learned, true, paths)}
-        for key in ("step_r", "return_r"):
+            own = [p for p in paths if p["planner"] == i]  # the planner's own demonstrations
+            row["per_planner"][i] = {"step_r": step_r[i], "return_r": return_correlation(learned, true, paths),
+                                     "demo_rank": demonstrated_rank(learned, own),
+                                     "demo_rank_true": demonstrated_rank(true, own)}
+        for key in ("step_r", "return_r", "demo_rank", "demo_rank_true"):
             row[key] = float(np.nanmean([v[key] for v in row["per_planner"].values()]))
         rows.append(row)
-        print(f"{name:14s} step r {row['step_r']:+.3f}   return r {row['return_r']:+.3f}", flush=True)
+        print(f"{name:14s} step r {row['step_r']:+.3f}   return r {row['return_r']:+.3f}   demonstrated path "
+              f"above {row['demo_rank']:.3f} of sampled paths (true reward: {row['demo_rank_true']:.3f})", flush=True)
 
     args.out.mkdir(parents=True, exist_ok=True)
     config = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}

@@ -156,6 +156,13 @@ def test_return_correlation_is_invariant_to_shaping_but_not_to_other_changes(sha
     assert recipe.return_correlation(lambda s, f: 3.0 * true(s, f) + 7.0, true, paths) == pytest.approx(1.0, abs=1e-9)
     assert recipe.return_correlation(other_planner, true, paths) < 0.99
     assert recipe.return_correlation(lambda s, f: -true(s, f), true, paths) == pytest.approx(-1.0, abs=1e-9)
+    # the demonstrated path's rank: the same under shaping, reversed under negation
+    own = [p for p in paths if p["planner"] == 0]
+    assert own
+    rank = recipe.demonstrated_rank(true, own)
+    assert recipe.demonstrated_rank(shaped, own) == pytest.approx(rank, abs=1e-3)
+    assert recipe.demonstrated_rank(lambda s, f: -true(s, f), own) == pytest.approx(1.0 - rank, abs=0.02)
+    assert rank > 0.9  # a near-optimal planner drives paths its own reward ranks high
 
 
 def test_reward_shaping_recipe_end_to_end(tmp_path):
@@ -168,3 +175,4 @@ def test_reward_shaping_recipe_end_to_end(tmp_path):
         assert set(row["per_planner"]) == {"0", "1"}
         for v in row["per_planner"].values():
             assert -1.0 <= v["step_r"] <= 1.0 and -1.0 <= v["return_r"] <= 1.0
+            assert 0.0 <= v["demo_rank"] <= 1.0 and v["demo_rank_true"] > 0.5
