@@ -15,6 +15,12 @@ over the held-out sols, of learned and true path returns centred per sol. It is 
 to shaping (and to positive scaling), so a method with a low step r and a high return r learned the
 right preferences over paths, only shaped; a low return r means it did not.
 
+The reward head is not the only reward a method implies. Its policy ``π = softmax(β Q)`` implies one
+through the Bellman identity, ``r_Q(s, a) = Q(s, a) − E_{a'~π} Q(s', a')`` (0 after the terminal
+step); on Mars the next state of every sampled midpoint is known, so ``r_Q`` can be scored on the
+same paths (``q_return_r``, ``q_demo_rank``). If the Q-implied reward ranks paths well while the
+reward head does not, the preferences were learned, but into the policy and not into the reward.
+
 Paths: for each held-out sol, ``--midpoints`` midpoints drawn uniformly from the 4096 waypoints,
 and for each of them every one of the 4096 end waypoints (undiscounted returns, like the benchmark's
 ``true_return``). Both correlations use the learned reward's posterior mean of the sol's own planner.
@@ -22,10 +28,9 @@ and for each of them every one of the 4096 end waypoints (undiscounted returns, 
     python recipes/reward_shaping.py [--sols 48] [--planners 8] [--iterations 300] [--midpoints 32]
                                      [--methods avril_batch avril_single msrd droid] [--seed 0] [--out DIR]
 
-Also, per planner, where the learned reward ranks the planner's own demonstrated path among the
-sampled paths of its sol (fraction of sampled paths with a lower return; the same for the true
-reward, for comparison): a reward can rank what was demonstrated high and still extrapolate wrongly
-to the paths nobody drove.
+Also, per planner, where a reward ranks the planner's own demonstrated path among the sampled
+paths of its sol (``demo_rank``: the fraction of sampled paths with a lower return; ``true_demo_rank``
+for the true reward, for comparison).
 
 Prints one row per method (means over the planners) and writes ``DIR/reward_shaping.json`` with the
 per-planner values.
@@ -54,8 +59,13 @@ from envs.mars.features import F
 from envs.mars.grid import N_ACTIONS
 from envs.mars.planners import true_reward
 
-# reward(state [k, 9], action_features [k, A, F]) -> rewards [k, A]
+# reward(state [k, 9], action_features [k, A, F]) -> rewards [k, A] (also Q values, same shape)
 RewardFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
+# returns(path) -> (returns of the sampled paths [K, A], the demonstrated path's return)
+ReturnsFn = Callable[[dict], tuple[np.ndarray, float]]
+
+
+KEYS = ("step_r", "return_r", "demo_rank", "q_return_r", "q_demo_rank", "true_demo_rank")
 
 
 def sol_paths(heldout, sols, n_midpoints: int, seed: int) -> list[dict]:
@@ -83,26 +93,54 @@ def sol_paths(heldout, sols, n_midpoints: int, seed: int) -> list[dict]:
     return out
 
 
-def path_returns(reward: RewardFn, path: dict) -> np.ndarray:
-    """Undiscounted returns ``R(s0, m) + R(s1(m), w)`` of the sol's sampled paths, ``[K, A]``."""
-    r0 = reward(path["s0"][None], path["f0"][None])[0]  # [A]
-    r1 = reward(path["s1"], path["f1"])  # [K, A]
-    return r0[path["m"]][:, None] + r1
+def reward_returns(reward: RewardFn) -> ReturnsFn:
+    """Path returns under a reward: ``R(s0, m) + R(s1(m), w)`` for the sampled paths ``[K, A]``, and
+    the demonstrated path's return (undiscounted, like the benchmark's ``true_return``)."""
+
+    def returns(path: dict) -> tuple[np.ndarray, float]:
+        r0 = reward(path["s0"][None], path["f0"][None])[0]  # [A]
+        r1 = reward(path["s1"], path["f1"])  # [K, A]
+        s, f, a = path["demo_states"], path["demo_features"], path["demo_actions"]
+        demo = float(sum(reward(s[t][None], f[t][None])[0][a[t]] for t in range(2)))
+        return r0[path["m"]][:, None] + r1, demo
+
+    return returns
 
 
-def demonstrated_rank(reward: RewardFn, paths: list[dict]) -> float:
-    """Where ``reward`` puts each sol's demonstrated path among its sampled paths: the fraction of
-    sampled paths with a lower return, averaged over the sols (1 = above every sampled path; 0.5 =
-    no better than a random path). Invariant to shaping too: ``Φ(s0)`` is common to all paths."""
+def q_returns(q_values: RewardFn, beta: float = 1.0) -> ReturnsFn:
+    """Path returns under the reward the policy's Q implies through the Bellman identity,
+    ``r_Q(s, a) = Q(s, a) − E_{a'~π}[Q(s', a')]`` (``π = softmax(β Q)``; 0 after the terminal step):
+    ``Q(s0, m) − E_π Q(s1(m), ·) + Q(s1(m), w)``. The next state of every sampled midpoint is known
+    here, so this reward exists at every action, not only the demonstrated ones."""
+
+    def next_value(q: np.ndarray) -> np.ndarray:
+        z = beta * q
+        p = np.exp(z - z.max(-1, keepdims=True))
+        return ((p / p.sum(-1, keepdims=True)) * q).sum(-1)
+
+    def returns(path: dict) -> tuple[np.ndarray, float]:
+        q0 = q_values(path["s0"][None], path["f0"][None])[0]  # [A]
+        q1 = q_values(path["s1"], path["f1"])  # [K, A]
+        sampled = (q0[path["m"]] - next_value(q1))[:, None] + q1
+        s, f, a = path["demo_states"], path["demo_features"], path["demo_actions"]
+        qd0, qd1 = (q_values(s[t][None], f[t][None])[0] for t in range(2))
+        return sampled, float(qd0[a[0]] - next_value(qd1) + qd1[a[1]])
+
+    return returns
+
+
+def demonstrated_rank(returns: ReturnsFn, paths: list[dict]) -> float:
+    """Where the demonstrated path ranks among its sol's sampled paths: the fraction of sampled
+    paths with a lower return, averaged over the sols (1 = above every sampled path; 0.5 = no better
+    than a random path). Invariant to shaping too: ``Φ(s0)`` is common to all paths of a sol."""
     ranks = []
     for path in paths:
-        s, f, a = path["demo_states"], path["demo_features"], path["demo_actions"]
-        g_demo = float(sum(reward(s[t][None], f[t][None])[0][a[t]] for t in range(2)))
-        ranks.append(float((path_returns(reward, path) < g_demo).mean()))
-    return float(np.mean(ranks))
+        sampled, demo = returns(path)
+        ranks.append(float((sampled < demo).mean()))
+    return float(np.mean(ranks)) if ranks else float("nan")  # NaN: no held-out sol of this planner
 
 
-def return_correlation(learned: RewardFn, true: RewardFn, paths: list[dict]) -> float:
+def return_correlation(learned: ReturnsFn, true: ReturnsFn, paths: list[dict]) -> float:
     """Pearson r of learned and true path returns, each centred per sol, pooled over the sols.
 
     Invariant to potential shaping with a zero terminal potential (each sol's ``Φ(s0)`` is removed
@@ -110,7 +148,7 @@ def return_correlation(learned: RewardFn, true: RewardFn, paths: list[dict]) -> 
     """
     lhs, rhs = [], []
     for path in paths:
-        g_learned, g_true = path_returns(learned, path), path_returns(true, path)
+        g_learned, g_true = learned(path)[0], true(path)[0]
         lhs.append((g_learned - g_learned.mean()).ravel())
         rhs.append((g_true - g_true.mean()).ravel())
     return reward_correlation(np.concatenate(lhs), np.concatenate(rhs))
@@ -160,18 +198,26 @@ def main(argv=None) -> list[dict]:
             def learned(s, f, i=i):
                 return model.reward(s, np.full(len(s), i), f)[0]
 
+            def q(s, f, i=i):
+                return model.q_values(s, np.full(len(s), i), f)
+
             def true(s, f, i=i):
                 return true_reward(f, s, i)
 
+            truth, implied = reward_returns(true), q_returns(q, float(model.inverse_temperature))
             own = [p for p in paths if p["planner"] == i]  # the planner's own demonstrations
-            row["per_planner"][i] = {"step_r": step_r[i], "return_r": return_correlation(learned, true, paths),
-                                     "demo_rank": demonstrated_rank(learned, own),
-                                     "demo_rank_true": demonstrated_rank(true, own)}
-        for key in ("step_r", "return_r", "demo_rank", "demo_rank_true"):
+            row["per_planner"][i] = {
+                "step_r": step_r[i],
+                "return_r": return_correlation(reward_returns(learned), truth, paths),
+                "demo_rank": demonstrated_rank(reward_returns(learned), own),
+                "q_return_r": return_correlation(implied, truth, paths),
+                "q_demo_rank": demonstrated_rank(implied, own),
+                "true_demo_rank": demonstrated_rank(truth, own),
+            }
+        for key in KEYS:
             row[key] = float(np.nanmean([v[key] for v in row["per_planner"].values()]))
+        print(f"{name:14s} " + "  ".join(f"{k} {row[k]:+.3f}" for k in KEYS), flush=True)
         rows.append(row)
-        print(f"{name:14s} step r {row['step_r']:+.3f}   return r {row['return_r']:+.3f}   demonstrated path "
-              f"above {row['demo_rank']:.3f} of sampled paths (true reward: {row['demo_rank_true']:.3f})", flush=True)
 
     args.out.mkdir(parents=True, exist_ok=True)
     config = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}

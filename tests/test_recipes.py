@@ -125,7 +125,8 @@ def shaping_paths():
 
 def test_return_correlation_is_invariant_to_shaping_but_not_to_other_changes(shaping_paths):
     """A potential-shaped true reward (potential: distance to the goal, 0 at the terminal state) has a
-    lower step r but a return r of 1; a reward that differs otherwise does not reach 1."""
+    lower step r but a return r of 1 and the same demonstrated-path rank; a reward that differs
+    otherwise does not reach 1."""
     import numpy as np
 
     from droid_rl.evaluation.metrics import reward_correlation
@@ -148,21 +149,59 @@ def test_return_correlation_is_invariant_to_shaping_but_not_to_other_changes(sha
     def other_planner(s, f):
         return true_reward(f, s, 1)
 
-    assert recipe.return_correlation(true, true, paths) == pytest.approx(1.0, abs=1e-9)
-    assert recipe.return_correlation(shaped, true, paths) == pytest.approx(1.0, abs=1e-6)
+    def corr(a, b):
+        return recipe.return_correlation(recipe.reward_returns(a), recipe.reward_returns(b), paths)
+
+    assert corr(true, true) == pytest.approx(1.0, abs=1e-9)
+    assert corr(shaped, true) == pytest.approx(1.0, abs=1e-6)
     s0 = np.stack([p["s0"] for p in paths])
     f0 = np.stack([p["f0"] for p in paths])
     assert reward_correlation(shaped(s0, f0).ravel(), true(s0, f0).ravel()) < 0.9  # shaping hurts step r
-    assert recipe.return_correlation(lambda s, f: 3.0 * true(s, f) + 7.0, true, paths) == pytest.approx(1.0, abs=1e-9)
-    assert recipe.return_correlation(other_planner, true, paths) < 0.99
-    assert recipe.return_correlation(lambda s, f: -true(s, f), true, paths) == pytest.approx(-1.0, abs=1e-9)
+    assert corr(lambda s, f: 3.0 * true(s, f) + 7.0, true) == pytest.approx(1.0, abs=1e-9)
+    assert corr(other_planner, true) < 0.99
+    assert corr(lambda s, f: -true(s, f), true) == pytest.approx(-1.0, abs=1e-9)
     # the demonstrated path's rank: the same under shaping, reversed under negation
     own = [p for p in paths if p["planner"] == 0]
     assert own
-    rank = recipe.demonstrated_rank(true, own)
-    assert recipe.demonstrated_rank(shaped, own) == pytest.approx(rank, abs=1e-3)
-    assert recipe.demonstrated_rank(lambda s, f: -true(s, f), own) == pytest.approx(1.0 - rank, abs=0.02)
+    rank = recipe.demonstrated_rank(recipe.reward_returns(true), own)
+    assert recipe.demonstrated_rank(recipe.reward_returns(shaped), own) == pytest.approx(rank, abs=1e-3)
+    assert recipe.demonstrated_rank(recipe.reward_returns(lambda s, f: -true(s, f)), own) == pytest.approx(
+        1.0 - rank, abs=0.02)
     assert rank > 0.9  # a near-optimal planner drives paths its own reward ranks high
+    assert np.isnan(recipe.demonstrated_rank(recipe.reward_returns(true), []))
+
+
+def test_q_implied_returns_follow_the_bellman_identity(shaping_paths):
+    """``q_returns``: Q(s0, m) − E_π Q(s1(m), ·) + Q(s1(m), w), checked entry by entry on one path, and
+    unchanged (up to one constant per sol) by adding any per-state constant to Q, as the policy is."""
+    import numpy as np
+
+    from envs.mars.planners import true_reward
+
+    recipe, paths = shaping_paths
+
+    def q(s, f):  # any function of (state, action features) serves as a Q here
+        return true_reward(f, s, 0) + 0.1 * f[..., 2]
+
+    def q_shifted(s, f):
+        return q(s, f) + 3.0 * s[:, 7:8] - 2.0 * s[:, 6:7]
+
+    path = paths[0]
+    sampled, demo = recipe.q_returns(q)(path)
+    q0, q1 = q(path["s0"][None], path["f0"][None])[0], q(path["s1"], path["f1"])
+    k, w = 2, 1234
+    pi = np.exp(q1[k] - q1[k].max())
+    pi /= pi.sum()
+    assert sampled[k, w] == pytest.approx(q0[path["m"][k]] - (pi * q1[k]).sum() + q1[k, w], rel=1e-6)
+    s, f, a = path["demo_states"], path["demo_features"], path["demo_actions"]
+    qd1 = q(s[1][None], f[1][None])[0]
+    pd = np.exp(qd1 - qd1.max())
+    pd /= pd.sum()
+    assert demo == pytest.approx(q(s[0][None], f[0][None])[0][a[0]] - (pd * qd1).sum() + qd1[a[1]], rel=1e-6)
+
+    ret, ret_shifted = recipe.q_returns(q), recipe.q_returns(q_shifted)
+    assert recipe.return_correlation(ret_shifted, ret, paths) == pytest.approx(1.0, abs=1e-6)
+    assert recipe.demonstrated_rank(ret_shifted, paths) == pytest.approx(recipe.demonstrated_rank(ret, paths), abs=1e-3)
 
 
 def test_reward_shaping_recipe_end_to_end(tmp_path):
@@ -175,4 +214,5 @@ def test_reward_shaping_recipe_end_to_end(tmp_path):
         assert set(row["per_planner"]) == {"0", "1"}
         for v in row["per_planner"].values():
             assert -1.0 <= v["step_r"] <= 1.0 and -1.0 <= v["return_r"] <= 1.0
-            assert 0.0 <= v["demo_rank"] <= 1.0 and v["demo_rank_true"] > 0.5
+            assert 0.0 <= v["demo_rank"] <= 1.0 and 0.0 <= v["q_demo_rank"] <= 1.0 and v["true_demo_rank"] > 0.5
+            assert -1.0 <= v["q_return_r"] <= 1.0
