@@ -181,6 +181,22 @@ def _cartpole_recipe():
     return module
 
 
+def _benchmark_recipe():
+    spec = importlib.util.spec_from_file_location("benchmark_recipe", ROOT / "recipes" / "benchmark.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _benchmark_flags(argv: list[str]):
+    return _benchmark_recipe().parse_args(argv)
+
+
+def _cache_is_a_file(tmp: Path):
+    (tmp / "cache").write_text("not a folder")
+    return _benchmark_flags(["--cache", str(tmp / "cache")])
+
+
 # --------------------------------------------------------------------------------------------------
 # the table
 # --------------------------------------------------------------------------------------------------
@@ -364,6 +380,18 @@ CASES: list[Case] = [
     Case("recipe-max-steps-one", lambda t: _cartpole_recipe().parse_args(["--max-steps", "1"]), r"--max-steps"),
     Case("recipe-cql-iterations-zero", lambda t: _cartpole_recipe().parse_args(["--cql-iterations", "0"]),
          r"--cql-iterations"),
+    # --- recipe flags: recipes/benchmark.py parse_args (ConfigError rows) ------------------------
+    Case("bench-cache-is-a-file", _cache_is_a_file, r"--cache"),
+    Case("bench-lr-zero", lambda t: _benchmark_flags(["--lr", "0"]), r"--lr"),
+    Case("bench-cql-lr-inf", lambda t: _benchmark_flags(["--cql-lr", "inf"]), r"--cql-lr"),
+    Case("bench-mars-sols-too-few", lambda t: _benchmark_flags(["--mars-sols", "3"]), r"--mars-sols"),
+    Case("bench-cql-iterations-zero", lambda t: _benchmark_flags(["--mars-cql-iterations", "0"]),
+         r"--mars-cql-iterations"),
+    Case("bench-duplicate-seeds", lambda t: _benchmark_flags(["--seeds", "1", "1"]), r"--seeds"),
+    Case("bench-cartpole-train-too-few", lambda t: _benchmark_flags(["--cartpole-train", "4"]), r"--cartpole-train"),
+    Case("bench-bad-ray-address", lambda t: _benchmark_flags(["--backend", "ray", "--address", "not an address"]),
+         r"--address"),
+    Case("bench-permutations-zero", lambda t: _benchmark_flags(["--permutations", "0"]), r"--permutations"),
     # --- checkpoints and model files -------------------------------------------------------------
     Case("model-missing-file", lambda t: load_model(t / "none.pt"), r"path"),
     Case("model-garbage-bytes", lambda t: load_model(_model_file(t, b"not a model")), r"path"),
