@@ -216,3 +216,30 @@ def test_reward_shaping_recipe_end_to_end(tmp_path):
             assert -1.0 <= v["step_r"] <= 1.0 and -1.0 <= v["return_r"] <= 1.0
             assert 0.0 <= v["demo_rank"] <= 1.0 and 0.0 <= v["q_demo_rank"] <= 1.0 and v["true_demo_rank"] > 0.5
             assert -1.0 <= v["q_return_r"] <= 1.0
+
+
+def test_cql_reward_scale_recipe(tmp_path):
+    """recipes/cql_reward_scale.py: every variant scored, and dividing by the std removes a positive
+    scale exactly where it should (the relabelled rewards of true and true x 0.01 then agree)."""
+    from droid_rl.data import make_demonstrations, relabel_rewards
+    from envs.mars import generate_demonstrations, generate_sols
+    from envs.mars.grid import N_ACTIONS
+    from envs.mars.planners import true_reward
+
+    recipe = load_recipe("cql_reward_scale")
+    rows = recipe.main(["--sols", "10", "--planners", "2", "--iterations", "2", "--out", str(tmp_path)])
+    saved = json.loads((tmp_path / "cql_reward_scale.json").read_text())
+    expected = ["true", "true x 0.01", "-true", "zero", "true / std", "true x 0.01 / std", "-true / std"]
+    assert [r["variant"] for r in rows] == [r["variant"] for r in saved["rows"]] == expected
+    for r in saved["rows"]:
+        assert r["final_distance"] >= 0 and r["midpoint_distance"] >= 0 and -9.0 < r["log_likelihood"] <= 0
+    by = {r["variant"]: r for r in saved["rows"]}
+    assert by["zero"]["reward_range"] == [0.0, 0.0] and by["-true"]["reward_range"][0] >= 0.0
+
+    train = make_demonstrations(generate_demonstrations(generate_sols(10, 2, 0))["train"], n_actions=N_ACTIONS,
+                                n_demonstrators=2)
+    def scaled(k):
+        return recipe.unit_std(relabel_rewards(train, lambda o, w, f: k * true_reward(f, o, 0)))["next", "reward"]
+    one, small = scaled(1.0), scaled(0.01)
+    assert torch.allclose(one, small, rtol=1e-5, atol=1e-6) and abs(float(one.std()) - 1.0) < 1e-5
+    assert not torch.allclose(relabel_rewards(train, lambda o, w, f: 0.01 * true_reward(f, o, 0))["next", "reward"], one)
