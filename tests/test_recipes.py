@@ -230,6 +230,7 @@ def test_cql_reward_scale_recipe(tmp_path):
     rows = recipe.main(["--sols", "10", "--planners", "2", "--iterations", "2", "--out", str(tmp_path)])
     saved = json.loads((tmp_path / "cql_reward_scale.json").read_text())
     expected = ["true", "true x 0.01", "-true", "zero", "true / std", "true x 0.01 / std", "-true / std"]
+    assert all(r["cql_weight"] == 1.0 for r in rows)
     assert [r["variant"] for r in rows] == [r["variant"] for r in saved["rows"]] == expected
     for r in saved["rows"]:
         assert r["final_distance"] >= 0 and r["midpoint_distance"] >= 0 and -9.0 < r["log_likelihood"] <= 0
