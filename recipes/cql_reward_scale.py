@@ -1,18 +1,23 @@
-"""Does Experiment 3's downstream CQL follow the reward, or only its scale? (Mars)
+"""Does Experiment 3's downstream CQL follow the reward, or only its scale?
 
 Experiment 3 relabels the training transitions with a reward and trains the distributional CQL of
 ``droid_rl.downstream.train_cql`` on them. A test of *reward* generalisability needs that CQL to
 follow the reward: to succeed on the true reward, fail on its negation, and behave the same on the
 true reward scaled by a positive constant, which has the same optimal policy. This recipe trains
 CQL on planner ``--planner``'s true reward and on transformations of it, alike in everything else,
-and scores each policy on the held-out sols (final distance to the goal, distance from the
-demonstrated midpoint, log-likelihood of the demonstrated waypoints):
+and scores each policy on the held-out demonstrations with the benchmark's metric functions: on
+Mars (``--domain mars``, the default) the final distance to the goal, the distance from the
+demonstrated midpoint and the log-likelihood of the demonstrated waypoints, over every held-out sol;
+on CartPole the true return of the demonstrator, the episode length, the Fréchet distance and the
+log-likelihood, over that demonstrator's held-out episodes (CartPole's rewards favour staying up, so
+CQL that follows ``-true`` drops the pole early):
 
 - ``true``, ``true x 0.01``, ``-true`` and ``zero`` (every reward 0), as relabelled;
-- the same with the relabelled rewards divided by their standard deviation over the training
-  transitions (``/ std``; not possible for ``zero``).
+- the same with the relabelled rewards divided by their largest magnitude over the training
+  transitions, so that they lie in [-1, 1] (``/ max``; not possible for ``zero``).
 
-    python recipes/cql_reward_scale.py [--sols 48] [--planners 8] [--planner 0] [--iterations 200]
+    python recipes/cql_reward_scale.py [--domain mars|cartpole] [--sols 48] [--planners 8] [--planner 0]
+                                       [--iterations 200]
                                        [--cql-weights 1 ...] [--no-raw] [--seed 0] [--out DIR]
 
 With several ``--cql-weights`` it repeats everything for each weight of the CQL regulariser: a
@@ -41,46 +46,84 @@ from envs.mars import generate_demonstrations, generate_sols
 from envs.mars.grid import N_ACTIONS
 from envs.mars.planners import true_reward
 
-METRICS = ("final_distance", "midpoint_distance", "log_likelihood")
+METRICS = {"mars": ("final_distance", "midpoint_distance", "log_likelihood"),
+           "cartpole": ("true_return", "length", "frechet", "log_likelihood")}
 # name -> factor applied to the true reward
 VARIANTS = {"true": 1.0, "true x 0.01": 0.01, "-true": -1.0, "zero": 0.0}
 
 
-def unit_std(demos):
-    """The relabelled demonstrations with their rewards divided by the rewards' standard deviation:
-    a positive rescaling, so every optimal policy stays optimal."""
+def unit_scale(demos):
+    """The relabelled demonstrations with their rewards divided by their largest magnitude, so that
+    they lie in [-1, 1]: a positive rescaling, so every optimal policy stays optimal."""
     out = demos.clone()
     reward = out["next", "reward"]
-    out["next", "reward"] = reward / reward.std()
+    out["next", "reward"] = reward / reward.abs().max()
     return out
 
 
 def main(argv=None) -> list[dict]:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--domain", choices=("mars", "cartpole"), default="mars")
     p.add_argument("--sols", type=int, default=48)
     p.add_argument("--planners", type=int, default=8)
-    p.add_argument("--planner", type=int, default=0, help="whose true reward relabels the transitions")
-    p.add_argument("--iterations", type=int, default=200, help="CQL iterations (200: as the full-size Mars run)")
-    p.add_argument("--batch-size", type=int, default=16)
+    p.add_argument("--planner", type=int, default=0,
+                   help="whose true reward relabels the transitions (a Mars planner or a CartPole demonstrator, 0-3)")
+    p.add_argument("--episodes", type=int, nargs=2, default=[40, 20], metavar=("TRAIN", "HELDOUT"),
+                   help="CartPole training and held-out episodes (40 20: the paper's)")
+    p.add_argument("--max-steps", type=int, default=500, help="CartPole episode length cap (500)")
+    p.add_argument("--iterations", type=int, default=None,
+                   help="CQL iterations (Mars 200: as the full-size Mars run; CartPole 1000)")
+    p.add_argument("--batch-size", type=int, default=None, help="CQL batch (Mars 16, CartPole 256)")
     p.add_argument("--cql-weights", type=float, nargs="+", default=[1.0],
                    help="CQL regulariser weights to try (1: the benchmark's)")
-    p.add_argument("--no-raw", action="store_true", help="only the '/ std' variants")
+    p.add_argument("--no-raw", action="store_true", help="only the '/ max' variants")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, default=Path("out/cql_reward_scale"))
     args = p.parse_args(argv)
+    mars = args.domain == "mars"
+    args.iterations = args.iterations or (200 if mars else 1000)
+    args.batch_size = args.batch_size or (16 if mars else 256)
     if args.planners < 2 or args.sols < 2 * args.planners or min(args.iterations, args.batch_size) < 1:
         p.error("expected --planners >= 2, --sols >= 2 * planners, --iterations and --batch-size >= 1")
-    if not 0 <= args.planner < args.planners:
-        p.error(f"expected 0 <= --planner < {args.planners}")
+    if not 0 <= args.planner < (args.planners if mars else 4):
+        p.error("expected 0 <= --planner < the number of planners (Mars) or 4 (CartPole)")
+    if min(args.episodes) < 8 or args.max_steps < 2:
+        p.error("expected --episodes >= 8 each (2 per CartPole demonstrator) and --max-steps >= 2")
     if any(not np.isfinite(w) or w < 0 for w in args.cql_weights):
         p.error("expected finite --cql-weights >= 0")
     torch.set_num_threads(1)
 
     # 1. data and split, as recipes/benchmark.py makes them
-    sols = generate_sols(args.sols, args.planners, args.seed)
-    raw = generate_demonstrations(sols)
-    train, heldout = (make_demonstrations(raw[k], n_actions=N_ACTIONS, n_demonstrators=args.planners)
-                      for k in ("train", "heldout"))
+    if mars:
+        sols = generate_sols(args.sols, args.planners, args.seed)
+        raw = generate_demonstrations(sols)
+        train, heldout = (make_demonstrations(raw[k], n_actions=N_ACTIONS, n_demonstrators=args.planners)
+                          for k in ("train", "heldout"))
+        n_actions = N_ACTIONS
+
+        def truth(obs, feats):
+            return true_reward(feats, obs, args.planner)
+
+        def score(policy):
+            return mars_eval.sol_metrics(lambda s, w, f: policy.act(s, f), lambda s, w, f: policy.log_probs(s, f),
+                                         heldout, sols, seed=args.seed)
+    else:
+        from droid_rl.evaluation import cartpole as cartpole_eval
+        from envs.cartpole import generate_demonstrations as cartpole_demonstrations
+        from envs.cartpole import true_reward as cartpole_reward
+
+        raw = cartpole_demonstrations(n_train=args.episodes[0], n_heldout=args.episodes[1], seed=args.seed,
+                                      max_steps=args.max_steps)
+        train, heldout = (make_demonstrations(raw[k], n_actions=2) for k in ("train", "heldout"))
+        n_actions = 2
+
+        def truth(obs, feats):
+            return cartpole_reward(obs, args.planner)
+
+        def score(policy):
+            return cartpole_eval.episode_metrics(lambda o, w: policy.act(o), lambda o, w: policy.log_probs(o),
+                                                 heldout, raw["initial_state"], demonstrators=[args.planner],
+                                                 max_steps=args.max_steps, seed=args.seed)
 
     rows = []
     for cql_weight, scaled, (name, factor) in itertools.product(
@@ -89,23 +132,22 @@ def main(argv=None) -> list[dict]:
             continue  # a zero reward has no scale to divide by
         # 2. relabel every training transition (Experiment 3 uses them all), then train CQL
         def reward(obs, who, feats, factor=factor):
-            return factor * true_reward(feats, obs, args.planner)
+            return factor * truth(obs, feats)
 
         data = relabel_rewards(train, reward)
         if scaled:
-            data = unit_std(data)
+            data = unit_scale(data)
         t = time.perf_counter()
-        policy = train_cql(data, n_actions=N_ACTIONS, iterations=args.iterations, batch_size=args.batch_size,
+        policy = train_cql(data, n_actions=n_actions, iterations=args.iterations, batch_size=args.batch_size,
                            seed=args.seed, cql_weight=cql_weight, progress=False)
-        # 3. its held-out paths
-        metrics = mars_eval.sol_metrics(lambda s, w, f: policy.act(s, f), lambda s, w, f: policy.log_probs(s, f),
-                                        heldout, sols, seed=args.seed)
-        row = {"variant": name + (" / std" if scaled else ""), "cql_weight": cql_weight,
-               **{m: float(np.mean([r[m] for r in metrics])) for m in METRICS},
+        # 3. its held-out paths / episodes
+        metrics = score(policy)
+        row = {"variant": name + (" / max" if scaled else ""), "cql_weight": cql_weight,
+               **{m: float(np.mean([r[m] for r in metrics])) for m in METRICS[args.domain]},
                "reward_range": [float(data["next", "reward"].min()), float(data["next", "reward"].max())],
                "seconds": time.perf_counter() - t}
         rows.append(row)
-        print(f"cql weight {cql_weight:g}  {row['variant']:18s} " + "  ".join(f"{m} {row[m]:8.3f}" for m in METRICS)
+        print(f"cql weight {cql_weight:g}  {row['variant']:18s} " + "  ".join(f"{m} {row[m]:8.3f}" for m in METRICS[args.domain])
               + f"  rewards in [{row['reward_range'][0]:.3g}, {row['reward_range'][1]:.3g}]", flush=True)
 
     args.out.mkdir(parents=True, exist_ok=True)

@@ -218,9 +218,19 @@ def test_reward_shaping_recipe_end_to_end(tmp_path):
             assert -1.0 <= v["q_return_r"] <= 1.0
 
 
+def test_cql_reward_scale_recipe_on_cartpole(tmp_path):
+    recipe = load_recipe("cql_reward_scale")
+    rows = recipe.main(["--domain", "cartpole", "--episodes", "8", "8", "--max-steps", "20", "--iterations", "2",
+                        "--cql-weights", "1", "0", "--no-raw", "--out", str(tmp_path)])
+    assert [(r["cql_weight"], r["variant"]) for r in rows] == [
+        (w, v) for w in (1.0, 0.0) for v in ("true / max", "true x 0.01 / max", "-true / max")]
+    for r in rows:
+        assert 1 <= r["length"] <= 20 and r["reward_range"][1] <= 1.0 + 1e-6 and r["reward_range"][0] >= -1.0 - 1e-6
+
+
 def test_cql_reward_scale_recipe(tmp_path):
-    """recipes/cql_reward_scale.py: every variant scored, and dividing by the std removes a positive
-    scale exactly where it should (the relabelled rewards of true and true x 0.01 then agree)."""
+    """recipes/cql_reward_scale.py: every variant scored, and dividing by the largest magnitude removes a
+    positive scale exactly where it should (the relabelled rewards of true and true x 0.01 then agree)."""
     from droid_rl.data import make_demonstrations, relabel_rewards
     from envs.mars import generate_demonstrations, generate_sols
     from envs.mars.grid import N_ACTIONS
@@ -229,7 +239,7 @@ def test_cql_reward_scale_recipe(tmp_path):
     recipe = load_recipe("cql_reward_scale")
     rows = recipe.main(["--sols", "10", "--planners", "2", "--iterations", "2", "--out", str(tmp_path)])
     saved = json.loads((tmp_path / "cql_reward_scale.json").read_text())
-    expected = ["true", "true x 0.01", "-true", "zero", "true / std", "true x 0.01 / std", "-true / std"]
+    expected = ["true", "true x 0.01", "-true", "zero", "true / max", "true x 0.01 / max", "-true / max"]
     assert all(r["cql_weight"] == 1.0 for r in rows)
     assert [r["variant"] for r in rows] == [r["variant"] for r in saved["rows"]] == expected
     for r in saved["rows"]:
@@ -240,7 +250,7 @@ def test_cql_reward_scale_recipe(tmp_path):
     train = make_demonstrations(generate_demonstrations(generate_sols(10, 2, 0))["train"], n_actions=N_ACTIONS,
                                 n_demonstrators=2)
     def scaled(k):
-        return recipe.unit_std(relabel_rewards(train, lambda o, w, f: k * true_reward(f, o, 0)))["next", "reward"]
+        return recipe.unit_scale(relabel_rewards(train, lambda o, w, f: k * true_reward(f, o, 0)))["next", "reward"]
     one, small = scaled(1.0), scaled(0.01)
-    assert torch.allclose(one, small, rtol=1e-5, atol=1e-6) and abs(float(one.std()) - 1.0) < 1e-5
+    assert torch.allclose(one, small, rtol=1e-5, atol=1e-6) and float(one.abs().max()) == pytest.approx(1.0)
     assert not torch.allclose(relabel_rewards(train, lambda o, w, f: 0.01 * true_reward(f, o, 0))["next", "reward"], one)
