@@ -155,7 +155,7 @@ def parse_args(argv=None) -> argparse.Namespace:
         if a.cache.exists() and not a.cache.is_dir():
             raise ConfigError(f"--cache: {a.cache} is a file; expected a folder (it is created if missing)")
         a.cache = a.cache.resolve()  # Ray workers need not share the driver's working directory
-    a.code = code_fingerprint() if a.cache is not None else None
+    a.code = code_fingerprints() if a.cache is not None else None
 
     def pick(value, full, quick):
         return value if value is not None else (quick if a.quick else full)
@@ -459,25 +459,50 @@ def run_job(kind: str, domain: str, seed: int, *job_args) -> dict:
 # the job cache (--cache): finished jobs on disk, so that a stopped sweep resumes where it stopped
 
 
-def code_fingerprint() -> str:
-    """SHA-256 of everything a job's result may depend on besides its settings: the sources of
-    ``droid_rl``, ``envs`` and this recipe, and the numerical libraries' versions. Any edit to the
-    code starts a fresh set of cache entries rather than mixing results of two versions."""
+# The code a cached job's result can depend on. In this file: the module-level statements (imports,
+# constants) and these functions (tests/test_benchmark.py traces the jobs of a tiny sweep and checks
+# that they call nothing else here). In the library: every module, except that a method job does not
+# depend on the modules only Experiment 3 uses (the same test checks that it calls nothing in them),
+# so a change to the downstream CQL leaves the trained methods in the cache.
+JOB_FUNCTIONS = {"method": ("run_job", "cache_path", "job_settings", "config_of", "load_job", "save_job",
+                            "seed_unit", "single_threaded_blas", "prepare", "generate_cartpole",
+                            "cartpole_features", "n_demonstrators", "CurveRecorder", "method_job",
+                            "train_method", "to_records", "recovery_records")}
+JOB_FUNCTIONS["cql"] = (*JOB_FUNCTIONS["method"], "cql_job")
+EXPERIMENT3_MODULES = ("droid_rl/downstream.py", "droid_rl/data/relabel.py", "droid_rl/objectives/cql.py",
+                       "droid_rl/modules/distributional.py")
+
+
+def code_fingerprints() -> dict[str, str]:
+    """Per job kind, the SHA-256 of the code its result may depend on besides its settings (see
+    ``JOB_FUNCTIONS``), and of the numerical libraries' versions. Code in this file is hashed by its
+    syntax tree, so comments and layout do not count; library modules by their bytes. An edit to that
+    code starts fresh cache entries for the kinds it concerns instead of mixing two versions."""
+    import ast
+
     import scipy
     import tensordict
     import torchrl
 
     import droid_rl
 
-    h = hashlib.sha256()
-    for name, lib in (("torch", torch), ("numpy", np), ("scipy", scipy), ("tensordict", tensordict),
-                      ("torchrl", torchrl)):
-        h.update(f"{name}={lib.__version__}\n".encode())
+    versions = "".join(f"{lib.__name__}={lib.__version__}\n" for lib in (torch, np, scipy, tensordict, torchrl))
+    tree = ast.parse(Path(__file__).read_text())
+    defs = {node.name: node for node in tree.body if isinstance(node, (ast.FunctionDef, ast.ClassDef))}
+    top = [node for node in tree.body if not isinstance(node, (ast.FunctionDef, ast.ClassDef))]
     roots = [Path(droid_rl.__file__).parent, Path(envs.__file__).parent]
-    files = [f for root in roots for f in sorted(root.rglob("*.py"))] + [Path(__file__)]
-    for f in files:
-        h.update(f.name.encode() + b"\0" + f.read_bytes() + b"\0")
-    return h.hexdigest()
+    modules = {f.relative_to(root.parent).as_posix(): f.read_bytes()
+               for root in roots for f in sorted(root.rglob("*.py"))}
+    out = {}
+    for kind, names in JOB_FUNCTIONS.items():
+        h = hashlib.sha256(versions.encode())
+        for node in [*top, *(defs[name] for name in names)]:
+            h.update(ast.dump(node).encode() + b"\0")
+        for name, source in modules.items():
+            if not (kind == "method" and name in EXPERIMENT3_MODULES):
+                h.update(name.encode() + b"\0" + source + b"\0")
+        out[kind] = h.hexdigest()
+    return out
 
 
 def job_settings(kind: str, domain: str, args) -> dict:
@@ -493,15 +518,15 @@ def job_settings(kind: str, domain: str, args) -> dict:
 
 def cache_path(kind: str, domain: str, seed: int, job_args: tuple) -> Path | None:
     """``CACHE/<domain>/seed<seed>/<kind>-<method>[-<demonstrator>]-<key>.pt``, or ``None`` without
-    ``--cache``. The key hashes the job, its settings and :func:`code_fingerprint` (taken once, by
-    :func:`parse_args`, so that Ray workers elsewhere need not see this file)."""
+    ``--cache``. The key hashes the job, its settings and its kind's :func:`code_fingerprints` (taken
+    once, by :func:`parse_args`, so that Ray workers elsewhere need not see this file)."""
     args = job_args[-1]
     if args.cache is None:
         return None
     name = job_args[0]
     who = [job_args[1]] if kind == "cql" else []
     job = {"kind": kind, "domain": domain, "seed": seed, "name": name, "demonstrator": who,
-           "settings": job_settings(kind, domain, args), "code": args.code}
+           "settings": job_settings(kind, domain, args), "code": args.code[kind]}
     key = hashlib.sha256(json.dumps(job, sort_keys=True, default=str).encode()).hexdigest()[:20]
     label = "-".join([kind, name, *map(str, who), key])
     return args.cache / domain / f"seed{seed}" / f"{label}.pt"

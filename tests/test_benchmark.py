@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import sys
 from pathlib import Path
 
 import pytest
@@ -223,7 +224,7 @@ def test_cache_damaged_entry_runs_again(benchmark, tiny_run, tmp_path, monkeypat
 
 def test_cache_keys_follow_the_settings_a_job_depends_on(benchmark, tmp_path, monkeypatch):
     """Other CQL settings reuse the trained methods but not the CQL runs; the other domain's sizes,
-    the permutations and the seed list touch no entry; a code change (fingerprint) touches every one."""
+    the permutations and the seed list touch no entry; a change of the code fingerprint does."""
     cache = tmp_path / "cache"
     base = ["--domains", "cartpole", "--cache", str(cache), *TINY]
     benchmark.main(["--out", str(tmp_path / "a"), *base])
@@ -238,7 +239,7 @@ def test_cache_keys_follow_the_settings_a_job_depends_on(benchmark, tmp_path, mo
     assert key == benchmark.cache_path("method", "cartpole", 0, ("droid", data, benchmark.parse_args(base)))
     assert key != benchmark.cache_path("method", "cartpole", 1, ("droid", data, args))
     assert key != benchmark.cache_path("method", "cartpole", 0, ("droid", data, benchmark.parse_args([*base, "--lr", "1e-3"])))
-    args.code = "0" * 64
+    args.code = {**args.code, "method": "0" * 64}
     assert key != benchmark.cache_path("method", "cartpole", 0, ("droid", data, args))
     assert benchmark.cache_path("method", "cartpole", 0, ("droid", data, benchmark.parse_args(TINY))) is None
 
@@ -247,3 +248,75 @@ def test_cache_must_be_a_folder(benchmark, tmp_path):
     (tmp_path / "file").write_text("x")
     with pytest.raises(ConfigError, match="--cache"):
         benchmark.parse_args(["--cache", str(tmp_path / "file")])
+
+
+def traced(fn):
+    """``fn()`` and the (file, qualified name) of every Python function it called."""
+    calls = set()
+
+    def profile(frame, event, arg):
+        if event == "call":
+            calls.add((frame.f_code.co_filename, frame.f_code.co_qualname))
+
+    sys.setprofile(profile)
+    try:
+        out = fn()
+    finally:
+        sys.setprofile(None)
+    return out, calls
+
+
+def test_cached_jobs_call_only_the_code_their_key_covers(benchmark):
+    """The cache key of a job covers the recipe's functions in JOB_FUNCTIONS[kind] and the library
+    without, for a method job, the Experiment-3 modules. Tracing real jobs of both domains shows that
+    they call nothing else in the recipe and that method jobs call nothing in those modules."""
+    args = benchmark.parse_args(TINY)
+    recipe = str(RECIPE)
+    for domain in ("cartpole", "mars"):
+        data, calls = traced(lambda: benchmark.run_job("prepare", domain, 0, args))
+        out, more = traced(lambda: benchmark.run_job("method", domain, 0, "droid", data, args))
+        calls |= more
+        here = {q.split(".")[0] for f, q in calls if f == recipe}
+        assert here and here <= set(benchmark.JOB_FUNCTIONS["method"]), here - set(benchmark.JOB_FUNCTIONS["method"])
+        exp3 = {f for f, q in calls if any(f.endswith(m) for m in benchmark.EXPERIMENT3_MODULES)}
+        assert not exp3, exp3
+        for name, method in (("droid", out), (benchmark.TRUE_REWARD, None)):
+            _, calls = traced(lambda: benchmark.run_job("cql", domain, 0, name, 0, data, method, args))
+            here = {q.split(".")[0] for f, q in calls if f == recipe}
+            assert "cql_job" in here and here <= set(benchmark.JOB_FUNCTIONS["cql"])
+            # ... and CQL jobs do run the Experiment-3 modules, so their key must cover them
+            assert {m for m in benchmark.EXPERIMENT3_MODULES if any(f.endswith(m) for f, q in calls)}
+
+
+def test_fingerprints_follow_the_code_each_kind_runs(benchmark, monkeypatch):
+    """An edit to an Experiment-3 module or to cql_job changes only the CQL jobs' fingerprint; an edit
+    to a module every job uses changes both; a comment changes neither."""
+    base = benchmark.code_fingerprints()
+    real_bytes, real_text = Path.read_bytes, Path.read_text
+
+    def edited(path_suffix, old=None, new=None):
+        def read_bytes(self):
+            raw = real_bytes(self)
+            return raw + b"\n# edited\n" if self.as_posix().endswith(path_suffix) else raw
+
+        def read_text(self, *a, **k):
+            text = real_text(self, *a, **k)
+            return text.replace(old, new) if old is not None and self.as_posix().endswith(path_suffix) else text
+
+        monkeypatch.setattr(Path, "read_bytes", read_bytes)
+        monkeypatch.setattr(Path, "read_text", read_text)
+        out = benchmark.code_fingerprints()
+        monkeypatch.undo()
+        return out
+
+    after = edited("droid_rl/downstream.py")
+    assert after["method"] == base["method"] and after["cql"] != base["cql"]
+    after = edited("droid_rl/objectives/avril.py")
+    assert after["method"] != base["method"] and after["cql"] != base["cql"]
+    after = edited("recipes/benchmark.py", '"""Experiment 3 for one (method, demonstrator)', '"""Experiment 3, edited')
+    assert after["method"] == base["method"] and after["cql"] != base["cql"]
+    after = edited("recipes/benchmark.py", "def method_job(", "# a comment\ndef method_job(")
+    assert after == base
+    after = edited("recipes/benchmark.py", "    curves = CurveRecorder()\n    curves.prefix = f\"{domain}/seed{seed}/{name}\"\n",
+                   "    curves = CurveRecorder()\n    curves.prefix = f\"{domain}/seed{seed}/{name}/\"\n")
+    assert after["method"] != base["method"] and after["cql"] != base["cql"]
