@@ -130,6 +130,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--lr", type=float, default=1e-4,
                    help="Adam learning rate of every method, baselines and DROID alike (Table 1: 1e-4)")
     p.add_argument("--cql-lr", type=float, default=1e-4, help="Adam learning rate of the downstream CQL (1e-4)")
+    p.add_argument("--cql-weight", type=float, default=1.0,
+                   help="weight of the downstream CQL's conservative term, for every reward alike (1)")
+    p.add_argument("--cql-reward-scale", choices=("none", "max"), default="none",
+                   help="experiment 3: rescale every relabelled reward (learned or true) into [-1, 1] before CQL "
+                        "('max'), or use it as learned ('none', the default); see docs/protocol.md")
     p.add_argument("--permutations", type=int, default=None, help="PERMANOVA permutations (999 / 199)")
     p.add_argument("--threads", type=int, default=1,
                    help="torch intra-op threads (1: measured faster on shared cores for these networks)")
@@ -179,6 +184,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     for name in ("lr", "cql_lr"):
         if not math.isfinite(getattr(a, name)) or getattr(a, name) <= 0:
             raise ConfigError(f"--{name.replace('_', '-')}: expected a finite number > 0, got {getattr(a, name)}")
+    if not math.isfinite(a.cql_weight) or a.cql_weight < 0:
+        raise ConfigError(f"--cql-weight: expected a finite number >= 0, got {a.cql_weight}")
     if a.cartpole_max_steps < 2:
         raise ConfigError("--cartpole-max-steps: expected >= 2")
     if min(a.cartpole_train, a.cartpole_heldout) < 8:
@@ -383,8 +390,8 @@ def method_job(domain: str, seed: int, name: str, data: dict, args) -> dict:
 def cql_job(domain: str, seed: int, name: str, i: int, data: dict, method: dict | None, args) -> dict:
     """Experiment 3 for one (method, demonstrator): CQL on every training transition relabelled with
     the method's learned reward of demonstrator ``i`` (``method["model"]``, from :func:`method_job`;
-    the true reward for ``TRUE_REWARD``, with ``method=None``), scored on ``i``'s held-out
-    demonstrations."""
+    the true reward for ``TRUE_REWARD``, with ``method=None``), rescaled into [-1, 1] with
+    ``--cql-reward-scale max``, scored on ``i``'s held-out demonstrations."""
     curves = CurveRecorder()
     who = "demonstrator" if domain == "cartpole" else "planner"
     curves.prefix = f"{domain}/seed{seed}/{name}/{who}{i}"
@@ -399,17 +406,23 @@ def cql_job(domain: str, seed: int, name: str, i: int, data: dict, method: dict 
         reward = lambda obs, who, f: true_reward(f, obs, i)  # noqa: E731
     else:
         reward = learned_reward_fn(method["model"], i)
+    relabelled = relabel_rewards(train, reward)
+    if args.cql_reward_scale == "max":
+        from droid_rl.data import scale_rewards  # here: only experiment 3's cache key covers it
+
+        relabelled = scale_rewards(relabelled)
+    common = dict(seed=seed, lr=args.cql_lr, cql_weight=args.cql_weight, logger=curves)
     if domain == "cartpole":
-        policy = train_cql(relabel_rewards(train, reward), n_actions=2, iterations=args.cartpole_cql_iterations,
-                           batch_size=args.cartpole_batch_size, seed=seed, lr=args.cql_lr, logger=curves)
+        policy = train_cql(relabelled, n_actions=2, iterations=args.cartpole_cql_iterations,
+                           batch_size=args.cartpole_batch_size, **common)
         rows = cartpole_eval.episode_metrics(lambda o, w: policy.act(o), lambda o, w: policy.log_probs(o),
                                              heldout, data["initial_state"], demonstrators=[i],
                                              max_steps=args.cartpole_max_steps, seed=seed)
     else:
         from envs.mars.grid import N_ACTIONS
 
-        policy = train_cql(relabel_rewards(train, reward), n_actions=N_ACTIONS, iterations=args.mars_cql_iterations,
-                           batch_size=args.mars_cql_batch_size, seed=seed, lr=args.cql_lr, logger=curves)
+        policy = train_cql(relabelled, n_actions=N_ACTIONS, iterations=args.mars_cql_iterations,
+                           batch_size=args.mars_cql_batch_size, **common)
         rows = mars_eval.sol_metrics(lambda s, p, f: policy.act(s, f), lambda s, p, f: policy.log_probs(s, f),
                                      heldout, data["sols"], seed=seed, planners=[i])
     return {"records": to_records(rows, domain=domain, seed=seed, experiment=EXP3, method=name),

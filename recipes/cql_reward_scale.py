@@ -39,7 +39,7 @@ import numpy as np
 import torch
 
 import envs  # noqa: F401  (registers droid/MarsPathPlanning-v0)
-from droid_rl.data import make_demonstrations, relabel_rewards
+from droid_rl.data import make_demonstrations, relabel_rewards, scale_rewards
 from droid_rl.downstream import train_cql
 from droid_rl.evaluation import mars as mars_eval
 from envs.mars import generate_demonstrations, generate_sols
@@ -50,15 +50,6 @@ METRICS = {"mars": ("final_distance", "midpoint_distance", "log_likelihood"),
            "cartpole": ("true_return", "length", "frechet", "log_likelihood")}
 # name -> factor applied to the true reward
 VARIANTS = {"true": 1.0, "true x 0.01": 0.01, "-true": -1.0, "zero": 0.0}
-
-
-def unit_scale(demos):
-    """The relabelled demonstrations with their rewards divided by their largest magnitude, so that
-    they lie in [-1, 1]: a positive rescaling, so every optimal policy stays optimal."""
-    out = demos.clone()
-    reward = out["next", "reward"]
-    out["next", "reward"] = reward / reward.abs().max()
-    return out
 
 
 def main(argv=None) -> list[dict]:
@@ -136,7 +127,7 @@ def main(argv=None) -> list[dict]:
 
         data = relabel_rewards(train, reward)
         if scaled:
-            data = unit_scale(data)
+            data = scale_rewards(data)
         t = time.perf_counter()
         policy = train_cql(data, n_actions=n_actions, iterations=args.iterations, batch_size=args.batch_size,
                            seed=args.seed, cql_weight=cql_weight, progress=False)

@@ -32,7 +32,7 @@ from torch import nn
 
 from conftest import raw_demos
 from droid_rl.checkpoint import load_checkpoint, save_checkpoint
-from droid_rl.data import load_demonstrations, make_demonstrations, make_replay_buffer, save_demonstrations
+from droid_rl.data import load_demonstrations, make_demonstrations, make_replay_buffer, save_demonstrations, scale_rewards
 from droid_rl.downstream import train_cql
 from droid_rl.errors import DroidInputError
 from droid_rl.methods import MethodConfig, build_loss, load_method, save_method
@@ -392,6 +392,8 @@ CASES: list[Case] = [
     Case("bench-bad-ray-address", lambda t: _benchmark_flags(["--backend", "ray", "--address", "not an address"]),
          r"--address"),
     Case("bench-permutations-zero", lambda t: _benchmark_flags(["--permutations", "0"]), r"--permutations"),
+    Case("bench-cql-weight-negative", lambda t: _benchmark_flags(["--cql-weight=-0.1"]), r"--cql-weight"),
+    Case("scale-rewards-without-reward", lambda t: scale_rewards(_demos()), r"reward"),
     # --- checkpoints and model files -------------------------------------------------------------
     Case("model-missing-file", lambda t: load_model(t / "none.pt"), r"path"),
     Case("model-garbage-bytes", lambda t: load_model(_model_file(t, b"not a model")), r"path"),

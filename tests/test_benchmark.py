@@ -138,6 +138,29 @@ def test_lr_reaches_every_method_and_cql(benchmark, monkeypatch):
     assert seen == {"methods": {3e-3}, "cql": {2e-4}}
 
 
+@pytest.mark.parametrize("extra, weight, scaled", [([], 1.0, False),
+                                                   (["--cql-weight", "0.3", "--cql-reward-scale", "max"], 0.3, True)])
+def test_cql_weight_and_reward_scale_reach_every_cql_run(benchmark, monkeypatch, extra, weight, scaled):
+    """--cql-weight and --cql-reward-scale apply to every downstream CQL run alike (learned rewards
+    and the true-reward row); with 'max' every relabelled reward lies in [-1, 1] and reaches 1."""
+    seen = []
+    real_cql = benchmark.train_cql
+
+    def spy_cql(data, *a, cql_weight, **k):
+        seen.append((cql_weight, float(data["next", "reward"].abs().max())))
+        return real_cql(data, *a, cql_weight=cql_weight, **k)
+
+    monkeypatch.setattr(benchmark, "train_cql", spy_cql)
+    args = benchmark.parse_args([*TINY, *extra])
+    benchmark.run_unit("cartpole", 0, args)
+    assert len(seen) == 20 and {w for w, _ in seen} == {weight}
+    peaks = [p for _, p in seen]
+    if scaled:
+        assert all(p == pytest.approx(1.0) for p in peaks)
+    else:
+        assert any(abs(p - 1.0) > 1e-3 for p in peaks)
+
+
 def test_cartpole_ablations_flag(benchmark, tmp_path):
     """--cartpole-ablations adds Ablations 1-6 to CartPole's experiments 1-2 and its ablation table."""
     results = benchmark.main(["--out", str(tmp_path), "--domains", "cartpole", "--cartpole-ablations", *TINY])
@@ -231,6 +254,9 @@ def test_cache_keys_follow_the_settings_a_job_depends_on(benchmark, tmp_path, mo
     calls = count_training(benchmark, monkeypatch)
     benchmark.main(["--out", str(tmp_path / "b"), *base, "--cartpole-cql-iterations", "3",
                     "--mars-iterations", "7", "--permutations", "199"])
+    assert calls == {"methods": 0, "cql": 20}
+    calls.update(methods=0, cql=0)
+    benchmark.main(["--out", str(tmp_path / "c"), *base, "--cql-weight", "0.5", "--cql-reward-scale", "max"])
     assert calls == {"methods": 0, "cql": 20}
 
     args = benchmark.parse_args(base)

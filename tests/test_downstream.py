@@ -137,3 +137,23 @@ def test_cql_runs_inside_torchrl_trainer_with_target_updates():
     target = list(loss.target_value_network_params.values(True, True))
     assert any(not torch.equal(a, b) for a, b in zip(online0, online))  # the trainer optimised
     assert any(not torch.equal(a, b) for a, b in zip(target0, target))  # and the target followed
+
+
+def test_scale_rewards_divides_by_the_largest_magnitude():
+    """scale_rewards: rewards into [-1, 1] by one positive factor (signs and ratios kept), a zero
+    reward left as it is, the input untouched, and non-finite rewards refused."""
+    from tensordict import TensorDict
+
+    from droid_rl.data import scale_rewards
+    from droid_rl.errors import DroidInputError
+
+    reward = torch.tensor([[-4.0], [2.0], [0.5], [0.0]])
+    demos = TensorDict({("next", "reward"): reward.clone()}, batch_size=[4])
+    out = scale_rewards(demos)["next", "reward"]
+    assert torch.equal(out, reward / 4.0) and float(out.abs().max()) == 1.0
+    assert torch.equal(demos["next", "reward"], reward)  # a copy
+    zero = TensorDict({("next", "reward"): torch.zeros(3, 1)}, batch_size=[3])
+    assert torch.equal(scale_rewards(zero)["next", "reward"], torch.zeros(3, 1))
+    bad = TensorDict({("next", "reward"): torch.tensor([[1.0], [float("nan")]])}, batch_size=[2])
+    with pytest.raises(DroidInputError, match="finite"):
+        scale_rewards(bad)

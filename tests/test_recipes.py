@@ -231,7 +231,7 @@ def test_cql_reward_scale_recipe_on_cartpole(tmp_path):
 def test_cql_reward_scale_recipe(tmp_path):
     """recipes/cql_reward_scale.py: every variant scored, and dividing by the largest magnitude removes a
     positive scale exactly where it should (the relabelled rewards of true and true x 0.01 then agree)."""
-    from droid_rl.data import make_demonstrations, relabel_rewards
+    from droid_rl.data import make_demonstrations, relabel_rewards, scale_rewards
     from envs.mars import generate_demonstrations, generate_sols
     from envs.mars.grid import N_ACTIONS
     from envs.mars.planners import true_reward
@@ -250,7 +250,7 @@ def test_cql_reward_scale_recipe(tmp_path):
     train = make_demonstrations(generate_demonstrations(generate_sols(10, 2, 0))["train"], n_actions=N_ACTIONS,
                                 n_demonstrators=2)
     def scaled(k):
-        return recipe.unit_scale(relabel_rewards(train, lambda o, w, f: k * true_reward(f, o, 0)))["next", "reward"]
+        return scale_rewards(relabel_rewards(train, lambda o, w, f: k * true_reward(f, o, 0)))["next", "reward"]
     one, small = scaled(1.0), scaled(0.01)
     assert torch.allclose(one, small, rtol=1e-5, atol=1e-6) and float(one.abs().max()) == pytest.approx(1.0)
     assert not torch.allclose(relabel_rewards(train, lambda o, w, f: 0.01 * true_reward(f, o, 0))["next", "reward"], one)

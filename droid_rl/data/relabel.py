@@ -17,7 +17,7 @@ from torchrl.envs.transforms import Transform
 
 from droid_rl.errors import DroidInputError
 
-__all__ = ["RewardFn", "learned_reward_fn", "relabel_rewards", "RewardRelabel"]
+__all__ = ["RewardFn", "learned_reward_fn", "relabel_rewards", "scale_rewards", "RewardRelabel"]
 
 # reward_fn(observation [B, d], demonstrator [B], action_features [B, A, F] | None) -> [B, A]
 RewardFn = Callable[[np.ndarray, np.ndarray, "np.ndarray | None"], np.ndarray]
@@ -56,6 +56,29 @@ def _rewards(td: TensorDictBase, reward_fn: RewardFn) -> torch.Tensor:
         raise DroidInputError(f"reward_fn: expected a [B, n_actions] array, got shape {list(values.shape)}")
     action = td.get("action").long().reshape(-1, 1)
     return values.gather(-1, action)
+
+
+def scale_rewards(demos: TensorDictBase) -> TensorDictBase:
+    """A copy of relabelled ``demos`` with ``("next", "reward")`` divided by its largest magnitude.
+
+    The rewards then lie in [-1, 1]. A positive rescaling keeps every optimal policy optimal, but
+    the downstream CQL is not scale-invariant: its C51 support follows the rewards' range, and
+    with it the conservative term's pull (``recipes/cql_reward_scale.py``). Rescaling gives every
+    reward the same range. Rewards that are 0 everywhere have no scale and are returned unchanged.
+
+    Raises:
+        DroidInputError: ``demos`` has no ``("next", "reward")`` or non-finite rewards.
+    """
+    reward = demos.get(("next", "reward"), None)
+    if reward is None:
+        raise DroidInputError("('next', 'reward'): missing; relabel the demonstrations first")
+    if not bool(torch.isfinite(reward).all()):
+        raise DroidInputError("('next', 'reward'): expected finite rewards, found NaN or inf")
+    out = demos.clone()
+    peak = reward.abs().max()
+    if peak > 0:
+        out.set(("next", "reward"), reward / peak)
+    return out
 
 
 def relabel_rewards(demos: TensorDictBase, reward_fn: RewardFn) -> TensorDictBase:
