@@ -46,6 +46,7 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import torch
+from scipy.special import softmax
 
 import envs  # noqa: F401  (registers droid/MarsPathPlanning-v0)
 from droid_rl.data import make_demonstrations, make_replay_buffer
@@ -100,9 +101,8 @@ def reward_returns(reward: RewardFn) -> ReturnsFn:
     def returns(path: dict) -> tuple[np.ndarray, float]:
         r0 = reward(path["s0"][None], path["f0"][None])[0]  # [A]
         r1 = reward(path["s1"], path["f1"])  # [K, A]
-        s, f, a = path["demo_states"], path["demo_features"], path["demo_actions"]
-        demo = float(sum(reward(s[t][None], f[t][None])[0][a[t]] for t in range(2)))
-        return r0[path["m"]][:, None] + r1, demo
+        demo = reward(path["demo_states"], path["demo_features"])[[0, 1], path["demo_actions"]]  # [2]
+        return r0[path["m"]][:, None] + r1, float(demo.sum())
 
     return returns
 
@@ -114,17 +114,15 @@ def q_returns(q_values: RewardFn, beta: float = 1.0) -> ReturnsFn:
     here, so this reward exists at every action, not only the demonstrated ones."""
 
     def next_value(q: np.ndarray) -> np.ndarray:
-        z = beta * q
-        p = np.exp(z - z.max(-1, keepdims=True))
-        return ((p / p.sum(-1, keepdims=True)) * q).sum(-1)
+        return (softmax(beta * q, axis=-1) * q).sum(-1)
 
     def returns(path: dict) -> tuple[np.ndarray, float]:
         q0 = q_values(path["s0"][None], path["f0"][None])[0]  # [A]
         q1 = q_values(path["s1"], path["f1"])  # [K, A]
         sampled = (q0[path["m"]] - next_value(q1))[:, None] + q1
-        s, f, a = path["demo_states"], path["demo_features"], path["demo_actions"]
-        qd0, qd1 = (q_values(s[t][None], f[t][None])[0] for t in range(2))
-        return sampled, float(qd0[a[0]] - next_value(qd1) + qd1[a[1]])
+        qd = q_values(path["demo_states"], path["demo_features"])  # [2, A]: start, midpoint
+        a = path["demo_actions"]
+        return sampled, float(qd[0, a[0]] - next_value(qd[1]) + qd[1, a[1]])
 
     return returns
 
