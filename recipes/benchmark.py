@@ -111,6 +111,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--domains", nargs="+", choices=DOMAINS, default=list(DOMAINS))
     p.add_argument("--seeds", nargs="+", type=int, default=None, help="seeds (default 0 1 2; quick 0)")
     p.add_argument("--no-ablations", action="store_true", help="Mars: skip Ablations 1-6")
+    # absent unless given (SUPPRESS), so that the settings of a run without it, and its --cache keys,
+    # stay what they were before the flag existed; a method's key leaves out every "cql" setting
+    p.add_argument("--no-cql", action="store_true", default=argparse.SUPPRESS,
+                   help="skip experiment 3 (the downstream CQL): experiments 1-2, ablations, heterogeneity "
+                        "and reward recovery only")
     p.add_argument("--cartpole-ablations", action="store_true",
                    help="CartPole: run Ablations 1-6 as well (experiments 1-2; beyond the paper, which has them on Mars)")
     g = p.add_argument_group("CartPole sizes (defaults: full / quick)")
@@ -441,7 +446,13 @@ def units_of(args) -> list[tuple[str, int]]:
     return [(domain, seed) for domain in args.domains for seed in args.seeds]
 
 
+def runs_experiment3(args) -> bool:
+    return not getattr(args, "no_cql", False)  # --no-cql leaves the attribute out unless given
+
+
 def cql_jobs_of(domain: str, args) -> list[tuple[str, int]]:
+    if not runs_experiment3(args):
+        return []
     return [(name, i) for name in (*PAPER_METHODS, TRUE_REWARD) for i in range(n_demonstrators(domain, args))]
 
 
@@ -832,12 +843,17 @@ def assumption_rows(tables: dict, methods: list[str]) -> list[dict]:
     return out
 
 
+def experiments_of(args) -> list[str]:
+    """The experiments a sweep runs: all three, or experiments 1-2 with ``--no-cql``."""
+    return list(EXPERIMENTS) if runs_experiment3(args) else [EXP1, EXP2]
+
+
 def analyse(domain: str, runs: list[dict], args) -> dict:
     """Every statistic of one domain, from the pooled records of its seeds."""
     records = [r for run in runs for r in run["records"]]
     paper = list(PAPER_METHODS)
     out = {"paper": {}, "ablation": {}, "tables": {}, "notes": [], "assumptions": {}}
-    for experiment in EXPERIMENTS:
+    for experiment in experiments_of(args):
         comps, tables, notes = compare(records, domain, experiment, paper)
         out["paper"][experiment], out["tables"][(experiment, "paper")] = comps, tables
         out["notes"] += [f"{EXPERIMENTS[experiment]}: {n}" for n in notes]
@@ -1028,7 +1044,8 @@ def render_report(domains_stats: dict, recovery: list[dict], args, seconds: dict
              "", "Sizes: " + ", ".join(f"`{k}={v}`" for k, v in config_of(args).items() if k not in ("quick", "seeds")), "",
              "Blocks are (seed, demonstration) pairs: the seeds' demonstrations are pooled into one Friedman "
              "test per experiment and metric. Experiment 3 scores, for each held-out demonstration, the CQL "
-             "policy trained on its own demonstrator's learned reward.", ""]
+             "policy trained on its own demonstrator's learned reward."
+             + ("" if runs_experiment3(args) else " Experiment 3 was not run (--no-cql)."), ""]
     summary = ["## Summary (generated from the tests, α = 0.05)", ""]
     for domain, stats in domains_stats.items():
         summary += summary_lines(domain, stats)
@@ -1036,11 +1053,11 @@ def render_report(domains_stats: dict, recovery: list[dict], args, seconds: dict
 
     for domain, stats in domains_stats.items():
         lines += [f"## {DOMAIN_LABEL[domain]}", ""]
-        paper_results = {f"{EXPERIMENTS[e]}": stats["paper"][e] for e in EXPERIMENTS if stats["paper"][e]}
+        paper_results = {f"{EXPERIMENTS[e]}": stats["paper"][e] for e in experiments_of(args) if stats["paper"][e]}
         if paper_results:
             lines += [apa_table({k: {METRIC_LABEL[m]: c for m, c in v.items()} for k, v in paper_results.items()},
                                 title=f"{DOMAIN_LABEL[domain]}: DROID vs baselines (cf. supplement Tables 2-3)"), ""]
-        for experiment in EXPERIMENTS:
+        for experiment in experiments_of(args):
             lines += [f"Means ± s.e.m., {EXPERIMENTS[experiment]}:", ""]
             lines += means_table(stats, domain, experiment, "paper", list(PAPER_METHODS)) + [""]
         exp3 = [r for r in stats["records"] if r["experiment"] == EXP3 and r["method"] == TRUE_REWARD]
@@ -1114,7 +1131,7 @@ def render_report(domains_stats: dict, recovery: list[dict], args, seconds: dict
 def mode_of(args) -> str:
     """"quick" or "full", and which sizes were overridden (a report must not pass for another size)."""
     base = config_of(parse_args(["--quick"] if args.quick else []))
-    changed = [k for k, v in config_of(args).items() if k not in ("domains", "seeds") and base[k] != v]
+    changed = [k for k, v in config_of(args).items() if k not in ("domains", "seeds") and base.get(k) != v]
     return ("quick" if args.quick else "full") + (f" with overrides ({', '.join(changed)})" if changed else "")
 
 
@@ -1156,7 +1173,7 @@ def main(argv=None) -> dict:
     figures = []
     for domain, st in stats.items():
         path = figures_dir / f"{domain}_methods.png"
-        bar_chart(st, domain, "paper", list(PAPER_METHODS), list(EXPERIMENTS), path)
+        bar_chart(st, domain, "paper", list(PAPER_METHODS), experiments_of(args), path)
         figures.append(path)
         if st["ablation"]:
             path = figures_dir / f"{domain}_ablations.png"
@@ -1174,7 +1191,7 @@ def main(argv=None) -> dict:
     recovery = [r for d in args.domains for run in runs[d] for r in run["recovery"]]
     results = {
         "config": config_of(args),
-        "experiments": EXPERIMENTS,
+        "experiments": {e: EXPERIMENTS[e] for e in experiments_of(args)},
         "metrics": {d: {m: {"label": METRIC_LABEL[m], "higher_is_better": HIGHER_IS_BETTER[d][m]}
                         for m in METRICS[d]} for d in args.domains},
         "records": records,

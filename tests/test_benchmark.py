@@ -226,6 +226,28 @@ def test_cache_resumes_with_identical_results(benchmark, tiny_run, tmp_path, mon
     assert (tmp_path / "c" / "results.json").read_bytes() == expected
 
 
+def test_no_cql_skips_experiment3_and_reuses_the_cached_methods(benchmark, tmp_path, monkeypatch):
+    """--no-cql runs experiments 1-2 only; its method jobs have the keys of a full sweep's, so a
+    full sweep's cached methods are read back, and its records are that sweep's minus experiment 3."""
+    cache = tmp_path / "cache"
+    base = ["--domains", "mars", "--cache", str(cache), *TINY]
+    full = benchmark.main(["--out", str(tmp_path / "full"), *base])
+    calls = count_training(benchmark, monkeypatch)
+    skipped = benchmark.main(["--out", str(tmp_path / "skip"), "--no-cql", *base])
+    assert calls == {"methods": 0, "cql": 0}
+    assert {r["experiment"] for r in full["records"]} == set(benchmark.EXPERIMENTS)
+    assert skipped["records"] == [r for r in full["records"] if r["experiment"] != benchmark.EXP3]
+    assert skipped["reward_recovery"] == full["reward_recovery"]
+    assert list(skipped["experiments"]) == [benchmark.EXP1, benchmark.EXP2]
+    assert skipped["config"]["no_cql"] is True and "no_cql" not in full["config"]
+    report = (tmp_path / "skip" / "report.md").read_text()
+    mode = next(line for line in report.splitlines() if line.startswith("Mode:"))
+    assert "Experiment 3 was not run (--no-cql)" in report and "no_cql" in mode.split(";")[0]
+    assert "Reward Generalisability" not in report and "Reward Generalisability" in (
+        tmp_path / "full" / "report.md").read_text()
+    assert "Ablation means" in report  # the ablation tables (experiments 1-2) are still there
+
+
 def test_cache_damaged_entry_runs_again(benchmark, tiny_run, tmp_path, monkeypatch):
     """A flipped byte in a cache entry is noticed (checksum), warned about, and the job reruns and
     replaces the entry: never a result read from a damaged file."""
