@@ -50,6 +50,7 @@ METRICS = {"mars": ("final_distance", "midpoint_distance", "log_likelihood"),
            "cartpole": ("true_return", "length", "frechet", "log_likelihood")}
 # name -> factor applied to the true reward
 VARIANTS = {"true": 1.0, "true x 0.01": 0.01, "-true": -1.0, "zero": 0.0}
+VARIANT_FLAGS = {"true": "true", "x0.01": "true x 0.01", "negated": "-true", "zero": "zero"}  # "-true" reads as a flag
 
 
 def main(argv=None) -> list[dict]:
@@ -68,6 +69,9 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--cql-weights", type=float, nargs="+", default=[1.0],
                    help="CQL regulariser weights to try (1: the benchmark's)")
     p.add_argument("--no-raw", action="store_true", help="only the '/ max' variants")
+    p.add_argument("--variants", nargs="+", choices=list(VARIANT_FLAGS), default=list(VARIANT_FLAGS),
+                   help="which relabelled rewards to try (default: all): " + ", ".join(
+                       f"{flag} = {name!r}" for flag, name in VARIANT_FLAGS.items()))
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, default=Path("out/cql_reward_scale"))
     args = p.parse_args(argv)
@@ -118,7 +122,7 @@ def main(argv=None) -> list[dict]:
 
     rows = []
     for cql_weight, scaled, (name, factor) in itertools.product(
-        args.cql_weights, (False, True), VARIANTS.items()):
+        args.cql_weights, (False, True), {k: v for k, v in VARIANTS.items() if k in {VARIANT_FLAGS[f] for f in args.variants}}.items()):
         if scaled and factor == 0.0 or args.no_raw and not scaled:
             continue  # a zero reward has no scale to divide by
         # 2. relabel every training transition (Experiment 3 uses them all), then train CQL

@@ -226,6 +226,9 @@ def test_cql_reward_scale_recipe_on_cartpole(tmp_path):
         (w, v) for w in (1.0, 0.0) for v in ("true / max", "true x 0.01 / max", "-true / max")]
     for r in rows:
         assert 1 <= r["length"] <= 20 and r["reward_range"][1] <= 1.0 + 1e-6 and r["reward_range"][0] >= -1.0 - 1e-6
+    picked = recipe.main(["--domain", "cartpole", "--episodes", "8", "8", "--max-steps", "20", "--iterations", "2",
+                          "--variants", "negated", "true", "--out", str(tmp_path / "picked")])
+    assert [r["variant"] for r in picked] == ["true", "-true", "true / max", "-true / max"]  # VARIANTS' order
 
 
 def test_cql_reward_scale_recipe(tmp_path):
