@@ -1043,9 +1043,10 @@ def render_report(domains_stats: dict, recovery: list[dict], args, seconds: dict
              + reused,
              "", "Sizes: " + ", ".join(f"`{k}={v}`" for k, v in config_of(args).items() if k not in ("quick", "seeds")), "",
              "Blocks are (seed, demonstration) pairs: the seeds' demonstrations are pooled into one Friedman "
-             "test per experiment and metric. Experiment 3 scores, for each held-out demonstration, the CQL "
-             "policy trained on its own demonstrator's learned reward."
-             + ("" if runs_experiment3(args) else " Experiment 3 was not run (--no-cql)."), ""]
+             "test per experiment and metric. "
+             + ("Experiment 3 scores, for each held-out demonstration, the CQL policy trained on its own "
+                "demonstrator's learned reward." if runs_experiment3(args) else "Experiment 3 was not run (--no-cql)."),
+             ""]
     summary = ["## Summary (generated from the tests, α = 0.05)", ""]
     for domain, stats in domains_stats.items():
         summary += summary_lines(domain, stats)

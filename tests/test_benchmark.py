@@ -243,8 +243,9 @@ def test_no_cql_skips_experiment3_and_reuses_the_cached_methods(benchmark, tmp_p
     report = (tmp_path / "skip" / "report.md").read_text()
     mode = next(line for line in report.splitlines() if line.startswith("Mode:"))
     assert "Experiment 3 was not run (--no-cql)" in report and "no_cql" in mode.split(";")[0]
-    assert "Reward Generalisability" not in report and "Reward Generalisability" in (
-        tmp_path / "full" / "report.md").read_text()
+    full_report = (tmp_path / "full" / "report.md").read_text()
+    assert "Experiment 3 scores" not in report and "Experiment 3 scores" in full_report
+    assert "Reward Generalisability" not in report and "Reward Generalisability" in full_report
     assert "Ablation means" in report  # the ablation tables (experiments 1-2) are still there
 
 
