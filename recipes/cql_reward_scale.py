@@ -17,7 +17,7 @@ CQL that follows ``-true`` drops the pole early):
   transitions, so that they lie in [-1, 1] (``/ max``; not possible for ``zero``).
 
     python recipes/cql_reward_scale.py [--domain mars|cartpole] [--sols 48] [--planners 8] [--planner 0]
-                                       [--iterations 200]
+                                       [--iterations 200] [--lr 1e-4]
                                        [--cql-weights 1 ...] [--no-raw] [--seed 0] [--out DIR]
 
 With several ``--cql-weights`` it repeats everything for each weight of the CQL regulariser: a
@@ -66,6 +66,7 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--iterations", type=int, default=None,
                    help="CQL iterations (Mars 200: as the full-size Mars run; CartPole 1000)")
     p.add_argument("--batch-size", type=int, default=None, help="CQL batch (Mars 16, CartPole 256)")
+    p.add_argument("--lr", type=float, default=1e-4, help="CQL's Adam learning rate (1e-4: the benchmark's --cql-lr)")
     p.add_argument("--cql-weights", type=float, nargs="+", default=[1.0],
                    help="CQL regulariser weights to try (1: the benchmark's)")
     p.add_argument("--no-raw", action="store_true", help="only the '/ max' variants")
@@ -86,6 +87,8 @@ def main(argv=None) -> list[dict]:
         p.error("expected --episodes >= 8 each (2 per CartPole demonstrator) and --max-steps >= 2")
     if any(not np.isfinite(w) or w < 0 for w in args.cql_weights):
         p.error("expected finite --cql-weights >= 0")
+    if not (np.isfinite(args.lr) and args.lr > 0):
+        p.error("expected a finite --lr > 0")
     torch.set_num_threads(1)
 
     # 1. data and split, as recipes/benchmark.py makes them
@@ -134,7 +137,7 @@ def main(argv=None) -> list[dict]:
             data = scale_rewards(data)
         t = time.perf_counter()
         policy = train_cql(data, n_actions=n_actions, iterations=args.iterations, batch_size=args.batch_size,
-                           seed=args.seed, cql_weight=cql_weight, progress=False)
+                           lr=args.lr, seed=args.seed, cql_weight=cql_weight, progress=False)
         # 3. its held-out paths / episodes
         metrics = score(policy)
         row = {"variant": name + (" / max" if scaled else ""), "cql_weight": cql_weight,

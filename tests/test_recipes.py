@@ -231,6 +231,21 @@ def test_cql_reward_scale_recipe_on_cartpole(tmp_path):
     assert [r["variant"] for r in picked] == ["true", "-true", "true / max", "-true / max"]  # VARIANTS' order
 
 
+def test_cql_reward_scale_lr_reaches_the_cql(tmp_path, monkeypatch):
+    recipe = load_recipe("cql_reward_scale")
+    seen, real = [], recipe.train_cql
+    monkeypatch.setattr(recipe, "train_cql", lambda *a, **kw: seen.append(kw["lr"]) or real(*a, **kw))
+    small = ["--domain", "cartpole", "--episodes", "8", "8", "--max-steps", "20", "--iterations", "2",
+             "--variants", "true", "--no-raw"]
+    recipe.main([*small, "--lr", "1e-3", "--out", str(tmp_path)])
+    recipe.main([*small, "--out", str(tmp_path / "default")])
+    assert seen == [1e-3, 1e-4]
+    assert json.loads((tmp_path / "cql_reward_scale.json").read_text())["config"]["lr"] == 1e-3
+    for bad in ("0", "-1e-3", "nan"):
+        with pytest.raises(SystemExit):
+            recipe.main([*small, "--lr", bad, "--out", str(tmp_path / "bad")])
+
+
 def test_cql_reward_scale_recipe(tmp_path):
     """recipes/cql_reward_scale.py: every variant scored, and dividing by the largest magnitude removes a
     positive scale exactly where it should (the relabelled rewards of true and true x 0.01 then agree)."""
