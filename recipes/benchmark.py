@@ -148,7 +148,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     g.add_argument("--cache", type=Path, default=None,
                    help="keep every finished job (a method, a downstream CQL run) in this folder and reuse "
                         "it on a rerun with the same settings and code: a stopped sweep resumes where it "
-                        "stopped (default: no cache)")
+                        "stopped. Each finished (domain, seed) unit is also kept there as a small "
+                        "unit-*.json.gz file that alone stands for all its jobs (training curves aside), so "
+                        "seeds run apart can be pooled into one report (default: no cache)")
     g.add_argument("--backend", choices=BACKENDS, default="local",
                    help="local: one process, one unit after another (default); ray: every (domain, seed) "
                         "unit as a Ray task (needs the ray extra; docs/scale_out.md)")
@@ -585,7 +587,61 @@ def load_job(path: Path, kind: str, job_args: tuple) -> dict | None:
 
 
 class CacheWarning(UserWarning):
-    """A ``--cache`` entry could not be read and its job runs again."""
+    """A ``--cache`` entry could not be read and its job (or unit) runs again."""
+
+
+# Finished units (--cache): beside its jobs' files, each (domain, seed) unit's output is kept as one
+# small gzipped JSON file. A unit read back needs none of its jobs, so these files alone (git ignores the
+# .pt job files) let a later run, on another day or machine, pool seeds that ran apart into one
+# report: docs/protocol.md, "Running the protocol in pieces".
+
+
+def unit_path(domain: str, seed: int, args) -> Path | None:
+    """``CACHE/<domain>/seed<seed>/unit-<key>.json.gz``, or ``None`` without ``--cache``. The key hashes
+    what the unit's output depends on: its settings (:func:`job_settings`, experiment 3's included),
+    which methods and downstream runs it has, and the code fingerprints of both job kinds."""
+    if args.cache is None:
+        return None
+    unit = {"domain": domain, "seed": seed, "settings": job_settings("cql", domain, args),
+            "methods": methods_of(domain, args), "cql_jobs": cql_jobs_of(domain, args), "code": args.code}
+    key = hashlib.sha256(json.dumps(unit, sort_keys=True, default=str).encode()).hexdigest()[:20]
+    return args.cache / domain / f"seed{seed}" / f"unit-{key}.json.gz"
+
+
+def save_unit(path: Path, output: dict) -> None:
+    """Write a unit's output (:func:`assemble`) as gzipped JSON, atomically: everything the results,
+    report and figures use (the feature arrays keep their dtype), but not the training curves, which
+    run to megabytes at full size and only feed ``--logger``."""
+    import gzip
+
+    from droid_rl.checkpoint import atomic_write_bytes
+
+    plain = {k: v for k, v in output.items() if k not in ("features", "cached_jobs", "curves")}
+    plain["features"] = [{"dtype": str(a.dtype), "shape": list(a.shape), "data": a.ravel().tolist()}
+                         for a in output["features"]]
+    body = json.dumps({"format": "droid-rl benchmark unit 1", "unit": plain}).encode()
+    atomic_write_bytes(path, gzip.compress(body, mtime=0))
+
+
+def load_unit(path: Path) -> dict | None:
+    """A finished unit's output (with no training curves), or ``None`` (with a warning) when the file
+    is damaged, so the unit's jobs run (or are read from their own cache files) again and the file
+    is replaced."""
+    import gzip
+    import zlib
+
+    try:
+        doc = json.loads(gzip.decompress(path.read_bytes()).decode("utf-8"))
+        if doc.get("format") != "droid-rl benchmark unit 1":
+            raise ValueError(f"format {doc.get('format')!r}, expected 'droid-rl benchmark unit 1'")
+        out = doc["unit"]
+        out["features"] = tuple(np.asarray(f["data"], dtype=f["dtype"]).reshape(f["shape"]) for f in out["features"])
+        out["curves"], out["cached_jobs"] = [], out["jobs"]
+    except (OSError, EOFError, zlib.error, UnicodeDecodeError, ValueError, KeyError, TypeError, AttributeError) as err:
+        warnings.warn(f"--cache: ignoring the damaged unit file {path} ({type(err).__name__}: {err}); "
+                      "running the unit again", CacheWarning, stacklevel=2)
+        return None
+    return out
 
 
 def assemble(domain: str, args, data: dict, methods: list[dict], cqls: list[dict]) -> dict:
@@ -599,10 +655,10 @@ def assemble(domain: str, args, data: dict, methods: list[dict], cqls: list[dict
               "cached_jobs": sum(out["cached"] for out in jobs), "jobs": len(jobs),
               "stage_seconds": {"data": data["seconds"], "methods": sum(out["seconds"] for out in methods),
                                 "downstream CQL": sum(out["seconds"] for out in cqls)}}
-    if domain == "mars":
-        names = methods_of(domain, args)
-        output["sol_figure"] = {"sols": data["sols"], "heldout": data["heldout"],
-                                "paths": {name: out["paths"] for name, out in zip(names, methods)}}
+    if domain == "mars":  # what sol_figures draws: the first held-out sol, as plain data
+        sol_id, demo = sorted(mars_eval.demonstrated_paths(data["heldout"]).items())[0]
+        output["sol_figure"] = {"sol": sol_id, "planner": demo["planner"], "waypoints": demo["waypoints"].tolist(),
+                                "paths": {name: out["paths"][sol_id] for name, out in zip(methods_of(domain, args), methods)}}
     return output
 
 
@@ -934,14 +990,16 @@ def heterogeneity_figure(result, domain: str, path: Path) -> None:
     plt.close(fig)
 
 
-def sol_figures(sol_figure: dict, seed: int, figures: Path) -> list[Path]:
+def sol_figures(sol_figure: dict, seed: int, figures: Path, args) -> list[Path]:
     """The first held-out sol with the planner's path and every method's (experiment 2) path:
-    the paper methods in one figure, DROID and the ablations in another."""
+    the paper methods in one figure, DROID and the ablations in another. ``sol_figure`` is the
+    unit's plain-data summary (:func:`assemble`); the terrain is regenerated from the seed."""
+    from envs.mars import generate_sols
     from envs.mars.grid import build_grid
     from envs.mars.render import render_paths
 
-    sol_id, demo = sorted(mars_eval.demonstrated_paths(sol_figure["heldout"]).items())[0]
-    terrain = sol_figure["sols"].terrain(sol_id)
+    sol_id = sol_figure["sol"]
+    terrain = generate_sols(args.mars_sols, args.mars_planners, seed).terrain(sol_id)
     grid = build_grid(terrain)
     groups = {"mars_sol.png": [m for m in PAPER_METHODS if m in sol_figure["paths"]],
               "mars_sol_ablations.png": [m for m in (REFERENCE, *ABLATIONS[:4]) if m in sol_figure["paths"]],
@@ -951,9 +1009,9 @@ def sol_figures(sol_figure: dict, seed: int, figures: Path) -> list[Path]:
         if filename != "mars_sol.png" and len(names) < 2:
             continue  # no ablations were run
         # render_paths has six distinct colours: the expert plus at most five methods per figure
-        paths = {"planner (expert)": demo["waypoints"].tolist(), **{LABEL[m]: sol_figure["paths"][m][sol_id] for m in names}}
+        paths = {"planner (expert)": sol_figure["waypoints"], **{LABEL[m]: sol_figure["paths"][m] for m in names}}
         written.append(render_paths(terrain, grid, paths, figures / filename,
-                                    title=f"seed {seed}, held-out sol {sol_id} (planner {demo['planner']})"))
+                                    title=f"seed {seed}, held-out sol {sol_id} (planner {sol_figure['planner']})"))
     return written
 
 
@@ -1155,9 +1213,19 @@ def main(argv=None) -> dict:
     seconds, runs = {}, {d: [] for d in args.domains}
 
     units = units_of(args)
-    outputs = (run_ray if args.backend == "ray" else run_local)(units, args)
-    for (domain, _), output in zip(units, outputs):
-        runs[domain].append(output)
+    done = {}
+    for unit in units:
+        path = unit_path(*unit, args)
+        if path is not None and path.exists() and (output := load_unit(path)) is not None:
+            done[unit] = output
+    pending = [unit for unit in units if unit not in done]
+    if pending:
+        for unit, output in zip(pending, (run_ray if args.backend == "ray" else run_local)(pending, args)):
+            done[unit] = output
+            if args.cache is not None:
+                save_unit(unit_path(*unit, args), output)
+    for unit in units:
+        runs[unit[0]].append(done[unit])
     for domain in args.domains:  # CPU seconds of the domain's units (wall time, for the local backend)
         seconds[domain] = sum(run["seconds"] for run in runs[domain])
     seconds[f"sweep ({args.backend})"] = time.perf_counter() - t0
@@ -1184,7 +1252,7 @@ def main(argv=None) -> dict:
         heterogeneity_figure(st["heterogeneity"], domain, path)
         figures.append(path)
     if "mars" in runs:
-        figures += sol_figures(runs["mars"][0]["sol_figure"], args.seeds[0], figures_dir)
+        figures += sol_figures(runs["mars"][0]["sol_figure"], args.seeds[0], figures_dir, args)
     seconds["statistics and figures"] = time.perf_counter() - t
     seconds["total"] = time.perf_counter() - t0
 

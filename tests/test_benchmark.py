@@ -3,6 +3,7 @@ the figures, and bitwise reproducibility of results.json for a fixed seed."""
 
 from __future__ import annotations
 
+import gzip
 import importlib.util
 import json
 import sys
@@ -214,11 +215,12 @@ def test_cache_resumes_with_identical_results(benchmark, tiny_run, tmp_path, mon
     assert timings["jobs from the cache"] == 44
     assert "44 jobs were read from the cache" in (tmp_path / "b" / "report.md").read_text()
 
-    # as if stopped part-way: DROID's Mars model and two of the CQL runs never finished
+    # as if stopped part-way: DROID's Mars model and two of the CQL runs never finished, so no unit
+    # finished either (a unit's file is written once its every job is done)
     gone = [p for p in entries if p.parent.parent.name == "mars" and p.name.startswith("method-droid-")]
     gone += [p for p in entries if p.name.startswith("cql-msrd-")][:2]
-    assert len(gone) == 3
-    for p in gone:
+    assert len(gone) == 3 and len(list(cache.rglob("unit-*.json.gz"))) == 2
+    for p in [*gone, *cache.rglob("unit-*.json.gz")]:
         p.unlink()
     calls.update(methods=0, cql=0)
     benchmark.main(["--out", str(tmp_path / "c"), "--cache", str(cache), *TINY])
@@ -259,6 +261,7 @@ def test_cache_damaged_entry_runs_again(benchmark, tiny_run, tmp_path, monkeypat
     raw = bytearray(victim.read_bytes())
     raw[-100] ^= 0xFF
     victim.write_bytes(bytes(raw))
+    next(cache.rglob("unit-*.json.gz")).unlink()  # else the finished unit stands in for its jobs
     calls = count_training(benchmark, monkeypatch)
     with pytest.warns(benchmark.CacheWarning, match="damaged"):
         benchmark.main(["--out", str(tmp_path / "b"), *argv])
@@ -266,6 +269,69 @@ def test_cache_damaged_entry_runs_again(benchmark, tiny_run, tmp_path, monkeypat
     assert (tmp_path / "b" / "results.json").read_bytes() == (tmp_path / "a" / "results.json").read_bytes()
     assert benchmark.load_job(victim, "method", ("droid", benchmark.prepare("cartpole", 0,
                               benchmark.parse_args(argv)), None)) is not None  # rewritten whole
+
+
+def test_units_run_apart_pool_into_the_report_of_one_run(benchmark, tmp_path, monkeypatch):
+    """Seeds run in separate sweeps, their unit files alone (no job files) copied into one folder,
+    give a two-seed sweep that trains nothing and writes exactly the results of one run of both."""
+    base = ["--domains", "mars", *TINY]
+    benchmark.main(["--out", str(tmp_path / "ref"), *base, "--seeds", "0", "1"])
+    pooled = tmp_path / "pooled"
+    for seed in ("0", "1"):
+        cache = tmp_path / f"cache{seed}"
+        benchmark.main(["--out", str(tmp_path / f"seed{seed}"), "--cache", str(cache), *base, "--seeds", seed])
+        (unit,) = cache.rglob("unit-*.json.gz")
+        target = pooled / unit.relative_to(cache)
+        target.parent.mkdir(parents=True)
+        target.write_bytes(unit.read_bytes())
+    calls = count_training(benchmark, monkeypatch)
+    benchmark.main(["--out", str(tmp_path / "both"), "--cache", str(pooled), *base, "--seeds", "0", "1"])
+    assert calls == {"methods": 0, "cql": 0} and not list(pooled.rglob("*.pt"))
+    assert (tmp_path / "both" / "results.json").read_bytes() == (tmp_path / "ref" / "results.json").read_bytes()
+    def tables(run):  # the report from its summary on (the lines above give run times)
+        text = (tmp_path / run / "report.md").read_text()
+        return text[text.index("## Summary"):]
+    assert tables("both") == tables("ref")
+    assert (tmp_path / "both" / "figures" / "mars_sol.png").stat().st_size > 5_000
+    assert "jobs were read from the cache" in (tmp_path / "both" / "report.md").read_text()
+
+
+def test_cache_damaged_unit_file_runs_the_unit_again(benchmark, tmp_path, monkeypatch):
+    """A truncated unit file is warned about and its unit is rebuilt from the job files (no
+    training), with identical results, and the file is written whole again."""
+    cache = tmp_path / "cache"
+    argv = ["--domains", "cartpole", "--cache", str(cache), *TINY]
+    benchmark.main(["--out", str(tmp_path / "a"), *argv])
+    (unit,) = cache.rglob("unit-*.json.gz")
+    whole = unit.read_bytes()
+    unit.write_bytes(whole[: len(whole) // 2])  # a copy cut short
+    calls = count_training(benchmark, monkeypatch)
+    with pytest.warns(benchmark.CacheWarning, match="damaged unit"):
+        benchmark.main(["--out", str(tmp_path / "b"), *argv])
+    assert calls == {"methods": 0, "cql": 0}
+    assert (tmp_path / "b" / "results.json").read_bytes() == (tmp_path / "a" / "results.json").read_bytes()
+    def timeless(raw):  # the data stage is not cached, so its time is measured again
+        doc = json.loads(gzip.decompress(raw))
+        return {k: v for k, v in doc["unit"].items() if k not in ("seconds", "stage_seconds")}
+    assert timeless(unit.read_bytes()) == timeless(whole)
+    unit.write_bytes(gzip.compress(json.dumps({"format": "something else", "unit": {}}).encode()))
+    with pytest.warns(benchmark.CacheWarning, match="format"):
+        assert benchmark.load_unit(unit) is None
+
+
+def test_unit_keys_follow_the_settings_a_unit_depends_on(benchmark, tmp_path):
+    base = ["--domains", "cartpole", "--cache", str(tmp_path), *TINY]
+    key = benchmark.unit_path("cartpole", 0, benchmark.parse_args(base))
+    # the other domain's sizes, the permutations and the other seeds do not enter a unit
+    assert key == benchmark.unit_path("cartpole", 0, benchmark.parse_args(
+        [*base, "--mars-iterations", "7", "--permutations", "199", "--seeds", "0", "5"]))
+    for extra in (["--cartpole-cql-iterations", "3"], ["--cartpole-ablations"], ["--no-cql"], ["--lr", "1e-3"]):
+        assert key != benchmark.unit_path("cartpole", 0, benchmark.parse_args([*base, *extra])), extra
+    assert key != benchmark.unit_path("cartpole", 1, benchmark.parse_args(base))
+    args = benchmark.parse_args(base)
+    args.code = {**args.code, "cql": "0" * 64}
+    assert key != benchmark.unit_path("cartpole", 0, args)
+    assert benchmark.unit_path("cartpole", 0, benchmark.parse_args(TINY)) is None
 
 
 def test_cache_keys_follow_the_settings_a_job_depends_on(benchmark, tmp_path, monkeypatch):
