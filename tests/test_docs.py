@@ -1,0 +1,60 @@
+"""The README and docs/ name files of this repository; a clean clone must hold every one of them.
+
+Reports kept under docs/runs/ were once silently dropped by a `runs/` ignore rule, so the docs
+linked files that never landed. These tests catch both halves: a named file that is missing, and
+one that exists here but that git would not commit.
+"""
+
+from __future__ import annotations
+
+import pathlib
+import re
+import shutil
+import subprocess
+
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+
+# Markdown link targets, and bare paths that start at one of the repository's top-level folders.
+_LINK = re.compile(r"\]\(([^)\s]+)\)")
+_PATH = re.compile(r"(?<![\w/.])((?:docs|recipes|benchmarks|droid_rl|envs|tests|\.ci)/[\w./-]*[\w/])")
+
+
+def named_paths(doc: pathlib.Path) -> list[pathlib.Path]:
+    """Every repository path that `doc` links or names, resolved against the repository."""
+    text = doc.read_text(encoding="utf-8")
+    paths = []
+    for match in _LINK.finditer(text):
+        target = match.group(1).split("#")[0]
+        if target and "://" not in target and not target.startswith("mailto:"):
+            paths.append((doc.parent / target).resolve())
+    paths += [(ROOT / m.group(1)).resolve() for m in _PATH.finditer(text)]
+    return paths
+
+
+def test_the_path_finder_sees_links_and_bare_paths(tmp_path):
+    doc = tmp_path / "x.md"
+    doc.write_text("see [the report](runs/a.md#top), `python recipes/b.py --quick` and "
+                   "[a site](https://example.org/c.md); not out/d.md", encoding="utf-8")
+    assert named_paths(doc) == [(tmp_path / "runs/a.md").resolve(), (ROOT / "recipes/b.py").resolve()]
+
+
+@pytest.mark.parametrize("doc", DOCS, ids=lambda p: p.relative_to(ROOT).as_posix())
+def test_every_path_a_doc_names_exists(doc):
+    missing = sorted({p.relative_to(ROOT).as_posix() for p in named_paths(doc) if not p.exists()})
+    assert not missing, f"{doc.name} names files that are not in the repository: {missing}"
+
+
+@pytest.mark.skipif(shutil.which("git") is None or not (ROOT / ".git").exists(), reason="not a git checkout")
+@pytest.mark.parametrize("doc", DOCS, ids=lambda p: p.relative_to(ROOT).as_posix())
+def test_no_path_a_doc_names_is_ignored_by_git(doc):
+    paths = sorted({p.relative_to(ROOT).as_posix() for p in named_paths(doc) if p.exists()})
+    if not paths:
+        return
+    # check-ignore prints the ignored ones and exits 1 when there are none.
+    done = subprocess.run(["git", "check-ignore", "--no-index", *paths], cwd=ROOT,
+                          capture_output=True, text=True)
+    assert done.returncode in (0, 1), done.stderr
+    assert done.stdout.split() == [], f"{doc.name} names files that git ignores: {done.stdout.split()}"
