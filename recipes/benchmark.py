@@ -657,8 +657,9 @@ def assemble(domain: str, args, data: dict, methods: list[dict], cqls: list[dict
                                 "downstream CQL": sum(out["seconds"] for out in cqls)}}
     if domain == "mars":  # what sol_figures draws: the first held-out sol, as plain data
         sol_id, demo = sorted(mars_eval.demonstrated_paths(data["heldout"]).items())[0]
+        paths = {name: out["paths"][sol_id] for name, out in zip(methods_of(domain, args), methods)}
         output["sol_figure"] = {"sol": sol_id, "planner": demo["planner"], "waypoints": demo["waypoints"].tolist(),
-                                "paths": {name: out["paths"][sol_id] for name, out in zip(methods_of(domain, args), methods)}}
+                                "paths": paths}
     return output
 
 
