@@ -7,6 +7,7 @@ import gzip
 import importlib.util
 import json
 import sys
+import warnings
 from pathlib import Path
 
 import pytest
@@ -317,6 +318,20 @@ def test_cache_damaged_unit_file_runs_the_unit_again(benchmark, tmp_path, monkey
     unit.write_bytes(gzip.compress(json.dumps({"format": "something else", "unit": {}}).encode()))
     with pytest.warns(benchmark.CacheWarning, match="format"):
         assert benchmark.load_unit(unit) is None
+
+
+def test_kept_unit_files_are_whole(benchmark):
+    """The protocol pieces kept in docs/runs/protocol load cleanly and hold their own domain and seed."""
+    files = sorted((RECIPE.parents[1] / "docs" / "runs" / "protocol").rglob("unit-*.json.gz"))
+    assert files
+    for f in files:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", benchmark.CacheWarning)
+            out = benchmark.load_unit(f)
+        domain, seed = f.parts[-3], int(f.parts[-2].removeprefix("seed"))
+        assert out["jobs"] == out["cached_jobs"] > 0 and out["seconds"] > 0
+        assert {(r["domain"], r["seed"]) for r in out["records"]} == {(domain, seed)}
+        assert {r["experiment"] for r in out["records"]} == set(benchmark.EXPERIMENTS)
 
 
 def test_unit_keys_follow_the_settings_a_unit_depends_on(benchmark, tmp_path):
