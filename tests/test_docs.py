@@ -7,6 +7,7 @@ one that exists here but that git would not commit.
 
 from __future__ import annotations
 
+import os
 import pathlib
 import re
 import shutil
@@ -43,14 +44,15 @@ def test_the_path_finder_sees_links_and_bare_paths(tmp_path):
 
 @pytest.mark.parametrize("doc", DOCS, ids=lambda p: p.relative_to(ROOT).as_posix())
 def test_every_path_a_doc_names_exists(doc):
-    missing = sorted({p.relative_to(ROOT).as_posix() for p in named_paths(doc) if not p.exists()})
+    # relpath, not relative_to: a link out of the repository (../x) is reported, not a crash
+    missing = sorted({os.path.relpath(p, ROOT) for p in named_paths(doc) if not p.exists()})
     assert not missing, f"{doc.name} names files that are not in the repository: {missing}"
 
 
 @pytest.mark.skipif(shutil.which("git") is None or not (ROOT / ".git").exists(), reason="not a git checkout")
 @pytest.mark.parametrize("doc", DOCS, ids=lambda p: p.relative_to(ROOT).as_posix())
 def test_no_path_a_doc_names_is_ignored_by_git(doc):
-    paths = sorted({p.relative_to(ROOT).as_posix() for p in named_paths(doc) if p.exists()})
+    paths = sorted({p.relative_to(ROOT).as_posix() for p in named_paths(doc) if p.exists() and p.is_relative_to(ROOT)})
     if not paths:
         return
     # check-ignore prints the ignored ones and exits 1 when there are none.
