@@ -1094,12 +1094,16 @@ def summary_lines(domain: str, stats: dict) -> list[str]:
 
 def render_report(domains_stats: dict, recovery: list[dict], args, seconds: dict, figures: list[str],
                   cached: int = 0) -> str:
-    reused = (f" {cached} jobs were read from the cache: the domains' times include those jobs' times as "
-              "measured when they ran." if cached else "")
+    # a domain's job time is stored with each job, so it can far exceed this run's wall time when the
+    # jobs were read back; the two are stated apart so that the line does not read as a contradiction
+    domains = [k for k in seconds if k in args.domains]
+    stages = [k for k in seconds if k not in domains and k != "total"]
+    reused = (f" {cached} jobs were read from the cache; their times are those measured when they ran."
+              if cached else "")
     lines = ["# DROID benchmark: the paper's protocol", "",
-             f"Mode: {mode_of(args)}; seeds {args.seeds}; "
-             f"run time {seconds['total']:.0f} s ({', '.join(f'{k} {v:.0f} s' for k, v in seconds.items() if k != 'total')})."
-             + reused,
+             f"Mode: {mode_of(args)}; seeds {args.seeds}. "
+             f"This run: {seconds['total']:.0f} s wall time ({', '.join(f'{k} {seconds[k]:.0f} s' for k in stages)}). "
+             f"Job time: {', '.join(f'{k} {seconds[k]:.0f} s' for k in domains)}." + reused,
              "", "Sizes: " + ", ".join(f"`{k}={v}`" for k, v in config_of(args).items() if k not in ("quick", "seeds")), "",
              "Blocks are (seed, demonstration) pairs: the seeds' demonstrations are pooled into one Friedman "
              "test per experiment and metric. "

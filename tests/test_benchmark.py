@@ -214,7 +214,12 @@ def test_cache_resumes_with_identical_results(benchmark, tiny_run, tmp_path, mon
     assert (tmp_path / "b" / "results.json").read_bytes() == expected
     timings = json.loads((tmp_path / "b" / "timings.json").read_text())
     assert timings["jobs from the cache"] == 44
-    assert "44 jobs were read from the cache" in (tmp_path / "b" / "report.md").read_text()
+    report = (tmp_path / "b" / "report.md").read_text()
+    assert "44 jobs were read from the cache" in report
+    # the jobs' stored times (from the first run) are stated apart from this run's wall time
+    wall = f"This run: {timings['total']:.0f} s wall time (sweep (local) {timings['sweep (local)']:.0f} s, "
+    jobs = f"Job time: cartpole {timings['cartpole']:.0f} s, mars {timings['mars']:.0f} s."
+    assert wall in report and jobs in report
 
     # as if stopped part-way: DROID's Mars model and two of the CQL runs never finished, so no unit
     # finished either (a unit's file is written once its every job is done)
