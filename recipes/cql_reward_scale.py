@@ -7,7 +7,9 @@ true reward scaled by a positive constant, which has the same optimal policy. Th
 CQL on planner ``--planner``'s true reward and on transformations of it, alike in everything else,
 and scores each policy on the held-out demonstrations with the benchmark's metric functions: on
 Mars (``--domain mars``, the default) the final distance to the goal, the distance from the
-demonstrated midpoint and the log-likelihood of the demonstrated waypoints, over every held-out sol;
+demonstrated midpoint and the log-likelihood of the demonstrated waypoints (the final distance over
+every held-out sol, since the goal does not depend on who planned the path; the other two over
+planner ``--planner``'s held-out sols, the paths of the planner whose reward CQL learnt);
 on CartPole the true return of the demonstrator, the episode length, the Fréchet distance and the
 log-likelihood, over that demonstrator's held-out episodes (CartPole's rewards favour staying up, so
 CQL that follows ``-true`` drops the pole early):
@@ -102,6 +104,9 @@ def main(argv=None) -> list[dict]:
         def truth(obs, feats):
             return true_reward(feats, obs, args.planner)
 
+        def own(row, metric):  # see the module docstring
+            return metric == "final_distance" or row["planner"] == args.planner
+
         def score(policy):
             return mars_eval.sol_metrics(lambda s, w, f: policy.act(s, f), lambda s, w, f: policy.log_probs(s, f),
                                          heldout, sols, seed=args.seed)
@@ -117,6 +122,9 @@ def main(argv=None) -> list[dict]:
 
         def truth(obs, feats):
             return cartpole_reward(obs, args.planner)
+
+        def own(row, metric):  # episode_metrics scores only this demonstrator's episodes
+            return True
 
         def score(policy):
             return cartpole_eval.episode_metrics(lambda o, w: policy.act(o), lambda o, w: policy.log_probs(o),
@@ -141,7 +149,7 @@ def main(argv=None) -> list[dict]:
         # 3. its held-out paths / episodes
         metrics = score(policy)
         row = {"variant": name + (" / max" if scaled else ""), "cql_weight": cql_weight,
-               **{m: float(np.mean([r[m] for r in metrics])) for m in METRICS[args.domain]},
+               **{m: float(np.mean([r[m] for r in metrics if own(r, m)])) for m in METRICS[args.domain]},
                "reward_range": [float(data["next", "reward"].min()), float(data["next", "reward"].max())],
                "seconds": time.perf_counter() - t}
         rows.append(row)

@@ -272,3 +272,18 @@ def test_cql_reward_scale_recipe(tmp_path):
     one, small = scaled(1.0), scaled(0.01)
     assert torch.allclose(one, small, rtol=1e-5, atol=1e-6) and float(one.abs().max()) == pytest.approx(1.0)
     assert not torch.allclose(relabel_rewards(train, lambda o, w, f: 0.01 * true_reward(f, o, 0))["next", "reward"], one)
+
+
+def test_cql_reward_scale_scores_mars_paths_of_the_planner_whose_reward_it_learnt(tmp_path, monkeypatch):
+    """The final distance is averaged over every held-out sol (the goal is no planner's); the midpoint
+    distance and the log-likelihood only over planner --planner's sols, whose paths that reward made."""
+    recipe = load_recipe("cql_reward_scale")
+    fake = [{"sol": i, "planner": i % 2, "final_distance": float(i), "midpoint_distance": 10.0 * (i % 2 + 1),
+             "log_likelihood": -1.0 - (i % 2)} for i in range(6)]
+    monkeypatch.setattr(recipe.mars_eval, "sol_metrics", lambda *a, **kw: fake)
+    for planner in (0, 1):
+        rows = recipe.main(["--sols", "10", "--planners", "2", "--planner", str(planner), "--iterations", "1",
+                            "--variants", "true", "--no-raw", "--out", str(tmp_path / str(planner))])
+        assert rows[0]["final_distance"] == pytest.approx(2.5)  # mean of 0..5
+        assert rows[0]["midpoint_distance"] == 10.0 * (planner + 1)
+        assert rows[0]["log_likelihood"] == -1.0 - planner
