@@ -1,6 +1,6 @@
 """Downstream offline RL: a distributional dueling double-Q CQL policy trained on relabelled data.
 
-Reward generalisability (SPEC §4, §6 experiment 3): relabel the demonstrations with a reward
+Reward generalisability (docs/protocol.md, Experiment 3): relabel the demonstrations with a reward
 (a method's learned posterior mean, or the ground truth as a reference) and train offline CQL on
 them; the resulting policy is then rolled out like the imitation policies.
 """

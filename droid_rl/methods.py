@@ -1,4 +1,4 @@
-"""The methods and ablations of the paper as presets of one set of switches (SPEC §3 table).
+"""The methods and ablations of the paper as presets of one set of switches (docs/method.md#presets).
 
 Every method is a :class:`MethodConfig`; :func:`build_loss` turns any of them into the reward and
 value networks and the :class:`~droid_rl.objectives.DROIDLoss` that trains them. No method has code
@@ -33,6 +33,8 @@ class MethodConfig:
             ``alpha``; ``False``: each demonstrator has its own full reward network.
         policy_distillation: shared task Q + per-demonstrator strategy Q, regulariser ``beta``.
         kl_all_actions: Enhancement 1.
+        kl_action_reduction: how Enhancement 1 combines the per-action KLs: ``"mean"`` (every
+            preset, docs/method.md#avril) or ``"sum"``.
         enhancement_2: Enhancement 2 (discount, terminal mask, policy-expected next value).
         alpha: strategy-reward regularisation weight (Table 1: 0.01).
         beta: strategy-Q regularisation weight (Table 1: 0.001).
@@ -44,12 +46,15 @@ class MethodConfig:
     policy_distillation: bool = False
     kl_all_actions: bool = False
     enhancement_2: bool = False
+    kl_action_reduction: str = "mean"
     alpha: float = 0.01
     beta: float = 0.001
 
     def __post_init__(self) -> None:
         if not self.per_demonstrator and (self.reward_distillation or self.policy_distillation):
             raise ConfigError(f"{self.name}: distillation needs per_demonstrator=True")
+        if self.kl_action_reduction not in ("sum", "mean"):
+            raise ConfigError(f"kl_action_reduction: expected 'sum' or 'mean', got {self.kl_action_reduction!r}")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -59,7 +64,7 @@ def _m(name, per, rd, pd, e1, e2) -> MethodConfig:
     return MethodConfig(name, per, rd, pd, e1, e2)
 
 
-#: SPEC §3: name -> switches. Ablation numbering follows supplement §3.2.7.
+#: docs/method.md#droid: name -> switches. Ablation numbering follows supplement §3.2.7.
 METHODS: dict[str, MethodConfig] = {
     m.name: m
     for m in [
@@ -146,6 +151,7 @@ def build_loss(
         alpha=cfg.alpha,
         beta=cfg.beta,
         kl_all_actions=cfg.kl_all_actions,
+        kl_action_reduction=cfg.kl_action_reduction,
         enhancement_2=cfg.enhancement_2,
         gamma=gamma,
     )

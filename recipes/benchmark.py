@@ -1,4 +1,4 @@
-"""The paper's experimental protocol (SPEC §6, supplement §§2-3): every method, three experiments,
+"""The paper's experimental protocol (docs/protocol.md, supplement §§2-3): every method, three experiments,
 Friedman/Nemenyi and PERMANOVA statistics, one report.
 
 Top to bottom, for each domain (CartPole, Mars path planning) and seed:
@@ -30,7 +30,7 @@ then, per domain, pooling seeds (a block is one ``(seed, demonstration)``):
 
     python recipes/benchmark.py --quick --out out/benchmark
 
-Choices the issue leaves open are explained in ``docs/protocol.md``.
+Choices the paper leaves open are explained in ``docs/protocol.md``.
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """Does Enhancement 1's KL, summed over Mars's 4096 actions, flatten DROID's learned reward?
 
 Enhancement 1 puts the KL to the N(0, 1) reward prior on every action at a demonstrated state;
-SPEC §2 sums it over the actions. On Mars that sum is hundreds of times the policy NLL. This recipe
+docs/method.md#avril sums it over the actions. On Mars that sum is hundreds of times the policy NLL. This recipe
 trains DROID on generated Mars sols twice, alike except for that sum (``kl_action_reduction="sum"``,
 the preset) or a mean over the actions, and prints the reward recovery (Pearson r with the true
 reward at every action of the held-out states) and the held-out waypoint metrics.

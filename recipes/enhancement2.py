@@ -1,6 +1,6 @@
 """Which part of Enhancement 2 moves DROID's CartPole results: the discount or the expected next value.
 
-Enhancement 2 (droid-rl's interpretation, SPEC §2) has three parts: the discount gamma = 0.99, the
+Enhancement 2 (droid-rl's interpretation, docs/method.md#avril) has three parts: the discount gamma = 0.99, the
 terminal mask and the policy-expected next value ``V(s') = sum_b pi(b|s') Q(s', b)`` instead of the
 demonstrated next action's ``Q(s', a')``. CartPole's experts never fail, so the mask does nothing
 there; this recipe trains DROID with each combination of the other two (and AVRIL Single as the

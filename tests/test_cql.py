@@ -1,4 +1,4 @@
-"""DistributionalCQLLoss and the dueling C51 networks (SPEC §4).
+"""DistributionalCQLLoss and the dueling C51 networks (docs/method.md#cql).
 
 Reduction to TorchRL's discrete CQL, the categorical projection, double Q, dueling, the CQL term,
 target updates, the Mars input and errors for bad input.

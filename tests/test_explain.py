@@ -1,4 +1,4 @@
-"""Explain tools: exact Shapley values, top-k waypoints, reward-uncertainty maps (SPEC §7)."""
+"""Explain tools: exact Shapley values, top-k waypoints, reward-uncertainty maps (docs/explain.md)."""
 
 from __future__ import annotations
 

@@ -86,9 +86,9 @@ def batch_td(b=BATCH):
     }, [n])
 
 
-def reference(b=BATCH, *, kl_all=False, gamma=1.0, mask=False, next_action="demonstrated", lmbda=1.0,
+def reference(b=BATCH, *, kl_all=False, kl_reduction="mean", gamma=1.0, mask=False, next_action="demonstrated", lmbda=1.0,
               beta=1.0, reduction="mean", alpha=None, beta_q=None, mean_t=MEAN_TABLE, q_t=Q_TABLE):
-    """SPEC §2/§3 written out in numpy/scipy, float64."""
+    """docs/method.md written out in numpy/scipy, float64."""
     d, s, s2, a, a2 = b["d"], b["s"], b["s2"], b["a"], b["a2"]
     rows = np.arange(len(s))
     q, q2 = q_t[d, s], q_t[d, s2]
@@ -97,7 +97,7 @@ def reference(b=BATCH, *, kl_all=False, gamma=1.0, mask=False, next_action="demo
     policy = -log_pi[rows, a]
     # KL(N(mu, sigma^2) || N(0, 1)) = log(1/sigma) + (sigma^2 + mu^2) / 2 - 1/2
     kl_each = np.log(1 / sigma) + (sigma ** 2 + mu ** 2) / 2 - 0.5
-    kl = kl_each.sum(1) if kl_all else kl_each[rows, a]
+    kl = (kl_each.mean(1) if kl_reduction == "mean" else kl_each.sum(1)) if kl_all else kl_each[rows, a]
     if next_action == "demonstrated":
         v2 = q2[rows, a2]
     else:
@@ -165,6 +165,12 @@ def test_avril_loss_equals_hand_computation(kl_all, gamma, mask, next_action, lm
     out = loss(batch_td())
     assert_matches(out, reference(kl_all=kl_all, gamma=gamma, mask=mask, next_action=next_action,
                                   lmbda=lmbda, beta=beta, reduction=reduction))
+
+
+@pytest.mark.parametrize("reduction", ["mean", "sum"])
+def test_enhancement_1_reduction_equals_hand_computation(reduction):
+    loss = AVRILLoss(*table_networks(), kl_all_actions=True, kl_action_reduction=reduction)
+    assert_matches(loss(batch_td()), reference(kl_all=True, kl_reduction=reduction))
 
 
 def test_avril_defaults_are_the_reference_implementation():
@@ -236,7 +242,7 @@ def test_droid_out_keys_after_an_avril_loss_exists():
         assert loss.out_keys == expected
         assert loss_keys(loss(batch_td())) == sorted(expected)
         repr(loss)
-    for name, (_, rd, pd, _, _) in SPEC_TABLE.items():
+    for name, (_, rd, pd, _, _) in PRESET_TABLE.items():
         loss = build_loss(name, n_demonstrators=2, obs_dim=1, n_actions=A, hidden=(4,))
         assert ("loss_reward_distillation" in loss.out_keys) == rd
         assert ("loss_policy_distillation" in loss.out_keys) == pd
@@ -342,7 +348,7 @@ def test_next_state_is_scored_with_the_transitions_demonstrator():
 # --------------------------------------------------------------------------------------------------
 
 
-def _train_toy(kl_all_actions, steps=300):
+def _train_toy(kl_all_actions, steps=300, kl_action_reduction="mean"):
     """One state, three actions, only action 0 demonstrated; real PerActionNets trained with Adam.
 
     The reward posterior of every action starts far from the prior: mean ~3, variance ~0.02.
@@ -355,7 +361,8 @@ def _train_toy(kl_all_actions, steps=300):
         bias[:, 1] = -2.0
     q_net = PerActionNet(1, 2, 3, 1, hidden=(16,))
     r_head = RewardHead(r_net)
-    loss = AVRILLoss(reward_module(r_head), value_module(QHead(q_net)), kl_all_actions=kl_all_actions)
+    loss = AVRILLoss(reward_module(r_head), value_module(QHead(q_net)), kl_all_actions=kl_all_actions,
+                     kl_action_reduction=kl_action_reduction)
     b = 4
     obs = torch.tensor([[0.5, -1.0]]).expand(b, 2)
     zeros = torch.zeros(b, dtype=torch.long)
@@ -376,8 +383,12 @@ def _train_toy(kl_all_actions, steps=300):
     return [t[0] for t in start], mean[0], torch.exp(2 * log_std[0])
 
 
-def test_enhancement_1_pulls_undemonstrated_actions_to_the_prior():
-    (m0, ls0), mean, var = _train_toy(kl_all_actions=True)
+@pytest.mark.parametrize("reduction", ["mean", "sum"])
+def test_enhancement_1_pulls_undemonstrated_actions_to_the_prior(reduction):
+    """Corollary 1.1, with the presets' mean over actions and with the sum."""
+    # the mean weighs each action's KL by 1/3 here, so it takes about 3x the steps to the same optimum
+    steps = 900 if reduction == "mean" else 300
+    (m0, ls0), mean, var = _train_toy(kl_all_actions=True, steps=steps, kl_action_reduction=reduction)
     assert torch.all(m0[1:] > 2.5) and torch.all(torch.exp(2 * ls0[1:]) < 0.05)  # started far away
     assert torch.all(mean[1:].abs() < 0.02), mean
     assert torch.all((var[1:] - 1).abs() < 0.02), var
@@ -452,8 +463,8 @@ def test_droid_with_zero_strategy_matches_avril(kl_all, e2, reduction):
 # Every method preset: switches and gradient routing
 # --------------------------------------------------------------------------------------------------
 
-# SPEC §3 table: name -> (per demonstrator, reward distillation, policy distillation, enh 1, enh 2)
-SPEC_TABLE = {
+# docs/method.md#presets: name -> (per demonstrator, reward distillation, policy distillation, enh 1, enh 2)
+PRESET_TABLE = {
     "avril_batch": (False, False, False, False, False),
     "avril_single": (True, False, False, False, False),
     "msrd": (True, True, False, False, False),
@@ -469,8 +480,8 @@ N_DEMO, OBS, ACT = 3, 2, 4
 
 
 def test_methods_table_is_the_spec_table():
-    assert set(METHODS) == set(SPEC_TABLE)
-    for name, (per, rd, pd, e1, e2) in SPEC_TABLE.items():
+    assert set(METHODS) == set(PRESET_TABLE)
+    for name, (per, rd, pd, e1, e2) in PRESET_TABLE.items():
         m = METHODS[name]
         assert (m.per_demonstrator, m.reward_distillation, m.policy_distillation, m.kl_all_actions,
                 m.enhancement_2) == (per, rd, pd, e1, e2), name
@@ -511,9 +522,9 @@ def _nonzero(value, module):
     return any(bool(torch.count_nonzero(g)) for g in _grads(value, module))
 
 
-@pytest.mark.parametrize("name", sorted(SPEC_TABLE))
+@pytest.mark.parametrize("name", sorted(PRESET_TABLE))
 def test_method_builds_the_networks_its_switches_say(name):
-    per, rd, pd, e1, e2 = SPEC_TABLE[name]
+    per, rd, pd, e1, e2 = PRESET_TABLE[name]
     torch.manual_seed(0)
     loss = build_loss(name, n_demonstrators=N_DEMO, obs_dim=OBS, n_actions=ACT, hidden=(6,))
     r_head, q_head = _parts(loss)
@@ -535,9 +546,9 @@ def test_method_builds_the_networks_its_switches_say(name):
     assert loss.method is METHODS[name]
 
 
-@pytest.mark.parametrize("name", sorted(SPEC_TABLE))
+@pytest.mark.parametrize("name", sorted(PRESET_TABLE))
 def test_gradients_reach_exactly_the_parameters_the_switches_say(name):
-    per, rd, pd, _, _ = SPEC_TABLE[name]
+    per, rd, pd, _, _ = PRESET_TABLE[name]
     torch.manual_seed(0)
     loss = build_loss(name, n_demonstrators=N_DEMO, obs_dim=OBS, n_actions=ACT, hidden=(6,))
     r_head, q_head = _parts(loss)
@@ -763,7 +774,8 @@ def test_kl_action_reduction_mean_divides_the_enhancement_1_term_by_the_action_c
     losses = {r: build_loss("droid", n_demonstrators=N_DEMO, obs_dim=OBS, n_actions=ACT, hidden=(8,))
               for r in ("sum", "mean")}
     losses["mean"].load_state_dict(losses["sum"].state_dict())
-    losses["mean"].kl_action_reduction = "mean"
+    assert losses["mean"].kl_action_reduction == "mean"  # the preset's own reduction
+    losses["sum"].kl_action_reduction = "sum"
     batch = _method_batch([0, 1, 2, 0, 1, 2])
     out = {r: loss(batch) for r, loss in losses.items()}
     assert out["sum"]["loss_kl"] > 0

@@ -1,5 +1,5 @@
 """Networks: batched ensembles against separate torch.nn.Linear stacks, per-action heads, the
-task + strategy decomposition (SPEC §3) and the TensorDict wrappers."""
+task + strategy decomposition (docs/method.md#droid) and the TensorDict wrappers."""
 
 from __future__ import annotations
 

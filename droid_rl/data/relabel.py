@@ -1,6 +1,6 @@
 """Writing a (learned or true) reward into demonstrations, for downstream offline RL.
 
-Reward generalisability (SPEC §4/§6) trains a policy by offline RL on the demonstrations relabelled
+Reward generalisability (docs/method.md, docs/protocol.md) trains a policy by offline RL on the demonstrations relabelled
 with a method's learned reward: the posterior mean of demonstrator ``i``'s ``R_i(s, a)``, or of the
 task part alone. :func:`relabel_rewards` writes it once into ``("next", "reward")``;
 :class:`RewardRelabel` does the same as a TorchRL transform on every sampled batch.

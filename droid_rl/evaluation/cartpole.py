@@ -1,4 +1,4 @@
-"""CartPole evaluation (SPEC §6): rollouts paired with expert episodes, and their metrics.
+"""CartPole evaluation (docs/protocol.md): rollouts paired with expert episodes, and their metrics.
 
 Every learned policy — a method's per-demonstrator policy or a downstream CQL policy — is rolled
 out from the initial state of each expert episode it is compared with, through

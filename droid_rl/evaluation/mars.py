@@ -1,4 +1,4 @@
-"""Mars path-planning evaluation (SPEC §6): rollouts from each sol's start, and their metrics.
+"""Mars path-planning evaluation (docs/protocol.md): rollouts from each sol's start, and their metrics.
 
 A policy is rolled out through ``droid/MarsPathPlanning-v0`` from the sol's start towards its goal
 (start -> midpoint -> end) and compared with the planner's demonstrated path; per sol:

@@ -1,4 +1,4 @@
-"""Domain-free evaluation metrics (SPEC §6): numpy arrays in, Python floats out.
+"""Domain-free evaluation metrics (docs/protocol.md): numpy arrays in, Python floats out.
 
 Trajectory metrics (CartPole):
     :func:`frechet_distance`, :func:`hausdorff_distance`, :func:`kde_kl_divergence`,

@@ -1,7 +1,7 @@
 """Rollouts of learned policies through the Gymnasium interface, paired with expert episodes.
 
 A rollout starts from the same initial state as the expert demonstration it is compared with
-(SPEC §6). Several episodes run in lockstep, so the policy is evaluated once per time step for all
+(docs/protocol.md). Several episodes run in lockstep, so the policy is evaluated once per time step for all
 live episodes.
 """
 

@@ -1,4 +1,4 @@
-"""Explain and assist (SPEC §7, supplement 3.2.6): what a rover planner actually uses.
+"""Explain and assist (docs/explain.md, supplement 3.2.6): what a rover planner actually uses.
 
 - :mod:`~droid_rl.explain.topk`: the k highest-rated next waypoints under a planner's learned Q,
   and a 3D terrain figure (supplement Figure 3);

@@ -1,4 +1,4 @@
-"""Dueling, distributional (C51) Q networks for offline CQL, wrapped as TorchRL actors (SPEC §4).
+"""Dueling, distributional (C51) Q networks for offline CQL, wrapped as TorchRL actors (docs/method.md#cql).
 
 Layout of the network output (``"action_value"``), following the convention of TorchRL's
 :class:`~torchrl.modules.DistributionalQValueActor` and

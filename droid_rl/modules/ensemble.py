@@ -64,7 +64,7 @@ class EnsembleLinear(nn.Module):
 
 
 class EnsembleMLP(nn.Module):
-    """An MLP of :class:`EnsembleLinear` layers with GELU between them (SPEC §3: 2 x 64, GELU).
+    """An MLP of :class:`EnsembleLinear` layers with GELU between them (docs/method.md#droid: 2 x 64, GELU).
 
     Args:
         n_members: number of members ``E`` (1 gives an ordinary MLP).

@@ -1,6 +1,6 @@
 """Reward encoders and Q networks that score every action, with the task + strategy decomposition.
 
-Input side (pluggable, SPEC §5.2):
+Input side (pluggable, docs/method.md#networks):
 
 - *vector* input: ``observation [B, obs_dim]`` -> an MLP with ``n_actions * k`` outputs
   (CartPole);
@@ -9,7 +9,7 @@ Input side (pluggable, SPEC §5.2):
   action (Mars, ``A = 4096``); the weights are shared across actions, so the network carries over to
   unseen terrain.
 
-Decomposition (SPEC §3), for demonstrator ``i``::
+Decomposition (docs/method.md#droid), for demonstrator ``i``::
 
     mu_i = mu_task + mu_strat_i,   sigma_i^2 = sigma_task^2 + sigma_strat_i^2,   Q_i = Q_task + Q_strat_i
 

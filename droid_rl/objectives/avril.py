@@ -1,6 +1,6 @@
 """AVRIL (Chan & van der Schaar, ICLR 2021) as a TorchRL loss, with DROID's two enhancements.
 
-Per demonstrated transition ``(s, a, s', a', terminated)`` (SPEC §2)::
+Per demonstrated transition ``(s, a, s', a', terminated)`` (docs/method.md#avril)::
 
     L = - log softmax(beta * Q(s, .))[a]                        # loss_policy
         + KL(q(R(s, a)) || N(0, 1))                             # loss_kl
@@ -10,7 +10,7 @@ Per demonstrated transition ``(s, a, s', a', terminated)`` (SPEC §2)::
 with ``V(s') = Q(s', a')`` for the demonstrated next action (reference AVRIL: ``gamma = 1``, no
 terminal mask) or ``V(s') = sum_b pi(b | s') Q(s', b)`` ("expected").
 
-Enhancement 1 applies the KL to every action at the demonstrated state. Enhancement 2 — which the
+Enhancement 1 applies the KL to every action at the demonstrated state, averaged over the actions. Enhancement 2 — which the
 supplement names but does not define — is droid-rl's interpretation: the discounted, terminal-aware,
 policy-expected target ``td = Q(s,a) - gamma (1 - terminated) E_{a'~pi}[Q(s',a')]``, gamma 0.99,
 i.e. the Bellman identity the supplement writes for AVRIL with terminal states handled. The three
@@ -61,9 +61,10 @@ class AVRILLoss(LossModule):
 
     Keyword Args:
         kl_all_actions: Enhancement 1: KL on every action at the demonstrated state.
-        kl_action_reduction: how Enhancement 1 combines the per-action KLs: ``"sum"`` (SPEC §2,
-            the default) or ``"mean"`` (the sum divided by ``A``; at Mars's 4096 actions the sum is
-            hundreds of times the policy NLL).
+        kl_action_reduction: how Enhancement 1 combines the per-action KLs: ``"mean"`` (the
+            default, docs/method.md#avril: the reference AVRIL's KL is a mean per transition, and the
+            mean keeps the prior's weight independent of the action count) or ``"sum"`` (``A`` times
+            the mean; at Mars's 4096 actions hundreds of times the policy NLL).
         enhancement_2: shorthand setting ``gamma=0.99``, ``terminal_mask=True``,
             ``next_action="expected"``; ``False`` sets the reference ``gamma=1``, no mask,
             ``"demonstrated"``. Explicit values of the three parts override it.
@@ -116,7 +117,7 @@ class AVRILLoss(LossModule):
         value_network: TensorDictModule,
         *,
         kl_all_actions: bool = False,
-        kl_action_reduction: str = "sum",
+        kl_action_reduction: str = "mean",
         enhancement_2: bool = False,
         gamma: float | None = None,
         terminal_mask: bool | None = None,

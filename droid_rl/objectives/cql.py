@@ -1,4 +1,4 @@
-"""Offline conservative Q-learning with Rainbow parts (SPEC §4): distributional, dueling, double.
+"""Offline conservative Q-learning with Rainbow parts (docs/method.md#cql): distributional, dueling, double.
 
 :class:`DistributionalCQLLoss` is a TorchRL :class:`~torchrl.objectives.LossModule` in the style
 of :class:`~torchrl.objectives.DiscreteCQLLoss` and

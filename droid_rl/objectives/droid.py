@@ -1,4 +1,4 @@
-"""DROID: AVRIL per demonstrator with reward and policy distillation (SPEC §3).
+"""DROID: AVRIL per demonstrator with reward and policy distillation (docs/method.md#droid).
 
 Each transition is scored with its own demonstrator's ``(mu_i, sigma_i, Q_i)`` — the networks route
 every sample to its demonstrator — in the AVRIL loss, plus two regularisers that push what the

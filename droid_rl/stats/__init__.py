@@ -1,4 +1,4 @@
-"""Statistics of the experimental protocol (SPEC §6, supplement §§2–3).
+"""Statistics of the experimental protocol (docs/protocol.md, supplement §§2–3).
 
 * assumption checks: :func:`normality` (Shapiro–Wilk), :func:`homoscedasticity` (Levene);
 * method comparison with demonstrations as blocks: :func:`friedman` (scipy), :func:`nemenyi_vs`
