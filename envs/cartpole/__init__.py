@@ -9,7 +9,13 @@
 This package never imports ``droid_rl``.
 """
 
-from envs.cartpole.dataset import SCHEMA_KEYS, generate_demonstrations, initial_states
+from envs.cartpole.dataset import (
+    SCHEMA_KEYS,
+    coverage_dataset,
+    generate_coverage,
+    generate_demonstrations,
+    initial_states,
+)
 from envs.cartpole.demonstrators import (
     DEFAULT_DEMONSTRATORS,
     OMEGA_SCALE,
@@ -44,6 +50,8 @@ __all__ = [
     "action_probabilities",
     "dynamics_step",
     "generate_demonstrations",
+    "generate_coverage",
+    "coverage_dataset",
     "get_demonstrator",
     "initial_states",
     "planner_q",

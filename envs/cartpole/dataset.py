@@ -58,6 +58,8 @@ def rollout_experts(
     beta: float = DEFAULT_BETA,
     horizon: int = DEFAULT_HORIZON,
     gamma: float = DEFAULT_GAMMA,
+    random_action_share: float = 0.0,
+    perturb_rng: np.random.Generator | None = None,
 ) -> list[dict[str, np.ndarray]]:
     """Run one Boltzmann expert episode from each initial state, all episodes in lockstep.
 
@@ -66,6 +68,10 @@ def rollout_experts(
         demonstrators: ``[E]`` int demonstrator id of each episode.
         rng: generator for the action draws (one uniform per live episode per step).
         max_steps: truncation length (CartPole-v1: 500).
+        random_action_share: probability that an action is replaced by a uniformly random one
+            (perturbed rollouts, so that some episodes fail); 0 gives the experts' own episodes.
+        perturb_rng: generator of the perturbation draws (required when the share is > 0; a
+            stream apart from ``rng``, so the expert draws do not depend on the share).
 
     Returns:
         One dict per episode with ``states [T+1, 4]`` float64 (``s_0..s_T``), ``actions [T+1]``
@@ -82,6 +88,10 @@ def rollout_experts(
     for t in range(max_steps + 1):
         probs = action_probabilities(states[live, t], demonstrators[live], beta, horizon, gamma)
         actions[live, t] = sample_actions(probs, rng)
+        if random_action_share > 0:
+            swap = perturb_rng.random(live.size) < random_action_share
+            random = perturb_rng.integers(0, dynamics.N_ACTIONS, size=live.size)
+            actions[live, t] = np.where(swap, random, actions[live, t])
         # The expert also acts at the final state (for next/action), but the episode stops there.
         final = terminated[live] | (t == max_steps)
         live = live[~final]
@@ -190,6 +200,75 @@ def generate_demonstrations(
         "heldout": _concat(parts[n_train:]),
         "initial_state": {int(k): initial[k].copy() for k in episode_ids},
     }
+
+
+def generate_coverage(
+    n_episodes: int,
+    n_demonstrators: int = 4,
+    seed: int = 0,
+    max_steps: int = 500,
+    *,
+    random_action_share: float = 0.3,
+    first_episode: int = 0,
+    beta: float = DEFAULT_BETA,
+    horizon: int = DEFAULT_HORIZON,
+) -> dict[str, np.ndarray]:
+    """Perturbed rollouts of the same experts, for offline RL data that shows failure.
+
+    The experts of :func:`generate_demonstrations` never let the pole fall, so a learner trained
+    on their episodes alone never sees what failing costs. These episodes start from CartPole's
+    reset distribution, are dealt round-robin to the demonstrators, and replace each action with a
+    uniformly random one with probability ``random_action_share``, so a share of them terminates
+    early. The same arguments give identical arrays.
+
+    Args:
+        n_episodes: number of perturbed episodes (``>= n_demonstrators``).
+        n_demonstrators, max_steps, beta, horizon: as in :func:`generate_demonstrations`.
+        seed: seed of the initial states and of every draw (use a seed apart from the
+            demonstrations' own).
+        random_action_share: per-step probability of a random action, in ``[0, 1]``.
+        first_episode: id of the first episode (ids must not collide with the demonstrations').
+
+    Returns:
+        Schema arrays (keys :data:`SCHEMA_KEYS`) of the episodes, sorted by episode then step.
+    """
+    n_demonstrators = _check_count("n_demonstrators", n_demonstrators, 1)
+    n_episodes = _check_count("n_episodes", n_episodes, n_demonstrators)
+    seed = _check_count("seed", seed, 0)
+    max_steps = _check_count("max_steps", max_steps, 1)
+    first_episode = _check_count("first_episode", first_episode, 0)
+    if isinstance(random_action_share, bool) or not (
+            isinstance(random_action_share, (int, float, np.floating)) and 0 <= random_action_share <= 1):
+        raise EnvInputError(f"random_action_share must be a number in [0, 1], got {random_action_share!r}")
+    init_rng, action_rng, perturb_rng = (
+        np.random.default_rng(s) for s in np.random.SeedSequence([seed, 1]).spawn(3))
+    demonstrators = (np.arange(n_episodes) % n_demonstrators).astype(np.int64)
+    initial = sample_initial_states(n_episodes, init_rng)
+    episodes = rollout_experts(initial, demonstrators, action_rng, max_steps=max_steps, beta=beta,
+                               horizon=horizon, random_action_share=float(random_action_share),
+                               perturb_rng=perturb_rng)
+    return _concat([_episode_arrays(ep, first_episode + k, int(d))
+                    for k, (ep, d) in enumerate(zip(episodes, demonstrators))])
+
+
+def coverage_dataset(
+    demonstrations: dict[str, np.ndarray],
+    n_episodes: int,
+    n_demonstrators: int,
+    seed: int,
+    max_steps: int = 500,
+    *,
+    random_action_share: float = 0.3,
+) -> dict[str, np.ndarray]:
+    """The downstream data set: ``demonstrations`` followed by :func:`generate_coverage` episodes.
+
+    The perturbed episodes get ids after the demonstrations' largest one and keep their
+    demonstrator ids, so a per-demonstrator reward relabels them like the demonstrations.
+    """
+    extra = generate_coverage(n_episodes, n_demonstrators, seed, max_steps,
+                              random_action_share=random_action_share,
+                              first_episode=int(np.max(demonstrations["episode"])) + 1)
+    return {k: np.concatenate([np.asarray(demonstrations[k]), extra[k]], axis=0) for k in SCHEMA_KEYS}
 
 
 def initial_states(arrays: dict[str, np.ndarray]) -> dict[int, np.ndarray]:
