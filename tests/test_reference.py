@@ -156,3 +156,30 @@ def test_coverage_without_random_actions_is_the_experts_own_behaviour():
     assert not a["next/terminated"].any()
     with pytest.raises(ValueError, match="random_action_share"):
         generate_coverage(8, 4, seed=3, random_action_share=1.5)
+
+
+# ---------------------------------------------------------------------------------------------
+# Headroom: gap closed and whether a metric separates ceiling from floor
+# ---------------------------------------------------------------------------------------------
+
+
+def test_gap_closed_is_direction_free():
+    from droid_rl.stats.headroom import gap_closed
+
+    assert gap_closed(5.0, ceiling=10.0, floor=0.0) == pytest.approx(0.5)  # higher is better
+    assert gap_closed(4.0, ceiling=2.0, floor=10.0) == pytest.approx(0.75)  # lower is better
+    assert np.isnan(gap_closed(1.0, ceiling=3.0, floor=3.0))
+
+
+def test_separates_only_when_the_ceiling_is_reliably_better():
+    from droid_rl.stats.headroom import separates
+
+    rng = np.random.default_rng(0)
+    floor = rng.normal(0, 1, 30)
+    assert separates(floor + 2, floor, higher_is_better=True)["separates"]
+    assert not separates(floor + 2, floor, higher_is_better=False)["separates"]  # wrong direction
+    d = rng.normal(0, 1, 15)
+    symmetric = np.concatenate([d, -d])  # as much better as worse: no evidence either way
+    assert not separates(floor + symmetric, floor, higher_is_better=True)["separates"]
+    with pytest.raises(DroidInputError, match="ceiling, floor"):
+        separates([1.0, 2.0], [1.0], higher_is_better=True)
