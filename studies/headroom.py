@@ -1,0 +1,100 @@
+"""How much room each metric leaves: the ceiling and floor reference rows alone, no learned method.
+
+For each domain and seed, on the protocol's demonstrations (training demonstrations for
+Experiment 1, held-out ones for Experiments 2 and 3), this scores
+
+- the ceiling: the demonstrators' own soft-optimal policies (greedy, with their generating
+  log-probabilities), and
+- the floor: a uniform-random policy,
+
+with the protocol's own metric code, and says per metric whether the ceiling is significantly
+better than the floor (:func:`droid_rl.stats.headroom.separates`). A metric on which they cannot be
+told apart is too close to separate any methods, which all lie between them. Nothing here trains
+or looks at a learned model, so its findings may justify a change of the domain.
+
+    python studies/headroom.py --out docs/runs/headroom
+    python studies/headroom.py --domains mars --mars-sols 64 --mars-planners 8 --out /tmp/headroom
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+import envs  # noqa: F401  (registers the Gymnasium ids)
+from droid_rl.data import make_demonstrations
+from droid_rl.evaluation import cartpole as cartpole_eval
+from droid_rl.evaluation import mars as mars_eval
+from droid_rl.evaluation.reference import CartPoleCeiling, MarsCeiling, UniformPolicy
+from droid_rl.stats.headroom import separates
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--domains", nargs="+", choices=("cartpole", "mars"), default=["cartpole", "mars"])
+    p.add_argument("--seeds", nargs="+", type=int, default=[0])
+    p.add_argument("--cartpole-train", type=int, default=40)
+    p.add_argument("--cartpole-heldout", type=int, default=20)
+    p.add_argument("--cartpole-max-steps", type=int, default=500)
+    p.add_argument("--mars-sols", type=int, default=163)
+    p.add_argument("--mars-planners", type=int, default=8)
+    p.add_argument("--out", type=Path, default=Path("out/headroom"))
+    return p.parse_args(argv)
+
+
+def score(domain: str, seed: int, args) -> dict:
+    """``{split: {"ceiling": rows, "floor": rows}}`` for the two splits of one seed."""
+    if domain == "cartpole":
+        from envs.cartpole import generate_demonstrations
+
+        raw = generate_demonstrations(args.cartpole_train, args.cartpole_heldout, 4, seed=seed,
+                                      max_steps=args.cartpole_max_steps)
+        policies = {"ceiling": CartPoleCeiling(), "floor": UniformPolicy(2, seed=seed)}
+        return {split: {name: cartpole_eval.episode_metrics(
+                    p.act, p.log_probs, make_demonstrations(raw[split], n_actions=2), raw["initial_state"],
+                    max_steps=args.cartpole_max_steps, seed=seed) for name, p in policies.items()}
+                for split in ("train", "heldout")}
+    from envs.mars import generate_demonstrations, generate_sols
+
+    sols = generate_sols(args.mars_sols, args.mars_planners, seed)
+    raw = generate_demonstrations(sols)
+    policies = {"ceiling": MarsCeiling(sols), "floor": UniformPolicy(4096, seed=seed)}
+    return {split: {name: mars_eval.sol_metrics(
+                p.act, p.log_probs, make_demonstrations(raw[split], n_actions=4096, n_demonstrators=args.mars_planners),
+                sols, seed=seed) for name, p in policies.items()}
+            for split in ("train", "heldout")}
+
+
+def main(argv=None) -> dict:
+    args = parse_args(argv)
+    args.out.mkdir(parents=True, exist_ok=True)
+    out: dict = {}
+    lines = []
+    for domain in args.domains:
+        evaluation = cartpole_eval if domain == "cartpole" else mars_eval
+        for seed in args.seeds:
+            start = time.time()
+            scored = score(domain, seed, args)
+            for split, rows in scored.items():
+                for m in evaluation.METRICS:
+                    s = separates([r[m] for r in rows["ceiling"]], [r[m] for r in rows["floor"]],
+                                  higher_is_better=evaluation.HIGHER_IS_BETTER[m])
+                    spread = float(np.std([r[m] for r in rows["ceiling"]]))
+                    out.setdefault(domain, {}).setdefault(str(seed), {}).setdefault(split, {})[m] = {**s, "ceiling_sd": spread}
+                    lines.append(f"| {domain} | {seed} | {split} | {m} | {s['ceiling']:.3f} | {s['floor']:.3f} "
+                                 f"| {s['p_value']:.2g} | {'yes' if s['separates'] else '**no**'} |")
+            out[domain][str(seed)]["seconds"] = round(time.time() - start, 1)
+    table = ["| domain | seed | demonstrations | metric | ceiling | floor | p (Wilcoxon) | separates |",
+             "|---|---|---|---|---|---|---|---|", *lines]
+    (args.out / "headroom.json").write_text(json.dumps(out, indent=1) + "\n")
+    (args.out / "headroom.md").write_text("\n".join(table) + "\n")
+    print("\n".join(table))
+    return out
+
+
+if __name__ == "__main__":
+    main()
