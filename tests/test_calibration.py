@@ -44,3 +44,15 @@ def test_tiny_calibration_writes_its_table(calibrate, tmp_path):
     assert saved["choice"] == out["choice"] and len(saved["rows"]) == 1
     assert saved["rows"][0]["n"] == 8  # one pair per held-out episode
     assert "| 3 | 1 | none |" in (tmp_path / "cartpole.md").read_text()
+
+
+def test_headroom_study_scores_ceiling_above_floor(tmp_path):
+    spec = importlib.util.spec_from_file_location("headroom", ROOT / "studies" / "headroom.py")
+    headroom = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(headroom)
+    out = headroom.main(["--domains", "cartpole", "--cartpole-train", "8", "--cartpole-heldout", "8",
+                         "--cartpole-max-steps", "80", "--out", str(tmp_path)])
+    held = out["cartpole"]["0"]["heldout"]
+    assert held["true_return"]["separates"] and held["true_return"]["ceiling"] > held["true_return"]["floor"]
+    assert held["log_likelihood"]["floor"] == pytest.approx(-0.6931, abs=1e-4)
+    assert "| cartpole | 0 | heldout | true_return |" in (tmp_path / "headroom.md").read_text()
