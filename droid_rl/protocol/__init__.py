@@ -1,0 +1,31 @@
+"""The paper's experimental protocol as a library (docs/protocol.md): a sweep over domains and
+seeds of every method, three experiments, their statistics and one report.
+
+One concept per module, bottom first: :mod:`.experiments` (names), :mod:`.config` (the
+:class:`ProtocolConfig` and its presets), :mod:`.domains` (the :class:`Domain` interface, CartPole
+and Mars), :mod:`.cache` (versioned job specs, job and unit files), :mod:`.jobs` (the jobs and the
+job graph), :mod:`.backends` (local and Ray), :mod:`.analysis`, :mod:`.figures`, :mod:`.report`,
+:mod:`.tracking`, :mod:`.flags` (the command line) and :mod:`.sweep` (all of it, in order).
+"""
+
+import os
+
+# scikit-bio's PERMANOVA runs OpenMP loops that crawl when other processes share the cores; its
+# bundled OpenMP runtime reads this once, when skbio is first imported (via droid_rl.stats, below).
+# Set here, before torch and skbio load, as the benchmark always has (docs/protocol.md).
+os.environ["OMP_NUM_THREADS"] = "1"
+
+from droid_rl.protocol.config import ProtocolConfig
+from droid_rl.protocol.domains import Domain, get_domain
+from droid_rl.protocol.flags import build_parser, parse_args
+from droid_rl.protocol.sweep import main, run_protocol
+
+__all__ = [
+    "Domain",
+    "ProtocolConfig",
+    "build_parser",
+    "get_domain",
+    "main",
+    "parse_args",
+    "run_protocol",
+]

@@ -1,0 +1,185 @@
+"""The statistics of a finished sweep (docs/protocol.md, supplement §3): per domain, the Friedman
+test per experiment and metric with (seed, demonstration) blocks, the Nemenyi post-hoc test of
+DROID against each baseline and each ablation, Shapiro-Wilk and Levene checks, and the pairwise
+PERMANOVA of the demonstrators' heterogeneity.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from droid_rl.errors import DroidInputError
+from droid_rl.methods import PAPER_METHODS
+from droid_rl.protocol.config import ProtocolConfig
+from droid_rl.protocol.domains import get_domain
+from droid_rl.protocol.experiments import EXP1, EXP2, EXPERIMENTS, LABEL, METRIC_LABEL, REFERENCE
+from droid_rl.stats import compare_methods, homoscedasticity, normality, permanova_pairwise
+
+__all__ = [
+    "analyse",
+    "assumption_rows",
+    "block_table",
+    "compare",
+    "comparison_rows",
+    "metric_means",
+    "verdict",
+]
+
+
+def block_table(
+    records: list[dict], domain: str, experiment: str, metric: str, methods: list[str]
+) -> tuple[np.ndarray, int]:
+    """``[n_blocks, n_methods]`` table of one metric, a block per ``(seed, demonstration)`` that
+    every method has a finite value for; the number of blocks dropped for a non-finite value."""
+    cell = {
+        (r["seed"], r["demonstration"], r["method"]): r["value"]
+        for r in records
+        if r["domain"] == domain and r["experiment"] == experiment and r["metric"] == metric
+    }
+    blocks = sorted({(s, d) for s, d, _ in cell})
+    rows = [[cell.get((s, d, m), np.nan) for m in methods] for s, d in blocks]
+    table = np.asarray(rows, dtype=float).reshape(len(blocks), len(methods))
+    keep = np.isfinite(table).all(axis=1)
+    return table[keep], int((~keep).sum())
+
+
+def compare(
+    records, domain: str, experiment: str, methods: list[str]
+) -> tuple[dict, dict, list[str]]:
+    """Friedman + Nemenyi (DROID vs each other method) per metric of one experiment.
+
+    Returns ``(comparisons, tables, notes)``: metric -> MetricComparison (a metric whose test is
+    undefined — fewer than 3 blocks, or every block tied — is left out and explained in
+    ``notes``), metric -> its block table, and the notes.
+    """
+    d = get_domain(domain)
+    comparisons, tables, notes = {}, {}, []
+    for metric in d.metrics:
+        table, dropped = block_table(records, domain, experiment, metric, methods)
+        tables[metric] = table
+        if dropped:
+            notes.append(
+                f"{METRIC_LABEL[metric]}: {dropped} block(s) with a non-finite value left out"
+            )
+        try:
+            comparisons[metric] = compare_methods(
+                table,
+                [LABEL[m] for m in methods],
+                reference=LABEL[REFERENCE],
+                higher_is_better=d.higher_is_better[metric],
+            )
+        except DroidInputError as err:
+            notes.append(f"{METRIC_LABEL[metric]}: not tested ({err})")
+    return comparisons, tables, notes
+
+
+def verdict(comparison, baseline_label: str) -> str:
+    """'win' / 'tie' / 'loss' of DROID against one baseline: significant post-hoc test after a
+    significant Friedman test, in DROID's favour or not; everything else is a tie."""
+    post = comparison.posthoc[baseline_label]
+    if not (comparison.friedman.significant and post.significant):
+        return "tie"
+    return "win" if post.statistic > 0 else "loss"
+
+
+def assumption_rows(tables: dict, methods: list[str]) -> list[dict]:
+    """Shapiro-Wilk per method sample and Levene across methods, for each metric's block table."""
+    out = []
+    for metric, table in tables.items():
+        if len(table) < 3:
+            continue
+        shapiro = []
+        for j in range(table.shape[1]):
+            try:
+                shapiro.append(normality(table[:, j]))
+            except DroidInputError:  # a constant sample: Shapiro-Wilk is undefined
+                pass
+        try:
+            levene = homoscedasticity(list(table.T))
+        except DroidInputError:
+            levene = None
+        out.append(
+            {
+                "metric": metric,
+                "n_samples": len(shapiro),
+                "non_normal": sum(c.rejected for c in shapiro),
+                "min_shapiro_p": min((c.p_value for c in shapiro), default=float("nan")),
+                "levene_p": levene.p_value if levene else float("nan"),
+                "levene_rejected": bool(levene and levene.rejected),
+            }
+        )
+    return out
+
+
+def analyse(domain: str, runs: list[dict], config: ProtocolConfig) -> dict:
+    """Every statistic of one domain, from the pooled records of its seeds' unit outputs.
+
+    Returns ``paper`` / ``ablation`` (experiment -> metric -> comparison), ``tables``
+    ((experiment, kind) -> metric -> block table), ``notes``, ``assumptions``, ``heterogeneity``
+    (the PERMANOVA result) and the pooled ``records``.
+    """
+    records = [r for run in runs for r in run["records"]]
+    paper = list(PAPER_METHODS)
+    out = {"paper": {}, "ablation": {}, "tables": {}, "notes": [], "assumptions": {}}
+    for experiment in config.experiments():
+        comps, tables, notes = compare(records, domain, experiment, paper)
+        out["paper"][experiment], out["tables"][(experiment, "paper")] = comps, tables
+        out["notes"] += [f"{EXPERIMENTS[experiment]}: {n}" for n in notes]
+        out["assumptions"][experiment] = assumption_rows(tables, paper)
+    ablations = [m for m in config.methods_of(domain) if m not in PAPER_METHODS]
+    if ablations:
+        for experiment in (EXP1, EXP2):
+            comps, tables, notes = compare(records, domain, experiment, [*ablations, REFERENCE])
+            out["ablation"][experiment], out["tables"][(experiment, "ablation")] = comps, tables
+            out["notes"] += [f"ablations, {EXPERIMENTS[experiment]}: {n}" for n in notes]
+    x = np.concatenate([run["features"][0] for run in runs])
+    groups = np.concatenate([run["features"][1] for run in runs])
+    out["heterogeneity"] = permanova_pairwise(
+        x, groups, permutations=config.permutations, seed=config.seeds[0]
+    )
+    out["records"] = records
+    return out
+
+
+def metric_means(records: list[dict]) -> list[tuple]:
+    """(domain, experiment, method, metric, mean, s.e.m., n) over every seed and demonstration."""
+    cells: dict[tuple, list[float]] = {}
+    for r in records:
+        cells.setdefault((r["domain"], r["experiment"], r["method"], r["metric"]), []).append(
+            r["value"]
+        )
+    out = []
+    for key, values in cells.items():
+        v = np.asarray(values, dtype=float)
+        v = v[np.isfinite(v)]
+        sem = float(v.std(ddof=1) / np.sqrt(len(v))) if len(v) > 1 else 0.0
+        out.append((*key, float(v.mean()) if len(v) else float("nan"), sem, len(v)))
+    return out
+
+
+def comparison_rows(stats: dict) -> list[tuple]:
+    """The report's DROID-vs tables as rows: Friedman and Nemenyi per domain, kind, experiment,
+    metric."""
+    rows = []
+    for domain, st in stats.items():
+        for kind in ("paper", "ablation"):
+            for experiment, comps in st[kind].items():
+                for metric, c in comps.items():
+                    for baseline, post in c.posthoc.items():
+                        rows.append(
+                            (
+                                domain,
+                                kind,
+                                experiment,
+                                metric,
+                                baseline,
+                                float(c.friedman.statistic),
+                                float(c.friedman.p_value),
+                                bool(c.friedman.significant),
+                                float(post.statistic),
+                                float(post.p_value),
+                                bool(post.significant),
+                                verdict(c, baseline),
+                            )
+                        )
+    return rows

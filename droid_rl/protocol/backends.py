@@ -1,0 +1,147 @@
+"""Where a sweep's jobs run (docs/scale_out.md): one after another in this process (``local``) or
+as Ray tasks (``ray``). Both build every unit's output with
+:func:`droid_rl.protocol.jobs.assemble` from the same job results, so they write the same
+results.json. :func:`run_graph` reads finished units back from their unit files first.
+"""
+
+from __future__ import annotations
+
+import os
+
+from tqdm.auto import tqdm
+
+from droid_rl.errors import ConfigError
+from droid_rl.protocol import cache
+from droid_rl.protocol.cache import JobSpec
+from droid_rl.protocol.config import ProtocolConfig
+from droid_rl.protocol.jobs import Unit, assemble, run_job
+
+__all__ = ["run_graph", "run_local", "run_ray"]
+
+
+def run_graph(units: list[Unit], config: ProtocolConfig) -> list[dict]:
+    """Every unit's output, in order: read from its unit file where the cache has one, the others
+    run on ``config.backend`` (and their unit files written)."""
+    done = {}
+    for unit in units:
+        path = unit.path(config)
+        if path is not None and path.exists() and (output := cache.load_unit(path)) is not None:
+            done[unit] = output
+    pending = [unit for unit in units if unit not in done]
+    if pending:
+        run = run_ray if config.backend == "ray" else run_local
+        for unit, output in zip(pending, run(pending, config)):
+            done[unit] = output
+            if config.cache is not None:
+                cache.save_unit(unit.path(config), output)
+    return [done[unit] for unit in units]
+
+
+def run_unit(unit: Unit, config: ProtocolConfig) -> dict:
+    """One unit, its jobs one after another in this process."""
+    where = f"{unit.domain} seed {unit.seed}"
+    data = run_job(JobSpec("prepare", unit.domain, unit.seed), config)
+    methods = [
+        run_job(spec, config, data)
+        for spec in tqdm(unit.method_specs(), desc=f"{where}: methods", disable=config.no_progress)
+    ]
+    method_of = dict(zip(unit.methods, methods))
+    cqls = [
+        run_job(spec, config, data, method_of.get(spec.name))
+        for spec in tqdm(
+            unit.cql_specs(), desc=f"{where}: downstream CQL", disable=config.no_progress
+        )
+    ]
+    return assemble(unit, data, methods, cqls)
+
+
+def run_local(units: list[Unit], config: ProtocolConfig) -> list[dict]:
+    return [run_unit(unit, config) for unit in units]
+
+
+def check_reachable(address: str, timeout: float = 5.0) -> None:
+    """Fail fast on a ``host:port`` where nothing listens (Ray itself retries for minutes)."""
+    import socket
+
+    host, port = address.removeprefix("ray://").rsplit(":", 1)
+    try:
+        socket.create_connection((host, int(port)), timeout=timeout).close()
+    except OSError as err:
+        raise ConfigError(
+            f"--address {address!r}: no Ray head node answers there ({err}); start "
+            "one with 'ray start --head' (docs/scale_out.md) or check the host and "
+            "port"
+        ) from err
+
+
+def run_ray(units: list[Unit], config: ProtocolConfig) -> list[dict]:
+    """Every job of every unit as a Ray task (1 CPU each) on a local Ray or the cluster at
+    ``config.address``; ``ray.get`` returns the results in submission order and :func:`assemble`
+    builds each unit's output as :func:`run_unit` does, so the report is built exactly as
+    locally."""
+    try:
+        import ray
+    except ImportError as err:
+        raise ConfigError(
+            "--backend ray: Ray is not installed; install the ray extra: "
+            "pip install 'droid-rl[ray]' (or pip install 'ray>=2.9')"
+        ) from err
+    import logging
+
+    started_here = not ray.is_initialized()
+    if started_here and config.address not in (None, "auto"):
+        check_reachable(config.address)
+    if started_here:
+        # the workers read OMP_NUM_THREADS when torch / scikit-bio load, as this process did
+        env_vars = {"OMP_NUM_THREADS": "1", "TQDM_DISABLE": "1"}
+        if config.address is None:
+            # a local Ray's workers import the very droid_rl (and envs) this process runs, not
+            # whichever one their own sys.path would find first
+            package = os.path.dirname(os.path.dirname(os.path.abspath(cache.__file__)))
+            env_vars["PYTHONPATH"] = os.pathsep.join(
+                [os.path.dirname(package), *filter(None, [os.environ.get("PYTHONPATH")])]
+            )
+        common = {
+            "logging_level": logging.WARNING,
+            "log_to_driver": False,
+            "runtime_env": {"env_vars": env_vars},
+        }
+        try:
+            if config.address is None:
+                ray.init(
+                    num_cpus=config.ray_cpus or os.cpu_count() or 1,
+                    include_dashboard=False,
+                    **common,
+                )
+            else:
+                ray.init(address=config.address, **common)
+        except Exception as err:  # ConnectionError, RuntimeError, ValueError: Ray's wording follows
+            where = (
+                f"the Ray cluster at --address {config.address!r}"
+                if config.address
+                else "a local Ray"
+            )
+            raise ConfigError(
+                f"--backend ray: could not start or join {where} ({type(err).__name__}: {err})"
+            ) from err
+    try:
+        task = ray.remote(num_cpus=1, max_retries=0)(run_job)
+        # every job of every unit is submitted at once; a job waits only for the results it takes
+        # (its unit's data and, for experiment 3, its method's model), so Ray runs what is ready
+        submitted = []
+        for unit in units:
+            data = task.remote(JobSpec("prepare", unit.domain, unit.seed), config)
+            methods = [task.remote(spec, config, data) for spec in unit.method_specs()]
+            method_of = dict(zip(unit.methods, methods))
+            cqls = [
+                task.remote(spec, config, data, method_of.get(spec.name))
+                for spec in unit.cql_specs()
+            ]
+            submitted.append((unit, data, methods, cqls))
+        return [
+            assemble(unit, ray.get(data), ray.get(methods), ray.get(cqls))
+            for unit, data, methods, cqls in submitted
+        ]
+    finally:
+        if started_here:
+            ray.shutdown()

@@ -1,0 +1,257 @@
+"""The sweep's configuration: one dataclass, with the paper's sizes (:meth:`ProtocolConfig.paper`)
+and small ones for a first look (:meth:`ProtocolConfig.quick`), and what a configuration implies:
+its units, the methods and downstream runs of each unit, its experiments (docs/protocol.md).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+from droid_rl.errors import ConfigError
+from droid_rl.methods import ABLATIONS, PAPER_METHODS
+from droid_rl.protocol.experiments import (
+    BACKENDS,
+    DOMAINS,
+    EXP1,
+    EXP2,
+    EXPERIMENTS,
+    LOGGERS,
+    TRUE_REWARD,
+)
+
+__all__ = ["ProtocolConfig"]
+
+# "auto", "host:port" (a head node's GCS) or "ray://host:port" (Ray Client); host: a name or an IPv4
+# address
+RAY_ADDRESS = re.compile(r"auto|(ray://)?[A-Za-z0-9]([A-Za-z0-9.-]*[A-Za-z0-9])?:\d{1,5}")
+# the settings that shape a sweep's execution and display, never its results (left out of
+# results.json's "config" and of every cache key)
+EXECUTION_FIELDS = ("out", "no_progress", "cache", "backend", "address", "ray_cpus", "logger")
+
+
+@dataclass(frozen=True)
+class ProtocolConfig:
+    """Every setting of a sweep. The fields up to ``no_cql`` determine the results (they are
+    results.json's ``config``, in this order, ``preset`` as ``quick``: true or false); the rest
+    only say where and how it runs.
+
+    Sizes are counts (episodes, sols, planners, optimiser steps, transitions per step); ``lr`` and
+    ``cql_lr`` are Adam learning rates; ``permutations`` is the PERMANOVA's permutation count.
+    """
+
+    preset: str = "paper"  # which preset the sizes start from: "paper" or "quick"
+    domains: tuple[str, ...] = DOMAINS
+    seeds: tuple[int, ...] = (0, 1, 2)
+    no_ablations: bool = False  # Mars: skip Ablations 1-6
+    cartpole_ablations: bool = False  # CartPole: Ablations 1-6 as well (experiments 1-2)
+    cartpole_train: int = 40
+    cartpole_heldout: int = 20
+    cartpole_max_steps: int = 500
+    cartpole_iterations: int = 1000
+    cartpole_batch_size: int = 256
+    cartpole_cql_iterations: int = 1000
+    mars_sols: int = 163
+    mars_planners: int = 8
+    mars_iterations: int = 1000
+    mars_batch_size: int = 16
+    mars_cql_iterations: int = 1000
+    mars_cql_batch_size: int = 16
+    lr: float = 1e-4
+    cql_lr: float = 1e-4
+    cql_weight: float = 1.0
+    cql_reward_scale: str = "none"
+    permutations: int = 999
+    threads: int = 1
+    no_cql: bool = False  # experiments 1-2 only
+    # execution and tracking (never change results.json)
+    out: Path = Path("out/benchmark")
+    no_progress: bool = False
+    cache: Path | None = None
+    backend: str = "local"
+    address: str | None = None
+    ray_cpus: int | None = None
+    logger: str = "none"
+
+    @classmethod
+    def paper(cls, **overrides) -> ProtocolConfig:
+        """The paper's protocol: 3 seeds and the paper's sizes (Table 1), every experiment."""
+        return cls(**overrides)
+
+    @classmethod
+    def quick(cls, **overrides) -> ProtocolConfig:
+        """One seed and small sizes: the whole protocol in a few minutes on 2 cores."""
+        small = {
+            "preset": "quick",
+            "seeds": (0,),
+            "cartpole_max_steps": 200,
+            "cartpole_iterations": 500,
+            "cartpole_cql_iterations": 300,
+            "mars_sols": 32,
+            "mars_planners": 4,
+            "mars_iterations": 100,
+            "mars_batch_size": 8,
+            "mars_cql_iterations": 10,
+            "mars_cql_batch_size": 8,
+            "permutations": 199,
+        }
+        return cls(**{**small, **overrides})
+
+    def __post_init__(self) -> None:
+        set_ = object.__setattr__  # a frozen dataclass normalises its own fields here
+        set_(self, "domains", tuple(self.domains))
+        set_(self, "seeds", tuple(int(s) for s in self.seeds))
+        set_(self, "out", Path(self.out))
+        if self.cache is not None:
+            cache = Path(self.cache)
+            if cache.exists() and not cache.is_dir():
+                raise ConfigError(
+                    f"--cache: {cache} is a file; expected a folder (it is created if missing)"
+                )
+            set_(self, "cache", cache.resolve())  # Ray workers need not share this working dir
+        if self.address is not None:
+            set_(self, "address", self.address.strip())
+        self._check()
+
+    def _check(self) -> None:
+        if self.preset not in ("paper", "quick"):
+            raise ConfigError(f"preset: expected 'paper' or 'quick', got {self.preset!r}")
+        bad = [d for d in self.domains if d not in DOMAINS]
+        if bad or not self.domains:
+            raise ConfigError(
+                f"--domains: expected some of {list(DOMAINS)}, got {list(self.domains)}"
+            )
+        positive = (
+            "cartpole_iterations",
+            "cartpole_batch_size",
+            "cartpole_cql_iterations",
+            "mars_iterations",
+            "mars_batch_size",
+            "mars_cql_iterations",
+            "mars_cql_batch_size",
+            "permutations",
+            "threads",
+        )
+        for name in positive:
+            if getattr(self, name) < 1:
+                raise ConfigError(
+                    f"--{name.replace('_', '-')}: expected an integer >= 1, got "
+                    f"{getattr(self, name)}"
+                )
+        for name in ("lr", "cql_lr"):
+            if not math.isfinite(getattr(self, name)) or getattr(self, name) <= 0:
+                raise ConfigError(
+                    f"--{name.replace('_', '-')}: expected a finite number > 0, got "
+                    f"{getattr(self, name)}"
+                )
+        if not math.isfinite(self.cql_weight) or self.cql_weight < 0:
+            raise ConfigError(f"--cql-weight: expected a finite number >= 0, got {self.cql_weight}")
+        if self.cql_reward_scale not in ("none", "max"):
+            raise ConfigError(
+                f"--cql-reward-scale: expected 'none' or 'max', got {self.cql_reward_scale!r}"
+            )
+        if self.cartpole_max_steps < 2:
+            raise ConfigError("--cartpole-max-steps: expected >= 2")
+        if min(self.cartpole_train, self.cartpole_heldout) < 8:
+            raise ConfigError(
+                "--cartpole-train/--cartpole-heldout: expected >= 8 (2 per demonstrator)"
+            )
+        if self.mars_planners < 2 or self.mars_sols < 2 * self.mars_planners:
+            raise ConfigError(
+                f"--mars-planners >= 2 and --mars-sols >= 2 * planners, got "
+                f"{self.mars_planners} planners, {self.mars_sols} sols"
+            )
+        if not self.seeds or len(set(self.seeds)) != len(self.seeds) or min(self.seeds) < 0:
+            raise ConfigError(f"--seeds: expected distinct integers >= 0, got {list(self.seeds)}")
+        self._check_execution()
+
+    def _check_execution(self) -> None:
+        if self.backend not in BACKENDS:
+            raise ConfigError(f"--backend: expected one of {list(BACKENDS)}, got {self.backend!r}")
+        if self.logger not in LOGGERS:
+            raise ConfigError(f"--logger: expected one of {list(LOGGERS)}, got {self.logger!r}")
+        if self.backend != "ray" and (self.address is not None or self.ray_cpus is not None):
+            raise ConfigError("--address/--ray-cpus: only with --backend ray")
+        if self.address is not None and not RAY_ADDRESS.fullmatch(self.address):
+            raise ConfigError(
+                f"--address: expected 'auto', 'host:port' or 'ray://host:port', got "
+                f"{self.address!r}"
+            )
+        if self.ray_cpus is not None and self.address is not None:
+            raise ConfigError(
+                "--ray-cpus: only for a local Ray (an existing cluster has its own CPUs)"
+            )
+        if self.ray_cpus is not None and self.ray_cpus < 1:
+            raise ConfigError(f"--ray-cpus: expected an integer >= 1, got {self.ray_cpus}")
+        if (
+            self.address is not None
+            and self.address != "auto"
+            and not 1 <= int(self.address.rsplit(":", 1)[1]) <= 65535
+        ):
+            raise ConfigError(f"--address: port out of range in {self.address!r}")
+
+    def replace(self, **changes) -> ProtocolConfig:
+        """A copy with ``changes`` applied (and checked)."""
+        return dataclasses.replace(self, **changes)
+
+    # ---------------------------------------------------------------------------------------------
+    # what the configuration implies
+
+    def as_dict(self) -> dict:
+        """The settings that determine the results, in field order (results.json's ``config``).
+        ``no_cql`` appears only when set, so that a sweep with every experiment keeps the config
+        (and the cache keys) it had before the setting existed."""
+        out = {"quick": self.preset == "quick"}
+        for f in dataclasses.fields(self)[1:]:
+            if f.name in EXECUTION_FIELDS:
+                continue
+            value = getattr(self, f.name)
+            if f.name == "no_cql" and not value:
+                continue
+            out[f.name] = list(value) if isinstance(value, tuple) else value
+        return out
+
+    @property
+    def runs_experiment3(self) -> bool:
+        return not self.no_cql
+
+    def units(self) -> list[tuple[str, int]]:
+        """The sweep's units, in the order their results are gathered: one per (domain, seed)."""
+        return [(domain, seed) for domain in self.domains for seed in self.seeds]
+
+    def methods_of(self, domain: str) -> list[str]:
+        """Experiments 1-2: the paper methods, plus the ablations on Mars (supplement Tables 4-5)
+        and, with ``cartpole_ablations``, on CartPole."""
+        if (domain == "mars" and not self.no_ablations) or (
+            domain == "cartpole" and self.cartpole_ablations
+        ):
+            return [*PAPER_METHODS, *ABLATIONS]
+        return list(PAPER_METHODS)
+
+    def experiments(self) -> list[str]:
+        """The experiments a sweep runs: all three, or experiments 1-2 with ``no_cql``."""
+        return list(EXPERIMENTS) if self.runs_experiment3 else [EXP1, EXP2]
+
+    def cql_runs_of(self, domain: str, n_demonstrators: int) -> list[tuple[str, int]]:
+        """Experiment 3's downstream runs of one unit: (paper method or true reward,
+        demonstrator)."""
+        if not self.runs_experiment3:
+            return []
+        return [(name, i) for name in (*PAPER_METHODS, TRUE_REWARD) for i in range(n_demonstrators)]
+
+    def mode(self) -> str:
+        """ "quick" or "full", and which sizes were overridden (a report must not pass for another
+        size)."""
+        quick = self.preset == "quick"
+        base = (ProtocolConfig.quick() if quick else ProtocolConfig.paper()).as_dict()
+        changed = [
+            k
+            for k, v in self.as_dict().items()
+            if k not in ("domains", "seeds") and base.get(k) != v
+        ]
+        return ("quick" if quick else "full") + (
+            f" with overrides ({', '.join(changed)})" if changed else ""
+        )

@@ -1,0 +1,168 @@
+"""The benchmark's command-line flags (``recipes/benchmark.py``, ``droid-rl benchmark``) and
+their translation into a :class:`~droid_rl.protocol.config.ProtocolConfig`: ``--quick`` picks the
+:meth:`~ProtocolConfig.quick` preset, otherwise :meth:`~ProtocolConfig.paper`, and every flag
+given overrides its field."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+from collections.abc import Sequence
+from pathlib import Path
+
+from droid_rl.protocol.config import ProtocolConfig
+from droid_rl.protocol.experiments import BACKENDS, DOMAINS, LOGGERS
+
+__all__ = ["build_parser", "parse_args"]
+
+DESCRIPTION = (
+    "The paper's experimental protocol (docs/protocol.md, supplement §§2-3): every "
+    "method, three experiments, Friedman/Nemenyi and PERMANOVA statistics, one report."
+)
+
+
+def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
+    """Every flag; a size left unset (``None``) takes the chosen preset's value."""
+    p = argparse.ArgumentParser(prog=prog, description=DESCRIPTION)
+    p.add_argument(
+        "--quick",
+        action="store_true",
+        help="small sizes and few iterations (a few minutes on 2 cores)",
+    )
+    p.add_argument("--out", type=Path, default=Path("out/benchmark"), help="output folder")
+    p.add_argument("--domains", nargs="+", choices=DOMAINS, default=None)
+    p.add_argument(
+        "--seeds", nargs="+", type=int, default=None, help="seeds (default 0 1 2; quick 0)"
+    )
+    p.add_argument("--no-ablations", action="store_true", help="Mars: skip Ablations 1-6")
+    p.add_argument(
+        "--no-cql",
+        action="store_true",
+        help="skip experiment 3 (the downstream CQL): experiments 1-2, ablations, "
+        "heterogeneity and reward recovery only",
+    )
+    p.add_argument(
+        "--cartpole-ablations",
+        action="store_true",
+        help="CartPole: run Ablations 1-6 as well (experiments 1-2; beyond the paper, "
+        "which has them on Mars)",
+    )
+    g = p.add_argument_group("CartPole sizes (defaults: full / quick)")
+    g.add_argument("--cartpole-train", type=int, default=None, help="training episodes (40)")
+    g.add_argument("--cartpole-heldout", type=int, default=None, help="held-out episodes (20)")
+    g.add_argument(
+        "--cartpole-max-steps", type=int, default=None, help="episode length cap (500 / 200)"
+    )
+    g.add_argument(
+        "--cartpole-iterations", type=int, default=None, help="training iterations (1000 / 500)"
+    )
+    g.add_argument(
+        "--cartpole-batch-size", type=int, default=None, help="transitions per step (256)"
+    )
+    g.add_argument(
+        "--cartpole-cql-iterations",
+        type=int,
+        default=None,
+        help="downstream CQL iterations (1000 / 300)",
+    )
+    g = p.add_argument_group("Mars sizes (defaults: full / quick)")
+    g.add_argument("--mars-sols", type=int, default=None, help="sols (163 / 32)")
+    g.add_argument("--mars-planners", type=int, default=None, help="rover planners (8 / 4)")
+    g.add_argument(
+        "--mars-iterations", type=int, default=None, help="training iterations (1000 / 100)"
+    )
+    g.add_argument(
+        "--mars-batch-size", type=int, default=None, help="transitions per step (16 / 8)"
+    )
+    g.add_argument(
+        "--mars-cql-iterations",
+        type=int,
+        default=None,
+        help="downstream CQL iterations (1000 / 10)",
+    )
+    g.add_argument(
+        "--mars-cql-batch-size", type=int, default=None, help="downstream CQL batch (16 / 8)"
+    )
+    p.add_argument(
+        "--lr",
+        type=float,
+        default=None,
+        help="Adam learning rate of every method, baselines and DROID alike (Table 1: 1e-4)",
+    )
+    p.add_argument(
+        "--cql-lr", type=float, default=None, help="Adam learning rate of the downstream CQL (1e-4)"
+    )
+    p.add_argument(
+        "--cql-weight",
+        type=float,
+        default=None,
+        help="weight of the downstream CQL's conservative term, for every reward alike (1)",
+    )
+    p.add_argument(
+        "--cql-reward-scale",
+        choices=("none", "max"),
+        default=None,
+        help="experiment 3: rescale every relabelled reward (learned or true) into [-1, 1] "
+        "before CQL ('max'), or use it as learned ('none', the default); see "
+        "docs/protocol.md",
+    )
+    p.add_argument(
+        "--permutations", type=int, default=None, help="PERMANOVA permutations (999 / 199)"
+    )
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="torch intra-op threads (1: measured faster on shared cores for these networks)",
+    )
+    p.add_argument("--no-progress", action="store_true", help="hide progress bars")
+    g = p.add_argument_group("execution and tracking (never change results.json)")
+    g.add_argument(
+        "--cache",
+        type=Path,
+        default=None,
+        help="keep every finished job (a method, a downstream CQL run) in this folder and "
+        "reuse it on a rerun with the same settings and code: a stopped sweep resumes "
+        "where it stopped. Each finished (domain, seed) unit is also kept there as a "
+        "small unit-*.json.gz file that alone stands for all its jobs (training "
+        "curves aside), so seeds run apart can be pooled into one report (default: "
+        "no cache)",
+    )
+    g.add_argument(
+        "--backend",
+        choices=BACKENDS,
+        default="local",
+        help="local: one process, one unit after another (default); ray: every job as a "
+        "Ray task (needs the ray extra; docs/scale_out.md)",
+    )
+    g.add_argument(
+        "--address",
+        default=None,
+        help="--backend ray: an existing cluster ('auto', 'host:6379' or "
+        "'ray://host:10001'); default: start a local Ray with --ray-cpus CPUs",
+    )
+    g.add_argument(
+        "--ray-cpus",
+        type=int,
+        default=None,
+        help="--backend ray without --address: CPUs of the local Ray (default: this machine's)",
+    )
+    g.add_argument(
+        "--logger",
+        choices=LOGGERS,
+        default="none",
+        help="training curves (and for wandb the metrics, report tables and figures): "
+        "csv under OUT/logs, wandb under OUT/wandb (offline unless WANDB_MODE says "
+        "otherwise)",
+    )
+    return p
+
+
+def parse_args(argv: Sequence[str] | None = None, prog: str | None = None) -> ProtocolConfig:
+    """The config the flags ``argv`` describe (raises :class:`~droid_rl.errors.ConfigError`
+    naming the flag for a bad value; argparse exits with status 2 on an unknown flag)."""
+    a = vars(build_parser(prog).parse_args(argv))
+    fields = {f.name for f in dataclasses.fields(ProtocolConfig)}
+    given = {k: v for k, v in a.items() if k in fields and v is not None}
+    preset = ProtocolConfig.quick if a["quick"] else ProtocolConfig.paper
+    return preset(**given)

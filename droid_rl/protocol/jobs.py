@@ -1,0 +1,304 @@
+"""The sweep's jobs and their graph (docs/protocol.md "Execution").
+
+A sweep is a list of units, one per (domain, seed). A unit is a small graph of jobs: its data
+(``prepare``), then one ``method`` job per method (training, experiments 1-2, reward recovery),
+then one ``cql`` job per (paper method or true reward, demonstrator) for experiment 3, which needs
+that method's model. :func:`assemble` turns a unit's job results into the unit's output; a backend
+(:mod:`droid_rl.protocol.backends`) decides where the jobs run.
+"""
+
+from __future__ import annotations
+
+import random
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from droid_rl.data import learned_reward_fn, make_replay_buffer, relabel_rewards, scale_rewards
+from droid_rl.downstream import train_cql
+from droid_rl.evaluation.model import LearnedModel
+from droid_rl.methods import build_loss
+from droid_rl.protocol import cache
+from droid_rl.protocol.cache import JobSpec
+from droid_rl.protocol.config import ProtocolConfig
+from droid_rl.protocol.domains import Domain, get_domain
+from droid_rl.protocol.experiments import EXP1, EXP2, EXP3, TRUE_REWARD
+from droid_rl.training import train_offline
+
+__all__ = ["CurveRecorder", "Unit", "assemble", "build_graph", "run_job", "train_method"]
+
+
+@dataclass(frozen=True)
+class Unit:
+    """One (domain, seed) of a sweep and the jobs it runs."""
+
+    domain: str
+    seed: int
+    methods: tuple[str, ...]
+    cql_runs: tuple[tuple[str, int], ...]
+
+    def method_specs(self) -> list[JobSpec]:
+        return [JobSpec("method", self.domain, self.seed, name) for name in self.methods]
+
+    def cql_specs(self) -> list[JobSpec]:
+        return [JobSpec("cql", self.domain, self.seed, name, i) for name, i in self.cql_runs]
+
+    def path(self, config: ProtocolConfig):
+        """Its unit file (:func:`droid_rl.protocol.cache.unit_path`), or ``None``."""
+        return cache.unit_path(
+            self.domain, self.seed, config, list(self.methods), list(self.cql_runs)
+        )
+
+
+def build_graph(config: ProtocolConfig) -> list[Unit]:
+    """The sweep's units in the order their results are gathered (domains x seeds)."""
+    units = []
+    for domain, seed in config.units():
+        n = get_domain(domain).n_demonstrators(config)
+        units.append(
+            Unit(
+                domain, seed, tuple(config.methods_of(domain)), tuple(config.cql_runs_of(domain, n))
+            )
+        )
+    return units
+
+
+class CurveRecorder:
+    """A stand-in TorchRL logger that keeps the training curves in memory: a unit returns them with
+    its results (from a Ray worker too) and the tracker replays them into the real logger.
+    Recording never touches an RNG, so results do not depend on ``--logger``."""
+
+    def __init__(self, prefix: str = ""):
+        self.rows: list[tuple[str, int, float]] = []
+        self.prefix = prefix
+
+    def log_scalar(self, name: str, value: float, step: int | None = None) -> None:
+        self.rows.append((f"{self.prefix}/{name}", int(step or 0), float(value)))
+
+
+def seed_unit(seed: int) -> None:
+    """Every global RNG a job may touch, seeded from the unit's own seed: a job's result depends
+    on its inputs only, not on which jobs ran before it in the same process (local backend, or a
+    reused Ray worker)."""
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+def single_threaded_blas() -> None:
+    """numpy's and scipy's BLAS (and OpenMP) on one thread in this process, whatever
+    ``OMP_NUM_THREADS`` was when they loaded: a multi-threaded BLAS sums in another order and
+    changes the last digit of, e.g., the reward correlations, so a job run inside another program
+    (a test, a notebook) that loaded numpy first would not match a Ray worker."""
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(1)
+
+
+def train_method(
+    name: str,
+    net_kwargs: dict,
+    train,
+    *,
+    iterations: int,
+    batch_size: int,
+    seed: int,
+    lr: float = 1e-4,
+    logger=None,
+) -> LearnedModel:
+    """One method, trained exactly like every other one (networks, data, iterations, lr, batch,
+    seed)."""
+    torch.manual_seed(seed)
+    loss = build_loss(name, **net_kwargs)
+    buffer = make_replay_buffer(train, batch_size=min(batch_size, len(train)), seed=seed)
+    train_offline(
+        loss, buffer, iterations=iterations, lr=lr, progress=False, logger=logger, desc="train"
+    )
+    return LearnedModel(loss)
+
+
+def to_records(
+    rows: list[dict], domain: Domain, *, seed: int, experiment: str, method: str
+) -> list[dict]:
+    """Flatten metric rows (one per demonstration) into ``results.json`` records."""
+    return [
+        {
+            "domain": domain.name,
+            "seed": seed,
+            "experiment": experiment,
+            "method": method,
+            "demonstration": int(r[domain.demonstration_key]),
+            "demonstrator": int(r[domain.demonstrator_key]),
+            "metric": m,
+            "value": float(r[m]),
+        }
+        for r in rows
+        for m in (*domain.metrics, *domain.extra_metrics)
+    ]
+
+
+def recovery_records(rr: dict, domain: Domain, *, seed: int, method: str) -> list[dict]:
+    out = [
+        {
+            "domain": domain.name,
+            "seed": seed,
+            "method": method,
+            "demonstrator": int(i),
+            "value": float(v),
+        }
+        for i, v in sorted(rr["per_demonstrator"].items())
+    ]
+    if "task" in rr:
+        out.append(
+            {
+                "domain": domain.name,
+                "seed": seed,
+                "method": method,
+                "demonstrator": "task",
+                "value": float(rr["task"]),
+            }
+        )
+    return out
+
+
+def method_job(spec: JobSpec, data: dict, config: ProtocolConfig) -> dict:
+    """Train one method; experiments 1-2 and reward recovery. Returns its records, the model (for
+    experiment 3) and what the domain keeps of its held-out paths for the figures."""
+    domain, seed, name = get_domain(spec.domain), spec.seed, spec.name
+    curves = CurveRecorder(f"{domain.name}/seed{seed}/{name}")
+    train, heldout = data["train"], data["heldout"]
+    iterations, batch = domain.training_sizes(config)
+    model = train_method(
+        name,
+        data["net"],
+        train,
+        iterations=iterations,
+        batch_size=batch,
+        seed=seed,
+        lr=config.lr,
+        logger=curves,
+    )
+    records, paths = [], {}
+    for experiment, split in ((EXP1, train), (EXP2, heldout)):
+        rows = domain.score((model.act, model.log_probs), split, data, seed=seed, config=config)
+        if experiment == EXP2:
+            paths = domain.kept_paths(rows)
+        records += to_records(rows, domain, seed=seed, experiment=experiment, method=name)
+    recovery = recovery_records(
+        domain.reward_recovery(model, heldout, config), domain, seed=seed, method=name
+    )
+    return {
+        "records": records,
+        "recovery": recovery,
+        "model": model,
+        "paths": paths,
+        "curves": curves.rows,
+    }
+
+
+def cql_job(spec: JobSpec, data: dict, method: dict | None, config: ProtocolConfig) -> dict:
+    """Experiment 3 for one (method, demonstrator ``i``): CQL on every training transition
+    relabelled with the method's learned reward of ``i`` (``method["model"]``, from
+    :func:`method_job`; the true reward for ``TRUE_REWARD``, with ``method=None``), rescaled into
+    [-1, 1] with ``cql_reward_scale="max"``, scored on ``i``'s held-out demonstrations."""
+    domain, seed, name, i = get_domain(spec.domain), spec.seed, spec.name, spec.demonstrator
+    curves = CurveRecorder(f"{domain.name}/seed{seed}/{name}/{domain.demonstrator_key}{i}")
+    train, heldout = data["train"], data["heldout"]
+    reward = domain.true_reward(i) if name == TRUE_REWARD else learned_reward_fn(method["model"], i)
+    relabelled = relabel_rewards(train, reward)
+    if config.cql_reward_scale == "max":
+        relabelled = scale_rewards(relabelled)
+    iterations, batch = domain.cql_sizes(config)
+    policy = train_cql(
+        relabelled,
+        n_actions=domain.n_actions,
+        iterations=iterations,
+        batch_size=batch,
+        seed=seed,
+        lr=config.cql_lr,
+        cql_weight=config.cql_weight,
+        logger=curves,
+    )
+    rows = domain.score(
+        domain.cql_policy(policy), heldout, data, seed=seed, config=config, demonstrators=[i]
+    )
+    return {
+        "records": to_records(rows, domain, seed=seed, experiment=EXP3, method=name),
+        "curves": curves.rows,
+    }
+
+
+def _keep_model(out: dict) -> dict:
+    """A method job's result as plain data: its model kept as its loss's state dict."""
+    keep = {k: v for k, v in out.items() if k != "model"}
+    keep["model_state"] = dict(out["model"].loss.state_dict())
+    return keep
+
+
+def _model_back(name: str, data: dict):
+    """A stored method job's model, rebuilt from its preset and the unit's network sizes."""
+
+    def rebuild(out: dict) -> dict:
+        loss = build_loss(name, **data["net"])
+        loss.load_state_dict(out.pop("model_state"))
+        out["model"] = LearnedModel(loss)
+        return out
+
+    return rebuild
+
+
+def run_job(
+    spec: JobSpec, config: ProtocolConfig, data: dict | None = None, method: dict | None = None
+) -> dict:
+    """One job; its result depends on its arguments only. Every global RNG is seeded from the
+    seed, torch's threads are set and the BLAS is pinned to one thread before it starts, whichever
+    jobs ran before it in the same process. With a cache, a finished job is read back instead."""
+    torch.set_num_threads(config.threads)
+    single_threaded_blas()
+    path = cache.job_path(spec, config)
+    if path is not None and path.exists():
+        rebuild = _model_back(spec.name, data) if spec.kind == "method" else None
+        out = cache.load_job(path, rebuild)
+        if out is not None:
+            return out
+    seed_unit(spec.seed)
+    t = time.perf_counter()
+    if spec.kind == "prepare":
+        out = get_domain(spec.domain).prepare(spec.seed, config)
+    elif spec.kind == "method":
+        out = method_job(spec, data, config)
+    else:
+        out = cql_job(spec, data, method, config)
+    out["seconds"] = time.perf_counter() - t
+    out["cached"] = False
+    if path is not None:
+        cache.save_job(path, _keep_model(out) if spec.kind == "method" else out)
+    return out
+
+
+def assemble(unit: Unit, data: dict, methods: list[dict], cqls: list[dict]) -> dict:
+    """A unit's output from its jobs' results, in a fixed order: the methods' records, then
+    experiment 3's. ``seconds`` adds up the jobs' run times."""
+    jobs = [*methods, *cqls]
+    output = {
+        "records": [r for out in jobs for r in out["records"]],
+        "recovery": [r for out in methods for r in out["recovery"]],
+        "features": data["features"],
+        "curves": [c for out in jobs for c in out["curves"]],
+        "seconds": data["seconds"] + sum(out["seconds"] for out in jobs),
+        "cached_jobs": sum(out["cached"] for out in jobs),
+        "jobs": len(jobs),
+        "stage_seconds": {
+            "data": data["seconds"],
+            "methods": sum(out["seconds"] for out in methods),
+            "downstream CQL": sum(out["seconds"] for out in cqls),
+        },
+    }
+    summary = get_domain(unit.domain).figure_summary(
+        data, {name: out["paths"] for name, out in zip(unit.methods, methods)}
+    )
+    if summary is not None:
+        output["sol_figure"] = summary
+    return output

@@ -1,0 +1,386 @@
+"""A finished sweep's outputs (docs/protocol.md): ``results.json`` (every metric of every
+demonstration, method, experiment, domain and seed), ``report.md`` (tables and a plain-words
+summary generated from the statistics), ``tables.tex`` and ``timings.json``."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from droid_rl.methods import ABLATIONS, PAPER_METHODS
+from droid_rl.protocol.analysis import verdict
+from droid_rl.protocol.config import ProtocolConfig
+from droid_rl.protocol.domains import get_domain
+from droid_rl.protocol.experiments import (
+    EXP1,
+    EXP2,
+    EXP3,
+    EXPERIMENTS,
+    LABEL,
+    METRIC_LABEL,
+    REFERENCE,
+    TRUE_REWARD,
+)
+from droid_rl.stats import apa_table
+
+__all__ = ["latex_tables", "means_table", "render_report", "results_of", "summary_lines"]
+
+
+def fmt(x: float, d: int = 3) -> str:
+    return "n/a" if not np.isfinite(x) else f"{x:.{d}f}"
+
+
+def num(x: float) -> str:
+    """Three decimals, or four significant digits for large values (CartPole KL can reach 1e5)."""
+    return f"{x:.3f}" if abs(x) < 1000 else f"{x:.4g}"
+
+
+def results_of(config: ProtocolConfig, runs: dict, stats: dict) -> dict:
+    """``results.json``: the config, the experiments and metrics, every record, the reward
+    recovery and the heterogeneity tests. Timings live apart (``timings.json``), so that two runs
+    with the same seed write identical bytes."""
+    records = [r for d in config.domains for run in runs[d] for r in run["records"]]
+    recovery = [r for d in config.domains for run in runs[d] for r in run["recovery"]]
+    return {
+        "config": config.as_dict(),
+        "experiments": {e: EXPERIMENTS[e] for e in config.experiments()},
+        "metrics": {
+            d: {
+                m: {"label": METRIC_LABEL[m], "higher_is_better": get_domain(d).higher_is_better[m]}
+                for m in get_domain(d).metrics
+            }
+            for d in config.domains
+        },
+        "records": records,
+        "reward_recovery": recovery,
+        "heterogeneity": {
+            d: {
+                "labels": list(st["heterogeneity"].labels),
+                "p_adjusted": st["heterogeneity"].p_adjusted.to_numpy().tolist(),
+                "p_raw": st["heterogeneity"].p_raw.to_numpy().tolist(),
+                "statistic": st["heterogeneity"].statistic.to_numpy().tolist(),
+            }
+            for d, st in stats.items()
+        },
+    }
+
+
+def means_table(
+    stats: dict, domain: str, experiment: str, kind: str, methods: list[str]
+) -> list[str]:
+    """Mean ± s.e.m. per method and metric (best mean in bold), like supplement Tables 4-5: one
+    experiment's block tables of ``kind`` ("paper", "ablation"), a row per method."""
+    d = get_domain(domain)
+    tables = stats["tables"][(experiment, kind)]
+    head = (
+        "| Method | "
+        + " | ".join(
+            f"{METRIC_LABEL[m]} {'↑' if d.higher_is_better[m] else '↓'}" for m in d.metrics
+        )
+        + " |"
+    )
+    lines = [head, "|:---|" + "---:|" * len(d.metrics)]
+    cells = {}
+    for metric in d.metrics:
+        t = tables[metric]
+        if len(t) == 0:
+            continue
+        mean = t.mean(0)
+        sem = t.std(0, ddof=1) / np.sqrt(len(t)) if len(t) > 1 else np.zeros(len(methods))
+        best = int(np.argmax(mean) if d.higher_is_better[metric] else np.argmin(mean))
+        for j in range(len(methods)):
+            text = f"{num(mean[j])} ± {num(sem[j])}"
+            cells[(j, metric)] = f"**{text}**" if j == best else text
+    for j, m in enumerate(methods):
+        lines.append(
+            f"| {LABEL[m]} | "
+            + " | ".join(cells.get((j, metric), "—") for metric in d.metrics)
+            + " |"
+        )
+    return lines
+
+
+def summary_lines(domain: str, stats: dict) -> list[str]:
+    """The plain-words summary of one domain, generated from the tests: a win / tie / loss grid
+    and the list of every significant win and loss."""
+    d = get_domain(domain)
+    het = stats["heterogeneity"]
+    n_pairs = len(het.labels) * (len(het.labels) - 1) // 2
+    n_sig = int(np.triu(het.significant.to_numpy(), 1).sum())
+    lines = [
+        f"**{d.label}.** Heterogeneity: {n_sig} of {n_pairs} {d.demonstrator_key} pairs differ "
+        "significantly (pairwise PERMANOVA, Holm)"
+        + (
+            " — the demonstrators are heterogeneous."
+            if n_sig
+            else " — no evidence here that the demonstrators differ."
+        ),
+        "",
+        "| Experiment | DROID vs | " + " | ".join(METRIC_LABEL[m] for m in d.metrics) + " |",
+        "|:---|:---|" + ":---:|" * len(d.metrics),
+    ]
+    total, wins, losses = {"win": 0, "tie": 0, "loss": 0}, [], []
+    for kind, methods, experiments in (
+        ("paper", PAPER_METHODS, list(EXPERIMENTS)),
+        ("ablation", ABLATIONS, [EXP1, EXP2]),
+    ):
+        for experiment in experiments:
+            comps = stats[kind].get(experiment)
+            if not comps:
+                continue
+            for m in (m for m in methods if m != REFERENCE):
+                cells = []
+                for metric in d.metrics:
+                    if metric not in comps:
+                        cells.append("—")
+                        continue
+                    v = verdict(comps[metric], LABEL[m])
+                    total[v] += 1
+                    where = f"{METRIC_LABEL[metric]} ({EXPERIMENTS[experiment]}, vs {LABEL[m]})"
+                    (wins if v == "win" else losses if v == "loss" else []).append(where)
+                    cells.append({"win": "win", "tie": "tie", "loss": "**loss**"}[v])
+                lines.append(
+                    f"| {EXPERIMENTS[experiment]} | {LABEL[m]} | " + " | ".join(cells) + " |"
+                )
+    lines += [
+        "",
+        (
+            f"DROID wins {total['win']}, ties {total['tie']} and loses {total['loss']} of "
+            f"{sum(total.values())} comparisons (win / loss: significant Nemenyi test after a "
+            "significant Friedman test, in DROID's favour / against it; tie: either test not "
+            "significant)."
+        ),
+    ]
+    lines.append("Significantly better: " + ("; ".join(wins) if wins else "nowhere") + ".")
+    lines.append("Significantly worse: " + ("; ".join(losses) if losses else "nowhere") + ".")
+    if n_sig and total["win"] <= total["loss"]:
+        lines.append(
+            "DROID does not beat the other methods here although the demonstrators are "
+            "heterogeneous; docs/protocol.md discusses what limits this run."
+        )
+    return lines + [""]
+
+
+def _apa(comparisons: dict, **kwargs) -> str:
+    """An APA table of ``experiment -> metric -> comparison`` with the report's labels."""
+    return apa_table(
+        {
+            EXPERIMENTS[e]: {METRIC_LABEL[m]: c for m, c in v.items()}
+            for e, v in comparisons.items()
+            if v
+        },
+        **kwargs,
+    )
+
+
+def domain_section(
+    domain: str, stats: dict, recovery: list[dict], config: ProtocolConfig
+) -> list[str]:
+    """One domain's part of the report: its tests' tables, per-experiment means, assumption
+    checks, heterogeneity and reward recovery."""
+    d = get_domain(domain)
+    lines = [f"## {d.label}", ""]
+    paper_results = {e: stats["paper"][e] for e in config.experiments() if stats["paper"][e]}
+    if paper_results:
+        lines += [
+            _apa(paper_results, title=f"{d.label}: DROID vs baselines (cf. supplement Tables 2-3)"),
+            "",
+        ]
+    for experiment in config.experiments():
+        lines += [f"Means ± s.e.m., {EXPERIMENTS[experiment]}:", ""]
+        lines += means_table(stats, domain, experiment, "paper", list(PAPER_METHODS)) + [""]
+    exp3 = [r for r in stats["records"] if r["experiment"] == EXP3 and r["method"] == TRUE_REWARD]
+    if exp3:
+        lines += [
+            "Reference (not tested): CQL on the *true* reward of each demonstrator, held-out: "
+            + ", ".join(
+                f"{METRIC_LABEL[m]} {np.mean([r['value'] for r in exp3 if r['metric'] == m]):.3f}"
+                for m in d.metrics
+            )
+            + ".",
+            "",
+        ]
+    if stats["ablation"]:
+        lines += [
+            _apa(
+                stats["ablation"],
+                title=f"{d.label}: DROID vs ablations (cf. supplement Tables 4-5)",
+                first_column="Ablation",
+            ),
+            "",
+        ]
+        for experiment in (EXP1, EXP2):
+            lines += [
+                f"Ablation means ± s.e.m., {EXPERIMENTS[experiment]} (bold: best; cf. Tables 4-5):",
+                "",
+            ]
+            lines += means_table(stats, domain, experiment, "ablation", [*ABLATIONS, REFERENCE]) + [
+                ""
+            ]
+    if stats["notes"]:
+        lines += ["Notes: " + "; ".join(stats["notes"]) + ".", ""]
+    lines += _assumptions(d, stats) + _heterogeneity(d, stats["heterogeneity"])
+    lines += _recovery(d, recovery, config)
+    return lines
+
+
+def _assumptions(d, stats: dict) -> list[str]:
+    lines = [
+        f"### Assumption checks ({d.label}, paper methods)",
+        "",
+        "| Experiment | Metric | Shapiro–Wilk: non-normal samples | min p | Levene p |",
+        "|:---|:---|---:|---:|---:|",
+    ]
+    n_tests = n_nonnormal = n_lev = n_lev_rej = 0
+    for experiment, rows in stats["assumptions"].items():
+        for r in rows:
+            n_tests += r["n_samples"]
+            n_nonnormal += r["non_normal"]
+            n_lev += int(np.isfinite(r["levene_p"]))
+            n_lev_rej += int(r["levene_rejected"])
+            lines.append(
+                f"| {EXPERIMENTS[experiment]} | {METRIC_LABEL[r['metric']]} | "
+                f"{r['non_normal']} / {r['n_samples']} | {fmt(r['min_shapiro_p'], 4)} | "
+                f"{fmt(r['levene_p'], 4)} |"
+            )
+    lines += [
+        "",
+        f"Shapiro–Wilk rejects normality for {n_nonnormal} of {n_tests} method samples and "
+        f"Levene rejects equal variances for {n_lev_rej} of {n_lev} metric families"
+        + (
+            ": the parametric ANOVA assumptions do not hold throughout, hence the "
+            "non-parametric Friedman test (supplement §3)."
+            if n_nonnormal + n_lev_rej
+            else ": no violation detected at this size; the non-parametric tests remain valid."
+        ),
+        "",
+    ]
+    return lines
+
+
+def _heterogeneity(d, het) -> list[str]:
+    who = d.demonstrator_key
+    lines = [
+        f"### Heterogeneity ({d.label})",
+        "",
+        (
+            f"Pairwise PERMANOVA ({het.permutations} permutations, Euclidean distance on "
+            f"standardised {d.feature_description}) between {who}s over every demonstration of "
+            f"every seed; Holm-adjusted p-values (* < {het.alpha:g})."
+        ),
+        "",
+        f"| {who} | " + " | ".join(het.labels) + " |",
+        "|---|" + "---:|" * len(het.labels),
+    ]
+    p = het.p_adjusted.to_numpy()
+    for i, a in enumerate(het.labels):
+        lines.append(
+            f"| {a} | "
+            + " | ".join(
+                "—" if i == j else f"{p[i, j]:.3f}" + ("*" if p[i, j] < het.alpha else "")
+                for j in range(len(het.labels))
+            )
+            + " |"
+        )
+    return lines + [""]
+
+
+def _recovery(d, recovery: list[dict], config: ProtocolConfig) -> list[str]:
+    lines = [
+        f"### Reward recovery ({d.label})",
+        "",
+        (
+            "Pearson r between learned (posterior mean) and true rewards at every action of the "
+            "held-out states; mean over seeds (± s.d. over seeds where there are several)."
+        ),
+        "",
+        f"| Method | mean over {d.demonstrator_key}s | task part |",
+        "|:---|---:|---:|",
+    ]
+    for m in config.methods_of(d.name):
+        rows = [r for r in recovery if r["domain"] == d.name and r["method"] == m]
+        per_seed = [
+            np.nanmean([r["value"] for r in rows if r["seed"] == s and r["demonstrator"] != "task"])
+            for s in config.seeds
+        ]
+        task = [r["value"] for r in rows if r["demonstrator"] == "task"]
+        spread = f" ± {np.std(per_seed, ddof=1):.3f}" if len(per_seed) > 1 else ""
+        lines.append(
+            f"| {LABEL[m]} | {fmt(float(np.mean(per_seed)))}{spread} | "
+            f"{fmt(float(np.nanmean(task))) if task else 'n/a'} |"
+        )
+    return lines + [""]
+
+
+def render_report(
+    stats: dict,
+    recovery: list[dict],
+    config: ProtocolConfig,
+    seconds: dict,
+    figures: list[str],
+    cached: int = 0,
+) -> str:
+    """``report.md``: the run's mode, sizes and times, the summary, one section per domain and
+    the figures. ``seconds``: per domain the job time, per stage this run's wall time, ``total``."""
+    # a domain's job time is stored with each job, so it can far exceed this run's wall time when
+    # the jobs were read back; the two are stated apart so that the line does not read as a
+    # contradiction
+    domains = [k for k in seconds if k in config.domains]
+    stages = [k for k in seconds if k not in domains and k != "total"]
+    reused = (
+        f" {cached} jobs were read from the cache; their times are those measured when they ran."
+        if cached
+        else ""
+    )
+    sizes = ", ".join(
+        f"`{k}={v}`" for k, v in config.as_dict().items() if k not in ("quick", "seeds")
+    )
+    lines = [
+        "# DROID benchmark: the paper's protocol",
+        "",
+        f"Mode: {config.mode()}; seeds {list(config.seeds)}. "
+        f"This run: {seconds['total']:.0f} s wall time "
+        f"({', '.join(f'{k} {seconds[k]:.0f} s' for k in stages)}). "
+        f"Job time: {', '.join(f'{k} {seconds[k]:.0f} s' for k in domains)}." + reused,
+        "",
+        "Sizes: " + sizes,
+        "",
+        "Blocks are (seed, demonstration) pairs: the seeds' demonstrations are pooled into one "
+        "Friedman test per experiment and metric. "
+        + (
+            "Experiment 3 scores, for each held-out demonstration, the CQL policy trained on its "
+            "own demonstrator's learned reward."
+            if config.runs_experiment3
+            else "Experiment 3 was not run (--no-cql)."
+        ),
+        "",
+    ]
+    lines += ["## Summary (generated from the tests, α = 0.05)", ""]
+    for domain, st in stats.items():
+        lines += summary_lines(domain, st)
+    for domain, st in stats.items():
+        lines += domain_section(domain, st, recovery, config)
+    lines += (
+        ["## Figures", ""] + [f"![{Path(f).stem}](figures/{Path(f).name})" for f in figures] + [""]
+    )
+    return "\n".join(lines)
+
+
+def latex_tables(stats: dict) -> str:
+    """``tables.tex``: the APA tables of every domain and kind, as LaTeX."""
+    return "\n".join(
+        _apa(st[kind], fmt="latex", title=f"{get_domain(d).label} ({kind})")
+        for d, st in stats.items()
+        for kind in ("paper", "ablation")
+        if any(st[kind].values())
+    )
+
+
+def write_outputs(out: Path, results: dict, timings: dict, report: str, latex: str) -> None:
+    """results.json, timings.json, report.md and tables.tex into ``out``."""
+    (out / "results.json").write_text(json.dumps(results, indent=1))
+    (out / "timings.json").write_text(json.dumps(timings, indent=1))
+    (out / "report.md").write_text(report)
+    (out / "tables.tex").write_text(latex)

@@ -1,0 +1,87 @@
+"""One sweep from a config to its outputs: build the job graph, run it on a backend, analyse,
+report (docs/protocol.md). :func:`run_protocol` is what ``recipes/benchmark.py`` and
+``droid-rl benchmark`` run."""
+
+from __future__ import annotations
+
+import sys
+import time
+from collections.abc import Sequence
+
+import torch
+
+from droid_rl.protocol.analysis import analyse
+from droid_rl.protocol.backends import run_graph
+from droid_rl.protocol.config import ProtocolConfig
+from droid_rl.protocol.figures import draw_figures
+from droid_rl.protocol.flags import parse_args
+from droid_rl.protocol.jobs import build_graph
+from droid_rl.protocol.report import latex_tables, render_report, results_of, write_outputs
+from droid_rl.protocol.tracking import log_curves, log_wandb_summary, make_tracker
+
+__all__ = ["main", "run_protocol"]
+
+
+def run_protocol(config: ProtocolConfig) -> dict:
+    """Run the sweep ``config`` describes and write results.json, timings.json, report.md,
+    tables.tex and figures/ into ``config.out``. Returns the results (results.json's content)."""
+    torch.set_num_threads(config.threads)
+    figures_dir = config.out / "figures"
+    figures_dir.mkdir(parents=True, exist_ok=True)
+    logger = make_tracker(config)  # before the sweep: a missing wandb fails fast
+    t0 = time.perf_counter()
+
+    # 1. the job graph: one unit per (domain, seed), each a small graph of jobs
+    units = build_graph(config)
+    # 2. run it (finished units are read back from the cache's unit files)
+    outputs = run_graph(units, config)
+    runs = {
+        d: [out for unit, out in zip(units, outputs) if unit.domain == d] for d in config.domains
+    }
+    seconds = {d: sum(run["seconds"] for run in runs[d]) for d in config.domains}  # job time
+    seconds[f"sweep ({config.backend})"] = time.perf_counter() - t0
+    cached = sum(run["cached_jobs"] for d in config.domains for run in runs[d])
+    if config.cache is not None:  # a cached job's seconds are those measured when it ran
+        print(
+            f"--cache: {cached} of {sum(run['jobs'] for d in config.domains for run in runs[d])} "
+            f"jobs read from {config.cache}",
+            file=sys.stderr,
+        )
+    # where the time goes, per domain and stage (summed over seeds): timings.json only
+    stages = {
+        f"{d}: {stage}": sum(run["stage_seconds"][stage] for run in runs[d])
+        for d in config.domains
+        for stage in runs[d][0]["stage_seconds"]
+    }
+
+    # 3. the statistics, per domain over its seeds, and the figures
+    t = time.perf_counter()
+    stats = {d: analyse(d, runs[d], config) for d in config.domains}
+    figures = draw_figures(stats, runs, config, figures_dir)
+    seconds["statistics and figures"] = time.perf_counter() - t
+    seconds["total"] = time.perf_counter() - t0
+
+    # 4. the outputs
+    results = results_of(config, runs, stats)
+    report = render_report(
+        stats, results["reward_recovery"], config, seconds, [str(f) for f in figures], cached
+    )
+    write_outputs(
+        config.out,
+        results,
+        {**seconds, **stages, "jobs from the cache": cached},
+        report,
+        latex_tables(stats),
+    )
+    if logger is not None:
+        n_points = log_curves(logger, runs)
+        if config.logger == "wandb":
+            log_wandb_summary(logger, results, stats, report, figures, config.out)
+        print(f"logged {n_points} training-curve points to {logger.log_dir}", file=sys.stderr)
+    print(report)
+    return results
+
+
+def main(argv: Sequence[str] | None = None, prog: str | None = None) -> dict:
+    """Parse the benchmark's flags (:mod:`droid_rl.protocol.flags`) and run the sweep."""
+    return run_protocol(parse_args(argv, prog=prog))
