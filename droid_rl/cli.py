@@ -7,7 +7,8 @@ Subcommands:
 - ``check-attributions``: how often the feature group a synthetic planner truly weighs most ranks
   first in its learned reward (Shapley), on generated sols;
 - ``train``: front for the recipes (``recipes/<domain>.py``, e.g. ``cartpole``, ``mars``);
-- ``benchmark``: front for ``recipes/benchmark.py``.
+- ``benchmark``: the paper's protocol (:mod:`droid_rl.protocol`, the same flags as
+  ``recipes/benchmark.py``).
 
 Bad input prints one line ``error: ...`` on stderr and exits with status 2 (no traceback).
 """
@@ -30,7 +31,7 @@ from envs.errors import EnvInputError
 
 __all__ = ["main", "build_parser"]
 
-#: Where ``train`` / ``benchmark`` look for recipe files (override with ``DROID_RL_RECIPES``).
+#: Where ``train`` looks for recipe files (override with ``DROID_RL_RECIPES``).
 RECIPES_DIR = Path(__file__).resolve().parents[1] / "recipes"
 
 
@@ -268,7 +269,11 @@ def _cmd_train(args) -> int:
 
 
 def _cmd_benchmark(args) -> int:
-    return _run_recipe("benchmark", args.recipe_args)
+    # imported here: the protocol loads the statistics stack, which the other commands never need
+    from droid_rl.protocol import main as run_benchmark
+
+    run_benchmark(list(args.recipe_args), prog="droid-rl benchmark")
+    return 0
 
 
 # ---- parser ----------------------------------------------------------------------------------
@@ -364,10 +369,12 @@ def build_parser() -> argparse.ArgumentParser:
     t.set_defaults(func=_cmd_train)
 
     b = sub.add_parser(
-        "benchmark", help="run recipes/benchmark.py",
-        description="Run recipes/benchmark.py's main() with the remaining arguments.")
+        "benchmark", help="run the paper's protocol (droid_rl.protocol; docs/protocol.md)",
+        add_help=False,  # --help reaches the benchmark's own flags
+        description="Run the paper's protocol with the remaining arguments, the flags of "
+        "recipes/benchmark.py. Use 'droid-rl benchmark --help' for them.")
     b.add_argument("recipe_args", nargs=argparse.REMAINDER,
-                   help="arguments passed on to the benchmark recipe unchanged")
+                   help="the benchmark's flags, passed on unchanged")
     b.set_defaults(func=_cmd_benchmark)
     return p
 

@@ -181,15 +181,10 @@ def _cartpole_recipe():
     return module
 
 
-def _benchmark_recipe():
-    spec = importlib.util.spec_from_file_location("benchmark_recipe", ROOT / "recipes" / "benchmark.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def _benchmark_flags(argv: list[str]):
-    return _benchmark_recipe().parse_args(argv)
+    from droid_rl.protocol import parse_args
+
+    return parse_args(argv)
 
 
 def _cache_is_a_file(tmp: Path):
@@ -380,7 +375,7 @@ CASES: list[Case] = [
     Case("recipe-max-steps-one", lambda t: _cartpole_recipe().parse_args(["--max-steps", "1"]), r"--max-steps"),
     Case("recipe-cql-iterations-zero", lambda t: _cartpole_recipe().parse_args(["--cql-iterations", "0"]),
          r"--cql-iterations"),
-    # --- recipe flags: recipes/benchmark.py parse_args (ConfigError rows) ------------------------
+    # --- benchmark flags: droid_rl.protocol.parse_args (ConfigError rows) -- ------------------------
     Case("bench-cache-is-a-file", _cache_is_a_file, r"--cache"),
     Case("bench-lr-zero", lambda t: _benchmark_flags(["--lr", "0"]), r"--lr"),
     Case("bench-cql-lr-inf", lambda t: _benchmark_flags(["--cql-lr", "inf"]), r"--cql-lr"),

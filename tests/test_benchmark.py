@@ -1,21 +1,27 @@
-"""recipes/benchmark.py on a tiny configuration: every field of results.json, the report's tables,
-the figures, and bitwise reproducibility of results.json for a fixed seed."""
+"""The benchmark (droid_rl.protocol, run by recipes/benchmark.py and ``droid-rl benchmark``) on a
+tiny configuration: every field of results.json, the report's tables, the figures, bitwise
+reproducibility of results.json for a fixed seed, and the job cache."""
 
 from __future__ import annotations
 
 import gzip
-import importlib.util
 import json
+import os
+import subprocess
 import sys
+import types
 import warnings
 from pathlib import Path
 
 import pytest
 
+from droid_rl import protocol
 from droid_rl.errors import ConfigError
 from droid_rl.methods import ABLATIONS, PAPER_METHODS
+from droid_rl.protocol import backends, experiments, jobs
+from droid_rl.protocol.cache import JobSpec
 
-RECIPE = Path(__file__).resolve().parents[1] / "recipes" / "benchmark.py"
+ROOT = Path(__file__).resolve().parents[1]
 
 # both domains, one seed, few episodes / sols, 2-3 iterations: seconds per run
 TINY = ["--seeds", "0", "--no-progress",
@@ -25,16 +31,26 @@ TINY = ["--seeds", "0", "--no-progress",
         "--mars-cql-iterations", "2", "--mars-cql-batch-size", "4", "--permutations", "149"]
 
 
-def load_benchmark():
-    spec = importlib.util.spec_from_file_location("recipe_benchmark", RECIPE)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+def load_benchmark() -> types.SimpleNamespace:
+    """The package's pieces the tests use, under one name."""
+    return types.SimpleNamespace(
+        main=protocol.main, parse_args=protocol.parse_args, CacheWarning=protocol.cache.CacheWarning,
+        load_unit=protocol.cache.load_unit, **{k: getattr(experiments, k) for k in experiments.__all__})
 
 
 @pytest.fixture(scope="module")
 def benchmark():
     return load_benchmark()
+
+
+def unit_of(config, domain: str, seed: int) -> jobs.Unit:
+    """The unit ``(domain, seed)`` of a sweep with ``config``'s settings."""
+    (unit,) = jobs.build_graph(config.replace(domains=(domain,), seeds=(seed,)))
+    return unit
+
+
+def unit_path(domain: str, seed: int, config):
+    return unit_of(config, domain, seed).path(config)
 
 
 @pytest.fixture(scope="module")
@@ -123,7 +139,7 @@ def test_flags_are_checked(benchmark, argv):
 def test_lr_reaches_every_method_and_cql(benchmark, monkeypatch):
     """--lr is the learning rate of every method alike, --cql-lr that of the downstream CQL."""
     seen = {"methods": set(), "cql": set()}
-    real_offline, real_cql = benchmark.train_offline, benchmark.train_cql
+    real_offline, real_cql = jobs.train_offline, jobs.train_cql
 
     def spy_offline(*a, lr, **k):
         seen["methods"].add(lr)
@@ -133,10 +149,10 @@ def test_lr_reaches_every_method_and_cql(benchmark, monkeypatch):
         seen["cql"].add(lr)
         return real_cql(*a, lr=lr, **k)
 
-    monkeypatch.setattr(benchmark, "train_offline", spy_offline)
-    monkeypatch.setattr(benchmark, "train_cql", spy_cql)
+    monkeypatch.setattr(jobs, "train_offline", spy_offline)
+    monkeypatch.setattr(jobs, "train_cql", spy_cql)
     args = benchmark.parse_args([*TINY, "--lr", "3e-3", "--cql-lr", "2e-4"])
-    benchmark.run_unit("cartpole", 0, args)
+    backends.run_unit(unit_of(args, "cartpole", 0), args)
     assert seen == {"methods": {3e-3}, "cql": {2e-4}}
 
 
@@ -146,15 +162,15 @@ def test_cql_weight_and_reward_scale_reach_every_cql_run(benchmark, monkeypatch,
     """--cql-weight and --cql-reward-scale apply to every downstream CQL run alike (learned rewards
     and the true-reward row); with 'max' every relabelled reward lies in [-1, 1] and reaches 1."""
     seen = []
-    real_cql = benchmark.train_cql
+    real_cql = jobs.train_cql
 
     def spy_cql(data, *a, cql_weight, **k):
         seen.append((cql_weight, float(data["next", "reward"].abs().max())))
         return real_cql(data, *a, cql_weight=cql_weight, **k)
 
-    monkeypatch.setattr(benchmark, "train_cql", spy_cql)
+    monkeypatch.setattr(jobs, "train_cql", spy_cql)
     args = benchmark.parse_args([*TINY, *extra])
-    benchmark.run_unit("cartpole", 0, args)
+    backends.run_unit(unit_of(args, "cartpole", 0), args)
     assert len(seen) == 20 and {w for w, _ in seen} == {weight}
     peaks = [p for _, p in seen]
     if scaled:
@@ -180,7 +196,7 @@ def test_cartpole_ablations_flag(benchmark, tmp_path):
 def count_training(benchmark, monkeypatch) -> dict:
     """Spy on the training functions: how many methods and CQL runs actually train."""
     calls = {"methods": 0, "cql": 0}
-    real_offline, real_cql = benchmark.train_offline, benchmark.train_cql
+    real_offline, real_cql = jobs.train_offline, jobs.train_cql
 
     def spy_offline(*a, **k):
         calls["methods"] += 1
@@ -190,8 +206,8 @@ def count_training(benchmark, monkeypatch) -> dict:
         calls["cql"] += 1
         return real_cql(*a, **k)
 
-    monkeypatch.setattr(benchmark, "train_offline", spy_offline)
-    monkeypatch.setattr(benchmark, "train_cql", spy_cql)
+    monkeypatch.setattr(jobs, "train_offline", spy_offline)
+    monkeypatch.setattr(jobs, "train_cql", spy_cql)
     return calls
 
 
@@ -273,8 +289,7 @@ def test_cache_damaged_entry_runs_again(benchmark, tiny_run, tmp_path, monkeypat
         benchmark.main(["--out", str(tmp_path / "b"), *argv])
     assert calls == {"methods": 1, "cql": 0}
     assert (tmp_path / "b" / "results.json").read_bytes() == (tmp_path / "a" / "results.json").read_bytes()
-    assert benchmark.load_job(victim, "method", ("droid", benchmark.prepare("cartpole", 0,
-                              benchmark.parse_args(argv)), None)) is not None  # rewritten whole
+    assert protocol.cache.load_job(victim) is not None  # rewritten whole
 
 
 def test_units_run_apart_pool_into_the_report_of_one_run(benchmark, tmp_path, monkeypatch):
@@ -327,7 +342,7 @@ def test_cache_damaged_unit_file_runs_the_unit_again(benchmark, tmp_path, monkey
 
 def test_kept_unit_files_are_whole(benchmark):
     """The protocol pieces kept in docs/runs/protocol load cleanly and hold their own domain and seed."""
-    files = sorted((RECIPE.parents[1] / "docs" / "runs" / "protocol").rglob("unit-*.json.gz"))
+    files = sorted((ROOT / "docs" / "runs" / "protocol").rglob("unit-*.json.gz"))
     assert files
     for f in files:
         with warnings.catch_warnings():
@@ -339,24 +354,29 @@ def test_kept_unit_files_are_whole(benchmark):
         assert {r["experiment"] for r in out["records"]} == set(benchmark.EXPERIMENTS)
 
 
-def test_unit_keys_follow_the_settings_a_unit_depends_on(benchmark, tmp_path):
+def test_unit_keys_follow_the_settings_a_unit_depends_on(benchmark, tmp_path, monkeypatch):
     base = ["--domains", "cartpole", "--cache", str(tmp_path), *TINY]
-    key = benchmark.unit_path("cartpole", 0, benchmark.parse_args(base))
+    key = unit_path("cartpole", 0, benchmark.parse_args(base))
     # the other domain's sizes, the permutations and the other seeds do not enter a unit
-    assert key == benchmark.unit_path("cartpole", 0, benchmark.parse_args(
+    assert key == unit_path("cartpole", 0, benchmark.parse_args(
         [*base, "--mars-iterations", "7", "--permutations", "199", "--seeds", "0", "5"]))
-    for extra in (["--cartpole-cql-iterations", "3"], ["--cartpole-ablations"], ["--no-cql"], ["--lr", "1e-3"]):
-        assert key != benchmark.unit_path("cartpole", 0, benchmark.parse_args([*base, *extra])), extra
-    assert key != benchmark.unit_path("cartpole", 1, benchmark.parse_args(base))
-    args = benchmark.parse_args(base)
-    args.code = {**args.code, "cql": "0" * 64}
-    assert key != benchmark.unit_path("cartpole", 0, args)
-    assert benchmark.unit_path("cartpole", 0, benchmark.parse_args(TINY)) is None
+    for extra in (["--cartpole-cql-iterations", "3"], ["--cartpole-ablations"], ["--no-cql"],
+                  ["--lr", "1e-3"]):
+        assert key != unit_path("cartpole", 0, benchmark.parse_args([*base, *extra])), extra
+    assert key != unit_path("cartpole", 1, benchmark.parse_args(base))
+    # a bumped version of either job kind starts a fresh unit file
+    for kind in ("method", "cql"):
+        monkeypatch.setitem(protocol.cache.JOB_VERSIONS, kind, protocol.cache.JOB_VERSIONS[kind] + 1)
+        assert key != unit_path("cartpole", 0, benchmark.parse_args(base)), kind
+        monkeypatch.undo()
+    assert key == unit_path("cartpole", 0, benchmark.parse_args(base))
+    assert unit_path("cartpole", 0, benchmark.parse_args(TINY)) is None
 
 
 def test_cache_keys_follow_the_settings_a_job_depends_on(benchmark, tmp_path, monkeypatch):
     """Other CQL settings reuse the trained methods but not the CQL runs; the other domain's sizes,
-    the permutations and the seed list touch no entry; a change of the code fingerprint does."""
+    the permutations and the seed list touch no entry; a bumped job version does, for its kind
+    (and a method's bump for the CQL runs that read its model)."""
     cache = tmp_path / "cache"
     base = ["--domains", "cartpole", "--cache", str(cache), *TINY]
     benchmark.main(["--out", str(tmp_path / "a"), *base])
@@ -369,14 +389,25 @@ def test_cache_keys_follow_the_settings_a_job_depends_on(benchmark, tmp_path, mo
     assert calls == {"methods": 0, "cql": 20}
 
     args = benchmark.parse_args(base)
-    data = {"net": {}}
-    key = benchmark.cache_path("method", "cartpole", 0, ("droid", data, args))
-    assert key == benchmark.cache_path("method", "cartpole", 0, ("droid", data, benchmark.parse_args(base)))
-    assert key != benchmark.cache_path("method", "cartpole", 1, ("droid", data, args))
-    assert key != benchmark.cache_path("method", "cartpole", 0, ("droid", data, benchmark.parse_args([*base, "--lr", "1e-3"])))
-    args.code = {**args.code, "method": "0" * 64}
-    assert key != benchmark.cache_path("method", "cartpole", 0, ("droid", data, args))
-    assert benchmark.cache_path("method", "cartpole", 0, ("droid", data, benchmark.parse_args(TINY))) is None
+    method, cql = JobSpec("method", "cartpole", 0, "droid"), JobSpec("cql", "cartpole", 0, "droid", 1)
+    key = {spec.kind: protocol.cache.job_path(spec, args) for spec in (method, cql)}
+    assert key["method"] == protocol.cache.job_path(method, benchmark.parse_args(base))
+    assert key["method"] != protocol.cache.job_path(JobSpec("method", "cartpole", 1, "droid"), args)
+    assert key["cql"] != protocol.cache.job_path(JobSpec("cql", "cartpole", 0, "droid", 2), args)
+    lr = benchmark.parse_args([*base, "--lr", "1e-3"])
+    assert key["method"] != protocol.cache.job_path(method, lr)
+    assert key["cql"] != protocol.cache.job_path(cql, lr)
+    monkeypatch.undo()  # the training spies
+    versions = protocol.cache.JOB_VERSIONS
+    monkeypatch.setitem(versions, "cql", versions["cql"] + 1)
+    assert protocol.cache.job_path(method, args) == key["method"]
+    assert protocol.cache.job_path(cql, args) != key["cql"]
+    monkeypatch.undo()
+    monkeypatch.setitem(versions, "method", versions["method"] + 1)
+    assert protocol.cache.job_path(method, args) != key["method"]
+    assert protocol.cache.job_path(cql, args) != key["cql"]
+    monkeypatch.undo()
+    assert protocol.cache.job_path(method, benchmark.parse_args(TINY)) is None
 
 
 def test_cache_must_be_a_folder(benchmark, tmp_path):
@@ -385,73 +416,29 @@ def test_cache_must_be_a_folder(benchmark, tmp_path):
         benchmark.parse_args(["--cache", str(tmp_path / "file")])
 
 
-def traced(fn):
-    """``fn()`` and the (file, qualified name) of every Python function it called."""
-    calls = set()
-
-    def profile(frame, event, arg):
-        if event == "call":
-            calls.add((frame.f_code.co_filename, frame.f_code.co_qualname))
-
-    sys.setprofile(profile)
-    try:
-        out = fn()
-    finally:
-        sys.setprofile(None)
-    return out, calls
 
 
-def test_cached_jobs_call_only_the_code_their_key_covers(benchmark):
-    """The cache key of a job covers the recipe's functions in JOB_FUNCTIONS[kind] and the library
-    without, for a method job, the Experiment-3 modules. Tracing real jobs of both domains shows that
-    they call nothing else in the recipe and that method jobs call nothing in those modules."""
-    args = benchmark.parse_args(TINY)
-    recipe = str(RECIPE)
-    for domain in ("cartpole", "mars"):
-        data, calls = traced(lambda: benchmark.run_job("prepare", domain, 0, args))
-        out, more = traced(lambda: benchmark.run_job("method", domain, 0, "droid", data, args))
-        calls |= more
-        here = {q.split(".")[0] for f, q in calls if f == recipe}
-        assert here and here <= set(benchmark.JOB_FUNCTIONS["method"]), here - set(benchmark.JOB_FUNCTIONS["method"])
-        exp3 = {f for f, q in calls if any(f.endswith(m) for m in benchmark.EXPERIMENT3_MODULES)}
-        assert not exp3, exp3
-        for name, method in (("droid", out), (benchmark.TRUE_REWARD, None)):
-            _, calls = traced(lambda: benchmark.run_job("cql", domain, 0, name, 0, data, method, args))
-            here = {q.split(".")[0] for f, q in calls if f == recipe}
-            assert "cql_job" in here and here <= set(benchmark.JOB_FUNCTIONS["cql"])
-            # ... and CQL jobs do run the Experiment-3 modules, so their key must cover them
-            assert {m for m in benchmark.EXPERIMENT3_MODULES if any(f.endswith(m) for f, q in calls)}
+def test_recipe_and_cli_run_the_package(tmp_path):
+    """recipes/benchmark.py and ``droid-rl benchmark`` take the same flags as the package, and the
+    command needs no recipes folder (it works from an installed package)."""
+    env = {**os.environ, "DROID_RL_RECIPES": str(tmp_path), "PYTHONPATH": str(ROOT)}  # no recipes
+    r = subprocess.run([sys.executable, "-m", "droid_rl.cli", "benchmark", "--help"], cwd=tmp_path,
+                       env=env, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.startswith("usage: droid-rl benchmark") and "--cartpole-iterations" in r.stdout
+    r = subprocess.run([sys.executable, str(ROOT / "recipes" / "benchmark.py"), "--lr", "0"],
+                       cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 1 and r.stderr.strip() == "error: --lr: expected a finite number > 0, got 0.0"
+    assert len((ROOT / "recipes" / "benchmark.py").read_text().splitlines()) < 150
 
 
-def test_fingerprints_follow_the_code_each_kind_runs(benchmark, monkeypatch):
-    """An edit to an Experiment-3 module or to cql_job changes only the CQL jobs' fingerprint; an edit
-    to a module every job uses changes both; a comment changes neither."""
-    base = benchmark.code_fingerprints()
-    real_bytes, real_text = Path.read_bytes, Path.read_text
-
-    def edited(path_suffix, old=None, new=None):
-        def read_bytes(self):
-            raw = real_bytes(self)
-            return raw + b"\n# edited\n" if self.as_posix().endswith(path_suffix) else raw
-
-        def read_text(self, *a, **k):
-            text = real_text(self, *a, **k)
-            return text.replace(old, new) if old is not None and self.as_posix().endswith(path_suffix) else text
-
-        monkeypatch.setattr(Path, "read_bytes", read_bytes)
-        monkeypatch.setattr(Path, "read_text", read_text)
-        out = benchmark.code_fingerprints()
-        monkeypatch.undo()
-        return out
-
-    after = edited("droid_rl/downstream.py")
-    assert after["method"] == base["method"] and after["cql"] != base["cql"]
-    after = edited("droid_rl/objectives/avril.py")
-    assert after["method"] != base["method"] and after["cql"] != base["cql"]
-    after = edited("recipes/benchmark.py", '"""Experiment 3 for one (method, demonstrator)', '"""Experiment 3, edited')
-    assert after["method"] == base["method"] and after["cql"] != base["cql"]
-    after = edited("recipes/benchmark.py", "def method_job(", "# a comment\ndef method_job(")
-    assert after == base
-    after = edited("recipes/benchmark.py", "    curves = CurveRecorder()\n    curves.prefix = f\"{domain}/seed{seed}/{name}\"\n",
-                   "    curves = CurveRecorder()\n    curves.prefix = f\"{domain}/seed{seed}/{name}/\"\n")
-    assert after["method"] != base["method"] and after["cql"] != base["cql"]
+def test_presets_are_the_flag_defaults(benchmark):
+    """--quick is ProtocolConfig.quick(), no flag ProtocolConfig.paper(); a flag overrides its field."""
+    assert benchmark.parse_args(["--quick"]) == protocol.ProtocolConfig.quick()
+    assert benchmark.parse_args([]) == protocol.ProtocolConfig.paper()
+    config = benchmark.parse_args(["--quick", "--mars-sols", "40", "--seeds", "3", "4"])
+    assert config == protocol.ProtocolConfig.quick(mars_sols=40, seeds=(3, 4))
+    assert config.mode() == "quick with overrides (mars_sols)"
+    assert protocol.ProtocolConfig.paper().as_dict()["quick"] is False
+    with pytest.raises(ConfigError, match="--mars-sols"):
+        protocol.ProtocolConfig.quick(mars_sols=3)

@@ -1,4 +1,4 @@
-"""recipes/benchmark.py's execution backends and tracking: ``--backend ray`` gives a results.json
+"""The benchmark's execution backends and tracking (droid_rl.protocol): ``--backend ray`` gives a results.json
 byte-identical to the local backend's, ``--logger wandb`` (offline) logs the curves, the final
 metrics, the report tables and the figures, and bad ``--backend`` / ``--address`` / ``--logger``
 values get clear errors.

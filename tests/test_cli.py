@@ -116,11 +116,16 @@ def test_bad_arguments_exit_2_with_one_line(argv, needle, quick_run, tmp_path, c
     assert needle in err, err
 
 
-def test_benchmark_missing_recipe_is_a_clear_error(tmp_path, monkeypatch, capsys):
+def test_benchmark_needs_no_recipes_folder(tmp_path, monkeypatch, capsys):
+    """``benchmark`` runs droid_rl.protocol, not a recipe file: it works where no recipes exist
+    (an installed package), and a bad flag value is one line and status 2."""
     monkeypatch.setenv("DROID_RL_RECIPES", str(tmp_path))
-    assert main(["benchmark", "--quick"]) == 2
+    assert main(["benchmark", "--help"]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("usage: droid-rl benchmark") and "--mars-cql-iterations" in out
+    assert main(["benchmark", "--quick", "--mars-sols", "3"]) == 2
     err = capsys.readouterr().err
-    assert err.startswith("error: recipe 'benchmark' not found") and err.count("\n") == 1
+    assert err.startswith("error: --mars-planners >= 2 and --mars-sols") and err.count("\n") == 1
 
 
 def test_train_fronts_the_recipe(tmp_path, monkeypatch, capsys):
