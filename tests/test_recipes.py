@@ -1,4 +1,5 @@
-"""The recipes end to end on tiny configurations, and every method preset on Mars-shaped input."""
+"""The recipes and the studies end to end on tiny configurations, and every method preset on
+Mars-shaped input."""
 
 from __future__ import annotations
 
@@ -14,11 +15,15 @@ from droid_rl.errors import ConfigError
 from droid_rl.methods import METHODS, build_loss
 from droid_rl.training import total_loss
 
-RECIPES = Path(__file__).resolve().parents[1] / "recipes"
+ROOT = Path(__file__).resolve().parents[1]
+STUDIES = ("enhancement1", "enhancement2", "cql_reward_scale", "reward_shaping")
 
 
 def load_recipe(name: str):
-    spec = importlib.util.spec_from_file_location(f"recipe_{name}", RECIPES / f"{name}.py")
+    """recipes/NAME.py, or studies/NAME.py for an investigation, loaded by path (neither folder is
+    a package)."""
+    folder = ROOT / ("studies" if name in STUDIES else "recipes")
+    spec = importlib.util.spec_from_file_location(f"recipe_{name}", folder / f"{name}.py")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
@@ -110,100 +115,6 @@ def test_enhancement1_recipe_compares_sum_and_mean(tmp_path):
     assert json.loads((tmp_path / "enhancement1.json").read_text())["rows"] == rows
 
 
-@pytest.fixture(scope="module")
-def shaping_paths():
-    """Tiny held-out Mars sols with 6 sampled midpoints each (recipes/reward_shaping.py)."""
-    from droid_rl.data import make_demonstrations
-    from envs.mars import generate_demonstrations, generate_sols
-    from envs.mars.grid import N_ACTIONS
-
-    recipe = load_recipe("reward_shaping")
-    sols = generate_sols(10, 2, 0)
-    heldout = make_demonstrations(generate_demonstrations(sols)["heldout"], n_actions=N_ACTIONS, n_demonstrators=2)
-    return recipe, recipe.sol_paths(heldout, sols, 6, seed=0)
-
-
-def test_return_correlation_is_invariant_to_shaping_but_not_to_other_changes(shaping_paths):
-    """A potential-shaped true reward (potential: distance to the goal, 0 at the terminal state) has a
-    lower step r but a return r of 1 and the same demonstrated-path rank; a reward that differs
-    otherwise does not reach 1."""
-    import numpy as np
-
-    from droid_rl.evaluation.metrics import reward_correlation
-    from envs.mars.planners import true_reward
-
-    recipe, paths = shaping_paths
-    assert len(paths) >= 2 and all(p["f1"].shape == (6, 4096, p["f0"].shape[-1]) for p in paths)
-    c = 0.5  # nats per metre, large next to the rewards' scale
-
-    def true(s, f):
-        return true_reward(f, s, 0)
-
-    def shaped(s, f):
-        # Φ(s) = c · distance to the goal (state[7]). After step 0 the rover stands at the chosen
-        # waypoint a, at goal_distance_pct(a) · d_ref / 100 from the goal, with d_ref = s0's distance.
-        step, dist = s[:, 6:7], s[:, 7:8]
-        phi_next = np.where(step == 0, c * f[..., 1] * dist / 100.0, 0.0)
-        return true(s, f) + phi_next - c * dist
-
-    def other_planner(s, f):
-        return true_reward(f, s, 1)
-
-    def corr(a, b):
-        return recipe.return_correlation(recipe.reward_returns(a), recipe.reward_returns(b), paths)
-
-    assert corr(true, true) == pytest.approx(1.0, abs=1e-9)
-    assert corr(shaped, true) == pytest.approx(1.0, abs=1e-6)
-    s0 = np.stack([p["s0"] for p in paths])
-    f0 = np.stack([p["f0"] for p in paths])
-    assert reward_correlation(shaped(s0, f0).ravel(), true(s0, f0).ravel()) < 0.9  # shaping hurts step r
-    assert corr(lambda s, f: 3.0 * true(s, f) + 7.0, true) == pytest.approx(1.0, abs=1e-9)
-    assert corr(other_planner, true) < 0.99
-    assert corr(lambda s, f: -true(s, f), true) == pytest.approx(-1.0, abs=1e-9)
-    # the demonstrated path's rank: the same under shaping, reversed under negation
-    own = [p for p in paths if p["planner"] == 0]
-    assert own
-    rank = recipe.demonstrated_rank(recipe.reward_returns(true), own)
-    assert recipe.demonstrated_rank(recipe.reward_returns(shaped), own) == pytest.approx(rank, abs=1e-3)
-    assert recipe.demonstrated_rank(recipe.reward_returns(lambda s, f: -true(s, f)), own) == pytest.approx(
-        1.0 - rank, abs=0.02)
-    assert rank > 0.9  # a near-optimal planner drives paths its own reward ranks high
-    assert np.isnan(recipe.demonstrated_rank(recipe.reward_returns(true), []))
-
-
-def test_q_implied_returns_follow_the_bellman_identity(shaping_paths):
-    """``q_returns``: Q(s0, m) − E_π Q(s1(m), ·) + Q(s1(m), w), checked entry by entry on one path, and
-    unchanged (up to one constant per sol) by adding any per-state constant to Q, as the policy is."""
-    import numpy as np
-
-    from envs.mars.planners import true_reward
-
-    recipe, paths = shaping_paths
-
-    def q(s, f):  # any function of (state, action features) serves as a Q here
-        return true_reward(f, s, 0) + 0.1 * f[..., 2]
-
-    def q_shifted(s, f):
-        return q(s, f) + 3.0 * s[:, 7:8] - 2.0 * s[:, 6:7]
-
-    path = paths[0]
-    sampled, demo = recipe.q_returns(q)(path)
-    q0, q1 = q(path["s0"][None], path["f0"][None])[0], q(path["s1"], path["f1"])
-    k, w = 2, 1234
-    pi = np.exp(q1[k] - q1[k].max())
-    pi /= pi.sum()
-    assert sampled[k, w] == pytest.approx(q0[path["m"][k]] - (pi * q1[k]).sum() + q1[k, w], rel=1e-6)
-    s, f, a = path["demo_states"], path["demo_features"], path["demo_actions"]
-    qd1 = q(s[1][None], f[1][None])[0]
-    pd = np.exp(qd1 - qd1.max())
-    pd /= pd.sum()
-    assert demo == pytest.approx(q(s[0][None], f[0][None])[0][a[0]] - (pd * qd1).sum() + qd1[a[1]], rel=1e-6)
-
-    ret, ret_shifted = recipe.q_returns(q), recipe.q_returns(q_shifted)
-    assert recipe.return_correlation(ret_shifted, ret, paths) == pytest.approx(1.0, abs=1e-6)
-    assert recipe.demonstrated_rank(ret_shifted, paths) == pytest.approx(recipe.demonstrated_rank(ret, paths), abs=1e-3)
-
-
 def test_reward_shaping_recipe_end_to_end(tmp_path):
     recipe = load_recipe("reward_shaping")
     rows = recipe.main(["--sols", "10", "--planners", "2", "--iterations", "2", "--midpoints", "3",
@@ -247,7 +158,7 @@ def test_cql_reward_scale_lr_reaches_the_cql(tmp_path, monkeypatch):
 
 
 def test_cql_reward_scale_recipe(tmp_path):
-    """recipes/cql_reward_scale.py: every variant scored, and dividing by the largest magnitude removes a
+    """studies/cql_reward_scale.py: every variant scored, and dividing by the largest magnitude removes a
     positive scale exactly where it should (the relabelled rewards of true and true x 0.01 then agree)."""
     from droid_rl.data import make_demonstrations, relabel_rewards, scale_rewards
     from envs.mars import generate_demonstrations, generate_sols

@@ -7,7 +7,7 @@ there; this recipe trains DROID with each combination of the other two (and AVRI
 reference baseline), all alike, and prints the training- and held-out-episode means of the
 benchmark's CartPole metrics.
 
-    python recipes/enhancement2.py [--seeds 0 1 2] [--lr 1e-3] [--iterations 3000] [--out DIR]
+    python studies/enhancement2.py [--seeds 0 1 2] [--lr 1e-3] [--iterations 3000] [--out DIR]
 
 Writes ``DIR/enhancement2.json`` (every row) and prints a markdown table.
 """

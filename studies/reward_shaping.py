@@ -6,7 +6,7 @@ only up to potential shaping, ``R'(s, a) = R(s, a) + Φ(s') − Φ(s)`` (docs/pr
 state ``s'`` is the chosen waypoint, so ``Φ(s')`` differs from action to action: a perfectly shaped
 reward can have a low, even negative, step r. Over a whole episode shaping telescopes. A Mars
 episode is ``start → midpoint m → end w`` with the terminal state's potential 0, so the return of
-the path ``(m, w)`` is
+the path ``(m, w)`` is (the metrics live in ``droid_rl.evaluation.shaping``)
 
     G'(m, w) = R'(s0, m) + R'(s1(m), w) = G(m, w) − Φ(s0),
 
@@ -25,7 +25,7 @@ Paths: for each held-out sol, ``--midpoints`` midpoints drawn uniformly from the
 and for each of them every one of the 4096 end waypoints (undiscounted returns, like the benchmark's
 ``true_return``). Both correlations use the learned reward's posterior mean of the sol's own planner.
 
-    python recipes/reward_shaping.py [--sols 48] [--planners 8] [--iterations 300] [--midpoints 32]
+    python studies/reward_shaping.py [--sols 48] [--planners 8] [--iterations 300] [--midpoints 32]
                                      [--methods avril_batch avril_single msrd droid] [--seed 0] [--out DIR]
 
 Also, per planner, where a reward ranks the planner's own demonstrated path among the sampled
@@ -40,19 +40,22 @@ from __future__ import annotations
 
 import argparse
 import json
-from collections.abc import Callable
 from pathlib import Path
 
-import gymnasium as gym
 import numpy as np
 import torch
-from scipy.special import softmax
 
 import envs  # noqa: F401  (registers droid/MarsPathPlanning-v0)
 from droid_rl.data import make_demonstrations, make_replay_buffer
 from droid_rl.evaluation import LearnedModel
 from droid_rl.evaluation import mars as mars_eval
-from droid_rl.evaluation.metrics import reward_correlation
+from droid_rl.evaluation.shaping import (
+    demonstrated_rank,
+    q_returns,
+    return_correlation,
+    reward_returns,
+    sol_paths,
+)
 from droid_rl.methods import METHODS, PAPER_METHODS, build_loss
 from droid_rl.training import train_offline
 from envs.mars import generate_demonstrations, generate_sols
@@ -60,96 +63,7 @@ from envs.mars.features import F
 from envs.mars.grid import N_ACTIONS
 from envs.mars.planners import true_reward
 
-# reward(state [k, 9], action_features [k, A, F]) -> rewards [k, A] (also Q values, same shape)
-RewardFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
-# returns(path) -> (returns of the sampled paths [K, A], the demonstrated path's return)
-ReturnsFn = Callable[[dict], tuple[np.ndarray, float]]
-
-
 KEYS = ("step_r", "return_r", "demo_rank", "q_return_r", "q_demo_rank", "true_demo_rank")
-
-
-def sol_paths(heldout, sols, n_midpoints: int, seed: int) -> list[dict]:
-    """Per held-out sol: its planner, the start state and features ``s0 [9]``, ``f0 [A, F]``, the
-    sampled midpoints ``m [K]`` and the states and features they lead to, ``s1 [K, 9]``,
-    ``f1 [K, A, F]`` (through the env, so ``s1`` is what a rollout would see), and the demonstrated
-    path's two states, features and actions (``demo_states [2, 9]``, ...)."""
-    env = gym.make(mars_eval.ENV_ID, dataset=sols).unwrapped
-    rng = np.random.default_rng(seed)
-    state, feats, action = (heldout[k].numpy() for k in ("observation", "action_features", "action"))
-    out = []
-    for sol, demo in sorted(mars_eval.demonstrated_paths(heldout).items()):
-        m = rng.choice(N_ACTIONS, size=n_midpoints, replace=False)
-        obs0, _ = env.reset(options={"sol": sol})
-        s1, f1 = [], []
-        for a in m:
-            env.reset(options={"sol": sol})
-            obs1, *_ = env.step(int(a))
-            s1.append(obs1["state"])
-            f1.append(obs1["action_features"])
-        rows = demo["rows"]
-        out.append({"sol": sol, "planner": demo["planner"], "s0": obs0["state"], "f0": obs0["action_features"],
-                    "m": m, "s1": np.stack(s1), "f1": np.stack(f1), "demo_states": state[rows],
-                    "demo_features": feats[rows], "demo_actions": action[rows]})
-    return out
-
-
-def reward_returns(reward: RewardFn) -> ReturnsFn:
-    """Path returns under a reward: ``R(s0, m) + R(s1(m), w)`` for the sampled paths ``[K, A]``, and
-    the demonstrated path's return (undiscounted, like the benchmark's ``true_return``)."""
-
-    def returns(path: dict) -> tuple[np.ndarray, float]:
-        r0 = reward(path["s0"][None], path["f0"][None])[0]  # [A]
-        r1 = reward(path["s1"], path["f1"])  # [K, A]
-        demo = reward(path["demo_states"], path["demo_features"])[[0, 1], path["demo_actions"]]  # [2]
-        return r0[path["m"]][:, None] + r1, float(demo.sum())
-
-    return returns
-
-
-def q_returns(q_values: RewardFn, beta: float = 1.0) -> ReturnsFn:
-    """Path returns under the reward the policy's Q implies through the Bellman identity,
-    ``r_Q(s, a) = Q(s, a) − E_{a'~π}[Q(s', a')]`` (``π = softmax(β Q)``; 0 after the terminal step):
-    ``Q(s0, m) − E_π Q(s1(m), ·) + Q(s1(m), w)``. The next state of every sampled midpoint is known
-    here, so this reward exists at every action, not only the demonstrated ones."""
-
-    def next_value(q: np.ndarray) -> np.ndarray:
-        return (softmax(beta * q, axis=-1) * q).sum(-1)
-
-    def returns(path: dict) -> tuple[np.ndarray, float]:
-        q0 = q_values(path["s0"][None], path["f0"][None])[0]  # [A]
-        q1 = q_values(path["s1"], path["f1"])  # [K, A]
-        sampled = (q0[path["m"]] - next_value(q1))[:, None] + q1
-        qd = q_values(path["demo_states"], path["demo_features"])  # [2, A]: start, midpoint
-        a = path["demo_actions"]
-        return sampled, float(qd[0, a[0]] - next_value(qd[1]) + qd[1, a[1]])
-
-    return returns
-
-
-def demonstrated_rank(returns: ReturnsFn, paths: list[dict]) -> float:
-    """Where the demonstrated path ranks among its sol's sampled paths: the fraction of sampled
-    paths with a lower return, averaged over the sols (1 = above every sampled path; 0.5 = no better
-    than a random path). Invariant to shaping too: ``Φ(s0)`` is common to all paths of a sol."""
-    ranks = []
-    for path in paths:
-        sampled, demo = returns(path)
-        ranks.append(float((sampled < demo).mean()))
-    return float(np.mean(ranks)) if ranks else float("nan")  # NaN: no held-out sol of this planner
-
-
-def return_correlation(learned: ReturnsFn, true: ReturnsFn, paths: list[dict]) -> float:
-    """Pearson r of learned and true path returns, each centred per sol, pooled over the sols.
-
-    Invariant to potential shaping with a zero terminal potential (each sol's ``Φ(s0)`` is removed
-    by the centring) and to positive scaling; NaN when either side is constant.
-    """
-    lhs, rhs = [], []
-    for path in paths:
-        g_learned, g_true = learned(path)[0], true(path)[0]
-        lhs.append((g_learned - g_learned.mean()).ravel())
-        rhs.append((g_true - g_true.mean()).ravel())
-    return reward_correlation(np.concatenate(lhs), np.concatenate(rhs))
 
 
 def main(argv=None) -> list[dict]:
@@ -169,7 +83,7 @@ def main(argv=None) -> list[dict]:
         p.error(f"expected 2 <= --midpoints <= {N_ACTIONS}")
     torch.set_num_threads(1)
 
-    # 1. data, split and the network sizes every method shares (as recipes/benchmark.py does)
+    # 1. data, split and the network sizes every method shares (as the benchmark, droid_rl.protocol, does)
     sols = generate_sols(args.sols, args.planners, args.seed)
     raw = generate_demonstrations(sols)
     train, heldout = (make_demonstrations(raw[k], n_actions=N_ACTIONS, n_demonstrators=args.planners)

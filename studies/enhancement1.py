@@ -6,7 +6,7 @@ trains DROID on generated Mars sols twice, alike except for that sum (``kl_actio
 the preset) or a mean over the actions, and prints the reward recovery (Pearson r with the true
 reward at every action of the held-out states) and the held-out waypoint metrics.
 
-    python recipes/enhancement1.py [--sols 48] [--planners 8] [--iterations 300] [--seed 0] [--out DIR]
+    python studies/enhancement1.py [--sols 48] [--planners 8] [--iterations 300] [--seed 0] [--out DIR]
 
 Writes ``DIR/enhancement1.json``.
 """

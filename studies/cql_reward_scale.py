@@ -18,7 +18,7 @@ CQL that follows ``-true`` drops the pole early):
 - the same with the relabelled rewards divided by their largest magnitude over the training
   transitions, so that they lie in [-1, 1] (``/ max``; not possible for ``zero``).
 
-    python recipes/cql_reward_scale.py [--domain mars|cartpole] [--sols 48] [--planners 8] [--planner 0]
+    python studies/cql_reward_scale.py [--domain mars|cartpole] [--sols 48] [--planners 8] [--planner 0]
                                        [--iterations 200] [--lr 1e-4]
                                        [--cql-weights 1 ...] [--no-raw] [--seed 0] [--out DIR]
 
@@ -93,7 +93,7 @@ def main(argv=None) -> list[dict]:
         p.error("expected a finite --lr > 0")
     torch.set_num_threads(1)
 
-    # 1. data and split, as recipes/benchmark.py makes them
+    # 1. data and split, as the benchmark (droid_rl.protocol) makes them
     if mars:
         sols = generate_sols(args.sols, args.planners, args.seed)
         raw = generate_demonstrations(sols)

@@ -1,0 +1,126 @@
+"""Is a learned Mars reward wrong, or only shaped? Path-return metrics that potential shaping
+cannot move (docs/protocol.md, "Why the Mars reward heads recover so little").
+
+An AVRIL-type reward is identified only up to potential shaping,
+``R'(s, a) = R(s, a) + Φ(s') − Φ(s)``; on Mars the next state ``s'`` is the chosen waypoint, so a
+perfectly shaped reward can have a low, even negative, step correlation with the truth. Over a
+whole episode shaping telescopes: a Mars episode is ``start → midpoint m → end w`` with the
+terminal state's potential 0, so the return of the path ``(m, w)`` is
+``G'(m, w) = G(m, w) − Φ(s0)``, the same for every path of a sol up to one constant.
+
+- :func:`sol_paths`: per held-out sol, sampled midpoints and every end waypoint after each;
+- :func:`reward_returns`: a reward's path returns; :func:`q_returns`: those of the reward a policy's
+  Q implies through the Bellman identity;
+- :func:`return_correlation`: Pearson r of learned and true path returns, centred per sol (exactly
+  invariant to shaping and to positive scaling);
+- :func:`demonstrated_rank`: where the demonstrated path ranks among its sol's sampled paths.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import gymnasium as gym
+import numpy as np
+from scipy.special import softmax
+
+from droid_rl.evaluation import mars as mars_eval
+from droid_rl.evaluation.metrics import reward_correlation
+
+__all__ = ["RewardFn", "ReturnsFn", "sol_paths", "reward_returns", "q_returns",
+           "demonstrated_rank", "return_correlation"]
+
+# reward(state [k, 9], action_features [k, A, F]) -> rewards [k, A] (also Q values, same shape)
+RewardFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
+# returns(path) -> (returns of the sampled paths [K, A], the demonstrated path's return)
+ReturnsFn = Callable[[dict], tuple[np.ndarray, float]]
+
+
+def sol_paths(heldout, sols, n_midpoints: int, seed: int) -> list[dict]:
+    """Per held-out sol: its planner, the start state and features ``s0 [9]``, ``f0 [A, F]``, the
+    sampled midpoints ``m [K]`` (``K = n_midpoints``, drawn uniformly without replacement) and the
+    states and features they lead to, ``s1 [K, 9]``, ``f1 [K, A, F]`` (through the env, so ``s1`` is
+    what a rollout would see), and the demonstrated path's two states, features and actions
+    (``demo_states [2, 9]``, ``demo_features [2, A, F]``, ``demo_actions [2]``)."""
+    import envs  # noqa: F401  (registers droid/MarsPathPlanning-v0)
+    from envs.mars.grid import N_ACTIONS
+
+    env = gym.make(mars_eval.ENV_ID, dataset=sols).unwrapped
+    rng = np.random.default_rng(seed)
+    keys = ("observation", "action_features", "action")
+    state, feats, action = (heldout[k].numpy() for k in keys)
+    out = []
+    for sol, demo in sorted(mars_eval.demonstrated_paths(heldout).items()):
+        m = rng.choice(N_ACTIONS, size=n_midpoints, replace=False)
+        obs0, _ = env.reset(options={"sol": sol})
+        s1, f1 = [], []
+        for a in m:
+            env.reset(options={"sol": sol})
+            obs1, *_ = env.step(int(a))
+            s1.append(obs1["state"])
+            f1.append(obs1["action_features"])
+        rows = demo["rows"]
+        out.append({"sol": sol, "planner": demo["planner"], "s0": obs0["state"],
+                    "f0": obs0["action_features"], "m": m, "s1": np.stack(s1), "f1": np.stack(f1),
+                    "demo_states": state[rows], "demo_features": feats[rows],
+                    "demo_actions": action[rows]})
+    return out
+
+
+def reward_returns(reward: RewardFn) -> ReturnsFn:
+    """Path returns under a reward: ``R(s0, m) + R(s1(m), w)`` for the sampled paths ``[K, A]``,
+    and the demonstrated path's return (undiscounted, like the benchmark's ``true_return``)."""
+
+    def returns(path: dict) -> tuple[np.ndarray, float]:
+        r0 = reward(path["s0"][None], path["f0"][None])[0]  # [A]
+        r1 = reward(path["s1"], path["f1"])  # [K, A]
+        demo = reward(path["demo_states"], path["demo_features"])[[0, 1], path["demo_actions"]]
+        return r0[path["m"]][:, None] + r1, float(demo.sum())
+
+    return returns
+
+
+def q_returns(q_values: RewardFn, beta: float = 1.0) -> ReturnsFn:
+    """Path returns under the reward the policy's Q implies through the Bellman identity,
+    ``r_Q(s, a) = Q(s, a) − E_{a'~π}[Q(s', a')]`` (``π = softmax(β Q)``; 0 after the terminal
+    step): ``Q(s0, m) − E_π Q(s1(m), ·) + Q(s1(m), w)``. The next state of every sampled midpoint
+    is known here, so this reward exists at every action, not only the demonstrated ones."""
+
+    def next_value(q: np.ndarray) -> np.ndarray:
+        return (softmax(beta * q, axis=-1) * q).sum(-1)
+
+    def returns(path: dict) -> tuple[np.ndarray, float]:
+        q0 = q_values(path["s0"][None], path["f0"][None])[0]  # [A]
+        q1 = q_values(path["s1"], path["f1"])  # [K, A]
+        sampled = (q0[path["m"]] - next_value(q1))[:, None] + q1
+        qd = q_values(path["demo_states"], path["demo_features"])  # [2, A]: start, midpoint
+        a = path["demo_actions"]
+        return sampled, float(qd[0, a[0]] - next_value(qd[1]) + qd[1, a[1]])
+
+    return returns
+
+
+def demonstrated_rank(returns: ReturnsFn, paths: list[dict]) -> float:
+    """Where the demonstrated path ranks among its sol's sampled paths: the fraction of sampled
+    paths with a lower return, averaged over the sols (1 = above every sampled path; 0.5 = no
+    better than a random path; NaN for no paths). Invariant to shaping too: ``Φ(s0)`` is common to
+    all paths of a sol."""
+    ranks = []
+    for path in paths:
+        sampled, demo = returns(path)
+        ranks.append(float((sampled < demo).mean()))
+    return float(np.mean(ranks)) if ranks else float("nan")
+
+
+def return_correlation(learned: ReturnsFn, true: ReturnsFn, paths: list[dict]) -> float:
+    """Pearson r of learned and true path returns, each centred per sol, pooled over the sols.
+
+    Invariant to potential shaping with a zero terminal potential (each sol's ``Φ(s0)`` is removed
+    by the centring) and to positive scaling; NaN when either side is constant.
+    """
+    lhs, rhs = [], []
+    for path in paths:
+        g_learned, g_true = learned(path)[0], true(path)[0]
+        lhs.append((g_learned - g_learned.mean()).ravel())
+        rhs.append((g_true - g_true.mean()).ravel())
+    return reward_correlation(np.concatenate(lhs), np.concatenate(rhs))
