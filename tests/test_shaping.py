@@ -17,14 +17,15 @@ def shaping_paths():
     from envs.mars.grid import N_ACTIONS
 
     sols = generate_sols(10, 2, 0)
-    heldout = make_demonstrations(generate_demonstrations(sols)["heldout"], n_actions=N_ACTIONS,
-                                  n_demonstrators=2)
+    heldout = make_demonstrations(
+        generate_demonstrations(sols)["heldout"], n_actions=N_ACTIONS, n_demonstrators=2
+    )
     return shaping.sol_paths(heldout, sols, 6, seed=0)
 
 
 def test_return_correlation_is_invariant_to_shaping_but_not_to_other_changes(shaping_paths):
-    """A potential-shaped true reward (potential: distance to the goal, 0 at the terminal state) has a
-    lower step r but a return r of 1 and the same demonstrated-path rank; a reward that differs
+    """A potential-shaped true reward (potential: distance to the goal, 0 at the terminal state) has
+    a lower step r but a return r of 1 and the same demonstrated-path rank; a reward that differs
     otherwise does not reach 1."""
     import numpy as np
 
@@ -40,7 +41,8 @@ def test_return_correlation_is_invariant_to_shaping_but_not_to_other_changes(sha
 
     def shaped(s, f):
         # Φ(s) = c · distance to the goal (state[7]). After step 0 the rover stands at the chosen
-        # waypoint a, at goal_distance_pct(a) · d_ref / 100 from the goal, with d_ref = s0's distance.
+        # waypoint a, at goal_distance_pct(a) · d_ref / 100 from the goal, with d_ref = s0's
+        # distance.
         step, dist = s[:, 6:7], s[:, 7:8]
         phi_next = np.where(step == 0, c * f[..., 1] * dist / 100.0, 0.0)
         return true(s, f) + phi_next - c * dist
@@ -49,13 +51,17 @@ def test_return_correlation_is_invariant_to_shaping_but_not_to_other_changes(sha
         return true_reward(f, s, 1)
 
     def corr(a, b):
-        return shaping.return_correlation(shaping.reward_returns(a), shaping.reward_returns(b), paths)
+        return shaping.return_correlation(
+            shaping.reward_returns(a), shaping.reward_returns(b), paths
+        )
 
     assert corr(true, true) == pytest.approx(1.0, abs=1e-9)
     assert corr(shaped, true) == pytest.approx(1.0, abs=1e-6)
     s0 = np.stack([p["s0"] for p in paths])
     f0 = np.stack([p["f0"] for p in paths])
-    assert reward_correlation(shaped(s0, f0).ravel(), true(s0, f0).ravel()) < 0.9  # shaping hurts step r
+    assert (
+        reward_correlation(shaped(s0, f0).ravel(), true(s0, f0).ravel()) < 0.9
+    )  # shaping hurts step r
     assert corr(lambda s, f: 3.0 * true(s, f) + 7.0, true) == pytest.approx(1.0, abs=1e-9)
     assert corr(other_planner, true) < 0.99
     assert corr(lambda s, f: -true(s, f), true) == pytest.approx(-1.0, abs=1e-9)
@@ -63,16 +69,20 @@ def test_return_correlation_is_invariant_to_shaping_but_not_to_other_changes(sha
     own = [p for p in paths if p["planner"] == 0]
     assert own
     rank = shaping.demonstrated_rank(shaping.reward_returns(true), own)
-    assert shaping.demonstrated_rank(shaping.reward_returns(shaped), own) == pytest.approx(rank, abs=1e-3)
-    assert shaping.demonstrated_rank(shaping.reward_returns(lambda s, f: -true(s, f)), own) == pytest.approx(
-        1.0 - rank, abs=0.02)
+    assert shaping.demonstrated_rank(shaping.reward_returns(shaped), own) == pytest.approx(
+        rank, abs=1e-3
+    )
+    assert shaping.demonstrated_rank(
+        shaping.reward_returns(lambda s, f: -true(s, f)), own
+    ) == pytest.approx(1.0 - rank, abs=0.02)
     assert rank > 0.9  # a near-optimal planner drives paths its own reward ranks high
     assert np.isnan(shaping.demonstrated_rank(shaping.reward_returns(true), []))
 
 
 def test_q_implied_returns_follow_the_bellman_identity(shaping_paths):
-    """``q_returns``: Q(s0, m) − E_π Q(s1(m), ·) + Q(s1(m), w), checked entry by entry on one path, and
-    unchanged (up to one constant per sol) by adding any per-state constant to Q, as the policy is."""
+    """``q_returns``: Q(s0, m) − E_π Q(s1(m), ·) + Q(s1(m), w), checked entry by entry on one
+    path, and unchanged (up to one constant per sol) by adding any per-state constant to Q, as the
+    policy is."""
     import numpy as np
 
     from envs.mars.planners import true_reward
@@ -91,13 +101,19 @@ def test_q_implied_returns_follow_the_bellman_identity(shaping_paths):
     k, w = 2, 1234
     pi = np.exp(q1[k] - q1[k].max())
     pi /= pi.sum()
-    assert sampled[k, w] == pytest.approx(q0[path["m"][k]] - (pi * q1[k]).sum() + q1[k, w], rel=1e-6)
+    assert sampled[k, w] == pytest.approx(
+        q0[path["m"][k]] - (pi * q1[k]).sum() + q1[k, w], rel=1e-6
+    )
     s, f, a = path["demo_states"], path["demo_features"], path["demo_actions"]
     qd1 = q(s[1][None], f[1][None])[0]
     pd = np.exp(qd1 - qd1.max())
     pd /= pd.sum()
-    assert demo == pytest.approx(q(s[0][None], f[0][None])[0][a[0]] - (pd * qd1).sum() + qd1[a[1]], rel=1e-6)
+    assert demo == pytest.approx(
+        q(s[0][None], f[0][None])[0][a[0]] - (pd * qd1).sum() + qd1[a[1]], rel=1e-6
+    )
 
     ret, ret_shifted = shaping.q_returns(q), shaping.q_returns(q_shifted)
     assert shaping.return_correlation(ret_shifted, ret, paths) == pytest.approx(1.0, abs=1e-6)
-    assert shaping.demonstrated_rank(ret_shifted, paths) == pytest.approx(shaping.demonstrated_rank(ret, paths), abs=1e-3)
+    assert shaping.demonstrated_rank(ret_shifted, paths) == pytest.approx(
+        shaping.demonstrated_rank(ret, paths), abs=1e-3
+    )
