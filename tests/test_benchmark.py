@@ -13,6 +13,7 @@ import types
 import warnings
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from droid_rl import protocol
@@ -81,8 +82,10 @@ def test_results_have_every_field(benchmark, tiny_run):
     for domain in ("cartpole", "mars"):
         metrics = (*benchmark.METRICS[domain], *benchmark.EXTRA[domain])
         imitation = [*PAPER_METHODS, *ABLATIONS] if domain == "mars" else list(PAPER_METHODS)
+        imitation += benchmark.REFERENCE_ROWS
+        downstream = [*PAPER_METHODS, benchmark.TRUE_REWARD, benchmark.NEGATED_REWARD, *benchmark.REFERENCE_ROWS]
         for experiment, methods in ((benchmark.EXP1, imitation), (benchmark.EXP2, imitation),
-                                    (benchmark.EXP3, [*PAPER_METHODS, benchmark.TRUE_REWARD])):
+                                    (benchmark.EXP3, downstream)):
             for method in methods:
                 for demo in demos[(domain, experiment)]:
                     for metric in metrics:
@@ -219,19 +222,21 @@ def test_cache_resumes_with_identical_results(benchmark, tiny_run, tmp_path, mon
     benchmark.main(["--out", str(tmp_path / "a"), "--cache", str(cache), *TINY])
     expected = (tiny_run / "results.json").read_bytes()
     assert (tmp_path / "a" / "results.json").read_bytes() == expected
-    # CartPole: 4 methods + 5 x 4 CQL; Mars (2 planners): 10 methods + 5 x 2 CQL
-    assert calls == {"methods": 14, "cql": 30}
+    # CartPole: 4 methods + 6 x 4 CQL (4 methods, the true reward and its negation) + 2 reference
+    # rows; Mars (2 planners): 10 methods + 6 x 2 CQL + 2 reference rows
+    assert calls == {"methods": 14, "cql": 36}
     entries = sorted(cache.rglob("*.pt"))
-    assert len(entries) == 44
+    assert len(entries) == 54
+    assert len([p for p in entries if p.name.startswith("reference-")]) == 4
 
     calls.update(methods=0, cql=0)
     benchmark.main(["--out", str(tmp_path / "b"), "--cache", str(cache), *TINY])
     assert calls == {"methods": 0, "cql": 0}
     assert (tmp_path / "b" / "results.json").read_bytes() == expected
     timings = json.loads((tmp_path / "b" / "timings.json").read_text())
-    assert timings["jobs from the cache"] == 44
+    assert timings["jobs from the cache"] == 54
     report = (tmp_path / "b" / "report.md").read_text()
-    assert "44 jobs were read from the cache" in report
+    assert "54 jobs were read from the cache" in report
     # the jobs' stored times (from the first run) are stated apart from this run's wall time
     wall = f"This run: {timings['total']:.0f} s wall time (sweep (local) {timings['sweep (local)']:.0f} s, "
     jobs = f"Job time: cartpole {timings['cartpole']:.0f} s, mars {timings['mars']:.0f} s."
@@ -365,7 +370,7 @@ def test_unit_keys_follow_the_settings_a_unit_depends_on(benchmark, tmp_path, mo
         assert key != unit_path("cartpole", 0, benchmark.parse_args([*base, *extra])), extra
     assert key != unit_path("cartpole", 1, benchmark.parse_args(base))
     # a bumped version of either job kind starts a fresh unit file
-    for kind in ("method", "cql"):
+    for kind in ("method", "cql", "reference"):
         monkeypatch.setitem(protocol.cache.JOB_VERSIONS, kind, protocol.cache.JOB_VERSIONS[kind] + 1)
         assert key != unit_path("cartpole", 0, benchmark.parse_args(base)), kind
         monkeypatch.undo()
@@ -383,10 +388,10 @@ def test_cache_keys_follow_the_settings_a_job_depends_on(benchmark, tmp_path, mo
     calls = count_training(benchmark, monkeypatch)
     benchmark.main(["--out", str(tmp_path / "b"), *base, "--cartpole-cql-iterations", "3",
                     "--mars-iterations", "7", "--permutations", "199"])
-    assert calls == {"methods": 0, "cql": 20}
+    assert calls == {"methods": 0, "cql": 24}
     calls.update(methods=0, cql=0)
     benchmark.main(["--out", str(tmp_path / "c"), *base, "--cql-weight", "0.5", "--cql-reward-scale", "max"])
-    assert calls == {"methods": 0, "cql": 20}
+    assert calls == {"methods": 0, "cql": 24}
 
     args = benchmark.parse_args(base)
     method, cql = JobSpec("method", "cartpole", 0, "droid"), JobSpec("cql", "cartpole", 0, "droid", 1)
@@ -442,3 +447,49 @@ def test_presets_are_the_flag_defaults(benchmark):
     assert protocol.ProtocolConfig.paper().as_dict()["quick"] is False
     with pytest.raises(ConfigError, match="--mars-sols"):
         protocol.ProtocolConfig.quick(mars_sols=3)
+
+
+def test_results_carry_the_validity_check_and_the_reference_rows(benchmark, tiny_run):
+    results = json.loads((tiny_run / "results.json").read_text())
+    for domain in ("cartpole", "mars"):
+        check = results["experiment3_validity"][domain]["0"]
+        assert set(check) >= {"valid", "p_value", "significant", "absolute_ok", "achieved", "required"}
+        assert check["n"] == len({r["demonstration"] for r in results["records"]
+                                  if r["domain"] == domain and r["experiment"] == benchmark.EXP3})
+        for experiment in benchmark.EXPERIMENTS:
+            room = results["headroom"][domain][experiment]
+            assert set(room) == set(benchmark.METRICS[domain])
+            for metric, h in room.items():
+                assert set(h["gap_closed"]) >= set(PAPER_METHODS)
+                # the floor is uniform: its log-likelihood is -log A exactly
+                if metric == "log_likelihood":
+                    n_actions = 2 if domain == "cartpole" else 4096
+                    assert h["floor"] == pytest.approx(-np.log(n_actions))
+    report = (tiny_run / "report.md").read_text()
+    assert report.index("## Experiment 3's validity check") < report.index("## Summary")
+    assert "*ceiling (demonstrators)*" in report and "*floor (uniform random)*" in report
+    assert "Too close to separate methods:" in report
+
+
+def test_downstream_data_is_one_set_for_every_reward(benchmark, monkeypatch, tmp_path):
+    """Every experiment-3 run of a unit trains on the same transitions (only the rewards differ),
+    and on CartPole they include failing episodes that the demonstrations lack."""
+    seen = []
+    real_cql = jobs.train_cql
+
+    def spy_cql(demos, **k):
+        seen.append((demos["observation"].numpy().tobytes(), demos["action"].numpy().tobytes(),
+                     bool(demos[("next", "terminated")].any()), len(demos)))
+        return real_cql(demos, **k)
+
+    monkeypatch.setattr(jobs, "train_cql", spy_cql)
+    config = benchmark.parse_args(["--domains", "cartpole", "--out", str(tmp_path), *TINY,
+                                   "--cartpole-cql-random-action-share", "0.5"])
+    from droid_rl.protocol.domains import get_domain
+
+    data = get_domain("cartpole").prepare(0, config)
+    assert not bool(data["train"][("next", "terminated")].any())  # the experts never fail
+    benchmark.main(["--domains", "cartpole", "--out", str(tmp_path), *TINY,
+                    "--cartpole-cql-random-action-share", "0.5"])
+    assert len(seen) == 24 and len({s[:2] for s in seen}) == 1
+    assert seen[0][2] and seen[0][3] > len(data["train"])

@@ -1,7 +1,8 @@
 """The statistics of a finished sweep (docs/protocol.md, supplement §3): per domain, the Friedman
 test per experiment and metric with (seed, demonstration) blocks, the Nemenyi post-hoc test of
 DROID against each baseline and each ablation, Shapiro-Wilk and Levene checks, and the pairwise
-PERMANOVA of the demonstrators' heterogeneity.
+PERMANOVA of the demonstrators' heterogeneity; beside the tests, Experiment 3's validity check
+per seed and the headroom of every metric between the reference rows (ceiling and floor).
 """
 
 from __future__ import annotations
@@ -12,8 +13,21 @@ from droid_rl.errors import DroidInputError
 from droid_rl.methods import PAPER_METHODS
 from droid_rl.protocol.config import ProtocolConfig
 from droid_rl.protocol.domains import get_domain
-from droid_rl.protocol.experiments import EXP1, EXP2, EXPERIMENTS, LABEL, METRIC_LABEL, REFERENCE
+from droid_rl.protocol.experiments import (
+    CEILING,
+    EXP1,
+    EXP2,
+    EXP3,
+    EXPERIMENTS,
+    FLOOR,
+    LABEL,
+    METRIC_LABEL,
+    NEGATED_REWARD,
+    REFERENCE,
+    TRUE_REWARD,
+)
 from droid_rl.stats import compare_methods, homoscedasticity, normality, permanova_pairwise
+from droid_rl.stats.headroom import gap_closed, separates
 
 __all__ = [
     "analyse",
@@ -21,7 +35,9 @@ __all__ = [
     "block_table",
     "compare",
     "comparison_rows",
+    "headroom",
     "metric_means",
+    "validity",
     "verdict",
 ]
 
@@ -111,12 +127,60 @@ def assumption_rows(tables: dict, methods: list[str]) -> list[dict]:
     return out
 
 
+def validity(records: list[dict], domain: str, seeds) -> dict[int, dict]:
+    """Experiment 3's validity check per seed (:meth:`Domain.validity`): CQL on the true reward
+    against CQL on its negation, on the held-out demonstrations."""
+    d = get_domain(domain)
+    _, criterion_metric = d.validity_criterion
+    out = {}
+    for seed in seeds:
+        def values(method: str, metric: str, seed=seed) -> dict:
+            return {
+                r["demonstration"]: r["value"]
+                for r in records
+                if r["domain"] == domain and r["seed"] == seed and r["experiment"] == EXP3
+                and r["method"] == method and r["metric"] == metric
+            }
+
+        out[seed] = d.validity(
+            values(TRUE_REWARD, "true_return"),
+            values(NEGATED_REWARD, "true_return"),
+            values(TRUE_REWARD, criterion_metric),
+        )
+    return out
+
+
+def headroom(records: list[dict], domain: str, experiment: str, methods: list[str]) -> dict:
+    """Per metric of one experiment: whether the ceiling is significantly better than the floor
+    (:func:`droid_rl.stats.headroom.separates`, over the (seed, demonstration) blocks) and the
+    share of the floor-to-ceiling gap each of ``methods`` closes (means over the blocks it shares
+    with both reference rows)."""
+    d = get_domain(domain)
+    out = {}
+    for metric in d.metrics:
+        table, _ = block_table(records, domain, experiment, metric, [CEILING, FLOOR])
+        if len(table) == 0:
+            continue
+        row = separates(table[:, 0], table[:, 1], higher_is_better=d.higher_is_better[metric])
+        row["n"] = len(table)
+        gaps = {}
+        for m in methods:
+            t, _ = block_table(records, domain, experiment, metric, [m, CEILING, FLOOR])
+            if len(t):
+                gaps[m] = gap_closed(t[:, 0].mean(), t[:, 1].mean(), t[:, 2].mean())
+        row["gap_closed"] = gaps
+        out[metric] = row
+    return out
+
+
 def analyse(domain: str, runs: list[dict], config: ProtocolConfig) -> dict:
     """Every statistic of one domain, from the pooled records of its seeds' unit outputs.
 
     Returns ``paper`` / ``ablation`` (experiment -> metric -> comparison), ``tables``
     ((experiment, kind) -> metric -> block table), ``notes``, ``assumptions``, ``heterogeneity``
-    (the PERMANOVA result) and the pooled ``records``.
+    (the PERMANOVA result), ``validity`` (seed -> Experiment 3's check) and
+    ``experiment3_valid`` (every seed passes; ``None`` without Experiment 3), ``headroom``
+    (experiment -> metric -> :func:`headroom`) and the pooled ``records``.
     """
     records = [r for run in runs for r in run["records"]]
     paper = list(PAPER_METHODS)
@@ -132,6 +196,15 @@ def analyse(domain: str, runs: list[dict], config: ProtocolConfig) -> dict:
             comps, tables, notes = compare(records, domain, experiment, [*ablations, REFERENCE])
             out["ablation"][experiment], out["tables"][(experiment, "ablation")] = comps, tables
             out["notes"] += [f"ablations, {EXPERIMENTS[experiment]}: {n}" for n in notes]
+    out["validity"], out["experiment3_valid"] = {}, None
+    if config.runs_experiment3:
+        out["validity"] = validity(records, domain, config.seeds)
+        out["experiment3_valid"] = all(v["valid"] for v in out["validity"].values())
+    ablation_entrants = [m for m in config.methods_of(domain) if m not in PAPER_METHODS]
+    out["headroom"] = {
+        e: headroom(records, domain, e, paper + (ablation_entrants if e != EXP3 else []))
+        for e in config.experiments()
+    }
     x = np.concatenate([run["features"][0] for run in runs])
     groups = np.concatenate([run["features"][1] for run in runs])
     out["heterogeneity"] = permanova_pairwise(

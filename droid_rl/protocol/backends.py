@@ -52,7 +52,8 @@ def run_unit(unit: Unit, config: ProtocolConfig) -> dict:
             unit.cql_specs(), desc=f"{where}: downstream CQL", disable=config.no_progress
         )
     ]
-    return assemble(unit, data, methods, cqls)
+    references = [run_job(spec, config, data) for spec in unit.reference_specs()]
+    return assemble(unit, data, methods, cqls, references)
 
 
 def run_local(units: list[Unit], config: ProtocolConfig) -> list[dict]:
@@ -137,10 +138,11 @@ def run_ray(units: list[Unit], config: ProtocolConfig) -> list[dict]:
                 task.remote(spec, config, data, method_of.get(spec.name))
                 for spec in unit.cql_specs()
             ]
-            submitted.append((unit, data, methods, cqls))
+            references = [task.remote(spec, config, data) for spec in unit.reference_specs()]
+            submitted.append((unit, data, methods, cqls, references))
         return [
-            assemble(unit, ray.get(data), ray.get(methods), ray.get(cqls))
-            for unit, data, methods, cqls in submitted
+            assemble(unit, ray.get(data), ray.get(methods), ray.get(cqls), ray.get(references))
+            for unit, data, methods, cqls, references in submitted
         ]
     finally:
         if started_here:

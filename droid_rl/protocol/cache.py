@@ -39,9 +39,13 @@ __all__ = [
 #: The version of each job kind's code. Bump ``"method"`` when a change alters what a method job
 #: returns (its data, training, experiments 1-2 or reward recovery: droid_rl.protocol.jobs and
 #: .domains, or the library code they run), ``"cql"`` when a change alters experiment 3 only
-#: (droid_rl.downstream, relabelling, the CQL objective). A CQL job's key holds both versions, as
-#: it reads a method's model. A bumped version starts fresh entries instead of mixing two codes.
-JOB_VERSIONS = {"method": 1, "cql": 1}
+#: (droid_rl.downstream, relabelling, the CQL objective, the downstream data), ``"reference"``
+#: when a change alters the reference rows (droid_rl.evaluation.reference, the scoring). A CQL
+#: job's key holds the method and CQL versions, as it reads a method's model. A bumped version
+#: starts fresh entries instead of mixing two codes.
+#: History: method 2, cql 2 — Enhancement 1 averaged over actions; experiment 3 on the
+#: downstream data (CartPole coverage) with the negated-reward validity runs.
+JOB_VERSIONS = {"method": 2, "cql": 2, "reference": 1}
 UNIT_FORMAT = "droid-rl benchmark unit 1"
 
 
@@ -59,7 +63,9 @@ class JobSpec:
 
     @property
     def versions(self) -> dict[str, int]:
-        return {"method": JOB_VERSIONS["method"]} if self.kind == "method" else dict(JOB_VERSIONS)
+        if self.kind in ("method", "reference"):
+            return {self.kind: JOB_VERSIONS[self.kind]}
+        return {k: JOB_VERSIONS[k] for k in ("method", "cql")}
 
 
 class CacheWarning(UserWarning):
@@ -86,7 +92,9 @@ def job_settings(kind: str, domain: str, config: ProtocolConfig) -> dict:
     return {
         k: v
         for k, v in config.as_dict().items()
-        if k not in extent and not k.startswith(other) and not (kind == "method" and "cql" in k)
+        if k not in extent
+        and not k.startswith(other)
+        and not (kind in ("method", "reference") and "cql" in k)
     }
 
 

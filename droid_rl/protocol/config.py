@@ -20,6 +20,7 @@ from droid_rl.protocol.experiments import (
     EXP2,
     EXPERIMENTS,
     LOGGERS,
+    NEGATED_REWARD,
     TRUE_REWARD,
 )
 
@@ -64,6 +65,10 @@ class ProtocolConfig:
     cql_lr: float = 1e-4
     cql_weight: float = 1.0
     cql_reward_scale: str = "none"
+    # experiment 3's CartPole data: the demonstrations plus this many perturbed expert rollouts
+    # (each action random with the given probability), so that the data shows failing
+    cartpole_cql_coverage_episodes: int = 40
+    cartpole_cql_random_action_share: float = 0.3
     permutations: int = 999
     threads: int = 1
     no_cql: bool = False  # experiments 1-2 only
@@ -153,6 +158,16 @@ class ProtocolConfig:
             raise ConfigError(
                 f"--cql-reward-scale: expected 'none' or 'max', got {self.cql_reward_scale!r}"
             )
+        if self.cartpole_cql_coverage_episodes != 0 and self.cartpole_cql_coverage_episodes < 4:
+            raise ConfigError(
+                "--cartpole-cql-coverage-episodes: expected 0 (none) or an integer >= 4 (one per "
+                f"demonstrator), got {self.cartpole_cql_coverage_episodes}"
+            )
+        share = self.cartpole_cql_random_action_share
+        if not (math.isfinite(share) and 0 <= share <= 1):
+            raise ConfigError(
+                f"--cartpole-cql-random-action-share: expected a number in [0, 1], got {share}"
+            )
         if self.cartpole_max_steps < 2:
             raise ConfigError("--cartpole-max-steps: expected >= 2")
         if min(self.cartpole_train, self.cartpole_heldout) < 8:
@@ -236,11 +251,12 @@ class ProtocolConfig:
         return list(EXPERIMENTS) if self.runs_experiment3 else [EXP1, EXP2]
 
     def cql_runs_of(self, domain: str, n_demonstrators: int) -> list[tuple[str, int]]:
-        """Experiment 3's downstream runs of one unit: (paper method or true reward,
-        demonstrator)."""
+        """Experiment 3's downstream runs of one unit: (paper method, the true reward or its
+        negation, demonstrator)."""
         if not self.runs_experiment3:
             return []
-        return [(name, i) for name in (*PAPER_METHODS, TRUE_REWARD) for i in range(n_demonstrators)]
+        names = (*PAPER_METHODS, TRUE_REWARD, NEGATED_REWARD)
+        return [(name, i) for name in names for i in range(n_demonstrators)]
 
     def mode(self) -> str:
         """ "quick" or "full", and which sizes were overridden (a report must not pass for another

@@ -18,6 +18,8 @@ import envs  # noqa: F401  (registers the two environments)
 from droid_rl.data import make_demonstrations
 from droid_rl.evaluation import cartpole as cartpole_eval
 from droid_rl.evaluation import mars as mars_eval
+from droid_rl.evaluation.reference import CartPoleCeiling, MarsCeiling, UniformPolicy
+from droid_rl.evaluation.validity import experiment3_validity
 from droid_rl.protocol.config import ProtocolConfig
 from droid_rl.protocol.experiments import DOMAIN_LABEL, EXTRA, HIGHER_IS_BETTER, METRICS
 
@@ -37,6 +39,10 @@ class Domain(ABC):
     demonstrator_key: str
     #: what the heterogeneity test's features are, in the report's words
     feature_description: str
+    #: Experiment 3's absolute validity criterion: the keyword of
+    #: :func:`droid_rl.evaluation.validity.experiment3_validity` and the metric (of the true
+    #: reward's CQL rows) that feeds it
+    validity_criterion: tuple[str, str]
 
     @property
     def label(self) -> str:
@@ -72,8 +78,9 @@ class Domain(ABC):
         """A unit's data: ``train`` / ``heldout`` demonstrations, ``net`` (the network sizes and
         input standardisation every method shares, keyword arguments of
         :func:`droid_rl.methods.build_loss`), ``features`` (``[n, d]`` heterogeneity features and
-        ``[n]`` demonstrator ids) and whatever :meth:`score` needs besides (initial states,
-        sols)."""
+        ``[n]`` demonstrator ids), ``downstream`` (experiment 3's CQL data, the same for every
+        reward: the training demonstrations, with CartPole's perturbed rollouts added) and
+        whatever :meth:`score` needs besides (initial states, sols)."""
 
     @abstractmethod
     def score(
@@ -120,10 +127,23 @@ class Domain(ABC):
         """The domain's own figures of one unit's output, written into ``folder``."""
         return []
 
-    def reference_policies(self, data: dict, config: ProtocolConfig) -> dict[str, Policy]:
-        """Policies that bound the methods' scores from above and below (a ceiling and a floor),
-        scored like a method in experiments 1-2 and reported beside the tested rows. None yet."""
-        return {}
+    @abstractmethod
+    def reference_policies(self, data: dict, seed: int) -> dict[str, Policy]:
+        """The reference rows' policies (:data:`~droid_rl.protocol.experiments.REFERENCE_ROWS`):
+        ``"ceiling"``, the demonstrators' own soft-optimal policies, and ``"floor"``, a
+        uniform-random one (:mod:`droid_rl.evaluation.reference`), scored like every method."""
+
+    def validity(self, true_rows: dict, negated_rows: dict, criterion: dict) -> dict:
+        """Experiment 3's validity check of one seed from ``demonstration -> value`` maps: the
+        true return under the true reward's and the negated reward's CQL policies, and the
+        :attr:`validity_criterion` metric (demonstrations that lack a value are left out)."""
+        ids = sorted(set(true_rows) & set(negated_rows) & set(criterion))
+        keyword, _ = self.validity_criterion
+        return experiment3_validity(
+            [true_rows[k] for k in ids],
+            [negated_rows[k] for k in ids],
+            **{keyword: [criterion[k] for k in ids]},
+        )
 
 
 class CartPole(Domain):
@@ -135,6 +155,7 @@ class CartPole(Domain):
     demonstration_key = "episode"
     demonstrator_key = "demonstrator"
     feature_description = "per-episode mean and standard deviation of each state dimension"
+    validity_criterion = ("demonstrator_return", "expert_true_return")
     n_actions = 2
 
     def n_demonstrators(self, config: ProtocolConfig) -> int:
@@ -155,11 +176,27 @@ class CartPole(Domain):
             seed=seed,
             max_steps=config.cartpole_max_steps,
         )
-        return {
+        out = {
             "train": make_demonstrations(raw["train"], n_actions=2),
             "heldout": make_demonstrations(raw["heldout"], n_actions=2),
             "initial_state": raw["initial_state"],
         }
+        out["downstream"] = out["train"]
+        if config.cartpole_cql_coverage_episodes:
+            from envs.cartpole import coverage_dataset
+
+            # the experts never fail, so CQL on their episodes alone never sees what failing
+            # costs; the perturbed rollouts (their own seed stream) are the same for every method
+            arrays = coverage_dataset(
+                raw["train"],
+                config.cartpole_cql_coverage_episodes,
+                self.n_demonstrators(config),
+                seed,
+                config.cartpole_max_steps,
+                random_action_share=config.cartpole_cql_random_action_share,
+            )
+            out["downstream"] = make_demonstrations(arrays, n_actions=2)
+        return out
 
     @staticmethod
     def features(*splits) -> tuple[np.ndarray, np.ndarray]:
@@ -206,6 +243,10 @@ class CartPole(Domain):
     def cql_policy(self, policy) -> Policy:
         return (lambda o, w: policy.act(o)), (lambda o, w: policy.log_probs(o))
 
+    def reference_policies(self, data, seed):
+        ceiling, floor = CartPoleCeiling(), UniformPolicy(self.n_actions, seed=seed)
+        return {"ceiling": (ceiling.act, ceiling.log_probs), "floor": (floor.act, floor.log_probs)}
+
     def true_reward(self, i: int) -> Callable:
         from envs.cartpole import true_reward
 
@@ -226,6 +267,7 @@ class Mars(Domain):
     feature_description = (
         "path features (the 13 features of the chosen midpoint and of the chosen end waypoint)"
     )
+    validity_criterion = ("final_distance", "final_distance")
 
     def n_demonstrators(self, config: ProtocolConfig) -> int:
         return config.mars_planners
@@ -273,6 +315,7 @@ class Mars(Domain):
             "sols": sols,
             "train": train,
             "heldout": heldout,
+            "downstream": train,
             "net": net,
             "features": (np.concatenate([x_train, x_held]), np.concatenate([g_train, g_held])),
         }
@@ -285,6 +328,10 @@ class Mars(Domain):
 
     def cql_policy(self, policy) -> Policy:
         return (lambda s, p, f: policy.act(s, f)), (lambda s, p, f: policy.log_probs(s, f))
+
+    def reference_policies(self, data, seed):
+        ceiling, floor = MarsCeiling(data["sols"]), UniformPolicy(self.n_actions, seed=seed)
+        return {"ceiling": (ceiling.act, ceiling.log_probs), "floor": (floor.act, floor.log_probs)}
 
     def true_reward(self, i: int) -> Callable:
         from envs.mars.planners import true_reward

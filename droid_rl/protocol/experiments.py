@@ -11,6 +11,7 @@ from droid_rl.methods import ABLATIONS
 
 __all__ = [
     "BACKENDS",
+    "CEILING",
     "DOMAINS",
     "DOMAIN_LABEL",
     "EXP1",
@@ -22,8 +23,11 @@ __all__ = [
     "LABEL",
     "LOGGERS",
     "METRICS",
+    "FLOOR",
     "METRIC_LABEL",
+    "NEGATED_REWARD",
     "REFERENCE",
+    "REFERENCE_ROWS",
     "TRUE_REWARD",
 ]
 
@@ -39,12 +43,21 @@ EXPERIMENTS = {
 EXP1, EXP2, EXP3 = EXPERIMENTS
 REFERENCE = "droid"  # the method every statistical test compares the others with
 TRUE_REWARD = "true_reward"  # experiment 3's reference row: CQL on the ground-truth reward
+# experiment 3's validity check: CQL on the negated ground-truth reward, same data and settings
+NEGATED_REWARD = "negated_true_reward"
+# the reference rows of every experiment's table (not entrants of any test): the demonstrators'
+# own soft-optimal policies and a uniform-random policy (droid_rl.evaluation.reference)
+CEILING, FLOOR = "ceiling", "floor"
+REFERENCE_ROWS = (CEILING, FLOOR)
 LABEL = {
     "avril_batch": "AVRIL Batch",
     "avril_single": "AVRIL Single",
     "msrd": "MSRD",
     "droid": "DROID",
     TRUE_REWARD: "true reward",
+    NEGATED_REWARD: "negated true reward",
+    CEILING: "ceiling (demonstrators)",
+    FLOOR: "floor (uniform random)",
     **{a: f"Ablation {a.split('_')[1]}" for a in ABLATIONS},
 }
 # the tested metrics per domain, in the order of supplement Tables 2 and 3 (true return: beyond the

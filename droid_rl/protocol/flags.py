@@ -65,6 +65,18 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
         default=None,
         help="downstream CQL iterations (1000 / 300)",
     )
+    g.add_argument(
+        "--cartpole-cql-coverage-episodes",
+        type=int,
+        default=None,
+        help="experiment 3: perturbed expert episodes added to the CQL data (40; 0: none)",
+    )
+    g.add_argument(
+        "--cartpole-cql-random-action-share",
+        type=float,
+        default=None,
+        help="experiment 3: per-step probability of a random action in those episodes (0.3)",
+    )
     g = p.add_argument_group("Mars sizes (defaults: full / quick)")
     g.add_argument("--mars-sols", type=int, default=None, help="sols (163 / 32)")
     g.add_argument("--mars-planners", type=int, default=None, help="rover planners (8 / 4)")

@@ -2,8 +2,9 @@
 
 A sweep is a list of units, one per (domain, seed). A unit is a small graph of jobs: its data
 (``prepare``), then one ``method`` job per method (training, experiments 1-2, reward recovery),
-then one ``cql`` job per (paper method or true reward, demonstrator) for experiment 3, which needs
-that method's model. :func:`assemble` turns a unit's job results into the unit's output; a backend
+one ``reference`` job per reference row (the ceiling and floor policies, scored in every
+experiment), then one ``cql`` job per (paper method, true reward or negated true reward,
+demonstrator) for experiment 3, which needs that method's model. :func:`assemble` turns a unit's job results into the unit's output; a backend
 (:mod:`droid_rl.protocol.backends`) decides where the jobs run.
 """
 
@@ -24,7 +25,14 @@ from droid_rl.protocol import cache
 from droid_rl.protocol.cache import JobSpec
 from droid_rl.protocol.config import ProtocolConfig
 from droid_rl.protocol.domains import Domain, get_domain
-from droid_rl.protocol.experiments import EXP1, EXP2, EXP3, TRUE_REWARD
+from droid_rl.protocol.experiments import (
+    EXP1,
+    EXP2,
+    EXP3,
+    NEGATED_REWARD,
+    REFERENCE_ROWS,
+    TRUE_REWARD,
+)
 from droid_rl.training import train_offline
 
 __all__ = ["CurveRecorder", "Unit", "assemble", "build_graph", "run_job", "train_method"]
@@ -38,9 +46,13 @@ class Unit:
     seed: int
     methods: tuple[str, ...]
     cql_runs: tuple[tuple[str, int], ...]
+    references: tuple[str, ...] = REFERENCE_ROWS
 
     def method_specs(self) -> list[JobSpec]:
         return [JobSpec("method", self.domain, self.seed, name) for name in self.methods]
+
+    def reference_specs(self) -> list[JobSpec]:
+        return [JobSpec("reference", self.domain, self.seed, name) for name in self.references]
 
     def cql_specs(self) -> list[JobSpec]:
         return [JobSpec("cql", self.domain, self.seed, name, i) for name, i in self.cql_runs]
@@ -198,16 +210,43 @@ def method_job(spec: JobSpec, data: dict, config: ProtocolConfig) -> dict:
     }
 
 
+def reference_job(spec: JobSpec, data: dict, config: ProtocolConfig) -> dict:
+    """One reference row (``spec.name``: ``"ceiling"`` or ``"floor"``) scored exactly like a
+    method: on the training demonstrations (experiment 1) and the held-out ones (experiment 2 and,
+    the same rows, experiment 3, whose CQL policies are scored on the held-out demonstrations
+    too). Nothing is trained."""
+    domain, seed, name = get_domain(spec.domain), spec.seed, spec.name
+    policy = domain.reference_policies(data, seed)[name]
+    records = []
+    experiments = ((EXP1, "train"), (EXP2, "heldout"))
+    for experiment, split in experiments:
+        rows = domain.score(policy, data[split], data, seed=seed, config=config)
+        records += to_records(rows, domain, seed=seed, experiment=experiment, method=name)
+        if experiment == EXP2 and config.runs_experiment3:
+            records += to_records(rows, domain, seed=seed, experiment=EXP3, method=name)
+    return {"records": records, "curves": []}
+
+
+def _downstream_reward(domain: Domain, name: str, i: int, method: dict | None):
+    """Experiment 3's relabelling function of one run (see :func:`cql_job`)."""
+    if name == TRUE_REWARD:
+        return domain.true_reward(i)
+    if name == NEGATED_REWARD:
+        true = domain.true_reward(i)
+        return lambda obs, who, feats: -true(obs, who, feats)
+    return learned_reward_fn(method["model"], i)
+
+
 def cql_job(spec: JobSpec, data: dict, method: dict | None, config: ProtocolConfig) -> dict:
-    """Experiment 3 for one (method, demonstrator ``i``): CQL on every training transition
-    relabelled with the method's learned reward of ``i`` (``method["model"]``, from
-    :func:`method_job`; the true reward for ``TRUE_REWARD``, with ``method=None``), rescaled into
-    [-1, 1] with ``cql_reward_scale="max"``, scored on ``i``'s held-out demonstrations."""
+    """Experiment 3 for one (method, demonstrator ``i``): CQL on every transition of the unit's
+    downstream data relabelled with the method's learned reward of ``i`` (``method["model"]``,
+    from :func:`method_job`; the true reward for ``TRUE_REWARD`` and its negation for
+    ``NEGATED_REWARD``, the validity check, with ``method=None``), rescaled into [-1, 1] with
+    ``cql_reward_scale="max"``, scored on ``i``'s held-out demonstrations."""
     domain, seed, name, i = get_domain(spec.domain), spec.seed, spec.name, spec.demonstrator
     curves = CurveRecorder(f"{domain.name}/seed{seed}/{name}/{domain.demonstrator_key}{i}")
-    train, heldout = data["train"], data["heldout"]
-    reward = domain.true_reward(i) if name == TRUE_REWARD else learned_reward_fn(method["model"], i)
-    relabelled = relabel_rewards(train, reward)
+    heldout = data["heldout"]
+    relabelled = relabel_rewards(data["downstream"], _downstream_reward(domain, name, i, method))
     if config.cql_reward_scale == "max":
         relabelled = scale_rewards(relabelled)
     iterations, batch = domain.cql_sizes(config)
@@ -269,6 +308,8 @@ def run_job(
         out = get_domain(spec.domain).prepare(spec.seed, config)
     elif spec.kind == "method":
         out = method_job(spec, data, config)
+    elif spec.kind == "reference":
+        out = reference_job(spec, data, config)
     else:
         out = cql_job(spec, data, method, config)
     out["seconds"] = time.perf_counter() - t
@@ -278,10 +319,12 @@ def run_job(
     return out
 
 
-def assemble(unit: Unit, data: dict, methods: list[dict], cqls: list[dict]) -> dict:
+def assemble(
+    unit: Unit, data: dict, methods: list[dict], cqls: list[dict], references: list[dict]
+) -> dict:
     """A unit's output from its jobs' results, in a fixed order: the methods' records, then
-    experiment 3's. ``seconds`` adds up the jobs' run times."""
-    jobs = [*methods, *cqls]
+    experiment 3's, then the reference rows'. ``seconds`` adds up the jobs' run times."""
+    jobs = [*methods, *cqls, *references]
     output = {
         "records": [r for out in jobs for r in out["records"]],
         "recovery": [r for out in methods for r in out["recovery"]],
@@ -294,6 +337,7 @@ def assemble(unit: Unit, data: dict, methods: list[dict], cqls: list[dict]) -> d
             "data": data["seconds"],
             "methods": sum(out["seconds"] for out in methods),
             "downstream CQL": sum(out["seconds"] for out in cqls),
+            "reference rows": sum(out["seconds"] for out in references),
         },
     }
     summary = get_domain(unit.domain).figure_summary(

@@ -21,6 +21,7 @@ from droid_rl.protocol.experiments import (
     LABEL,
     METRIC_LABEL,
     REFERENCE,
+    REFERENCE_ROWS,
     TRUE_REWARD,
 )
 from droid_rl.stats import apa_table
@@ -53,6 +54,11 @@ def results_of(config: ProtocolConfig, runs: dict, stats: dict) -> dict:
             }
             for d in config.domains
         },
+        "experiment3_validity": {
+            d: {str(seed): check for seed, check in st["validity"].items()}
+            for d, st in stats.items()
+        },
+        "headroom": {d: st["headroom"] for d, st in stats.items()},
         "records": records,
         "reward_recovery": recovery,
         "heterogeneity": {
@@ -99,6 +105,97 @@ def means_table(
             + " | ".join(cells.get((j, metric), "—") for metric in d.metrics)
             + " |"
         )
+    return lines + reference_lines(stats, domain, experiment)
+
+
+def reference_lines(stats: dict, domain: str, experiment: str) -> list[str]:
+    """The reference rows of one experiment's means table (mean ± s.e.m. over the same
+    demonstrations; in italics: they are not entrants of the tests)."""
+    d = get_domain(domain)
+    lines = []
+    for ref in REFERENCE_ROWS:
+        cells = []
+        for metric in d.metrics:
+            v = np.asarray(
+                [
+                    r["value"]
+                    for r in stats["records"]
+                    if r["experiment"] == experiment and r["method"] == ref
+                    and r["metric"] == metric
+                ],
+                dtype=float,
+            )
+            v = v[np.isfinite(v)]
+            sem = v.std(ddof=1) / np.sqrt(len(v)) if len(v) > 1 else 0.0
+            cells.append(f"{num(v.mean())} ± {num(sem)}" if len(v) else "—")
+        if any(c != "—" for c in cells):
+            lines.append(f"| *{LABEL[ref]}* | " + " | ".join(cells) + " |")
+    return lines
+
+
+def validity_lines(stats: dict) -> list[str]:
+    """The report's first table: Experiment 3's validity check per domain and seed."""
+    rows = [(d, seed, c) for d, st in stats.items() for seed, c in st["validity"].items()]
+    if not rows:
+        return []
+    lines = [
+        "## Experiment 3's validity check",
+        "",
+        "CQL on the true reward against CQL on the negated true reward, same data and settings, "
+        "scored on the held-out demonstrations. Valid: the true reward's policy has the "
+        "significantly higher true return (one-sided Wilcoxon signed-rank, α = 0.05) *and* "
+        "reaches 90 % of the demonstrators' own true return (CartPole) or the goal on 90 % of "
+        "the held-out sols (Mars). Where it fails, Experiment 3 cannot tell a reward from its "
+        "negation: its comparisons are shown but kept out of the win/tie/loss counts.",
+        "",
+        "| Domain | Seed | True return (true reward) | True return (negated) | p | Criterion "
+        "| Achieved | Valid |",
+        "|:---|---:|---:|---:|---:|:---|---:|:---:|",
+    ]
+    for d, seed, c in rows:
+        lines.append(
+            f"| {get_domain(d).label} | {seed} | {num(c['true_return_mean'])} | "
+            f"{num(c['negated_return_mean'])} | {c['p_value']:.3g} | {c['criterion']} "
+            f"(≥ {c['required']:.2f}) | {fmt(c['achieved'], 2)} | "
+            f"{'yes' if c['valid'] else '**no**'} |"
+        )
+    return lines + [""]
+
+
+def headroom_lines(d, stats: dict, experiments: list[str]) -> list[str]:
+    """Per experiment and metric: ceiling, floor, whether they separate, and the gap each paper
+    method closes."""
+    lines = [
+        f"### Headroom ({d.label})",
+        "",
+        "Share of the floor-to-ceiling gap each method closes, (method − floor) / (ceiling − "
+        "floor) of the means: 0 is the uniform-random floor, 1 the demonstrators' own "
+        "soft-optimal policies. A metric is *too close to separate methods* when the ceiling "
+        "is not significantly better than the floor on it (one-sided paired Wilcoxon, "
+        "α = 0.05): every method lies between the two, so its rank tests there have nothing to "
+        "find.",
+        "",
+        "| Experiment | Metric | Ceiling | Floor | p | "
+        + " | ".join(LABEL[m] for m in PAPER_METHODS)
+        + " |",
+        "|:---|:---|---:|---:|---:|" + "---:|" * len(PAPER_METHODS),
+    ]
+    close = []
+    for experiment in experiments:
+        for metric, h in stats["headroom"].get(experiment, {}).items():
+            gaps = " | ".join(fmt(h["gap_closed"].get(m, float("nan")), 2) for m in PAPER_METHODS)
+            flag = "" if h["separates"] else " (too close)"
+            lines.append(
+                f"| {EXPERIMENTS[experiment]} | {METRIC_LABEL[metric]}{flag} | {num(h['ceiling'])} "
+                f"| {num(h['floor'])} | {h['p_value']:.3g} | {gaps} |"
+            )
+            if not h["separates"]:
+                close.append(f"{METRIC_LABEL[metric]} ({EXPERIMENTS[experiment]})")
+    lines += [
+        "",
+        "Too close to separate methods: " + ("; ".join(close) if close else "none") + ".",
+        "",
+    ]
     return lines
 
 
@@ -122,6 +219,7 @@ def summary_lines(domain: str, stats: dict) -> list[str]:
         "|:---|:---|" + ":---:|" * len(d.metrics),
     ]
     total, wins, losses = {"win": 0, "tie": 0, "loss": 0}, [], []
+    excluded = stats.get("experiment3_valid") is False
     for kind, methods, experiments in (
         ("paper", PAPER_METHODS, list(EXPERIMENTS)),
         ("ablation", ABLATIONS, [EXP1, EXP2]),
@@ -137,6 +235,9 @@ def summary_lines(domain: str, stats: dict) -> list[str]:
                         cells.append("—")
                         continue
                     v = verdict(comps[metric], LABEL[m])
+                    if excluded and experiment == EXP3:
+                        cells.append(f"({v}: invalid)")
+                        continue
                     total[v] += 1
                     where = f"{METRIC_LABEL[metric]} ({EXPERIMENTS[experiment]}, vs {LABEL[m]})"
                     (wins if v == "win" else losses if v == "loss" else []).append(where)
@@ -153,6 +254,11 @@ def summary_lines(domain: str, stats: dict) -> list[str]:
             "significant)."
         ),
     ]
+    if excluded:
+        lines.append(
+            f"Experiment 3 is invalid on {d.label} (its validity check fails on at least one "
+            "seed), so its comparisons are left out of these counts."
+        )
     lines.append("Significantly better: " + ("; ".join(wins) if wins else "nowhere") + ".")
     lines.append("Significantly worse: " + ("; ".join(losses) if losses else "nowhere") + ".")
     if n_sig and total["win"] <= total["loss"]:
@@ -221,6 +327,7 @@ def domain_section(
             ]
     if stats["notes"]:
         lines += ["Notes: " + "; ".join(stats["notes"]) + ".", ""]
+    lines += headroom_lines(d, stats, config.experiments())
     lines += _assumptions(d, stats) + _heterogeneity(d, stats["heterogeneity"])
     lines += _recovery(d, recovery, config)
     return lines
@@ -357,6 +464,7 @@ def render_report(
         ),
         "",
     ]
+    lines += validity_lines(stats)
     lines += ["## Summary (generated from the tests, α = 0.05)", ""]
     for domain, st in stats.items():
         lines += summary_lines(domain, st)
