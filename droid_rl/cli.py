@@ -3,7 +3,8 @@
 Subcommands:
 
 - ``recommend``: a planner-style path for a sol or a real elevation file, with top-k alternatives,
-  Shapley attributions and the reward-uncertainty map, written as PNG + JSON;
+  Shapley attributions and the reward-uncertainty map, written as PNG + JSON (and, with
+  ``--html``, one self-contained interactive page);
 - ``check-attributions``: how often the feature group a synthetic planner truly weighs most ranks
   first in its learned reward (Shapley), on generated sols;
 - ``train``: front for the recipes (``recipes/<domain>.py``, e.g. ``cartpole``, ``mars``);
@@ -128,6 +129,12 @@ def _cmd_recommend(args) -> int:
     if (args.sol is None) == (args.terrain is None):
         raise ConfigError("give exactly one of --sol ID (a generated sol) or --terrain FILE "
                           "(a real elevation model)")
+    if args.html_planners is not None and not args.html:
+        raise ConfigError("--html-planners: only with --html")
+    if args.html:  # before any work: a missing extra is a one-line error, not a late crash
+        from droid_rl.explain.html import recommend_planners, require_plotly
+
+        require_plotly()
     out = args.out
     out.mkdir(parents=True, exist_ok=True)
     t = time.perf_counter()
@@ -147,24 +154,45 @@ def _cmd_recommend(args) -> int:
         source = {"kind": "elevation file", "path": str(args.terrain)}
     grid = build_grid(terrain)
     loss, model_info = _load_model(args, out, log)
-    rec = recommend_path(loss, terrain, start, goal, args.planner, k=args.k, part=args.part,
-                         grid=grid)
-    if args.sol is not None:
-        # The synthetic planner's own (Boltzmann-sampled) path, for comparison: the requested
-        # planner when it is one of the dataset's, else the sol's planner.
+
+    def expert_for(planner):
+        """The synthetic planner's own (Boltzmann-sampled) path of a generated sol, for
+        comparison: ``planner``'s when it is one of the dataset's, else the sol's planner."""
+        if args.sol is None:
+            return None, {}
         planners = default_planners(sols.n_planners)
-        who = args.planner if isinstance(args.planner, int) and args.planner < len(planners) \
-            else sol.planner
+        who = planner if isinstance(planner, int) and planner < len(planners) else sol.planner
         rng = np.random.default_rng(np.random.SeedSequence([sols.seed, sol.sol, 2]))
         demo = demonstrate(terrain, start, goal, planners[who], rng, grid=grid)
-        rec.expert = demo.waypoints
-        source["expert_planner"] = int(who)
-        source["expert_planner_name"] = planners[who].name
-    rec.meta = {"terrain": {"name": terrain.name, "shape": list(terrain.shape),
+        return demo.waypoints, {"expert_planner": int(who),
+                                "expert_planner_name": planners[who].name}
+
+    def meta(expert_info):
+        return {"terrain": {"name": terrain.name, "shape": list(terrain.shape),
                             "cell_size_m": terrain.cell_size,
-                            "unknown_fraction": terrain.unknown_fraction, "source": source},
+                            "unknown_fraction": terrain.unknown_fraction,
+                            "source": {**source, **expert_info}},
                 "model": model_info}
-    files = write_report(rec, terrain, out, grid=grid)
+
+    rec = recommend_path(loss, terrain, start, goal, args.planner, k=args.k, part=args.part,
+                         grid=grid)
+    rec.expert, info = expert_for(rec.planner)
+    rec.meta = meta(info)
+    others = []
+    if args.html:
+        # The page's planner selector: the requested planner first, then the others precomputed.
+        from droid_rl.explain.html import check_planners, planner_choices
+
+        wanted = planner_choices(loss) if args.html_planners is None else \
+            check_planners(loss, args.html_planners, name="--html-planners")
+        wanted = [p for p in wanted if p != rec.planner]
+        if wanted:
+            others = recommend_planners(loss, terrain, start, goal, wanted, k=args.k,
+                                        part=args.part, grid=grid,
+                                        expert=lambda p: expert_for(p)[0])
+        for o in others:
+            o.meta = meta(expert_for(o.planner)[1])
+    files = write_report(rec, terrain, out, grid=grid, html=args.html, alternatives=others)
     p = rec.path
     log(f"recommended path (planner {rec.planner}): start ({p[0, 0]:.1f}, {p[0, 1]:.1f}) -> "
         f"midpoint ({p[1, 0]:.1f}, {p[1, 1]:.1f}) -> end ({p[2, 0]:.1f}, {p[2, 1]:.1f}) m")
@@ -287,7 +315,8 @@ def build_parser() -> argparse.ArgumentParser:
         "learned style: greedy midpoint, then greedy end, with the top-k alternatives at both "
         "decisions, Shapley attributions of the path's learned reward to feature groups and the "
         "reward-uncertainty map. Writes topk_start.png, topk_midpoint.png, uncertainty.png, "
-        "attribution.png and recommendation.json into --out.")
+        "attribution.png and recommendation.json into --out (and recommendation.html with "
+        "--html).")
     src = r.add_argument_group("terrain (exactly one of --sol / --terrain)")
     src.add_argument("--sol", type=int, default=None,
                      help="id of a generated sol: its occluded terrain, start and goal (and the "
@@ -315,6 +344,13 @@ def build_parser() -> argparse.ArgumentParser:
                         "the model distils rewards (task part for 'task'), else the total")
     r.add_argument("--out", type=Path, default=Path("out/recommend"),
                    help="output folder (default out/recommend)")
+    r.add_argument("--html", action="store_true",
+                   help="also write recommendation.html: one self-contained interactive page (3D "
+                        "terrain, paths, hoverable top-k, uncertainty layer, Shapley bars, planner "
+                        "selector); needs the html extra (pip install 'droid-rl[html]')")
+    r.add_argument("--html-planners", nargs="+", type=_planner, default=None, metavar="PLANNER",
+                   help="planners the page's selector offers, precomputed (default: every planner "
+                        "of the model and 'task'); --planner is always first")
     r.add_argument("--quiet", action="store_true", help="print nothing but errors")
     q = r.add_argument_group("quick model (only without --model)")
     q.add_argument("--quick-sols", type=_positive_int, default=16,

@@ -9,13 +9,14 @@ is mapped (:mod:`~droid_rl.explain.uncertainty`).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from droid_rl.explain._common import PlannerSpec, as_model, check_planner, make_query, resolve_part
-from droid_rl.explain.shapley import PathAttribution, attribute_path
+from droid_rl.explain.shapley import Attribution, PathAttribution, attribute_actions, attribute_path
 from droid_rl.explain.topk import TopK, render_top_k, top_k_from_query
 from droid_rl.explain.uncertainty import UncertaintyMap, render_uncertainty, uncertainty_from_query
 from envs.mars import Terrain, WaypointGrid, build_grid
@@ -35,6 +36,8 @@ class Recommendation:
         attribution: :class:`~droid_rl.explain.shapley.PathAttribution` of the path.
         uncertainty: :class:`~droid_rl.explain.uncertainty.UncertaintyMap` of the first decision.
         expert: optional ``[3, 2]`` expert path for comparison.
+        top_k_attribution: per decision, the :class:`~droid_rl.explain.shapley.Attribution` of its
+            top-k waypoints (``values [1, k, 6]``, same part and baseline as ``attribution``).
     """
 
     planner: PlannerSpec
@@ -48,6 +51,7 @@ class Recommendation:
     uncertainty: UncertaintyMap
     expert: np.ndarray | None = None
     meta: dict = field(default_factory=dict)
+    top_k_attribution: list[Attribution] | None = None
 
     def to_dict(self) -> dict:
         out = {
@@ -59,13 +63,21 @@ class Recommendation:
                      for n, p, h, a in zip(("start", "midpoint", "end"), self.path, self.heights,
                                            (None, *self.actions))],
             "end_to_goal_m": float(np.hypot(*(self.path[2] - self.goal))),
-            "top_k": [t.to_dict() for t in self.top_k],
+            "top_k": self._top_k_dicts(),
             "attribution": self.attribution.to_dict(),
             "uncertainty": self.uncertainty.summary(),
             **self.meta,
         }
         if self.expert is not None:
             out["expert_path_m"] = self.expert.tolist()
+        return out
+
+    def _top_k_dicts(self) -> list[dict]:
+        """:meth:`TopK.to_dict` of both decisions, each waypoint with its ``shapley`` values."""
+        out = [t.to_dict() for t in self.top_k]
+        for t, att in zip(out, self.top_k_attribution or ()):
+            for w, vals in zip(t["waypoints"], att.as_dicts()[0]):
+                w["shapley"] = vals
         return out
 
 
@@ -94,9 +106,13 @@ def recommend_path(model, terrain: Terrain, start: object, goal: object, planner
     path = np.stack([q0.start, mid, end])
     att = attribute_path(m, terrain, path, planner, goal=q0.goal, part=part)
     unc = uncertainty_from_query(m, q0, planner, part)
+    # The alternatives explained like the path (candidate-mean baseline of their state), so a
+    # planner can see why rank 2 lost to rank 1.
+    top_att = [attribute_actions(m, q, t.actions, planner, part) for q, t in ((q0, t0), (q1, t1))]
     return Recommendation(planner, part, q0.goal, path, grid.height_at(path),
                           np.array([t0.greedy_action, t1.greedy_action], dtype=np.int64),
-                          [t0, t1], att, unc, None if expert is None else np.asarray(expert))
+                          [t0, t1], att, unc, None if expert is None else np.asarray(expert),
+                          top_k_attribution=top_att)
 
 
 def attribution_figure(att: PathAttribution, title: str | None = None):
@@ -124,17 +140,29 @@ def attribution_figure(att: PathAttribution, title: str | None = None):
 
 
 def write_report(rec: Recommendation, terrain: Terrain, out: str | Path, *,
-                 grid: WaypointGrid | None = None) -> dict[str, Path]:
+                 grid: WaypointGrid | None = None, html: bool = False,
+                 alternatives: Sequence[Recommendation] = ()) -> dict[str, Path]:
     """Write the PNGs and ``recommendation.json`` into ``out``; returns ``{name: path}``.
 
     Files: ``topk_start.png`` and ``topk_midpoint.png`` (Figure-3 style, top-k of each decision),
     ``uncertainty.png`` (Figure-4 style), ``attribution.png`` (Shapley bars),
-    ``recommendation.json`` (:meth:`Recommendation.to_dict` plus a ``files`` entry).
+    ``recommendation.json`` (:meth:`Recommendation.to_dict` plus a ``files`` entry) and, with
+    ``html=True``, ``recommendation.html`` (:mod:`droid_rl.explain.html`: one self-contained
+    interactive page whose planner selector offers ``rec`` first, then ``alternatives``, e.g.
+    :func:`~droid_rl.explain.html.recommend_planners` for the other planners).
+
+    Raises:
+        ConfigError: ``html=True`` without the html extra (plotly), before anything is written.
     """
     import json
 
     import matplotlib.pyplot as plt
 
+    if html:
+        from droid_rl.explain.html import HTML_NAME, require_plotly, write_html
+
+        require_plotly()
+        others = [a for a in alternatives if a.planner != rec.planner]
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     grid = build_grid(terrain) if grid is None else grid
@@ -151,8 +179,12 @@ def write_report(rec: Recommendation, terrain: Terrain, out: str | Path, *,
     finally:
         plt.close(fig)
     files["attribution"] = out / "attribution.png"
+    if html:
+        files["html"] = write_html([rec, *others], terrain, out / HTML_NAME, grid=grid)
     report = rec.to_dict()
     report["files"] = {k: v.name for k, v in files.items()}
+    if html:
+        report["html_planners"] = [rec.planner, *(a.planner for a in others)]
     (out / "recommendation.json").write_text(json.dumps(report, indent=1))
     files["json"] = out / "recommendation.json"
     return files
