@@ -101,7 +101,7 @@ def test_page_is_self_contained_and_holds_every_planner(setup):
                 assert f"Q = {rec.top_k[step].scores[r]:.3f}" in hover
                 assert all(n in hover for n in FEATURE_NAMES)
                 for gi, g in enumerate(FEATURE_GROUPS):
-                    assert re.search(rf"{g}: .*\| {re.escape(f'{att.values[0, r, gi]:+.3f}')}", hover)
+                    assert f"<b>{g} {att.values[0, r, gi]:+.3f}</b>: " in hover, (g, hover)
         bars = p["bars"]
         assert len(bars) == 2
         for s, b in zip(rec.attribution.steps, bars):

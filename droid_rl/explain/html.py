@@ -149,11 +149,13 @@ def _waypoint_hover(rec: Recommendation, step: int, rank: int) -> str:
     if att is not None:
         lines.append(f"{rec.part} reward {att.score[0, rank]:.3f} vs average option "
                      f"{att.baseline_score[0, rank]:.3f} nats")
-    lines.append("<i>feature group: features | Shapley (nats)</i>")
+    lines.append("<i>feature group Shapley value (nats): its features</i>")
     for gi, (g, names) in enumerate(FEATURE_GROUPS.items()):
-        feats = ", ".join(f"{n} {f[n]:.1f}" for n in names)
-        phi = f" | {_fmt(att.values[0, rank, gi])}" if att is not None else ""
-        lines.append(f"{g}: {feats}{phi}")
+        phi = f" {_fmt(att.values[0, rank, gi])}" if att is not None else ""
+        feats = [f"{n} {f[n]:.1f}" for n in names]
+        # Two features a line keeps the label narrow enough to sit beside the point.
+        rows = [", ".join(feats[i:i + 2]) for i in range(0, len(feats), 2)]
+        lines.append(f"<b>{g}{phi}</b>: " + ",<br>&nbsp;&nbsp;&nbsp;&nbsp;".join(rows))
     return "<br>".join(lines)
 
 
@@ -309,7 +311,7 @@ def html_page(recs: Sequence[Recommendation], terrain: Terrain, *,
     shared, info = _terrain_traces(terrain, int(max_side))
     aspect_y = terrain.height_m / terrain.width_m
     layout3d = go.Layout(
-        margin={"l": 0, "r": 0, "t": 30, "b": 0}, height=640, uirevision="keep",
+        margin={"l": 0, "r": 0, "t": 30, "b": 0}, height=700, uirevision="keep",
         legend={"x": 0.0, "y": 1.0, "bgcolor": "rgba(255,255,255,0.75)"},
         hoverlabel={"align": "left", "font": {"size": 11}},
         scene={"xaxis": {"title": {"text": "x (m)"}}, "yaxis": {"title": {"text": "y (m)"}},
