@@ -3,8 +3,7 @@
 Used by ``tests/test_html.py`` to check the planner's page in a real browser, and to take the
 screenshot in docs/explain.md::
 
-    python tests/chromium.py out/recommend/recommendation.html docs/img/recommendation.png \
-        1400 900 top 1      # viewport 1400 x 900, hovering point 1 of the first "top ..." trace
+    python tests/chromium.py out/sol12/recommendation.html docs/img/recommendation.png 1400 900
 
 Chromium is started with ``--remote-debugging-pipe``: it reads protocol commands (JSON, each ended
 by a NUL byte) on file descriptor 3 and writes replies and events on descriptor 4. Every request
@@ -223,39 +222,12 @@ class Chromium:
         self.close()
 
 
-    def hover_3d(self, plot: str, trace: str, index: int) -> tuple[float, float]:
-        """Move the mouse onto point ``index`` of the trace whose name starts with ``trace`` in
-        the plotly 3D scene of element id ``plot``; returns the page position (CSS pixels).
-
-        The point is projected with the scene's own camera matrices (plotly scales data
-        coordinates by ``dataScale`` before its model, view and projection matrices).
-        """
-        js = f"""(() => {{
-          const gd = document.getElementById({json.dumps(plot)});
-          const sc = gd._fullLayout.scene._scene, cp = sc.glplot.cameraParams;
-          const t = gd._fullData.find(t => t.name.startsWith({json.dumps(trace)}));
-          const i = {int(index)};
-          const mul = (m, v) => [0, 1, 2, 3].map(a => [0, 1, 2, 3].reduce(
-              (s, b) => s + m[4 * b + a] * v[b], 0));
-          const p = mul(cp.projection, mul(cp.view, mul(cp.model, [t.x[i] * sc.dataScale[0],
-              t.y[i] * sc.dataScale[1], t.z[i] * sc.dataScale[2], 1])));
-          const r = sc.container.getBoundingClientRect();
-          return [r.x + (p[0] / p[3] + 1) / 2 * r.width, r.y + (1 - p[1] / p[3]) / 2 * r.height];
-        }})()"""
-        x, y = self.evaluate(js)
-        self.send("Input.dispatchMouseEvent", {"type": "mouseMoved", "x": x, "y": y})
-        return x, y
-
-
-if __name__ == "__main__":  # python tests/chromium.py PAGE.html OUT.png [W H [TRACE INDEX]]
+if __name__ == "__main__":  # python tests/chromium.py PAGE.html OUT.png [WIDTH HEIGHT]
     page, out = Path(sys.argv[1]).resolve(), Path(sys.argv[2])
     w, h = (int(sys.argv[3]), int(sys.argv[4])) if len(sys.argv) > 4 else (1400, 900)
     with Chromium(w, h) as b:
         b.open(page.as_uri())
         b.wait_for("document.body.dataset.ready")
         time.sleep(0.5)  # let WebGL finish its frame
-        if len(sys.argv) > 6:  # e.g. "top" 1: hover rank 2 of the first top-k trace
-            print("hovered at", b.hover_3d("scene", sys.argv[5], int(sys.argv[6])))
-            time.sleep(1.0)  # the hover label is drawn after the pick
         out.write_bytes(b.screenshot())
         print(f"{out}: {out.stat().st_size} bytes; requests {b.requests}")
