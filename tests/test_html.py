@@ -7,6 +7,7 @@ skipped where no Chromium is installed (``.ci/run`` installs one from the system
 from __future__ import annotations
 
 import base64
+import importlib.util
 import io
 import json
 import re
@@ -24,7 +25,9 @@ from droid_rl.explain.html import html_page, planner_choices, recommend_planners
 from droid_rl.methods import build_loss, save_method
 from envs.mars import FEATURE_NAMES, TerrainParams, build_grid, generate_terrain, occlude
 
-plotly = pytest.importorskip("plotly", reason="the html extra (plotly) is not installed")
+# Everything but the missing-extra test needs the html extra (in [test]).
+needs_plotly = pytest.mark.skipif(importlib.util.find_spec("plotly") is None,
+                                  reason="the html extra (plotly) is not installed")
 
 START, GOAL = (8.5, 8.5), (55.5, 50.5)
 EXPERT = np.array([START, (30.0, 20.0), GOAL])
@@ -32,18 +35,24 @@ K = 4
 
 
 @pytest.fixture(scope="module")
-def setup(tmp_path_factory):
+def recs():
     """An untrained 2-planner DROID model (its scores are arbitrary but fixed: enough to draw),
-    an occluded 64x64-cell terrain, and the page for planners 0, 1 and task."""
+    an occluded 64x64-cell terrain, and its recommendations for planners 0, 1 and task."""
     torch.manual_seed(0)
     loss = build_loss("droid", n_demonstrators=2, obs_dim=9, n_actions=4096,
                       feature_dim=len(FEATURE_NAMES))
     terrain = occlude(generate_terrain(3, TerrainParams(shape=(64, 64), cell_size=1.0)), START)
     grid = build_grid(terrain)
     recs = recommend_planners(loss, terrain, START, GOAL, k=K, grid=grid, expert=lambda p: EXPERT)
-    page = write_html(recs, terrain, tmp_path_factory.mktemp("html") / "recommendation.html",
-                      grid=grid)
-    return {"loss": loss, "terrain": terrain, "grid": grid, "recs": recs, "page": page}
+    return {"loss": loss, "terrain": terrain, "grid": grid, "recs": recs}
+
+
+@pytest.fixture(scope="module")
+def setup(recs, tmp_path_factory):
+    """:func:`recs` and the page written from them."""
+    page = write_html(recs["recs"], recs["terrain"],
+                      tmp_path_factory.mktemp("html") / "recommendation.html", grid=recs["grid"])
+    return {**recs, "page": page}
 
 
 def _payload(text: str) -> dict:
@@ -62,6 +71,7 @@ def _array(spec, dtype=None) -> np.ndarray:
     return np.asarray(spec, dtype=dtype)
 
 
+@needs_plotly
 def test_page_is_self_contained_and_holds_every_planner(setup):
     text = setup["page"].read_text(encoding="utf-8")
     size = setup["page"].stat().st_size
@@ -110,9 +120,9 @@ def test_page_is_self_contained_and_holds_every_planner(setup):
     assert data["planners"]["task"]["bars_title"].count("task reward") == 1
 
 
-def test_top_k_shapley_adds_up_and_first_is_the_path(setup):
+def test_top_k_shapley_adds_up_and_first_is_the_path(recs):
     """The hovered Shapley values are efficient, and rank 1's equal the path's first decision."""
-    for rec in setup["recs"]:
+    for rec in recs["recs"]:
         for step, att in enumerate(rec.top_k_attribution):
             np.testing.assert_allclose(att.values.sum(-1), att.score - att.baseline_score,
                                        atol=1e-4)
@@ -122,8 +132,9 @@ def test_top_k_shapley_adds_up_and_first_is_the_path(setup):
         assert set(rows[0]["shapley"]) == set(FEATURE_GROUPS)
 
 
-def test_unknown_planner_in_selector(setup):
-    s = setup
+@needs_plotly
+def test_unknown_planner_in_selector(recs):
+    s = recs
     with pytest.raises(DroidInputError, match=r"planners\[1\]: .*\[0, 1, 'task'\].*got 5"):
         recommend_planners(s["loss"], s["terrain"], START, GOAL, [0, 5], grid=s["grid"])
     with pytest.raises(DroidInputError, match=r"planners\[0\]"):
@@ -134,11 +145,11 @@ def test_unknown_planner_in_selector(setup):
         html_page([s["recs"][0], s["recs"][0]], s["terrain"], grid=s["grid"])
 
 
-def test_missing_extra_is_one_line_naming_it(setup, tmp_path, monkeypatch, capsys):
+def test_missing_extra_is_one_line_naming_it(recs, tmp_path, monkeypatch, capsys):
     monkeypatch.setitem(sys.modules, "plotly", None)  # import plotly now raises ImportError
     out = tmp_path / "report"
     with pytest.raises(ConfigError, match=r"droid-rl\[html\]"):
-        write_report(setup["recs"][0], setup["terrain"], out, html=True)
+        write_report(recs["recs"][0], recs["terrain"], out, html=True)
     assert not out.exists()  # refused before anything was written
     rc = main(["recommend", "--terrain", "no-such.npy", "--cell-size", "1", "--start", "1", "1",
                "--goal", "5", "5", "--html", "--out", str(out)])
@@ -146,11 +157,12 @@ def test_missing_extra_is_one_line_naming_it(setup, tmp_path, monkeypatch, capsy
     assert rc == 2 and err.count("\n") == 1 and "pip install 'droid-rl[html]'" in err
 
 
+@needs_plotly
 def test_cli_html(setup, tmp_path, capsys):
     """``recommend --html`` on an elevation file with a saved model: the page and the JSON."""
     s = setup
     dem = tmp_path / "dem.npy"
-    np.save(dem, np.nan_to_num(s["terrain"].heights, nan=np.nan))
+    np.save(dem, s["terrain"].heights)
     model = save_method(tmp_path / "m.pt", s["loss"], domain="mars")
     out = tmp_path / "out"
     base = ["recommend", "--terrain", str(dem), "--cell-size", "1", "--start", *map(str, START),
@@ -166,6 +178,40 @@ def test_cli_html(setup, tmp_path, capsys):
     assert "--html-planners[1]: " in capsys.readouterr().err  # the unknown one, by its place
     assert main([*base, "--html-planners", "0"]) == 2  # without --html
     assert "only with --html" in capsys.readouterr().err
+
+
+@needs_plotly
+def test_cli_html_generated_sol_has_each_planners_expert(setup, tmp_path):
+    """On a generated sol each planner of the selector is shown beside its own synthetic expert."""
+    model = save_method(tmp_path / "m.pt", setup["loss"], domain="mars")
+    out = tmp_path / "out"
+    sols = ["--n-sols", "4", "--n-planners", "2", "--terrain-cells", "64",
+            "--terrain-cell-size", "1"]
+    assert main(["recommend", "--sol", "1", *sols, "--model", str(model), "--k", "3", "--html",
+                 "--out", str(out), "--quiet"]) == 0
+    data = _payload((out / "recommendation.html").read_text(encoding="utf-8"))
+    assert data["order"] == ["task", "0", "1"]  # --planner (default task) first
+    experts = {}
+    for key in data["order"]:
+        p = data["planners"][key]
+        trace = next(t for t in p["scene"] if t["name"] == "expert path")
+        experts[key] = np.c_[_array(trace["x"]), _array(trace["y"])]
+        assert "synthetic planner" in p["summary"]
+    assert "synthetic planner 0 " in data["planners"]["0"]["summary"]
+    assert "synthetic planner 1 " in data["planners"]["1"]["summary"]
+    # Same start and goal, each planner's own sampled midpoint (they differ for these two).
+    np.testing.assert_allclose(experts["0"][[0, 2]], experts["1"][[0, 2]])
+    assert not np.allclose(experts["0"][1], experts["1"][1])
+
+
+@needs_plotly
+def test_write_report_html_alone(setup, tmp_path):
+    """``write_report(..., html=True)`` without alternatives: a selector of one planner."""
+    rec = setup["recs"][1]
+    files = write_report(rec, setup["terrain"], tmp_path, grid=setup["grid"], html=True)
+    assert files["html"].name == "recommendation.html"
+    assert _payload(files["html"].read_text(encoding="utf-8"))["order"] == ["1"]
+    assert json.loads(files["json"].read_text())["html_planners"] == [1]
 
 
 # ---- in a real browser ------------------------------------------------------------------------
@@ -191,6 +237,7 @@ def _drawn(img: np.ndarray) -> dict[str, float]:
             "magma": float(((b > g + 30) & (r > g + 30)).mean())}
 
 
+@needs_plotly
 @pytest.mark.skipif(find_chromium() is None,
                     reason="no Chromium (apt-get install chromium); .ci/run installs it")
 def test_page_in_headless_chromium(setup):
