@@ -1,43 +1,104 @@
-"""The methods and ablations of the paper as presets of one set of switches (docs/method.md#presets).
+"""The paper's methods and ablations as presets of one complete config (docs/method.md#presets).
 
-Every method is a :class:`MethodConfig`; :func:`build_loss` turns any of them into the reward and
-value networks and the :class:`~droid_rl.objectives.DROIDLoss` that trains them. No method has code
-of its own.
+A method is one :class:`MethodConfig`: every switch of its loss (distillation, Enhancement 1 and its
+reduction, the Bellman target's discount, terminal mask and next-action mode, the weights) and its
+network sizes. :meth:`MethodConfig.create` builds the networks and the
+:class:`~droid_rl.objectives.DROIDLoss` that trains them, with the sizes and the input
+standardisation taken from the demonstrations (:func:`network_inputs`, the one place they are
+computed). No method has code of its own, and nothing is changed on a loss after it is built: a
+variant is a new config::
+
+    cfg = dataclasses.replace(get_method("droid"), kl_action_reduction="sum", gamma=0.9)
+    loss = cfg.create(train_demonstrations)
+    save_method("droid_sum.pt", loss)        # load_method gives back exactly this variant
 """
 
 from __future__ import annotations
 
+import dataclasses
 import os
-from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import torch
+from tensordict import TensorDictBase
 
 from droid_rl.errors import CheckpointError, ConfigError
 from droid_rl.modules import PerActionNet, QHead, RewardHead, reward_module, value_module
 from droid_rl.objectives import DROIDLoss
 from droid_rl.training import load_model, save_model
+from droid_rl.validation import (
+    check_bool,
+    check_choice,
+    check_int,
+    check_number,
+    check_positive_int,
+    check_widths,
+)
 
-__all__ = ["MethodConfig", "METHODS", "PAPER_METHODS", "ABLATIONS", "get_method", "build_loss", "save_method", "load_method"]
+__all__ = [
+    "ABLATIONS",
+    "KL_ACTION_REDUCTIONS",
+    "METHODS",
+    "NEXT_ACTIONS",
+    "PAPER_METHODS",
+    "MethodConfig",
+    "build_loss",
+    "get_method",
+    "input_normalisation",
+    "load_method",
+    "network_inputs",
+    "save_method",
+]
+
+#: How Enhancement 1 combines the per-action KLs (docs/method.md#avril).
+KL_ACTION_REDUCTIONS = ("mean", "sum")
+#: The next value of the Bellman target: ``Q(s', a')`` for the demonstrated ``a'``, the policy's
+#: expectation ``sum_b pi(b|s') Q(s', b)``, or the soft maximum
+#: ``(1/beta) logsumexp(beta Q(s', .))``
+#: (docs/method.md#avril).
+NEXT_ACTIONS = ("demonstrated", "expected", "soft")
+
+# What Enhancement 2 sets, and what the reference AVRIL uses without it (docs/method.md#avril).
+_ENHANCEMENT_2 = {True: (0.99, True, "expected"), False: (1.0, False, "demonstrated")}
+
+# Input standardisation: a constant input (std 0) would divide by zero; one row has no std (NaN).
+_MIN_SCALE = 1e-3
+
+# The loss switches stored in a config, compared with the built loss by save_method.
+_LOSS_SWITCHES = ("kl_all_actions", "kl_action_reduction", "gamma", "terminal_mask", "next_action",
+                  "lmbda", "inverse_temperature", "alpha", "beta")
 
 
 @dataclass(frozen=True)
 class MethodConfig:
-    """The switches that define a method.
+    """Everything that defines a method: the switches of its loss and the sizes of its networks.
+
+    Validated at construction (a :class:`~droid_rl.errors.ConfigError` names the field); frozen, so
+    a variant is ``dataclasses.replace(config, field=value)``, validated again.
 
     Attributes:
-        name: key in :data:`METHODS`.
+        name: a label (the key in :data:`METHODS` for a preset).
         per_demonstrator: one model per demonstrator (``False``: one model on pooled data).
         reward_distillation: shared task reward + per-demonstrator strategy reward, regulariser
             ``alpha``; ``False``: each demonstrator has its own full reward network.
         policy_distillation: shared task Q + per-demonstrator strategy Q, regulariser ``beta``.
-        kl_all_actions: Enhancement 1.
+        kl_all_actions: Enhancement 1, the KL to the prior on every action of the demonstrated
+            state.
         kl_action_reduction: how Enhancement 1 combines the per-action KLs: ``"mean"`` (every
             preset, docs/method.md#avril) or ``"sum"``.
-        enhancement_2: Enhancement 2 (discount, terminal mask, policy-expected next value).
+        enhancement_2: Enhancement 2: sets ``gamma`` 0.99, ``terminal_mask`` and ``next_action``
+            ``"expected"``; ``False``: the reference AVRIL's 1, no mask, ``"demonstrated"``.
+        gamma: discount of the Bellman target, in [0, 1]; ``None``: what ``enhancement_2`` sets.
+        terminal_mask: no bootstrapping from terminal next states; ``None``: ``enhancement_2``.
+        next_action: one of :data:`NEXT_ACTIONS`; ``None``: what ``enhancement_2`` sets.
+        lmbda: weight ``lambda`` of the Bellman-consistency term (Table 1: 1).
         alpha: strategy-reward regularisation weight (Table 1: 0.01).
         beta: strategy-Q regularisation weight (Table 1: 0.001).
+        inverse_temperature: ``beta`` of the Boltzmann policy ``softmax(beta * Q)`` (1).
+        hidden: hidden-layer widths of every network (Table 1: two layers of 64).
     """
 
     name: str
@@ -45,42 +106,183 @@ class MethodConfig:
     reward_distillation: bool = False
     policy_distillation: bool = False
     kl_all_actions: bool = False
-    enhancement_2: bool = False
     kl_action_reduction: str = "mean"
+    enhancement_2: bool = False
+    gamma: float | None = None
+    terminal_mask: bool | None = None
+    next_action: str | None = None
+    lmbda: float = 1.0
     alpha: float = 0.01
     beta: float = 0.001
+    inverse_temperature: float = 1.0
+    hidden: tuple[int, ...] = (64, 64)
 
     def __post_init__(self) -> None:
+        # normalise in place (frozen: object.__setattr__), so that equal configs compare equal
+        def put(field: str, value: Any) -> None:
+            object.__setattr__(self, field, value)
+
+        if not isinstance(self.name, str) or not self.name:
+            raise ConfigError(f"name: expected a non-empty string, got {self.name!r}")
+        for field in ("per_demonstrator", "reward_distillation", "policy_distillation",
+                      "kl_all_actions", "enhancement_2"):
+            put(field, check_bool(field, getattr(self, field)))
         if not self.per_demonstrator and (self.reward_distillation or self.policy_distillation):
-            raise ConfigError(f"{self.name}: distillation needs per_demonstrator=True")
-        if self.kl_action_reduction not in ("sum", "mean"):
-            raise ConfigError(f"kl_action_reduction: expected 'sum' or 'mean', got {self.kl_action_reduction!r}")
+            raise ConfigError(f"{self.name}: reward_distillation / policy_distillation need "
+                              "per_demonstrator=True (distillation splits per-demonstrator models)")
+        check_choice("kl_action_reduction", self.kl_action_reduction, KL_ACTION_REDUCTIONS)
+        if self.gamma is not None:
+            put("gamma", check_number("gamma", self.gamma, minimum=0.0, maximum=1.0))
+        if self.terminal_mask is not None:
+            put("terminal_mask", check_bool("terminal_mask", self.terminal_mask))
+        if self.next_action is not None:
+            check_choice("next_action", self.next_action, NEXT_ACTIONS)
+        put("lmbda", check_number("lmbda", self.lmbda, minimum=0.0))
+        put("alpha", check_number("alpha", self.alpha, minimum=0.0))
+        put("beta", check_number("beta", self.beta, minimum=0.0))
+        put("inverse_temperature",
+            check_number("inverse_temperature", self.inverse_temperature, minimum=0.0,
+                         min_open=True))
+        put("hidden", check_widths("hidden", self.hidden))
 
-    def to_dict(self) -> dict:
-        return asdict(self)
+    # ---- the loss's switches, with what enhancement_2 implies filled in --------------------------
+
+    def bellman_target(self) -> tuple[float, bool, str]:
+        """``(gamma, terminal_mask, next_action)`` of the Bellman target, ``None`` resolved."""
+        gamma, mask, nxt = _ENHANCEMENT_2[self.enhancement_2]
+        return (gamma if self.gamma is None else self.gamma,
+                mask if self.terminal_mask is None else self.terminal_mask,
+                nxt if self.next_action is None else self.next_action)
+
+    def loss_kwargs(self) -> dict[str, Any]:
+        """The keyword arguments of :class:`~droid_rl.objectives.DROIDLoss` this config sets."""
+        gamma, mask, nxt = self.bellman_target()
+        return {"alpha": self.alpha, "beta": self.beta, "kl_all_actions": self.kl_all_actions,
+                "kl_action_reduction": self.kl_action_reduction, "gamma": gamma,
+                "terminal_mask": mask, "next_action": nxt, "lmbda": self.lmbda,
+                "inverse_temperature": self.inverse_temperature}
+
+    # ---- plain data ------------------------------------------------------------------------------
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain data (``hidden`` as a list); :meth:`from_dict` gives back an equal config."""
+        out = dataclasses.asdict(self)
+        out["hidden"] = list(self.hidden)
+        return out
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> MethodConfig:
+        """A config from :meth:`to_dict`'s form; fields it lacks take their defaults (a file written
+        before they existed). An unknown field raises :class:`ConfigError`."""
+        if not isinstance(data, Mapping):
+            raise ConfigError("method: expected a dict of MethodConfig fields, got "
+                              f"{type(data).__name__}")
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ConfigError(f"method: unknown MethodConfig fields {unknown}")
+        return cls(**data)
+
+    # ---- building --------------------------------------------------------------------------------
+
+    def create(
+        self,
+        demonstrations: TensorDictBase | Mapping[str, Any] | None = None,
+        *,
+        n_demonstrators: int | None = None,
+        obs_dim: int | None = None,
+        n_actions: int | None = None,
+        feature_dim: int | None = None,
+        obs_loc: torch.Tensor | None = None,
+        obs_scale: torch.Tensor | None = None,
+        feature_loc: torch.Tensor | None = None,
+        feature_scale: torch.Tensor | None = None,
+    ) -> DROIDLoss:
+        """Build this method's networks and the loss that trains them.
+
+        Either from ``demonstrations`` (a validated TensorDict, see
+        :func:`~droid_rl.data.make_demonstrations`): the sizes and the input standardisation come
+        from the data (:func:`network_inputs`); ``n_actions`` is needed only without
+        ``action_features``, ``n_demonstrators`` only to ask for more than the data holds. Or from
+        the sizes themselves (``n_demonstrators``, ``obs_dim``, ``n_actions``, optionally
+        ``feature_dim`` and the ``*_loc`` / ``*_scale`` standardisation; default: none).
+
+        Returns:
+            A :class:`~droid_rl.objectives.DROIDLoss` whose ``reward_network`` / ``value_network``
+            hold the method's networks, ``loss.method`` this config and ``loss.build_config`` the
+            plain data :func:`save_method` stores.
+        """
+        if demonstrations is not None:
+            given = {k: v for k, v in (("obs_dim", obs_dim), ("feature_dim", feature_dim),
+                                       ("obs_loc", obs_loc), ("obs_scale", obs_scale),
+                                       ("feature_loc", feature_loc),
+                                       ("feature_scale", feature_scale)) if v is not None}
+            if given:
+                raise ConfigError(f"{', '.join(given)}: taken from the demonstrations; pass either "
+                                  "the demonstrations or the sizes and standardisation")
+            net = network_inputs(demonstrations, n_actions=n_actions,
+                                 n_demonstrators=n_demonstrators)
+        else:
+            net = {"n_demonstrators": n_demonstrators, "obs_dim": obs_dim, "n_actions": n_actions,
+                   "feature_dim": feature_dim, "obs_loc": obs_loc, "obs_scale": obs_scale,
+                   "feature_loc": feature_loc, "feature_scale": feature_scale}
+        return _build(self, **net)
 
 
-def _m(name, per, rd, pd, e1, e2) -> MethodConfig:
-    return MethodConfig(name, per, rd, pd, e1, e2)
+def _build(
+    cfg: MethodConfig,
+    *,
+    n_demonstrators: int,
+    obs_dim: int,
+    n_actions: int,
+    feature_dim: int | None = None,
+    obs_loc: torch.Tensor | None = None,
+    obs_scale: torch.Tensor | None = None,
+    feature_loc: torch.Tensor | None = None,
+    feature_scale: torch.Tensor | None = None,
+) -> DROIDLoss:
+    sizes = {"n_demonstrators": check_positive_int("n_demonstrators", n_demonstrators),
+             "obs_dim": check_positive_int("obs_dim", obs_dim),
+             "n_actions": check_positive_int("n_actions", n_actions),
+             "feature_dim": (None if feature_dim is None
+                             else check_positive_int("feature_dim", feature_dim))}
+    members = sizes["n_demonstrators"] if cfg.per_demonstrator else 1
+    net_kwargs = {"feature_dim": sizes["feature_dim"], "hidden": cfg.hidden, "obs_loc": obs_loc,
+                  "obs_scale": obs_scale, "feature_loc": feature_loc,
+                  "feature_scale": feature_scale}
+
+    def net(n_members: int, k: int) -> PerActionNet:
+        return PerActionNet(n_members, sizes["obs_dim"], sizes["n_actions"], k, **net_kwargs)
+
+    # the order of construction fixes the initial weights under a seed: keep it
+    reward_head = RewardHead(net(members, 2), net(1, 2) if cfg.reward_distillation else None)
+    q_head = QHead(net(members, 1), net(1, 1) if cfg.policy_distillation else None)
+    loss = DROIDLoss(reward_module(reward_head), value_module(q_head), **cfg.loss_kwargs())
+    loss.method = cfg
+    # what it takes to rebuild the same networks (the normalisers come back with the state dict)
+    loss.build_config = {"method": cfg.to_dict(), "build": sizes}
+    return loss
 
 
-#: docs/method.md#droid: name -> switches. Ablation numbering follows supplement §3.2.7.
-METHODS: dict[str, MethodConfig] = {
-    m.name: m
-    for m in [
-        #  name          per    reward  policy  enh1   enh2
-        _m("avril_batch", False, False, False, False, False),
-        _m("avril_single", True, False, False, False, False),
-        _m("msrd", True, True, False, False, False),
-        _m("droid", True, True, True, True, True),
-        _m("ablation_1", True, True, True, False, False),
-        _m("ablation_2", True, True, True, False, True),
-        _m("ablation_3", True, True, True, True, False),
-        _m("ablation_4", True, False, False, True, True),
-        _m("ablation_5", True, True, False, True, True),
-        _m("ablation_6", True, False, True, True, True),
-    ]
-}
+def _preset(name: str, *, enhancement_1: bool = False, **switches: Any) -> MethodConfig:
+    return MethodConfig(name=name, kl_all_actions=enhancement_1, **switches)
+
+
+#: docs/method.md#presets: name -> config. Ablation numbering follows supplement §3.2.7. Every
+#: other field keeps its default (Table 1; Enhancement 1's KL averaged over the actions).
+METHODS: dict[str, MethodConfig] = {m.name: m for m in [
+    _preset("avril_batch", per_demonstrator=False),
+    _preset("avril_single"),
+    _preset("msrd", reward_distillation=True),
+    _preset("droid", reward_distillation=True, policy_distillation=True, enhancement_1=True,
+            enhancement_2=True),
+    _preset("ablation_1", reward_distillation=True, policy_distillation=True),
+    _preset("ablation_2", reward_distillation=True, policy_distillation=True, enhancement_2=True),
+    _preset("ablation_3", reward_distillation=True, policy_distillation=True, enhancement_1=True),
+    _preset("ablation_4", enhancement_1=True, enhancement_2=True),
+    _preset("ablation_5", reward_distillation=True, enhancement_1=True, enhancement_2=True),
+    _preset("ablation_6", policy_distillation=True, enhancement_1=True, enhancement_2=True),
+]}
 PAPER_METHODS = ("avril_batch", "avril_single", "msrd", "droid")
 ABLATIONS = tuple(f"ablation_{i}" for i in range(1, 7))
 
@@ -94,6 +296,92 @@ def get_method(method: str | MethodConfig) -> MethodConfig:
     return METHODS[method]
 
 
+# ---- what the networks take from the data ------------------------------------------------------
+
+
+def _float_tensor(name: str, value: Any) -> torch.Tensor:
+    if isinstance(value, torch.Tensor):
+        return value
+    try:
+        return torch.as_tensor(value, dtype=torch.float32)
+    except (TypeError, ValueError, RuntimeError) as err:
+        raise ConfigError(f"{name}: expected a numeric array ({err})") from err
+
+
+def input_normalisation(
+    demonstrations: TensorDictBase | Mapping[str, Any],
+) -> dict[str, torch.Tensor]:
+    """The input standardisation of the networks, from the (training) demonstrations.
+
+    ``obs_loc`` / ``obs_scale`` ``[obs_dim]``: mean and standard deviation of ``observation``
+    ``[T, obs_dim]`` over the transitions; with ``action_features`` ``[T, A, F]``, ``feature_loc`` /
+    ``feature_scale`` ``[F]`` over every (transition, action) row. A scale is the sample standard
+    deviation (``torch.std``, Bessel-corrected) raised to at least 1e-3, and 1 where it is undefined
+    (a single row), so that a constant input divides by 1e-3, not by zero.
+
+    Args:
+        demonstrations: a TensorDict of demonstrations, or a mapping with ``"observation"`` (and
+            ``"action_features"``) arrays; non-tensors are read as float32.
+    """
+    # TensorDict refuses `key in td` (ambiguous for nested keys): test the top-level key set
+    keys = set(demonstrations.keys()) if hasattr(demonstrations, "keys") else set()
+    if "observation" not in keys:
+        raise ConfigError("demonstrations: expected a TensorDict or dict with an 'observation' "
+                          "array")
+    obs = _float_tensor("observation", demonstrations["observation"])
+    if obs.ndim != 2 or obs.shape[0] == 0:
+        raise ConfigError("observation: expected shape [T, obs_dim] with T >= 1, got "
+                          f"{list(obs.shape)}")
+    out = {"obs_loc": obs.mean(0), "obs_scale": obs.std(0).nan_to_num(1.0).clamp_min(_MIN_SCALE)}
+    if "action_features" in keys:
+        feats = _float_tensor("action_features", demonstrations["action_features"])
+        if feats.ndim != 3:
+            raise ConfigError("action_features: expected shape [T, n_actions, F], got "
+                              f"{list(feats.shape)}")
+        flat = feats.reshape(-1, feats.shape[-1])
+        out["feature_loc"] = flat.mean(0)
+        out["feature_scale"] = flat.std(0).nan_to_num(1.0).clamp_min(_MIN_SCALE)
+    return out
+
+
+def network_inputs(
+    demonstrations: TensorDictBase | Mapping[str, Any],
+    *,
+    n_actions: int | None = None,
+    n_demonstrators: int | None = None,
+) -> dict[str, Any]:
+    """The sizes and standardisation every method's networks take from the data.
+
+    Returns the keyword arguments of :func:`build_loss` besides the method: ``n_demonstrators``
+    (``max(demonstrator) + 1``, or the larger ``n_demonstrators`` given), ``obs_dim``,
+    ``n_actions`` (the width ``A`` of ``action_features`` ``[T, A, F]``; required without them),
+    ``feature_dim`` (``F`` or ``None``) and the :func:`input_normalisation`.
+    """
+    norm = input_normalisation(demonstrations)
+    obs_dim = int(norm["obs_loc"].shape[0])
+    if "demonstrator" not in set(demonstrations.keys()):
+        raise ConfigError("demonstrator: the demonstrations have no 'demonstrator' ids")
+    demonstrator = torch.as_tensor(demonstrations["demonstrator"])
+    seen = int(demonstrator.max()) + 1 if demonstrator.numel() else 1
+    n_demonstrators = seen if n_demonstrators is None else check_int(
+        "n_demonstrators", n_demonstrators, minimum=seen)
+    feature_dim = None
+    if "feature_loc" in norm:
+        feature_dim = int(norm["feature_loc"].shape[0])
+        width = int(torch.as_tensor(demonstrations["action_features"]).shape[1])
+        if n_actions is not None and n_actions != width:
+            raise ConfigError(f"n_actions: {n_actions!r}, but action_features score {width} "
+                              "actions")
+        n_actions = width
+    elif n_actions is None:
+        raise ConfigError("n_actions: required for demonstrations without action_features (the "
+                          "transitions do not say how many actions there are)")
+    return {"n_demonstrators": int(n_demonstrators), "obs_dim": obs_dim,
+            "n_actions": check_positive_int("n_actions", n_actions), "feature_dim": feature_dim,
+            "obs_loc": norm["obs_loc"], "obs_scale": norm["obs_scale"],
+            "feature_loc": norm.get("feature_loc"), "feature_scale": norm.get("feature_scale")}
+
+
 def build_loss(
     method: str | MethodConfig,
     *,
@@ -101,14 +389,18 @@ def build_loss(
     obs_dim: int,
     n_actions: int,
     feature_dim: int | None = None,
-    hidden: Sequence[int] = (64, 64),
+    hidden: Sequence[int] | None = None,
     obs_loc: torch.Tensor | None = None,
     obs_scale: torch.Tensor | None = None,
     feature_loc: torch.Tensor | None = None,
     feature_scale: torch.Tensor | None = None,
     gamma: float | None = None,
 ) -> DROIDLoss:
-    """Build the networks of ``method`` and the loss that trains them.
+    """Build the networks of ``method`` and the loss that trains them, from explicit sizes.
+
+    The same as ``get_method(method).create(...)``; ``hidden`` and ``gamma``, when given, make the
+    variant ``dataclasses.replace(config, hidden=..., gamma=...)`` first (so ``loss.method`` and a
+    saved file say what was built).
 
     Args:
         method: a key of :data:`METHODS` or a :class:`MethodConfig`.
@@ -117,65 +409,72 @@ def build_loss(
         n_actions: action count (CartPole 2, Mars 4096).
         feature_dim: per-action feature width for ``[state, features(s, a)]`` networks (Mars);
             ``None`` for vector-input networks.
-        hidden: hidden widths (Table 1: two layers of 64).
-        obs_loc, obs_scale, feature_loc, feature_scale: input standardisation (from the data).
+        hidden: hidden widths (default: the config's; Table 1: two layers of 64).
+        obs_loc, obs_scale, feature_loc, feature_scale: input standardisation
+            (:func:`input_normalisation` of the training data).
         gamma: overrides the discount that ``enhancement_2`` implies (0.99 with it, 1 without).
-
-    Returns:
-        A :class:`~droid_rl.objectives.DROIDLoss` whose ``reward_network`` / ``value_network``
-        hold the method's networks, with ``loss.method`` set to the config.
     """
     cfg = get_method(method)
-    sizes = {"n_demonstrators": n_demonstrators, "obs_dim": obs_dim, "n_actions": n_actions}
-    if feature_dim is not None:
-        sizes["feature_dim"] = feature_dim
-    for key, value in sizes.items():
-        if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-            raise ConfigError(f"{key}: expected a positive integer, got {value!r}")
-    if not all(isinstance(h, int) and not isinstance(h, bool) and h >= 1 for h in hidden):
-        raise ConfigError(f"hidden: expected positive integer widths, got {tuple(hidden)!r}")
-    members = n_demonstrators if cfg.per_demonstrator else 1
-    net_kwargs = dict(
-        feature_dim=feature_dim, hidden=tuple(hidden), obs_loc=obs_loc, obs_scale=obs_scale,
-        feature_loc=feature_loc, feature_scale=feature_scale,
-    )
+    changes: dict[str, Any] = {}
+    if hidden is not None and (not isinstance(hidden, Sequence) or tuple(hidden) != cfg.hidden):
+        changes["hidden"] = hidden
+    if gamma is not None and gamma != cfg.bellman_target()[0]:
+        changes["gamma"] = gamma
+    if changes:
+        cfg = dataclasses.replace(cfg, **changes)
+    return _build(cfg, n_demonstrators=n_demonstrators, obs_dim=obs_dim, n_actions=n_actions,
+                  feature_dim=feature_dim, obs_loc=obs_loc, obs_scale=obs_scale,
+                  feature_loc=feature_loc, feature_scale=feature_scale)
 
-    def net(n_members: int, k: int) -> PerActionNet:
-        return PerActionNet(n_members, obs_dim, n_actions, k, **net_kwargs)
 
-    reward_head = RewardHead(net(members, 2), net(1, 2) if cfg.reward_distillation else None)
-    q_head = QHead(net(members, 1), net(1, 1) if cfg.policy_distillation else None)
-    loss = DROIDLoss(
-        reward_module(reward_head),
-        value_module(q_head),
-        alpha=cfg.alpha,
-        beta=cfg.beta,
-        kl_all_actions=cfg.kl_all_actions,
-        kl_action_reduction=cfg.kl_action_reduction,
-        enhancement_2=cfg.enhancement_2,
-        gamma=gamma,
-    )
-    loss.method = cfg
-    # what it takes to rebuild the same networks (the normalisers come back with the state dict)
-    loss.build_config = {
-        "method": cfg.to_dict(),
-        "build": {"n_demonstrators": n_demonstrators, "obs_dim": obs_dim, "n_actions": n_actions,
-                  "feature_dim": feature_dim, "hidden": list(hidden), "gamma": gamma},
-    }
-    return loss
+def _check_unchanged(loss: DROIDLoss) -> MethodConfig:
+    """The loss's config, after checking that its switches are still the ones it was built with."""
+    cfg = getattr(loss, "method", None)
+    built = getattr(loss, "build_config", None)
+    if not isinstance(cfg, MethodConfig) or not isinstance(built, dict):
+        raise ConfigError("loss: expected a loss built by MethodConfig.create or build_loss")
+    for key, want in cfg.loss_kwargs().items():
+        have = getattr(loss, key)
+        if have != want:
+            raise ConfigError(
+                f"loss.{key}: {have!r}, but the loss was built with {want!r}; the file would not "
+                "say what was trained. Build the variant instead: "
+                f"dataclasses.replace(config, {key}={have!r}).create(...)")
+    return cfg
 
 
 def save_method(path: str | os.PathLike, loss: DROIDLoss, **extra) -> Path:
-    """Save a loss built by :func:`build_loss` (weights + config; loads with ``weights_only=True``)."""
+    """Save a loss built by :meth:`MethodConfig.create` / :func:`build_loss`: its weights, its whole
+    config and its sizes (loads with ``weights_only=True``). ``extra``: plain data kept alongside.
+
+    Raises:
+        ConfigError: a loss whose switches were changed after it was built.
+    """
+    _check_unchanged(loss)
     return save_model(path, loss, {**loss.build_config, "extra": extra})
 
 
+def _method_from_file(config: dict) -> tuple[MethodConfig, dict]:
+    """The config and sizes a file holds. A file from before the config held every switch kept
+    ``hidden`` and a ``gamma`` override with the sizes: they move into the config."""
+    method, build = dict(config["method"]), dict(config["build"])
+    for key in ("hidden", "gamma"):
+        value = build.pop(key, None)
+        if key not in method and value is not None:
+            method[key] = value
+    return MethodConfig.from_dict(method), build
+
+
 def load_method(path: str | os.PathLike) -> DROIDLoss:
-    """Rebuild and load a loss saved by :func:`save_method`, without executing pickled code."""
+    """Rebuild and load a loss saved by :func:`save_method`, without executing pickled code.
+
+    The loss is built from the saved config, so a variant comes back as that variant.
+    """
     config, state_dict = load_model(path)
     try:
-        loss = build_loss(MethodConfig(**config["method"]), **config["build"])
+        cfg, build = _method_from_file(config)
+        loss = _build(cfg, **build)
         loss.load_state_dict(state_dict)
-    except (KeyError, TypeError, RuntimeError) as err:
+    except (KeyError, TypeError, RuntimeError, ConfigError) as err:
         raise CheckpointError(f"path: {path} does not hold a droid-rl method ({err})") from err
     return loss

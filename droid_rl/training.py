@@ -5,11 +5,11 @@ Nothing here queries an environment: every batch comes from a replay buffer of d
 
 from __future__ import annotations
 
+import dataclasses
 import io
-import math
 import os
 from collections.abc import Callable
-from numbers import Real
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -26,16 +26,19 @@ from droid_rl.checkpoint import (
     check_rng_state,
     restore_rng_state,
 )
+from droid_rl.data.buffer import make_replay_buffer
 from droid_rl.errors import CheckpointError, ConfigError
+from droid_rl.validation import check_choice, check_int, check_number, check_positive_int
 
 __all__ = [
+    "OfflineCollector",
+    "TrainingConfig",
+    "load_model",
+    "make_logger",
+    "make_offline_trainer",
+    "save_model",
     "total_loss",
     "train_offline",
-    "OfflineCollector",
-    "make_offline_trainer",
-    "make_logger",
-    "save_model",
-    "load_model",
 ]
 
 
@@ -72,15 +75,75 @@ def make_logger(kind: str | None = "csv", *, log_dir: str | os.PathLike = "runs"
     raise ConfigError(f"logger: expected 'csv', 'wandb' or 'none', got {kind!r}")
 
 
+#: How a replay buffer draws its batches (:func:`droid_rl.data.make_replay_buffer`).
+SAMPLINGS = ("uniform", "balanced")
+
+
+@dataclass(frozen=True)
+class TrainingConfig:
+    """How a method is trained: the optimiser's settings and how batches are drawn.
+
+    Validated at construction (a :class:`~droid_rl.errors.ConfigError` names the field); frozen,
+    so a variant is ``dataclasses.replace(config, lr=1e-3)``.
+
+    Attributes:
+        iterations: optimisation steps (Table 1: 1000).
+        lr: Adam learning rate (Table 1: 1e-4).
+        batch_size: transitions per step.
+        sampling: ``"uniform"`` over transitions, or ``"balanced"`` (each demonstrator equally
+            likely), see :func:`droid_rl.data.make_replay_buffer`.
+        seed: seeds the replay buffer's own generator (``None``: the global torch RNG).
+    """
+
+    iterations: int = 1000
+    lr: float = 1e-4
+    batch_size: int = 256
+    sampling: str = "uniform"
+    seed: int | None = 0
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "iterations", check_int("iterations", self.iterations, minimum=0))
+        object.__setattr__(self, "lr", check_number("lr", self.lr, minimum=0.0, min_open=True))
+        object.__setattr__(self, "batch_size", check_positive_int("batch_size", self.batch_size))
+        check_choice("sampling", self.sampling, SAMPLINGS)
+        if self.seed is not None:
+            object.__setattr__(self, "seed", check_int("seed", self.seed, minimum=0))
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain data; ``TrainingConfig(**d)`` gives back an equal config."""
+        return dataclasses.asdict(self)
+
+    def replay_buffer(self, demonstrations: TensorDictBase):
+        """A replay buffer over ``demonstrations`` drawing ``batch_size`` transitions by
+        ``sampling``, seeded with ``seed`` (:func:`droid_rl.data.make_replay_buffer`)."""
+        return make_replay_buffer(demonstrations, batch_size=self.batch_size,
+                                  sampling=self.sampling, seed=self.seed)
+
+
 def _check_positive_int(name: str, value: Any) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        raise ConfigError(f"{name}: expected a positive integer, got {value!r}")
-    return value
+    return check_positive_int(name, value)
 
 
-def _run_config(loss_module: nn.Module, optimizer: torch.optim.Optimizer, config: dict | None) -> dict[str, Any]:
+def _training_settings(
+    training: TrainingConfig | None, iterations: int | None, lr: float | None
+) -> tuple[TrainingConfig | None, int, float]:
+    """``(training, iterations, lr)``: the explicit keywords, or the config's; both must agree."""
+    if training is None:
+        return None, 1000 if iterations is None else iterations, 1e-4 if lr is None else lr
+    if not isinstance(training, TrainingConfig):
+        raise ConfigError(f"training: expected a TrainingConfig, got {type(training).__name__}")
+    for name, given in (("iterations", iterations), ("lr", lr)):
+        if given is not None and given != getattr(training, name):
+            raise ConfigError(f"{name}: {given!r} given beside training.{name}="
+                              f"{getattr(training, name)!r}; give it in one place")
+    return training, training.iterations, training.lr
+
+
+def _run_config(loss_module: nn.Module, optimizer: torch.optim.Optimizer, config: dict | None,
+                training: TrainingConfig | None = None) -> dict[str, Any]:
     """What must not change between a run and its resumption (compared on resume)."""
-    groups = [{k: v for k, v in g.items() if k != "params"} for g in optimizer.state_dict()["param_groups"]]
+    groups = [{k: v for k, v in g.items() if k != "params"}
+              for g in optimizer.state_dict()["param_groups"]]
     run = {
         "loss": type(loss_module).__name__,
         "optimizer": type(optimizer).__name__,
@@ -88,6 +151,8 @@ def _run_config(loss_module: nn.Module, optimizer: torch.optim.Optimizer, config
         "build": getattr(loss_module, "build_config", None),
         "user": config,
     }
+    if training is not None:  # only then: checkpoints of runs without it still resume
+        run["training"] = training.to_dict()
     check_plain(run, "config")
     # tuples come back from torch.load as tuples and from JSON-ish configs as lists: compare as lists
     return _listify(run)
@@ -202,8 +267,9 @@ def train_offline(
     loss_module: nn.Module,
     replay_buffer: Any,
     *,
-    iterations: int = 1000,
-    lr: float = 1e-4,
+    training: TrainingConfig | None = None,
+    iterations: int | None = None,
+    lr: float | None = None,
     optimizer: torch.optim.Optimizer | None = None,
     logger: Any | None = None,
     log_interval: int = 50,
@@ -220,9 +286,16 @@ def train_offline(
 
     Args:
         loss_module: a TorchRL loss returning ``loss_*`` entries (summed) and diagnostics.
-        replay_buffer: anything with ``sample()`` returning a TensorDict batch.
-        iterations: optimisation steps (Table 1: 1000).
-        lr: Adam learning rate (Table 1: 1e-4); ignored when ``optimizer`` is given.
+        replay_buffer: anything with ``sample()`` returning a TensorDict batch, or validated
+            demonstrations (a TensorDict, see :func:`~droid_rl.data.make_demonstrations`), drawn
+            from by ``training.replay_buffer``.
+        training: a :class:`TrainingConfig`: iterations, lr and, for demonstrations given as
+            ``replay_buffer``, the batch size, sampling and seed (a ready buffer has its own; its
+            batch size must then be the config's). Default: ``TrainingConfig()``, i.e. Table 1.
+        iterations: optimisation steps (Table 1: 1000); the same as ``training.iterations``, to
+            be given in one place only.
+        lr: Adam learning rate (Table 1: 1e-4), like ``iterations``; ignored when ``optimizer``
+            is given.
         optimizer: an optimiser over ``loss_module``'s parameters (default Adam).
         logger: a TorchRL logger (see :func:`make_logger`), or ``None``.
         log_interval: log every this many steps.
@@ -253,10 +326,18 @@ def train_offline(
         CheckpointError: checkpoints that exist but none verifies, a checkpoint of a different
             run configuration, or existing checkpoints with ``resume=False``.
     """
-    if isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < 0:
-        raise ConfigError(f"iterations: expected an integer >= 0, got {iterations!r}")
+    training, iterations, lr = _training_settings(training, iterations, lr)
+    iterations = check_int("iterations", iterations, minimum=0)
     if not isinstance(loss_module, nn.Module):
-        raise ConfigError(f"loss_module: expected a torch.nn.Module (a TorchRL loss), got {type(loss_module).__name__}")
+        raise ConfigError("loss_module: expected a torch.nn.Module (a TorchRL loss), got "
+                          f"{type(loss_module).__name__}")
+    if isinstance(replay_buffer, TensorDictBase):
+        replay_buffer = (training or TrainingConfig(iterations=iterations, lr=lr)).replay_buffer(
+            replay_buffer)
+    elif training is not None and getattr(replay_buffer, "batch_size", None) not in (
+            None, training.batch_size):
+        raise ConfigError(f"training.batch_size: {training.batch_size}, but the replay buffer draws "
+                          f"{replay_buffer.batch_size}; pass the demonstrations instead of a buffer")
     if not callable(getattr(replay_buffer, "sample", None)):
         raise ConfigError(f"replay_buffer: expected an object with sample() (see make_replay_buffer), "
                           f"got {type(replay_buffer).__name__}")
@@ -264,8 +345,7 @@ def train_offline(
     if callback is not None and not callable(callback):
         raise ConfigError(f"callback: expected a callable (step, losses), got {type(callback).__name__}")
     if optimizer is None:
-        if isinstance(lr, bool) or not isinstance(lr, Real) or not math.isfinite(lr) or lr <= 0:
-            raise ConfigError(f"lr: expected a finite number > 0, got {lr!r}")
+        lr = check_number("lr", lr, minimum=0.0, min_open=True)
         params = list(loss_module.parameters())
         if not params:
             raise ConfigError("loss_module: has no trainable parameters")
@@ -286,7 +366,7 @@ def train_offline(
             checkpointer = checkpoint_dir
         else:
             checkpointer = Checkpointer(checkpoint_dir, interval=_check_positive_int("checkpoint_interval", checkpoint_interval))
-        run_config = _run_config(loss_module, optimizer, config)
+        run_config = _run_config(loss_module, optimizer, config, training)
         if resume:
             state = checkpointer.load_latest()
             if state is not None:

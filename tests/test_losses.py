@@ -3,6 +3,7 @@ DROID/AVRIL correspondence, gradient routing of every method preset, and set_key
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 
@@ -543,7 +544,7 @@ def test_method_builds_the_networks_its_switches_say(name):
     out = loss(_method_batch([0, 1, 0, 1, 1, 0]))
     assert loss_keys(out) == sorted(["loss_policy", "loss_kl", "loss_bellman"]
                                     + ["loss_reward_distillation"] * rd + ["loss_policy_distillation"] * pd)
-    assert loss.method is METHODS[name]
+    assert loss.method == dataclasses.replace(METHODS[name], hidden=(6,))
 
 
 @pytest.mark.parametrize("name", sorted(PRESET_TABLE))
@@ -771,11 +772,12 @@ def test_terminal_rows_skip_the_next_state_network_exactly(method, features, ter
 
 def test_kl_action_reduction_mean_divides_the_enhancement_1_term_by_the_action_count():
     torch.manual_seed(0)
-    losses = {r: build_loss("droid", n_demonstrators=N_DEMO, obs_dim=OBS, n_actions=ACT, hidden=(8,))
-              for r in ("sum", "mean")}
+    configs = {"mean": METHODS["droid"],  # the preset's own reduction
+               "sum": dataclasses.replace(METHODS["droid"], kl_action_reduction="sum", hidden=(8,))}
+    losses = {r: build_loss(cfg, n_demonstrators=N_DEMO, obs_dim=OBS, n_actions=ACT, hidden=(8,))
+              for r, cfg in configs.items()}
     losses["mean"].load_state_dict(losses["sum"].state_dict())
-    assert losses["mean"].kl_action_reduction == "mean"  # the preset's own reduction
-    losses["sum"].kl_action_reduction = "sum"
+    assert {r: loss.kl_action_reduction for r, loss in losses.items()} == {"mean": "mean", "sum": "sum"}
     batch = _method_batch([0, 1, 2, 0, 1, 2])
     out = {r: loss(batch) for r, loss in losses.items()}
     assert out["sum"]["loss_kl"] > 0

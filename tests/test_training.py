@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import pickle
 from pathlib import Path
@@ -199,7 +200,8 @@ def test_save_load_method_round_trip(tmp_path, name):
             p.add_(torch.randn_like(p))
     path = save_method(tmp_path / "model.pt", loss, note="x")
     loaded = load_method(path)
-    assert loaded.method == get_method(name)
+    want = dataclasses.replace(get_method(name), hidden=(5,), **({"gamma": 0.9} if name == "droid" else {}))
+    assert loaded.method == loss.method == want
     assert loaded.gamma == loss.gamma and loaded.kl_all_actions == loss.kl_all_actions
     assert _same_state(_state(loss), _state(loaded))
     batch = _eval_batch()

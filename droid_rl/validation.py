@@ -1,0 +1,139 @@
+"""The checks every public entry point runs on numbers, choices and size tuples.
+
+Each check returns the value in its plain Python form (``int``, ``float``, ``bool``, ``tuple``) or
+raises :class:`~droid_rl.errors.ConfigError` (or the ``error`` type passed in) whose message starts
+with the field's name and says the expected form, e.g. ``"iterations: expected an integer >= 0,
+got -1"``. ``bool`` is refused wherever a number is expected: ``True`` is an ``int`` to Python, but
+``iterations=True`` is a mistake, not a request for one step.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Collection
+from numbers import Integral, Real
+from typing import Any
+
+from droid_rl.errors import ConfigError, DroidInputError
+
+__all__ = [
+    "check_bool",
+    "check_choice",
+    "check_int",
+    "check_number",
+    "check_positive_int",
+    "check_widths",
+    "is_int",
+    "is_number",
+]
+
+
+def is_int(value: Any) -> bool:
+    """An integer (Python or numpy), not a ``bool``."""
+    return isinstance(value, Integral) and not isinstance(value, bool)
+
+
+def is_number(value: Any) -> bool:
+    """A finite real number (Python or numpy), not a ``bool``."""
+    return isinstance(value, Real) and not isinstance(value, bool) and math.isfinite(float(value))
+
+
+def check_int(
+    name: str,
+    value: Any,
+    *,
+    minimum: int | None = None,
+    maximum: int | None = None,
+    error: type[DroidInputError] = ConfigError,
+) -> int:
+    """``value`` as an ``int`` in ``[minimum, maximum]`` (either bound optional)."""
+    ok = is_int(value) and (minimum is None or value >= minimum) and (
+        maximum is None or value <= maximum)
+    if not ok:
+        if minimum is not None and maximum is not None:
+            expected = f"an integer in [{minimum}, {maximum}]"
+        elif minimum == 1:
+            expected = "a positive integer"
+        elif minimum is not None:
+            expected = f"an integer >= {minimum}"
+        elif maximum is not None:
+            expected = f"an integer <= {maximum}"
+        else:
+            expected = "an integer"
+        raise error(f"{name}: expected {expected}, got {value!r}")
+    return int(value)
+
+
+def check_positive_int(name: str, value: Any, *, error: type[DroidInputError] = ConfigError) -> int:
+    """``value`` as an ``int`` >= 1."""
+    return check_int(name, value, minimum=1, error=error)
+
+
+def check_number(
+    name: str,
+    value: Any,
+    *,
+    minimum: float | None = None,
+    maximum: float | None = None,
+    min_open: bool = False,
+    max_open: bool = False,
+    error: type[DroidInputError] = ConfigError,
+) -> float:
+    """``value`` as a finite ``float`` within the bounds (closed, unless ``min_open`` /
+    ``max_open``).
+
+    The message names the interval: ``"lr: expected a finite number > 0, got -1.0"``,
+    ``"gamma: expected a finite number in [0, 1], got 1.5"``.
+    """
+    ok = is_number(value)
+    if ok:
+        v = float(value)
+        if minimum is not None:
+            ok = v > minimum if min_open else v >= minimum
+        if ok and maximum is not None:
+            ok = v < maximum if max_open else v <= maximum
+    if not ok:
+        if minimum is not None and maximum is not None:
+            left, right = "(" if min_open else "[", ")" if max_open else "]"
+            interval = f" in {left}{minimum:g}, {maximum:g}{right}"
+        elif minimum is not None:
+            interval = f" {'>' if min_open else '>='} {minimum:g}"
+        elif maximum is not None:
+            interval = f" {'<' if max_open else '<='} {maximum:g}"
+        else:
+            interval = ""
+        raise error(f"{name}: expected a finite number{interval}, got {value!r}")
+    return float(value)
+
+
+def check_bool(name: str, value: Any, *, error: type[DroidInputError] = ConfigError) -> bool:
+    """``value`` as a ``bool`` (``True`` / ``False`` only, or numpy's ``bool_``)."""
+    if not (isinstance(value, bool) or type(value).__name__ == "bool_"):
+        raise error(f"{name}: expected True or False, got {value!r}")
+    return bool(value)
+
+
+def check_choice(
+    name: str, value: Any, choices: Collection[Any], *, error: type[DroidInputError] = ConfigError
+) -> Any:
+    """``value`` if it is one of ``choices`` (compared with ``==``; unhashable ones are refused)."""
+    try:
+        ok = value in choices
+    except TypeError:  # an unhashable value against a set
+        ok = False
+    if not ok:
+        listed = " or ".join(repr(c) for c in choices)
+        raise error(f"{name}: expected {listed}, got {value!r}")
+    return value
+
+
+def check_widths(
+    name: str, value: Any, *, error: type[DroidInputError] = ConfigError
+) -> tuple[int, ...]:
+    """A sequence of positive integers (hidden-layer widths) as a tuple; may be empty."""
+    if isinstance(value, (str, bytes)) or not hasattr(value, "__iter__"):
+        raise error(f"{name}: expected a sequence of positive integer widths, got {value!r}")
+    widths = tuple(value)
+    if not all(is_int(h) and h >= 1 for h in widths):
+        raise error(f"{name}: expected positive integer widths, got {widths!r}")
+    return tuple(int(h) for h in widths)
