@@ -28,7 +28,7 @@ import numpy as np
 from droid_rl.errors import ConfigError, DroidInputError
 from envs.errors import EnvInputError
 
-__all__ = ["main", "build_parser"]
+__all__ = ["build_parser", "main"]
 
 #: Where ``train`` / ``benchmark`` look for recipe files (override with ``DROID_RL_RECIPES``).
 RECIPES_DIR = Path(__file__).resolve().parents[1] / "recipes"
@@ -121,8 +121,8 @@ def _load_model(args, out: Path, log):
 
 
 def _cmd_recommend(args) -> int:
-    from envs.mars import build_grid, default_planners, demonstrate, load_terrain
     from droid_rl.explain import recommend_path, write_report
+    from envs.mars import build_grid, default_planners, demonstrate, load_terrain
 
     log = (lambda *a: None) if args.quiet else (lambda *a: print(*a, flush=True))
     if (args.sol is None) == (args.terrain is None):
@@ -227,8 +227,8 @@ def _cmd_check(args) -> int:
     res["model"] = model_info
     res["eval_sols"] = [int(i) for i in ids]
     log(f"{'planner':>18}  {'true top':>12}  {'learned top':>12}  rank of true top")
-    for p, row in res["planners"].items():
-        log(f"{row['name']:>18}  {str(row['true_top']):>12}  {str(row['learned_top']):>12}  "
+    for row in res["planners"].values():
+        log(f"{row['name']:>18}  {row['true_top']!s:>12}  {row['learned_top']!s:>12}  "
             f"{row['true_top_rank']}")
     log(f"truly most-weighted group ranked first for {res['hits']} of {res['n_scored']} planners "
         f"({res['part']} reward)")

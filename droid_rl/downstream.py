@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
-from numbers import Real
 from typing import Any
 
 import numpy as np
@@ -19,9 +18,11 @@ from torchrl.objectives import SoftUpdate
 
 from droid_rl.data.buffer import make_replay_buffer
 from droid_rl.errors import ConfigError, DemonstrationError
+from droid_rl.methods import input_normalisation
 from droid_rl.modules.distributional import make_cql_actor
 from droid_rl.objectives.cql import DistributionalCQLLoss
 from droid_rl.training import train_offline
+from droid_rl.validation import check_number
 
 __all__ = ["CQLPolicy", "return_support", "train_cql"]
 
@@ -134,23 +135,22 @@ def train_cql(
             run ends bitwise equal to an uninterrupted one on CPU.
     """
     # TorchRL's SoftUpdate would reject it with its own message about "eps" (1 - tau)
-    if isinstance(tau, bool) or not isinstance(tau, Real) or not 0.0 < float(tau) <= 1.0:
-        raise ConfigError(f"tau: expected a soft-update rate in (0, 1], got {tau!r}")
+    tau = check_number("tau", tau, minimum=0.0, maximum=1.0, min_open=True)
     if ("next", "reward") not in demos.keys(include_nested=True):
         raise DemonstrationError("next/reward: required to train CQL; relabel the demonstrations first")
     obs = demos.get("observation")
-    obs_loc, obs_scale = obs.mean(0), obs.std(0).clamp_min(1e-3)
+    norm = input_normalisation(demos)  # the imitation methods' standardisation, computed alike
+    obs_loc, obs_scale = norm["obs_loc"], norm["obs_scale"]
     data = demos.select("observation", "action", ("next", "observation"), ("next", "reward"),
                         ("next", "terminated"), ("next", "done")).clone()
     data.set("observation", (obs - obs_loc) / obs_scale)
     data.set(("next", "observation"), (demos.get(("next", "observation")) - obs_loc) / obs_scale)
     feature_loc = feature_scale = None
     feature_dim = None
-    if "action_features" in demos.keys():
+    if "action_features" in demos:
         feats = demos.get("action_features")
         feature_dim = feats.shape[-1]
-        flat = feats.reshape(-1, feature_dim)
-        feature_loc, feature_scale = flat.mean(0), flat.std(0).clamp_min(1e-3)
+        feature_loc, feature_scale = norm["feature_loc"], norm["feature_scale"]
         data.set("action_features", (feats - feature_loc) / feature_scale)
         data.set(("next", "action_features"), (demos.get(("next", "action_features")) - feature_loc) / feature_scale)
 

@@ -323,9 +323,8 @@ def input_normalisation(
         demonstrations: a TensorDict of demonstrations, or a mapping with ``"observation"`` (and
             ``"action_features"``) arrays; non-tensors are read as float32.
     """
-    # TensorDict refuses `key in td` (ambiguous for nested keys): test the top-level key set
-    keys = set(demonstrations.keys()) if hasattr(demonstrations, "keys") else set()
-    if "observation" not in keys:
+    if not isinstance(demonstrations, (TensorDictBase, Mapping)) or (
+            "observation" not in demonstrations):
         raise ConfigError("demonstrations: expected a TensorDict or dict with an 'observation' "
                           "array")
     obs = _float_tensor("observation", demonstrations["observation"])
@@ -333,7 +332,7 @@ def input_normalisation(
         raise ConfigError("observation: expected shape [T, obs_dim] with T >= 1, got "
                           f"{list(obs.shape)}")
     out = {"obs_loc": obs.mean(0), "obs_scale": obs.std(0).nan_to_num(1.0).clamp_min(_MIN_SCALE)}
-    if "action_features" in keys:
+    if "action_features" in demonstrations:
         feats = _float_tensor("action_features", demonstrations["action_features"])
         if feats.ndim != 3:
             raise ConfigError("action_features: expected shape [T, n_actions, F], got "
@@ -359,7 +358,7 @@ def network_inputs(
     """
     norm = input_normalisation(demonstrations)
     obs_dim = int(norm["obs_loc"].shape[0])
-    if "demonstrator" not in set(demonstrations.keys()):
+    if "demonstrator" not in demonstrations:
         raise ConfigError("demonstrator: the demonstrations have no 'demonstrator' ids")
     demonstrator = torch.as_tensor(demonstrations["demonstrator"])
     seen = int(demonstrator.max()) + 1 if demonstrator.numel() else 1

@@ -34,13 +34,13 @@ import numpy as np
 import torch
 
 import envs  # noqa: F401  (registers droid/HeteroCartPole-v0)
-from droid_rl.data import learned_reward_fn, make_demonstrations, make_replay_buffer, relabel_rewards
+from droid_rl.data import learned_reward_fn, make_demonstrations, relabel_rewards
 from droid_rl.downstream import train_cql
 from droid_rl.errors import ConfigError
 from droid_rl.evaluation.cartpole import METRICS, episode_metrics, reward_recovery
 from droid_rl.evaluation.model import LearnedModel
-from droid_rl.methods import PAPER_METHODS, build_loss, get_method, save_method
-from droid_rl.training import make_logger, train_offline
+from droid_rl.methods import PAPER_METHODS, get_method, save_method
+from droid_rl.training import TrainingConfig, make_logger, train_offline
 from envs.cartpole import generate_demonstrations, true_reward
 
 ENV_ID = "droid/HeteroCartPole-v0"
@@ -87,8 +87,8 @@ def downstream(reward_for, train, heldout, starts, n_demo: int, args) -> dict:
     for i in range(n_demo):
         policy = train_cql(relabel_rewards(train, reward_for(i)), n_actions=2,
                            iterations=args.cql_iterations, seed=args.seed)
-        rows = episode_metrics(lambda obs, who: policy.act(obs), lambda obs, who: policy.log_probs(obs),
-                               heldout, starts, max_steps=args.max_steps, seed=args.seed, demonstrators=[i])
+        rows = episode_metrics(lambda obs, who, p=policy: p.act(obs),
+                               lambda obs, who, p=policy: p.log_probs(obs), heldout, starts, max_steps=args.max_steps, seed=args.seed, demonstrators=[i])
         length, expert_length = np.mean([r["length"] for r in rows]), expert_length_of(heldout, i)
         ret, expert_ret = np.mean([r["true_return"] for r in rows]), np.mean([r["expert_true_return"] for r in rows])
         out[i] = {"length": float(length), "true_return": float(ret), "expert_length": expert_length,
@@ -119,8 +119,6 @@ def main(argv=None) -> dict:
     heldout = make_demonstrations(data["heldout"], n_actions=2)
     starts = data["initial_state"]
     n_demo = int(train["demonstrator"].max()) + 1
-    obs = train["observation"]
-    loc, scale = obs.mean(0), obs.std(0).clamp_min(1e-3)
     print(f"data: {len(train)} train / {len(heldout)} held-out transitions, {n_demo} demonstrators "
           f"({time.perf_counter() - t0:.1f} s)")
 
@@ -128,12 +126,13 @@ def main(argv=None) -> dict:
     results = {"config": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
                "methods": {}}
     logger = make_logger(args.logger, log_dir=args.out / "logs", exp_name="cartpole")
+    training = TrainingConfig(iterations=args.iterations, batch_size=args.batch_size, seed=args.seed)
     for name in args.methods:
         torch.manual_seed(args.seed)
-        loss = build_loss(name, n_demonstrators=n_demo, obs_dim=4, n_actions=2, obs_loc=loc, obs_scale=scale)
-        buffer = make_replay_buffer(train, batch_size=args.batch_size, seed=args.seed)
+        # sizes and input standardisation from the training data (droid_rl.methods.network_inputs)
+        loss = get_method(name).create(train, n_actions=2)
         t = time.perf_counter()
-        history = train_offline(loss, buffer, iterations=args.iterations, logger=logger,
+        history = train_offline(loss, train, training=training, logger=logger,
                                 progress=not args.no_progress, desc=name)
         train_s = time.perf_counter() - t
         save_method(args.out / f"{name}.pt", loss, domain="cartpole", seed=args.seed)
@@ -152,7 +151,8 @@ def main(argv=None) -> dict:
 
         if not args.no_downstream:
             t = time.perf_counter()
-            res["downstream"] = downstream(lambda i: learned_reward_fn(model, i), train, heldout, starts, n_demo, args)
+            res["downstream"] = downstream(lambda i, m=model: learned_reward_fn(m, i), train, heldout,
+                                           starts, n_demo, args)
             print(f"{'':>13}  downstream CQL on its learned reward: {time.perf_counter() - t:.1f} s")
 
     if not args.no_downstream:
@@ -177,8 +177,8 @@ def render_report(results: dict) -> str:
              f"Config: `{json.dumps(results['config'])}`; total {results['seconds']:.0f} s.", ""]
     for split in ("train", "heldout"):
         lines += [f"## {'Training' if split == 'train' else 'Held-out'} demonstrations", "",
-                  "| method | log-likelihood | KL | Fréchet | Hausdorff | true return | expert true return "
-                  "| episode length |", "|---|---|---|---|---|---|---|---|"]
+                  ("| method | log-likelihood | KL | Fréchet | Hausdorff | true return "
+                   "| expert true return | episode length |"), "|---|---|---|---|---|---|---|---|"]
         for name, res in results["methods"].items():
             s = res[split]["summary"]
             lines.append(f"| {name} | {s['log_likelihood']:.3f} | {s['kl']:.2f} | {s['frechet']:.3f} | "
@@ -194,8 +194,8 @@ def render_report(results: dict) -> str:
     if "downstream_true_reward" in results:
         n_demo = len(results["downstream_true_reward"])
         lines += ["", "## Downstream CQL (held-out episodes; ratio to the expert, per demonstrator)", "",
-                  "Episode-length ratio / true-return ratio of the CQL policy trained on all training data "
-                  "relabelled with demonstrator i's reward.", "",
+                  ("Episode-length ratio / true-return ratio of the CQL policy trained on all "
+                   "training data relabelled with demonstrator i's reward."), "",
                   "| reward | " + " | ".join(f"demonstrator {i}" for i in range(n_demo)) + " |",
                   "|---|" + "---|" * n_demo]
         rows = [("true reward", results["downstream_true_reward"])]

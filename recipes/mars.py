@@ -35,14 +35,14 @@ import numpy as np
 import torch
 
 import envs  # noqa: F401  (registers droid/MarsPathPlanning-v0)
-from droid_rl.data import make_demonstrations, make_replay_buffer, save_demonstrations
+from droid_rl.data import make_demonstrations, save_demonstrations
 from droid_rl.errors import ConfigError
 from droid_rl.evaluation.mars import METRICS, demonstrated_paths, reward_recovery, sol_metrics
 from droid_rl.evaluation.model import LearnedModel
-from droid_rl.methods import PAPER_METHODS, build_loss, get_method, save_method
-from droid_rl.training import make_logger, train_offline
+from droid_rl.methods import PAPER_METHODS, get_method, save_method
+from droid_rl.training import TrainingConfig, make_logger, train_offline
 from envs.mars import generate_demonstrations, generate_sols
-from envs.mars.features import F, FEATURE_NAMES
+from envs.mars.features import FEATURE_NAMES
 from envs.mars.grid import N_ACTIONS, build_grid
 from envs.mars.render import render_paths
 
@@ -102,20 +102,18 @@ def main(argv=None) -> dict:
     print(f"data: {len(sols)} sols ({len(train) // 2} train / {len(heldout) // 2} held-out), "
           f"{args.planners} planners, {time.perf_counter() - t0:.1f} s")
 
-    obs, feats = train["observation"], train["action_features"].reshape(-1, F)
-    norm = dict(obs_loc=obs.mean(0), obs_scale=obs.std(0).clamp_min(1e-3),
-                feature_loc=feats.mean(0), feature_scale=feats.std(0).clamp_min(1e-3))
-
     # 2. every method on the same data, networks, iterations and learning rate
     results = {"config": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
                "feature_names": list(FEATURE_NAMES), "methods": {}}
     logger = make_logger(args.logger, log_dir=args.out / "logs", exp_name="mars")
+    training = TrainingConfig(iterations=args.iterations, batch_size=args.batch_size, seed=args.seed)
     for name in args.methods:
         torch.manual_seed(args.seed)
-        loss = build_loss(name, n_demonstrators=args.planners, obs_dim=9, n_actions=N_ACTIONS, feature_dim=F, **norm)
-        buffer = make_replay_buffer(train, batch_size=args.batch_size, seed=args.seed)
+        # sizes (9 state numbers, 4096 actions of F features) and input standardisation from the
+        # training data (droid_rl.methods.network_inputs)
+        loss = get_method(name).create(train, n_demonstrators=args.planners)
         t = time.perf_counter()
-        history = train_offline(loss, buffer, iterations=args.iterations, logger=logger,
+        history = train_offline(loss, train, training=training, logger=logger,
                                 progress=not args.no_progress, desc=name)
         train_s = time.perf_counter() - t
         save_method(args.out / f"{name}.pt", loss, domain="mars", seed=args.seed)
@@ -133,7 +131,7 @@ def main(argv=None) -> dict:
               f"final {s['final_distance']:.1f} m  loglik {s['log_likelihood']:.2f}")
 
     # 4. one held-out sol: the planner's path against every method's
-    first = sorted(demonstrated_paths(heldout).items())[0]
+    first = min(demonstrated_paths(heldout).items())  # the lowest sol id
     sol_id, demo = first
     paths = {"expert": demo["waypoints"].tolist()}
     for name, res in results["methods"].items():
@@ -155,8 +153,9 @@ def render_report(results: dict) -> str:
              f"Config: `{json.dumps(results['config'])}`; total {results['seconds']:.0f} s.", ""]
     for split in ("train", "heldout"):
         lines += [f"## {'Training' if split == 'train' else 'Held-out'} sols", "",
-                  "| method | midpoint dist. (m) | final dist. to goal (m) | Hausdorff (m) | log-likelihood "
-                  "| true return | planner's true return |", "|---|---|---|---|---|---|---|"]
+                  ("| method | midpoint dist. (m) | final dist. to goal (m) | Hausdorff (m) "
+                   "| log-likelihood | true return | planner's true return |"),
+                  "|---|---|---|---|---|---|---|"]
         for name, res in results["methods"].items():
             s = res[split]["summary"]
             lines.append(f"| {name} | {s['midpoint_distance']:.2f} | {s['final_distance']:.2f} | "

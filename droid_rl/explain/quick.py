@@ -7,14 +7,13 @@ from __future__ import annotations
 
 import time
 
-import numpy as np
 import torch
 
-from droid_rl.data import make_demonstrations, make_replay_buffer
-from droid_rl.errors import ConfigError
-from droid_rl.methods import build_loss
-from droid_rl.training import train_offline
-from envs.mars import FEATURE_NAMES, N_ACTIONS, TerrainParams, generate_demonstrations, generate_sols
+from droid_rl.data import make_demonstrations
+from droid_rl.methods import get_method, input_normalisation
+from droid_rl.training import TrainingConfig, train_offline
+from droid_rl.validation import check_int
+from envs.mars import N_ACTIONS, TerrainParams, generate_demonstrations, generate_sols
 
 __all__ = ["QUICK_TERRAIN", "normalisers", "train_mars_model"]
 
@@ -23,11 +22,9 @@ QUICK_TERRAIN = TerrainParams(shape=(64, 64), cell_size=1.0)
 
 
 def normalisers(arrays: dict) -> dict[str, torch.Tensor]:
-    """``obs_loc/obs_scale [9]`` and ``feature_loc/feature_scale [13]`` from demonstration arrays."""
-    obs = torch.as_tensor(arrays["observation"], dtype=torch.float32)
-    f = torch.as_tensor(arrays["action_features"], dtype=torch.float32).reshape(-1, len(FEATURE_NAMES))
-    return {"obs_loc": obs.mean(0), "obs_scale": obs.std(0).nan_to_num(1.0).clamp_min(1e-3),
-            "feature_loc": f.mean(0), "feature_scale": f.std(0).clamp_min(1e-3)}
+    """``obs_loc/obs_scale [9]`` and ``feature_loc/feature_scale [13]`` from demonstration arrays
+    (:func:`droid_rl.methods.input_normalisation`)."""
+    return input_normalisation(arrays)
 
 
 def train_mars_model(*, n_sols: int = 16, n_planners: int = 8, seed: int = 0,
@@ -41,8 +38,7 @@ def train_mars_model(*, n_sols: int = 16, n_planners: int = 8, seed: int = 0,
     """
     for name, v, lo in (("n_sols", n_sols, 2), ("iterations", iterations, 0),
                         ("batch_size", batch_size, 1)):
-        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
-            raise ConfigError(f"{name}: expected an integer >= {lo}, got {v!r}")
+        check_int(name, v, minimum=lo)
     n_planners = max(1, min(int(n_planners), int(n_sols) // 2))
     t = time.perf_counter()
     sols = generate_sols(int(n_sols), n_planners, seed, n_heldout=n_planners,
@@ -52,12 +48,12 @@ def train_mars_model(*, n_sols: int = 16, n_planners: int = 8, seed: int = 0,
     log(f"quick model: {len(sols)} sols, {n_planners} planners, demonstrations in "
         f"{time.perf_counter() - t:.1f} s")
     torch.manual_seed(seed)
-    loss = build_loss(method, n_demonstrators=n_planners, obs_dim=9, n_actions=N_ACTIONS,
-                      feature_dim=len(FEATURE_NAMES), **normalisers(data["train"]))
-    buffer = make_replay_buffer(train, batch_size=int(batch_size), seed=seed)
+    # sizes and input standardisation from the training data (droid_rl.methods.network_inputs)
+    loss = get_method(method).create(train, n_demonstrators=n_planners)
+    training = TrainingConfig(iterations=int(iterations), lr=lr, batch_size=int(batch_size),
+                              seed=seed)
     t = time.perf_counter()
-    train_offline(loss, buffer, iterations=int(iterations), lr=lr, progress=progress,
-                  desc=f"{method} (quick)")
+    train_offline(loss, train, training=training, progress=progress, desc=f"{method} (quick)")
     log(f"quick model: {method}, {iterations} steps of batch {batch_size} in "
         f"{time.perf_counter() - t:.1f} s")
     return loss, data
