@@ -14,6 +14,8 @@ from collections.abc import Collection
 from numbers import Integral, Real
 from typing import Any
 
+import numpy as np
+
 from droid_rl.errors import ConfigError, DroidInputError
 
 __all__ = [
@@ -108,7 +110,7 @@ def check_number(
 
 def check_bool(name: str, value: Any, *, error: type[DroidInputError] = ConfigError) -> bool:
     """``value`` as a ``bool`` (``True`` / ``False`` only, or numpy's ``bool_``)."""
-    if not (isinstance(value, bool) or type(value).__name__ == "bool_"):
+    if not isinstance(value, (bool, np.bool_)):
         raise error(f"{name}: expected True or False, got {value!r}")
     return bool(value)
 
