@@ -37,11 +37,12 @@ import numpy as np
 import torch
 
 from droid_rl.errors import CheckpointError, ConfigError
+from droid_rl.validation import check_positive_int
 
 __all__ = [
     "CHECKPOINT_FORMAT",
-    "Checkpointer",
     "CheckpointWarning",
+    "Checkpointer",
     "atomic_write_bytes",
     "capture_rng_state",
     "check_plain",
@@ -223,10 +224,8 @@ class Checkpointer:
     """
 
     def __init__(self, directory: str | os.PathLike, *, interval: int = 100, keep: int = 2) -> None:
-        if isinstance(interval, bool) or not isinstance(interval, int) or interval < 1:
-            raise ConfigError(f"checkpoint_interval: expected a positive integer, got {interval!r}")
-        if isinstance(keep, bool) or not isinstance(keep, int) or keep < 1:
-            raise ConfigError(f"keep: expected a positive integer, got {keep!r}")
+        interval = check_positive_int("checkpoint_interval", interval)
+        keep = check_positive_int("keep", keep)
         if not isinstance(directory, (str, os.PathLike)):
             raise ConfigError(f"checkpoint_dir: expected a folder path, got {type(directory).__name__}")
         self.directory = Path(directory)

@@ -120,10 +120,6 @@ class TrainingConfig:
                                   sampling=self.sampling, seed=self.seed)
 
 
-def _check_positive_int(name: str, value: Any) -> int:
-    return check_positive_int(name, value)
-
-
 def _training_settings(
     training: TrainingConfig | None, iterations: int | None, lr: float | None
 ) -> tuple[TrainingConfig | None, int, float]:
@@ -341,7 +337,7 @@ def train_offline(
     if not callable(getattr(replay_buffer, "sample", None)):
         raise ConfigError(f"replay_buffer: expected an object with sample() (see make_replay_buffer), "
                           f"got {type(replay_buffer).__name__}")
-    _check_positive_int("log_interval", log_interval)
+    check_positive_int("log_interval", log_interval)
     if callback is not None and not callable(callback):
         raise ConfigError(f"callback: expected a callable (step, losses), got {type(callback).__name__}")
     if optimizer is None:
@@ -365,7 +361,8 @@ def train_offline(
         if isinstance(checkpoint_dir, Checkpointer):
             checkpointer = checkpoint_dir
         else:
-            checkpointer = Checkpointer(checkpoint_dir, interval=_check_positive_int("checkpoint_interval", checkpoint_interval))
+            interval = check_positive_int("checkpoint_interval", checkpoint_interval)
+            checkpointer = Checkpointer(checkpoint_dir, interval=interval)
         run_config = _run_config(loss_module, optimizer, config, training)
         if resume:
             state = checkpointer.load_latest()
@@ -452,7 +449,7 @@ def make_offline_trainer(
     """
     from torchrl.trainers import Trainer
 
-    iterations = _check_positive_int("iterations", iterations)
+    iterations = check_positive_int("iterations", iterations)
     if not hasattr(replay_buffer, "sample"):
         raise ConfigError(f"replay_buffer: expected an object with sample(), got {type(replay_buffer).__name__}")
     trainer = Trainer(

@@ -31,7 +31,13 @@ from droid_rl.explain.shapley import (
     shapley_values,
     true_value_fn,
 )
-from droid_rl.explain.topk import TopK, render_top_k, top_k_figure, top_k_from_query, top_k_waypoints
+from droid_rl.explain.topk import (
+    TopK,
+    render_top_k,
+    top_k_figure,
+    top_k_from_query,
+    top_k_waypoints,
+)
 from droid_rl.explain.uncertainty import (
     UncertaintyMap,
     render_uncertainty,

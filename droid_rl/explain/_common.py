@@ -9,19 +9,25 @@ candidate next waypoint. Features are relative to the *episode's* direct start-g
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Union
 
 import numpy as np
 import torch
 
 from droid_rl.errors import DroidInputError
 from droid_rl.evaluation.model import LearnedModel
-from envs.mars import FEATURE_NAMES, N_ACTIONS, Terrain, WaypointGrid, action_features, build_grid
-from envs.mars import make_state
+from envs.mars import (
+    FEATURE_NAMES,
+    N_ACTIONS,
+    Terrain,
+    WaypointGrid,
+    action_features,
+    build_grid,
+    make_state,
+)
 from envs.mars.terrain import check_inside
 
 #: A planner id (demonstrator index of the model) or ``"task"`` for the shared task part alone.
-PlannerSpec = Union[int, str]
+PlannerSpec = int | str
 #: Reward parts the tools can look at.
 PARTS = ("auto", "total", "strategy", "task")
 

@@ -20,7 +20,7 @@ from droid_rl.explain.topk import TopK, render_top_k, top_k_from_query
 from droid_rl.explain.uncertainty import UncertaintyMap, render_uncertainty, uncertainty_from_query
 from envs.mars import Terrain, WaypointGrid, build_grid
 
-__all__ = ["Recommendation", "recommend_path", "write_report", "attribution_figure"]
+__all__ = ["Recommendation", "attribution_figure", "recommend_path", "write_report"]
 
 
 @dataclass

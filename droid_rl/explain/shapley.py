@@ -58,10 +58,20 @@ from envs.mars import FEATURE_NAMES, PLANNERS, Planner, Terrain, true_reward
 from envs.mars.features import pair_features
 
 __all__ = [
-    "FEATURE_GROUPS", "Attribution", "group_masks", "coalitions", "shapley_matrix",
-    "shapley_values", "candidate_baseline", "learned_value_fn", "true_value_fn",
-    "attribute_actions", "attribute_path", "group_importance", "planner_summaries",
+    "FEATURE_GROUPS",
+    "Attribution",
+    "attribute_actions",
+    "attribute_path",
+    "candidate_baseline",
+    "coalitions",
     "ground_truth_check",
+    "group_importance",
+    "group_masks",
+    "learned_value_fn",
+    "planner_summaries",
+    "shapley_matrix",
+    "shapley_values",
+    "true_value_fn",
 ]
 
 #: Feature groups (the Shapley players), in report order; a partition of FEATURE_NAMES.

@@ -28,7 +28,7 @@ from droid_rl.explain._common import (
 )
 from envs.mars import FEATURE_NAMES, Terrain, WaypointGrid, paths_figure
 
-__all__ = ["TopK", "top_k_waypoints", "top_k_from_query", "top_k_figure", "render_top_k"]
+__all__ = ["TopK", "render_top_k", "top_k_figure", "top_k_from_query", "top_k_waypoints"]
 
 
 @dataclass

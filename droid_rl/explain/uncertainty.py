@@ -38,8 +38,13 @@ from droid_rl.explain._common import (
 )
 from envs.mars import Terrain, WaypointGrid
 
-__all__ = ["UncertaintyMap", "uncertainty_map", "uncertainty_from_query", "uncertainty_figure",
-           "render_uncertainty"]
+__all__ = [
+    "UncertaintyMap",
+    "render_uncertainty",
+    "uncertainty_figure",
+    "uncertainty_from_query",
+    "uncertainty_map",
+]
 
 
 @dataclass
