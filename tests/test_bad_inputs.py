@@ -32,7 +32,13 @@ from torch import nn
 
 from conftest import raw_demos
 from droid_rl.checkpoint import load_checkpoint, save_checkpoint
-from droid_rl.data import load_demonstrations, make_demonstrations, make_replay_buffer, save_demonstrations, scale_rewards
+from droid_rl.data import (
+    load_demonstrations,
+    make_demonstrations,
+    make_replay_buffer,
+    save_demonstrations,
+    scale_rewards,
+)
 from droid_rl.downstream import train_cql
 from droid_rl.errors import DroidInputError
 from droid_rl.methods import MethodConfig, build_loss, load_method, save_method
@@ -41,7 +47,14 @@ from droid_rl.objectives.cql import DistributionalCQLLoss
 from droid_rl.training import load_model, save_model, train_offline
 from envs.cartpole import HeteroCartPoleEnv
 from envs.errors import EnvInputError
-from envs.mars import MarsPathPlanningEnv, Terrain, TerrainParams, action_features, generate_terrain, load_terrain
+from envs.mars import (
+    MarsPathPlanningEnv,
+    Terrain,
+    TerrainParams,
+    action_features,
+    generate_terrain,
+    load_terrain,
+)
 from envs.mars.features import pair_features
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -74,8 +87,20 @@ def _demos(rewards: bool = False):
     return make_demonstrations(raw, n_actions=2)
 
 
+def _written(path: Path, write: Callable[[Path], object]) -> Path:
+    """``path`` after ``write(path)``: the file (or folder) one row damages or makes."""
+    write(path)
+    return path
+
+
+def _truncate_first_memmap(folder: Path) -> None:
+    """Cut 4 bytes off the first data file of a saved demonstration folder."""
+    f = min((folder / "data").rglob("*.memmap"))
+    f.write_bytes(f.read_bytes()[:-4])
+
+
 def _loss(method="droid", **kw):
-    args = dict(n_demonstrators=2, obs_dim=4, n_actions=2, hidden=(4,))
+    args = {"n_demonstrators": 2, "obs_dim": 4, "n_actions": 2, "hidden": (4,)}
     args.update(kw)
     return build_loss(method, **args)
 
@@ -129,7 +154,7 @@ def _cartpole_step(action):
 
 def _train(**kw):
     demos = _demos()
-    args = dict(iterations=1, progress=False)
+    args = {"iterations": 1, "progress": False}
     args.update(kw)
     buffer = args.pop("replay_buffer", make_replay_buffer(demos, batch_size=4, seed=0))
     return train_offline(args.pop("loss_module", _loss()), buffer, **args)
@@ -261,24 +286,24 @@ CASES: list[Case] = [
     # --- demonstration folders: save/load_demonstrations -----------------------------------------
     Case("save-demos-existing-folder", lambda t: save_demonstrations(_demos(), _saved_demos(t), n_actions=2), r"path"),
     Case("load-demos-not-a-folder", lambda t: load_demonstrations(t / "nothing"), r"path"),
-    Case("load-demos-bad-json", lambda t: (lambda p: ((p / "droid_rl.json").write_text("{not json"),
-                                                      load_demonstrations(p)))(_saved_demos(t)), r"path"),
+    Case("load-demos-bad-json", lambda t: load_demonstrations(
+        _written(_saved_demos(t), lambda p: (p / "droid_rl.json").write_text("{not json"))), r"path"),
     Case("load-demos-wrong-format", lambda t: load_demonstrations(_edit_meta(t, lambda m: {**m, "format": "x"})), r"path"),
     Case("load-demos-meta-not-a-dict", lambda t: load_demonstrations(_edit_meta(t, lambda m: [m])), r"path"),
     Case("load-demos-meta-without-n-actions", lambda t: load_demonstrations(
         _edit_meta(t, lambda m: {k: v for k, v in m.items() if k != "n_actions"})), r"n_actions"),
-    Case("load-demos-truncated-data", lambda t: (lambda p: (
-        [f.write_bytes(f.read_bytes()[:-4]) for f in sorted((p / "data").rglob("*.memmap"))[:1]],
-        load_demonstrations(p)))(_saved_demos(t)), r"path"),
+    Case("load-demos-truncated-data", lambda t: load_demonstrations(
+        _written(_saved_demos(t), _truncate_first_memmap)), r"path"),
     # --- terrain files: load_terrain / generator ------------------------------------------------
     Case("terrain-missing-file", lambda t: load_terrain(t / "none.npy", 1.0), r"path"),
-    Case("terrain-wrong-suffix", lambda t: (lambda p: (p.write_text("1 2"), load_terrain(p, 1.0)))(t / "h.txt"), r"path"),
+    Case("terrain-wrong-suffix", lambda t: load_terrain(_written(t / "h.txt", lambda p: p.write_text("1 2")), 1.0),
+         r"path"),
     Case("terrain-npy-without-cell-size", lambda t: load_terrain(_npy(t, "h.npy", np.zeros((16, 16)))), r"cell_size"),
     Case("terrain-negative-cell-size", lambda t: load_terrain(_npy(t, "h.npy", np.zeros((16, 16))), -1.0), r"cell_size"),
     Case("terrain-npz-two-arrays", lambda t: load_terrain(
         _npy(t, "h.npz", None, a=np.zeros((16, 16)), b=np.zeros((16, 16))), 1.0), r"heights|path"),
-    Case("terrain-corrupt-npy", lambda t: (lambda p: (p.write_bytes(b"\x93NUMPY garbage"), load_terrain(p, 1.0)))(
-        t / "h.npy"), r"path"),
+    Case("terrain-corrupt-npy", lambda t: load_terrain(
+        _written(t / "h.npy", lambda p: p.write_bytes(b"\x93NUMPY garbage")), 1.0), r"path"),
     Case("terrain-pickled-object-npy", lambda t: load_terrain(
         _npy(t, "h.npy", np.array([{"a": 1}], dtype=object)), 1.0), r"path"),
     Case("terrain-1d-array", lambda t: load_terrain(_npy(t, "h.npy", np.zeros(64)), 1.0), r"heights"),
@@ -286,7 +311,7 @@ CASES: list[Case] = [
     Case("terrain-inf-height", lambda t: load_terrain(_npy(t, "h.npy", np.where(np.eye(16) > 0, np.inf, 0.0)), 1.0),
          r"heights"),
     Case("terrain-too-small", lambda t: load_terrain(_npy(t, "h.npy", np.zeros((4, 4))), 1.0), r"heights"),
-    Case("terrain-geotiff-unreadable", lambda t: (lambda p: (p.write_bytes(b"garbage"), load_terrain(p)))(t / "h.tif"),
+    Case("terrain-geotiff-unreadable", lambda t: load_terrain(_written(t / "h.tif", lambda p: p.write_bytes(b"garbage"))),
          r"GeoTIFF"),
     Case("terrain-params-shape", lambda t: TerrainParams(shape=(4, 4)), r"shape"),
     Case("terrain-generator-string-seed", lambda t: generate_terrain("abc", TerrainParams(shape=(16, 16))), r"seed"),
@@ -397,8 +422,8 @@ CASES: list[Case] = [
     # --- checkpoints and model files -------------------------------------------------------------
     Case("model-missing-file", lambda t: load_model(t / "none.pt"), r"path"),
     Case("model-garbage-bytes", lambda t: load_model(_model_file(t, b"not a model")), r"path"),
-    Case("model-truncated", lambda t: load_model((lambda p: (p.write_bytes(p.read_bytes()[:200]), p)[1])(
-        _model_file(t))), r"path"),
+    Case("model-truncated", lambda t: load_model(
+        _written(_model_file(t), lambda p: p.write_bytes(p.read_bytes()[:200]))), r"path"),
     Case("model-pickled-object", lambda t: load_model(_pickled_object_file(t)), r"path"),
     Case("method-file-weights-do-not-match", lambda t: load_method(_mismatched_method_file(t)), r"path"),
     Case("save-model-config-with-function", lambda t: save_model(t / "m.pt", _loss(), {"f": print}), r"config"),

@@ -169,7 +169,7 @@ def test_sigkill_at_a_random_iteration_then_resume_is_bitwise_identical(tmp_path
 
     done = subprocess.run(
         [sys.executable, str(script), mode, str(data), str(ckpt), str(tmp_path / "resumed.pt"), "0"],
-        capture_output=True, text=True, env=_env(), cwd=tmp_path, timeout=120,
+        capture_output=True, text=True, env=_env(), cwd=tmp_path, timeout=120, check=False,
     )
     assert done.returncode == 0, done.stderr[-3000:]
     first = int(next(line for line in done.stdout.splitlines() if line.startswith("first ")).split()[1])

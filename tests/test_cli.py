@@ -161,9 +161,9 @@ def test_help_explains_every_option(capsys):
 def test_console_entry_point_subprocess():
     """The real entry point: a usage error is one line on stderr and status 2, no traceback."""
     r = subprocess.run([sys.executable, "-m", "droid_rl.cli", "recommend", "--k", "-3"],
-                       capture_output=True, text=True, timeout=60)
+                       capture_output=True, text=True, timeout=60, check=False)
     assert r.returncode == 2
     assert r.stderr.startswith("error: argument --k") and r.stderr.count("\n") == 1
     r = subprocess.run([sys.executable, "-m", "droid_rl.cli", "--help"], capture_output=True,
-                       text=True, timeout=60)
+                       text=True, timeout=60, check=False)
     assert r.returncode == 0 and "recommend" in r.stdout

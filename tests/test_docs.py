@@ -57,6 +57,6 @@ def test_no_path_a_doc_names_is_ignored_by_git(doc):
         return
     # check-ignore prints the ignored ones and exits 1 when there are none.
     done = subprocess.run(["git", "check-ignore", "--no-index", *paths], cwd=ROOT,
-                          capture_output=True, text=True)
+                          capture_output=True, text=True, check=False)
     assert done.returncode in (0, 1), done.stderr
     assert done.stdout.split() == [], f"{doc.name} names files that git ignores: {done.stdout.split()}"

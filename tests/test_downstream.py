@@ -8,7 +8,13 @@ import torch
 from torchrl.objectives import SoftUpdate
 
 from conftest import raw_demos
-from droid_rl.data import RewardRelabel, learned_reward_fn, make_demonstrations, make_replay_buffer, relabel_rewards
+from droid_rl.data import (
+    RewardRelabel,
+    learned_reward_fn,
+    make_demonstrations,
+    make_replay_buffer,
+    relabel_rewards,
+)
 from droid_rl.downstream import CQLPolicy, return_support, train_cql
 from droid_rl.errors import ConfigError, DemonstrationError, DroidInputError
 from droid_rl.evaluation.model import LearnedModel
@@ -107,8 +113,8 @@ def test_train_cql_learns_the_better_action_and_is_reproducible():
     # cql_weight=0 isolates the distributional double-Q machinery of train_cql (standardisation,
     # support, target updates); the conservative term itself is tested in test_cql.py
     td = _learnable()
-    kwargs = dict(n_actions=2, iterations=300, lr=3e-3, batch_size=32, n_atoms=51, gamma=0.5,
-                  cql_weight=0.0, seed=0)
+    kwargs = {"n_actions": 2, "iterations": 300, "lr": 3e-3, "batch_size": 32, "n_atoms": 51,
+              "gamma": 0.5, "cql_weight": 0.0, "seed": 0}
     policy = train_cql(td, **kwargs)
     assert isinstance(policy, CQLPolicy)
     obs = np.random.default_rng(1).normal(size=(50, 3))

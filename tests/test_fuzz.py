@@ -31,7 +31,14 @@ from hypothesis.extra import numpy as hnp
 from tensordict import TensorDict
 
 from droid_rl.methods import METHODS, build_loss
-from droid_rl.modules import PerActionNet, QHead, RewardHead, make_cql_actor, reward_module, value_module
+from droid_rl.modules import (
+    PerActionNet,
+    QHead,
+    RewardHead,
+    make_cql_actor,
+    reward_module,
+    value_module,
+)
 from droid_rl.objectives import AVRILLoss, DistributionalCQLLoss
 from envs.mars import Terrain, TerrainParams, generate_terrain
 from envs.mars.features import FEATURE_NAMES, IDX, action_features, pair_features

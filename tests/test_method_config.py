@@ -9,8 +9,8 @@ import math
 import numpy as np
 import pytest
 import torch
-from conftest import raw_demos
 
+from conftest import raw_demos
 from droid_rl.data import make_demonstrations, make_replay_buffer
 from droid_rl.errors import CheckpointError, ConfigError
 from droid_rl.methods import (
