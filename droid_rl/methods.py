@@ -105,15 +105,16 @@ class MethodConfig:
     per_demonstrator: bool = True
     reward_distillation: bool = False
     policy_distillation: bool = False
+    # the first nine in the order of the earlier config, so that positional use keeps working
     kl_all_actions: bool = False
-    kl_action_reduction: str = "mean"
     enhancement_2: bool = False
+    kl_action_reduction: str = "mean"
+    alpha: float = 0.01
+    beta: float = 0.001
     gamma: float | None = None
     terminal_mask: bool | None = None
     next_action: str | None = None
     lmbda: float = 1.0
-    alpha: float = 0.01
-    beta: float = 0.001
     inverse_temperature: float = 1.0
     hidden: tuple[int, ...] = (64, 64)
 

@@ -77,6 +77,13 @@ def test_a_bad_field_raises_a_config_error_naming_it(field, value):
         dataclasses.replace(get_method("droid"), **{field: value})
 
 
+def test_the_earlier_positional_order_still_builds_the_same_config():
+    # name, per_demonstrator, reward/policy distillation, Enhancement 1, Enhancement 2, reduction
+    cfg = MethodConfig("x", True, True, False, True, True, "sum", 0.5, 0.25)
+    assert cfg == MethodConfig(name="x", reward_distillation=True, kl_all_actions=True,
+                               enhancement_2=True, kl_action_reduction="sum", alpha=0.5, beta=0.25)
+
+
 def test_distillation_without_per_demonstrator_models_is_refused():
     with pytest.raises(ConfigError, match="per_demonstrator"):
         dataclasses.replace(get_method("avril_batch"), policy_distillation=True)
