@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import pickle
 from pathlib import Path
@@ -199,13 +200,14 @@ def test_save_load_method_round_trip(tmp_path, name):
             p.add_(torch.randn_like(p))
     path = save_method(tmp_path / "model.pt", loss, note="x")
     loaded = load_method(path)
-    assert loaded.method == get_method(name)
+    want = dataclasses.replace(get_method(name), hidden=(5,), **({"gamma": 0.9} if name == "droid" else {}))
+    assert loaded.method == loss.method == want
     assert loaded.gamma == loss.gamma and loaded.kl_all_actions == loss.kl_all_actions
     assert _same_state(_state(loss), _state(loaded))
     batch = _eval_batch()
     out, out_loaded = loss(batch), loaded(batch)
     assert set(out.keys()) == set(out_loaded.keys())
-    for k in out.keys():
+    for k in out.keys():  # noqa: SIM118 (iterating a TensorDict gives its rows)
         assert torch.equal(out[k], out_loaded[k]), k
     # the normalisers came back with the weights
     head = loaded.reward_network.module.members
