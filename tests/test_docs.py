@@ -60,3 +60,15 @@ def test_no_path_a_doc_names_is_ignored_by_git(doc):
                           capture_output=True, text=True, check=False)
     assert done.returncode in (0, 1), done.stderr
     assert done.stdout.split() == [], f"{doc.name} names files that git ignores: {done.stdout.split()}"
+
+
+def test_readme_usage_block_runs():
+    """The README's library example runs as written (with fewer iterations)."""
+    import re
+
+    text = (ROOT / "README.md").read_text()
+    (code,) = re.findall(r"```python\n(.*?)```", text, re.S)
+    assert "iterations=1000" in code
+    scope: dict = {}
+    exec(code.replace("iterations=1000", "iterations=5"), scope)  # noqa: S102 - our own README
+    assert scope["mean"].shape == (5, 2) and scope["actions"].shape == (5,)
