@@ -107,6 +107,7 @@ def build_loss(
     feature_loc: torch.Tensor | None = None,
     feature_scale: torch.Tensor | None = None,
     gamma: float | None = None,
+    device: torch.device | str = "cpu",
 ) -> DROIDLoss:
     """Build the networks of ``method`` and the loss that trains them.
 
@@ -120,6 +121,8 @@ def build_loss(
         hidden: hidden widths (Table 1: two layers of 64).
         obs_loc, obs_scale, feature_loc, feature_scale: input standardisation (from the data).
         gamma: overrides the discount that ``enhancement_2`` implies (0.99 with it, 1 without).
+        device: where the networks live (default the CPU; e.g. ``"cuda"``). The batches must be on
+            the same device; the saved config does not record it.
 
     Returns:
         A :class:`~droid_rl.objectives.DROIDLoss` whose ``reward_network`` / ``value_network``
@@ -155,6 +158,10 @@ def build_loss(
         enhancement_2=cfg.enhancement_2,
         gamma=gamma,
     )
+    try:
+        loss.to(torch.device(device))
+    except (RuntimeError, TypeError) as err:  # unknown device string, or no such device here
+        raise ConfigError(f"device: expected an available torch device, got {device!r} ({err})") from err
     loss.method = cfg
     # what it takes to rebuild the same networks (the normalisers come back with the state dict)
     loss.build_config = {

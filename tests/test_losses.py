@@ -737,6 +737,7 @@ def test_terminal_rows_skip_the_next_state_network_exactly(method, features, ter
     b, n_actions, n_demo = 10, 5, 3
     kw = dict(feature_dim=features) if features else {}
     loss = build_loss(method, n_demonstrators=n_demo, obs_dim=4, n_actions=n_actions, hidden=(8, 8), **kw)
+    loss.fast = False  # the reference path runs value_network, whose calls the hook counts
     assert loss.terminal_mask
     done = torch.arange(b) % 2 == 0 if terminal == "some" else torch.ones(b, dtype=torch.bool)
     data = {"observation": torch.randn(b, 4), "action": torch.randint(0, n_actions, (b,)),

@@ -271,6 +271,58 @@ class DuelingDistributionalQNet(nn.Module):
         return torch.log_softmax(logits, dim=-1).transpose(-1, -2)
 
 
+    def logits(
+        self, observation: torch.Tensor, action_features: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """Combined logits before the softmax over atoms, ``[*B, A, n_atoms]`` (actions first).
+
+        ``log_softmax(logits, -1)`` is :meth:`forward`'s output (transposed); a loss that needs the
+        log-probabilities at one action and the expected values everywhere saves a pass over the
+        ``[*B, A, n_atoms]`` block by taking ``softmax`` here instead of ``exp(log_softmax)``.
+        """
+        value, adv = self._streams_actions_first(observation, action_features)
+        return dueling_combine(value, adv, action_dim=-2)
+
+    def at_action(
+        self,
+        observation: torch.Tensor,
+        action_features: torch.Tensor | None = None,
+        *,
+        action: torch.Tensor,
+    ) -> torch.Tensor:
+        """The output at one action per state: ``action [B]`` -> log-probs ``[B, n_atoms]``
+        (``n_atoms > 1``) or Q ``[B]`` (``n_atoms == 1``); equal to gathering :meth:`forward`.
+
+        With per-action features the last advantage layer and the softmax run at that action
+        only. Dueling needs ``mean_a A(s, a)``: the last layer is affine, so it is that layer
+        applied to the mean of its inputs over the actions, and the hidden layers still see every
+        action. Without dueling only the chosen action's feature row is evaluated.
+        """
+        index = action.reshape(-1, 1)
+        if self.feature_dim is None:
+            out = self.forward(observation)
+            if self.n_atoms == 1:
+                return out.gather(-1, index).squeeze(-1)
+            return out.gather(-1, index.unsqueeze(-2).expand(-1, self.n_atoms, 1)).squeeze(-1)
+        self._check_inputs(observation, action_features)
+        if not self.dueling:
+            action_features = action_features.gather(
+                -2, index.unsqueeze(-1).expand(-1, 1, self.feature_dim))
+            logits = self._streams_actions_first(observation, action_features)[1].squeeze(-2)
+        else:
+            h = self.adv_state_in(observation).unsqueeze(-2) + self.adv_feature_in(action_features)
+            h = self.adv_act(h)
+            layers = list(self.adv_rest)
+            for layer in layers[:-1]:
+                h = layer(h)  # [B, A, H]: the last hidden layer at every action
+            last = layers[-1]
+            h_a = h.gather(-2, index.unsqueeze(-1).expand(-1, 1, h.shape[-1])).squeeze(-2)
+            logits = self.value_net(observation) + last(h_a) - last(h.mean(-2))  # [B, n_atoms]
+        if self.n_atoms == 1:
+            return logits.squeeze(-1)
+        return torch.log_softmax(logits, dim=-1)
+
+
 def make_cql_actor(
     obs_dim: int,
     n_actions: int,

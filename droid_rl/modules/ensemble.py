@@ -20,10 +20,21 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
-__all__ = ["EnsembleLinear", "EnsembleMLP", "GATHER_MIN_ROWS"]
+__all__ = ["EnsembleLinear", "EnsembleMLP", "GATHER_MIN_ROWS", "host_checks"]
 
 # From this many rows per sample on, gathering each sample's weights is cheaper than padding.
 GATHER_MIN_ROWS = 64
+
+
+def host_checks(tensor: torch.Tensor) -> bool:
+    """Whether value-dependent work on ``tensor`` (range checks, data-dependent shapes) is cheap.
+
+    True in eager mode on the CPU, where reading a value costs nothing. False while
+    :func:`torch.compile` traces (a read would break the graph) and on an accelerator (a read waits
+    for the device). Where it is False, inputs are trusted to be in range: :func:`make_demonstrations`
+    checks every action and demonstrator id of a data set once, at the data boundary.
+    """
+    return tensor.device.type == "cpu" and not torch.compiler.is_compiling()
 
 
 class EnsembleLinear(nn.Module):
@@ -56,7 +67,9 @@ class EnsembleLinear(nn.Module):
             ``[B, M, out]``.
         """
         if member is None or self.n_members == 1:
-            return torch.matmul(x, self.weight[0]) + self.bias[0]
+            # one fused bias-add matmul over the flattened rows (matmul + add is two passes)
+            return torch.addmm(self.bias[0], x.reshape(-1, x.shape[-1]), self.weight[0]).view(
+                *x.shape[:-1], self.out_features)
         return torch.baddbmm(self.bias[member].unsqueeze(1), x, self.weight[member])
 
     def extra_repr(self) -> str:
@@ -131,7 +144,8 @@ class EnsembleMLP(nn.Module):
             bias = bias - torch.einsum("f,efh->eh", rows_loc / rows_scale, w_rows)
             w_rows = w_rows / rows_scale[:, None]
         if member is None or self.n_members == 1:
-            h = torch.matmul(rows, w_rows[0]) + (shared @ w_shared[0] + bias[0]).unsqueeze(-2)
+            base = torch.addmm(bias[0], shared, w_shared[0]).unsqueeze(-2)  # [B, 1, H]
+            h = torch.baddbmm(base, rows, w_rows[0].expand(rows.shape[0], *w_rows.shape[1:]))
         else:
             base = torch.bmm(shared.unsqueeze(1), w_shared[member]) + bias[member].unsqueeze(1)
             h = torch.baddbmm(base, rows, w_rows[member])
@@ -141,7 +155,8 @@ class EnsembleMLP(nn.Module):
 
     def forward(self, x: torch.Tensor, member: torch.Tensor | None = None) -> torch.Tensor:
         """``x``: ``[B, M, in]``, ``member``: ``[B]`` int64 or ``None`` -> ``[B, M, out]``."""
-        if member is None or self.n_members == 1 or x.shape[1] >= GATHER_MIN_ROWS or x.shape[0] == 0:
+        if (member is None or self.n_members == 1 or x.shape[1] >= GATHER_MIN_ROWS or x.shape[0] == 0
+                or not host_checks(member)):  # padding needs the largest group's size on the host
             return self._layers(x, member, grouped=False)
         n, rows = x.shape[0], x.shape[1]
         counts = torch.bincount(member, minlength=self.n_members)

@@ -26,7 +26,7 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 
 from droid_rl.errors import ConfigError, DroidInputError
-from droid_rl.modules.ensemble import GATHER_MIN_ROWS, EnsembleMLP
+from droid_rl.modules.ensemble import GATHER_MIN_ROWS, EnsembleMLP, host_checks
 
 __all__ = [
     "LOG_STD_BOUND",
@@ -106,14 +106,24 @@ class PerActionNet(nn.Module):
         observation: torch.Tensor,
         member: torch.Tensor | None = None,
         action_features: torch.Tensor | None = None,
+        action: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """``observation [B, d]``, ``member [B]``, ``action_features [B, A, F]`` -> ``[B, A, k]``."""
+        """``observation [B, d]``, ``member [B]``, ``action_features [B, A, F]`` -> ``[B, A, k]``.
+
+        With ``action`` (int64 ``[B, K]``) the network is evaluated at those ``K`` actions of each
+        state only and returns ``[B, K, k]``: the same numbers as gathering them from the
+        all-action output, at ``K / A`` of its cost for per-action-feature input (``Q(s, a) =
+        f([s, features(s, a)])`` needs no other action). Vector input computes every action in
+        one output layer anyway and gathers.
+        """
         if observation.shape[-1] != self.obs_dim:
             raise DroidInputError(f"observation: expected [B, {self.obs_dim}], got {list(observation.shape)}")
-        if member is not None and self.n_members > 1 and member.numel() and \
-                (int(member.min()) < 0 or int(member.max()) >= self.n_members):
-            raise DroidInputError(f"demonstrator: ids must lie in 0..{self.n_members - 1}, got "
-                                  f"[{int(member.min())}, {int(member.max())}]")
+        # a range check reads values: only where that is free (eager, CPU), see host_checks
+        if member is not None and self.n_members > 1 and member.numel() and host_checks(member):
+            lo, hi = torch.aminmax(member)
+            if int(lo) < 0 or int(hi) >= self.n_members:
+                raise DroidInputError(f"demonstrator: ids must lie in 0..{self.n_members - 1}, got "
+                                      f"[{int(lo)}, {int(hi)}]")
         # any number of candidate rows is fine (weights are shared across actions); the width is not
         if action_features is not None and self.feature_dim is not None and (
                 action_features.ndim != observation.ndim + 1 or action_features.shape[-1] != self.feature_dim):
@@ -122,14 +132,30 @@ class PerActionNet(nn.Module):
         obs = (observation - self.obs_loc) / self.obs_scale
         if self.feature_dim is None:
             out = self.mlp(obs.unsqueeze(-2), member)  # [B, 1, A*k]
-            return out.reshape(*obs.shape[:-1], self.n_actions, self.n_outputs)
+            out = out.reshape(*obs.shape[:-1], self.n_actions, self.n_outputs)
+            if action is None:
+                return out
+            return out.gather(-2, action.unsqueeze(-1).expand(*action.shape, self.n_outputs))
         if action_features is None:
             raise ValueError("action_features: required by a per-action-feature network")
+        if action is not None:
+            # the K feature rows of the chosen actions; the gathered routing has no host sync
+            action_features = action_features.gather(
+                -2, action.unsqueeze(-1).expand(*action.shape, self.feature_dim))
+            return self.mlp.forward_shared(obs, action_features, member, self.feature_loc, self.feature_scale)
         if action_features.shape[-2] >= GATHER_MIN_ROWS or member is None or self.n_members == 1:
             return self.mlp.forward_shared(obs, action_features, member, self.feature_loc, self.feature_scale)
         feats = (action_features - self.feature_loc) / self.feature_scale
         obs = obs.unsqueeze(-2).expand(*feats.shape[:-1], self.obs_dim)
         return self.mlp(torch.cat([obs, feats], dim=-1), member)
+
+
+def _run(net: nn.Module, observation, member, action_features, action):
+    """Call a part with ``action`` only when there is one (any module taking the first three
+    arguments works as a part for every action)."""
+    if action is None:
+        return net(observation, member, action_features)
+    return net(observation, member, action_features, action)
 
 
 class RewardHead(nn.Module):
@@ -163,25 +189,54 @@ class RewardHead(nn.Module):
         part, and a strategy that contributes nothing (``raw = -inf``) is then exactly zero."""
         return raw[..., 0], LOG_STD_BOUND - torch.nn.functional.softplus(LOG_STD_BOUND - raw[..., 1])
 
-    def task_part(self, observation: torch.Tensor, action_features: torch.Tensor | None = None):
-        """``(mu_task, log_sigma_task)``, each ``[B, A]`` (requires a task part)."""
-        return self._gaussian(self.task(observation, None, action_features))
+    def task_part(self, observation: torch.Tensor, action_features: torch.Tensor | None = None,
+                  action: torch.Tensor | None = None):
+        """``(mu_task, log_sigma_task)``, each ``[B, A]`` (``[B, K]`` at ``action [B, K]``;
+        requires a task part)."""
+        return self._gaussian(_run(self.task, observation, None, action_features, action))
+
+    @staticmethod
+    def _combine(task: tuple[torch.Tensor, torch.Tensor], strategy: tuple[torch.Tensor, torch.Tensor]):
+        """``(mu_task + mu_strat, 0.5 log(sigma_task^2 + sigma_strat^2))``, in log space for
+        stability."""
+        return task[0] + strategy[0], 0.5 * torch.logaddexp(2 * task[1], 2 * strategy[1])
 
     def forward(
         self,
         observation: torch.Tensor,
         demonstrator: torch.Tensor,
         action_features: torch.Tensor | None = None,
+        action: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, ...]:
-        """Returns ``(mean, log_std)`` — plus ``strategy_mean`` when distilled — each ``[B, A]``."""
-        raw = self.members(observation, demonstrator, action_features)
+        """Returns ``(mean, log_std)`` — plus ``strategy_mean`` when distilled — each ``[B, A]``.
+
+        With ``action`` (int64 ``[B, K]``) each is ``[B, K]``, at those actions only.
+        """
+        raw = _run(self.members, observation, demonstrator, action_features, action)
         if self.task is None:
             return self._gaussian(raw)
-        mean, log_std = self._strategy_gaussian(raw)
-        task_mean, task_log_std = self.task_part(observation, action_features)
-        # sigma^2 = sigma_task^2 + sigma_strat^2, in log space for stability
-        total_log_std = 0.5 * torch.logaddexp(2 * task_log_std, 2 * log_std)
-        return task_mean + mean, total_log_std, mean
+        strategy = self._strategy_gaussian(raw)
+        total = self._combine(self.task_part(observation, action_features, action), strategy)
+        return *total, strategy[0]
+
+    def at_action_with_strategy(
+        self,
+        observation: torch.Tensor,
+        demonstrator: torch.Tensor,
+        action_features: torch.Tensor | None,
+        action: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(mean [B], log_std [B])`` at ``action [B]`` and ``strategy_mean [B, A]`` at every action.
+
+        What reward distillation without Enhancement 1 reads (docs/method.md#droid): the
+        regulariser sees the strategy part everywhere, the likelihood the total at the
+        demonstrated action, so the task part runs at one action per state (requires a task part).
+        """
+        strategy = self._strategy_gaussian(self.members(observation, demonstrator, action_features))
+        index = action.reshape(-1, 1)
+        at = (strategy[0].gather(-1, index), strategy[1].gather(-1, index))
+        mean, log_std = self._combine(self.task_part(observation, action_features, index), at)
+        return mean.squeeze(-1), log_std.squeeze(-1), strategy[0]
 
 
 class QHead(nn.Module):
@@ -202,21 +257,26 @@ class QHead(nn.Module):
     def distilled(self) -> bool:
         return self.task is not None
 
-    def task_part(self, observation: torch.Tensor, action_features: torch.Tensor | None = None):
-        """``Q_task [B, A]`` (requires a task part)."""
-        return self.task(observation, None, action_features)[..., 0]
+    def task_part(self, observation: torch.Tensor, action_features: torch.Tensor | None = None,
+                  action: torch.Tensor | None = None):
+        """``Q_task [B, A]`` (``[B, K]`` at ``action [B, K]``; requires a task part)."""
+        return _run(self.task, observation, None, action_features, action)[..., 0]
 
     def forward(
         self,
         observation: torch.Tensor,
         demonstrator: torch.Tensor,
         action_features: torch.Tensor | None = None,
+        action: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, ...]:
-        """Returns ``(action_value,)`` — plus ``strategy_value`` when distilled — each ``[B, A]``."""
-        q = self.members(observation, demonstrator, action_features)[..., 0]
+        """Returns ``(action_value,)`` — plus ``strategy_value`` when distilled — each ``[B, A]``.
+
+        With ``action`` (int64 ``[B, K]``) each is ``[B, K]``, at those actions only.
+        """
+        q = _run(self.members, observation, demonstrator, action_features, action)[..., 0]
         if self.task is None:
             return (q,)
-        return self.task_part(observation, action_features) + q, q
+        return self.task_part(observation, action_features, action) + q, q
 
 
 def _in_keys(features: bool, observation_key, demonstrator_key, features_key) -> list:

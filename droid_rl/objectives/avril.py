@@ -8,7 +8,10 @@ Per demonstrated transition ``(s, a, s', a', terminated)`` (docs/method.md#avril
     td = Q(s, a) - gamma * (1 - terminated) * V(s')
 
 with ``V(s') = Q(s', a')`` for the demonstrated next action (reference AVRIL: ``gamma = 1``, no
-terminal mask) or ``V(s') = sum_b pi(b | s') Q(s', b)`` ("expected").
+terminal mask), ``V(s') = sum_b pi(b | s') Q(s', b)`` ("expected") or the soft value
+``V(s') = (1 / beta) logsumexp_b beta Q(s', b)`` ("soft": the exact identity
+``R = Q - gamma V(s')`` of a soft-optimal, maximum-entropy demonstrator; it exceeds the expected
+value by the policy's entropy over ``beta`` and tends to ``max_b Q(s', b)`` as ``beta`` grows).
 
 Enhancement 1 applies the KL to every action at the demonstrated state, averaged over the actions. Enhancement 2 — which the
 supplement names but does not define — is droid-rl's interpretation: the discounted, terminal-aware,
@@ -29,6 +32,8 @@ from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 
 from droid_rl.errors import ConfigError
+from droid_rl.modules.ensemble import host_checks
+from droid_rl.modules.heads import PerActionNet, QHead, RewardHead
 
 __all__ = ["AVRIL_LOSS_KEYS", "AVRILLoss", "gaussian_kl_to_standard_normal", "next_key"]
 
@@ -70,10 +75,17 @@ class AVRILLoss(LossModule):
             ``"demonstrated"``. Explicit values of the three parts override it.
         gamma: discount of the Bellman target.
         terminal_mask: no bootstrapping from terminal next states.
-        next_action: ``"demonstrated"`` (``Q(s', a')``) or ``"expected"`` (``E_pi[Q(s', .)]``).
+        next_action: ``"demonstrated"`` (``Q(s', a')``), ``"expected"`` (``E_pi[Q(s', .)]``) or
+            ``"soft"`` (the soft value ``(1 / beta) logsumexp_b beta Q(s', b)``, the value of a
+            maximum-entropy demonstrator; it tends to ``max_b Q(s', b)`` as ``beta`` grows).
         lmbda: weight ``lambda`` of the Bellman-consistency term (Table 1: 1).
         inverse_temperature: ``beta`` of the Boltzmann policy ``softmax(beta * Q)`` (1).
         reduction: ``"mean"`` (default) or ``"sum"`` over the batch.
+        fast: evaluate each network only at the actions its terms read (default). ``False`` is the
+            reference path: every network at every action, then gathered. Both give the same
+            losses and gradients (``tests/test_speed.py``); the fast path applies to networks built
+            from :class:`~droid_rl.modules.RewardHead` / :class:`~droid_rl.modules.QHead` and
+            falls back to the reference path for any other module.
 
     Input keys (see ``docs/schema.md``): ``action``, ``("next", "action")``,
     ``("next", "terminated")``, ``demonstrator`` and the networks' ``in_keys`` at the state and, under
@@ -125,8 +137,10 @@ class AVRILLoss(LossModule):
         lmbda: float = 1.0,
         inverse_temperature: float = 1.0,
         reduction: str = "mean",
+        fast: bool = True,
     ) -> None:
         super().__init__()
+        self.fast = bool(fast)
         self.reward_network = reward_network
         self.value_network = value_network
         self.kl_all_actions = bool(kl_all_actions)
@@ -136,8 +150,11 @@ class AVRILLoss(LossModule):
         self.gamma = float(gamma if gamma is not None else (0.99 if enhancement_2 else 1.0))
         self.terminal_mask = bool(terminal_mask if terminal_mask is not None else enhancement_2)
         self.next_action = next_action or ("expected" if enhancement_2 else "demonstrated")
-        if self.next_action not in ("demonstrated", "expected"):
-            raise ConfigError(f"next_action: expected 'demonstrated' or 'expected', got {next_action!r}")
+        if self.next_action not in ("demonstrated", "expected", "soft"):
+            raise ConfigError(
+                f"next_action: expected 'demonstrated', 'expected' or 'soft', got {next_action!r}")
+        if not float(inverse_temperature) > 0:
+            raise ConfigError(f"inverse_temperature: expected a number > 0, got {inverse_temperature!r}")
         if not 0.0 <= self.gamma <= 1.0:
             raise ConfigError(f"gamma: expected a number in [0, 1], got {gamma!r}")
         if reduction not in ("mean", "sum"):
@@ -174,7 +191,7 @@ class AVRILLoss(LossModule):
     def _evaluate(
         self, tensordict: TensorDictBase
     ) -> tuple[TensorDictBase, TensorDictBase, torch.Tensor | None]:
-        """Run the networks at the state and the next state.
+        """Run the networks at the state and the next state, at every action (the reference path).
 
         Returns ``(td, nxt, live)``. With the terminal mask on, the value network runs only on the
         non-terminal next states (their values are multiplied by 0 otherwise): ``nxt`` then holds
@@ -185,17 +202,31 @@ class AVRILLoss(LossModule):
         self.reward_network(td)
         self.value_network(td)
         nxt = self._next_tensordict(tensordict)
-        live = None
-        if self.terminal_mask:
-            mask = ~tensordict.get(next_key(self.tensor_keys.terminated)).reshape(-1).bool()
-            if not bool(mask.all()):
-                live, nxt = mask, nxt[mask]
+        live = self._live_rows(tensordict)
+        if live is not None:
+            nxt = nxt[live]
         if nxt.batch_size[0] > 0:
             self.value_network(nxt)
         return td, nxt, live
 
+    def _live_rows(self, tensordict: TensorDictBase) -> torch.Tensor | None:
+        """``[B]`` bool: the non-terminal next states, when the terminal mask is on and some are
+        terminal; ``None`` when every next state is evaluated.
+
+        Skipping the terminal rows (a data-dependent shape) happens only where reading the mask is
+        free (eager, CPU: :func:`~droid_rl.modules.ensemble.host_checks`); elsewhere every row is
+        evaluated and the mask multiplies the terminal values by 0, which gives the same loss.
+        """
+        if not self.terminal_mask:
+            return None
+        mask = ~tensordict.get(next_key(self.tensor_keys.terminated)).reshape(-1).bool()
+        if not host_checks(mask) or bool(mask.all()):
+            return None
+        return mask
+
     def _avril_terms(self, td: TensorDictBase, nxt: TensorDictBase, live: torch.Tensor | None = None):
-        """Per-sample AVRIL loss terms and diagnostics: two dicts of ``[B]`` tensors.
+        """Per-sample AVRIL loss terms and diagnostics from the all-action outputs of
+        :meth:`_evaluate`: two dicts of ``[B]`` tensors.
 
         ``nxt`` holds the next states marked by ``live`` (every row when ``None``), see ``_evaluate``.
         """
@@ -203,17 +234,11 @@ class AVRILLoss(LossModule):
         action = td.get(keys.action).long().reshape(-1, 1)
         q = td.get(keys.action_value)  # [B, A]
         mean, log_std = td.get(keys.reward_mean), td.get(keys.reward_log_std)
-
-        log_pi = torch.log_softmax(self.inverse_temperature * q, dim=-1)
-        nll = -log_pi.gather(-1, action).squeeze(-1)
-
         mean_a, log_std_a = mean.gather(-1, action).squeeze(-1), log_std.gather(-1, action).squeeze(-1)
         if self.kl_all_actions:
-            kl = gaussian_kl_to_standard_normal(mean, log_std)
-            kl = kl.sum(-1) if self.kl_action_reduction == "sum" else kl.mean(-1)
+            kl = self._kl_all(mean, log_std)
         else:
             kl = gaussian_kl_to_standard_normal(mean_a, log_std_a)
-
         if live is not None and nxt.batch_size[0] == 0:  # every next state is terminal
             v_next = q.new_zeros(q.shape[0])
         else:
@@ -224,10 +249,39 @@ class AVRILLoss(LossModule):
                     next_action = next_action[live]
                 v_next = q_next.gather(-1, next_action).squeeze(-1)
             else:
-                pi_next = torch.softmax(self.inverse_temperature * q_next, dim=-1)
-                v_next = (pi_next * q_next).sum(-1)
-            if live is not None:  # terminal rows: 0, as the mask below would make them
-                v_next = v_next.new_zeros(q.shape[0]).index_copy(0, live.nonzero().squeeze(-1), v_next)
+                v_next = self._next_value(q_next)
+            v_next = self._scatter_live(v_next, live, q.shape[0])
+        return self._terms(td, q, action, mean_a, log_std_a, kl, v_next)
+
+    def _kl_all(self, mean: torch.Tensor, log_std: torch.Tensor) -> torch.Tensor:
+        """Enhancement 1: the KL at every action ``[B, A]``, summed or averaged to ``[B]``."""
+        kl = gaussian_kl_to_standard_normal(mean, log_std)
+        return kl.sum(-1) if self.kl_action_reduction == "sum" else kl.mean(-1)
+
+    def _next_value(self, q_next: torch.Tensor) -> torch.Tensor:
+        """``V(s') [L]`` from ``Q(s', .) [L, A]``: the policy's expectation, or the soft maximum
+        ``(1 / beta) logsumexp_b beta Q(s', b)``."""
+        beta = self.inverse_temperature
+        if self.next_action == "soft":
+            return torch.logsumexp(beta * q_next, dim=-1) / beta
+        pi_next = torch.softmax(beta * q_next, dim=-1)
+        return (pi_next * q_next).sum(-1)
+
+    @staticmethod
+    def _scatter_live(v_live: torch.Tensor, live: torch.Tensor | None, batch: int) -> torch.Tensor:
+        """Values of the live rows ``[L]`` back to ``[B]``, 0 at terminal rows (as the mask makes
+        them)."""
+        if live is None:
+            return v_live
+        return v_live.new_zeros(batch).index_copy(0, live.nonzero().squeeze(-1), v_live)
+
+    def _terms(self, td: TensorDictBase, q: torch.Tensor, action: torch.Tensor, mean_a: torch.Tensor,
+               log_std_a: torch.Tensor, kl: torch.Tensor, v_next: torch.Tensor):
+        """The AVRIL terms from ``Q(s, .) [B, A]``, ``action [B, 1]``, the posterior at the
+        demonstrated pairs ``[B]``, the KL ``[B]`` and ``V(s') [B]`` (0 at skipped terminal rows)."""
+        keys = self.tensor_keys
+        log_pi = torch.log_softmax(self.inverse_temperature * q, dim=-1)
+        nll = -log_pi.gather(-1, action).squeeze(-1)
         if self.terminal_mask:
             not_terminal = (~td.get(next_key(keys.terminated)).reshape(-1)).to(v_next.dtype)
             v_next = v_next * not_terminal
@@ -244,8 +298,83 @@ class AVRILLoss(LossModule):
         }
         return losses, diagnostics
 
+    # --- the fast path: every network at the actions its terms read, and nowhere else ----------
+
+    def _heads(self) -> tuple[RewardHead, QHead] | None:
+        """The heads behind the two networks when the fast path can call them directly."""
+        reward, value = self.reward_network.module, self.value_network.module
+        if not (isinstance(reward, RewardHead) and isinstance(value, QHead)):
+            return None
+        parts = (reward.members, reward.task, value.members, value.task)
+        if all(p is None or isinstance(p, PerActionNet) for p in parts):  # they take action=
+            return reward, value
+        return None
+
+    def _head_inputs(self, tensordict: TensorDictBase, module: TensorDictModule, *, at_next: bool):
+        """The head's positional inputs (observation, demonstrator, features) from the batch;
+        at the next state the demonstrator comes from the root."""
+        demo = self.tensor_keys.demonstrator
+        inputs = [tensordict[k] if k == demo or not at_next else tensordict[next_key(k)]
+                  for k in module.in_keys]
+        return inputs + [None] * (3 - len(inputs))  # vector input: no action features
+
+    def _fast_parts(self, tensordict: TensorDictBase, *, reward_strategy_everywhere: bool = False):
+        """The fast path's inputs to :meth:`_terms`, plus the strategy parts the distillation
+        regularisers read (each ``[B, A]`` or ``None``).
+
+        Which actions each network sees (docs/method.md#avril, #droid):
+
+        - ``Q(s, .)`` at every action (the policy likelihood normalises over them);
+        - the reward posterior at every action with Enhancement 1; otherwise at the demonstrated
+          action, except a distilled strategy mean at every action when
+          ``reward_strategy_everywhere`` (the reward-distillation regulariser reads it there);
+        - ``Q(s', .)`` at the demonstrated next action only for ``next_action="demonstrated"``, at
+          every action for the expected and soft values, and on the live rows only (see
+          :meth:`_live_rows`).
+        """
+        reward_head, q_head = self._heads()
+        keys = self.tensor_keys
+        action = tensordict[keys.action].long().reshape(-1, 1)
+        batch = action.shape[0]
+        q_out = q_head(*self._head_inputs(tensordict, self.value_network, at_next=False))
+        q = q_out[0]
+        q_strategy = q_out[1] if len(q_out) > 1 else None
+        r_inputs = self._head_inputs(tensordict, self.reward_network, at_next=False)
+        r_strategy = None
+        if self.kl_all_actions:
+            r_out = reward_head(*r_inputs)
+            mean_a = r_out[0].gather(-1, action).squeeze(-1)
+            log_std_a = r_out[1].gather(-1, action).squeeze(-1)
+            kl = self._kl_all(r_out[0], r_out[1])
+            r_strategy = r_out[2] if len(r_out) > 2 else None
+        else:
+            if reward_strategy_everywhere and reward_head.distilled:
+                mean_a, log_std_a, r_strategy = reward_head.at_action_with_strategy(*r_inputs, action)
+            else:
+                r_out = reward_head(*r_inputs, action)
+                mean_a, log_std_a = r_out[0].squeeze(-1), r_out[1].squeeze(-1)
+            kl = gaussian_kl_to_standard_normal(mean_a, log_std_a)
+
+        live = self._live_rows(tensordict)
+        n_inputs = self._head_inputs(tensordict, self.value_network, at_next=True)
+        next_action = tensordict[next_key(keys.action)].long().reshape(-1, 1)
+        if live is not None:  # index the inputs only, not the whole batch
+            n_inputs, next_action = [t if t is None else t[live] for t in n_inputs], next_action[live]
+        if next_action.shape[0] == 0:  # every next state is terminal
+            v_next = q.new_zeros(batch)
+        else:
+            if self.next_action == "demonstrated":
+                v_next = q_head(*n_inputs, next_action)[0].squeeze(-1)
+            else:
+                v_next = self._next_value(q_head(*n_inputs)[0])
+            v_next = self._scatter_live(v_next, live, batch)
+        losses, diagnostics = self._terms(tensordict, q, action, mean_a, log_std_a, kl, v_next)
+        return losses, diagnostics, r_strategy, q_strategy
+
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         """Compute the AVRIL loss on a batch of demonstrated transitions (batch ``[B]``)."""
+        if self.fast and self._heads() is not None:
+            return self._output(*self._fast_parts(tensordict)[:2])
         return self._output(*self._avril_terms(*self._evaluate(tensordict)))
 
     def _output(self, losses: dict[str, torch.Tensor], diagnostics: dict[str, torch.Tensor]) -> TensorDict:

@@ -47,6 +47,7 @@ from torchrl.objectives.utils import ValueEstimators, _cache_values, distance_lo
 
 from droid_rl.errors import ConfigError, DroidInputError
 from droid_rl.modules.distributional import DuelingDistributionalQNet
+from droid_rl.modules.ensemble import host_checks
 
 __all__ = ["DistributionalCQLLoss", "categorical_projection"]
 
@@ -143,6 +144,12 @@ class DistributionalCQLLoss(LossModule):
             the distributional loss is always the cross-entropy
             ``-sum_z m(z) log p(s, a_data, z)`` to the projected target ``m``.
         reduction: ``"mean"`` (default), ``"sum"`` or ``"none"`` over the batch.
+        fast: the fast path (default): with a :class:`DuelingDistributionalQNet` the target
+            network is evaluated at the double-Q picked next action only
+            (:meth:`DuelingDistributionalQNet.at_action`), and the expected values come from one
+            softmax over the atoms. ``False`` is the reference path: every network at every
+            action through the actor. Both give the same losses and gradients
+            (``tests/test_speed.py``).
 
     Input (batch ``[B]``): the network's in-keys (``"observation"``, and ``"action_features"``
     ``[B, A, F]`` for Mars) at the root and under ``"next"``; ``"action"`` int64 ``[B]``
@@ -200,9 +207,11 @@ class DistributionalCQLLoss(LossModule):
         delay_value: bool = True,
         loss_function: str = "l2",
         reduction: str = "mean",
+        fast: bool = True,
     ) -> None:
         self._in_keys = None
         super().__init__()
+        self.fast = bool(fast)
         if not isinstance(value_network, TensorDictModuleBase) or "action_value" not in [
             unravel_key(k) for k in value_network.out_keys
         ]:
@@ -275,6 +284,12 @@ class DistributionalCQLLoss(LossModule):
             None,
         )
         self.__dict__["_value_head"] = subs[:cut] if cut else None
+        # the fast path calls the network itself (not a submodule here: its parameters are the
+        # functional ones swapped in by to_module)
+        wrapper = next((m for m in value_network.modules() if isinstance(m, TensorDictModule)
+                        and isinstance(m.module, DuelingDistributionalQNet)), None)
+        self.__dict__["_qnet"] = None if wrapper is None else wrapper.module
+        self._qnet_in_keys = None if wrapper is None else list(wrapper.in_keys)
 
     @property
     def dueling(self) -> bool:
@@ -386,6 +401,8 @@ class DistributionalCQLLoss(LossModule):
         return action.long(), reward, terminated
 
     def _check_action_range(self, action: torch.Tensor, n_actions: int) -> None:
+        if not host_checks(action):  # make_demonstrations checked every action of the data set
+            return
         lo, hi = torch.aminmax(action)
         if lo < 0 or hi >= n_actions:
             raise DroidInputError(
@@ -472,28 +489,94 @@ class DistributionalCQLLoss(LossModule):
                 target = reward + self.gamma * not_terminal * next_value
         return target, next_action
 
-    @dispatch
-    def forward(self, tensordict: TensorDictBase) -> TensorDict:
-        """Compute ``loss_qvalue``, ``loss_cql`` and diagnostics on a batch of transitions ``[B]``.
+    # --- the fast path ------------------------------------------------------------------------
 
-        Also writes the per-sample priority ``[B, 1]`` under ``tensor_keys.priority`` in the input.
-        """
+    def _logits(self, tensordict: TensorDictBase, params: TensorDictBase, *, at_next: bool = False,
+                rows: torch.Tensor | None = None) -> torch.Tensor:
+        """The network's combined logits ``[B, A, n_atoms]`` with ``params`` (``rows``: a bool
+        selection of the batch)."""
+        inputs = [tensordict.get(("next", k) if at_next else k) for k in self._qnet_in_keys]
+        if rows is not None:
+            inputs = [t[rows] for t in inputs]
+        with params.to_module(self.value_network, preserve_module_state=False):
+            return self._qnet.logits(*inputs)
+
+    def _expected(self, logits: torch.Tensor) -> torch.Tensor:
+        """Expected values ``[B, A]`` from logits, computed as the reference path does
+        (``exp(log_softmax) @ support``) so that the greedy pick is the same bit for bit."""
+        if not self.distributional:
+            return logits.squeeze(-1)
+        return torch.log_softmax(logits, dim=-1).exp() @ self.support
+
+    def _fast_value_target(self, tensordict: TensorDictBase, reward: torch.Tensor,
+                           terminated: torch.Tensor) -> torch.Tensor:
+        """:meth:`_value_target` with the target network at the picked action only."""
+        not_terminal = (~terminated.bool()).to(reward.dtype)
+        live = not_terminal.bool()
+        batch = live.shape[0]
+        # eager CPU: evaluate the live rows only (a data-dependent shape); elsewhere every row
+        # (a terminal row's distribution projects onto clip(r) whatever it is)
+        select = host_checks(live) and not bool(live.all())
+        with torch.no_grad():
+            if self.distributional:
+                n_atoms = self.support.numel()
+                next_probs = torch.full((batch, n_atoms), 1.0 / n_atoms, dtype=reward.dtype,
+                                        device=reward.device)
+            else:
+                next_value = torch.zeros_like(reward)
+            if not select or bool(live.any()):
+                rows = live if select else None
+                double = self.double and self.delay_value
+                pick_params = (self._cached_detached_value_params if double
+                               else self._cached_detached_target_value_params)
+                pick_logits = self._logits(tensordict, pick_params, at_next=True, rows=rows)
+                picked = self._expected(pick_logits).argmax(-1)
+                if double:
+                    inputs = [tensordict.get(("next", k)) for k in self._qnet_in_keys]
+                    if rows is not None:
+                        inputs = [t[rows] for t in inputs]
+                    with self._cached_detached_target_value_params.to_module(
+                            self.value_network, preserve_module_state=False):
+                        at = self._qnet.at_action(*inputs, action=picked)  # [L, n_atoms] or [L]
+                else:
+                    at = pick_logits[torch.arange(picked.shape[0], device=picked.device), picked]
+                    at = torch.log_softmax(at, -1) if self.distributional else at.squeeze(-1)
+                if self.distributional:
+                    if rows is None:
+                        next_probs = at.exp()
+                    else:
+                        next_probs[rows] = at.exp()
+                elif rows is None:
+                    next_value = at
+                else:
+                    next_value[rows] = at
+            if self.distributional:
+                return categorical_projection(next_probs, reward, not_terminal, self.gamma, self.support)
+            return reward + self.gamma * not_terminal * next_value
+
+    def _fast_forward(self, tensordict: TensorDictBase) -> TensorDict:
         action, reward, terminated = self._read_inputs(tensordict)
         batch = action.shape[0]
-        av = self._online_values(tensordict)
-        self._check_action_range(action, av.shape[-1])
-        target, _ = self._value_target(tensordict, reward, terminated)
+        logits = self._logits(tensordict, self.value_network_params)  # [B, A, n_atoms]
+        self._check_action_range(action, logits.shape[-2])
+        target = self._fast_value_target(tensordict, reward, terminated)
         rows = torch.arange(batch, device=action.device)
-
         if self.distributional:
-            log_p = self._actions_first(av)  # [B, A, n_atoms]
-            log_p_a = log_p[rows, action]  # [B, n_atoms]
-            per_sample = -(target * log_p_a).sum(-1)  # cross-entropy to the projected target
-            q_all = log_p.exp() @ self.support  # [B, A] expected values, differentiable (CQL)
+            # the cross-entropy reads the log-probabilities at the data action only; the CQL term
+            # the expected values everywhere: one softmax over the atoms, no log_softmax + exp
+            log_p_a = torch.log_softmax(logits[rows, action], dim=-1)  # [B, n_atoms]
+            per_sample = -(target * log_p_a).sum(-1)
+            q_all = torch.softmax(logits, dim=-1) @ self.support  # [B, A]
+            return self._finish(tensordict, q_all, rows, action, target, per_sample)
+        return self._finish(tensordict, logits.squeeze(-1), rows, action, target, None)
+
+    def _finish(self, tensordict: TensorDictBase, q_all: torch.Tensor, rows: torch.Tensor,
+                action: torch.Tensor, target: torch.Tensor, per_sample: torch.Tensor | None) -> TensorDict:
+        """The losses and diagnostics from the expected values ``[B, A]`` and the target."""
+        if self.distributional:
             target_value = target @ self.support  # expected value of the projected target [B]
             priority = per_sample.detach().unsqueeze(-1)
         else:
-            q_all = av
             target_value = target
         q_a = q_all[rows, action]
         td_error = (q_a.detach() - target_value).pow(2).unsqueeze(-1)  # [B, 1]
@@ -516,6 +599,27 @@ class DistributionalCQLLoss(LossModule):
             },
             batch_size=[],
         )
+
+    @dispatch
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        """Compute ``loss_qvalue``, ``loss_cql`` and diagnostics on a batch of transitions ``[B]``.
+
+        Also writes the per-sample priority ``[B, 1]`` under ``tensor_keys.priority`` in the input.
+        """
+        if self.fast and self._qnet is not None:
+            return self._fast_forward(tensordict)
+        action, reward, terminated = self._read_inputs(tensordict)
+        batch = action.shape[0]
+        av = self._online_values(tensordict)
+        self._check_action_range(action, av.shape[-1])
+        target, _ = self._value_target(tensordict, reward, terminated)
+        rows = torch.arange(batch, device=action.device)
+        if not self.distributional:
+            return self._finish(tensordict, av, rows, action, target, None)
+        log_p = self._actions_first(av)  # [B, A, n_atoms]
+        per_sample = -(target * log_p[rows, action]).sum(-1)  # cross-entropy to the projected target
+        q_all = log_p.exp() @ self.support  # [B, A] expected values, differentiable (CQL)
+        return self._finish(tensordict, q_all, rows, action, target, per_sample)
 
 
 def _check_real(name: str, value: object, lo: float, hi: float) -> None:

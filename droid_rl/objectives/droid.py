@@ -90,14 +90,17 @@ class DROIDLoss(AVRILLoss):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         """The DROID loss on a batch of demonstrated transitions (batch ``[B]``)."""
-        td, nxt, live = self._evaluate(tensordict)
-        losses, diagnostics = self._avril_terms(td, nxt, live)
+        if self.fast and self._heads() is not None:
+            losses, diagnostics, r_strategy, q_strategy = self._fast_parts(
+                tensordict, reward_strategy_everywhere=self.reward_distillation)
+        else:
+            td, nxt, live = self._evaluate(tensordict)
+            losses, diagnostics = self._avril_terms(td, nxt, live)
+            keys = self.tensor_keys
+            r_strategy = td.get(keys.reward_strategy_mean) if self.reward_distillation else None
+            q_strategy = td.get(keys.action_value_strategy) if self.policy_distillation else None
         if self.reward_distillation:
-            losses["reward_distillation"] = (
-                self.alpha * td.get(self.tensor_keys.reward_strategy_mean).pow(2).mean(-1)
-            )
+            losses["reward_distillation"] = self.alpha * r_strategy.pow(2).mean(-1)
         if self.policy_distillation:
-            losses["policy_distillation"] = (
-                self.beta * td.get(self.tensor_keys.action_value_strategy).pow(2).mean(-1)
-            )
+            losses["policy_distillation"] = self.beta * q_strategy.pow(2).mean(-1)
         return self._output(losses, diagnostics)

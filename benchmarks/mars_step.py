@@ -1,0 +1,193 @@
+"""One Mars training step, the reference path against the fast path (DROID, AVRIL Batch, Mars CQL).
+
+The reference path (``fast=False``) evaluates every network at every action, as the losses did
+before the fast path existed; the fast path (``fast=True``, the default) evaluates each network
+only at the actions its terms read (docs/speed.md). Both run on the Mars-shaped batch of
+``benchmarks/terminal_skip.py`` (16 transitions, 8 demonstrators, 4096 actions, 13 features, every
+other transition terminal): one optimisation step is forward, backward and Adam.
+
+Before timing, the two paths compute the loss and its gradient on the same batch and the same
+weights; ``max_rel_diff_loss`` / ``max_rel_diff_grad`` are the largest differences, relative to the
+largest reference entry (over every loss entry, and over every parameter's gradient). The timed
+steps of the two paths are interleaved (other processes slow both alike) after a warm-up, and a
+speedup is the median over repeats of (reference time / fast time) of adjacent steps.
+
+    python benchmarks/mars_step.py [--steps 10] [--warmup 2] [--threads 1] [--device cpu]
+
+The last line printed is one JSON object: ``speedup_droid``, ``speedup_cql``,
+``speedup_avril_batch``, ``max_rel_diff_loss``, ``max_rel_diff_grad``, the medians in ms,
+``droid_gflops_per_s`` (matmul FLOPs of one fast DROID step, counted by
+``torch.utils.flop_counter``, over its median time) and ``fp32_matmul_gflops_per_s`` (a 1024^3 fp32
+matmul) with ``fp32_layer_gflops_per_s`` (one 64 x 64 layer over 16 x 4096 rows, the shape that
+dominates a step).
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import statistics
+import time
+import warnings
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict
+from torch.utils.flop_counter import FlopCounterMode
+
+from droid_rl.downstream import return_support
+from droid_rl.methods import build_loss
+from droid_rl.modules.distributional import make_cql_actor
+from droid_rl.objectives.cql import DistributionalCQLLoss
+
+try:  # run as a script: benchmarks/ is on the path
+    from terminal_skip import BATCH, FEATURES, N_ACTIONS, N_DEMO, OBS_DIM, make_batch
+except ImportError:  # imported from the repository root
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from terminal_skip import BATCH, FEATURES, N_ACTIONS, N_DEMO, OBS_DIM, make_batch
+
+
+def _total(out: TensorDict) -> torch.Tensor:
+    return sum(v for k, v in out.items() if k.startswith("loss_"))
+
+
+def make_step(loss: torch.nn.Module):
+    optim = torch.optim.Adam(loss.parameters(), lr=1e-4)
+
+    def step(batch: TensorDict) -> None:
+        total = _total(loss(batch))
+        optim.zero_grad(set_to_none=True)
+        total.backward()
+        optim.step()
+
+    return step
+
+
+def differences(reference: torch.nn.Module, fast: torch.nn.Module, batch: TensorDict) -> tuple[float, float]:
+    """``(max relative loss difference, max relative gradient difference)`` on one batch."""
+    outs, grads = [], []
+    for loss in (reference, fast):
+        out = loss(batch.clone())
+        params = [p for p in loss.parameters() if p.requires_grad]
+        g = torch.autograd.grad(_total(out), params, allow_unused=True)
+        outs.append(out)
+        grads.append([torch.zeros_like(p) if gi is None else gi for p, gi in zip(params, g)])
+    keys = [k for k in list(outs[0].keys()) if k.startswith("loss_")]
+    ref = torch.stack([outs[0][k].detach() for k in keys])
+    dl = float((ref - torch.stack([outs[1][k].detach() for k in keys])).abs().max() / ref.abs().max())
+    scale = max(float(g.abs().max()) for g in grads[0])
+    dg = max(float((a - b).abs().max()) for a, b in zip(*grads)) / scale
+    return dl, dg
+
+
+def time_pair(steps: dict, batch: TensorDict, n: int, warmup: int) -> dict:
+    """Interleaved timing of ``{"reference": step, "fast": step}``; medians in ms and the median
+    of adjacent-step ratios."""
+    times = {k: [] for k in steps}
+    for i in range(warmup + n):
+        for name, step in steps.items():
+            t = time.perf_counter()
+            step(batch)
+            if i >= warmup:
+                times[name].append(time.perf_counter() - t)
+    ratios = [r / f for r, f in zip(times["reference"], times["fast"])]
+    return {
+        "reference_ms": round(1000 * statistics.median(times["reference"]), 1),
+        "fast_ms": round(1000 * statistics.median(times["fast"]), 1),
+        "speedup": round(statistics.median(ratios), 3),
+    }
+
+
+def matmul_gflops(m: int, k: int, n: int, device: str, repeats: int = 10) -> float:
+    a, b = torch.randn(m, k, device=device), torch.randn(k, n, device=device)
+    for _ in range(2):
+        a @ b
+    best = float("inf")
+    for _ in range(repeats):
+        t = time.perf_counter()
+        a @ b
+        if device != "cpu":
+            torch.cuda.synchronize()
+        best = min(best, time.perf_counter() - t)
+    return 2 * m * k * n / best / 1e9
+
+
+def step_flops(loss: torch.nn.Module, batch: TensorDict) -> int:
+    """Matmul FLOPs of one forward + backward."""
+    with FlopCounterMode(display=False) as counter:
+        _total(loss(batch.clone())).backward()
+    loss.zero_grad(set_to_none=True)
+    return counter.get_total_flops()
+
+
+def _pair(make) -> tuple[torch.nn.Module, torch.nn.Module]:
+    """The reference and the fast loss with the same weights."""
+    reference = make()
+    reference.fast = False
+    fast = copy.deepcopy(reference)
+    fast.fast = True
+    return reference, fast
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--steps", type=int, default=10, help="timed steps per path")
+    parser.add_argument("--warmup", type=int, default=2, help="untimed steps per path")
+    parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
+    parser.add_argument("--device", default="cpu", help="torch device (cpu, cuda, ...)")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    warnings.filterwarnings("ignore")
+    device = torch.device(args.device)
+    batch = make_batch(torch.Generator().manual_seed(0)).to(device)
+
+    v_min, v_max = return_support(batch["next", "reward"].cpu(), 0.99, horizon=2)
+    makers = {
+        "droid": lambda: build_loss("droid", n_demonstrators=N_DEMO, obs_dim=OBS_DIM, n_actions=N_ACTIONS,
+                                    feature_dim=FEATURES, device=device),
+        "avril_batch": lambda: build_loss("avril_batch", n_demonstrators=N_DEMO, obs_dim=OBS_DIM,
+                                          n_actions=N_ACTIONS, feature_dim=FEATURES, device=device),
+        "cql": lambda: DistributionalCQLLoss(
+            make_cql_actor(OBS_DIM, N_ACTIONS, feature_dim=FEATURES, n_atoms=51, v_min=v_min, v_max=v_max),
+            gamma=0.99).to(device),
+    }
+    result, diffs = {}, []
+    flops = None
+    for name, make in makers.items():
+        torch.manual_seed(0)
+        reference, fast = _pair(make)
+        if name == "cql":  # a target network apart from the online one, as after training
+            with torch.no_grad():
+                for p in fast.target_value_network_params.values(True, True):
+                    p.add_(0.01 * torch.randn_like(p))
+            reference.load_state_dict(fast.state_dict())
+        diffs.append(differences(reference, fast, batch))
+        if name == "droid":
+            flops = step_flops(fast, batch)
+        result[name] = time_pair({"reference": make_step(reference), "fast": make_step(fast)}, batch,
+                                 args.steps, args.warmup)
+        print(f"{name}: reference {result[name]['reference_ms']} ms, fast {result[name]['fast_ms']} ms, "
+              f"speedup {result[name]['speedup']} (loss diff {diffs[-1][0]:.1e}, grad diff {diffs[-1][1]:.1e})",
+              flush=True)
+    print(json.dumps({
+        "speedup_droid": result["droid"]["speedup"],
+        "speedup_cql": result["cql"]["speedup"],
+        "speedup_avril_batch": result["avril_batch"]["speedup"],
+        "max_rel_diff_loss": max(d[0] for d in diffs),
+        "max_rel_diff_grad": max(d[1] for d in diffs),
+        "droid_gflops_per_s": round(flops / (result["droid"]["fast_ms"] / 1000) / 1e9, 2),
+        "droid_gflop_per_step": round(flops / 1e9, 2),
+        "fp32_matmul_gflops_per_s": round(matmul_gflops(1024, 1024, 1024, args.device), 1),
+        "fp32_layer_gflops_per_s": round(matmul_gflops(BATCH * N_ACTIONS, 64, 64, args.device), 1),
+        "ms": result,
+        "device": args.device,
+        "threads": args.threads,
+    }))
+
+
+if __name__ == "__main__":
+    main()
