@@ -70,23 +70,26 @@ class CQLPolicy:
 
     @torch.no_grad()
     def _run(self, observation, action_features) -> TensorDictBase:
-        td = TensorDict({"observation": torch.as_tensor(np.asarray(observation), dtype=torch.float32)},
+        device = self.obs_loc.device  # where the actor was trained (the statistics moved with it)
+        td = TensorDict({"observation": torch.as_tensor(np.asarray(observation), dtype=torch.float32,
+                                                        device=device)},
                         batch_size=[len(observation)])
         if action_features is not None:
-            td.set("action_features", torch.as_tensor(np.asarray(action_features), dtype=torch.float32))
+            td.set("action_features", torch.as_tensor(np.asarray(action_features), dtype=torch.float32,
+                                                      device=device))
         return self.actor(self._standardise(td))
 
     def act(self, observation, action_features=None) -> np.ndarray:
         """Greedy actions for a batch: ``observation [B, d]`` (``action_features [B, A, F]``) -> ``[B]``."""
-        return self._run(observation, action_features).get("action").numpy()
+        return self._run(observation, action_features).get("action").cpu().numpy()
 
     def q_values(self, observation, action_features=None) -> np.ndarray:
         """Expected returns ``E[Z(s, .)]``, ``[B, A]``."""
         value = self._run(observation, action_features).get("action_value")
         support = getattr(self.actor, "support", None)
         if support is None:  # one atom: the values themselves
-            return value.numpy()
-        return (value.exp() * support.unsqueeze(-1)).sum(-2).numpy()  # value: log-probs [B, atoms, A]
+            return value.cpu().numpy()
+        return (value.exp() * support.unsqueeze(-1)).sum(-2).cpu().numpy()  # log-probs [B, atoms, A]
 
     def log_probs(self, observation, action_features=None) -> np.ndarray:
         """``log softmax(E[Z(s, .)])``, ``[B, A]``: the policy's likelihood of actions."""
@@ -114,6 +117,7 @@ def train_cql(
     checkpoint_dir: str | os.PathLike | None = None,
     checkpoint_interval: int = 100,
     resume: bool = True,
+    device: torch.device | str = "cpu",
 ) -> CQLPolicy:
     """Train offline CQL (distributional, dueling, double Q) on demonstrations with rewards.
 
@@ -132,6 +136,8 @@ def train_cql(
             :func:`droid_rl.training.train_offline`); the target network's parameters are in the
             loss's state dict and the ``SoftUpdate`` state is checkpointed with them, so a resumed
             run ends bitwise equal to an uninterrupted one on CPU.
+        device: where the networks train and the returned policy runs (default the CPU); the
+            relabelled data stays in CPU memory and each batch is copied over.
     """
     # TorchRL's SoftUpdate would reject it with its own message about "eps" (1 - tau)
     if isinstance(tau, bool) or not isinstance(tau, Real) or not 0.0 < float(tau) <= 1.0:
@@ -161,6 +167,11 @@ def train_cql(
     actor = make_cql_actor(obs.shape[-1], n_actions, feature_dim=feature_dim, n_atoms=n_atoms,
                            v_min=v_min, v_max=v_max, dueling=dueling, hidden=hidden)
     loss = DistributionalCQLLoss(actor, gamma=gamma, cql_weight=cql_weight, double=double)
+    try:
+        device = torch.device(device)
+        loss.to(device)
+    except (RuntimeError, TypeError) as err:
+        raise ConfigError(f"device: expected an available torch device, got {device!r} ({err})") from err
     updater = SoftUpdate(loss, tau=tau)
     buffer = make_replay_buffer(data, batch_size=min(batch_size, len(data)), seed=seed)
     # what a resumed run must share with the run that wrote the checkpoints
@@ -170,5 +181,6 @@ def train_cql(
     train_offline(loss, buffer, iterations=iterations, lr=lr, progress=progress, logger=logger,
                   desc=desc, callback=lambda step, losses: updater.step(),
                   checkpoint_dir=checkpoint_dir, checkpoint_interval=checkpoint_interval, resume=resume,
-                  config=run_config, state_objects={"target_updater": updater})
-    return CQLPolicy(actor, obs_loc, obs_scale, feature_loc, feature_scale)
+                  config=run_config, state_objects={"target_updater": updater}, device=device)
+    moved = [None if t is None else t.to(device) for t in (obs_loc, obs_scale, feature_loc, feature_scale)]
+    return CQLPolicy(actor, *moved)

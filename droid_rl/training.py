@@ -215,6 +215,7 @@ def train_offline(
     resume: bool = True,
     config: dict[str, Any] | None = None,
     state_objects: dict[str, Any] | None = None,
+    device: torch.device | str | None = None,
 ) -> list[dict[str, float]]:
     """Train ``loss_module`` on batches sampled from ``replay_buffer`` (supplement Table 1 defaults).
 
@@ -243,6 +244,10 @@ def train_offline(
             loss's ``build_config``.
         state_objects: extra objects with ``state_dict()`` / ``load_state_dict()`` whose state
             is checkpointed with the rest, e.g. ``{"target_updater": SoftUpdate(...)}``.
+        device: where to train: the loss module is moved there and every batch is copied there
+            (the replay buffer stays where it is, e.g. in CPU memory). ``None`` (default): where
+            the loss module's parameters already are (the CPU unless moved). Pass the device
+            before building ``optimizer`` yourself, or build the optimiser after moving.
 
     Returns:
         The logged history: one ``{"step": .., "loss": .., <entries>}`` dict per logging step
@@ -257,6 +262,14 @@ def train_offline(
         raise ConfigError(f"iterations: expected an integer >= 0, got {iterations!r}")
     if not isinstance(loss_module, nn.Module):
         raise ConfigError(f"loss_module: expected a torch.nn.Module (a TorchRL loss), got {type(loss_module).__name__}")
+    if device is not None:
+        try:
+            device = torch.device(device)
+            loss_module.to(device)
+        except (RuntimeError, TypeError) as err:
+            raise ConfigError(f"device: expected an available torch device, got {device!r} ({err})") from err
+    else:
+        device = next((p.device for p in loss_module.parameters()), torch.device("cpu"))
     if not callable(getattr(replay_buffer, "sample", None)):
         raise ConfigError(f"replay_buffer: expected an object with sample() (see make_replay_buffer), "
                           f"got {type(replay_buffer).__name__}")
@@ -301,6 +314,9 @@ def train_offline(
     bar = tqdm(range(start, iterations), desc=desc, disable=not progress, leave=False, initial=start, total=iterations)
     for step in bar:
         batch = replay_buffer.sample()
+        # CPU buffers give CPU batches (device None): copy only to another device
+        if device.type != "cpu" or (batch.device is not None and batch.device != device):
+            batch = batch.to(device, non_blocking=True)
         losses = loss_module(batch)
         loss = total_loss(losses)
         optimizer.zero_grad(set_to_none=True)

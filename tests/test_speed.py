@@ -7,6 +7,7 @@ from __future__ import annotations
 import copy
 import math
 
+import numpy as np
 import pytest
 import torch
 from tensordict import TensorDict
@@ -333,3 +334,70 @@ def test_fast_step_on_cuda_equals_cpu():
         torch.testing.assert_close(a.cpu(), b, rtol=1e-4, atol=1e-5)
     reference, fast = fast_and_reference(lambda: _cql(51, True, True, features=True).to("cuda"))
     assert_same_step(reference, fast, mars_batch(reward=True).to("cuda"))
+
+
+def _relabelled_demos():
+    from conftest import raw_demos
+    from droid_rl.data import make_demonstrations
+
+    raw = raw_demos((2, 2), steps=4, obs_dim=3, n_actions=3, features=4)
+    raw["next/reward"] = np.random.default_rng(0).normal(size=len(raw["action"])).astype(np.float32)
+    return make_demonstrations(raw, n_actions=3)
+
+
+def test_train_offline_train_cql_and_evaluation_on_cpu_equal_the_default():
+    from droid_rl.data import make_replay_buffer
+    from droid_rl.downstream import train_cql
+    from droid_rl.evaluation.model import LearnedModel
+    from droid_rl.training import train_offline
+
+    demos = _relabelled_demos()
+    runs = []
+    for kw in ({}, {"device": "cpu"}):
+        torch.manual_seed(0)
+        loss = build_loss("droid", n_demonstrators=2, obs_dim=3, n_actions=3, feature_dim=4, hidden=(8,))
+        history = train_offline(loss, make_replay_buffer(demos, batch_size=8, seed=0), iterations=5,
+                                log_interval=1, progress=False, **kw)
+        model = LearnedModel(loss, **kw)
+        policy = train_cql(demos, n_actions=3, iterations=3, batch_size=8, n_atoms=5, hidden=(8,), **kw)
+        obs, feats = demos["observation"].numpy(), demos["action_features"].numpy()
+        runs.append((history, model.q_values(obs, 0, feats), policy.q_values(obs, feats)))
+    (h0, q0, p0), (h1, q1, p1) = runs
+    assert h0 == h1
+    np.testing.assert_array_equal(q0, q1)
+    np.testing.assert_array_equal(p0, p1)
+    with pytest.raises(ConfigError, match="device"):
+        train_cql(demos, n_actions=3, iterations=1, device="nowhere")
+
+
+# --- the whole step under torch.compile ---------------------------------------------------------
+
+
+@pytest.mark.parametrize("which", ["droid", "cql"])
+def test_the_step_compiles_as_one_graph(which):
+    """No graph break in the fast step (``fullgraph=True`` raises at the first one): no host reads
+    of values, no data-dependent shapes. The eager backend keeps the test to Dynamo's tracing,
+    which is where breaks are found, not code generation."""
+    torch.manual_seed(0)
+    if which == "cql":
+        loss, batch = _cql(51, True, True, features=True), mars_batch(reward=True)
+    else:
+        loss = build_loss(which, n_demonstrators=N_DEMO, obs_dim=OBS, n_actions=N_ACT,
+                          feature_dim=FEAT, hidden=(8,))
+        batch = mars_batch()
+
+    def total(b: TensorDict) -> torch.Tensor:
+        return _total(loss(b))
+
+    torch._dynamo.reset()
+    compiled = torch.compile(total, fullgraph=True, backend="eager")
+    params = list(loss.parameters())
+    got = compiled(batch.clone())
+    g_got = torch.autograd.grad(got, params, allow_unused=True)
+    want = total(batch.clone())
+    g_want = torch.autograd.grad(want, params, allow_unused=True)
+    torch.testing.assert_close(got, want)
+    for a, b in zip(g_got, g_want):
+        assert (a is None) == (b is None)
+        if a is not None:
+            torch.testing.assert_close(a, b)

@@ -17,10 +17,15 @@ from droid_rl.errors import DroidInputError
 __all__ = ["LearnedModel"]
 
 
-def _tensor(x, dtype=torch.float32) -> torch.Tensor | None:
+def _tensor(x, dtype=torch.float32, device: torch.device | None = None) -> torch.Tensor | None:
     if x is None:
         return None
-    return torch.as_tensor(np.asarray(x) if not isinstance(x, torch.Tensor) else x, dtype=dtype)
+    return torch.as_tensor(np.asarray(x) if not isinstance(x, torch.Tensor) else x, dtype=dtype,
+                           device=device)
+
+
+def _numpy(t: torch.Tensor) -> np.ndarray:
+    return t.cpu().numpy()
 
 
 class LearnedModel:
@@ -28,9 +33,14 @@ class LearnedModel:
 
     Args:
         loss: a :class:`~droid_rl.objectives.DROIDLoss` from :func:`~droid_rl.methods.build_loss`.
+        device: where the networks run (default: where the loss's parameters are, the CPU unless
+            moved); inputs are moved there and answers come back as numpy arrays.
     """
 
-    def __init__(self, loss) -> None:
+    def __init__(self, loss, device: torch.device | str | None = None) -> None:
+        if device is not None:
+            loss = loss.to(torch.device(device))
+        self.device = next(loss.parameters()).device
         self.loss = loss
         self.reward_head = loss.reward_network.module
         self.q_head = loss.value_network.module
@@ -47,11 +57,11 @@ class LearnedModel:
         return self.q_head.distilled
 
     def _inputs(self, observation, demonstrator, action_features):
-        obs = _tensor(observation)
+        obs = _tensor(observation, device=self.device)
         if obs.ndim != 2:
             raise DroidInputError(f"observation: expected shape [B, obs_dim], got {list(obs.shape)}")
-        feats = _tensor(action_features)
-        demo = torch.as_tensor(np.asarray(demonstrator), dtype=torch.int64).reshape(-1)
+        feats = _tensor(action_features, device=self.device)
+        demo = torch.as_tensor(np.asarray(demonstrator), dtype=torch.int64).reshape(-1).to(self.device)
         if demo.numel() == 1:
             demo = demo.expand(obs.shape[0])
         if demo.numel() != obs.shape[0]:
@@ -65,27 +75,29 @@ class LearnedModel:
     def reward(self, observation, demonstrator, action_features=None) -> tuple[np.ndarray, np.ndarray]:
         """Posterior ``(mean, log_std)`` of ``R_i(s, .)``, each ``[B, A]``."""
         out = self.reward_head(*self._inputs(observation, demonstrator, action_features))
-        return out[0].numpy(), out[1].numpy()
+        return _numpy(out[0]), _numpy(out[1])
 
     @torch.no_grad()
     def task_reward(self, observation, action_features=None) -> tuple[np.ndarray, np.ndarray]:
         """Posterior ``(mean, log_std)`` of the shared task reward (distilling methods only)."""
         if not self.has_task_reward:
             raise DroidInputError("task_reward: this method has no task reward (no reward distillation)")
-        mean, log_std = self.reward_head.task_part(_tensor(observation), _tensor(action_features))
-        return mean.numpy(), log_std.numpy()
+        mean, log_std = self.reward_head.task_part(_tensor(observation, device=self.device),
+                                                   _tensor(action_features, device=self.device))
+        return _numpy(mean), _numpy(log_std)
 
     @torch.no_grad()
     def q_values(self, observation, demonstrator, action_features=None) -> np.ndarray:
         """``Q_i(s, .)``, ``[B, A]``."""
-        return self.q_head(*self._inputs(observation, demonstrator, action_features))[0].numpy()
+        return _numpy(self.q_head(*self._inputs(observation, demonstrator, action_features))[0])
 
     @torch.no_grad()
     def task_q_values(self, observation, action_features=None) -> np.ndarray:
         """``Q_task(s, .)`` (policy-distilling methods only), ``[B, A]``."""
         if not self.has_task_policy:
             raise DroidInputError("task_q_values: this method has no task Q (no policy distillation)")
-        return self.q_head.task_part(_tensor(observation), _tensor(action_features)).numpy()
+        return _numpy(self.q_head.task_part(_tensor(observation, device=self.device),
+                                            _tensor(action_features, device=self.device)))
 
     def log_probs(self, observation, demonstrator, action_features=None) -> np.ndarray:
         """``log softmax(beta * Q_i(s, .))``, ``[B, A]``."""
