@@ -10,14 +10,19 @@ import math
 import numpy as np
 import pytest
 import torch
+from conftest import raw_demos
 from tensordict import TensorDict
 
+from droid_rl.data import make_demonstrations, make_replay_buffer
+from droid_rl.downstream import train_cql
 from droid_rl.errors import ConfigError, DroidInputError
+from droid_rl.evaluation.model import LearnedModel
 from droid_rl.methods import METHODS, build_loss
 from droid_rl.modules import PerActionNet, QHead, RewardHead
 from droid_rl.modules.distributional import make_cql_actor
 from droid_rl.objectives import AVRILLoss
 from droid_rl.objectives.cql import DistributionalCQLLoss
+from droid_rl.training import train_offline
 
 OBS, N_ACT, FEAT, N_DEMO, B = 9, 64, 13, 4, 8
 
@@ -337,20 +342,12 @@ def test_fast_step_on_cuda_equals_cpu():
 
 
 def _relabelled_demos():
-    from conftest import raw_demos
-    from droid_rl.data import make_demonstrations
-
     raw = raw_demos((2, 2), steps=4, obs_dim=3, n_actions=3, features=4)
     raw["next/reward"] = np.random.default_rng(0).normal(size=len(raw["action"])).astype(np.float32)
     return make_demonstrations(raw, n_actions=3)
 
 
 def test_train_offline_train_cql_and_evaluation_on_cpu_equal_the_default():
-    from droid_rl.data import make_replay_buffer
-    from droid_rl.downstream import train_cql
-    from droid_rl.evaluation.model import LearnedModel
-    from droid_rl.training import train_offline
-
     demos = _relabelled_demos()
     runs = []
     for kw in ({}, {"device": "cpu"}):
