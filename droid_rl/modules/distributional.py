@@ -280,8 +280,27 @@ class DuelingDistributionalQNet(nn.Module):
         log-probabilities at one action and the expected values everywhere saves a pass over the
         ``[*B, A, n_atoms]`` block by taking ``softmax`` here instead of ``exp(log_softmax)``.
         """
-        value, adv = self._streams_actions_first(observation, action_features)
-        return dueling_combine(value, adv, action_dim=-2)
+        if self.feature_dim is None or not self.dueling:
+            value, adv = self._streams_actions_first(observation, action_features)
+            return dueling_combine(value, adv, action_dim=-2)
+        # V + A - mean_a A with A = last(h) affine, so mean_a A = last(mean_a h): the logits are
+        # A plus a per-state shift [B, n_atoms], added in place in one pass (no separate mean and
+        # combination passes over [B, A, n_atoms])
+        h, last = self._last_hidden(observation, action_features)
+        shift = self.value_net(observation) - last(h.mean(-2))
+        return last(h).add_(shift.unsqueeze(-2))
+
+    def _last_hidden(self, observation: torch.Tensor, action_features: torch.Tensor):
+        """The advantage stream's last hidden layer at every action ``[B, A, H]`` and its output
+        layer."""
+        self._check_inputs(observation, action_features)
+        # the state part added in place to the feature part (a Linear keeps its input, not output)
+        h = self.adv_feature_in(action_features).add_(self.adv_state_in(observation).unsqueeze(-2))
+        h = self.adv_act(h)
+        layers = list(self.adv_rest)
+        for layer in layers[:-1]:
+            h = layer(h)
+        return h, layers[-1]
 
     def at_action(
         self,
@@ -304,18 +323,13 @@ class DuelingDistributionalQNet(nn.Module):
             if self.n_atoms == 1:
                 return out.gather(-1, index).squeeze(-1)
             return out.gather(-1, index.unsqueeze(-2).expand(-1, self.n_atoms, 1)).squeeze(-1)
-        self._check_inputs(observation, action_features)
         if not self.dueling:
+            self._check_inputs(observation, action_features)
             action_features = action_features.gather(
                 -2, index.unsqueeze(-1).expand(-1, 1, self.feature_dim))
             logits = self._streams_actions_first(observation, action_features)[1].squeeze(-2)
         else:
-            h = self.adv_state_in(observation).unsqueeze(-2) + self.adv_feature_in(action_features)
-            h = self.adv_act(h)
-            layers = list(self.adv_rest)
-            for layer in layers[:-1]:
-                h = layer(h)  # [B, A, H]: the last hidden layer at every action
-            last = layers[-1]
+            h, last = self._last_hidden(observation, action_features)  # [B, A, H]
             h_a = h.gather(-2, index.unsqueeze(-1).expand(-1, 1, h.shape[-1])).squeeze(-2)
             logits = self.value_net(observation) + last(h_a) - last(h.mean(-2))  # [B, n_atoms]
         if self.n_atoms == 1:

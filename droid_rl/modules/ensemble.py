@@ -14,16 +14,71 @@ members, in one of two ways, both costing about the arithmetic of a single MLP w
 
 from __future__ import annotations
 
+import contextlib
 import math
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 
 import torch
 from torch import nn
 
-__all__ = ["EnsembleLinear", "EnsembleMLP", "GATHER_MIN_ROWS", "host_checks"]
+__all__ = ["GATHER_MIN_ROWS", "SKINNY_MAX_OUT", "EnsembleLinear", "EnsembleMLP", "host_checks",
+           "reference_kernels"]
 
 # From this many rows per sample on, gathering each sample's weights is cheaper than padding.
 GATHER_MIN_ROWS = 64
+
+
+# An output layer this narrow (a reward head's 2 numbers, a Q head's 1) runs as matrix-vector
+# products: BLAS treats ``[M, 64] @ [64, k]`` with k = 1 or 2 about as slowly as a 64-wide layer
+# (docs/speed.md), ``[k, 64] @ [64, M]`` fast.
+SKINNY_MAX_OUT = 4
+
+_REFERENCE = [False]
+
+
+@contextlib.contextmanager
+def reference_kernels() -> Iterator[None]:
+    """Run the layers as they ran before the fast path: plain matmul + bias add, and BLAS for the
+    narrow output layer. The losses' ``fast=False`` reference path runs inside it."""
+    previous = _REFERENCE[0]
+    _REFERENCE[0] = True
+    try:
+        yield
+    finally:
+        _REFERENCE[0] = previous
+
+
+class _NarrowLinear(torch.autograd.Function):
+    """``x [G, M, H] @ w [G, H, k] + b [G, 1, k]`` for a small ``k``, one output column at a time:
+    forward as ``w^T x^T`` (``k`` rows), backward as broadcast products (``dx``) and ``g^T x``
+    (``dw``), never as an ``[M, H] @ [H, k]`` or ``[M, k] @ [k, H]`` BLAS call."""
+
+    @staticmethod
+    def forward(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+        xt = x.transpose(1, 2)  # [G, H, M], a view
+        cols = [torch.baddbmm(b[:, :, j:j + 1].transpose(1, 2), w[:, :, j:j + 1].transpose(1, 2), xt)
+                for j in range(w.shape[-1])]  # each [G, 1, M]
+        return torch.cat(cols, 1).transpose(1, 2)  # [G, M, k]
+
+    @staticmethod
+    def setup_context(ctx, inputs, output) -> None:
+        x, w, _ = inputs
+        ctx.save_for_backward(x, w)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        x, w = ctx.saved_tensors
+        gt = grad.transpose(1, 2).contiguous()  # [G, k, M], small
+        gx = gw = gb = None
+        if ctx.needs_input_grad[0]:
+            gx = gt[:, 0].unsqueeze(-1) * w[:, :, 0].unsqueeze(1)  # [G, M, H]
+            for j in range(1, w.shape[-1]):
+                gx = torch.addcmul(gx, gt[:, j].unsqueeze(-1), w[:, :, j].unsqueeze(1))
+        if ctx.needs_input_grad[1]:
+            gw = torch.bmm(gt, x).transpose(1, 2)  # [G, H, k]
+        if ctx.needs_input_grad[2]:
+            gb = gt.sum(-1).unsqueeze(1)  # [G, 1, k]
+        return gx, gw, gb
 
 
 def host_checks(tensor: torch.Tensor) -> bool:
@@ -66,11 +121,23 @@ class EnsembleLinear(nn.Module):
         Returns:
             ``[B, M, out]``.
         """
+        narrow = self.out_features <= SKINNY_MAX_OUT and x.ndim == 3 and not _REFERENCE[0]
         if member is None or self.n_members == 1:
+            if _REFERENCE[0]:
+                return torch.matmul(x, self.weight[0]) + self.bias[0]
+            if narrow:  # every row as one group
+                out = _NarrowLinear.apply(x.reshape(1, -1, x.shape[-1]), self.weight[:1], self.bias[:1, None])
+                return out.reshape(*x.shape[:-1], self.out_features)
             # one fused bias-add matmul over the flattened rows (matmul + add is two passes)
             return torch.addmm(self.bias[0], x.reshape(-1, x.shape[-1]), self.weight[0]).view(
                 *x.shape[:-1], self.out_features)
-        return torch.baddbmm(self.bias[member].unsqueeze(1), x, self.weight[member])
+        if narrow:
+            return _NarrowLinear.apply(x, self.weight[member], self.bias[member].unsqueeze(1))
+        if _REFERENCE[0]:
+            return torch.baddbmm(self.bias[member].unsqueeze(1), x, self.weight[member])
+        # baddbmm first copies the broadcast bias into the output, as slowly as the matmul itself
+        # (docs/speed.md); an in-place add after bmm costs one pass (bmm saves its inputs only)
+        return torch.bmm(x, self.weight[member]).add_(self.bias[member].unsqueeze(1))
 
     def extra_repr(self) -> str:
         return f"n_members={self.n_members}, in_features={self.in_features}, out_features={self.out_features}"
@@ -144,11 +211,17 @@ class EnsembleMLP(nn.Module):
             bias = bias - torch.einsum("f,efh->eh", rows_loc / rows_scale, w_rows)
             w_rows = w_rows / rows_scale[:, None]
         if member is None or self.n_members == 1:
-            base = torch.addmm(bias[0], shared, w_shared[0]).unsqueeze(-2)  # [B, 1, H]
-            h = torch.baddbmm(base, rows, w_rows[0].expand(rows.shape[0], *w_rows.shape[1:]))
+            if _REFERENCE[0]:
+                h = torch.matmul(rows, w_rows[0]) + (shared @ w_shared[0] + bias[0]).unsqueeze(-2)
+            else:  # one matmul over every row, the state part added in place
+                base = torch.addmm(bias[0], shared, w_shared[0]).unsqueeze(-2)  # [B, 1, H]
+                h = (rows.reshape(-1, rows.shape[-1]) @ w_rows[0]).view(*rows.shape[:-1], -1).add_(base)
         else:
             base = torch.bmm(shared.unsqueeze(1), w_shared[member]) + bias[member].unsqueeze(1)
-            h = torch.baddbmm(base, rows, w_rows[member])
+            if _REFERENCE[0]:
+                h = torch.baddbmm(base, rows, w_rows[member])
+            else:
+                h = torch.bmm(rows, w_rows[member]).add_(base)
         if len(self.layers) == 1:
             return h
         return self._layers(self.activation(h), member, grouped=False, start=1)

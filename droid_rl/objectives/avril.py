@@ -32,7 +32,7 @@ from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 
 from droid_rl.errors import ConfigError
-from droid_rl.modules.ensemble import host_checks
+from droid_rl.modules.ensemble import host_checks, reference_kernels
 from droid_rl.modules.heads import PerActionNet, QHead, RewardHead
 
 __all__ = ["AVRIL_LOSS_KEYS", "AVRILLoss", "gaussian_kl_to_standard_normal", "next_key"]
@@ -375,7 +375,8 @@ class AVRILLoss(LossModule):
         """Compute the AVRIL loss on a batch of demonstrated transitions (batch ``[B]``)."""
         if self.fast and self._heads() is not None:
             return self._output(*self._fast_parts(tensordict)[:2])
-        return self._output(*self._avril_terms(*self._evaluate(tensordict)))
+        with reference_kernels():
+            return self._output(*self._avril_terms(*self._evaluate(tensordict)))
 
     def _output(self, losses: dict[str, torch.Tensor], diagnostics: dict[str, torch.Tensor]) -> TensorDict:
         out = {f"loss_{k}": self._reduce(v) for k, v in losses.items()}

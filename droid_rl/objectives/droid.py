@@ -21,6 +21,7 @@ from tensordict.nn import TensorDictModule
 from tensordict.utils import NestedKey
 
 from droid_rl.errors import ConfigError
+from droid_rl.modules.ensemble import reference_kernels
 from droid_rl.objectives.avril import AVRIL_LOSS_KEYS, AVRILLoss
 
 __all__ = ["DROIDLoss"]
@@ -94,8 +95,9 @@ class DROIDLoss(AVRILLoss):
             losses, diagnostics, r_strategy, q_strategy = self._fast_parts(
                 tensordict, reward_strategy_everywhere=self.reward_distillation)
         else:
-            td, nxt, live = self._evaluate(tensordict)
-            losses, diagnostics = self._avril_terms(td, nxt, live)
+            with reference_kernels():
+                td, nxt, live = self._evaluate(tensordict)
+                losses, diagnostics = self._avril_terms(td, nxt, live)
             keys = self.tensor_keys
             r_strategy = td.get(keys.reward_strategy_mean) if self.reward_distillation else None
             q_strategy = td.get(keys.action_value_strategy) if self.policy_distillation else None
