@@ -13,6 +13,7 @@ steps of the two paths are interleaved (other processes slow both alike) after a
 speedup is the median over repeats of (reference time / fast time) of adjacent steps.
 
     python benchmarks/mars_step.py [--steps 10] [--warmup 2] [--threads 1] [--device cpu]
+        [--variants bf16,compile]
 
 The last line printed is one JSON object: ``speedup_droid``, ``speedup_cql``,
 ``speedup_avril_batch``, ``max_rel_diff_loss``, ``max_rel_diff_grad``, the medians in ms,
@@ -54,11 +55,18 @@ def _total(out: TensorDict) -> torch.Tensor:
     return sum(v for k, v in out.items() if k.startswith("loss_"))
 
 
-def make_step(loss: torch.nn.Module):
+def make_step(loss: torch.nn.Module, *, bf16: bool = False, compiled: bool = False):
+    """One optimisation step; ``bf16``: the forward under bfloat16 autocast; ``compiled``: the
+    forward under :func:`torch.compile` (both opt-in variants of the fast path)."""
     optim = torch.optim.Adam(loss.parameters(), lr=1e-4)
+    forward = torch.compile(loss) if compiled else loss
 
     def step(batch: TensorDict) -> None:
-        total = _total(loss(batch))
+        if bf16:
+            with torch.autocast(batch.device.type if batch.device else "cpu", dtype=torch.bfloat16):
+                total = _total(forward(batch))
+        else:
+            total = _total(forward(batch))
         optim.zero_grad(set_to_none=True)
         total.backward()
         optim.step()
@@ -66,7 +74,8 @@ def make_step(loss: torch.nn.Module):
     return step
 
 
-def differences(reference: torch.nn.Module, fast: torch.nn.Module, batch: TensorDict) -> tuple[float, float]:
+def differences(reference: torch.nn.Module, fast: torch.nn.Module,
+                batch: TensorDict) -> tuple[float, float]:
     """``(max relative loss difference, max relative gradient difference)`` on one batch."""
     outs, grads = [], []
     for loss in (reference, fast):
@@ -77,7 +86,8 @@ def differences(reference: torch.nn.Module, fast: torch.nn.Module, batch: Tensor
         grads.append([torch.zeros_like(p) if gi is None else gi for p, gi in zip(params, g)])
     keys = [k for k in list(outs[0].keys()) if k.startswith("loss_")]
     ref = torch.stack([outs[0][k].detach() for k in keys])
-    dl = float((ref - torch.stack([outs[1][k].detach() for k in keys])).abs().max() / ref.abs().max())
+    got = torch.stack([outs[1][k].detach() for k in keys])
+    dl = float((ref - got).abs().max() / ref.abs().max())
     scale = max(float(g.abs().max()) for g in grads[0])
     dg = max(float((a - b).abs().max()) for a, b in zip(*grads)) / scale
     return dl, dg
@@ -138,6 +148,8 @@ def main() -> None:
     parser.add_argument("--warmup", type=int, default=2, help="untimed steps per path")
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     parser.add_argument("--device", default="cpu", help="torch device (cpu, cuda, ...)")
+    parser.add_argument("--variants", default="", help="also time the fast DROID step with these "
+                        "opt-ins against plain fast: a comma list of bf16, compile")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -147,12 +159,13 @@ def main() -> None:
 
     v_min, v_max = return_support(batch["next", "reward"].cpu(), 0.99, horizon=2)
     makers = {
-        "droid": lambda: build_loss("droid", n_demonstrators=N_DEMO, obs_dim=OBS_DIM, n_actions=N_ACTIONS,
-                                    feature_dim=FEATURES, device=device),
+        "droid": lambda: build_loss("droid", n_demonstrators=N_DEMO, obs_dim=OBS_DIM,
+                                    n_actions=N_ACTIONS, feature_dim=FEATURES, device=device),
         "avril_batch": lambda: build_loss("avril_batch", n_demonstrators=N_DEMO, obs_dim=OBS_DIM,
                                           n_actions=N_ACTIONS, feature_dim=FEATURES, device=device),
         "cql": lambda: DistributionalCQLLoss(
-            make_cql_actor(OBS_DIM, N_ACTIONS, feature_dim=FEATURES, n_atoms=51, v_min=v_min, v_max=v_max),
+            make_cql_actor(OBS_DIM, N_ACTIONS, feature_dim=FEATURES, n_atoms=51, v_min=v_min,
+                           v_max=v_max),
             gamma=0.99).to(device),
     }
     result, diffs = {}, []
@@ -168,11 +181,21 @@ def main() -> None:
         diffs.append(differences(reference, fast, batch))
         if name == "droid":
             flops = step_flops(fast, batch)
-        result[name] = time_pair({"reference": make_step(reference), "fast": make_step(fast)}, batch,
-                                 args.steps, args.warmup)
-        print(f"{name}: reference {result[name]['reference_ms']} ms, fast {result[name]['fast_ms']} ms, "
-              f"speedup {result[name]['speedup']} (loss diff {diffs[-1][0]:.1e}, grad diff {diffs[-1][1]:.1e})",
-              flush=True)
+        steps = {"reference": make_step(reference), "fast": make_step(fast)}
+        result[name] = r = time_pair(steps, batch, args.steps, args.warmup)
+        print(f"{name}: reference {r['reference_ms']} ms, fast {r['fast_ms']} ms, speedup "
+              f"{r['speedup']} (loss diff {diffs[-1][0]:.1e}, grad diff {diffs[-1][1]:.1e})", flush=True)
+    variants = {}
+    for variant in filter(None, args.variants.split(",")):
+        torch.manual_seed(0)
+        plain, other = _pair(makers["droid"])
+        plain.fast = True
+        kw = {"bf16": variant == "bf16", "compiled": variant == "compile"}
+        t = time_pair({"reference": make_step(plain), "fast": make_step(other, **kw)}, batch,
+                      args.steps, max(args.warmup, 1))
+        variants[variant] = {"fast_ms": t["reference_ms"], f"{variant}_ms": t["fast_ms"],
+                             "speedup_over_fast": t["speedup"]}
+        print(f"droid {variant}: {variants[variant]}", flush=True)
     print(json.dumps({
         "speedup_droid": result["droid"]["speedup"],
         "speedup_cql": result["cql"]["speedup"],
@@ -184,6 +207,7 @@ def main() -> None:
         "fp32_matmul_gflops_per_s": round(matmul_gflops(1024, 1024, 1024, args.device), 1),
         "fp32_layer_gflops_per_s": round(matmul_gflops(BATCH * N_ACTIONS, 64, 64, args.device), 1),
         "ms": result,
+        "variants": variants,
         "device": args.device,
         "threads": args.threads,
     }))

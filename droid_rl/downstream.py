@@ -71,12 +71,12 @@ class CQLPolicy:
     @torch.no_grad()
     def _run(self, observation, action_features) -> TensorDictBase:
         device = self.obs_loc.device  # where the actor was trained (the statistics moved with it)
-        td = TensorDict({"observation": torch.as_tensor(np.asarray(observation), dtype=torch.float32,
-                                                        device=device)},
-                        batch_size=[len(observation)])
+        def tensor(x) -> torch.Tensor:
+            return torch.as_tensor(np.asarray(x), dtype=torch.float32, device=device)
+
+        td = TensorDict({"observation": tensor(observation)}, batch_size=[len(observation)])
         if action_features is not None:
-            td.set("action_features", torch.as_tensor(np.asarray(action_features), dtype=torch.float32,
-                                                      device=device))
+            td.set("action_features", tensor(action_features))
         return self.actor(self._standardise(td))
 
     def act(self, observation, action_features=None) -> np.ndarray:
@@ -89,7 +89,8 @@ class CQLPolicy:
         support = getattr(self.actor, "support", None)
         if support is None:  # one atom: the values themselves
             return value.cpu().numpy()
-        return (value.exp() * support.unsqueeze(-1)).sum(-2).cpu().numpy()  # log-probs [B, atoms, A]
+        # value: log-probs [B, atoms, A]
+        return (value.exp() * support.unsqueeze(-1)).sum(-2).cpu().numpy()
 
     def log_probs(self, observation, action_features=None) -> np.ndarray:
         """``log softmax(E[Z(s, .)])``, ``[B, A]``: the policy's likelihood of actions."""
@@ -171,7 +172,8 @@ def train_cql(
         device = torch.device(device)
         loss.to(device)
     except (RuntimeError, TypeError) as err:
-        raise ConfigError(f"device: expected an available torch device, got {device!r} ({err})") from err
+        raise ConfigError(
+            f"device: expected an available torch device, got {device!r} ({err})") from err
     updater = SoftUpdate(loss, tau=tau)
     buffer = make_replay_buffer(data, batch_size=min(batch_size, len(data)), seed=seed)
     # what a resumed run must share with the run that wrote the checkpoints
@@ -182,5 +184,6 @@ def train_cql(
                   desc=desc, callback=lambda step, losses: updater.step(),
                   checkpoint_dir=checkpoint_dir, checkpoint_interval=checkpoint_interval, resume=resume,
                   config=run_config, state_objects={"target_updater": updater}, device=device)
-    moved = [None if t is None else t.to(device) for t in (obs_loc, obs_scale, feature_loc, feature_scale)]
+    moved = [None if t is None else t.to(device)
+             for t in (obs_loc, obs_scale, feature_loc, feature_scale)]
     return CQLPolicy(actor, *moved)

@@ -161,7 +161,8 @@ def build_loss(
     try:
         loss.to(torch.device(device))
     except (RuntimeError, TypeError) as err:  # unknown device string, or no such device here
-        raise ConfigError(f"device: expected an available torch device, got {device!r} ({err})") from err
+        raise ConfigError(
+            f"device: expected an available torch device, got {device!r} ({err})") from err
     loss.method = cfg
     # what it takes to rebuild the same networks (the normalisers come back with the state dict)
     loss.build_config = {

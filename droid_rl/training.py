@@ -267,7 +267,8 @@ def train_offline(
             device = torch.device(device)
             loss_module.to(device)
         except (RuntimeError, TypeError) as err:
-            raise ConfigError(f"device: expected an available torch device, got {device!r} ({err})") from err
+            raise ConfigError(
+                f"device: expected an available torch device, got {device!r} ({err})") from err
     else:
         device = next((p.device for p in loss_module.parameters()), torch.device("cpu"))
     if not callable(getattr(replay_buffer, "sample", None)):

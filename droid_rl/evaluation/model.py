@@ -61,7 +61,8 @@ class LearnedModel:
         if obs.ndim != 2:
             raise DroidInputError(f"observation: expected shape [B, obs_dim], got {list(obs.shape)}")
         feats = _tensor(action_features, device=self.device)
-        demo = torch.as_tensor(np.asarray(demonstrator), dtype=torch.int64).reshape(-1).to(self.device)
+        demo = torch.as_tensor(np.asarray(demonstrator), dtype=torch.int64, device=self.device)
+        demo = demo.reshape(-1)
         if demo.numel() == 1:
             demo = demo.expand(obs.shape[0])
         if demo.numel() != obs.shape[0]:

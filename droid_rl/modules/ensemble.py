@@ -56,8 +56,8 @@ class _NarrowLinear(torch.autograd.Function):
     @staticmethod
     def forward(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
         xt = x.transpose(1, 2)  # [G, H, M], a view
-        cols = [torch.baddbmm(b[:, :, j:j + 1].transpose(1, 2), w[:, :, j:j + 1].transpose(1, 2), xt)
-                for j in range(w.shape[-1])]  # each [G, 1, M]
+        cols = [torch.baddbmm(b[:, :, j:j + 1].transpose(1, 2), w[:, :, j:j + 1].transpose(1, 2),
+                              xt) for j in range(w.shape[-1])]  # each [G, 1, M]
         return torch.cat(cols, 1).transpose(1, 2)  # [G, M, k]
 
     @staticmethod
@@ -86,8 +86,9 @@ def host_checks(tensor: torch.Tensor) -> bool:
 
     True in eager mode on the CPU, where reading a value costs nothing. False while
     :func:`torch.compile` traces (a read would break the graph) and on an accelerator (a read waits
-    for the device). Where it is False, inputs are trusted to be in range: :func:`make_demonstrations`
-    checks every action and demonstrator id of a data set once, at the data boundary.
+    for the device). Where it is False, inputs are trusted to be in range:
+    :func:`~droid_rl.data.make_demonstrations` checks every action and demonstrator id of a data
+    set once, at the data boundary.
     """
     return tensor.device.type == "cpu" and not torch.compiler.is_compiling()
 
@@ -126,7 +127,8 @@ class EnsembleLinear(nn.Module):
             if _REFERENCE[0]:
                 return torch.matmul(x, self.weight[0]) + self.bias[0]
             if narrow:  # every row as one group
-                out = _NarrowLinear.apply(x.reshape(1, -1, x.shape[-1]), self.weight[:1], self.bias[:1, None])
+                out = _NarrowLinear.apply(x.reshape(1, -1, x.shape[-1]), self.weight[:1],
+                                          self.bias[:1, None])
                 return out.reshape(*x.shape[:-1], self.out_features)
             # one fused bias-add matmul over the flattened rows (matmul + add is two passes)
             return torch.addmm(self.bias[0], x.reshape(-1, x.shape[-1]), self.weight[0]).view(
@@ -215,7 +217,8 @@ class EnsembleMLP(nn.Module):
                 h = torch.matmul(rows, w_rows[0]) + (shared @ w_shared[0] + bias[0]).unsqueeze(-2)
             else:  # one matmul over every row, the state part added in place
                 base = torch.addmm(bias[0], shared, w_shared[0]).unsqueeze(-2)  # [B, 1, H]
-                h = (rows.reshape(-1, rows.shape[-1]) @ w_rows[0]).view(*rows.shape[:-1], -1).add_(base)
+                h = rows.reshape(-1, rows.shape[-1]) @ w_rows[0]
+                h = h.view(*rows.shape[:-1], -1).add_(base)
         else:
             base = torch.bmm(shared.unsqueeze(1), w_shared[member]) + bias[member].unsqueeze(1)
             if _REFERENCE[0]:
@@ -228,8 +231,9 @@ class EnsembleMLP(nn.Module):
 
     def forward(self, x: torch.Tensor, member: torch.Tensor | None = None) -> torch.Tensor:
         """``x``: ``[B, M, in]``, ``member``: ``[B]`` int64 or ``None`` -> ``[B, M, out]``."""
-        if (member is None or self.n_members == 1 or x.shape[1] >= GATHER_MIN_ROWS or x.shape[0] == 0
-                or not host_checks(member)):  # padding needs the largest group's size on the host
+        # padding needs the largest group's size on the host
+        if (member is None or self.n_members == 1 or x.shape[1] >= GATHER_MIN_ROWS
+                or x.shape[0] == 0 or not host_checks(member)):
             return self._layers(x, member, grouped=False)
         n, rows = x.shape[0], x.shape[1]
         counts = torch.bincount(member, minlength=self.n_members)
