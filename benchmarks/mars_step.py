@@ -184,7 +184,8 @@ def main() -> None:
         steps = {"reference": make_step(reference), "fast": make_step(fast)}
         result[name] = r = time_pair(steps, batch, args.steps, args.warmup)
         print(f"{name}: reference {r['reference_ms']} ms, fast {r['fast_ms']} ms, speedup "
-              f"{r['speedup']} (loss diff {diffs[-1][0]:.1e}, grad diff {diffs[-1][1]:.1e})", flush=True)
+              f"{r['speedup']} (loss diff {diffs[-1][0]:.1e}, grad diff {diffs[-1][1]:.1e})",
+              flush=True)
     variants = {}
     for variant in filter(None, args.variants.split(",")):
         torch.manual_seed(0)

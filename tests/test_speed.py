@@ -27,8 +27,8 @@ from droid_rl.training import train_offline
 OBS, N_ACT, FEAT, N_DEMO, B = 9, 64, 13, 4, 8
 
 
-def mars_batch(seed: int = 1, *, features: bool = True, terminal: str = "some", reward: bool = False,
-               n_actions: int = N_ACT, batch: int = B) -> TensorDict:
+def mars_batch(seed: int = 1, *, features: bool = True, terminal: str = "some",
+               reward: bool = False, n_actions: int = N_ACT, batch: int = B) -> TensorDict:
     """A small Mars-shaped batch: ``[state, features(s, a)]`` input, every other transition ends
     its (2-step) episode."""
     g = torch.Generator().manual_seed(seed)
@@ -159,20 +159,24 @@ def _gather(t: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
 @pytest.mark.parametrize("features", [True, False])
 def test_per_action_net_at_actions_equals_gathering(members, features):
     torch.manual_seed(0)
-    net = PerActionNet(members, OBS, N_ACT, 3, feature_dim=FEAT if features else None, hidden=(16, 16),
+    net = PerActionNet(members, OBS, N_ACT, 3, feature_dim=FEAT if features else None,
+                       hidden=(16, 16),
                        feature_loc=torch.randn(FEAT) if features else None,
                        feature_scale=torch.rand(FEAT) + 0.5 if features else None)
     batch = mars_batch(features=features)
-    obs, demo, feats = batch["observation"], batch["demonstrator"], batch.get("action_features", None)
+    obs, demo = batch["observation"], batch["demonstrator"]
+    feats = batch.get("action_features", None)
     action = torch.randint(0, N_ACT, (B, 5))
     full = net(obs, demo, feats)  # [B, A, 3]
-    torch.testing.assert_close(net(obs, demo, feats, action), _gather(full, action), rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(net(obs, demo, feats, action), _gather(full, action),
+                               rtol=1e-5, atol=1e-6)
 
 
 def test_heads_at_one_action_equal_gathering():
     torch.manual_seed(0)
     kw = {"feature_dim": FEAT, "hidden": (16, 16)}
-    reward = RewardHead(PerActionNet(N_DEMO, OBS, N_ACT, 2, **kw), PerActionNet(1, OBS, N_ACT, 2, **kw))
+    reward = RewardHead(PerActionNet(N_DEMO, OBS, N_ACT, 2, **kw),
+                        PerActionNet(1, OBS, N_ACT, 2, **kw))
     q = QHead(PerActionNet(N_DEMO, OBS, N_ACT, 1, **kw), PerActionNet(1, OBS, N_ACT, 1, **kw))
     batch = mars_batch()
     args = batch["observation"], batch["demonstrator"], batch["action_features"]
@@ -185,7 +189,8 @@ def test_heads_at_one_action_equal_gathering():
     mean_a, log_std_a, strategy = reward.at_action_with_strategy(*args, batch["action"])
     mean, log_std, strategy_full = reward(*args)
     torch.testing.assert_close(mean_a, mean.gather(-1, action).squeeze(-1), rtol=1e-5, atol=1e-6)
-    torch.testing.assert_close(log_std_a, log_std.gather(-1, action).squeeze(-1), rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(log_std_a, log_std.gather(-1, action).squeeze(-1),
+                               rtol=1e-5, atol=1e-6)
     torch.testing.assert_close(strategy, strategy_full, rtol=0, atol=0)
 
 
@@ -209,7 +214,10 @@ def test_cql_network_at_action_equals_gathering(atoms, dueling, features):
     torch.testing.assert_close(at, expected, rtol=1e-5, atol=1e-6)
     # the logits are what forward normalises
     logits = net.logits(*args)  # [B, A, n_atoms]
-    normalised = logits.squeeze(-1) if atoms == 1 else torch.log_softmax(logits, -1).transpose(-1, -2)
+    if atoms == 1:
+        normalised = logits.squeeze(-1)
+    else:
+        normalised = torch.log_softmax(logits, -1).transpose(-1, -2)
     torch.testing.assert_close(normalised, full, rtol=1e-5, atol=1e-6)
 
 
@@ -266,7 +274,8 @@ def test_soft_next_value_is_the_hand_computed_logsumexp(fast):
         args = batch["observation"], batch["demonstrator"], batch["action_features"]
         q_s = q(*args)[0].double()
         mean, log_std = (t.double() for t in reward(*args))
-        q_next = q(batch["next", "observation"], batch["demonstrator"], batch["next", "action_features"])[0]
+        q_next = q(batch["next", "observation"], batch["demonstrator"],
+                   batch["next", "action_features"])[0]
     q_next = q_next.double()
     # (1/beta) log sum_b exp(beta Q(s', b)), by hand with the max pulled out
     top = q_next.max(-1, keepdim=True).values
@@ -321,7 +330,8 @@ def test_build_loss_on_cpu_equals_the_default():
         assert torch.equal(a[k], b[k]), k
     assert all(p.device.type == "cpu" for p in cpu.parameters())
     with pytest.raises(ConfigError, match="device"):
-        build_loss("droid", n_demonstrators=2, obs_dim=OBS, n_actions=4, hidden=(4,), device="nowhere")
+        build_loss("droid", n_demonstrators=2, obs_dim=OBS, n_actions=4, hidden=(4,),
+                   device="nowhere")
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
@@ -352,11 +362,13 @@ def test_train_offline_train_cql_and_evaluation_on_cpu_equal_the_default():
     runs = []
     for kw in ({}, {"device": "cpu"}):
         torch.manual_seed(0)
-        loss = build_loss("droid", n_demonstrators=2, obs_dim=3, n_actions=3, feature_dim=4, hidden=(8,))
+        loss = build_loss("droid", n_demonstrators=2, obs_dim=3, n_actions=3, feature_dim=4,
+                          hidden=(8,))
         history = train_offline(loss, make_replay_buffer(demos, batch_size=8, seed=0), iterations=5,
                                 log_interval=1, progress=False, **kw)
         model = LearnedModel(loss, **kw)
-        policy = train_cql(demos, n_actions=3, iterations=3, batch_size=8, n_atoms=5, hidden=(8,), **kw)
+        policy = train_cql(demos, n_actions=3, iterations=3, batch_size=8, n_atoms=5,
+                           hidden=(8,), **kw)
         obs, feats = demos["observation"].numpy(), demos["action_features"].numpy()
         runs.append((history, model.q_values(obs, 0, feats), policy.q_values(obs, feats)))
     (h0, q0, p0), (h1, q1, p1) = runs

@@ -142,7 +142,8 @@ class PerActionNet(nn.Module):
             # the K feature rows of the chosen actions; the gathered routing has no host sync
             action_features = action_features.gather(
                 -2, action.unsqueeze(-1).expand(*action.shape, self.feature_dim))
-            return self.mlp.forward_shared(obs, action_features, member, self.feature_loc, self.feature_scale)
+            return self.mlp.forward_shared(obs, action_features, member, self.feature_loc,
+                                           self.feature_scale)
         if action_features.shape[-2] >= GATHER_MIN_ROWS or member is None or self.n_members == 1:
             return self.mlp.forward_shared(obs, action_features, member, self.feature_loc, self.feature_scale)
         feats = (action_features - self.feature_loc) / self.feature_scale
@@ -196,7 +197,8 @@ class RewardHead(nn.Module):
         return self._gaussian(_run(self.task, observation, None, action_features, action))
 
     @staticmethod
-    def _combine(task: tuple[torch.Tensor, torch.Tensor], strategy: tuple[torch.Tensor, torch.Tensor]):
+    def _combine(task: tuple[torch.Tensor, torch.Tensor],
+                 strategy: tuple[torch.Tensor, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
         """``(mu_task + mu_strat, 0.5 log(sigma_task^2 + sigma_strat^2))``, in log space for
         stability."""
         return task[0] + strategy[0], 0.5 * torch.logaddexp(2 * task[1], 2 * strategy[1])
@@ -226,7 +228,7 @@ class RewardHead(nn.Module):
         action_features: torch.Tensor | None,
         action: torch.Tensor,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """``(mean [B], log_std [B])`` at ``action [B]`` and ``strategy_mean [B, A]`` at every action.
+        """``(mean [B], log_std [B])`` at ``action [B]``, ``strategy_mean [B, A]`` at every action.
 
         What reward distillation without Enhancement 1 reads (docs/method.md#droid): the
         regulariser sees the strategy part everywhere, the likelihood the total at the

@@ -154,7 +154,8 @@ class AVRILLoss(LossModule):
             raise ConfigError(
                 f"next_action: expected 'demonstrated', 'expected' or 'soft', got {next_action!r}")
         if not float(inverse_temperature) > 0:
-            raise ConfigError(f"inverse_temperature: expected a number > 0, got {inverse_temperature!r}")
+            raise ConfigError(
+                f"inverse_temperature: expected a number > 0, got {inverse_temperature!r}")
         if not 0.0 <= self.gamma <= 1.0:
             raise ConfigError(f"gamma: expected a number in [0, 1], got {gamma!r}")
         if reduction not in ("mean", "sum"):
@@ -275,10 +276,12 @@ class AVRILLoss(LossModule):
             return v_live
         return v_live.new_zeros(batch).index_copy(0, live.nonzero().squeeze(-1), v_live)
 
-    def _terms(self, td: TensorDictBase, q: torch.Tensor, action: torch.Tensor, mean_a: torch.Tensor,
-               log_std_a: torch.Tensor, kl: torch.Tensor, v_next: torch.Tensor):
+    def _terms(self, td: TensorDictBase, q: torch.Tensor, action: torch.Tensor,
+               mean_a: torch.Tensor, log_std_a: torch.Tensor, kl: torch.Tensor,
+               v_next: torch.Tensor):
         """The AVRIL terms from ``Q(s, .) [B, A]``, ``action [B, 1]``, the posterior at the
-        demonstrated pairs ``[B]``, the KL ``[B]`` and ``V(s') [B]`` (0 at skipped terminal rows)."""
+        demonstrated pairs ``[B]``, the KL ``[B]`` and ``V(s') [B]`` (0 at skipped terminal
+        rows)."""
         keys = self.tensor_keys
         log_pi = torch.log_softmax(self.inverse_temperature * q, dim=-1)
         nll = -log_pi.gather(-1, action).squeeze(-1)
@@ -349,7 +352,8 @@ class AVRILLoss(LossModule):
             r_strategy = r_out[2] if len(r_out) > 2 else None
         else:
             if reward_strategy_everywhere and reward_head.distilled:
-                mean_a, log_std_a, r_strategy = reward_head.at_action_with_strategy(*r_inputs, action)
+                mean_a, log_std_a, r_strategy = reward_head.at_action_with_strategy(
+                    *r_inputs, action)
             else:
                 r_out = reward_head(*r_inputs, action)
                 mean_a, log_std_a = r_out[0].squeeze(-1), r_out[1].squeeze(-1)
@@ -359,7 +363,8 @@ class AVRILLoss(LossModule):
         n_inputs = self._head_inputs(tensordict, self.value_network, at_next=True)
         next_action = tensordict[next_key(keys.action)].long().reshape(-1, 1)
         if live is not None:  # index the inputs only, not the whole batch
-            n_inputs, next_action = [t if t is None else t[live] for t in n_inputs], next_action[live]
+            n_inputs = [t if t is None else t[live] for t in n_inputs]
+            next_action = next_action[live]
         if next_action.shape[0] == 0:  # every next state is terminal
             v_next = q.new_zeros(batch)
         else:

@@ -551,7 +551,8 @@ class DistributionalCQLLoss(LossModule):
                 else:
                     next_value[rows] = at
             if self.distributional:
-                return categorical_projection(next_probs, reward, not_terminal, self.gamma, self.support)
+                return categorical_projection(next_probs, reward, not_terminal, self.gamma,
+                                              self.support)
             return reward + self.gamma * not_terminal * next_value
 
     def _fast_forward(self, tensordict: TensorDictBase) -> TensorDict:
@@ -571,7 +572,8 @@ class DistributionalCQLLoss(LossModule):
         return self._finish(tensordict, logits.squeeze(-1), rows, action, target, None)
 
     def _finish(self, tensordict: TensorDictBase, q_all: torch.Tensor, rows: torch.Tensor,
-                action: torch.Tensor, target: torch.Tensor, per_sample: torch.Tensor | None) -> TensorDict:
+                action: torch.Tensor, target: torch.Tensor,
+                per_sample: torch.Tensor | None) -> TensorDict:
         """The losses and diagnostics from the expected values ``[B, A]`` and the target."""
         if self.distributional:
             target_value = target @ self.support  # expected value of the projected target [B]
@@ -617,7 +619,8 @@ class DistributionalCQLLoss(LossModule):
         if not self.distributional:
             return self._finish(tensordict, av, rows, action, target, None)
         log_p = self._actions_first(av)  # [B, A, n_atoms]
-        per_sample = -(target * log_p[rows, action]).sum(-1)  # cross-entropy to the projected target
+        # cross-entropy to the projected target
+        per_sample = -(target * log_p[rows, action]).sum(-1)
         q_all = log_p.exp() @ self.support  # [B, A] expected values, differentiable (CQL)
         return self._finish(tensordict, q_all, rows, action, target, per_sample)
 
