@@ -13,7 +13,7 @@ steps of the two paths are interleaved (other processes slow both alike) after a
 speedup is the median over repeats of (reference time / fast time) of adjacent steps.
 
     python benchmarks/mars_step.py [--steps 10] [--warmup 2] [--threads 1] [--device cpu]
-        [--variants bf16,compile]
+        [--extra-methods avril_single,msrd] [--variants bf16,compile]
 
 The last line printed is one JSON object: ``speedup_droid``, ``speedup_cql``,
 ``speedup_avril_batch``, ``max_rel_diff_loss``, ``max_rel_diff_grad``, the medians in ms,
@@ -148,6 +148,8 @@ def main() -> None:
     parser.add_argument("--warmup", type=int, default=2, help="untimed steps per path")
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     parser.add_argument("--device", default="cpu", help="torch device (cpu, cuda, ...)")
+    parser.add_argument("--extra-methods", default="", help="also time these presets of "
+                        "droid_rl.methods.METHODS (a comma list, e.g. avril_single,msrd)")
     parser.add_argument("--variants", default="", help="also time the fast DROID step with these "
                         "opt-ins against plain fast: a comma list of bf16, compile")
     args = parser.parse_args()
@@ -168,6 +170,10 @@ def main() -> None:
                            v_max=v_max),
             gamma=0.99).to(device),
     }
+    for method in filter(None, args.extra_methods.split(",")):
+        makers[method] = lambda method=method: build_loss(
+            method, n_demonstrators=N_DEMO, obs_dim=OBS_DIM, n_actions=N_ACTIONS,
+            feature_dim=FEATURES, device=device)
     result, diffs = {}, []
     flops = None
     for name, make in makers.items():
@@ -207,6 +213,8 @@ def main() -> None:
         "droid_gflop_per_step": round(flops / 1e9, 2),
         "fp32_matmul_gflops_per_s": round(matmul_gflops(1024, 1024, 1024, args.device), 1),
         "fp32_layer_gflops_per_s": round(matmul_gflops(BATCH * N_ACTIONS, 64, 64, args.device), 1),
+        **{f"speedup_{m}": r["speedup"] for m, r in result.items()
+           if m not in ("droid", "cql", "avril_batch")},
         "ms": result,
         "variants": variants,
         "device": args.device,
