@@ -395,6 +395,7 @@ def build_loss(
     feature_loc: torch.Tensor | None = None,
     feature_scale: torch.Tensor | None = None,
     gamma: float | None = None,
+    device: torch.device | str = "cpu",
 ) -> DROIDLoss:
     """Build the networks of ``method`` and the loss that trains them, from explicit sizes.
 
@@ -413,6 +414,8 @@ def build_loss(
         obs_loc, obs_scale, feature_loc, feature_scale: input standardisation
             (:func:`input_normalisation` of the training data).
         gamma: overrides the discount that ``enhancement_2`` implies (0.99 with it, 1 without).
+        device: where the networks live (default the CPU; e.g. ``"cuda"``). The batches must be on
+            the same device; the saved config does not record it.
     """
     cfg = get_method(method)
     changes: dict[str, Any] = {}
@@ -422,9 +425,15 @@ def build_loss(
         changes["gamma"] = gamma
     if changes:
         cfg = dataclasses.replace(cfg, **changes)
-    return _build(cfg, n_demonstrators=n_demonstrators, obs_dim=obs_dim, n_actions=n_actions,
+    loss = _build(cfg, n_demonstrators=n_demonstrators, obs_dim=obs_dim, n_actions=n_actions,
                   feature_dim=feature_dim, obs_loc=obs_loc, obs_scale=obs_scale,
                   feature_loc=feature_loc, feature_scale=feature_scale)
+    try:
+        loss.to(torch.device(device))
+    except (RuntimeError, TypeError) as err:  # unknown device string, or no such device here
+        raise ConfigError(
+            f"device: expected an available torch device, got {device!r} ({err})") from err
+    return loss
 
 
 def _check_unchanged(loss: DROIDLoss) -> MethodConfig:
