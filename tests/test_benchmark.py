@@ -493,3 +493,19 @@ def test_downstream_data_is_one_set_for_every_reward(benchmark, monkeypatch, tmp
                     "--cartpole-cql-random-action-share", "0.5"])
     assert len(seen) == 24 and len({s[:2] for s in seen}) == 1
     assert seen[0][2] and seen[0][3] > len(data["train"])
+
+
+def test_device_cpu_is_the_default_and_a_bad_device_is_named(benchmark, tmp_path):
+    base = ["--domains", "cartpole", "--cache", str(tmp_path), *TINY]
+    plain, cpu = benchmark.parse_args(base), benchmark.parse_args([*base, "--device", "cpu"])
+    assert plain.as_dict() == cpu.as_dict() and "device" not in plain.as_dict()
+    assert unit_path("cartpole", 0, plain) == unit_path("cartpole", 0, cpu)
+    assert "device" in benchmark.parse_args([*base, "--device", "cuda"]).as_dict()
+    with pytest.raises(ConfigError, match="--device"):
+        benchmark.parse_args([*base, "--device", "gpu-please"])
+
+
+@pytest.mark.skipif(not __import__("torch").cuda.is_available(), reason="needs a CUDA device")
+def test_tiny_protocol_runs_on_cuda(benchmark, tmp_path):
+    results = benchmark.main(["--domains", "cartpole", "--out", str(tmp_path), "--device", "cuda", *TINY])
+    assert results["config"]["device"] == "cuda" and results["records"]

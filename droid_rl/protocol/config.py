@@ -72,6 +72,10 @@ class ProtocolConfig:
     permutations: int = 999
     threads: int = 1
     no_cql: bool = False  # experiments 1-2 only
+    # where the networks train and run ("cpu", "cuda", "cuda:1"); another device may change the
+    # last digits of the results, so it enters results.json's config (and the cache keys) when
+    # it is not the CPU
+    device: str = "cpu"
     # execution and tracking (never change results.json)
     out: Path = Path("out/benchmark")
     no_progress: bool = False
@@ -154,6 +158,14 @@ class ProtocolConfig:
                 )
         if not math.isfinite(self.cql_weight) or self.cql_weight < 0:
             raise ConfigError(f"--cql-weight: expected a finite number >= 0, got {self.cql_weight}")
+        if not isinstance(self.device, str) or not self.device.strip():
+            raise ConfigError(f"--device: expected a torch device name like 'cpu' or 'cuda', got {self.device!r}")
+        try:
+            import torch
+
+            torch.device(self.device)
+        except (RuntimeError, TypeError) as err:
+            raise ConfigError(f"--device: expected a torch device name like 'cpu' or 'cuda', got {self.device!r} ({err})") from err
         if self.cql_reward_scale not in ("none", "max"):
             raise ConfigError(
                 f"--cql-reward-scale: expected 'none' or 'max', got {self.cql_reward_scale!r}"
@@ -224,7 +236,7 @@ class ProtocolConfig:
             if f.name in EXECUTION_FIELDS:
                 continue
             value = getattr(self, f.name)
-            if f.name == "no_cql" and not value:
+            if (f.name == "no_cql" and not value) or (f.name == "device" and value == "cpu"):
                 continue
             out[f.name] = list(value) if isinstance(value, tuple) else value
         return out

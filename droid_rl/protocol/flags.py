@@ -127,6 +127,11 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
         default=None,
         help="torch intra-op threads (1: measured faster on shared cores for these networks)",
     )
+    p.add_argument(
+        "--device",
+        default=None,
+        help="torch device of every network, methods and CQL alike ('cpu', the default; 'cuda')",
+    )
     p.add_argument("--no-progress", action="store_true", help="hide progress bars")
     g = p.add_argument_group("execution and tracking (never change results.json)")
     g.add_argument(

@@ -119,14 +119,16 @@ def train_method(
     seed: int,
     lr: float = 1e-4,
     logger=None,
+    device: str = "cpu",
 ) -> LearnedModel:
     """One method, trained exactly like every other one (networks, data, iterations, lr, batch,
     seed)."""
     torch.manual_seed(seed)
-    loss = build_loss(name, **net_kwargs)
+    loss = build_loss(name, **net_kwargs, device=device)
     buffer = make_replay_buffer(train, batch_size=min(batch_size, len(train)), seed=seed)
     train_offline(
-        loss, buffer, iterations=iterations, lr=lr, progress=False, logger=logger, desc="train"
+        loss, buffer, iterations=iterations, lr=lr, progress=False, logger=logger, desc="train",
+        device=device,
     )
     return LearnedModel(loss)
 
@@ -191,6 +193,7 @@ def method_job(spec: JobSpec, data: dict, config: ProtocolConfig) -> dict:
         seed=seed,
         lr=config.lr,
         logger=curves,
+        device=config.device,
     )
     records, paths = [], {}
     for experiment, split in ((EXP1, train), (EXP2, heldout)):
@@ -259,6 +262,7 @@ def cql_job(spec: JobSpec, data: dict, method: dict | None, config: ProtocolConf
         lr=config.cql_lr,
         cql_weight=config.cql_weight,
         logger=curves,
+        device=config.device,
     )
     rows = domain.score(
         domain.cql_policy(policy), heldout, data, seed=seed, config=config, demonstrators=[i]
@@ -270,17 +274,18 @@ def cql_job(spec: JobSpec, data: dict, method: dict | None, config: ProtocolConf
 
 
 def _keep_model(out: dict) -> dict:
-    """A method job's result as plain data: its model kept as its loss's state dict."""
+    """A method job's result as plain data: its model kept as its loss's state dict (on the CPU,
+    so that a file written on a GPU loads anywhere)."""
     keep = {k: v for k, v in out.items() if k != "model"}
-    keep["model_state"] = dict(out["model"].loss.state_dict())
+    keep["model_state"] = {k: v.cpu() for k, v in out["model"].loss.state_dict().items()}
     return keep
 
 
-def _model_back(name: str, data: dict):
+def _model_back(name: str, data: dict, device: str = "cpu"):
     """A stored method job's model, rebuilt from its preset and the unit's network sizes."""
 
     def rebuild(out: dict) -> dict:
-        loss = build_loss(name, **data["net"])
+        loss = build_loss(name, **data["net"], device=device)
         loss.load_state_dict(out.pop("model_state"))
         out["model"] = LearnedModel(loss)
         return out
@@ -298,7 +303,7 @@ def run_job(
     single_threaded_blas()
     path = cache.job_path(spec, config)
     if path is not None and path.exists():
-        rebuild = _model_back(spec.name, data) if spec.kind == "method" else None
+        rebuild = _model_back(spec.name, data, config.device) if spec.kind == "method" else None
         out = cache.load_job(path, rebuild)
         if out is not None:
             return out
