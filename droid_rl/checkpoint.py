@@ -305,6 +305,8 @@ class Checkpointer:
 
 
 def _generator_of(replay_buffer: Any) -> torch.Generator | None:
+    # TorchRL sets a buffer's generator with the public ReplayBuffer.set_rng but has no getter;
+    # the attribute set_rng writes is the one place to read it back
     gen = getattr(replay_buffer, "_rng", None)
     return gen if isinstance(gen, torch.Generator) else None
 

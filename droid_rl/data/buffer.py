@@ -33,7 +33,9 @@ class BalancedSampler(Sampler):
     def sample(self, storage: Any, batch_size: int) -> tuple[torch.Tensor, dict]:
         if len(storage) != self._weights.numel():
             raise RuntimeError("BalancedSampler: the storage no longer matches the demonstrator ids")
-        index = torch.multinomial(self._weights, batch_size, replacement=True, generator=storage._rng)
+        # The buffer's generator, which ReplayBuffer.set_rng hands to its storage, sampler and
+        # writer alike: TorchRL's own samplers read it as ``self._rng`` too (no public accessor).
+        index = torch.multinomial(self._weights, batch_size, replacement=True, generator=self._rng)
         return index, {}
 
     def _empty(self) -> None:

@@ -274,7 +274,9 @@ class DistributionalCQLLoss(LossModule):
             ),
             None,
         )
-        self.__dict__["_value_head"] = subs[:cut] if cut else None
+        # a plain list (or None), so nn.Module registers nothing twice: the modules' parameters are
+        # the functional "value_network" params above
+        self._value_head = subs[:cut] if cut else None
 
     @property
     def dueling(self) -> bool:
@@ -328,6 +330,9 @@ class DistributionalCQLLoss(LossModule):
     def _default_value_estimator(self) -> None:
         self.make_value_estimator(ValueEstimators.TD0)
 
+    # _cache_values: TorchRL's own losses (DQNLoss, CQLLoss) cache their detached parameter views
+    # with it; it is not public, and LossModule clears that cache (_erase_cache) whenever the
+    # parameters move (.to, .cuda), which a functools cache would not know to do.
     @property
     @_cache_values
     def _cached_detached_target_value_params(self) -> TensorDictBase:
