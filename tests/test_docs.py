@@ -20,7 +20,7 @@ DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
 
 # Markdown link targets, and bare paths that start at one of the repository's top-level folders.
 _LINK = re.compile(r"\]\(([^)\s]+)\)")
-_PATH = re.compile(r"(?<![\w/.])((?:docs|recipes|benchmarks|droid_rl|envs|tests|\.ci)/[\w./-]*[\w/])")
+_PATH = re.compile(r"(?<![\w/.])((?:docs|recipes|studies|benchmarks|droid_rl|envs|tests|\.ci)/[\w./-]*[\w/])")
 
 
 def named_paths(doc: pathlib.Path) -> list[pathlib.Path]:

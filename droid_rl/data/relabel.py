@@ -63,7 +63,7 @@ def scale_rewards(demos: TensorDictBase) -> TensorDictBase:
 
     The rewards then lie in [-1, 1]. A positive rescaling keeps every optimal policy optimal, but
     the downstream CQL is not scale-invariant: its C51 support follows the rewards' range, and
-    with it the conservative term's pull (``recipes/cql_reward_scale.py``). Rescaling gives every
+    with it the conservative term's pull (``studies/cql_reward_scale.py``). Rescaling gives every
     reward the same range. Rewards that are 0 everywhere have no scale and are returned unchanged.
 
     Raises:
