@@ -21,6 +21,7 @@ import numpy as np
 from droid_rl.checkpoint import atomic_write_bytes, load_checkpoint, save_checkpoint
 from droid_rl.errors import CheckpointError
 from droid_rl.protocol.config import ProtocolConfig
+from droid_rl.protocol.experiments import DOMAINS
 
 __all__ = [
     "JOB_VERSIONS",
@@ -81,7 +82,7 @@ def job_settings(kind: str, domain: str, config: ProtocolConfig) -> dict:
     sweep's extent (domains, seeds, which presets run), the statistics' permutations, the other
     domain's sizes and, for a method, the downstream CQL's (a rerun with other CQL settings reuses
     the trained methods)."""
-    other = "mars_" if domain == "cartpole" else "cartpole_"
+    other = tuple(f"{d}_" for d in DOMAINS if d != domain)  # the other domains' sizes
     extent = ("domains", "seeds", "no_ablations", "cartpole_ablations", "permutations")
     return {
         k: v
