@@ -163,6 +163,22 @@ def recovery_records(rr: dict, domain: Domain, *, seed: int, method: str) -> lis
     return out
 
 
+def imitation_records(
+    domain: Domain, policy, name: str, data: dict, seed: int, config: ProtocolConfig
+) -> tuple[list[dict], dict]:
+    """Experiments 1-2 of any policy in the domain's calling convention (a method's, or one of
+    :meth:`Domain.reference_policies`): rolled out against every training, then every held-out
+    demonstration and scored. Returns its records (under ``name``) and what the domain keeps of
+    its held-out paths."""
+    records, paths = [], {}
+    for experiment, split in ((EXP1, data["train"]), (EXP2, data["heldout"])):
+        rows = domain.score(policy, split, data, seed=seed, config=config)
+        if experiment == EXP2:
+            paths = domain.kept_paths(rows)
+        records += to_records(rows, domain, seed=seed, experiment=experiment, method=name)
+    return records, paths
+
+
 def method_job(spec: JobSpec, data: dict, config: ProtocolConfig) -> dict:
     """Train one method; experiments 1-2 and reward recovery. Returns its records, the model (for
     experiment 3) and what the domain keeps of its held-out paths for the figures."""
@@ -180,12 +196,9 @@ def method_job(spec: JobSpec, data: dict, config: ProtocolConfig) -> dict:
         lr=config.lr,
         logger=curves,
     )
-    records, paths = [], {}
-    for experiment, split in ((EXP1, train), (EXP2, heldout)):
-        rows = domain.score((model.act, model.log_probs), split, data, seed=seed, config=config)
-        if experiment == EXP2:
-            paths = domain.kept_paths(rows)
-        records += to_records(rows, domain, seed=seed, experiment=experiment, method=name)
+    records, paths = imitation_records(
+        domain, (model.act, model.log_probs), name, data, seed, config
+    )
     recovery = recovery_records(
         domain.reward_recovery(model, heldout, config), domain, seed=seed, method=name
     )
