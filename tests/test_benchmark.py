@@ -440,5 +440,7 @@ def test_presets_are_the_flag_defaults(benchmark):
     assert config == protocol.ProtocolConfig.quick(mars_sols=40, seeds=(3, 4))
     assert config.mode() == "quick with overrides (mars_sols)"
     assert protocol.ProtocolConfig.paper().as_dict()["quick"] is False
-    with pytest.raises(ConfigError, match="--mars-sols"):
-        protocol.ProtocolConfig.quick(mars_sols=3)
+    for bad, field in ((dict(mars_sols=3), "--mars-sols"), (dict(mars_sols="10"), "--mars-sols"),
+                       (dict(lr="x"), "--lr"), (dict(domains=("moon",)), "--domains")):
+        with pytest.raises(ConfigError, match=field):
+            protocol.ProtocolConfig.quick(**bad)

@@ -30,6 +30,16 @@ __all__ = ["ProtocolConfig"]
 RAY_ADDRESS = re.compile(r"auto|(ray://)?[A-Za-z0-9]([A-Za-z0-9.-]*[A-Za-z0-9])?:\d{1,5}")
 # the settings that shape a sweep's execution and display, never its results (left out of
 # results.json's "config" and of every cache key)
+# the training sizes, each an integer >= 1
+_SIZES = (
+    "cartpole_iterations",
+    "cartpole_batch_size",
+    "cartpole_cql_iterations",
+    "mars_iterations",
+    "mars_batch_size",
+    "mars_cql_iterations",
+    "mars_cql_batch_size",
+)
 EXECUTION_FIELDS = ("out", "no_progress", "cache", "backend", "address", "ray_cpus", "logger")
 
 
@@ -119,23 +129,30 @@ class ProtocolConfig:
     def _check(self) -> None:
         if self.preset not in ("paper", "quick"):
             raise ConfigError(f"preset: expected 'paper' or 'quick', got {self.preset!r}")
+        counts = (
+            "cartpole_train",
+            "cartpole_heldout",
+            "cartpole_max_steps",
+            "mars_sols",
+            "mars_planners",
+            "permutations",
+            "threads",
+            *_SIZES,
+        )
+        for name in counts:  # a programmatic config gets the checks argparse's types give flags
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int):
+                raise ConfigError(f"--{name.replace('_', '-')}: expected an integer, got {value!r}")
+        for name in ("lr", "cql_lr", "cql_weight"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise ConfigError(f"--{name.replace('_', '-')}: expected a number, got {value!r}")
         bad = [d for d in self.domains if d not in DOMAINS]
         if bad or not self.domains:
             raise ConfigError(
                 f"--domains: expected some of {list(DOMAINS)}, got {list(self.domains)}"
             )
-        positive = (
-            "cartpole_iterations",
-            "cartpole_batch_size",
-            "cartpole_cql_iterations",
-            "mars_iterations",
-            "mars_batch_size",
-            "mars_cql_iterations",
-            "mars_cql_batch_size",
-            "permutations",
-            "threads",
-        )
-        for name in positive:
+        for name in (*_SIZES, "permutations", "threads"):
             if getattr(self, name) < 1:
                 raise ConfigError(
                     f"--{name.replace('_', '-')}: expected an integer >= 1, got "
