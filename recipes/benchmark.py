@@ -47,8 +47,8 @@ import sys
 # OpenMP runtime reads this once, when it loads (below, through droid_rl.protocol)
 os.environ["OMP_NUM_THREADS"] = "1"
 
-from droid_rl.errors import ConfigError  # noqa: E402
-from droid_rl.protocol import ProtocolConfig, parse_args, run_protocol  # noqa: E402
+from droid_rl.errors import ConfigError
+from droid_rl.protocol import ProtocolConfig, parse_args, run_protocol
 
 
 def main(argv=None) -> dict:

@@ -27,8 +27,15 @@ from scipy.special import softmax
 from droid_rl.evaluation import mars as mars_eval
 from droid_rl.evaluation.metrics import reward_correlation
 
-__all__ = ["RewardFn", "ReturnsFn", "sol_paths", "reward_returns", "q_returns",
-           "demonstrated_rank", "return_correlation"]
+__all__ = [
+    "ReturnsFn",
+    "RewardFn",
+    "demonstrated_rank",
+    "q_returns",
+    "return_correlation",
+    "reward_returns",
+    "sol_paths",
+]
 
 # reward(state [k, 9], action_features [k, A, F]) -> rewards [k, A] (also Q values, same shape)
 RewardFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
