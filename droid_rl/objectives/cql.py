@@ -283,9 +283,12 @@ class DistributionalCQLLoss(LossModule):
             ),
             None,
         )
-        self.__dict__["_value_head"] = subs[:cut] if cut else None
-        # the fast path calls the network itself (not a submodule here: its parameters are the
-        # functional ones swapped in by to_module)
+        # a plain list (or None), so nn.Module registers nothing twice: the modules' parameters are
+        # the functional "value_network" params above
+        self._value_head = subs[:cut] if cut else None
+        # the fast path calls the network itself. It must stay out of nn.Module's registry (its
+        # parameters are the functional ones swapped in by to_module), and nn.Module offers no
+        # public way to hold an unregistered module but a __dict__ entry
         wrapper = next((m for m in value_network.modules() if isinstance(m, TensorDictModule)
                         and isinstance(m.module, DuelingDistributionalQNet)), None)
         self.__dict__["_qnet"] = None if wrapper is None else wrapper.module
@@ -343,6 +346,9 @@ class DistributionalCQLLoss(LossModule):
     def _default_value_estimator(self) -> None:
         self.make_value_estimator(ValueEstimators.TD0)
 
+    # _cache_values: TorchRL's own losses (DQNLoss, CQLLoss) cache their detached parameter views
+    # with it; it is not public, and LossModule clears that cache (_erase_cache) whenever the
+    # parameters move (.to, .cuda), which a functools cache would not know to do.
     @property
     @_cache_values
     def _cached_detached_target_value_params(self) -> TensorDictBase:
