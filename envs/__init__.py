@@ -3,9 +3,12 @@
 Importing ``envs`` registers:
 
 - ``droid/HeteroCartPole-v0`` (:mod:`envs.cartpole`): CartPole-v1 dynamics, resettable to a given
-  initial state, with demonstrators whose ground-truth rewards differ.
+  initial state, with demonstrators whose ground-truth rewards differ; ``max_episode_steps=500``.
 - ``droid/MarsPathPlanning-v0`` (:mod:`envs.mars`): three-waypoint rover path planning over a 64x64
-  waypoint grid, ``Discrete(4096)`` actions.
+  waypoint grid, ``Discrete(4096)`` actions; ``max_episode_steps=2`` (it terminates there).
+
+``max_episode_steps`` is registered, so ``gym.make`` adds Gymnasium's ``TimeLimit`` and
+``env.spec.max_episode_steps`` is right; neither env keeps a second limit of its own.
 
 This package never imports ``droid_rl``: the library reaches the domains only through the Gymnasium
 interface and the documented feature / ground-truth functions of each sub-package.
@@ -13,11 +16,12 @@ interface and the documented feature / ground-truth functions of each sub-packag
 
 from gymnasium.envs.registration import register, registry
 
+# id -> (entry point, max_episode_steps)
 _ENVS = {
-    "droid/HeteroCartPole-v0": "envs.cartpole.env:HeteroCartPoleEnv",
-    "droid/MarsPathPlanning-v0": "envs.mars.env:MarsPathPlanningEnv",
+    "droid/HeteroCartPole-v0": ("envs.cartpole.env:HeteroCartPoleEnv", 500),
+    "droid/MarsPathPlanning-v0": ("envs.mars.env:MarsPathPlanningEnv", 2),
 }
 
-for _id, _entry in _ENVS.items():
+for _id, (_entry, _steps) in _ENVS.items():
     if _id not in registry:
-        register(id=_id, entry_point=_entry)
+        register(id=_id, entry_point=_entry, max_episode_steps=_steps)

@@ -85,10 +85,10 @@ def sol_paths(heldout, sols, n_midpoints: int, seed: int) -> list[dict]:
         for a in m:
             env.reset(options={"sol": sol})
             obs1, *_ = env.step(int(a))
-            s1.append(obs1["state"])
+            s1.append(obs1["observation"])
             f1.append(obs1["action_features"])
         rows = demo["rows"]
-        out.append({"sol": sol, "planner": demo["planner"], "s0": obs0["state"], "f0": obs0["action_features"],
+        out.append({"sol": sol, "planner": demo["planner"], "s0": obs0["observation"], "f0": obs0["action_features"],
                     "m": m, "s1": np.stack(s1), "f1": np.stack(f1), "demo_states": state[rows],
                     "demo_features": feats[rows], "demo_actions": action[rows]})
     return out

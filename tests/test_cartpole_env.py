@@ -82,7 +82,16 @@ def test_truncation_after_max_episode_steps():
     env.reset(seed=0)
     flags = [env.step(t % 2)[3] for t in range(5)]
     assert flags == [False, False, False, False, True]
-    assert gym.make(ENV_ID).unwrapped.max_episode_steps == 500
+    made = gym.make(ENV_ID)
+    assert made.spec.max_episode_steps == 500 and made.unwrapped.max_episode_steps is None
+
+
+def test_the_registered_time_limit_is_the_only_one():
+    # gym.make's max_episode_steps replaces the registered 500; the env keeps no second limit
+    env = gym.make(ENV_ID, max_episode_steps=3)
+    assert env.spec.max_episode_steps == 3 and env.unwrapped.max_episode_steps is None
+    env.reset(seed=0, options={"initial_state": [0.0, 0.0, 0.0, 0.0]})
+    assert [env.step(t % 2)[3] for t in range(3)] == [False, False, True]
 
 
 def test_reset_to_initial_state_reproduces_it():

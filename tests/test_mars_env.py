@@ -29,7 +29,8 @@ def test_gymnasium_check_env():
     check_env(env.unwrapped, skip_render_check=True)
     assert env.action_space.n == 4096
     assert env.observation_space["action_features"].shape == (4096, len(FEATURE_NAMES))
-    assert env.observation_space["state"].shape == (9,)
+    assert env.observation_space["observation"].shape == (9,)
+    assert env.spec.max_episode_steps == 2
 
 
 def test_torchrl_check_env_specs():
@@ -43,17 +44,17 @@ def test_torchrl_check_env_specs():
 def test_episode_is_start_mid_end_and_terminates():
     env = MarsPathPlanningEnv(terrain_params=SMALL, reward_planner=2)
     obs, info = env.reset(seed=4)
-    assert obs["state"][6] == 0 and obs["action_features"].dtype == np.float32
+    assert obs["observation"][6] == 0 and obs["action_features"].dtype == np.float32
     goal_action = env.grid.nearest_action(env.goal)
     mid = env.grid.nearest_action((env.start + env.goal) / 2)
     # The reward is the planner's ground truth of the chosen action in the current state.
-    r_expect = true_reward(obs["action_features"], obs["state"], 2)[mid]
+    r_expect = true_reward(obs["action_features"], obs["observation"], 2)[mid]
     obs, r, term, trunc, info = env.step(mid)
     assert r == pytest.approx(float(r_expect), rel=1e-5) and not term and not trunc
-    assert obs["state"][6] == 1 and np.allclose(obs["state"][:2], env.grid.xy[mid])
+    assert obs["observation"][6] == 1 and np.allclose(obs["observation"][:2], env.grid.xy[mid])
     obs, r, term, trunc, info = env.step(goal_action)
-    assert term and not trunc and obs["state"][6] == 2
-    assert np.allclose(obs["state"][:2], env.grid.xy[goal_action])
+    assert term and not trunc and obs["observation"][6] == 2
+    assert np.allclose(obs["observation"][:2], env.grid.xy[goal_action])
     with pytest.raises(RuntimeError):
         env.step(0)
     # Without a planner the reward is 0.
@@ -67,7 +68,7 @@ def test_reset_with_terrain_start_goal_and_sol():
     env = MarsPathPlanningEnv()
     obs, _ = env.reset(options={"terrain": t, "start": (10.5, 10.5), "goal": (50.5, 40.5)})
     assert env.terrain is t  # used as given (no occlusion asked for)
-    assert np.allclose(obs["state"][[0, 1, 3, 4]], [10.5, 10.5, 50.5, 40.5])
+    assert np.allclose(obs["observation"][[0, 1, 3, 4]], [10.5, 10.5, 50.5, 40.5])
     f = action_features(t, (10.5, 10.5), (50.5, 40.5), grid=build_grid(t))
     np.testing.assert_array_equal(obs["action_features"], f)
     obs, _ = env.reset(options={"terrain": t, "start": (10.5, 10.5), "goal": (50.5, 40.5),
@@ -76,7 +77,7 @@ def test_reset_with_terrain_start_goal_and_sol():
     sols = generate_sols(n_sols=4, n_planners=2, seed=0, terrain_params=SMALL)
     env = MarsPathPlanningEnv(dataset=sols)
     obs, info = env.reset(options={"sol": 2})
-    assert info["sol"] == 2 and np.allclose(obs["state"][:2], sols.sol(2).start)
+    assert info["sol"] == 2 and np.allclose(obs["observation"][:2], sols.sol(2).start)
 
 
 @pytest.mark.parametrize("options", [

@@ -91,7 +91,7 @@ def sol_metrics(
     ids = [s for s in sorted(paths) if planners is None or paths[s]["planner"] in planners]
     who = np.array([paths[s]["planner"] for s in ids])
     rollouts = rollout_lockstep(
-        ENV_ID, lambda obs, p: act(obs["state"], p, obs["action_features"]),
+        ENV_ID, lambda obs, p: act(obs["observation"], p, obs["action_features"]),
         [{"sol": s} for s in ids], who, max_steps=2, seed=seed,
         env_kwargs={"dataset": sols}, demonstrator_kwarg="reward_planner",
     )
@@ -99,7 +99,7 @@ def sol_metrics(
     rows = []
     for s, planner, r in zip(ids, who, rollouts):
         demo, idx = paths[s], paths[s]["rows"]
-        pred = r.observations["state"][:, :2]
+        pred = r.observations["observation"][:, :2]
         logp = log_probs(state[idx], np.full(2, planner), feats[idx])
         expert_r = true_reward(feats[idx], state[idx], int(planner))
         rows.append({

@@ -18,7 +18,7 @@ from droid_rl.errors import DroidInputError
 __all__ = ["Rollout", "rollout_lockstep"]
 
 # policy(observations, demonstrators [k]) -> actions [k]; observations are [k, obs_dim], or a dict of
-# such stacks for Dict observation spaces (e.g. Mars: "state" [k, 9], "action_features" [k, 4096, F])
+# such stacks for Dict observation spaces (e.g. Mars: "observation" [k, 9], "action_features" [k, 4096, F])
 Policy = Callable[[np.ndarray | dict, np.ndarray], np.ndarray]
 
 

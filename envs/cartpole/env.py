@@ -4,8 +4,10 @@ The dynamics, observation and action spaces and termination rule are Gymnasium's
 :class:`~gymnasium.envs.classic_control.CartPoleEnv` (this class subclasses it, calls its ``step``).
 On top of it:
 
-- truncation after ``max_episode_steps`` (500, as CartPole-v1's ``TimeLimit``), done inside the env
-  because the registration adds no ``TimeLimit`` wrapper;
+- truncation after 500 steps, as CartPole-v1: the registration sets ``max_episode_steps=500``, so
+  ``gym.make`` adds Gymnasium's ``TimeLimit`` (``gym.make(..., max_episode_steps=n)`` changes it)
+  and ``env.spec.max_episode_steps`` is right. The env itself truncates only when constructed
+  directly with ``max_episode_steps``, so the two limits never stack;
 - ``reset(options={"initial_state": [x, x_dot, theta, theta_dot]})`` starts from that state;
 - with ``demonstrator=i`` (constructor or reset option) ``step`` returns demonstrator ``i``'s
   ground-truth reward ``R_i(s, a)`` (:func:`envs.cartpole.demonstrators.true_reward`) instead of +1.
@@ -62,7 +64,9 @@ class HeteroCartPoleEnv(CartPoleEnv):
     Args:
         demonstrator: if given, ``step`` returns ``R_i(s, a)`` of this demonstrator; otherwise +1
             per step as in CartPole-v1.
-        max_episode_steps: truncation length (steps of 0.02 s).
+        max_episode_steps: truncation length (steps of 0.02 s) when the class is constructed
+            directly; ``None`` (default) leaves truncation to the ``TimeLimit`` that ``gym.make``
+            adds from the registration (500 steps).
         initial_state: default initial state for every ``reset`` without an ``"initial_state"``
             option (``None``: CartPole's uniform(-0.05, 0.05) draw).
         render_mode: as :class:`CartPoleEnv`.
@@ -74,12 +78,12 @@ class HeteroCartPoleEnv(CartPoleEnv):
     def __init__(
         self,
         demonstrator: int | None = None,
-        max_episode_steps: int = MAX_EPISODE_STEPS,
+        max_episode_steps: int | None = None,
         initial_state: np.ndarray | None = None,
         render_mode: str | None = None,
     ) -> None:
         super().__init__(render_mode=render_mode)
-        if (
+        if max_episode_steps is not None and (
             isinstance(max_episode_steps, bool)
             or not isinstance(max_episode_steps, (int, np.integer))
             or max_episode_steps < 1
@@ -87,7 +91,7 @@ class HeteroCartPoleEnv(CartPoleEnv):
             raise EnvInputError(
                 f"max_episode_steps must be an integer >= 1, got {max_episode_steps!r}"
             )
-        self.max_episode_steps = int(max_episode_steps)
+        self.max_episode_steps = None if max_episode_steps is None else int(max_episode_steps)
         self.demonstrator = _check_optional_demonstrator(demonstrator)
         self.default_initial_state = (
             None if initial_state is None else check_initial_state(initial_state)
@@ -128,8 +132,8 @@ class HeteroCartPoleEnv(CartPoleEnv):
         return obs, info
 
     def step(self, action: int | np.integer) -> tuple[np.ndarray, float, bool, bool, dict]:
-        """One CartPole-v1 step; reward +1 or ``R_i(s, a)``; truncates after ``max_episode_steps``.
-        """
+        """One CartPole-v1 step; reward +1 or ``R_i(s, a)``; truncates after ``max_episode_steps``
+        (when the env was constructed with one; through ``gym.make`` the ``TimeLimit`` does)."""
         if not self.action_space.contains(action):
             raise EnvInputError(f"action must be 0 or 1 (an integer), got {action!r}")
         if self.state is None:
@@ -143,5 +147,5 @@ class HeteroCartPoleEnv(CartPoleEnv):
                 )
             )
         self._elapsed_steps += 1
-        truncated = self._elapsed_steps >= self.max_episode_steps
+        truncated = self.max_episode_steps is not None and self._elapsed_steps >= self.max_episode_steps
         return obs, float(reward), bool(terminated), truncated, info

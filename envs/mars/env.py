@@ -7,7 +7,8 @@ episode terminates. Actions are ``Discrete(4096)`` waypoints of the 64x64 grid
 
 Observation (``gymnasium.spaces.Dict``):
 
-- ``"state"``: ``Box((9,), float32)``, layout :data:`envs.mars.state.STATE_NAMES`;
+- ``"observation"``: ``Box((9,), float32)``, the state, layout :data:`envs.mars.state.STATE_NAMES`
+  (the key of the demonstration schema, docs/schema.md; TorchRL's ``GymEnv`` keeps both keys);
 - ``"action_features"``: ``Box((4096, F), float32)``, the features of every next waypoint,
   :data:`envs.mars.features.FEATURE_NAMES` (``d_ref`` = the episode's start-goal distance).
 
@@ -126,7 +127,7 @@ class MarsPathPlanningEnv(gym.Env):
         state_low[[0, 1, 3, 4, 6, 7, 8]] = 0.0
         state_high[6], state_high[8] = 2.0, 1.0
         self.observation_space = spaces.Dict({
-            "state": spaces.Box(state_low, state_high, (STATE_DIM,), np.float32),
+            "observation": spaces.Box(state_low, state_high, (STATE_DIM,), np.float32),
             "action_features": spaces.Box(
                 np.zeros((N_ACTIONS, F), np.float32),
                 np.broadcast_to(_feature_high(), (N_ACTIONS, F)).copy(), (N_ACTIONS, F),
@@ -206,7 +207,7 @@ class MarsPathPlanningEnv(gym.Env):
         feats = action_features(self.terrain, self.current, self.goal, grid=self.grid,
                                 ref_distance=self.ref_distance, n_samples=self.n_samples,
                                 cache=self.cache)
-        return {"state": state, "action_features": feats}
+        return {"observation": state, "action_features": feats}
 
     def _info(self) -> dict[str, Any]:
         return {"sol": self.sol_id, "step": self._step, "waypoint": self.current.copy(),
@@ -218,7 +219,7 @@ class MarsPathPlanningEnv(gym.Env):
         a = check_action(action)
         reward = 0.0
         if self.episode_planner is not None:
-            reward = float(true_reward(self._obs["action_features"][a][None], self._obs["state"],
+            reward = float(true_reward(self._obs["action_features"][a][None], self._obs["observation"],
                                        self.episode_planner)[0])
         self.current = self.grid.xy[a].copy()
         self.path.append(self.current.copy())
