@@ -1,20 +1,32 @@
-"""Offline heterogeneous demonstrations: validation, splitting, replay buffers, storage, relabelling."""
+"""Offline heterogeneous demonstrations: validation, conversion (Minari, TorchRL), splitting, replay
+buffers, storage, relabelling."""
 
 from droid_rl.data.buffer import BalancedSampler, make_replay_buffer
+from droid_rl.data.convert import from_minari, from_tensordict, to_minari
 from droid_rl.data.demonstrations import make_demonstrations
 from droid_rl.data.io import load_demonstrations, save_demonstrations
-from droid_rl.data.relabel import RewardRelabel, learned_reward_fn, relabel_rewards, scale_rewards
+from droid_rl.data.relabel import (
+    LearnedRewardTransform,
+    RewardRelabel,
+    learned_reward_fn,
+    relabel_rewards,
+    scale_rewards,
+)
 from droid_rl.data.split import split_by_episode
 
 __all__ = [
     "BalancedSampler",
+    "LearnedRewardTransform",
     "RewardRelabel",
+    "from_minari",
+    "from_tensordict",
     "learned_reward_fn",
-    "relabel_rewards",
-    "scale_rewards",
     "load_demonstrations",
     "make_demonstrations",
     "make_replay_buffer",
+    "relabel_rewards",
     "save_demonstrations",
+    "scale_rewards",
     "split_by_episode",
+    "to_minari",
 ]

@@ -2,8 +2,11 @@
 
 Reward generalisability (docs/method.md, docs/protocol.md) trains a policy by offline RL on the demonstrations relabelled
 with a method's learned reward: the posterior mean of demonstrator ``i``'s ``R_i(s, a)``, or of the
-task part alone. :func:`relabel_rewards` writes it once into ``("next", "reward")``;
-:class:`RewardRelabel` does the same as a TorchRL transform on every sampled batch.
+task part alone. :func:`relabel_rewards` writes it once into ``("next", "reward")``, through a
+TorchRL transform: :class:`RewardRelabel` (any reward function) or :class:`LearnedRewardTransform`
+(a trained model's posterior mean or a posterior sample). Either one relabels every sampled batch of
+a replay buffer (``buffer.append_transform``); :class:`LearnedRewardTransform` also works inside a
+``TransformedEnv``, so that any TorchRL algorithm can train online on a learned reward.
 """
 
 from __future__ import annotations
@@ -17,7 +20,8 @@ from torchrl.envs.transforms import Transform
 
 from droid_rl.errors import DroidInputError
 
-__all__ = ["RewardFn", "learned_reward_fn", "relabel_rewards", "scale_rewards", "RewardRelabel"]
+__all__ = ["LearnedRewardTransform", "RewardFn", "RewardRelabel", "learned_reward_fn", "relabel_rewards",
+           "scale_rewards"]
 
 # reward_fn(observation [B, d], demonstrator [B], action_features [B, A, F] | None) -> [B, A]
 RewardFn = Callable[[np.ndarray, np.ndarray, "np.ndarray | None"], np.ndarray]
@@ -81,11 +85,16 @@ def scale_rewards(demos: TensorDictBase) -> TensorDictBase:
     return out
 
 
-def relabel_rewards(demos: TensorDictBase, reward_fn: RewardFn) -> TensorDictBase:
-    """A copy of ``demos`` with ``("next", "reward")`` = ``reward_fn`` at ``(s, a)``, ``[T, 1]``."""
-    out = demos.clone()
-    out.set(("next", "reward"), _rewards(demos, reward_fn))
-    return out
+def relabel_rewards(demos: TensorDictBase, reward_fn: RewardFn | Transform) -> TensorDictBase:
+    """A copy of ``demos`` with ``("next", "reward")`` = the reward at ``(s, a)``, ``[T, 1]``.
+
+    Args:
+        demos: demonstrations, batch ``[T]``.
+        reward_fn: a :data:`RewardFn` (applied as :class:`RewardRelabel`) or a transform that
+            writes ``("next", "reward")`` (e.g. :class:`LearnedRewardTransform`).
+    """
+    transform = reward_fn if isinstance(reward_fn, Transform) else RewardRelabel(reward_fn)
+    return transform(demos.clone())
 
 
 class RewardRelabel(Transform):
@@ -106,3 +115,117 @@ class RewardRelabel(Transform):
 
     def _call(self, tensordict: TensorDictBase) -> TensorDictBase:
         return self.forward(tensordict)
+
+
+def _action_index(action: torch.Tensor, n_actions: int, lead: torch.Size) -> torch.Tensor:
+    """Index actions ``[*lead]`` from indices (``[*lead]`` / ``[*lead, 1]``) or one-hot ``[*lead, A]``."""
+    if action.shape == (*lead, n_actions) and n_actions > 1 and not action.is_floating_point():
+        return action.argmax(-1)
+    if action.shape in (lead, (*lead, 1)) and not action.is_floating_point():
+        return action.reshape(lead).long()
+    raise DroidInputError(f"action: expected indices of shape {list(lead)} or one-hot actions of shape "
+                          f"{[*lead, n_actions]}, got {action.dtype} {list(action.shape)}")
+
+
+class LearnedRewardTransform(Transform):
+    """A trained model's reward ``R_i(s, a)``, written into ``("next", "reward")``.
+
+    The reward of a transition is read at its state ``s`` and action ``a``: the posterior mean
+    (default) or, with ``sample=True``, a draw from the Gaussian posterior ``N(mu, sigma^2)``,
+    independent per transition. It works in two places:
+
+    - a replay buffer (``buffer.append_transform(t)``) or a tensordict of transitions
+      (``t(td)``, :func:`relabel_rewards`): ``observation``, ``action`` (and ``action_features``,
+      ``demonstrator`` for ``"own"``) of batch ``[*B]`` -> ``("next", "reward") [*B, 1]``;
+    - a ``TransformedEnv``: at every step the env's reward is replaced by the learned one for the
+      state the step started from and the action taken, so any TorchRL algorithm trains online
+      on it. ``"own"`` is not available there (an env has no demonstrator entry).
+
+    Args:
+        model: a :class:`~droid_rl.evaluation.LearnedModel`.
+        demonstrator: an id ``i``, ``"task"`` (the shared task reward, methods with reward
+            distillation) or ``"own"`` (each transition's own ``demonstrator``).
+        sample: a posterior sample instead of the posterior mean.
+        generator: the ``torch.Generator`` of the samples (default: torch's global one).
+        observation_key, action_key, action_features_key, demonstrator_key: input keys. Actions
+            are indices or one-hot vectors (TorchRL's ``GymEnv`` default).
+    """
+
+    def __init__(
+        self,
+        model,
+        demonstrator: int | str = 0,
+        *,
+        sample: bool = False,
+        generator: torch.Generator | None = None,
+        observation_key="observation",
+        action_key="action",
+        action_features_key="action_features",
+        demonstrator_key="demonstrator",
+    ) -> None:
+        if demonstrator == "task":
+            if not model.has_task_reward:
+                raise DroidInputError("demonstrator: 'task' needs a method with reward distillation")
+        elif demonstrator != "own" and (isinstance(demonstrator, bool) or not isinstance(demonstrator, (int, np.integer))
+                                        or demonstrator < 0 or (model.n_members > 1 and demonstrator >= model.n_members)):
+            raise DroidInputError(f"demonstrator: expected 'own', 'task' or an id in 0..{model.n_members - 1}, "
+                                  f"got {demonstrator!r}")
+        if generator is not None and not isinstance(generator, torch.Generator):
+            raise DroidInputError(f"generator: expected a torch.Generator or None, got {type(generator).__name__}")
+        # out_keys name the env's reward entry (its spec is unchanged); a tensordict of transitions
+        # gets ("next", "reward") from forward
+        super().__init__(in_keys=[observation_key, action_key], out_keys=["reward"])
+        self.model, self.demonstrator, self.sample, self.generator = model, demonstrator, bool(sample), generator
+        self._keys = (observation_key, action_key, action_features_key, demonstrator_key)
+        self._features = getattr(model.reward_head.members, "feature_dim", None) is not None
+
+    @torch.no_grad()
+    def reward(self, td: TensorDictBase) -> torch.Tensor:
+        """The reward of each transition of ``td`` (batch ``[*B]``): ``[*B, 1]`` float32."""
+        obs_key, act_key, feat_key, who_key = self._keys
+        obs = td.get(obs_key)
+        lead = obs.shape[:-1]
+        flat = obs.reshape(-1, obs.shape[-1]).to(torch.float32)
+        feats = None
+        if self._features:
+            feats = td.get(feat_key, None)
+            if feats is None:
+                name = feat_key if isinstance(feat_key, str) else "/".join(feat_key)
+                raise DroidInputError(f"{name}: required by this model's per-action-feature reward")
+            feats = feats.reshape(-1, *feats.shape[-2:]).to(torch.float32)
+        head = self.model.reward_head
+        if self.demonstrator == "task":
+            mean, log_std = head.task_part(flat, feats)
+        else:
+            if self.demonstrator == "own":
+                who = td.get(who_key, None)
+                if who is None:
+                    name = who_key if isinstance(who_key, str) else "/".join(who_key)
+                    raise DroidInputError(f"{name}: missing; demonstrator='own' reads each transition's "
+                                          "demonstrator (in an env, give an id or 'task')")
+                who = who.reshape(-1).long()
+            else:
+                who = torch.full((flat.shape[0],), int(self.demonstrator), dtype=torch.int64)
+            if self.model.n_members == 1:  # a pooled model answers the same for everyone
+                who = torch.zeros_like(who)
+            mean, log_std = head(flat, who, feats)[:2]
+        action = _action_index(td.get(act_key), self.model.n_actions, lead).reshape(-1, 1)
+        r = mean.gather(-1, action)
+        if self.sample:
+            noise = torch.randn(r.shape, generator=self.generator, dtype=r.dtype)
+            r = r + log_std.gather(-1, action).exp() * noise
+        return r.reshape(*lead, 1)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        tensordict.set(("next", "reward"), self.reward(tensordict))
+        return tensordict
+
+    def _call(self, tensordict: TensorDictBase) -> TensorDictBase:  # reset: nothing to relabel
+        return tensordict
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        # R(s, a): the state the step started from and the action taken, both in the root tensordict
+        reward = self.reward(tensordict)
+        old = next_tensordict.get("reward", None)
+        next_tensordict.set("reward", reward if old is None else reward.reshape(old.shape).to(old.dtype))
+        return next_tensordict

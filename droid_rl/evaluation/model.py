@@ -4,13 +4,16 @@
 answers in numpy-friendly form, without gradients. Demonstrator ``i``'s policy is
 ``argmax_a Q_i(s, a)`` for rollouts (supplement Eq. 2) and ``softmax(beta * Q_i(s, .))`` for
 likelihoods; the task parts alone (when the method distils) give the demonstrator-agnostic reward
-and policy.
+and policy. :meth:`LearnedModel.policy` gives either policy as a TorchRL actor (a
+``TensorDictModule``) for ``env.rollout(..., policy=...)`` and TorchRL's collectors.
 """
 
 from __future__ import annotations
 
 import numpy as np
 import torch
+from tensordict.nn import InteractionType, TensorDictModule
+from torch import nn
 
 from droid_rl.errors import DroidInputError
 
@@ -21,6 +24,35 @@ def _tensor(x, dtype=torch.float32) -> torch.Tensor | None:
     if x is None:
         return None
     return torch.as_tensor(np.asarray(x) if not isinstance(x, torch.Tensor) else x, dtype=dtype)
+
+
+_ACTION_SPACES = ("one_hot", "categorical")
+
+
+class _PolicyLogits(nn.Module):
+    """``beta * Q_i(s, .)`` (or ``beta * Q_task``) for any leading batch shape, without gradients.
+
+    ``observation [..., d]`` and ``action_features [..., A, F]`` (feature networks) -> ``[..., A]``.
+    TorchRL envs without a batch size give ``[d]``; the heads take ``[B, d]``, hence the reshape.
+    """
+
+    def __init__(self, q_head: nn.Module, demonstrator: int | None, inverse_temperature: float) -> None:
+        super().__init__()
+        self.q_head, self.demonstrator, self.beta = q_head, demonstrator, float(inverse_temperature)
+
+    def forward(self, observation: torch.Tensor, action_features: torch.Tensor | None = None) -> torch.Tensor:
+        lead = observation.shape[:-1]
+        obs = observation.reshape(-1, observation.shape[-1]).to(torch.float32)
+        feats = None
+        if action_features is not None:
+            feats = action_features.reshape(-1, *action_features.shape[-2:]).to(torch.float32)
+        with torch.no_grad():
+            if self.demonstrator is None and self.q_head.distilled:
+                q = self.q_head.task_part(obs, feats)
+            else:  # a demonstrator's policy, or the one pooled policy of a one-member model
+                who = torch.full((obs.shape[0],), self.demonstrator or 0, dtype=torch.int64)
+                q = self.q_head(obs, who, feats)[0]
+        return (self.beta * q).reshape(*lead, q.shape[-1])
 
 
 class LearnedModel:
@@ -95,3 +127,70 @@ class LearnedModel:
     def act(self, observation, demonstrator, action_features=None) -> np.ndarray:
         """Greedy actions ``argmax_a Q_i(s, a)``, int64 ``[B]``."""
         return self.q_values(observation, demonstrator, action_features).argmax(-1)
+
+    def policy(
+        self,
+        demonstrator: int | None = None,
+        *,
+        sample: bool = False,
+        action_spec=None,
+        observation_key="observation",
+        action_features_key="action_features",
+    ) -> TensorDictModule:
+        """Demonstrator ``i``'s policy (or the task policy) as a TorchRL actor.
+
+        The actor reads ``observation`` (and ``action_features`` for per-action-feature networks,
+        Mars) from a tensordict of any batch shape, writes ``logits = beta * Q_i(s, .)`` and
+        ``action``: greedy ``argmax_a Q_i(s, a)`` (supplement Eq. 2) by default, or sampled from
+        ``softmax(beta * Q_i(s, .))`` (Boltzmann, inverse temperature ``beta``) with
+        ``sample=True``. TorchRL's ``set_exploration_type`` overrides the choice per call. It runs
+        without gradients. Use it as ``env.rollout(n, policy=model.policy(0, action_spec=env.action_spec))``
+        or in a collector.
+
+        Args:
+            demonstrator: whose policy; ``None`` for the demonstrator-agnostic task policy (methods
+                with policy distillation, and AVRIL Batch's one pooled policy).
+            sample: Boltzmann sampling instead of greedy actions.
+            action_spec: how ``action`` is written: a TorchRL spec (pass ``env.action_spec``: a
+                ``OneHot`` spec gives one-hot actions, a ``Categorical`` one indices), or
+                ``"one_hot"`` (default, what TorchRL's ``GymEnv`` expects for ``Discrete``
+                spaces) or ``"categorical"`` (int64 indices, as in docs/schema.md and
+                ``GymEnv(..., categorical_action_encoding=True)``).
+            observation_key, action_features_key: the input keys.
+
+        Returns:
+            A ``ProbabilisticActor`` (a ``TensorDictModule``).
+        """
+        from torchrl.data import OneHot
+        from torchrl.data import TensorSpec as _Spec
+        from torchrl.modules import OneHotCategorical, ProbabilisticActor
+
+        if demonstrator is None:
+            if not (self.has_task_policy or self.n_members == 1):
+                raise DroidInputError("demonstrator: this method has no task policy (no policy "
+                                      "distillation); give a demonstrator id")
+        elif isinstance(demonstrator, bool) or not isinstance(demonstrator, (int, np.integer)) or \
+                demonstrator < 0 or (self.n_members > 1 and demonstrator >= self.n_members):
+            raise DroidInputError(f"demonstrator: expected an id in 0..{self.n_members - 1} or None (task "
+                                  f"policy), got {demonstrator!r}")
+        if isinstance(action_spec, _Spec):
+            n = getattr(getattr(action_spec, "space", None), "n", None)
+            if n != self.n_actions:
+                raise DroidInputError(f"action_spec: expected a discrete spec of {self.n_actions} actions, "
+                                      f"got {type(action_spec).__name__} with n={n}")
+            one_hot, spec = isinstance(action_spec, OneHot), action_spec
+        elif action_spec is None or action_spec in _ACTION_SPACES:
+            one_hot, spec = action_spec in (None, "one_hot"), None
+        else:
+            raise DroidInputError(f"action_spec: expected a TorchRL spec or one of {list(_ACTION_SPACES)}, "
+                                  f"got {action_spec!r}")
+        features = getattr(self.q_head.members, "feature_dim", None) is not None
+        in_keys = [observation_key, action_features_key] if features else [observation_key]
+        who = None if demonstrator is None or self.n_members == 1 else int(demonstrator)
+        logits = TensorDictModule(_PolicyLogits(self.q_head, who, self.inverse_temperature),
+                                  in_keys=in_keys, out_keys=["logits"])
+        return ProbabilisticActor(
+            logits, in_keys=["logits"], spec=spec,
+            distribution_class=OneHotCategorical if one_hot else torch.distributions.Categorical,
+            default_interaction_type=InteractionType.RANDOM if sample else InteractionType.MODE,
+        )
