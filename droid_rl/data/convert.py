@@ -26,6 +26,7 @@ Minari function is called. Datasets are read from the local Minari folder only (
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -611,6 +612,16 @@ def to_minari(
         rows = np.flatnonzero(episode == e)
         rows = rows[np.argsort(step[rows], kind="stable")]
         last = rows[-1]
+        # Minari keeps one observation and one action per step: a next state or next action that
+        # is not the following step's would be lost, so refuse rather than change the data
+        for key, now, after in (("next/observation", obs, nxt), ("next/action", action, next_action),
+                                ("next/action_features", feats, next_feats)):
+            if now is not None and not np.array_equal(after[rows[:-1]], now[rows[1:]]):
+                i = int(np.flatnonzero([not np.array_equal(after[a], now[b])
+                                        for a, b in itertools.pairwise(rows)])[0])
+                raise DemonstrationError(
+                    f"{key}: episode {int(e)} step {int(step[rows[i]])} differs from the next step's "
+                    f"{key.split('/')[1]}; Minari stores one per step, so it cannot keep both")
         o = np.concatenate([obs[rows], nxt[last:last + 1]])
         if feats is not None:
             o = {"observation": o, "action_features": np.concatenate([feats[rows], next_feats[last:last + 1]])}
