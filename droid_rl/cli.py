@@ -6,7 +6,9 @@ Subcommands:
   Shapley attributions and the reward-uncertainty map, written as PNG + JSON;
 - ``check-attributions``: how often the feature group a synthetic planner truly weighs most ranks
   first in its learned reward (Shapley), on generated sols;
-- ``train``: front for the recipes (``recipes/<domain>.py``, e.g. ``cartpole``, ``mars``);
+- ``train``: front for the recipes (``recipes/<domain>.py``, e.g. ``cartpole``, ``mars``), or, with
+  ``--data``, a method trained on your own demonstrations (a memory-mapped folder or a local Minari
+  dataset, docs/own_data.md) and saved as a model file;
 - ``benchmark``: front for ``recipes/benchmark.py``.
 
 Bad input prints one line ``error: ...`` on stderr and exits with status 2 (no traceback).
@@ -263,8 +265,112 @@ def _recipe_names() -> list[str]:
     return sorted(p.stem for p in d.glob("*.py") if p.stem != "benchmark") if d.is_dir() else []
 
 
+#: ``train --data`` options: (flag, argparse keywords). On the train parser they default to
+#: ``SUPPRESS``, so that without ``--data`` the ones given before the recipe name go on to the
+#: recipe unchanged, as every other option does.
+_DATA_OPTIONS: list[tuple[str, dict]] = [
+    ("--demonstrator-field", {"metavar": "FIELD", "help": "Minari data: the episode metadata field "
+                              "naming each episode's demonstrator (e.g. options/operator); default: "
+                              "one dataset per demonstrator"}),
+    ("--last-action", {"choices": ["repeat", "drop"], "help": "Minari data: the next action of an "
+                       "episode's last transition: repeat its last action (default) or drop that "
+                       "transition (docs/own_data.md)"}),
+    ("--method", {"metavar": "NAME", "help": "method to train with --data (default droid; any key "
+                  "of droid_rl.methods.METHODS)"}),
+    ("--iterations", {"type": _positive_int, "help": "training steps with --data (default 1000)"}),
+    ("--batch-size", {"type": _positive_int, "help": "transitions per step with --data (default 256)"}),
+    ("--lr", {"type": float, "help": "Adam learning rate with --data (default 1e-4, supplement Table 1)"}),
+    ("--seed", {"type": int, "help": "seed of the networks and the sampling with --data (default 0)"}),
+    ("--out", {"type": Path, "help": "with --data: the model file to write (default out/model.pt)"}),
+    ("--quiet", {"action": "store_true", "help": "with --data: print nothing but errors"}),
+]
+_DATA_DEFAULTS = {"demonstrator_field": None, "last_action": "repeat", "method": "droid",
+                  "iterations": 1000, "batch_size": 256, "lr": 1e-4, "seed": 0,
+                  "out": Path("out/model.pt"), "quiet": False}
+
+
+def _load_data(source: str, field: str | None, last_action: str):
+    """``(demos, n_actions, names)`` from a demonstration folder or a local Minari dataset id."""
+    from droid_rl.data import from_minari, load_demonstrations
+
+    path = Path(source)
+    if path.is_dir():
+        demos, meta = load_demonstrations(path)
+        n_demo = int(demos["demonstrator"].max()) + 1
+        names = meta["metadata"].get("demonstrators", list(range(n_demo)))
+        return demos, meta["n_actions"], names
+    if path.exists():
+        raise ConfigError(f"--data: {source} is a file; expected a demonstration folder "
+                          "(droid_rl.data.save_demonstrations) or a local Minari dataset id")
+    try:
+        demos, info = from_minari(source, demonstrator_field=field, last_action=last_action)
+    except ImportError:
+        raise ConfigError(f"--data: {source!r} is not a folder, and Minari is not installed to read "
+                          'it as a Minari dataset id (pip install "droid-rl[minari]")') from None
+    return demos, info["n_actions"], info["demonstrators"]
+
+
+def _train_on_data(source: str, opts: dict) -> int:
+    """``train --data``: fit a method to the demonstrations and save it (droid_rl.methods.save_method)."""
+    import torch
+
+    from droid_rl.data import make_replay_buffer
+    from droid_rl.methods import build_loss, get_method, save_method
+    from droid_rl.training import train_offline
+
+    log = (lambda *a: None) if opts["quiet"] else (lambda *a: print(*a, flush=True))
+    method = get_method(opts["method"])
+    if not (isinstance(opts["lr"], float) and np.isfinite(opts["lr"]) and opts["lr"] > 0):
+        raise ConfigError(f"--lr: expected a finite number > 0, got {opts['lr']!r}")
+    out = Path(opts["out"])
+    if out.is_dir():
+        raise ConfigError(f"--out: {out} is a folder; expected the path of the model file to write")
+    t = time.perf_counter()
+    demos, n_actions, names = _load_data(source, opts["demonstrator_field"], opts["last_action"])
+    n_demo = int(demos["demonstrator"].max()) + 1
+    obs = demos["observation"]
+    feats = demos.get("action_features", None)
+    # inputs standardised with the data's statistics, as the recipes do (they travel with the model)
+    norm = {"obs_loc": obs.mean(0), "obs_scale": obs.std(0).nan_to_num(1.0).clamp_min(1e-3)}
+    if feats is not None:
+        flat = feats.reshape(-1, feats.shape[-1])
+        norm.update(feature_loc=flat.mean(0), feature_scale=flat.std(0).nan_to_num(1.0).clamp_min(1e-3))
+    log(f"data: {demos.shape[0]} transitions, {len(torch.unique(demos['episode']))} episodes of "
+        f"{n_demo} demonstrators {names}, {n_actions} actions ({time.perf_counter() - t:.1f} s)")
+    torch.manual_seed(opts["seed"])
+    loss = build_loss(method, n_demonstrators=n_demo, obs_dim=int(obs.shape[1]), n_actions=int(n_actions),
+                      feature_dim=None if feats is None else int(feats.shape[-1]), **norm)
+    buffer = make_replay_buffer(demos, batch_size=opts["batch_size"], seed=opts["seed"])
+    t = time.perf_counter()
+    history = train_offline(loss, buffer, iterations=opts["iterations"], lr=opts["lr"],
+                            progress=not opts["quiet"], desc=method.name)
+    log(f"trained {method.name}: {opts['iterations']} steps of batch {opts['batch_size']} in "
+        f"{time.perf_counter() - t:.1f} s, final loss {history[-1]['loss']:.4g}" if history else
+        f"trained {method.name}: 0 steps")
+    path = save_method(out, loss, domain="own data", data=str(source), seed=opts["seed"],
+                       demonstrators=[n if isinstance(n, (int, str)) else str(n) for n in names],
+                       iterations=opts["iterations"])
+    log(f"wrote {path} (droid_rl.methods.load_method loads it)")
+    return 0
+
+
 def _cmd_train(args) -> int:
-    return _run_recipe(args.domain, args.recipe_args)
+    given = {dest: getattr(args, dest) for dest in _DATA_DEFAULTS if hasattr(args, dest)}
+    if args.data is None:
+        if args.domain is None:
+            raise ConfigError("train: give a recipe name (e.g. 'droid-rl train cartpole') or "
+                              "--data FOLDER_OR_MINARI_ID")
+        forwarded = []  # recipe options written before the recipe name, as they were given
+        for flag, spec in _DATA_OPTIONS:
+            dest = flag[2:].replace("-", "_")
+            if dest in given:
+                forwarded += [flag] if spec.get("action") == "store_true" else [flag, str(given[dest])]
+        return _run_recipe(args.domain, [*forwarded, *args.recipe_args])
+    rest = ([args.domain] if args.domain is not None else []) + list(args.recipe_args)
+    if rest:
+        raise ConfigError(f"train --data: unrecognized arguments {' '.join(rest)} (see "
+                          "'droid-rl train --help' for the --data options)")
+    return _train_on_data(args.data, {**_DATA_DEFAULTS, **given})
 
 
 def _cmd_benchmark(args) -> int:
@@ -354,13 +460,22 @@ def build_parser() -> argparse.ArgumentParser:
 
     names = ", ".join(_recipe_names()) or "none found"
     t = sub.add_parser(
-        "train", help="run a training recipe (recipes/<domain>.py)",
+        "train", help="run a training recipe (recipes/<domain>.py), or train on your own data (--data)",
         description=f"Run recipes/<DOMAIN>.py's main() with the remaining arguments (available: "
         f"{names}). Example: droid-rl train cartpole --quick --out out/cartpole. "
-        "Use 'droid-rl train DOMAIN --help' for the recipe's own options.")
-    t.add_argument("domain", help=f"recipe name: {names}")
+        "Use 'droid-rl train DOMAIN --help' for the recipe's own options. "
+        "Or train a method on your own demonstrations and write a model file that "
+        "droid_rl.methods.load_method (and, for Mars-shaped data, droid-rl recommend --model) loads: "
+        "droid-rl train --data FOLDER_OR_MINARI_ID --out model.pt (docs/own_data.md).")
+    t.add_argument("domain", nargs="?", default=None, help=f"recipe name: {names}")
     t.add_argument("recipe_args", nargs=argparse.REMAINDER,
                    help="arguments passed on to the recipe unchanged")
+    d = t.add_argument_group("training on your own data (instead of a recipe)")
+    d.add_argument("--data", default=None, metavar="FOLDER_OR_MINARI_ID",
+                   help="a demonstration folder (droid_rl.data.save_demonstrations) or the id of a "
+                        "local Minari dataset with Discrete actions (nothing is downloaded)")
+    for flag, spec in _DATA_OPTIONS:
+        d.add_argument(flag, default=argparse.SUPPRESS, **spec)
     t.set_defaults(func=_cmd_train)
 
     b = sub.add_parser(

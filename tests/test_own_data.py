@@ -335,3 +335,72 @@ def test_reward_transform_in_a_transformed_env_with_a_collector(model):
     assert not np.allclose(batch["next", "reward"][:, 0].numpy(), truth, atol=1e-3)  # really replaced
     with pytest.raises(DroidInputError, match="demonstrator"):
         TransformedEnv(GymEnv("droid/HeteroCartPole-v0"), LearnedRewardTransform(model, "own")).rollout(2)
+
+
+# ---- droid-rl train --data -------------------------------------------------------------------
+
+def test_train_data_folder_writes_a_model_the_library_loads(cartpole, tmp_path, capsys):
+    from droid_rl.cli import main
+    from droid_rl.data import save_demonstrations
+    from droid_rl.methods import load_method
+    from droid_rl.training import load_model
+
+    folder = save_demonstrations(cartpole, tmp_path / "demos", n_actions=2,
+                                 metadata={"demonstrators": ["left", "centre"]})
+    out = tmp_path / "model.pt"
+    assert main(["train", "--data", str(folder), "--method", "msrd", "--iterations", "2",
+                 "--batch-size", "8", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "2 demonstrators ['left', 'centre']" in printed and str(out) in printed
+    loss = load_method(out)
+    assert loss.method.name == "msrd"
+    config, _ = load_model(out)
+    assert config["extra"]["demonstrators"] == ["left", "centre"]
+    assert config["build"]["n_demonstrators"] == 2 and config["build"]["n_actions"] == 2
+    assert LearnedModel(loss).policy(1) is not None
+
+
+def test_train_data_minari_id(cartpole, minari_root, tmp_path):
+    from droid_rl.cli import main
+    from droid_rl.methods import load_method
+
+    to_minari(cartpole, "ops/cartpole-v0", n_actions=2, demonstrators=["ann", "bob"])
+    out = tmp_path / "m.pt"
+    assert main(["train", "--data", "ops/cartpole-v0", "--demonstrator-field", "demonstrator",
+                 "--iterations", "1", "--batch-size", "8", "--out", str(out), "--quiet"]) == 0
+    assert load_method(out).build_config["build"]["n_demonstrators"] == 2
+
+
+def test_train_data_model_is_one_recommend_uses(tmp_path):
+    """Mars-shaped data in a folder -> train --data -> recommend --model."""
+    from droid_rl.cli import main
+    from droid_rl.data import save_demonstrations
+    from envs.mars import N_ACTIONS, TerrainParams
+    from envs.mars import generate_demonstrations as mars_demonstrations
+
+    data = mars_demonstrations(n_sols=4, n_planners=2, seed=0,
+                               terrain_params=TerrainParams(shape=(64, 64), cell_size=1.0))
+    folder = save_demonstrations(data["train"], tmp_path / "mars", n_actions=N_ACTIONS)
+    model = tmp_path / "mars.pt"
+    assert main(["train", "--data", str(folder), "--iterations", "1", "--batch-size", "2",
+                 "--out", str(model), "--quiet"]) == 0
+    out = tmp_path / "rec"
+    assert main(["recommend", "--sol", "1", "--n-sols", "4", "--n-planners", "2", "--terrain-cells", "64",
+                 "--terrain-cell-size", "1", "--planner", "1", "--k", "3", "--model", str(model),
+                 "--out", str(out), "--quiet"]) == 0
+    assert (out / "recommendation.json").is_file()
+
+
+def test_train_without_data_still_fronts_the_recipe(tmp_path, monkeypatch, capsys):
+    from droid_rl.cli import main
+
+    (tmp_path / "toy.py").write_text("import json\ndef main(argv=None):\n    print('got', json.dumps(argv))\n")
+    monkeypatch.setenv("DROID_RL_RECIPES", str(tmp_path))
+    # options shared with --data, given before the recipe name, reach the recipe unchanged
+    assert main(["train", "--iterations", "3", "--quiet", "toy", "--out", "x"]) == 0
+    assert 'got ["--iterations", "3", "--quiet", "--out", "x"]' in capsys.readouterr().out
+    for argv, needle in ((["train"], "recipe name"), (["train", "--data", str(tmp_path / "none")], "Minari"),
+                         (["train", "--data", str(tmp_path), "toy"], "unrecognized")):
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("error: ") and needle in err and err.count("\n") == 1, err
