@@ -404,3 +404,38 @@ def test_train_without_data_still_fronts_the_recipe(tmp_path, monkeypatch, capsy
         assert main(argv) == 2
         err = capsys.readouterr().err
         assert err.startswith("error: ") and needle in err and err.count("\n") == 1, err
+
+
+# ---- docs/own_data.md runs -------------------------------------------------------------------
+
+def _blocks(text: str) -> list[tuple[str, str]]:
+    """``(language, code)`` of every fenced code block, in order."""
+    import re
+
+    return [(m.group(1), m.group(2)) for m in re.finditer(r"^```(\w*)\n(.*?)^```", text, re.DOTALL | re.MULTILINE)]
+
+
+def test_every_code_block_of_docs_own_data_runs(minari_root, tmp_path, monkeypatch):
+    """The page's python blocks run in order in one namespace; its shell blocks run the CLI's
+    ``main`` (what the ``droid-rl`` console script calls) in the same process."""
+    from pathlib import Path
+
+    from droid_rl.cli import main
+
+    pytest.importorskip("jax")  # the page records with minari.DataCollector (minari[create])
+    root = Path(__file__).resolve().parents[1]
+    blocks = _blocks((root / "docs" / "own_data.md").read_text(encoding="utf-8"))
+    assert [lang for lang, _ in blocks].count("python") >= 8 and all(lang in ("python", "bash") for lang, _ in blocks)
+    work = tmp_path / "work"
+    work.mkdir()
+    monkeypatch.chdir(work)
+    namespace: dict = {"__name__": "own_data_md"}
+    for k, (lang, code) in enumerate(blocks):
+        if lang == "python":
+            exec(compile(code, f"docs/own_data.md block {k}", "exec"), namespace)  # noqa: S102
+        else:
+            for line in code.strip().splitlines():
+                assert line.startswith("droid-rl "), line
+                assert main(line.split()[1:]) == 0, line
+    assert (work / "operators_cli.pt").is_file() and (work / "operators_minari.pt").is_file()
+    assert namespace["torchrl_demos"]["demonstrator"].unique().tolist() == [0, 1, 2]
