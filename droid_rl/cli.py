@@ -303,10 +303,14 @@ def _load_data(source: str, field: str | None, last_action: str):
         raise ConfigError(f"--data: {source} is a file; expected a demonstration folder "
                           "(droid_rl.data.save_demonstrations) or a local Minari dataset id")
     try:
-        demos, info = from_minari(source, demonstrator_field=field, last_action=last_action)
+        from minari.storage.datasets_root_dir import get_dataset_path
     except ImportError:
         raise ConfigError(f"--data: {source!r} is not a folder, and Minari is not installed to read "
                           'it as a Minari dataset id (pip install "droid-rl[minari]")') from None
+    if not (get_dataset_path(source) / "data").is_dir():
+        raise ConfigError(f"--data: {source!r} is neither a demonstration folder nor a local Minari "
+                          f"dataset id (Minari looked in {get_dataset_path(source)})")
+    demos, info = from_minari(source, demonstrator_field=field, last_action=last_action)
     return demos, info["n_actions"], info["demonstrators"]
 
 

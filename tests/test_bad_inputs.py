@@ -411,6 +411,235 @@ CASES: list[Case] = [
     Case("resume-false-over-checkpoints", _resume_false_over_checkpoints, r"checkpoint_dir"),
 ]
 
+# --- bringing your own data: Minari and TorchRL in and out, policies and rewards as TorchRL modules
+# (docs/own_data.md). Minari rows skip where Minari is not installed; datasets are made in <tmp>.
+
+
+def _in_minari(tmp: Path, make: Callable[[], object]):
+    """Run ``make`` with ``MINARI_DATASETS_PATH`` in the scratch folder, then restore it."""
+    import os
+
+    pytest.importorskip("minari")
+    pytest.importorskip("h5py")
+    old = os.environ.get("MINARI_DATASETS_PATH")
+    os.environ["MINARI_DATASETS_PATH"] = str(tmp / "minari")
+    try:
+        return make()
+    finally:
+        if old is None:
+            os.environ.pop("MINARI_DATASETS_PATH")
+        else:
+            os.environ["MINARI_DATASETS_PATH"] = old
+
+
+def _minari_ds(dataset_id: str, episodes=None, *, obs=None, actions=None, metadata=None):
+    from gymnasium import spaces
+    from minari_data import make_dataset, random_episodes
+
+    return make_dataset(dataset_id, random_episodes(3) if episodes is None else episodes,
+                        observation_space=obs or spaces.Box(-np.inf, np.inf, (4,), np.float32),
+                        action_space=actions or spaces.Discrete(2), metadata=metadata)
+
+
+def _minari_case(make: Callable[[], object]) -> Callable[[Path], object]:
+    return lambda t: _in_minari(t, make)
+
+
+def _from_minari(*datasets, **kw):
+    from droid_rl.data import from_minari
+
+    return from_minari(list(datasets), **kw)
+
+
+def _continuous_minari():
+    from gymnasium import spaces
+    from minari_data import episode
+
+    eps = [episode(np.zeros((3, 4), np.float32), np.zeros((2, 1), np.float32))]
+    return _from_minari(_minari_ds("cont-v0", eps, actions=spaces.Box(-1, 1, (1,), np.float32)))
+
+
+def _named_minari(names, **kw):
+    return _from_minari(_minari_ds("named-v0", metadata=[{"operator": n} for n in names]),
+                        demonstrator_field="operator", **kw)
+
+
+def _mismatched_obs_minari():
+    from gymnasium import spaces
+
+    a = _minari_ds("a-v0")
+    b = _minari_ds("b-v0", obs=spaces.Box(-np.inf, np.inf, (5,), np.float32),
+                   episodes=[e | {"obs": np.zeros((len(e["actions"]) + 1, 5), np.float32)}
+                             for e in __import__("minari_data").random_episodes(2)])
+    return _from_minari(a, b)
+
+
+def _mismatched_actions_minari():
+    from gymnasium import spaces
+
+    return _from_minari(_minari_ds("a-v0"), _minari_ds("b-v0", actions=spaces.Discrete(3)))
+
+
+def _image_minari():
+    from gymnasium import spaces
+    from minari_data import episode
+
+    eps = [episode(np.zeros((3, 2, 2), np.float32), [0, 1])]
+    return _from_minari(_minari_ds("img-v0", eps, obs=spaces.Box(0, 1, (2, 2), np.float32)))
+
+
+def _empty_episode_minari():
+    """A dataset whose second episode has no step. Minari's HDF5 writer cannot write one, but a
+    file from elsewhere can hold one: written here with h5py."""
+    import h5py
+
+    ds = _minari_ds("empty-v0", __import__("minari_data").random_episodes(1))
+    with h5py.File(ds.storage.data_path / "main_data.hdf5", "a") as f:
+        g = f.create_group("episode_1")
+        g.attrs.update({"id": 1, "total_steps": 0})
+        g.create_dataset("observations", data=np.zeros((1, 4), np.float32))
+        g.create_dataset("actions", data=np.zeros(0, np.int64))
+        for key in ("rewards", "terminations", "truncations"):
+            g.create_dataset(key, data=np.zeros(0, bool if key != "rewards" else np.float64))
+    ds.storage.update_metadata({"total_episodes": 2})
+    return _from_minari("empty-v0")
+
+
+def _early_end_minari():
+    from minari_data import random_episodes
+
+    eps = random_episodes(1, steps=(4, 4))
+    eps[0]["terminations"] = [False, True, False, True]
+    return _from_minari(_minari_ds("early-v0", eps))
+
+
+def _one_step_drop_minari():
+    from minari_data import episode
+
+    return _from_minari(_minari_ds("one-v0", [episode(np.zeros((2, 4), np.float32), [1])]), last_action="drop")
+
+
+def _episode_demos():
+    """Demonstrations whose steps follow each other (``_demos`` draws next fields independently)."""
+    from envs.cartpole import generate_demonstrations
+
+    data = generate_demonstrations(n_train=2, n_heldout=2, n_demonstrators=2, max_steps=5)
+    return make_demonstrations(data["train"], n_actions=2)
+
+
+def _to_minari(demos=None, dataset_id="out-v0", **kw):
+    from droid_rl.data import to_minari
+
+    return to_minari(_episode_demos() if demos is None else demos, dataset_id, n_actions=2, **kw)
+
+
+def _td_rollout(**changes):
+    """A 6-step TorchRL-layout tensordict of one episode, with some entries replaced (None removes)."""
+    from tensordict import TensorDict
+
+    t = 6
+    done = torch.zeros(t, 1, dtype=torch.bool)
+    done[-1] = True
+    td = TensorDict({"observation": torch.randn(t, 4), "action": torch.nn.functional.one_hot(torch.arange(t) % 2, 2),
+                     "next": {"observation": torch.randn(t, 4), "done": done, "terminated": done.clone()}}, [t])
+    for key, value in changes.items():
+        key = tuple(key.split("__")) if "__" in key else key
+        if value is None:
+            del td[key]
+        else:
+            td[key] = value
+    return td
+
+
+def _from_td(td, **kw):
+    from droid_rl.data import from_tensordict
+
+    return from_tensordict(td, **kw)
+
+
+def _model(method="droid", **kw):
+    from droid_rl.evaluation import LearnedModel
+
+    torch.manual_seed(0)
+    return LearnedModel(_loss(method, **kw))
+
+
+def _reward_transform_own_in_env():
+    from torchrl.envs import GymEnv, TransformedEnv
+
+    from droid_rl.data import LearnedRewardTransform
+
+    return TransformedEnv(GymEnv("droid/HeteroCartPole-v0"), LearnedRewardTransform(_model(), "own")).rollout(2)
+
+
+def _reward_transform(td, *args, **kw):
+    from droid_rl.data import LearnedRewardTransform
+
+    return LearnedRewardTransform(*args, **kw)(td)
+
+
+def _cli_train(argv: list[str]):
+    """``droid-rl train ARGV`` up to the error it raises (``main`` would print it and return 2)."""
+    from droid_rl.cli import build_parser
+
+    args = build_parser().parse_args(["train", *argv])
+    return args.func(args)
+
+
+CASES += [
+    Case("minari-continuous-actions", _minari_case(_continuous_minari), r"action_space"),
+    Case("minari-missing-demonstrator-field", _minari_case(
+        lambda: _from_minari(_minari_ds("nofield-v0"), demonstrator_field="operator")), r"demonstrator_field"),
+    Case("minari-demonstrator-missing-from-split", _minari_case(
+        lambda: _named_minari(["ann", "bob", "ann"], demonstrators=["ann", "bob", "cy"])), r"demonstrator"),
+    Case("minari-unknown-demonstrator", _minari_case(
+        lambda: _named_minari(["ann", "dan", "ann"], demonstrators=["ann", "bob"])), r"demonstrator"),
+    Case("minari-mismatched-observation-spaces", _minari_case(_mismatched_obs_minari), r"observation_space"),
+    Case("minari-mismatched-action-spaces", _minari_case(_mismatched_actions_minari), r"action_space"),
+    Case("minari-image-observations", _minari_case(_image_minari), r"observation_space"),
+    Case("minari-episode-of-length-0", _minari_case(_empty_episode_minari), r"episode"),
+    Case("minari-episode-ends-early", _minari_case(_early_end_minari), r"terminations"),
+    Case("minari-drop-a-one-step-episode", _minari_case(_one_step_drop_minari), r"episode"),
+    Case("minari-bad-last-action-rule", _minari_case(
+        lambda: _from_minari(_minari_ds("rule-v0"), last_action="first")), r"last_action"),
+    Case("minari-dataset-not-local", _minari_case(lambda: _from_minari("nowhere/none-v0")), r"datasets"),
+    Case("to-minari-existing-id", _minari_case(lambda: (_to_minari(), _to_minari())), r"dataset_id"),
+    Case("to-minari-inconsistent-next-observation", _minari_case(lambda: _to_minari(_demos())), r"next/observation"),
+    Case("to-minari-env-does-not-fit", _minari_case(
+        lambda: _to_minari(make_demonstrations(_raw(observation=lambda r: r["observation"][:, :3],
+                                                    next__observation=lambda r: r["next/observation"][:, :3]),
+                                               n_actions=2), env="droid/HeteroCartPole-v0")), r"env"),
+    Case("tensordict-continuous-actions", lambda t: _from_td(_td_rollout(action=torch.rand(6, 1)), demonstrator=0,
+                                                             n_actions=2), r"action"),
+    Case("tensordict-one-hot-width-mismatch", lambda t: _from_td(_td_rollout(), demonstrator=0, n_actions=3),
+         r"action"),
+    Case("tensordict-index-actions-without-n-actions", lambda t: _from_td(
+        _td_rollout(action=torch.arange(6) % 2), demonstrator=0), r"n_actions"),
+    Case("tensordict-missing-done", lambda t: _from_td(_td_rollout(next__done=None), demonstrator=0), r"next/done"),
+    Case("tensordict-missing-terminated", lambda t: _from_td(_td_rollout(next__terminated=None), demonstrator=0),
+         r"next/terminated"),
+    Case("tensordict-episode-mixes-demonstrators", lambda t: _from_td(
+        _td_rollout(demonstrator=torch.tensor([0, 0, 0, 1, 1, 1])), demonstrator="demonstrator"), r"demonstrator"),
+    Case("tensordict-no-transitions", lambda t: _from_td(_td_rollout()[:0], demonstrator=0), r"td"),
+    Case("policy-without-task-policy", lambda t: _model("avril_single").policy(), r"demonstrator"),
+    Case("policy-demonstrator-out-of-range", lambda t: _model().policy(5), r"demonstrator"),
+    Case("policy-action-spec-of-another-size", lambda t: _model().policy(
+        0, action_spec=__import__("torchrl.data", fromlist=["OneHot"]).OneHot(3)), r"action_spec"),
+    Case("reward-transform-own-in-an-env", lambda t: _reward_transform_own_in_env(), r"demonstrator"),
+    Case("reward-transform-task-without-distillation", lambda t: _reward_transform(
+        _demos(), _model("avril_single"), "task"), r"demonstrator"),
+    Case("reward-transform-continuous-action", lambda t: _reward_transform(
+        _demos().set("action", torch.rand(16)), _model(), 0), r"action"),
+    Case("train-data-not-found", lambda t: _cli_train(["--data", str(t / "none"), "--out", str(t / "m.pt")]),
+         r"--data"),
+    Case("train-data-is-a-file", lambda t: _cli_train(["--data", str(_model_file(t)), "--out", str(t / "m.pt")]),
+         r"--data"),
+    Case("train-data-unknown-method", lambda t: _cli_train(["--data", str(_saved_demos(t)), "--method", "nope"]),
+         r"method"),
+    Case("train-data-out-is-a-folder", lambda t: _cli_train(["--data", str(_saved_demos(t)), "--out", str(t)]),
+         r"--out"),
+]
+
 #: argparse rows: the flag is rejected by argparse itself (usage error, exit status 2).
 ARGPARSE_CASES: list[tuple[str, list[str], str]] = [
     ("recipe-unknown-logger", ["--logger", "foo"], "--logger"),

@@ -439,3 +439,24 @@ def test_every_code_block_of_docs_own_data_runs(minari_root, tmp_path, monkeypat
                 assert main(line.split()[1:]) == 0, line
     assert (work / "operators_cli.pt").is_file() and (work / "operators_minari.pt").is_file()
     assert namespace["torchrl_demos"]["demonstrator"].unique().tolist() == [0, 1, 2]
+
+
+def test_refused_to_minari_writes_nothing_and_leaves_the_old_dataset_intact(cartpole, minari_root):
+    import hashlib
+
+    from droid_rl.errors import DemonstrationError
+
+    def snapshot():
+        return {p.relative_to(minari_root).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
+                for p in sorted(minari_root.rglob("*")) if p.is_file()}
+
+    to_minari(cartpole, "keep-v0", n_actions=2)
+    before = snapshot()
+    with pytest.raises(DemonstrationError, match="dataset_id"):
+        to_minari(cartpole, "keep-v0", n_actions=2)
+    bad = cartpole.clone()
+    bad["next", "observation"][0] += 1.0  # no longer the next step's observation
+    with pytest.raises(DemonstrationError, match="next/observation"):
+        to_minari(bad, "other-v0", n_actions=2)
+    assert snapshot() == before and not (minari_root / "other-v0").exists()
+    _equal(from_minari("keep-v0", demonstrator_field="demonstrator")[0], cartpole)

@@ -257,7 +257,7 @@ def from_tensordict(
     parts, episode = [], int(first_episode)
     for k, (data, who) in enumerate(zip(tds, whos)):
         where = f"tensordict {k}" if len(tds) > 1 else "the tensordict"
-        if data.batch_dims == 0 or data.numel() == 0:
+        if data.batch_dims == 0 or data.batch_size.numel() == 0:
             raise DemonstrationError(f"td: {where} has batch size {list(data.batch_size)}; expected "
                                      "[T] or [B, T] transitions, T >= 1")
         if isinstance(who, str):
@@ -432,8 +432,11 @@ def from_minari(
         if isinstance(item, str):
             try:
                 item = minari.load_dataset(item, download=False)  # never the remote hub
-            except FileNotFoundError as err:
-                raise DemonstrationError(f"datasets: no local Minari dataset {item!r} ({err})") from err
+            except FileNotFoundError:
+                from minari.storage.datasets_root_dir import get_dataset_path
+
+                raise DemonstrationError(f"datasets: no local Minari dataset {item!r} (looked in "
+                                         f"{get_dataset_path(item)}); only local datasets are read") from None
         elif not isinstance(item, minari.MinariDataset):
             raise DemonstrationError(f"datasets: expected Minari dataset ids or MinariDataset objects, "
                                      f"got {type(item).__name__}")
