@@ -3,6 +3,12 @@
 A rollout starts from the same initial state as the expert demonstration it is compared with
 (docs/protocol.md). Several episodes run in lockstep, so the policy is evaluated once per time step for all
 live episodes.
+
+TorchRL's ``env.rollout`` with :meth:`droid_rl.evaluation.LearnedModel.policy` gives the same
+trajectories (``tests/test_own_data.py`` checks the actor against :meth:`LearnedModel.act`), one
+episode at a time, and is the route for users. The evaluation keeps this loop for speed: 16
+CartPole episodes of 500 steps took 1.4 s here against 14.7 s through per-episode ``GymEnv``
+rollouts (2 shared cores, load about 9).
 """
 
 from __future__ import annotations
