@@ -106,6 +106,10 @@ def test_one_dataset_per_demonstrator_and_the_last_action_rules(minari_root):
     # terminations -> terminated; terminations or truncations -> done, at the last step only
     assert demos["next", "terminated"][:, 0].tolist() == [False, False, True, False, False]
     assert demos["next", "done"][:, 0].tolist() == [False, False, True, False, True]
+    # Discrete(n, start=s) actions are shifted to 0..n-1
+    shifted = make_dataset("c-v0", [episode(obs, [3, 1, 2])], observation_space=box,
+                           action_space=spaces.Discrete(3, start=1))
+    assert from_minari(shifted)[0]["action"].tolist() == [2, 0, 1]
     # "drop": the last transition goes; the one before keeps its known next action, truncated
     dropped, _ = from_minari([a, b], last_action="drop")
     assert dropped["action"].tolist() == [1, 0, 2] and dropped["next", "action"].tolist() == [0, 2, 2]
