@@ -493,6 +493,9 @@ def from_minari(
             t = len(ep.actions)
             if t == 0:
                 raise DemonstrationError(f"episode: {where} has 0 transitions; expected at least 1")
+            if len(obs) != t + 1 or (feats is not None and len(feats) != t + 1):
+                raise DemonstrationError(f"observations: {where} has {len(obs)} observations for {t} "
+                                         f"actions; expected {t + 1} (the states s_0..s_T)")
             term, trunc = np.asarray(ep.terminations, bool), np.asarray(ep.truncations, bool)
             if bool((term[:-1] | trunc[:-1]).any()):
                 i = int(np.flatnonzero(term[:-1] | trunc[:-1])[0])
