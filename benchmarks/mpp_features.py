@@ -25,7 +25,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from envs.mars import (  # noqa: E402
+from envs.mars import (
     FeatureCache,
     action_features,
     build_grid,

@@ -162,8 +162,8 @@ def choose(rows: list[dict], grid: list[dict]) -> dict:
 
 def table(out: dict) -> str:
     lines = [f"Calibration of the downstream CQL, {out['domain']}, seeds {out['seeds']} ({out['seconds']:.0f} s)",
-             "", "| seed | CQL weight | reward scale | lr | iterations | coverage | true return | negated return "
-             "| p (Wilcoxon) | criterion achieved | valid |", "|" + "---|" * 11]
+             "", ("| seed | CQL weight | reward scale | lr | iterations | coverage | true return | negated return "
+                  "| p (Wilcoxon) | criterion achieved | valid |"), "|" + "---|" * 11]
     for r in out["rows"]:
         lines.append(f"| {r['seed']} | {r['cql_weight']:g} | {r['reward_scale']} | {r['lr']:g} | {r['iterations']} "
                      f"| {r['coverage']} | {r['true_return_mean']:.2f} | {r['negated_return_mean']:.2f} "

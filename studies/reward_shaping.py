@@ -107,10 +107,10 @@ def main(argv=None) -> list[dict]:
         step_r = mars_eval.reward_recovery(model, heldout, args.planners)["per_demonstrator"]
         row = {"method": name, "per_planner": {}}
         for i in range(args.planners):
-            def learned(s, f, i=i):
+            def learned(s, f, i=i, model=model):
                 return model.reward(s, np.full(len(s), i), f)[0]
 
-            def q(s, f, i=i):
+            def q(s, f, i=i, model=model):
                 return model.q_values(s, np.full(len(s), i), f)
 
             def true(s, f, i=i):

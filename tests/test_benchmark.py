@@ -428,11 +428,11 @@ def test_recipe_and_cli_run_the_package(tmp_path):
     command needs no recipes folder (it works from an installed package)."""
     env = {**os.environ, "DROID_RL_RECIPES": str(tmp_path), "PYTHONPATH": str(ROOT)}  # no recipes
     r = subprocess.run([sys.executable, "-m", "droid_rl.cli", "benchmark", "--help"], cwd=tmp_path,
-                       env=env, capture_output=True, text=True, timeout=120)
+                       env=env, capture_output=True, text=True, timeout=120, check=False)
     assert r.returncode == 0, r.stderr
     assert r.stdout.startswith("usage: droid-rl benchmark") and "--cartpole-iterations" in r.stdout
     r = subprocess.run([sys.executable, str(ROOT / "recipes" / "benchmark.py"), "--lr", "0"],
-                       cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)
+                       cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120, check=False)
     assert r.returncode == 1 and r.stderr.strip() == "error: --lr: expected a finite number > 0, got 0.0"
     assert len((ROOT / "recipes" / "benchmark.py").read_text().splitlines()) < 150
 

@@ -13,9 +13,9 @@ import sys
 from pathlib import Path
 
 import pytest
+from test_benchmark import TINY, load_benchmark
 
 from droid_rl.errors import ConfigError
-from test_benchmark import TINY, load_benchmark
 
 
 @pytest.fixture(scope="module")

@@ -560,7 +560,7 @@ def test_loss_keys_reduction_and_priority():
         for k, v in renamed.items(True, True)
         if k != "td_error"
     }
-    loss_qvalue, loss_cql = loss(**flat)
+    loss_qvalue, _loss_cql = loss(**flat)
     torch.testing.assert_close(loss_qvalue, out["loss_qvalue"])
 
 

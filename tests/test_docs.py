@@ -67,7 +67,7 @@ def test_readme_usage_block_runs():
     import re
 
     text = (ROOT / "README.md").read_text()
-    (code,) = re.findall(r"```python\n(.*?)```", text, re.S)
+    (code,) = re.findall(r"```python\n(.*?)```", text, re.DOTALL)
     assert "iterations=1000" in code
     scope: dict = {}
     exec(code.replace("iterations=1000", "iterations=5"), scope)  # noqa: S102 - our own README

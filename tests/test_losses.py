@@ -398,7 +398,7 @@ def test_enhancement_1_pulls_undemonstrated_actions_to_the_prior(reduction):
 
 
 def test_without_enhancement_1_undemonstrated_actions_stay_away_from_the_prior():
-    (m0, ls0), mean, var = _train_toy(kl_all_actions=False)
+    _, mean, var = _train_toy(kl_all_actions=False)
     kl = 0.5 * (mean[1:] ** 2 + var[1:] - 1) - 0.5 * torch.log(var[1:])
     assert torch.all(kl > 1.0), (mean, var)
     assert torch.all(mean[1:] > 1.5), mean

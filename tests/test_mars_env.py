@@ -49,10 +49,10 @@ def test_episode_is_start_mid_end_and_terminates():
     mid = env.grid.nearest_action((env.start + env.goal) / 2)
     # The reward is the planner's ground truth of the chosen action in the current state.
     r_expect = true_reward(obs["action_features"], obs["observation"], 2)[mid]
-    obs, r, term, trunc, info = env.step(mid)
+    obs, r, term, trunc, _info = env.step(mid)
     assert r == pytest.approx(float(r_expect), rel=1e-5) and not term and not trunc
     assert obs["observation"][6] == 1 and np.allclose(obs["observation"][:2], env.grid.xy[mid])
-    obs, r, term, trunc, info = env.step(goal_action)
+    obs, r, term, trunc, _info = env.step(goal_action)
     assert term and not trunc and obs["observation"][6] == 2
     assert np.allclose(obs["observation"][:2], env.grid.xy[goal_action])
     with pytest.raises(RuntimeError):

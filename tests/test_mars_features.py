@@ -235,8 +235,8 @@ def test_bad_points_raise():
 
 
 # ---------------------------------------------------------------- properties
-from hypothesis import given, settings  # noqa: E402
-from hypothesis import strategies as st  # noqa: E402
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 
 @settings(max_examples=15, deadline=None)

@@ -42,7 +42,7 @@ def _state(loss):
 def _same_outputs(a, b, batch):
     out_a, out_b = a(batch), b(batch)
     assert set(out_a.keys()) == set(out_b.keys())
-    for k in out_a.keys():  # noqa: SIM118 (iterating a TensorDict gives its rows)
+    for k in out_a.keys():
         assert torch.equal(out_a[k], out_b[k]), k
 
 

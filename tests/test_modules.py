@@ -8,13 +8,11 @@ from collections import Counter
 import numpy as np
 import pytest
 import torch
-
-from droid_rl.errors import ConfigError
 from tensordict import TensorDict
 from torch import nn
 from torch.utils._python_dispatch import TorchDispatchMode
 
-from droid_rl.modules.ensemble import GATHER_MIN_ROWS
+from droid_rl.errors import ConfigError
 from droid_rl.modules import (
     LOG_STD_BOUND,
     EnsembleLinear,
@@ -25,6 +23,7 @@ from droid_rl.modules import (
     reward_module,
     value_module,
 )
+from droid_rl.modules.ensemble import GATHER_MIN_ROWS
 
 torch.set_default_dtype(torch.float32)
 

@@ -9,10 +9,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from conftest import raw_demos
 from tensordict import TensorDict
 
 import envs  # noqa: F401  (registers the droid/ envs)
+from conftest import raw_demos
 from droid_rl.data import (
     LearnedRewardTransform,
     from_minari,

@@ -10,9 +10,9 @@ import math
 import numpy as np
 import pytest
 import torch
-from conftest import raw_demos
 from tensordict import TensorDict
 
+from conftest import raw_demos
 from droid_rl.data import make_demonstrations, make_replay_buffer
 from droid_rl.downstream import train_cql
 from droid_rl.errors import ConfigError, DroidInputError

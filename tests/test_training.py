@@ -207,7 +207,7 @@ def test_save_load_method_round_trip(tmp_path, name):
     batch = _eval_batch()
     out, out_loaded = loss(batch), loaded(batch)
     assert set(out.keys()) == set(out_loaded.keys())
-    for k in out.keys():  # noqa: SIM118 (iterating a TensorDict gives its rows)
+    for k in out.keys():
         assert torch.equal(out[k], out_loaded[k]), k
     # the normalisers came back with the weights
     head = loaded.reward_network.module.members

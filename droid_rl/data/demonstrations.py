@@ -17,7 +17,7 @@ from tensordict import TensorDict, TensorDictBase
 
 from droid_rl.errors import DemonstrationError
 
-__all__ = ["REQUIRED_KEYS", "OPTIONAL_KEYS", "make_demonstrations"]
+__all__ = ["OPTIONAL_KEYS", "REQUIRED_KEYS", "make_demonstrations"]
 
 # key -> (kind, trailing shape description). kind: "float" | "int" | "bool".
 REQUIRED_KEYS: dict[tuple[str, ...], str] = {

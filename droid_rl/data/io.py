@@ -14,7 +14,7 @@ from tensordict import TensorDict, TensorDictBase
 from droid_rl.data.demonstrations import make_demonstrations
 from droid_rl.errors import DemonstrationError
 
-__all__ = ["save_demonstrations", "load_demonstrations"]
+__all__ = ["load_demonstrations", "save_demonstrations"]
 
 _META = "droid_rl.json"
 _FORMAT = "droid-rl-demonstrations/1"

@@ -45,7 +45,7 @@ def split_by_episode(
     heldout_eps: list[np.ndarray] = []
     for d in np.unique(demo):
         eps = np.unique(episode[demo == d])
-        n_held = max(int(min_heldout), int(math.floor((1 - train_fraction) * len(eps) + 0.5)))
+        n_held = max(int(min_heldout), math.floor((1 - train_fraction) * len(eps) + 0.5))
         if n_held >= len(eps):
             raise DemonstrationError(
                 f"demonstrator: demonstrator {int(d)} has {len(eps)} episode(s); need more than "

@@ -22,10 +22,15 @@ from collections.abc import Callable
 import numpy as np
 from tensordict import TensorDictBase
 
-from droid_rl.evaluation.metrics import frechet_distance, hausdorff_distance, kde_kl_divergence, reward_correlation
+from droid_rl.evaluation.metrics import (
+    frechet_distance,
+    hausdorff_distance,
+    kde_kl_divergence,
+    reward_correlation,
+)
 from droid_rl.evaluation.rollout import rollout_lockstep
 
-__all__ = ["ENV_ID", "METRICS", "HIGHER_IS_BETTER", "episode_metrics", "reward_recovery"]
+__all__ = ["ENV_ID", "HIGHER_IS_BETTER", "METRICS", "episode_metrics", "reward_recovery"]
 
 ENV_ID = "droid/HeteroCartPole-v0"
 METRICS = ("kl", "frechet", "hausdorff", "log_likelihood", "true_return")

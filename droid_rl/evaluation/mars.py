@@ -19,11 +19,23 @@ from collections.abc import Callable
 import numpy as np
 from tensordict import TensorDictBase
 
-from droid_rl.evaluation.metrics import final_distance, hausdorff_distance, midpoint_distance, reward_correlation
+from droid_rl.evaluation.metrics import (
+    final_distance,
+    hausdorff_distance,
+    midpoint_distance,
+    reward_correlation,
+)
 from droid_rl.evaluation.rollout import rollout_lockstep
 
-__all__ = ["ENV_ID", "METRICS", "HIGHER_IS_BETTER", "demonstrated_paths", "sol_metrics", "reward_recovery",
-           "path_features"]
+__all__ = [
+    "ENV_ID",
+    "HIGHER_IS_BETTER",
+    "METRICS",
+    "demonstrated_paths",
+    "path_features",
+    "reward_recovery",
+    "sol_metrics",
+]
 
 ENV_ID = "droid/MarsPathPlanning-v0"
 METRICS = ("hausdorff", "midpoint_distance", "final_distance", "log_likelihood", "true_return")

@@ -21,7 +21,7 @@ from scipy.special import log_softmax
 
 from droid_rl.errors import DroidInputError
 
-__all__ = ["UniformPolicy", "CartPoleCeiling", "MarsCeiling"]
+__all__ = ["CartPoleCeiling", "MarsCeiling", "UniformPolicy"]
 
 
 class UniformPolicy:
@@ -138,7 +138,7 @@ class MarsCeiling:
         out = np.empty(feats.shape[:2])
         for k in range(len(state)):
             p = int(planners[k])
-            if int(round(float(state[k, STEP]))) == 0:
+            if round(float(state[k, STEP])) == 0:
                 out[k] = self._soft_q0(self._sol_of(state[k]), p)
             else:  # the last decision: Q_1(s_1, e) = R_i(s_1, e)
                 out[k] = true_reward(feats[k], state[k], self.planners[p])

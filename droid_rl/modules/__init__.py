@@ -19,14 +19,14 @@ from droid_rl.modules.heads import (
 __all__ = [
     "LOG_STD_BOUND",
     "DuelingDistributionalQNet",
-    "dueling_combine",
-    "make_cql_actor",
-    "make_support",
     "EnsembleLinear",
     "EnsembleMLP",
     "PerActionNet",
     "QHead",
     "RewardHead",
+    "dueling_combine",
+    "make_cql_actor",
+    "make_support",
     "reward_module",
     "value_module",
 ]

@@ -45,8 +45,8 @@ from droid_rl.errors import ConfigError, DroidInputError
 __all__ = [
     "DuelingDistributionalQNet",
     "dueling_combine",
-    "make_support",
     "make_cql_actor",
+    "make_support",
 ]
 
 

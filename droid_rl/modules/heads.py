@@ -31,8 +31,8 @@ from droid_rl.modules.ensemble import GATHER_MIN_ROWS, EnsembleMLP, host_checks
 __all__ = [
     "LOG_STD_BOUND",
     "PerActionNet",
-    "RewardHead",
     "QHead",
+    "RewardHead",
     "reward_module",
     "value_module",
 ]

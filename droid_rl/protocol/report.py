@@ -141,15 +141,19 @@ def validity_lines(stats: dict) -> list[str]:
     lines = [
         "## Experiment 3's validity check",
         "",
-        "CQL on the true reward against CQL on the negated true reward, same data and settings, "
-        "scored on the held-out demonstrations. Valid: the true reward's policy has the "
-        "significantly higher true return (one-sided Wilcoxon signed-rank, α = 0.05) *and* "
-        "reaches 90 % of the demonstrators' own true return (CartPole) or the goal on 90 % of "
-        "the held-out sols (Mars). Where it fails, Experiment 3 cannot tell a reward from its "
-        "negation: its comparisons are shown but kept out of the win/tie/loss counts.",
+        (
+            "CQL on the true reward against CQL on the negated true reward, same data and "
+            "settings, scored on the held-out demonstrations. Valid: the true reward's policy has "
+            "the significantly higher true return (one-sided Wilcoxon signed-rank, α = 0.05) *and* "
+            "reaches 90 % of the demonstrators' own true return (CartPole) or the goal on 90 % of "
+            "the held-out sols (Mars). Where it fails, Experiment 3 cannot tell a reward from its "
+            "negation: its comparisons are shown but kept out of the win/tie/loss counts."
+        ),
         "",
-        "| Domain | Seed | True return (true reward) | True return (negated) | p | Criterion "
-        "| Achieved | Valid |",
+        (
+            "| Domain | Seed | True return (true reward) | True return (negated) | p | Criterion "
+            "| Achieved | Valid |"
+        ),
         "|:---|---:|---:|---:|---:|:---|---:|:---:|",
     ]
     for d, seed, c in rows:
@@ -168,12 +172,14 @@ def headroom_lines(d, stats: dict, experiments: list[str]) -> list[str]:
     lines = [
         f"### Headroom ({d.label})",
         "",
-        "Share of the floor-to-ceiling gap each method closes, (method − floor) / (ceiling − "
-        "floor) of the means: 0 is the uniform-random floor, 1 the demonstrators' own "
-        "soft-optimal policies. A metric is *too close to separate methods* when the ceiling "
-        "is not significantly better than the floor on it (one-sided paired Wilcoxon, "
-        "α = 0.05): every method lies between the two, so its rank tests there have nothing to "
-        "find.",
+        (
+            "Share of the floor-to-ceiling gap each method closes, (method − floor) / (ceiling − "
+            "floor) of the means: 0 is the uniform-random floor, 1 the demonstrators' own "
+            "soft-optimal policies. A metric is *too close to separate methods* when the ceiling "
+            "is not significantly better than the floor on it (one-sided paired Wilcoxon, "
+            "α = 0.05): every method lies between the two, so its rank tests there have nothing "
+            "to find."
+        ),
         "",
         "| Experiment | Metric | Ceiling | Floor | p | "
         + " | ".join(LABEL[m] for m in PAPER_METHODS)

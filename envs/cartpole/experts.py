@@ -30,7 +30,7 @@ velocity is about 0.20 rad/s for the first three against 0.34 +- 0.01 rad/s for 
 
 from __future__ import annotations
 
-from functools import lru_cache
+from functools import cache
 
 import numpy as np
 import scipy.linalg
@@ -57,7 +57,7 @@ CONTROL_COST: float = 1e-3
 """LQR control cost per N^2 used only to shape the leaf value (the true rewards have none)."""
 
 
-@lru_cache(maxsize=None)
+@cache
 def _linearisation() -> tuple[np.ndarray, np.ndarray]:
     """Jacobians ``(A [4,4], B [4,1])`` of one Euler step at the upright equilibrium, force in N."""
     eps = 1e-6
@@ -73,7 +73,7 @@ def _linearisation() -> tuple[np.ndarray, np.ndarray]:
     return a, b[:, None]
 
 
-@lru_cache(maxsize=None)
+@cache
 def leaf_value_matrix(spec: DemonstratorSpec, gamma: float = DEFAULT_GAMMA) -> np.ndarray:
     """``P~_i`` ``[4, 4]``: the quadratic cost-to-go of ``R_i`` after a leaf state (see module doc).
 

@@ -137,7 +137,7 @@ class SolDataset:
         return path
 
     @classmethod
-    def load(cls, path: str | Path) -> "SolDataset":
+    def load(cls, path: str | Path) -> SolDataset:
         """Read a file written by :meth:`save`."""
         try:
             d = json.loads(Path(path).read_text())
@@ -177,7 +177,7 @@ def generate_sols(n_sols: int = 163, n_planners: int = 8, seed: int = 0, *,
     if n_sols < 2 * n_planners:
         raise EnvInputError(f"n_sols must be >= 2 * n_planners = {2 * n_planners}, got {n_sols}")
     if n_heldout is None:
-        n_heldout = max(n_planners, int(round(n_sols * 49 / 163)))
+        n_heldout = max(n_planners, round(n_sols * 49 / 163))
     if not n_planners <= n_heldout <= n_sols - n_planners:
         raise EnvInputError(f"n_heldout must be in {n_planners}..{n_sols - n_planners} "
                             f"(one held-out and one training sol per planner), got {n_heldout}")

@@ -8,12 +8,12 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")  # files only, no display (safe in tests and on servers)
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
-from envs.errors import EnvInputError  # noqa: E402
-from envs.mars.grid import WaypointGrid  # noqa: E402
-from envs.mars.terrain import Terrain  # noqa: E402
+from envs.errors import EnvInputError
+from envs.mars.grid import WaypointGrid
+from envs.mars.terrain import Terrain
 
 _COLOURS = ("tab:red", "tab:blue", "tab:orange", "tab:purple", "tab:green", "black")
 

@@ -128,7 +128,7 @@ class Terrain:
         row = int(np.clip(np.floor(y / self.cell_size), 0, self.shape[0] - 1))
         return row, col
 
-    def with_heights(self, heights: np.ndarray, name: str | None = None) -> "Terrain":
+    def with_heights(self, heights: np.ndarray, name: str | None = None) -> Terrain:
         """Same cell size, new heights (for example with occluded cells set to NaN)."""
         return Terrain(heights, self.cell_size, self.name if name is None else name)
 
@@ -217,7 +217,7 @@ class TerrainParams:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.__dict__.items()}
 
     @classmethod
-    def from_dict(cls, d: dict) -> "TerrainParams":
+    def from_dict(cls, d: dict) -> TerrainParams:
         """Inverse of :meth:`to_dict`."""
         return cls(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items()})
 
@@ -418,7 +418,7 @@ def _read_geotiff(path: Path) -> tuple[np.ndarray, float, float | None]:
             arr = src.read(1, masked=False).astype(np.float64)
             xres, yres = abs(src.transform.a), abs(src.transform.e)
             nd = src.nodata
-    except Exception as exc:  # rasterio raises its own error types
+    except Exception as exc:  # noqa: BLE001 - rasterio raises its own error types
         raise EnvInputError(
             f"path {str(path)!r} is not a readable GeoTIFF height map ({exc})") from None
     if not np.isclose(xres, yres, rtol=1e-6):
