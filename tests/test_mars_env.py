@@ -43,7 +43,7 @@ def test_torchrl_check_env_specs():
 
 def test_episode_is_start_mid_end_and_terminates():
     env = MarsPathPlanningEnv(terrain_params=SMALL, reward_planner=2)
-    obs, info = env.reset(seed=4)
+    obs, _info = env.reset(seed=4)
     assert obs["observation"][6] == 0 and obs["action_features"].dtype == np.float32
     goal_action = env.grid.nearest_action(env.goal)
     mid = env.grid.nearest_action((env.start + env.goal) / 2)
