@@ -348,7 +348,7 @@ def _train_on_data(source: str, opts: dict) -> int:
     import torch
 
     from droid_rl.data import make_replay_buffer
-    from droid_rl.methods import build_loss, get_method, save_method
+    from droid_rl.methods import build_loss, get_method, network_inputs, save_method
     from droid_rl.training import train_offline
 
     log = (lambda *a: None) if opts["quiet"] else (lambda *a: print(*a, flush=True))
@@ -360,19 +360,13 @@ def _train_on_data(source: str, opts: dict) -> int:
         raise ConfigError(f"--out: {out} is a folder; expected the path of the model file to write")
     t = time.perf_counter()
     demos, n_actions, names = _load_data(source, opts["demonstrator_field"], opts["last_action"])
-    n_demo = int(demos["demonstrator"].max()) + 1
-    obs = demos["observation"]
-    feats = demos.get("action_features", None)
-    # inputs standardised with the data's statistics, as the recipes do (they travel with the model)
-    norm = {"obs_loc": obs.mean(0), "obs_scale": obs.std(0).nan_to_num(1.0).clamp_min(1e-3)}
-    if feats is not None:
-        flat = feats.reshape(-1, feats.shape[-1])
-        norm.update(feature_loc=flat.mean(0), feature_scale=flat.std(0).nan_to_num(1.0).clamp_min(1e-3))
+    # sizes, and inputs standardised with the data's statistics (they travel with the model)
+    net = network_inputs(demos, n_actions=int(n_actions))
+    n_demo = net["n_demonstrators"]
     log(f"data: {demos.shape[0]} transitions, {len(torch.unique(demos['episode']))} episodes of "
         f"{n_demo} demonstrators {names}, {n_actions} actions ({time.perf_counter() - t:.1f} s)")
     torch.manual_seed(opts["seed"])
-    loss = build_loss(method, n_demonstrators=n_demo, obs_dim=int(obs.shape[1]), n_actions=int(n_actions),
-                      feature_dim=None if feats is None else int(feats.shape[-1]), **norm)
+    loss = build_loss(method, **net)
     buffer = make_replay_buffer(demos, batch_size=opts["batch_size"], seed=opts["seed"])
     t = time.perf_counter()
     history = train_offline(loss, buffer, iterations=opts["iterations"], lr=opts["lr"],

@@ -14,6 +14,7 @@ Writes ``DIR/enhancement1.json``.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 from pathlib import Path
 
@@ -23,10 +24,9 @@ import torch
 from droid_rl.data import make_demonstrations, make_replay_buffer
 from droid_rl.evaluation import LearnedModel
 from droid_rl.evaluation import mars as mars_eval
-from droid_rl.methods import build_loss
+from droid_rl.methods import get_method, network_inputs
 from droid_rl.training import train_offline
 from envs.mars import generate_demonstrations, generate_sols
-from envs.mars.features import F
 from envs.mars.grid import N_ACTIONS
 
 METRICS = ("midpoint_distance", "final_distance", "log_likelihood", "true_return")
@@ -49,15 +49,11 @@ def main(argv=None) -> list[dict]:
     raw = generate_demonstrations(sols)
     train, heldout = (make_demonstrations(raw[k], n_actions=N_ACTIONS, n_demonstrators=args.planners)
                       for k in ("train", "heldout"))
-    obs, feats = train["observation"], train["action_features"].reshape(-1, F)
-    net = dict(n_demonstrators=args.planners, obs_dim=9, n_actions=N_ACTIONS, feature_dim=F,
-               obs_loc=obs.mean(0), obs_scale=obs.std(0).clamp_min(1e-3),
-               feature_loc=feats.mean(0), feature_scale=feats.std(0).clamp_min(1e-3))
+    net = network_inputs(train, n_actions=N_ACTIONS, n_demonstrators=args.planners)
     rows = []
     for reduction in ("sum", "mean"):
         torch.manual_seed(args.seed)
-        loss = build_loss("droid", **net)
-        loss.kl_action_reduction = reduction
+        loss = dataclasses.replace(get_method("droid"), kl_action_reduction=reduction).create(**net)
         train_offline(loss, make_replay_buffer(train, batch_size=min(args.batch_size, len(train)), seed=args.seed),
                       iterations=args.iterations, progress=False)
         model = LearnedModel(loss)

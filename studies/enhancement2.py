@@ -15,6 +15,7 @@ Writes ``DIR/enhancement2.json`` (every row) and prints a markdown table.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 from pathlib import Path
 
@@ -25,7 +26,7 @@ import envs  # noqa: F401  (registers the environments)
 from droid_rl.data import make_demonstrations, make_replay_buffer
 from droid_rl.evaluation import LearnedModel
 from droid_rl.evaluation import cartpole as cartpole_eval
-from droid_rl.methods import build_loss
+from droid_rl.methods import get_method, network_inputs
 from droid_rl.training import train_offline
 from envs.cartpole import generate_demonstrations
 
@@ -57,10 +58,8 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 def build(label: str, net: dict):
     preset, gamma, next_action = VARIANTS[label]
-    loss = build_loss(preset, **net, **({} if gamma is None else {"gamma": gamma}))
-    if next_action is not None:
-        loss.next_action = next_action
-    return loss
+    changes = {k: v for k, v in (("gamma", gamma), ("next_action", next_action)) if v is not None}
+    return dataclasses.replace(get_method(preset), **changes).create(**net)
 
 
 def main(argv=None) -> list[dict]:
@@ -71,9 +70,7 @@ def main(argv=None) -> list[dict]:
         raw = generate_demonstrations(n_train=args.train, n_heldout=args.heldout, seed=seed,
                                       max_steps=args.max_steps)
         train, heldout = (make_demonstrations(raw[k], n_actions=2) for k in ("train", "heldout"))
-        obs = train["observation"]
-        net = dict(n_demonstrators=4, obs_dim=4, n_actions=2, obs_loc=obs.mean(0),
-                   obs_scale=obs.std(0).clamp_min(1e-3))
+        net = network_inputs(train, n_actions=2, n_demonstrators=4)
         for label in VARIANTS:
             torch.manual_seed(seed)
             loss = build(label, net)

@@ -56,10 +56,9 @@ from droid_rl.evaluation.shaping import (
     reward_returns,
     sol_paths,
 )
-from droid_rl.methods import METHODS, PAPER_METHODS, build_loss
+from droid_rl.methods import METHODS, PAPER_METHODS, build_loss, network_inputs
 from droid_rl.training import train_offline
 from envs.mars import generate_demonstrations, generate_sols
-from envs.mars.features import F
 from envs.mars.grid import N_ACTIONS
 from envs.mars.planners import true_reward
 
@@ -88,10 +87,7 @@ def main(argv=None) -> list[dict]:
     raw = generate_demonstrations(sols)
     train, heldout = (make_demonstrations(raw[k], n_actions=N_ACTIONS, n_demonstrators=args.planners)
                       for k in ("train", "heldout"))
-    obs, feats = train["observation"], train["action_features"].reshape(-1, F)
-    net = dict(n_demonstrators=args.planners, obs_dim=9, n_actions=N_ACTIONS, feature_dim=F,
-               obs_loc=obs.mean(0), obs_scale=obs.std(0).clamp_min(1e-3),
-               feature_loc=feats.mean(0), feature_scale=feats.std(0).clamp_min(1e-3))
+    net = network_inputs(train, n_actions=N_ACTIONS, n_demonstrators=args.planners)
     # 2. the held-out sols' sampled paths, shared by every method
     paths = sol_paths(heldout, sols, args.midpoints, args.seed)
 

@@ -20,6 +20,7 @@ from droid_rl.evaluation import cartpole as cartpole_eval
 from droid_rl.evaluation import mars as mars_eval
 from droid_rl.evaluation.reference import CartPoleCeiling, MarsCeiling, UniformPolicy
 from droid_rl.evaluation.validity import experiment3_validity
+from droid_rl.methods import network_inputs
 from droid_rl.protocol.config import ProtocolConfig
 from droid_rl.protocol.experiments import DOMAIN_LABEL, EXTRA, HIGHER_IS_BETTER, METRICS
 
@@ -217,14 +218,9 @@ class CartPole(Domain):
     def prepare(self, seed: int, config: ProtocolConfig) -> dict:
         data = self.generate(seed, config)
         train, heldout = data["train"], data["heldout"]
-        obs = train["observation"]
-        data["net"] = {
-            "n_demonstrators": self.n_demonstrators(config),
-            "obs_dim": 4,
-            "n_actions": 2,
-            "obs_loc": obs.mean(0),
-            "obs_scale": obs.std(0).clamp_min(1e-3),
-        }
+        data["net"] = network_inputs(
+            train, n_actions=self.n_actions, n_demonstrators=self.n_demonstrators(config)
+        )
         data["features"] = self.features(train, heldout)
         return data
 
@@ -291,24 +287,13 @@ class Mars(Domain):
 
     def prepare(self, seed: int, config: ProtocolConfig) -> dict:
         from envs.mars import generate_demonstrations
-        from envs.mars.features import F
 
         sols = self.sols(seed, config)
         raw = generate_demonstrations(sols)
         n = config.mars_planners
         train = make_demonstrations(raw["train"], n_actions=self.n_actions, n_demonstrators=n)
         heldout = make_demonstrations(raw["heldout"], n_actions=self.n_actions, n_demonstrators=n)
-        obs, feats = train["observation"], train["action_features"].reshape(-1, F)
-        net = {
-            "n_demonstrators": n,
-            "obs_dim": 9,
-            "n_actions": self.n_actions,
-            "feature_dim": F,
-            "obs_loc": obs.mean(0),
-            "obs_scale": obs.std(0).clamp_min(1e-3),
-            "feature_loc": feats.mean(0),
-            "feature_scale": feats.std(0).clamp_min(1e-3),
-        }
+        net = network_inputs(train, n_actions=self.n_actions, n_demonstrators=n)
         x_train, g_train = mars_eval.path_features(train)
         x_held, g_held = mars_eval.path_features(heldout)
         return {
