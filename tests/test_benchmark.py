@@ -174,7 +174,7 @@ def test_cql_weight_and_reward_scale_reach_every_cql_run(benchmark, monkeypatch,
     monkeypatch.setattr(jobs, "train_cql", spy_cql)
     args = benchmark.parse_args([*TINY, *extra])
     backends.run_unit(unit_of(args, "cartpole", 0), args)
-    assert len(seen) == 20 and {w for w, _ in seen} == {weight}
+    assert len(seen) == 24 and {w for w, _ in seen} == {weight}
     peaks = [p for _, p in seen]
     if scaled:
         assert all(p == pytest.approx(1.0) for p in peaks)

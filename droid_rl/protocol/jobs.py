@@ -228,19 +228,18 @@ def method_job(spec: JobSpec, data: dict, config: ProtocolConfig) -> dict:
 
 def reference_job(spec: JobSpec, data: dict, config: ProtocolConfig) -> dict:
     """One reference row (``spec.name``: ``"ceiling"`` or ``"floor"``) scored exactly like a
-    method: on the training demonstrations (experiment 1) and the held-out ones (experiment 2 and,
-    the same rows, experiment 3, whose CQL policies are scored on the held-out demonstrations
-    too). Nothing is trained."""
+    method, on the training demonstrations (experiment 1) and the held-out ones (experiment 2).
+    Nothing is trained. :func:`assemble` repeats the held-out rows for experiment 3, whose CQL
+    policies are scored on the same held-out demonstrations."""
     domain, seed, name = get_domain(spec.domain), spec.seed, spec.name
     policy = domain.reference_policies(data, seed)[name]
-    records = []
-    experiments = ((EXP1, "train"), (EXP2, "heldout"))
-    for experiment, split in experiments:
-        rows = domain.score(policy, data[split], data, seed=seed, config=config)
-        records += to_records(rows, domain, seed=seed, experiment=experiment, method=name)
-        if experiment == EXP2 and config.runs_experiment3:
-            records += to_records(rows, domain, seed=seed, experiment=EXP3, method=name)
+    records, _ = imitation_records(domain, policy, name, data, seed, config)
     return {"records": records, "curves": []}
+
+
+def _with_experiment3(records: list[dict]) -> list[dict]:
+    """A reference row's records with its held-out rows repeated under experiment 3."""
+    return records + [{**r, "experiment": EXP3} for r in records if r["experiment"] == EXP2]
 
 
 def _downstream_reward(domain: Domain, name: str, i: int, method: dict | None):
@@ -343,8 +342,10 @@ def assemble(
     """A unit's output from its jobs' results, in a fixed order: the methods' records, then
     experiment 3's, then the reference rows'. ``seconds`` adds up the jobs' run times."""
     jobs = [*methods, *cqls, *references]
+    reference_records = [r for out in references for r in out["records"]]
     output = {
-        "records": [r for out in jobs for r in out["records"]],
+        "records": [r for out in (*methods, *cqls) for r in out["records"]]
+        + (_with_experiment3(reference_records) if unit.cql_runs else reference_records),
         "recovery": [r for out in methods for r in out["recovery"]],
         "features": data["features"],
         "curves": [c for out in jobs for c in out["curves"]],
