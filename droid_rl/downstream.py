@@ -22,7 +22,7 @@ from droid_rl.methods import input_normalisation
 from droid_rl.modules.distributional import make_cql_actor
 from droid_rl.objectives.cql import DistributionalCQLLoss
 from droid_rl.training import train_offline
-from droid_rl.validation import check_number
+from droid_rl.validation import check_number, move_to_device
 
 __all__ = ["CQLPolicy", "return_support", "train_cql"]
 
@@ -168,12 +168,7 @@ def train_cql(
     actor = make_cql_actor(obs.shape[-1], n_actions, feature_dim=feature_dim, n_atoms=n_atoms,
                            v_min=v_min, v_max=v_max, dueling=dueling, hidden=hidden)
     loss = DistributionalCQLLoss(actor, gamma=gamma, cql_weight=cql_weight, double=double)
-    try:
-        device = torch.device(device)
-        loss.to(device)
-    except (RuntimeError, TypeError) as err:
-        raise ConfigError(
-            f"device: expected an available torch device, got {device!r} ({err})") from err
+    device = move_to_device(loss, device)
     updater = SoftUpdate(loss, tau=tau)
     buffer = make_replay_buffer(data, batch_size=min(batch_size, len(data)), seed=seed)
     # what a resumed run must share with the run that wrote the checkpoints

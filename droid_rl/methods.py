@@ -36,6 +36,7 @@ from droid_rl.validation import (
     check_number,
     check_positive_int,
     check_widths,
+    move_to_device,
 )
 
 __all__ = [
@@ -428,11 +429,7 @@ def build_loss(
     loss = _build(cfg, n_demonstrators=n_demonstrators, obs_dim=obs_dim, n_actions=n_actions,
                   feature_dim=feature_dim, obs_loc=obs_loc, obs_scale=obs_scale,
                   feature_loc=feature_loc, feature_scale=feature_scale)
-    try:
-        loss.to(torch.device(device))
-    except (RuntimeError, TypeError) as err:  # unknown device string, or no such device here
-        raise ConfigError(
-            f"device: expected an available torch device, got {device!r} ({err})") from err
+    move_to_device(loss, device)
     return loss
 
 

@@ -28,7 +28,13 @@ from droid_rl.checkpoint import (
 )
 from droid_rl.data.buffer import make_replay_buffer
 from droid_rl.errors import CheckpointError, ConfigError
-from droid_rl.validation import check_choice, check_int, check_number, check_positive_int
+from droid_rl.validation import (
+    check_choice,
+    check_int,
+    check_number,
+    check_positive_int,
+    move_to_device,
+)
 
 __all__ = [
     "OfflineCollector",
@@ -340,12 +346,7 @@ def train_offline(
         raise ConfigError(f"training.batch_size: {training.batch_size}, but the replay buffer draws "
                           f"{replay_buffer.batch_size}; pass the demonstrations instead of a buffer")
     if device is not None:
-        try:
-            device = torch.device(device)
-            loss_module.to(device)
-        except (RuntimeError, TypeError) as err:
-            raise ConfigError(
-                f"device: expected an available torch device, got {device!r} ({err})") from err
+        device = move_to_device(loss_module, device)
     else:
         device = next((p.device for p in loss_module.parameters()), torch.device("cpu"))
     if not callable(getattr(replay_buffer, "sample", None)):

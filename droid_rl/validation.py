@@ -27,6 +27,7 @@ __all__ = [
     "check_widths",
     "is_int",
     "is_number",
+    "move_to_device",
 ]
 
 
@@ -139,3 +140,19 @@ def check_widths(
     if not all(is_int(h) and h >= 1 for h in widths):
         raise error(f"{name}: expected positive integer widths, got {widths!r}")
     return tuple(int(h) for h in widths)
+
+
+def move_to_device(module, device: Any):
+    """Move ``module`` (a torch ``nn.Module``) to ``device`` and return the ``torch.device``.
+
+    Raises:
+        ConfigError: ``device`` is not a device name torch knows, or not one this machine has.
+    """
+    import torch
+
+    try:
+        where = torch.device(device)
+        module.to(where)
+    except (RuntimeError, TypeError, AssertionError) as err:  # CUDA absent: torch asserts
+        raise ConfigError(f"device: expected an available torch device, got {device!r} ({err})") from err
+    return where
