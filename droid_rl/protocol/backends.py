@@ -6,6 +6,7 @@ results.json. :func:`run_graph` reads finished units back from their unit files 
 
 from __future__ import annotations
 
+import json
 import os
 
 from tqdm.auto import tqdm
@@ -16,7 +17,7 @@ from droid_rl.protocol.cache import JobSpec
 from droid_rl.protocol.config import ProtocolConfig
 from droid_rl.protocol.jobs import Unit, assemble, run_job
 
-__all__ = ["run_graph", "run_local", "run_ray"]
+__all__ = ["RAY_MAX_RETRIES", "run_graph", "run_local", "run_ray", "write_ray_jobs"]
 
 
 def run_graph(units: list[Unit], config: ProtocolConfig) -> list[dict]:
@@ -75,11 +76,66 @@ def check_reachable(address: str, timeout: float = 5.0) -> None:
         ) from err
 
 
+#: How often Ray runs a job again after a *system* failure: its worker process or its node died
+#: (docs/reliability.md, "Scale-out"). The same count lets Ray rebuild a finished job's result
+#: that was lost with its node (lineage reconstruction), by running the job again, which with
+#: ``--cache`` reads its job file back. An exception raised by the job itself is never retried
+#: (``retry_exceptions=False``): it would only raise again, a job's result depending on its
+#: arguments only.
+RAY_MAX_RETRIES = 3
+
+
+def _ray_job(
+    spec: JobSpec, config: ProtocolConfig, data: dict | None = None, method: dict | None = None
+) -> dict:
+    """:func:`run_job` in a Ray task; its result also names the Ray node that ran it (``"node"``,
+    after the job file is written, so the cache never holds it), for ``ray_jobs.json``."""
+    import ray
+
+    out = run_job(spec, config, data, method)
+    out["node"] = ray.get_runtime_context().get_node_id()
+    return out
+
+
+def _job_row(spec: JobSpec, out: dict) -> dict:
+    return {
+        "kind": spec.kind,
+        "domain": spec.domain,
+        "seed": spec.seed,
+        "name": spec.name,
+        "demonstrator": spec.demonstrator,
+        "node": out["node"],
+        "cached": bool(out["cached"]),
+        "seconds": out["seconds"],
+    }
+
+
+def write_ray_jobs(path, rows: list[dict], nodes: list[dict]) -> None:
+    """``ray_jobs.json`` beside results.json: which Ray node ran each job (Ray's node id, from
+    the task's runtime context), whether it was read from the cache, and the cluster's nodes
+    (``head``: the node holding Ray's ``node:__internal_head__`` resource). Execution records
+    only: results.json does not depend on where a job ran."""
+    doc = {
+        "nodes": {
+            n["NodeID"]: {
+                "head": "node:__internal_head__" in n.get("Resources", {}),
+                "alive": bool(n.get("Alive")),
+                "address": n.get("NodeManagerAddress"),
+            }
+            for n in nodes
+        },
+        "jobs": rows,
+    }
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(doc, indent=1))
+
+
 def run_ray(units: list[Unit], config: ProtocolConfig) -> list[dict]:
     """Every job of every unit as a Ray task (1 CPU each) on a local Ray or the cluster at
     ``config.address``; ``ray.get`` returns the results in submission order and :func:`assemble`
     builds each unit's output as :func:`run_unit` does, so the report is built exactly as
-    locally."""
+    locally. Where each job ran goes to ``config.out / "ray_jobs.json"``
+    (:func:`write_ray_jobs`)."""
     try:
         import ray
     except ImportError as err:
@@ -126,7 +182,15 @@ def run_ray(units: list[Unit], config: ProtocolConfig) -> list[dict]:
                 f"--backend ray: could not start or join {where} ({type(err).__name__}: {err})"
             ) from err
     try:
-        task = ray.remote(num_cpus=1, max_retries=0)(run_job)
+        # SPREAD: jobs over every node of a cluster rather than packed onto the first ones
+        task = ray.remote(
+            num_cpus=1,
+            max_retries=RAY_MAX_RETRIES,
+            retry_exceptions=False,
+            scheduling_strategy="SPREAD",
+        )(
+            _ray_job
+        )
         # every job of every unit is submitted at once; a job waits only for the results it takes
         # (its unit's data and, for experiment 3, its method's model), so Ray runs what is ready
         submitted = []
@@ -140,10 +204,20 @@ def run_ray(units: list[Unit], config: ProtocolConfig) -> list[dict]:
             ]
             references = [task.remote(spec, config, data) for spec in unit.reference_specs()]
             submitted.append((unit, data, methods, cqls, references))
-        return [
-            assemble(unit, ray.get(data), ray.get(methods), ray.get(cqls), ray.get(references))
-            for unit, data, methods, cqls, references in submitted
-        ]
+        outputs, rows = [], []
+        for unit, data, methods, cqls, references in submitted:
+            data, methods = ray.get(data), ray.get(methods)
+            cqls, references = ray.get(cqls), ray.get(references)
+            outputs.append(assemble(unit, data, methods, cqls, references))
+            specs = [
+                JobSpec("prepare", unit.domain, unit.seed),
+                *unit.method_specs(),
+                *unit.cql_specs(),
+                *unit.reference_specs(),
+            ]
+            rows += [_job_row(s, o) for s, o in zip(specs, [data, *methods, *cqls, *references])]
+        write_ray_jobs(config.out / "ray_jobs.json", rows, ray.nodes())
+        return outputs
     finally:
         if started_here:
             ray.shutdown()
