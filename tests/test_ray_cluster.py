@@ -202,10 +202,12 @@ def test_two_nodes_give_the_local_results(cluster, local_results, tmp_path):
 
 def test_killed_driver_restarts_and_redoes_only_the_missing_jobs(cluster, local_results, tmp_path):
     cache_dir, out = tmp_path / "cache", tmp_path / "ray"
+    t = time.perf_counter()
     proc = driver(cluster, out, cache_dir)
     try:
         wait_for_jobs(cache_dir, 8, proc)
         os.kill(proc.pid, signal.SIGKILL)
+        killed_after = time.perf_counter() - t
         assert proc.wait(timeout=30) == -signal.SIGKILL
     finally:
         if proc.poll() is None:
@@ -225,8 +227,8 @@ def test_killed_driver_restarts_and_redoes_only_the_missing_jobs(cluster, local_
     assert cached == before
     ran = [r for r in rows if not r["cached"]]
     assert len(ran) == N_JOBS - len(before)
-    print(f"\n[driver killed] {len(before)} job files at the kill, {len(ran)} jobs run after the "
-          f"restart (data job included); restart wall {wall:.1f} s")
+    print(f"\n[driver killed] SIGKILL after {killed_after:.1f} s with {len(before)} job files, "
+          f"{len(ran)} jobs run after the restart (data job included); restart wall {wall:.1f} s")
 
 
 def test_worker_node_lost_mid_sweep_finishes_on_the_head(cluster, local_results, tmp_path):
@@ -237,7 +239,7 @@ def test_worker_node_lost_mid_sweep_finishes_on_the_head(cluster, local_results,
     try:
         wait_for_jobs(cache_dir, 6, proc)
         cluster.kill_worker_raylet()
-        kill_at = len(list(cache_dir.rglob("*.pt")))
+        kill_at, killed_after = len(list(cache_dir.rglob("*.pt"))), time.perf_counter() - t
         finish(proc)
     finally:
         if proc.poll() is None:
@@ -252,7 +254,8 @@ def test_worker_node_lost_mid_sweep_finishes_on_the_head(cluster, local_results,
     per_node = Counter(row["node"] for row in doc["jobs"])
     assert per_node[head] + per_node[worker] == N_JOBS
     cached = sum(r["cached"] for r in doc["jobs"])
-    print(f"\n[node lost] raylet killed with {kill_at} job files; final results from head "
+    print(f"\n[node lost] raylet killed after {killed_after:.1f} s with {kill_at} job files; "
+          f"final results from head "
           f"{per_node[head]}, worker {per_node[worker]}; {cached} jobs read back from their job "
           f"files by a rerun on the head; wall {wall:.1f} s")
     # every job file written is whole
