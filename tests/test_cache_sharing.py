@@ -78,8 +78,10 @@ def shared(tmp_path_factory):
     for name, seeds in (("a", A), ("b", B)):
         protocol.main(["--out", str(root / f"ref_{name}"), "--cache", str(root / f"ref_cache_{name}"),
                        *BASE, *seeds])
+    read = {name: next(line for line in err.splitlines() if line.startswith("--cache: "))
+            for name, err in errs.items()}
     print(f"\n[two drivers] together {wall:.1f} s, one after another {time.perf_counter() - t:.1f} s"
-          " (the second in-process)")
+          f" (in this process); {read}")
     return root
 
 

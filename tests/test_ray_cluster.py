@@ -105,6 +105,18 @@ class Cluster:
         self.start_node("worker", "--address", self.address)
         return self
 
+    def running_on_worker(self) -> int:
+        """How many jobs run on the worker node now: its worker processes whose title Ray set to
+        the task's function (``ray::IDLE`` between tasks)."""
+        n = 0
+        for pid, _ in children(self.procs["worker"].pid):
+            try:
+                title = Path(f"/proc/{pid}/cmdline").read_bytes()
+            except OSError:
+                continue
+            n += title.startswith(b"ray::_ray_job")
+        return n
+
     def kill_worker_raylet(self) -> int:
         (pid,) = [p for p, name in children(self.procs["worker"].pid) if name == "raylet"]
         os.kill(pid, signal.SIGKILL)
@@ -238,6 +250,10 @@ def test_worker_node_lost_mid_sweep_finishes_on_the_head(cluster, local_results,
     proc = driver(cluster, out, cache_dir)
     try:
         wait_for_jobs(cache_dir, 6, proc)
+        deadline = time.monotonic() + 120
+        while not (running := cluster.running_on_worker()):  # kill it with a job in flight
+            assert proc.poll() is None and time.monotonic() < deadline, "no job on the worker"
+            time.sleep(0.05)
         cluster.kill_worker_raylet()
         kill_at, killed_after = len(list(cache_dir.rglob("*.pt"))), time.perf_counter() - t
         finish(proc)
@@ -254,7 +270,8 @@ def test_worker_node_lost_mid_sweep_finishes_on_the_head(cluster, local_results,
     per_node = Counter(row["node"] for row in doc["jobs"])
     assert per_node[head] + per_node[worker] == N_JOBS
     cached = sum(r["cached"] for r in doc["jobs"])
-    print(f"\n[node lost] raylet killed after {killed_after:.1f} s with {kill_at} job files; "
+    print(f"\n[node lost] raylet killed after {killed_after:.1f} s with {kill_at} job files and "
+          f"{running} job(s) running on the worker; "
           f"final results from head "
           f"{per_node[head]}, worker {per_node[worker]}; {cached} jobs read back from their job "
           f"files by a rerun on the head; wall {wall:.1f} s")
