@@ -6,7 +6,7 @@ killed with SIGKILL restarts and redoes only the missing jobs; the worker node's
 mid-sweep leaves the sweep to finish on the head. Every results.json is byte-identical to the
 local backend's. Every process started here is ended here, by its PID (its process group).
 
-A cut-down CartPole sweep (31 jobs of about a second): about 90 s on 2 busy cores."""
+A cut-down CartPole sweep (31 jobs of about a second): about 2 minutes on 2 busy cores."""
 
 from __future__ import annotations
 
@@ -195,6 +195,12 @@ def stored_labels(cache_dir: Path) -> set[str]:
     return {p.name.rsplit("-", 1)[0] + "-" for p in cache_dir.rglob("*.pt")}
 
 
+def per_node(doc: dict) -> list[int]:
+    """How many jobs' results each node gave, the head first."""
+    count = Counter(row["node"] for row in doc["jobs"])
+    return [count[n] for n, _ in sorted(doc["nodes"].items(), key=lambda kv: not kv[1]["head"])]
+
+
 def test_two_nodes_give_the_local_results(cluster, local_results, tmp_path):
     out = tmp_path / "ray"
     t = time.perf_counter()
@@ -233,14 +239,16 @@ def test_killed_driver_restarts_and_redoes_only_the_missing_jobs(cluster, local_
     finish(driver(cluster, out, cache_dir))
     wall = time.perf_counter() - t
     assert (out / "results.json").read_bytes() == local_results
-    rows = ray_jobs(out)["jobs"]
+    doc = ray_jobs(out)
+    rows = doc["jobs"]
     cached = {job_label(r) for r in rows if r["cached"]}
     # every job with a file at the restart was read back; only the others ran
     assert cached == before
     ran = [r for r in rows if not r["cached"]]
     assert len(ran) == N_JOBS - len(before)
     print(f"\n[driver killed] SIGKILL after {killed_after:.1f} s with {len(before)} job files, "
-          f"{len(ran)} jobs run after the restart (data job included); restart wall {wall:.1f} s")
+          f"{len(ran)} jobs run after the restart (data job included); jobs per node (head first) "
+          f"{per_node(doc)}; restart wall {wall:.1f} s")
 
 
 def test_worker_node_lost_mid_sweep_finishes_on_the_head(cluster, local_results, tmp_path):
