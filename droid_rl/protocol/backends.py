@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+from pathlib import Path
 
 from tqdm.auto import tqdm
 
@@ -110,11 +111,12 @@ def _job_row(spec: JobSpec, out: dict) -> dict:
     }
 
 
-def write_ray_jobs(path, rows: list[dict], nodes: list[dict]) -> None:
+def write_ray_jobs(path: Path, rows: list[dict], nodes: list[dict]) -> None:
     """``ray_jobs.json`` beside results.json: which Ray node ran each job (Ray's node id, from
     the task's runtime context), whether it was read from the cache, and the cluster's nodes
-    (``head``: the node holding Ray's ``node:__internal_head__`` resource). Execution records
-    only: results.json does not depend on where a job ran."""
+    (``head``: the node holding Ray's ``node:__internal_head__`` resource). ``rows``: one per job
+    (:func:`_job_row`; ``seconds``: the job's own run time, in seconds); ``nodes``: ``ray.nodes()``.
+    Execution records only: results.json does not depend on where a job ran."""
     doc = {
         "nodes": {
             n["NodeID"]: {
