@@ -18,9 +18,8 @@ comparisons are kept out of the win/tie/loss counts.
 from __future__ import annotations
 
 import numpy as np
-from scipy.stats import wilcoxon
-
 from droid_rl.errors import DroidInputError
+from droid_rl.stats.headroom import greater_p_value
 
 __all__ = ["GOAL_TOLERANCE_M", "experiment3_validity"]
 
@@ -75,9 +74,7 @@ def experiment3_validity(
         raise DroidInputError("demonstrator_return / final_distance: give exactly one of them")
     if not 0 < alpha < 1 or not 0 < share <= 1:
         raise DroidInputError(f"alpha, share: expected 0 < alpha < 1 and 0 < share <= 1, got {alpha}, {share}")
-    diff = t - g
-    # zsplit keeps zero differences in the ranks; all-zero differences carry no evidence at all
-    p = 1.0 if np.all(diff == 0) else float(wilcoxon(t, g, zero_method="zsplit", alternative="greater").pvalue)
+    p = greater_p_value(t - g)
     if demonstrator_return is not None:
         demo = _vector(demonstrator_return, "demonstrator_return", t.size)
         criterion = "share of the demonstrators' true return"

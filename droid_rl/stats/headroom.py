@@ -20,7 +20,7 @@ from scipy.stats import wilcoxon
 
 from droid_rl.errors import DroidInputError
 
-__all__ = ["gap_closed", "separates"]
+__all__ = ["gap_closed", "greater_p_value", "separates"]
 
 
 def _paired(a, b, name_a: str, name_b: str) -> tuple[np.ndarray, np.ndarray]:
@@ -30,6 +30,15 @@ def _paired(a, b, name_a: str, name_b: str) -> tuple[np.ndarray, np.ndarray]:
     if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
         raise DroidInputError(f"{name_a}, {name_b}: expected finite values")
     return x, y
+
+
+def greater_p_value(diff: np.ndarray) -> float:
+    """One-sided Wilcoxon signed-rank p-value that the paired differences ``diff [n]`` are
+    positive. Zero differences stay in the ranks (``zsplit``); all-zero differences carry no
+    evidence at all (p = 1, where scipy would warn)."""
+    if np.all(diff == 0):
+        return 1.0
+    return float(wilcoxon(diff, zero_method="zsplit", alternative="greater").pvalue)
 
 
 def gap_closed(method: float, ceiling: float, floor: float) -> float:
@@ -51,5 +60,5 @@ def separates(ceiling: object, floor: object, *, higher_is_better: bool, alpha: 
     """
     c, f = _paired(ceiling, floor, "ceiling", "floor")
     diff = (c - f) if higher_is_better else (f - c)
-    p = 1.0 if np.all(diff == 0) else float(wilcoxon(diff, zero_method="zsplit", alternative="greater").pvalue)
+    p = greater_p_value(diff)
     return {"separates": bool(p < alpha), "p_value": p, "ceiling": float(c.mean()), "floor": float(f.mean())}
