@@ -18,6 +18,7 @@ comparisons are kept out of the win/tie/loss counts.
 from __future__ import annotations
 
 import numpy as np
+
 from droid_rl.errors import DroidInputError
 from droid_rl.stats.headroom import greater_p_value
 
