@@ -12,7 +12,9 @@ demonstrators' return on CartPole, share of sols with the goal reached on Mars),
 seeds; ties go to fewer iterations, then the smaller CQL weight, then the smaller learning rate. If
 no setting passes, the study says so and picks by the same rule among all.
 
-The calibration seeds (default 100, 101) are apart from the protocol's seeds (0, 1, 2).
+The calibration seeds (default 100, 101) are apart from the protocol's seeds (0, 1, 2). The data,
+the downstream CQL runs, their scoring and the check are the protocol's own
+(:mod:`droid_rl.protocol`), at the sizes given here.
 
     python studies/calibrate_downstream.py --domain cartpole --out docs/runs/calibration
     python studies/calibrate_downstream.py --domain mars --sols 64 --planners 4 --out docs/runs/calibration
@@ -29,12 +31,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-import envs  # noqa: F401  (registers the Gymnasium ids)
-from droid_rl.data import make_demonstrations, relabel_rewards, scale_rewards
+from droid_rl.data import relabel_rewards, scale_rewards
 from droid_rl.downstream import train_cql
-from droid_rl.evaluation import cartpole as cartpole_eval
-from droid_rl.evaluation import mars as mars_eval
-from droid_rl.evaluation.validity import experiment3_validity
+from droid_rl.protocol import ProtocolConfig
+from droid_rl.protocol.domains import get_domain
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -60,58 +60,36 @@ def parse_args(argv=None) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
-def cartpole_data(seed: int, args, coverage: bool) -> dict:
-    from envs.cartpole import coverage_dataset, generate_demonstrations
-
-    raw = generate_demonstrations(args.train, args.heldout, 4, seed=seed, max_steps=args.max_steps)
-    train = raw["train"]
-    if coverage:  # a seed stream of its own, so the demonstrations stay those of the seed
-        train = coverage_dataset(train, args.coverage_episodes, 4, seed=10_000 + seed, max_steps=args.max_steps,
-                                 random_action_share=args.random_action_share)
-    return {"train": make_demonstrations(train, n_actions=2), "heldout": make_demonstrations(raw["heldout"], n_actions=2),
-            "initial_state": raw["initial_state"], "n": 4}
+def protocol_config(args, coverage: bool) -> ProtocolConfig:
+    """The protocol's config at the study's sizes: its data job builds the downstream data."""
+    return ProtocolConfig.paper(
+        cartpole_train=args.train, cartpole_heldout=args.heldout, cartpole_max_steps=args.max_steps,
+        cartpole_cql_coverage_episodes=args.coverage_episodes if coverage else 0,
+        cartpole_cql_random_action_share=args.random_action_share,
+        mars_sols=args.sols, mars_planners=args.planners)
 
 
-def mars_data(seed: int, args) -> dict:
-    from envs.mars import generate_demonstrations, generate_sols
-
-    sols = generate_sols(args.sols, args.planners, seed)
-    raw = generate_demonstrations(sols)
-    return {k: make_demonstrations(raw[k], n_actions=4096, n_demonstrators=args.planners) for k in ("train", "heldout")} | {
-        "sols": sols, "n": args.planners}
-
-
-def true_reward_fn(domain: str, i: int, sign: float):
-    if domain == "cartpole":
-        from envs.cartpole import true_reward
-
-        return lambda obs, who, feats: sign * true_reward(obs, i)
-    from envs.mars.planners import true_reward
-
-    return lambda obs, who, feats: sign * true_reward(feats, obs, i)
-
-
-def downstream_rows(domain: str, data: dict, i: int, sign: float, setting: dict, seed: int, args) -> list[dict]:
-    """CQL on ``sign`` x demonstrator ``i``'s true reward, scored on ``i``'s held-out demonstrations."""
-    demos = relabel_rewards(data["train"], true_reward_fn(domain, i, sign))
+def downstream_rows(domain, data: dict, i: int, sign: float, setting: dict, seed: int, config, args) -> dict:
+    """CQL on ``sign`` x demonstrator ``i``'s true reward, on the unit's downstream data, scored on
+    ``i``'s held-out demonstrations: ``demonstration -> row``."""
+    true = domain.true_reward(i)
+    demos = relabel_rewards(data["downstream"], lambda obs, who, feats: sign * true(obs, who, feats))
     if setting["reward_scale"] == "max":
         demos = scale_rewards(demos)
-    n_actions = 2 if domain == "cartpole" else 4096
-    batch = args.batch_size or (256 if domain == "cartpole" else 16)
-    policy = train_cql(demos, n_actions=n_actions, iterations=setting["iterations"], lr=setting["lr"],
-                       batch_size=batch, cql_weight=setting["cql_weight"], seed=seed)
-    if domain == "cartpole":
-        return cartpole_eval.episode_metrics(lambda o, w: policy.act(o), lambda o, w: policy.log_probs(o),
-                                             data["heldout"], data["initial_state"], demonstrators=[i],
-                                             max_steps=args.max_steps, seed=seed)
-    return mars_eval.sol_metrics(lambda s, p, f: policy.act(s, f), lambda s, p, f: policy.log_probs(s, f),
-                                 data["heldout"], data["sols"], seed=seed, planners=[i])
+    _, batch = domain.cql_sizes(config)
+    policy = train_cql(demos, n_actions=domain.n_actions, iterations=setting["iterations"], lr=setting["lr"],
+                       batch_size=args.batch_size or batch, cql_weight=setting["cql_weight"], seed=seed)
+    rows = domain.score(domain.cql_policy(policy), data["heldout"], data, seed=seed, config=config,
+                        demonstrators=[i])
+    return {r[domain.demonstration_key]: r for r in rows}
 
 
-def check(domain: str, pos: list[dict], neg: list[dict]) -> dict:
-    key = "demonstrator_return" if domain == "cartpole" else "final_distance"
-    ref = [r["expert_true_return"] for r in pos] if domain == "cartpole" else [r["final_distance"] for r in pos]
-    return experiment3_validity([r["true_return"] for r in pos], [r["true_return"] for r in neg], **{key: ref})
+def check(domain, pos: dict, neg: dict) -> dict:
+    """The protocol's validity check (:meth:`Domain.validity`) on the two rewards' rows."""
+    _, criterion = domain.validity_criterion
+    return domain.validity({k: r["true_return"] for k, r in pos.items()},
+                           {k: r["true_return"] for k, r in neg.items()},
+                           {k: r[criterion] for k, r in pos.items()})
 
 
 def main(argv=None) -> dict:
@@ -122,22 +100,22 @@ def main(argv=None) -> dict:
     grid = [dict(cql_weight=w, reward_scale=s, lr=lr, iterations=it, coverage=c)
             for w, s, lr, it, c in itertools.product(args.cql_weights, args.reward_scales, args.lrs,
                                                        args.iterations, coverage)]
+    domain = get_domain(args.domain)
     datasets = {}
     rows = []
     start = time.time()
     for seed in args.seeds:
         for setting in grid:
+            config = protocol_config(args, setting["coverage"] == "yes")
             key = (seed, setting["coverage"])
             if key not in datasets:
-                datasets[key] = (cartpole_data(seed, args, setting["coverage"] == "yes") if args.domain == "cartpole"
-                                 else mars_data(seed, args))
+                datasets[key] = domain.prepare(seed, config)
             data = datasets[key]
-            pos, neg = [], []
-            for i in range(data["n"]):
-                pos += downstream_rows(args.domain, data, i, 1.0, setting, seed, args)
-                neg += downstream_rows(args.domain, data, i, -1.0, setting, seed, args)
-            result = check(args.domain, pos, neg)
-            rows.append({"seed": seed, **setting, **result})
+            pos, neg = {}, {}
+            for i in range(domain.n_demonstrators(config)):
+                pos |= downstream_rows(domain, data, i, 1.0, setting, seed, config, args)
+                neg |= downstream_rows(domain, data, i, -1.0, setting, seed, config, args)
+            rows.append({"seed": seed, **setting, **check(domain, pos, neg)})
             print(json.dumps(rows[-1]), flush=True)
     choice = choose(rows, grid)
     out = {"domain": args.domain, "seeds": args.seeds, "rows": rows, "choice": choice,
