@@ -25,11 +25,9 @@ from pathlib import Path
 
 import numpy as np
 
-import envs  # noqa: F401  (registers the Gymnasium ids)
-from droid_rl.data import make_demonstrations
-from droid_rl.evaluation import cartpole as cartpole_eval
-from droid_rl.evaluation import mars as mars_eval
-from droid_rl.evaluation.reference import CartPoleCeiling, MarsCeiling, UniformPolicy
+from droid_rl.protocol import ProtocolConfig
+from droid_rl.protocol.domains import get_domain
+from droid_rl.protocol.experiments import REFERENCE_ROWS
 from droid_rl.stats.headroom import separates
 
 
@@ -46,26 +44,18 @@ def parse_args(argv=None) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
-def score(domain: str, seed: int, args) -> dict:
-    """``{split: {"ceiling": rows, "floor": rows}}`` for the two splits of one seed."""
-    if domain == "cartpole":
-        from envs.cartpole import generate_demonstrations
-
-        raw = generate_demonstrations(args.cartpole_train, args.cartpole_heldout, 4, seed=seed,
-                                      max_steps=args.cartpole_max_steps)
-        policies = {"ceiling": CartPoleCeiling(), "floor": UniformPolicy(2, seed=seed)}
-        return {split: {name: cartpole_eval.episode_metrics(
-                    p.act, p.log_probs, make_demonstrations(raw[split], n_actions=2), raw["initial_state"],
-                    max_steps=args.cartpole_max_steps, seed=seed) for name, p in policies.items()}
-                for split in ("train", "heldout")}
-    from envs.mars import generate_demonstrations, generate_sols
-
-    sols = generate_sols(args.mars_sols, args.mars_planners, seed)
-    raw = generate_demonstrations(sols)
-    policies = {"ceiling": MarsCeiling(sols), "floor": UniformPolicy(4096, seed=seed)}
-    return {split: {name: mars_eval.sol_metrics(
-                p.act, p.log_probs, make_demonstrations(raw[split], n_actions=4096, n_demonstrators=args.mars_planners),
-                sols, seed=seed) for name, p in policies.items()}
+def score(domain_name: str, seed: int, args) -> dict:
+    """``{split: {"ceiling": rows, "floor": rows}}`` for the two splits of one seed: the protocol's
+    data job, reference policies and scoring (:mod:`droid_rl.protocol`) at the study's sizes."""
+    config = ProtocolConfig.paper(
+        cartpole_train=args.cartpole_train, cartpole_heldout=args.cartpole_heldout,
+        cartpole_max_steps=args.cartpole_max_steps, cartpole_cql_coverage_episodes=0,
+        mars_sols=args.mars_sols, mars_planners=args.mars_planners)
+    domain = get_domain(domain_name)
+    data = domain.prepare(seed, config)
+    policies = domain.reference_policies(data, seed)
+    return {split: {name: domain.score(policies[name], data[split], data, seed=seed, config=config)
+                    for name in REFERENCE_ROWS}
             for split in ("train", "heldout")}
 
 
@@ -75,14 +65,14 @@ def main(argv=None) -> dict:
     out: dict = {}
     lines = []
     for domain in args.domains:
-        evaluation = cartpole_eval if domain == "cartpole" else mars_eval
+        d = get_domain(domain)
         for seed in args.seeds:
             start = time.time()
             scored = score(domain, seed, args)
             for split, rows in scored.items():
-                for m in evaluation.METRICS:
+                for m in d.metrics:
                     s = separates([r[m] for r in rows["ceiling"]], [r[m] for r in rows["floor"]],
-                                  higher_is_better=evaluation.HIGHER_IS_BETTER[m])
+                                  higher_is_better=d.higher_is_better[m])
                     spread = float(np.std([r[m] for r in rows["ceiling"]]))
                     out.setdefault(domain, {}).setdefault(str(seed), {}).setdefault(split, {})[m] = {**s, "ceiling_sd": spread}
                     lines.append(f"| {domain} | {seed} | {split} | {m} | {s['ceiling']:.3f} | {s['floor']:.3f} "
