@@ -178,7 +178,7 @@ def _cmd_recommend(args) -> int:
                 "model": model_info}
 
     rec = recommend_path(loss, terrain, start, goal, args.planner, k=args.k, part=args.part,
-                         grid=grid)
+                         grid=grid, source=args.source)
     rec.expert, info = expert_for(rec.planner)
     rec.meta = meta(info)
     others = []
@@ -192,7 +192,7 @@ def _cmd_recommend(args) -> int:
         if wanted:
             others = recommend_planners(loss, terrain, start, goal, wanted, k=args.k,
                                         part=args.part, grid=grid,
-                                        expert=lambda p: expert_for(p)[0])
+                                        expert=lambda p: expert_for(p)[0], source=args.source)
         for o in others:
             o.meta = meta(expert_for(o.planner)[1])
     files = write_report(rec, terrain, out, grid=grid, html=args.html, alternatives=others)
@@ -204,6 +204,13 @@ def _cmd_recommend(args) -> int:
         + ", ".join(f"{g} {v:+.2f}" for g, v in top))
     log(f"wrote {', '.join(str(f) for f in files.values())} ({time.perf_counter() - t:.1f} s)")
     return 0
+
+
+def _add_source_arg(parser) -> None:
+    parser.add_argument("--source", choices=["policy", "reward"], default="policy",
+                        help="what the Shapley values explain: policy = the planner's learned "
+                             "action values, what its choices maximise (default); reward = the "
+                             "reward network's posterior mean (docs/explain.md)")
 
 
 # ---- check-attributions ----------------------------------------------------------------------
@@ -228,6 +235,7 @@ def _eval_states(sols, ids, log):
 
 def _cmd_check(args) -> int:
     from droid_rl.explain import ground_truth_check
+    from droid_rl.explain._common import explained
     from droid_rl.explain.quick import train_mars_model
     from droid_rl.methods import load_method, save_method
     from envs.mars import TerrainParams
@@ -254,7 +262,8 @@ def _cmd_check(args) -> int:
                                           "terrain_cell_size")}}
     ids = sols.split_ids("heldout")[: args.eval_sols]
     obs, feats = _eval_states(sols, ids, log)
-    res = ground_truth_check(loss, obs, feats, n_candidates=args.n_candidates, seed=args.seed)
+    res = ground_truth_check(loss, obs, feats, n_candidates=args.n_candidates, seed=args.seed,
+                             source=args.source)
     res["model"] = model_info
     res["eval_sols"] = [int(i) for i in ids]
     log(f"{'planner':>18}  {'true top':>12}  {'learned top':>12}  rank of true top")
@@ -262,7 +271,7 @@ def _cmd_check(args) -> int:
         log(f"{row['name']:>18}  {row['true_top']!s:>12}  {row['learned_top']!s:>12}  "
             f"{row['true_top_rank']}")
     log(f"truly most-weighted group ranked first for {res['hits']} of {res['n_scored']} planners "
-        f"({res['part']} reward)")
+        f"({explained(res['part'], res['source'])})")
     (out / "attribution_check.json").write_text(json.dumps(res, indent=1, default=str))
     log(f"wrote {out / 'attribution_check.json'}")
     return 0
@@ -454,6 +463,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--part", choices=["auto", "total", "strategy", "task"], default="auto",
                    help="reward part explained and mapped: auto = the planner's strategy part when "
                         "the model distils rewards (task part for 'task'), else the total")
+    _add_source_arg(r)
     r.add_argument("--out", type=Path, default=Path("out/recommend"),
                    help="output folder (default out/recommend)")
     r.add_argument("--html", action="store_true",
@@ -479,7 +489,8 @@ def build_parser() -> argparse.ArgumentParser:
         "check-attributions",
         help="measure how often a planner's truly most-weighted feature group ranks first",
         description="For every synthetic planner, rank the feature groups by mean |Shapley value| "
-        "of its learned reward (strategy part for distilling methods) and of its true reward, on "
+        "of its learned action values (or, with --source reward, its learned reward; the strategy "
+        "part for distilling methods) and of its true reward, on "
         "the same held-out states and candidates, and count how often the true top group is also "
         "the learned top group. Trains a model on generated sols unless --model is given. Writes "
         "attribution_check.json into --out.")
@@ -497,6 +508,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--out", type=Path, default=Path("out/attribution_check"),
                    help="output folder (default out/attribution_check)")
     c.add_argument("--quiet", action="store_true", help="print nothing but errors")
+    _add_source_arg(c)
     _add_dataset_args(c, n_sols=64, cells=128)
     c.set_defaults(func=_cmd_check)
 

@@ -164,30 +164,72 @@ def test_true_importance_names_each_planners_concern(trained):
     assert max(imp.values()) < 1e-9
 
 
-def test_shapley_efficiency_and_ignored_group_on_learned_reward(trained):
+@pytest.mark.parametrize("source", ["policy", "reward"])
+def test_shapley_efficiency_and_ignored_group_on_learned_quantity(trained, source):
     """sum phi = score - baseline score; a group the network ignores gets exactly 0."""
     q = make_query(trained["terrain"], START, GOAL, step=0)
     actions = np.arange(0, 4096, 97)
+    m = LearnedModel(trained["loss"])
+    obs, x = q.state[None], q.features[None, actions]
     for planner, part in ((0, "strategy"), (0, "total"), ("task", "task")):
-        att = attribute_actions(trained["loss"], q, actions, planner, part)
+        att = attribute_actions(trained["loss"], q, actions, planner, part, source=source)
         np.testing.assert_allclose(att.values.sum(-1), att.score - att.baseline_score,
                                    atol=1e-4, rtol=1e-4)
-        # the score really is the learned reward of those waypoints
-        fn = learned_value_fn(trained["loss"], planner, part)
-        direct = fn(torch.as_tensor(q.state[None]), torch.as_tensor(q.features[None, actions]))
-        np.testing.assert_allclose(att.score, direct.numpy(), atol=1e-5)
+        # the score really is the learned quantity of those waypoints, read from the model
+        if source == "policy":
+            direct = (m.task_q_values(obs, x) if part == "task" else
+                      m.q_values(obs, [0], x) if part == "total" else
+                      m.q_values(obs, [0], x) - m.task_q_values(obs, x))
+        else:
+            direct = (m.task_reward(obs, x)[0] if part == "task" else
+                      m.reward(obs, [0], x)[0] if part == "total" else None)
+        if direct is not None:
+            np.testing.assert_allclose(att.score, direct, atol=1e-4)
+        fn = learned_value_fn(trained["loss"], planner, part, source)
+        np.testing.assert_allclose(att.score, fn(torch.as_tensor(obs), torch.as_tensor(x)).numpy(),
+                                   atol=1e-5)
     roll = list(FEATURE_GROUPS).index("roll")
-    before = attribute_actions(trained["loss"], q, actions, 0, "total").values[..., roll]
-    assert np.abs(before).max() > 1e-4  # the trained network does use roll...
+    before = attribute_actions(trained["loss"], q, actions, 0, "total", source=source)
+    assert np.abs(before.values[..., roll]).max() > 1e-4  # the trained network does use roll...
     blind = copy.deepcopy(trained["loss"])
     cols = [9 + FEATURE_NAMES.index(n) for n in FEATURE_GROUPS["roll"]]  # input = [state, features]
-    head = blind.reward_network.module
+    head = (blind.value_network if source == "policy" else blind.reward_network).module
     with torch.no_grad():
         for net in (head.members, head.task):
             net.mlp.layers[0].weight[:, cols, :] = 0.0
-    att = attribute_actions(blind, q, actions, 0, "total")
+    att = attribute_actions(blind, q, actions, 0, "total", source=source)
     assert np.abs(att.values[..., roll]).max() == 0.0  # ...and once it cannot, it gets exactly 0
     np.testing.assert_allclose(att.values.sum(-1), att.score - att.baseline_score, atol=1e-4)
+    # the other network is untouched, so the other source still sees roll
+    other = "reward" if source == "policy" else "policy"
+    np.testing.assert_allclose(attribute_actions(blind, q, actions, 0, "total", source=other).values,
+                               attribute_actions(trained["loss"], q, actions, 0, "total",
+                                                 source=other).values)
+
+
+def test_policy_attribution_is_that_of_the_implied_reward(trained):
+    """Shapley values of Q(s, a) equal those of Q(s, a) - gamma V(s'_a): the candidate's own next
+    value is the same in every coalition, so it cancels (docs/explain.md)."""
+    q = make_query(trained["terrain"], START, GOAL, step=0)
+    actions = np.arange(5, 4096, 211)
+    b = q.features.astype(np.float64).mean(0)
+    fn = learned_value_fn(trained["loss"], 0, "total", "policy")
+    v_next = torch.linspace(-3.0, 2.0, len(actions))  # any per-candidate next value
+
+    def implied(obs, feats):
+        out = fn(obs, feats)  # [1, C * M]: coalition-major rows of the M candidates
+        return out - 0.99 * v_next.repeat(out.shape[-1] // len(actions))
+
+    a = shapley_values(fn, q.state[None], q.features[None, actions], b)
+    r = shapley_values(implied, q.state[None], q.features[None, actions], b)
+    np.testing.assert_allclose(a.values, r.values, atol=1e-5)
+    assert np.abs(a.score - r.score).max() > 0.5  # the two games' values do differ
+
+
+def test_unknown_source_is_our_error(trained):
+    q = make_query(trained["terrain"], START, GOAL, step=0)
+    with pytest.raises(DroidInputError, match="source"):
+        attribute_actions(trained["loss"], q, [0, 1], 0, source="value")
 
 
 def test_attribute_path_adds_up_over_steps(trained):
@@ -215,7 +257,12 @@ def test_planner_summaries_and_ground_truth_check_shape(trained):
     # the test model's demonstrator is pitch-averse (PLANNERS[2]'s weights)
     res = ground_truth_check(trained["loss"], obs, feats, true_planners=(PLANNERS[2],),
                              n_candidates=64)
-    assert res["part"] == "strategy" and res["n_scored"] == 1
+    assert res["part"] == "strategy" and res["n_scored"] == 1 and res["source"] == "policy"
+    by_reward = ground_truth_check(trained["loss"], obs, feats, true_planners=(PLANNERS[2],),
+                                   n_candidates=64, source="reward")
+    assert by_reward["source"] == "reward"
+    assert by_reward["planners"][0]["true"] == res["planners"][0]["true"]  # same truth, same inputs
+    assert by_reward["planners"][0]["learned"] != res["planners"][0]["learned"]
     assert [r["true_top"] for r in res["planners"].values()] == ["pitch"]
     assert res["hits"] == sum(r["learned_top"] == r["true_top"] for r in res["planners"].values())
 

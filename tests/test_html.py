@@ -117,7 +117,7 @@ def test_page_is_self_contained_and_holds_every_planner(setup):
         for s, b in zip(rec.attribution.steps, bars):
             assert list(b["y"]) == list(FEATURE_GROUPS)
             np.testing.assert_allclose(_array(b["x"], float), [s["values"][g] for g in b["y"]])
-    assert data["planners"]["task"]["bars_title"].count("task reward") == 1
+    assert data["planners"]["task"]["bars_title"].count("task action value") == 1  # Q, by default
 
 
 def test_top_k_shapley_adds_up_and_first_is_the_path(recs):

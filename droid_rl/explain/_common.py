@@ -30,6 +30,23 @@ from envs.mars.terrain import check_inside
 PlannerSpec = int | str
 #: Reward parts the tools can look at.
 PARTS = ("auto", "total", "strategy", "task")
+#: What an attribution explains (docs/explain.md#what-the-attributions-explain): ``"policy"``, the
+#: planner's learned action values ``Q_i(s, a)`` (what its choices maximise; their Shapley values
+#: equal those of the reward the policy implies, ``Q_i(s, a) - gamma V_i(s')``), or ``"reward"``,
+#: the posterior-mean reward of the reward network.
+SOURCES = ("policy", "reward")
+
+
+def check_source(source: str) -> str:
+    """Validate an attribution source (:data:`SOURCES`)."""
+    if source not in SOURCES:
+        raise DroidInputError(f"source: expected one of {list(SOURCES)}, got {source!r}")
+    return source
+
+
+def explained(part: str, source: str) -> str:
+    """Words for what is explained, e.g. ``"strategy action value"`` or ``"total reward"``."""
+    return f"{part} {'action value' if source == 'policy' else 'reward'}"
 
 
 @dataclass(frozen=True)
@@ -124,25 +141,29 @@ def check_planner(model: LearnedModel, planner: PlannerSpec) -> PlannerSpec:
     return int(planner)
 
 
-def resolve_part(model: LearnedModel, planner: PlannerSpec, part: str) -> str:
+def resolve_part(model: LearnedModel, planner: PlannerSpec, part: str, source: str = "reward") -> str:
     """Turn ``"auto"`` into a concrete part and check the model has it.
 
-    ``"auto"``: ``"task"`` for the task planner, ``"strategy"`` when the model distils rewards
-    (the planner's own style, what the supplement's Figure 4 shows), else ``"total"``.
+    ``"auto"``: ``"task"`` for the task planner, ``"strategy"`` when the model distils the
+    ``source`` (rewards for ``"reward"``, Q values for ``"policy"``: the planner's own style, what
+    the supplement's Figure 4 shows), else ``"total"``.
     """
     if part not in PARTS:
         raise DroidInputError(f"part: expected one of {list(PARTS)}, got {part!r}")
+    check_source(source)
+    distilled = model.has_task_policy if source == "policy" else model.has_task_reward
+    what = "Q values (policy distillation)" if source == "policy" else "reward (reward distillation)"
     if planner == "task":
         if part not in ("auto", "task", "total"):
             raise DroidInputError(f"part: the task planner has only the 'task' part, got {part!r}")
-        if not model.has_task_reward:
-            raise DroidInputError("part: this model has no task reward (no reward distillation)")
+        if not distilled:
+            raise DroidInputError(f"part: this model has no task part of its {what}")
         return "task"
     if part == "auto":
-        return "strategy" if model.has_task_reward else "total"
-    if part in ("strategy", "task") and not model.has_task_reward:
-        raise DroidInputError(f"part: {part!r} needs a reward-distilling method (droid, msrd, ...); "
-                              "use 'total'")
+        return "strategy" if distilled else "total"
+    if part in ("strategy", "task") and not distilled:
+        raise DroidInputError(f"part: {part!r} needs a method that distils its {what} "
+                              "(droid, ...); use 'total'")
     return part
 
 
@@ -170,17 +191,33 @@ def reward_part(model: LearnedModel, planner: PlannerSpec, part: str, observatio
     return out[0], out[1]
 
 
-@torch.no_grad()
 def q_part(model: LearnedModel, planner: PlannerSpec, observation: torch.Tensor,
            features: torch.Tensor) -> torch.Tensor:
     """``Q_i(s, .)`` (or ``Q_task`` for ``"task"``), ``[B, M]``."""
-    if planner == "task":
-        if not model.has_task_policy:
-            raise DroidInputError("planner: 'task' needs a policy-distilling method (droid, ...)")
-        return model.q_head.task_part(observation, features)
-    demo = torch.full((observation.shape[0],), int(planner) if model.n_members > 1 else 0,
+    if planner == "task" and not model.has_task_policy:
+        raise DroidInputError("planner: 'task' needs a policy-distilling method (droid, ...)")
+    return q_value_part(model, planner, "task" if planner == "task" else "total", observation,
+                        features)
+
+
+@torch.no_grad()
+def q_value_part(model: LearnedModel, planner: PlannerSpec, part: str, observation: torch.Tensor,
+                 features: torch.Tensor) -> torch.Tensor:
+    """A part of the planner's learned action values, ``[B, M]`` (torch, no gradient, nats).
+
+    ``"total"``: ``Q_i``; ``"strategy"``: the per-demonstrator member ``Q_strat_i`` of a
+    policy-distilling head; ``"task"``: ``Q_task``. ``part`` is resolved with ``source="policy"``.
+    """
+    head = model.q_head
+    if part == "task":
+        return head.task_part(observation, features)
+    demo = torch.full((observation.shape[0],), 0 if planner == "task" else int(planner),
                       dtype=torch.int64)
-    return model.q_head(observation, demo, features)[0]
+    if model.n_members == 1:
+        demo = torch.zeros_like(demo)
+    if part == "strategy":
+        return head.members(observation, demo, features)[..., 0]
+    return head(observation, demo, features)[0]
 
 
 def tensor(x) -> torch.Tensor:

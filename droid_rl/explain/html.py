@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from droid_rl.errors import ConfigError, DroidInputError
-from droid_rl.explain._common import PlannerSpec, as_model, check_planner
+from droid_rl.explain._common import PlannerSpec, as_model, check_planner, explained
 from droid_rl.explain.recommend import Recommendation, recommend_path
 from droid_rl.explain.shapley import FEATURE_GROUPS
 from envs.mars import FEATURE_NAMES, Terrain, WaypointGrid, build_grid
@@ -100,13 +100,15 @@ def recommend_planners(model, terrain: Terrain, start: object, goal: object,
                        planners: Sequence[PlannerSpec] | None = None, *, k: int = 10,
                        part: str = "auto", grid: WaypointGrid | None = None,
                        expert: Callable[[PlannerSpec], np.ndarray | None] | None = None,
-                       ) -> list[Recommendation]:
+                       source: str = "policy") -> list[Recommendation]:
     """:func:`~droid_rl.explain.recommend.recommend_path` for each planner of a page's selector.
 
     Args:
         planners: ids and/or ``"task"`` (default :func:`planner_choices`); duplicates dropped.
         part: the part explained for planner ids; ``"task"`` always explains its task part.
         expert: optional ``planner -> [3, 2]`` expert path (metres) to show beside each.
+        source: what the Shapley values explain (``"policy"`` or ``"reward"``, see
+            :func:`~droid_rl.explain.recommend.recommend_path`).
 
     Raises:
         DroidInputError: a planner the model does not know (naming its index in ``planners``).
@@ -118,7 +120,7 @@ def recommend_planners(model, terrain: Terrain, start: object, goal: object,
     for p in chosen:
         recs.append(recommend_path(m, terrain, start, goal, p, k=k, grid=grid,
                                    part="auto" if p == "task" else part,
-                                   expert=None if expert is None else expert(p)))
+                                   expert=None if expert is None else expert(p), source=source))
     return recs
 
 
@@ -147,7 +149,7 @@ def _waypoint_hover(rec: Recommendation, step: int, rank: int) -> str:
              f"Q = {top.scores[rank]:.3f} nats",
              f"x {top.xy[rank, 0]:.1f} m, y {top.xy[rank, 1]:.1f} m, height {top.heights[rank]:.2f} m"]
     if att is not None:
-        lines.append(f"{rec.part} reward {att.score[0, rank]:.3f} vs average option "
+        lines.append(f"{explained(rec.part, rec.source)} {att.score[0, rank]:.3f} vs average option "
                      f"{att.baseline_score[0, rank]:.3f} nats")
     lines.append("<i>feature group Shapley value (nats): its features</i>")
     for gi, (g, names) in enumerate(FEATURE_GROUPS.items()):
@@ -166,7 +168,8 @@ def _path_hover(rec: Recommendation, labels: Sequence[str], pts: np.ndarray, z: 
         extra = ""
         if who == "recommended" and i > 0:
             s = rec.attribution.steps[i - 1]
-            extra = (f"<br>decision {i}: {rec.part} reward {s['score']:.3f} vs average option "
+            extra = (f"<br>decision {i}: {explained(rec.part, rec.source)} {s['score']:.3f} vs "
+                     "average option "
                      f"{s['baseline_score']:.3f} nats")
         out.append(f"<b>{who} {lab}</b><br>x {p[0]:.1f} m, y {p[1]:.1f} m, height {h:.2f} m{extra}")
     return out
@@ -268,7 +271,7 @@ def _summary(rec: Recommendation) -> str:
     end_gap = float(np.hypot(*(p[2] - rec.goal)))
     score = (f"{rec.attribution.score:.3f} nats vs {rec.attribution.baseline_score:.3f} for "
              "average options")
-    rows = [("planner", _label(rec)), ("reward part explained", rec.part),
+    rows = [("planner", _label(rec)), ("explained", explained(rec.part, rec.source)),
             ("path (m)", " → ".join(f"({x:.1f}, {y:.1f})" for x, y in p)),
             ("end to goal", f"{end_gap:.1f} m"),
             ("path score", score)]
@@ -330,9 +333,10 @@ def html_page(recs: Sequence[Recommendation], terrain: Terrain, *,
         n3 = len(data) - len(r.attribution.steps)
         planners[key] = {
             "label": _label(r), "scene": data[:n3], "bars": data[n3:], "summary": _summary(r),
-            "bars_title": f"Why this path: Shapley values of its {r.part} reward per feature "
-                          "group, per decision",
-            "xaxis_title": f"Shapley value of the {r.part} reward (nats vs the average candidate)"}
+            "bars_title": f"Why this path: Shapley values of its {explained(r.part, r.source)} per "
+                          "feature group, per decision",
+            "xaxis_title": f"Shapley value of the {explained(r.part, r.source)} (nats vs the "
+                           "average candidate)"}
     payload = {"order": keys, "scene": scene, "bars_layout": bars_layout, "planners": planners,
                "display": info}
     # Inside <script> a literal "</" could close the element; JSON allows "<\/" for it.

@@ -15,7 +15,15 @@ from pathlib import Path
 
 import numpy as np
 
-from droid_rl.explain._common import PlannerSpec, as_model, check_planner, make_query, resolve_part
+from droid_rl.explain._common import (
+    PlannerSpec,
+    as_model,
+    check_planner,
+    check_source,
+    explained,
+    make_query,
+    resolve_part,
+)
 from droid_rl.explain.shapley import Attribution, PathAttribution, attribute_actions, attribute_path
 from droid_rl.explain.topk import TopK, render_top_k, top_k_from_query
 from droid_rl.explain.uncertainty import UncertaintyMap, render_uncertainty, uncertainty_from_query
@@ -29,7 +37,8 @@ class Recommendation:
     """Everything ``droid-rl recommend`` reports.
 
     Attributes:
-        planner: id or ``"task"``; part: the reward part explained.
+        planner: id or ``"task"``; part: the part explained; source: what is explained,
+            ``"policy"`` (the planner's action values) or ``"reward"``.
         path: ``[3, 2]`` start, midpoint, end (metres); heights: ``[3]`` IDW heights.
         actions: ``[2]`` midpoint and end action indices.
         top_k: the two decisions' :class:`~droid_rl.explain.topk.TopK`.
@@ -52,11 +61,13 @@ class Recommendation:
     expert: np.ndarray | None = None
     meta: dict = field(default_factory=dict)
     top_k_attribution: list[Attribution] | None = None
+    source: str = "policy"
 
     def to_dict(self) -> dict:
         out = {
             "planner": self.planner,
             "part": self.part,
+            "source": self.source,
             "goal_m": self.goal.tolist(),
             "path": [{"name": n, "x_m": float(p[0]), "y_m": float(p[1]), "height_m": float(h),
                       **({"action": int(a)} if a is not None else {})}
@@ -83,19 +94,23 @@ class Recommendation:
 
 def recommend_path(model, terrain: Terrain, start: object, goal: object, planner: PlannerSpec, *,
                    k: int = 10, part: str = "auto", grid: WaypointGrid | None = None,
-                   expert: np.ndarray | None = None) -> Recommendation:
+                   expert: np.ndarray | None = None, source: str = "policy") -> Recommendation:
     """Greedy midpoint then end under ``planner``'s learned Q, with top-k, Shapley and uncertainty.
 
     Args:
         model: a trained Mars method; terrain: as the rover knows it (metres, NaN = unknown).
         start, goal: ``(x, y)`` metres. planner: demonstrator id or ``"task"``.
-        k: alternatives per decision. part: reward part to explain (see
+        k: alternatives per decision. part: the part to explain (see
             :func:`~droid_rl.explain._common.resolve_part`).
+        source: what the Shapley values explain: ``"policy"`` (the planner's learned action
+            values, default) or ``"reward"`` (the posterior-mean reward); the uncertainty map is
+            always the reward's.
         expert: an optional ``[3, 2]`` expert path, kept for the figures and the report.
     """
     m = as_model(model)
     planner = check_planner(m, planner)
-    part = resolve_part(m, planner, part)
+    requested = part
+    part = resolve_part(m, planner, part, check_source(source))
     grid = build_grid(terrain) if grid is None else grid
     q0 = make_query(terrain, start, goal, step=0, grid=grid)
     t0 = top_k_from_query(m, q0, planner, k)
@@ -104,15 +119,16 @@ def recommend_path(model, terrain: Terrain, start: object, goal: object, planner
     t1 = top_k_from_query(m, q1, planner, k)
     end = grid.xy[t1.greedy_action]
     path = np.stack([q0.start, mid, end])
-    att = attribute_path(m, terrain, path, planner, goal=q0.goal, part=part)
-    unc = uncertainty_from_query(m, q0, planner, part)
+    att = attribute_path(m, terrain, path, planner, goal=q0.goal, part=part, source=source)
+    unc = uncertainty_from_query(m, q0, planner, resolve_part(m, planner, requested))
     # The alternatives explained like the path (candidate-mean baseline of their state), so a
     # planner can see why rank 2 lost to rank 1.
-    top_att = [attribute_actions(m, q, t.actions, planner, part) for q, t in ((q0, t0), (q1, t1))]
+    top_att = [attribute_actions(m, q, t.actions, planner, part, source=source)
+               for q, t in ((q0, t0), (q1, t1))]
     return Recommendation(planner, part, q0.goal, path, grid.height_at(path),
                           np.array([t0.greedy_action, t1.greedy_action], dtype=np.int64),
                           [t0, t1], att, unc, None if expert is None else np.asarray(expert),
-                          top_k_attribution=top_att)
+                          top_k_attribution=top_att, source=source)
 
 
 def attribution_figure(att: PathAttribution, title: str | None = None):
@@ -132,7 +148,8 @@ def attribution_figure(att: PathAttribution, title: str | None = None):
     ax.axvline(0, color="k", lw=0.8)
     ax.set_yticks(y, groups)
     ax.invert_yaxis()
-    ax.set_xlabel(f"Shapley value of the {att.part} reward (nats vs the average candidate)")
+    ax.set_xlabel(f"Shapley value of the {explained(att.part, att.source)} (nats vs the average "
+                  "candidate)")
     ax.legend(fontsize=8)
     ax.set_title(title or f"Why this path: score {att.score:.2f} vs baseline {att.baseline_score:.2f}")
     fig.tight_layout()

@@ -15,8 +15,14 @@ Pitch and roll are separate players because the synthetic planners (``pitch-aver
 ``roll-averse``) differ exactly there.
 
 **Game.** For a state ``s`` and a candidate waypoint with features ``x``, the value of a coalition
-``S`` of groups is the reward with the features of ``S`` at their actual values and all others at a
-*baseline* ``b``: ``v(S) = r(s, [x_S, b_-S])``. The Shapley value of group ``g`` is
+``S`` of groups is the explained quantity with the features of ``S`` at their actual values and all
+others at a *baseline* ``b``: ``v(S) = r(s, [x_S, b_-S])``. ``r`` is, by default
+(``source="policy"``), the planner's learned action value ``Q_i(s, a)``: the quantity its choices
+maximise. Its Shapley values are those of the reward the policy implies,
+``Q_i(s, a) - gamma V_i(s')``, because the next state ``s'`` is the candidate's own in every
+coalition, so ``V_i(s')`` cancels from each marginal contribution. ``source="reward"`` explains
+the reward network's posterior mean instead (docs/explain.md#what-the-attributions-explain says
+why that is not the default). The Shapley value of group ``g`` is
 
     phi_g = sum_{S not containing g} |S|! (G - |S| - 1)! / G! * (v(S + g) - v(S)),
 
@@ -49,7 +55,9 @@ from droid_rl.explain._common import (
     Query,
     as_model,
     check_planner,
+    check_source,
     make_query,
+    q_value_part,
     resolve_part,
     reward_part,
     tensor,
@@ -227,17 +235,22 @@ def shapley_values(value_fn: ValueFn, observation, features, baseline, *,
                        torch.cat(v_empty).numpy(), b.double().numpy())
 
 
-def learned_value_fn(model, planner: PlannerSpec, part: str = "auto") -> ValueFn:
-    """The learned posterior-mean reward of ``planner`` (``part``: auto/total/strategy/task)."""
+def learned_value_fn(model, planner: PlannerSpec, part: str = "auto",
+                     source: str = "policy") -> ValueFn:
+    """A learned quantity of ``planner``: its action values (``source="policy"``, default) or its
+    posterior-mean reward (``"reward"``); ``part``: auto/total/strategy/task."""
     m = as_model(model)
     planner = check_planner(m, planner)
-    part = resolve_part(m, planner, part)
+    part = resolve_part(m, planner, part, check_source(source))
 
     def fn(obs: torch.Tensor, feats: torch.Tensor) -> torch.Tensor:
+        if source == "policy":
+            return q_value_part(m, planner, part, obs, feats)
         return reward_part(m, planner, part, obs, feats)[0]
 
     fn.part = part  # type: ignore[attr-defined]
     fn.planner = planner  # type: ignore[attr-defined]
+    fn.source = source  # type: ignore[attr-defined]
     return fn
 
 
@@ -252,13 +265,14 @@ def true_value_fn(planner: int | Planner, part: str = "strategy",
 
 
 def attribute_actions(model, query: Query, actions: Sequence[int], planner: PlannerSpec,
-                      part: str = "auto", baseline=None) -> Attribution:
-    """Shapley values of the learned reward of some candidate waypoints of one decision.
+                      part: str = "auto", baseline=None, source: str = "policy") -> Attribution:
+    """Shapley values of the learned action value (or reward) of some candidates of one decision.
 
     Args:
         query: the decision (:func:`droid_rl.explain._common.make_query`).
         actions: candidate action indices to explain (e.g. the chosen one and the top-k).
         baseline: ``[F]`` features; default the mean over this state's 4096 candidates.
+        source: ``"policy"`` (``Q_i``) or ``"reward"`` (posterior mean), see :func:`learned_value_fn`.
 
     Returns:
         :class:`Attribution` with ``B = 1``, ``M = len(actions)``.
@@ -267,16 +281,17 @@ def attribute_actions(model, query: Query, actions: Sequence[int], planner: Plan
     if len(a) == 0 or (a < 0).any() or (a >= len(query.features)).any():
         raise DroidInputError(f"actions: expected indices in 0..{len(query.features) - 1}, got {a}")
     b = query.features.astype(np.float64).mean(0) if baseline is None else baseline
-    return shapley_values(learned_value_fn(model, planner, part), query.state[None],
+    return shapley_values(learned_value_fn(model, planner, part, source), query.state[None],
                           query.features[a][None], b)
 
 
 @dataclass
 class PathAttribution:
-    """Attribution of a three-waypoint path's score (the sum of its two step rewards).
+    """Attribution of a three-waypoint path's score (the sum over its two decisions).
 
     Attributes:
-        groups: players; part: the reward part explained.
+        groups: players; part: the part explained; source: ``"policy"`` (action values) or
+            ``"reward"``.
         waypoints: ``[3, 2]`` start, midpoint, end (metres); goal: ``[2]``.
         steps: per decision ``{"step", "score", "baseline_score", "values": {group: nats}}``.
         total: ``{group: nats}`` summed over the two decisions (Shapley values are additive over
@@ -292,23 +307,28 @@ class PathAttribution:
     total: dict[str, float]
     score: float
     baseline_score: float
+    source: str = "policy"
 
     def to_dict(self) -> dict:
         return {"groups": {g: list(FEATURE_GROUPS.get(g, ())) for g in self.groups},
-                "part": self.part, "baseline": "mean features over the 4096 candidates of each state",
+                "part": self.part, "source": self.source, "baseline": "mean features over the 4096 candidates of each state",
                 "waypoints_m": self.waypoints.tolist(), "goal_m": self.goal.tolist(),
                 "steps": self.steps, "total": self.total, "score": self.score,
                 "baseline_score": self.baseline_score}
 
 
 def attribute_path(model, terrain: Terrain, waypoints: Sequence, planner: PlannerSpec, *,
-                   goal: object | None = None, part: str = "auto") -> PathAttribution:
+                   goal: object | None = None, part: str = "auto",
+                   source: str = "policy") -> PathAttribution:
     """Explain the learned score of any three-waypoint path (a model's, a human planner's, ...).
 
-    The path ``start -> midpoint -> end`` is scored as ``r(s_0, midpoint) + r(s_1, end)`` under the
-    planner's learned posterior-mean reward; waypoints need not lie on the grid (their features are
-    computed exactly with :func:`envs.mars.pair_features`). Each step's baseline is the mean over
-    the 4096 grid candidates of that state.
+    The path ``start -> midpoint -> end`` is scored as ``r(s_0, midpoint) + r(s_1, end)``, ``r``
+    being the planner's learned action value (``source="policy"``) or posterior-mean reward
+    (``"reward"``); waypoints need not lie on the grid (their features are computed exactly with
+    :func:`envs.mars.pair_features`). Each step's baseline is the mean over the 4096 grid
+    candidates of that state. With action values, the score's difference to the baseline score
+    is that of the policy's implied reward ``Q - gamma V(s')`` summed over the path, since each
+    decision's ``V(s')`` is the same for the waypoint and its baseline.
 
     Args:
         waypoints: ``[3, 2]`` metres. goal: the episode's goal (default the end waypoint).
@@ -318,7 +338,7 @@ def attribute_path(model, terrain: Terrain, waypoints: Sequence, planner: Planne
         raise DroidInputError(f"waypoints: expected [3, 2] finite metres (start, midpoint, end), "
                               f"got shape {list(w.shape)}")
     g = w[2] if goal is None else np.asarray(goal, dtype=np.float64)
-    fn = learned_value_fn(model, planner, part)
+    fn = learned_value_fn(model, planner, part, source)
     steps, total = [], None
     for k in (0, 1):
         q = make_query(terrain, w[k], g, step=k, start=w[0])
@@ -331,7 +351,8 @@ def attribute_path(model, terrain: Terrain, waypoints: Sequence, planner: Planne
                       "values": {n: float(v) for n, v in zip(att.groups, vals)}})
     return PathAttribution(tuple(FEATURE_GROUPS), fn.part, w, g, steps,  # type: ignore[attr-defined]
                            {n: float(v) for n, v in zip(FEATURE_GROUPS, total)},
-                           sum(s["score"] for s in steps), sum(s["baseline_score"] for s in steps))
+                           sum(s["score"] for s in steps), sum(s["baseline_score"] for s in steps),
+                           source)
 
 
 def group_importance(value_fn: ValueFn, observation, all_features, *, n_candidates: int = 256,
@@ -364,16 +385,18 @@ def _ranking(imp: Mapping[str, float], tol: float = 1e-9) -> list[str]:
 
 
 def planner_summaries(model, observation, all_features, planners: Sequence[PlannerSpec], *,
-                      part: str = "auto", n_candidates: int = 256, seed: int = 0) -> dict:
-    """What each planner's learned reward weighs most.
+                      part: str = "auto", n_candidates: int = 256, seed: int = 0,
+                      source: str = "policy") -> dict:
+    """What each planner weighs most: the groups ranked by mean ``|phi_g|`` of its learned
+    action values (``source="policy"``) or posterior-mean reward (``"reward"``).
 
     Returns:
         ``{planner: {"importance": {group: mean |phi|}, "ranking": [groups, most first]}}``.
     """
     out = {}
     for p in planners:
-        imp = group_importance(learned_value_fn(model, p, part), observation, all_features,
-                               n_candidates=n_candidates, seed=seed)
+        imp = group_importance(learned_value_fn(model, p, part, source), observation,
+                               all_features, n_candidates=n_candidates, seed=seed)
         out[p] = {"importance": imp, "ranking": _ranking(imp)}
     return out
 
@@ -381,27 +404,28 @@ def planner_summaries(model, observation, all_features, planners: Sequence[Plann
 def ground_truth_check(model, observation, all_features, *,
                        planners: Sequence[int] | None = None,
                        true_planners: tuple[Planner, ...] = PLANNERS, part: str = "auto",
-                       n_candidates: int = 256, seed: int = 0) -> dict:
-    """Does the group a synthetic planner truly weighs most rank first in the learned reward?
+                       n_candidates: int = 256, seed: int = 0, source: str = "policy") -> dict:
+    """Does the group a synthetic planner truly weighs most rank first in what was learned?
 
     For each planner ``i`` the same Shapley importances (mean ``|phi_g|``, same states, candidates
-    and baseline) are computed for the learned reward and for the true reward of the same part
-    (``strategy`` for a reward-distilling model, else ``total``). Planners whose true part is zero
+    and baseline) are computed for the learned quantity (``source``: the action values, default,
+    or the posterior-mean reward) and for the true reward of the same part (``strategy`` for a
+    model that distils the source, else ``total``). Planners whose true part is zero
     everywhere (``direct`` has no strategy) have no most-weighted group and are left out of the
     rate.
 
     Returns:
-        ``{"part", "planners": {i: {"name", "true_top", "learned_top", "true_top_rank" (1 = first
+        ``{"part", "source", "planners": {i: {"name", "true_top", "learned_top", "true_top_rank" (1 = first
         in the learned ranking), "learned", "true"}}, "hits", "n_scored", "hit_rate"}``.
     """
     m = as_model(model)
     if planners is None:
         planners = list(range(min(m.n_members, len(true_planners)))) if m.n_members > 1 else [0]
-    resolved = resolve_part(m, int(planners[0]), part)
+    resolved = resolve_part(m, int(planners[0]), part, check_source(source))
     true_part = "strategy" if resolved == "strategy" else "total"
     rows, hits, scored = {}, 0, 0
     for p in planners:
-        learned = group_importance(learned_value_fn(m, int(p), resolved), observation,
+        learned = group_importance(learned_value_fn(m, int(p), resolved, source), observation,
                                    all_features, n_candidates=n_candidates, seed=seed)
         truth = group_importance(true_value_fn(int(p), true_part, true_planners), observation,
                                  all_features, n_candidates=n_candidates, seed=seed)
@@ -414,5 +438,5 @@ def ground_truth_check(model, observation, all_features, *,
             scored += 1
             hits += int(row["learned_top"] == row["true_top"])
         rows[int(p)] = row
-    return {"part": resolved, "true_part": true_part, "planners": rows, "hits": hits,
+    return {"part": resolved, "source": source, "true_part": true_part, "planners": rows, "hits": hits,
             "n_scored": scored, "hit_rate": hits / scored if scored else float("nan")}
