@@ -253,7 +253,8 @@ def _cmd_check(args) -> int:
         loss, data = train_mars_model(n_sols=args.n_sols, n_planners=args.n_planners,
                                       seed=args.seed, terrain_params=params, method=args.method,
                                       iterations=args.iterations, batch_size=args.batch_size,
-                                      lr=args.lr, progress=not args.quiet, log=log)
+                                      lr=args.lr, progress=not args.quiet, log=log,
+                                      n_heldout=None)  # the split _sols gives with --model
         sols = data["sols"]
         path = save_method(out / f"{args.method}_check.pt", loss, domain="mars", seed=args.seed)
         model_info = {"model": str(path), "method": args.method, "trained": {

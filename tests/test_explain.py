@@ -352,3 +352,20 @@ def test_uncertainty_higher_where_demonstrations_are_sparse(trained_kl_sum, tmp_
     path = render_uncertainty(terrain, u, tmp_path / "u.png", demonstrated=grid.xy[chosen])
     assert path.stat().st_size > 10_000
     assert u.log_std.shape == (64, 64) and u.summary()["part"] == "total"
+
+
+def test_check_trained_model_uses_the_split_a_model_is_checked_on():
+    """check-attributions trains on the dataset's default split, the one ``--model`` regenerates,
+    so a saved check model is checked again on sols it never trained on."""
+    from droid_rl.explain.quick import QUICK_TERRAIN, train_mars_model
+    from envs.mars import generate_sols
+
+    _, data = train_mars_model(n_sols=16, n_planners=2, seed=3, iterations=0, n_heldout=None,
+                               log=lambda *a: None)
+    again = generate_sols(16, 2, 3, terrain_params=QUICK_TERRAIN)
+    assert list(data["sols"].split_ids("heldout")) == list(again.split_ids("heldout"))
+    trained_on = set(np.unique(data["train"]["sol"]).tolist())
+    assert trained_on.isdisjoint(again.split_ids("heldout").tolist())
+    _, quick = train_mars_model(n_sols=16, n_planners=2, seed=3, iterations=0,
+                                log=lambda *a: None)
+    assert len(quick["sols"].split_ids("heldout")) == 2  # the quick model: one per planner

@@ -30,8 +30,13 @@ def normalisers(arrays: dict) -> dict[str, torch.Tensor]:
 def train_mars_model(*, n_sols: int = 16, n_planners: int = 8, seed: int = 0,
                      terrain_params: TerrainParams | None = None, method: str = "droid",
                      iterations: int = 40, batch_size: int = 8, lr: float = 1e-3,
-                     progress: bool = False, log=print) -> tuple:
+                     progress: bool = False, log=print, n_heldout: int | None | str = "planners",
+                     ) -> tuple:
     """Generate a sol dataset, drive it with the synthetic planners and train ``method`` on it.
+
+    ``n_heldout``: held-out sols; ``"planners"`` (default) one per planner, as few as the split
+    allows, for a quick model; ``None`` the dataset's default split (49 of 163, as the recipes and
+    the protocol), so that the model can be checked again from its dataset options alone.
 
     Returns:
         ``(loss, data)``: the trained loss (``build_loss``) and ``generate_demonstrations``' dict.
@@ -41,7 +46,8 @@ def train_mars_model(*, n_sols: int = 16, n_planners: int = 8, seed: int = 0,
         check_int(name, v, minimum=lo)
     n_planners = max(1, min(int(n_planners), int(n_sols) // 2))
     t = time.perf_counter()
-    sols = generate_sols(int(n_sols), n_planners, seed, n_heldout=n_planners,
+    sols = generate_sols(int(n_sols), n_planners, seed,
+                         n_heldout=n_planners if n_heldout == "planners" else n_heldout,
                          terrain_params=terrain_params or QUICK_TERRAIN)
     data = generate_demonstrations(sols=sols)
     train = make_demonstrations(data["train"], n_actions=N_ACTIONS, n_demonstrators=n_planners)
