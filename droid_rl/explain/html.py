@@ -335,8 +335,8 @@ def html_page(recs: Sequence[Recommendation], terrain: Terrain, *,
             "label": _label(r), "scene": data[:n3], "bars": data[n3:], "summary": _summary(r),
             "bars_title": f"Why this path: Shapley values of its {explained(r.part, r.source)} per "
                           "feature group, per decision",
-            "xaxis_title": f"Shapley value of the {explained(r.part, r.source)} (nats vs the "
-                           "average candidate)"}
+            # the bars' title names the quantity; the axis keeps to the unit, short enough to fit
+            "xaxis_title": "Shapley value (nats vs the average candidate)"}
     payload = {"order": keys, "scene": scene, "bars_layout": bars_layout, "planners": planners,
                "display": info}
     # Inside <script> a literal "</" could close the element; JSON allows "<\/" for it.
