@@ -182,6 +182,29 @@ def test_cql_weight_and_reward_scale_reach_every_cql_run(benchmark, monkeypatch,
         assert any(abs(p - 1.0) > 1e-3 for p in peaks)
 
 
+def test_per_domain_cql_flags_override_the_shared_ones(benchmark, monkeypatch):
+    """--<domain>-cql-* set one domain's downstream CQL and win over the shared --cql-* flags;
+    each domain's CQL runs get their own settings (their calibrations differ)."""
+    args = benchmark.parse_args([*TINY, "--cql-weight", "0.3", "--mars-cql-weight", "0.7",
+                                 "--cartpole-cql-lr", "5e-4", "--mars-cql-reward-scale", "max"])
+    assert args.cql_settings("cartpole") == (5e-4, 0.3, "none")
+    assert args.cql_settings("mars") == (1e-4, 0.7, "max")
+    seen = set()
+    real_cql = jobs.train_cql
+
+    def spy_cql(data, *a, lr, cql_weight, **k):
+        seen.add((lr, cql_weight))
+        return real_cql(data, *a, lr=lr, cql_weight=cql_weight, **k)
+
+    monkeypatch.setattr(jobs, "train_cql", spy_cql)
+    backends.run_unit(unit_of(args, "cartpole", 0), args)
+    assert seen == {(5e-4, 0.3)}
+    with pytest.raises(ConfigError, match="--mars-cql-weight"):
+        benchmark.parse_args([*TINY, "--mars-cql-weight=-1"])
+    with pytest.raises(ConfigError, match="--cql-lr"):
+        benchmark.parse_args([*TINY, "--cql-lr", "0"])
+
+
 def test_cartpole_ablations_flag(benchmark, tmp_path):
     """--cartpole-ablations adds Ablations 1-6 to CartPole's experiments 1-2 and its ablation table."""
     results = benchmark.main(["--out", str(tmp_path), "--domains", "cartpole", "--cartpole-ablations", *TINY])

@@ -24,7 +24,7 @@ from droid_rl.protocol.experiments import (
     TRUE_REWARD,
 )
 
-__all__ = ["ProtocolConfig"]
+__all__ = ["ProtocolConfig", "check_cql_settings"]
 
 # "auto", "host:port" (a head node's GCS) or "ray://host:port" (Ray Client); host: a name or an IPv4
 # address
@@ -44,6 +44,21 @@ _SIZES = (
 EXECUTION_FIELDS = ("out", "no_progress", "cache", "backend", "address", "ray_cpus", "logger")
 
 
+def check_cql_settings(lr: object, weight: object, reward_scale: object, *, flag: str) -> None:
+    """Experiment 3's CQL settings of a domain (``flag``: the flags' common prefix, e.g.
+    ``--mars-cql``, named in the error): an Adam learning rate > 0, a weight >= 0, a reward scale
+    'none' or 'max'."""
+    for key, value in (("lr", lr), ("weight", weight)):
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{flag}-{key}: expected a number, got {value!r}")
+    if not math.isfinite(lr) or lr <= 0:
+        raise ConfigError(f"{flag}-lr: expected a finite number > 0, got {lr}")
+    if not math.isfinite(weight) or weight < 0:
+        raise ConfigError(f"{flag}-weight: expected a finite number >= 0, got {weight}")
+    if reward_scale not in ("none", "max"):
+        raise ConfigError(f"{flag}-reward-scale: expected 'none' or 'max', got {reward_scale!r}")
+
+
 @dataclass(frozen=True)
 class ProtocolConfig:
     """Every setting of a sweep. The fields up to ``no_cql`` determine the results (they are
@@ -51,7 +66,7 @@ class ProtocolConfig:
     only say where and how it runs.
 
     Sizes are counts (episodes, sols, planners, optimiser steps, transitions per step); ``lr`` and
-    ``cql_lr`` are Adam learning rates; ``permutations`` is the PERMANOVA's permutation count.
+    ``<domain>_cql_lr`` are Adam learning rates; ``permutations`` is the PERMANOVA's permutation count.
     """
 
     preset: str = "paper"  # which preset the sizes start from: "paper" or "quick"
@@ -72,9 +87,15 @@ class ProtocolConfig:
     mars_cql_iterations: int = 1000
     mars_cql_batch_size: int = 16
     lr: float = 1e-4
-    cql_lr: float = 1e-4
-    cql_weight: float = 1.0
-    cql_reward_scale: str = "none"
+    # experiment 3's downstream CQL, per domain: Adam learning rate, weight of the conservative
+    # term and reward rescaling ("none" or "max"), the same for every reward of a domain
+    # (docs/protocol.md, "Calibration")
+    cartpole_cql_lr: float = 1e-4
+    cartpole_cql_weight: float = 1.0
+    cartpole_cql_reward_scale: str = "none"
+    mars_cql_lr: float = 1e-4
+    mars_cql_weight: float = 1.0
+    mars_cql_reward_scale: str = "none"
     # experiment 3's CartPole data: the demonstrations plus this many perturbed expert rollouts
     # (each action random with the given probability), so that the data shows failing
     cartpole_cql_coverage_episodes: int = 40
@@ -152,7 +173,7 @@ class ProtocolConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int):
                 raise ConfigError(f"--{name.replace('_', '-')}: expected an integer, got {value!r}")
-        for name in ("lr", "cql_lr", "cql_weight"):
+        for name in ("lr",):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)):
                 raise ConfigError(f"--{name.replace('_', '-')}: expected a number, got {value!r}")
@@ -167,14 +188,14 @@ class ProtocolConfig:
                     f"--{name.replace('_', '-')}: expected an integer >= 1, got "
                     f"{getattr(self, name)}"
                 )
-        for name in ("lr", "cql_lr"):
+        for d in DOMAINS:
+            check_cql_settings(*self.cql_settings(d), flag=f"--{d}-cql")
+        for name in ("lr",):
             if not math.isfinite(getattr(self, name)) or getattr(self, name) <= 0:
                 raise ConfigError(
                     f"--{name.replace('_', '-')}: expected a finite number > 0, got "
                     f"{getattr(self, name)}"
                 )
-        if not math.isfinite(self.cql_weight) or self.cql_weight < 0:
-            raise ConfigError(f"--cql-weight: expected a finite number >= 0, got {self.cql_weight}")
         if not isinstance(self.device, str) or not self.device.strip():
             raise ConfigError(f"--device: expected a torch device name like 'cpu' or 'cuda', got {self.device!r}")
         try:
@@ -183,10 +204,6 @@ class ProtocolConfig:
             torch.device(self.device)
         except (RuntimeError, TypeError) as err:
             raise ConfigError(f"--device: expected a torch device name like 'cpu' or 'cuda', got {self.device!r} ({err})") from err
-        if self.cql_reward_scale not in ("none", "max"):
-            raise ConfigError(
-                f"--cql-reward-scale: expected 'none' or 'max', got {self.cql_reward_scale!r}"
-            )
         if self.cartpole_cql_coverage_episodes != 0 and self.cartpole_cql_coverage_episodes < 4:
             raise ConfigError(
                 "--cartpole-cql-coverage-episodes: expected 0 (none) or an integer >= 4 (one per "
@@ -261,6 +278,11 @@ class ProtocolConfig:
     @property
     def runs_experiment3(self) -> bool:
         return not self.no_cql
+
+    def cql_settings(self, domain: str) -> tuple[float, float, str]:
+        """Experiment 3's downstream CQL settings of ``domain``: (learning rate, weight of the
+        conservative term, reward scale)."""
+        return tuple(getattr(self, f"{domain}_cql_{k}") for k in ("lr", "weight", "reward_scale"))
 
     def units(self) -> list[tuple[str, int]]:
         """The sweep's units, in the order their results are gathered: one per (domain, seed)."""

@@ -10,7 +10,7 @@ import dataclasses
 from collections.abc import Sequence
 from pathlib import Path
 
-from droid_rl.protocol.config import ProtocolConfig
+from droid_rl.protocol.config import ProtocolConfig, check_cql_settings
 from droid_rl.protocol.experiments import BACKENDS, DOMAINS, LOGGERS
 
 __all__ = ["build_parser", "parse_args"]
@@ -101,23 +101,23 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
         default=None,
         help="Adam learning rate of every method, baselines and DROID alike (Table 1: 1e-4)",
     )
-    p.add_argument(
-        "--cql-lr", type=float, default=None, help="Adam learning rate of the downstream CQL (1e-4)"
-    )
-    p.add_argument(
-        "--cql-weight",
-        type=float,
-        default=None,
-        help="weight of the downstream CQL's conservative term, for every reward alike (1)",
-    )
-    p.add_argument(
-        "--cql-reward-scale",
-        choices=("none", "max"),
-        default=None,
-        help="experiment 3: rescale every relabelled reward (learned or true) into [-1, 1] "
-        "before CQL ('max'), or use it as learned ('none', the default); see "
-        "docs/protocol.md",
-    )
+    g = p.add_argument_group(
+        "experiment 3's downstream CQL (each flag sets both domains; --cartpole-... and --mars-... "
+        "one domain; defaults: docs/protocol.md, Calibration)")
+    g.add_argument("--cql-lr", type=float, default=None, help="Adam learning rate")
+    g.add_argument("--cql-weight", type=float, default=None,
+                   help="weight of the conservative term, for every reward of a domain alike")
+    g.add_argument("--cql-reward-scale", choices=("none", "max"), default=None,
+                   help="rescale every relabelled reward (learned or true) into [-1, 1] before "
+                        "CQL ('max'), or use it as learned ('none')")
+    paper = ProtocolConfig.paper()
+    for d in DOMAINS:
+        lr, weight, scale = paper.cql_settings(d)
+        g.add_argument(f"--{d}-cql-lr", type=float, default=None, help=f"{d} only ({lr:g})")
+        g.add_argument(f"--{d}-cql-weight", type=float, default=None,
+                       help=f"{d} only ({weight:g})")
+        g.add_argument(f"--{d}-cql-reward-scale", choices=("none", "max"), default=None,
+                       help=f"{d} only ({scale})")
     p.add_argument(
         "--permutations", type=int, default=None, help="PERMANOVA permutations (999 / 199)"
     )
@@ -180,6 +180,15 @@ def parse_args(argv: Sequence[str] | None = None, prog: str | None = None) -> Pr
     naming the flag for a bad value; argparse exits with status 2 on an unknown flag)."""
     a = vars(build_parser(prog).parse_args(argv))
     fields = {f.name for f in dataclasses.fields(ProtocolConfig)}
+    shared = {k: a.pop(f"cql_{k}") for k in ("lr", "weight", "reward_scale")}
+    if any(v is not None for v in shared.values()):  # checked under their own names
+        paper = ProtocolConfig.paper().cql_settings(DOMAINS[0])
+        check_cql_settings(*(paper[i] if v is None else v for i, v in enumerate(shared.values())),
+                           flag="--cql")
+    for key, value in shared.items():  # a shared CQL flag sets every domain's
+        for d in DOMAINS:
+            if a[f"{d}_cql_{key}"] is None:
+                a[f"{d}_cql_{key}"] = value
     given = {k: v for k, v in a.items() if k in fields and v is not None}
     preset = ProtocolConfig.quick if a["quick"] else ProtocolConfig.paper
     return preset(**given)

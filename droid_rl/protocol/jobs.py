@@ -257,12 +257,13 @@ def cql_job(spec: JobSpec, data: dict, method: dict | None, config: ProtocolConf
     downstream data relabelled with the method's learned reward of ``i`` (``method["model"]``,
     from :func:`method_job`; the true reward for ``TRUE_REWARD`` and its negation for
     ``NEGATED_REWARD``, the validity check, with ``method=None``), rescaled into [-1, 1] with
-    ``cql_reward_scale="max"``, scored on ``i``'s held-out demonstrations."""
+    the domain's ``<domain>_cql_reward_scale="max"``, scored on ``i``'s held-out demonstrations."""
     domain, seed, name, i = get_domain(spec.domain), spec.seed, spec.name, spec.demonstrator
     curves = CurveRecorder(f"{domain.name}/seed{seed}/{name}/{domain.demonstrator_key}{i}")
     heldout = data["heldout"]
     relabelled = relabel_rewards(data["downstream"], _downstream_reward(domain, name, i, method))
-    if config.cql_reward_scale == "max":
+    lr, weight, reward_scale = config.cql_settings(domain.name)
+    if reward_scale == "max":
         relabelled = scale_rewards(relabelled)
     iterations, batch = domain.cql_sizes(config)
     policy = train_cql(
@@ -271,8 +272,8 @@ def cql_job(spec: JobSpec, data: dict, method: dict | None, config: ProtocolConf
         iterations=iterations,
         batch_size=batch,
         seed=seed,
-        lr=config.cql_lr,
-        cql_weight=config.cql_weight,
+        lr=lr,
+        cql_weight=weight,
         logger=curves,
         device=config.device,
     )
