@@ -13,14 +13,22 @@ steps of the two paths are interleaved (other processes slow both alike) after a
 speedup is the median over repeats of (reference time / fast time) of adjacent steps.
 
     python benchmarks/mars_step.py [--steps 10] [--warmup 2] [--threads 1] [--device cpu]
-        [--extra-methods avril_single,msrd] [--variants bf16,compile]
+        [--extra-methods avril_single,msrd] [--variants bf16,compile] [--profile]
+
+``--profile`` also prints, for one fast DROID and one fast CQL step, the operators by self time
+(:mod:`torch.profiler`), and the JSON gains ``profile_ms``: per step, the milliseconds of matmuls,
+GELU (forward and backward) and everything else, and ``droid_max_speedup_matmuls_only`` /
+``cql_max_speedup_matmuls_only``: the reference step over the fast step's matmul time, the most
+a fast path keeping those matmuls could gain.
 
 The last line printed is one JSON object: ``speedup_droid``, ``speedup_cql``,
 ``speedup_avril_batch``, ``max_rel_diff_loss``, ``max_rel_diff_grad``, the medians in ms,
 ``droid_gflops_per_s`` (matmul FLOPs of one fast DROID step, counted by
 ``torch.utils.flop_counter``, over its median time) and ``fp32_matmul_gflops_per_s`` (a 1024^3 fp32
 matmul) with ``fp32_layer_gflops_per_s`` (one 64 x 64 layer over 16 x 4096 rows, the shape that
-dominates a step).
+dominates a step); ``droid_floor_ms`` is those FLOPs at the 1024^3 rate and
+``droid_max_speedup_at_floor`` the reference DROID step over it: the most an exact float32 fast
+path could gain here.
 """
 
 from __future__ import annotations
@@ -133,6 +141,26 @@ def step_flops(loss: torch.nn.Module, batch: TensorDict) -> int:
     return counter.get_total_flops()
 
 
+def profile_step(step, batch: TensorDict, name: str) -> dict:
+    """One profiled step after a warm-up: the top operators printed, and the self time in ms of
+    matmuls, of GELU (forward and backward) and of the rest."""
+    from torch.profiler import profile
+
+    step(batch)
+    with profile() as prof:
+        step(batch)
+    events = prof.key_averages()
+    print(f"profile of one fast {name} step:")
+    print(events.table(sort_by="self_cpu_time_total", row_limit=12))
+    groups = {"matmul": 0.0, "gelu": 0.0, "other": 0.0}
+    for e in events:
+        kind = ("matmul" if e.key in ("aten::mm", "aten::bmm", "aten::addmm", "aten::baddbmm",
+                                      "aten::addmv_", "aten::addmv")
+                else "gelu" if e.key in ("aten::gelu", "aten::gelu_backward") else "other")
+        groups[kind] += e.self_cpu_time_total / 1000
+    return {k: round(v, 1) for k, v in groups.items()}
+
+
 def _pair(make) -> tuple[torch.nn.Module, torch.nn.Module]:
     """The reference and the fast loss with the same weights."""
     reference = make()
@@ -152,6 +180,8 @@ def main() -> None:
                         "droid_rl.methods.METHODS (a comma list, e.g. avril_single,msrd)")
     parser.add_argument("--variants", default="", help="also time the fast DROID step with these "
                         "opt-ins against plain fast: a comma list of bf16, compile")
+    parser.add_argument("--profile", action="store_true", help="also profile one fast DROID and "
+                        "one fast CQL step (operators by self time)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -174,7 +204,7 @@ def main() -> None:
         makers[method] = lambda method=method: build_loss(
             method, n_demonstrators=N_DEMO, obs_dim=OBS_DIM, n_actions=N_ACTIONS,
             feature_dim=FEATURES, device=device)
-    result, diffs = {}, []
+    result, diffs, profiles = {}, [], {}
     flops = None
     for name, make in makers.items():
         torch.manual_seed(0)
@@ -189,6 +219,8 @@ def main() -> None:
             flops = step_flops(fast, batch)
         steps = {"reference": make_step(reference), "fast": make_step(fast)}
         result[name] = r = time_pair(steps, batch, args.steps, args.warmup)
+        if args.profile and name in ("droid", "cql"):
+            profiles[name] = profile_step(steps["fast"], batch, name)
         print(f"{name}: reference {r['reference_ms']} ms, fast {r['fast_ms']} ms, speedup "
               f"{r['speedup']} (loss diff {diffs[-1][0]:.1e}, grad diff {diffs[-1][1]:.1e})",
               flush=True)
@@ -203,6 +235,10 @@ def main() -> None:
         variants[variant] = {"fast_ms": t["reference_ms"], f"{variant}_ms": t["fast_ms"],
                              "speedup_over_fast": t["speedup"]}
         print(f"droid {variant}: {variants[variant]}", flush=True)
+    matmul_rate = matmul_gflops(1024, 1024, 1024, args.device)
+    # the step's matmul FLOPs at the large-matmul rate: no exact fp32 step can be faster, so
+    # reference / floor bounds the speedup any such fast path can reach on this machine
+    floor_ms = flops / (matmul_rate * 1e9) * 1000
     print(json.dumps({
         "speedup_droid": result["droid"]["speedup"],
         "speedup_cql": result["cql"]["speedup"],
@@ -211,12 +247,21 @@ def main() -> None:
         "max_rel_diff_grad": max(d[1] for d in diffs),
         "droid_gflops_per_s": round(flops / (result["droid"]["fast_ms"] / 1000) / 1e9, 2),
         "droid_gflop_per_step": round(flops / 1e9, 2),
-        "fp32_matmul_gflops_per_s": round(matmul_gflops(1024, 1024, 1024, args.device), 1),
+        "fp32_matmul_gflops_per_s": round(matmul_rate, 1),
+        "droid_floor_ms": round(floor_ms, 1),
+        "droid_max_speedup_at_floor": round(result["droid"]["reference_ms"] / floor_ms, 2),
         "fp32_layer_gflops_per_s": round(matmul_gflops(BATCH * N_ACTIONS, 64, 64, args.device), 1),
         **{f"speedup_{m}": r["speedup"] for m, r in result.items()
            if m not in ("droid", "cql", "avril_batch")},
         "ms": result,
         "variants": variants,
+        **({"profile_ms": profiles,
+            # the reference step over the fast step's matmul time alone: what a fast path that
+            # kept these matmuls and made everything else free would gain (same run, same load)
+            "droid_max_speedup_matmuls_only": round(
+                result["droid"]["reference_ms"] / profiles["droid"]["matmul"], 2),
+            "cql_max_speedup_matmuls_only": round(
+                result["cql"]["reference_ms"] / profiles["cql"]["matmul"], 2)} if profiles else {}),
         "device": args.device,
         "threads": args.threads,
     }))
