@@ -173,10 +173,8 @@ class ProtocolConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int):
                 raise ConfigError(f"--{name.replace('_', '-')}: expected an integer, got {value!r}")
-        for name in ("lr",):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)):
-                raise ConfigError(f"--{name.replace('_', '-')}: expected a number, got {value!r}")
+        if isinstance(self.lr, bool) or not isinstance(self.lr, (int, float)):
+            raise ConfigError(f"--lr: expected a number, got {self.lr!r}")
         bad = [d for d in self.domains if d not in DOMAINS]
         if bad or not self.domains:
             raise ConfigError(
@@ -190,12 +188,8 @@ class ProtocolConfig:
                 )
         for d in DOMAINS:
             check_cql_settings(*self.cql_settings(d), flag=f"--{d}-cql")
-        for name in ("lr",):
-            if not math.isfinite(getattr(self, name)) or getattr(self, name) <= 0:
-                raise ConfigError(
-                    f"--{name.replace('_', '-')}: expected a finite number > 0, got "
-                    f"{getattr(self, name)}"
-                )
+        if not math.isfinite(self.lr) or self.lr <= 0:
+            raise ConfigError(f"--lr: expected a finite number > 0, got {self.lr}")
         if not isinstance(self.device, str) or not self.device.strip():
             raise ConfigError(f"--device: expected a torch device name like 'cpu' or 'cuda', got {self.device!r}")
         try:

@@ -182,8 +182,8 @@ def parse_args(argv: Sequence[str] | None = None, prog: str | None = None) -> Pr
     fields = {f.name for f in dataclasses.fields(ProtocolConfig)}
     shared = {k: a.pop(f"cql_{k}") for k in ("lr", "weight", "reward_scale")}
     if any(v is not None for v in shared.values()):  # checked under their own names
-        paper = ProtocolConfig.paper().cql_settings(DOMAINS[0])
-        check_cql_settings(*(paper[i] if v is None else v for i, v in enumerate(shared.values())),
+        defaults = ProtocolConfig.paper().cql_settings(DOMAINS[0])
+        check_cql_settings(*(d if v is None else v for v, d in zip(shared.values(), defaults)),
                            flag="--cql")
     for key, value in shared.items():  # a shared CQL flag sets every domain's
         for d in DOMAINS:
