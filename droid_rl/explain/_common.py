@@ -167,6 +167,13 @@ def resolve_part(model: LearnedModel, planner: PlannerSpec, part: str, source: s
     return part
 
 
+def _members(model: LearnedModel, planner: PlannerSpec, observation: torch.Tensor) -> torch.Tensor:
+    """``[B]`` int64 member index of ``planner`` for each state (0 for ``"task"`` and for a pooled
+    one-member model, which answers the same for everyone)."""
+    who = 0 if planner == "task" or model.n_members == 1 else int(planner)
+    return torch.full((observation.shape[0],), who, dtype=torch.int64)
+
+
 @torch.no_grad()
 def reward_part(model: LearnedModel, planner: PlannerSpec, part: str, observation: torch.Tensor,
                 features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -180,10 +187,7 @@ def reward_part(model: LearnedModel, planner: PlannerSpec, part: str, observatio
     head = model.reward_head
     if part == "task":
         return head.task_part(observation, features)
-    demo = torch.full((observation.shape[0],), 0 if planner == "task" else int(planner),
-                      dtype=torch.int64)
-    if model.n_members == 1:
-        demo = torch.zeros_like(demo)  # a pooled model answers the same for everyone
+    demo = _members(model, planner, observation)
     if part == "strategy":
         # The per-demonstrator member of a distilled head *is* the strategy part.
         return head._gaussian(head.members(observation, demo, features))
@@ -211,10 +215,7 @@ def q_value_part(model: LearnedModel, planner: PlannerSpec, part: str, observati
     head = model.q_head
     if part == "task":
         return head.task_part(observation, features)
-    demo = torch.full((observation.shape[0],), 0 if planner == "task" else int(planner),
-                      dtype=torch.int64)
-    if model.n_members == 1:
-        demo = torch.zeros_like(demo)
+    demo = _members(model, planner, observation)
     if part == "strategy":
         return head.members(observation, demo, features)[..., 0]
     return head(observation, demo, features)[0]
