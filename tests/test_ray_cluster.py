@@ -163,13 +163,18 @@ def driver(cluster: Cluster, out: Path, cache_dir: Path | None = None) -> subpro
                             stdout=subprocess.DEVNULL, stderr=(out.parent / f"{out.name}.err").open("w"))
 
 
+def reap(proc: subprocess.Popen) -> None:
+    """Kill the driver if it still runs (a failed assertion must not leave it behind)."""
+    if proc.poll() is None:
+        proc.kill()
+        proc.wait()
+
+
 def finish(proc: subprocess.Popen, timeout: float = 240) -> None:
     try:
         rc = proc.wait(timeout=timeout)
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+        reap(proc)
     assert rc == 0, Path(proc.args[proc.args.index("--out") + 1] + ".err").read_text()[-3000:]
 
 
@@ -228,9 +233,7 @@ def test_killed_driver_restarts_and_redoes_only_the_missing_jobs(cluster, local_
         killed_after = time.perf_counter() - t
         assert proc.wait(timeout=30) == -signal.SIGKILL
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+        reap(proc)
     assert not (out / "results.json").exists()
     time.sleep(2)  # Ray ends the dead driver's tasks; one may still finish its file meanwhile
     before = stored_labels(cache_dir)
@@ -266,9 +269,7 @@ def test_worker_node_lost_mid_sweep_finishes_on_the_head(cluster, local_results,
         kill_at, killed_after = len(list(cache_dir.rglob("*.pt"))), time.perf_counter() - t
         finish(proc)
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+        reap(proc)
     wall = time.perf_counter() - t
     assert (out / "results.json").read_bytes() == local_results
     doc = ray_jobs(out)
