@@ -1,0 +1,35 @@
+"""The memory benchmark's per-job high-water mark: it rises with what a job holds and resets."""
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+pytestmark = pytest.mark.skipif(
+    not Path("/proc/self/clear_refs").exists(), reason="reads the Linux kernel's VmHWM"
+)
+
+
+def _benchmark():
+    spec = importlib.util.spec_from_file_location(
+        "mars_memory", ROOT / "benchmarks" / "mars_memory.py"
+    )
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_peak_counts_a_held_allocation_and_resets_after_it_is_freed():
+    bench = _benchmark()
+    bench.reset_peak()
+    before = bench.peak_bytes()
+    block = np.ones(200_000_000 // 8)  # 200 MB, every page touched
+    held = bench.peak_bytes()
+    del block
+    bench.reset_peak()
+    after = bench.peak_bytes()
+    assert held - before >= 180e6
+    assert held - after >= 150e6
