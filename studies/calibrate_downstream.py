@@ -92,6 +92,15 @@ def check(domain, pos: dict, neg: dict) -> dict:
                            {k: r[criterion] for k, r in pos.items()})
 
 
+def sizes(args: argparse.Namespace) -> dict:
+    """The data and batch sizes a run used (its grid is in its rows)."""
+    if args.domain == "cartpole":
+        names = ("train", "heldout", "max_steps", "coverage_episodes", "random_action_share")
+    else:
+        names = ("sols", "planners")
+    return {name: getattr(args, name) for name in (*names, "batch_size")}
+
+
 def main(argv=None) -> dict:
     args = parse_args(argv)
     torch.set_num_threads(1)
@@ -118,8 +127,8 @@ def main(argv=None) -> dict:
             rows.append({"seed": seed, **setting, **check(domain, pos, neg)})
             print(json.dumps(rows[-1]), flush=True)
     choice = choose(rows, grid)
-    out = {"domain": args.domain, "seeds": args.seeds, "rows": rows, "choice": choice,
-           "seconds": round(time.time() - start, 1)}
+    out = {"domain": args.domain, "seeds": args.seeds, "sizes": sizes(args), "rows": rows,
+           "choice": choice, "seconds": round(time.time() - start, 1)}
     (args.out / f"{args.domain}.json").write_text(json.dumps(out, indent=1) + "\n")
     (args.out / f"{args.domain}.md").write_text(table(out) + "\n")
     print(table(out))

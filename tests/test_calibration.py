@@ -43,6 +43,7 @@ def test_tiny_calibration_writes_its_table(calibrate, tmp_path):
     saved = json.loads((tmp_path / "cartpole.json").read_text())
     assert saved["choice"] == out["choice"] and len(saved["rows"]) == 1
     assert saved["rows"][0]["n"] == 8  # one pair per held-out episode
+    assert saved["sizes"]["coverage_episodes"] == 8 and saved["sizes"]["random_action_share"] == 0.3
     assert "| 3 | 1 | none |" in (tmp_path / "cartpole.md").read_text()
 
 
