@@ -63,7 +63,7 @@ def _rewards(td: TensorDictBase, reward_fn: RewardFn) -> torch.Tensor:
 
 
 def scale_rewards(demos: TensorDictBase) -> TensorDictBase:
-    """A copy of relabelled ``demos`` with ``("next", "reward")`` divided by its largest magnitude.
+    """A shallow copy of relabelled ``demos`` with ``("next", "reward")`` divided by its largest magnitude.
 
     The rewards then lie in [-1, 1]. A positive rescaling keeps every optimal policy optimal, but
     the downstream CQL is not scale-invariant: its C51 support follows the rewards' range, and
@@ -78,7 +78,7 @@ def scale_rewards(demos: TensorDictBase) -> TensorDictBase:
         raise DroidInputError("('next', 'reward'): missing; relabel the demonstrations first")
     if not bool(torch.isfinite(reward).all()):
         raise DroidInputError("('next', 'reward'): expected finite rewards, found NaN or inf")
-    out = demos.clone()
+    out = demos.copy()  # shallow, like relabel_rewards: only the reward entry is new
     peak = reward.abs().max()
     if peak > 0:
         out.set(("next", "reward"), reward / peak)
@@ -86,7 +86,8 @@ def scale_rewards(demos: TensorDictBase) -> TensorDictBase:
 
 
 def relabel_rewards(demos: TensorDictBase, reward_fn: RewardFn | Transform) -> TensorDictBase:
-    """A copy of ``demos`` with ``("next", "reward")`` = the reward at ``(s, a)``, ``[T, 1]``.
+    """A shallow copy of ``demos`` with ``("next", "reward")`` = the reward at ``(s, a)``,
+    ``[T, 1]``: ``demos`` is left as it was, and every other entry is the same tensor in both.
 
     Args:
         demos: demonstrations, batch ``[T]``.
@@ -94,7 +95,9 @@ def relabel_rewards(demos: TensorDictBase, reward_fn: RewardFn | Transform) -> T
             writes ``("next", "reward")`` (e.g. :class:`LearnedRewardTransform`).
     """
     transform = reward_fn if isinstance(reward_fn, Transform) else RewardRelabel(reward_fn)
-    return transform(demos.clone())
+    # a shallow copy: the new reward replaces one entry, so the other tensors (on Mars the
+    # [T, 4096, 13] action features, twice) are shared with ``demos`` rather than copied
+    return transform(demos.copy())
 
 
 class RewardRelabel(Transform):

@@ -10,6 +10,8 @@ demonstrator) for experiment 3, which needs that method's model. :func:`assemble
 
 from __future__ import annotations
 
+import ctypes
+import gc
 import random
 import time
 from dataclasses import dataclass
@@ -107,6 +109,22 @@ def single_threaded_blas() -> None:
     from threadpoolctl import threadpool_limits
 
     threadpool_limits(1)
+
+
+def release_memory() -> None:
+    """Hand what finished jobs freed back to the operating system.
+
+    Two things kept a local sweep's resident memory growing from job to job (measured by
+    ``benchmarks/mars_memory.py``; docs/speed.md "Memory"): each downstream CQL run leaves its
+    replay buffer in reference cycles, which Python's collector frees only when it next runs, and
+    glibc keeps freed heap memory mapped. A collection and a ``malloc_trim`` after every job bring
+    the process back to its baseline. Where the C library has no ``malloc_trim`` (not glibc) only
+    the collection runs."""
+    gc.collect()
+    try:
+        ctypes.CDLL(None).malloc_trim(0)
+    except (AttributeError, OSError):
+        pass
 
 
 def train_method(
@@ -334,6 +352,7 @@ def run_job(
     out["cached"] = False
     if path is not None:
         cache.save_job(path, _keep_model(out) if spec.kind == "method" else out)
+    release_memory()
     return out
 
 
