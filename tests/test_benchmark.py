@@ -188,7 +188,7 @@ def test_per_domain_cql_flags_override_the_shared_ones(benchmark, monkeypatch):
     args = benchmark.parse_args([*TINY, "--cql-weight", "0.3", "--mars-cql-weight", "0.7",
                                  "--cartpole-cql-lr", "5e-4", "--mars-cql-reward-scale", "max"])
     assert args.cql_settings("cartpole") == (5e-4, 0.3, "none")
-    assert args.cql_settings("mars") == (1e-4, 0.7, "max")
+    assert args.cql_settings("mars") == (1e-3, 0.7, "max")  # Mars's calibrated lr
     seen = set()
     real_cql = jobs.train_cql
 

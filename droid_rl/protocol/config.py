@@ -89,12 +89,14 @@ class ProtocolConfig:
     lr: float = 1e-4
     # experiment 3's downstream CQL, per domain: Adam learning rate, weight of the conservative
     # term and reward rescaling ("none" or "max"), the same for every reward of a domain
-    # (docs/protocol.md, "Calibration")
+    # (docs/protocol.md, "Calibration"). Mars: the calibration's choice, the one setting tried
+    # that passes the validity check on both calibration seeds. CartPole: revision 1's, until a
+    # setting passes there.
     cartpole_cql_lr: float = 1e-4
     cartpole_cql_weight: float = 1.0
     cartpole_cql_reward_scale: str = "none"
-    mars_cql_lr: float = 1e-4
-    mars_cql_weight: float = 1.0
+    mars_cql_lr: float = 1e-3
+    mars_cql_weight: float = 0.01
     mars_cql_reward_scale: str = "none"
     # experiment 3's CartPole data: the demonstrations plus this many perturbed expert rollouts
     # (each action random with the given probability), so that the data shows failing
