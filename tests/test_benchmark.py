@@ -21,6 +21,7 @@ from droid_rl.errors import ConfigError
 from droid_rl.methods import ABLATIONS, PAPER_METHODS
 from droid_rl.protocol import backends, experiments, jobs
 from droid_rl.protocol.cache import JobSpec
+from droid_rl.protocol.config import ProtocolConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -159,7 +160,7 @@ def test_lr_reaches_every_method_and_cql(benchmark, monkeypatch):
     assert seen == {"methods": {3e-3}, "cql": {2e-4}}
 
 
-@pytest.mark.parametrize("extra, weight, scaled", [([], 1.0, False),
+@pytest.mark.parametrize("extra, weight, scaled", [([], ProtocolConfig.paper().cartpole_cql_weight, False),
                                                    (["--cql-weight", "0.3", "--cql-reward-scale", "max"], 0.3, True)])
 def test_cql_weight_and_reward_scale_reach_every_cql_run(benchmark, monkeypatch, extra, weight, scaled):
     """--cql-weight and --cql-reward-scale apply to every downstream CQL run alike (learned rewards

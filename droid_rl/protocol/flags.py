@@ -63,7 +63,7 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
         "--cartpole-cql-iterations",
         type=int,
         default=None,
-        help="downstream CQL iterations (1000 / 300)",
+        help="downstream CQL iterations (50000 / 300)",
     )
     g.add_argument(
         "--cartpole-cql-coverage-episodes",
