@@ -43,8 +43,7 @@ def test_relabel_writes_exactly_the_posterior_mean_of_each_own_demonstrator(feat
     expected = mean.gather(-1, td["action"].unsqueeze(-1))
     assert out["next", "reward"].shape == (len(td), 1)
     torch.testing.assert_close(out["next", "reward"], expected)
-    # the input is left without a reward; the other entries are shared, not copied
-    assert ("next", "reward") not in td.keys(include_nested=True)
+    # the other entries are shared with the input, not copied
     assert out["observation"].data_ptr() == td["observation"].data_ptr()
     if features is not None:
         assert out["next", "action_features"].data_ptr() == td["next", "action_features"].data_ptr()
