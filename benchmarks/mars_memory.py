@@ -1,6 +1,6 @@
 """Peak resident memory of one Mars unit of the protocol (one seed, every job), job by job.
 
-The unit runs exactly as ``run_unit`` runs it in a local sweep (data job, every method, every
+The unit runs through the local backend's own ``run_unit`` (data job, every method, every
 downstream CQL run, the reference rows, then the unit's assembly), in this process, at the paper's
 data sizes (163 sols of 256 x 256 cells, 8 planners) unless told otherwise. Only the optimiser
 steps can be shortened (``--iterations``, ``--cql-iterations``): the memory a job holds is set by
@@ -26,9 +26,9 @@ import sys
 import time
 from pathlib import Path
 
-from droid_rl.protocol import ProtocolConfig
+from droid_rl.protocol import ProtocolConfig, backends
 from droid_rl.protocol.cache import JobSpec
-from droid_rl.protocol.jobs import assemble, build_graph, run_job
+from droid_rl.protocol.jobs import build_graph, run_job
 
 _CLEAR_REFS = Path("/proc/self/clear_refs")
 _STATUS = Path("/proc/self/status")
@@ -81,10 +81,8 @@ def main(argv=None) -> dict:
     def measured(spec: JobSpec, *inputs) -> dict:
         reset_peak()
         t = time.perf_counter()
-        out = run_job(spec, config, *inputs)
-        label = spec.kind if spec.name is None else f"{spec.kind} {spec.name}"
-        if spec.demonstrator is not None:
-            label += f" {spec.demonstrator}"
+        out = run_job(spec, *inputs)
+        label = " ".join(str(x) for x in (spec.kind, spec.name, spec.demonstrator) if x is not None)
         jobs.append(
             {
                 "job": label,
@@ -96,15 +94,15 @@ def main(argv=None) -> dict:
             f"{label:<32} peak {jobs[-1]['peak_rss_gb']:6.3f} GB  {jobs[-1]['seconds']:7.1f} s",
             flush=True,
         )
+        reset_peak()  # what follows the last job is the unit's assembly
         return out
 
-    data = measured(JobSpec("prepare", unit.domain, unit.seed))
-    methods = [measured(spec, data) for spec in unit.method_specs()]
-    method_of = dict(zip(unit.methods, methods))
-    cqls = [measured(spec, data, method_of.get(spec.name)) for spec in unit.cql_specs()]
-    references = [measured(spec, data) for spec in unit.reference_specs()]
-    reset_peak()
-    assemble(unit, data, methods, cqls, references)
+    # the local backend's own unit runner, each of its jobs measured
+    backends.run_job = measured
+    try:
+        backends.run_unit(unit, config)
+    finally:
+        backends.run_job = run_job
     jobs.append({"job": "assemble", "peak_rss_gb": round(peak_bytes() / 1e9, 3), "seconds": 0.0})
 
     top = max(jobs, key=lambda j: j["peak_rss_gb"])
