@@ -9,10 +9,15 @@ CartPole sizes (obs 4, 2 actions), batch 256, two hidden layers of 64, CPU.
 The two steps are interleaved (ours, theirs, ours, ...) after a warm-up so that load from other
 processes hits both alike; figures are medians over ``--steps`` steps each.
 
+A third entry, ``ours_foreach``, is our loss with the target update ``train_cql`` uses,
+:class:`~droid_rl.objectives.target.ForeachSoftUpdate` (bitwise TorchRL's ``SoftUpdate``, in one
+lerp), against our loss with TorchRL's ``SoftUpdate``.
+
     python benchmarks/cql_step.py [--steps 300] [--warmup 50] [--threads 1]
 
 The last line printed is one JSON object:
-``{"ratio_vs_torchrl_discrete_cql": ours/theirs, "ours_ms": ..., "torchrl_ms": ...}``.
+``{"ratio_vs_torchrl_discrete_cql": ours/theirs, "speedup_foreach_soft_update": ours/ours_foreach,
+"ours_ms": ..., "ours_foreach_ms": ..., "torchrl_ms": ...}``.
 """
 
 from __future__ import annotations
@@ -33,6 +38,7 @@ from torchrl.objectives import DiscreteCQLLoss, SoftUpdate
 
 from droid_rl.modules.distributional import make_cql_actor
 from droid_rl.objectives.cql import DistributionalCQLLoss
+from droid_rl.objectives.target import ForeachSoftUpdate
 
 OBS_DIM, N_ACTIONS, BATCH, HIDDEN = 4, 2, 256, (64, 64)
 
@@ -52,10 +58,10 @@ def make_batch(batch: int, generator: torch.Generator) -> TensorDict:
     )
 
 
-def make_step(loss: nn.Module):
+def make_step(loss: nn.Module, updater_cls: type = SoftUpdate):
     """One optimisation step of ``loss``: forward, backward, Adam, soft target update."""
     optim = torch.optim.Adam(loss.parameters(), lr=1e-3)
-    updater = SoftUpdate(loss, tau=0.005)
+    updater = updater_cls(loss, tau=0.005)
 
     def step(batch: TensorDict) -> None:
         out = loss(batch)
@@ -78,12 +84,15 @@ def main() -> None:
     torch.manual_seed(0)
     warnings.filterwarnings("ignore")
 
-    ours = DistributionalCQLLoss(
-        make_cql_actor(
-            OBS_DIM, N_ACTIONS, n_atoms=51, v_min=-10.0, v_max=10.0, dueling=True, hidden=HIDDEN
-        ),
-        double=True,
-    )
+    def our_loss() -> DistributionalCQLLoss:
+        torch.manual_seed(0)
+        return DistributionalCQLLoss(
+            make_cql_actor(
+                OBS_DIM, N_ACTIONS, n_atoms=51, v_min=-10.0, v_max=10.0, dueling=True, hidden=HIDDEN
+            ),
+            double=True,
+        )
+
     spec = Categorical(N_ACTIONS)
     mlp = MLP(
         in_features=OBS_DIM,
@@ -94,7 +103,8 @@ def main() -> None:
     theirs = DiscreteCQLLoss(
         QValueActor(mlp, in_keys=["observation"], spec=spec), action_space=spec
     )
-    steps = {"ours": make_step(ours), "torchrl": make_step(theirs)}
+    steps = {"ours": make_step(our_loss()), "torchrl": make_step(theirs),
+             "ours_foreach": make_step(our_loss(), ForeachSoftUpdate)}
 
     gen = torch.Generator().manual_seed(0)
     batches = [make_batch(BATCH, gen) for _ in range(16)]
@@ -102,7 +112,7 @@ def main() -> None:
     for i in range(args.warmup + args.steps):
         batch = batches[i % len(batches)]
         # alternate which goes first so that neither always runs right after the other's caches
-        order = ("ours", "torchrl") if i % 2 == 0 else ("torchrl", "ours")
+        order = list(steps) if i % 2 == 0 else list(steps)[::-1]
         for name in order:
             data = batch.clone()
             t0 = time.perf_counter()
@@ -113,6 +123,7 @@ def main() -> None:
 
     ours_ms = statistics.median(times["ours"])
     torchrl_ms = statistics.median(times["torchrl"])
+    foreach_ms = statistics.median(times["ours_foreach"])
     print(
         f"torch {torch.__version__}, threads={torch.get_num_threads()}, cpus={os.cpu_count()}, "
         f"batch={BATCH}, hidden={HIDDEN}, steps={args.steps} (+{args.warmup} warm-up) each"
@@ -120,14 +131,16 @@ def main() -> None:
     for name in steps:
         q = statistics.quantiles(times[name], n=10)
         print(
-            f"{name:>8}: median {statistics.median(times[name]):.3f} ms  "
+            f"{name:>12}: median {statistics.median(times[name]):.3f} ms  "
             f"p10 {q[0]:.3f}  p90 {q[-1]:.3f}"
         )
     print(
         json.dumps(
             {
                 "ratio_vs_torchrl_discrete_cql": round(ours_ms / torchrl_ms, 3),
+                "speedup_foreach_soft_update": round(ours_ms / foreach_ms, 3),
                 "ours_ms": round(ours_ms, 3),
+                "ours_foreach_ms": round(foreach_ms, 3),
                 "torchrl_ms": round(torchrl_ms, 3),
             }
         )

@@ -14,13 +14,13 @@ from typing import Any
 import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
-from torchrl.objectives import SoftUpdate
 
 from droid_rl.data.buffer import make_replay_buffer
 from droid_rl.errors import ConfigError, DemonstrationError
 from droid_rl.methods import input_normalisation
 from droid_rl.modules.distributional import make_cql_actor
 from droid_rl.objectives.cql import DistributionalCQLLoss
+from droid_rl.objectives.target import ForeachSoftUpdate
 from droid_rl.training import train_offline
 from droid_rl.validation import check_number, move_to_device
 
@@ -169,7 +169,7 @@ def train_cql(
                            v_min=v_min, v_max=v_max, dueling=dueling, hidden=hidden)
     loss = DistributionalCQLLoss(actor, gamma=gamma, cql_weight=cql_weight, double=double)
     device = move_to_device(loss, device)
-    updater = SoftUpdate(loss, tau=tau)
+    updater = ForeachSoftUpdate(loss, tau=tau)  # TorchRL's SoftUpdate, bitwise, in one lerp
     buffer = make_replay_buffer(data, batch_size=min(batch_size, len(data)), seed=seed)
     # what a resumed run must share with the run that wrote the checkpoints
     run_config = {"n_actions": n_actions, "batch_size": batch_size, "n_atoms": n_atoms, "dueling": dueling,

@@ -450,6 +450,35 @@ def test_soft_update_moves_target_towards_online():
     assert (loss.value_target(data)[0] - before).abs().max() > 1e-4
 
 
+@pytest.mark.parametrize("features", [None, 3])
+def test_foreach_soft_update_is_bitwise_torchrl_soft_update(features):
+    """ForeachSoftUpdate (train_cql's target update) gives bitwise TorchRL SoftUpdate's targets
+    over a training run, tau and eps alike, and keeps its state dict."""
+    from droid_rl.objectives.target import ForeachSoftUpdate
+
+    def run(updater_cls, **kw):
+        torch.manual_seed(0)
+        loss = DistributionalCQLLoss(make_cql_actor(4, 3, feature_dim=features, n_atoms=11, hidden=(16,)))
+        updater = updater_cls(loss, **kw)
+        opt = torch.optim.Adam(loss.parameters(), lr=1e-2)
+        for step in range(5):
+            out = loss(make_batch(16, 4, 3, features=features, seed=step))
+            opt.zero_grad()
+            (out["loss_qvalue"] + out["loss_cql"]).backward()
+            opt.step()
+            updater.step()
+        return [t.clone() for _, t in _param_pairs(loss)], updater.state_dict()
+
+    theirs, their_state = run(SoftUpdate, tau=0.3)
+    for kw in ({"tau": 0.3}, {"eps": 0.7}):
+        ours, our_state = run(ForeachSoftUpdate, **kw)
+        assert our_state == their_state
+        for a, b in zip(ours, theirs, strict=True):
+            assert torch.equal(a, b)
+    moved, _ = run(ForeachSoftUpdate, tau=0.1)  # a different rate gives different targets
+    assert any(not torch.equal(a, b) for a, b in zip(moved, theirs))
+
+
 def test_hard_update_copies_online_into_target_every_n_steps():
     interval = 3
     loss = DistributionalCQLLoss(make_cql_actor(4, 2, n_atoms=11, hidden=(16,)))

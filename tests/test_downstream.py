@@ -132,6 +132,24 @@ def test_train_cql_learns_the_better_action_and_is_reproducible():
     assert (train_cql(flipped, **kwargs).act(obs) == 0).mean() > 0.95
 
 
+def test_train_cql_target_update_is_torchrl_soft_update_bitwise(monkeypatch):
+    """train_cql's one-lerp target update changes no result: with TorchRL's own SoftUpdate in its
+    place the trained policy is bitwise the same (so cached experiment-3 jobs stay valid)."""
+    from droid_rl import downstream
+
+    td = _learnable()
+    kwargs = {"n_actions": 2, "iterations": 40, "lr": 3e-3, "batch_size": 32, "n_atoms": 11,
+              "cql_weight": 0.5, "tau": 0.05, "seed": 0}
+    ours = train_cql(td, **kwargs).actor.state_dict()
+    monkeypatch.setattr(downstream, "ForeachSoftUpdate", SoftUpdate)
+    theirs = train_cql(td, **kwargs).actor.state_dict()
+    assert ours.keys() == theirs.keys()
+    for k in ours:
+        assert torch.equal(ours[k], theirs[k]), k
+    slower = train_cql(td, **{**kwargs, "tau": 0.01}).actor.state_dict()
+    assert any(not torch.equal(ours[k], slower[k]) for k in ours)  # the target update matters
+
+
 def test_cql_runs_inside_torchrl_trainer_with_target_updates():
     td = _learnable()
     actor = make_cql_actor(3, 2, n_atoms=11, v_min=-1.0, v_max=101.0)
