@@ -128,6 +128,32 @@ def test_report_and_figures(tiny_run):
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 5_000, name
 
 
+def test_results_at_a_glance_add_up_to_the_summary(tiny_run):
+    """The report's glance table (the README's results table) counts every comparison of the
+    summary, per domain and experiment, and states the ceiling / floor separation."""
+    import re
+
+    report = (tiny_run / "report.md").read_text()
+    results = json.loads((tiny_run / "results.json").read_text())
+    assert report.index("## Experiment 3's validity check") < report.index("## Results at a glance")
+    glance = report[report.index("## Results at a glance"):report.index("## Summary")]
+    rows = [r.split("|")[1:-1] for r in glance.splitlines() if r.startswith("| ") and "Domain" not in r]
+    assert len(rows) == 6  # 2 domains x 3 experiments
+    for label, domain in (("CartPole", "cartpole"), ("Mars Path Planning", "mars")):
+        mine = [r for r in rows if r[0].strip() == label]
+        valid = all(c["valid"] for c in results["experiment3_validity"][domain].values())
+        counted = [r for r in mine if r[2].strip() != "invalid"]
+        assert len(counted) == (3 if valid else 2)
+        totals = [sum(int(r[k]) for r in counted) for k in (2, 3, 4)]
+        summary = re.search(rf"\*\*{label}\.\*\*.*?DROID wins (\d+), ties (\d+) and loses (\d+)",
+                            report, re.DOTALL)
+        assert totals == [int(g) for g in summary.groups()]
+        for r, experiment in zip(mine, results["experiments"], strict=True):
+            room = results["headroom"][domain][experiment]
+            n_sep = sum(h["separates"] for h in room.values())
+            assert r[5].strip() == f"{n_sep} of {len(room)} metrics"
+
+
 def test_same_seed_gives_identical_results(benchmark, tiny_run, tmp_path):
     benchmark.main(["--out", str(tmp_path), *TINY])
     assert (tmp_path / "results.json").read_bytes() == (tiny_run / "results.json").read_bytes()

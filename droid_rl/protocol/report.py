@@ -26,7 +26,15 @@ from droid_rl.protocol.experiments import (
 )
 from droid_rl.stats import apa_table
 
-__all__ = ["latex_tables", "means_table", "render_report", "results_of", "summary_lines"]
+__all__ = [
+    "droid_verdicts",
+    "glance_lines",
+    "latex_tables",
+    "means_table",
+    "render_report",
+    "results_of",
+    "summary_lines",
+]
 
 
 def fmt(x: float, d: int = 3) -> str:
@@ -205,6 +213,76 @@ def headroom_lines(d, stats: dict, experiments: list[str]) -> list[str]:
     return lines
 
 
+def droid_verdicts(domain: str, stats: dict) -> list[dict]:
+    """Every comparison of DROID in one domain's tests, in the report's order: the paper
+    methods in every experiment, then the ablations in Experiments 1-2. Each is a dict with
+    ``kind`` ("paper" / "ablation"), ``experiment``, ``method``, ``metric``, ``verdict`` ("win" /
+    "tie" / "loss", :func:`~droid_rl.protocol.analysis.verdict`) and ``counted`` (False for an
+    Experiment 3 whose validity check failed: shown, not counted)."""
+    d = get_domain(domain)
+    excluded = stats.get("experiment3_valid") is False
+    out = []
+    for kind, methods, experiments in (
+        ("paper", PAPER_METHODS, list(EXPERIMENTS)),
+        ("ablation", ABLATIONS, [EXP1, EXP2]),
+    ):
+        for experiment in experiments:
+            comps = stats[kind].get(experiment)
+            if not comps:
+                continue
+            for m in (m for m in methods if m != REFERENCE):
+                for metric in d.metrics:
+                    if metric in comps:
+                        out.append({"kind": kind, "experiment": experiment, "method": m,
+                                    "metric": metric, "verdict": verdict(comps[metric], LABEL[m]),
+                                    "counted": not (excluded and experiment == EXP3)})
+    return out
+
+
+def glance_lines(stats: dict) -> list[str]:
+    """The results at a glance: per domain and experiment, DROID's wins, ties and losses (every
+    comparison of :func:`droid_verdicts`) and the ceiling and floor: on how many metrics the
+    demonstrators' own policies are significantly better than uniform random, and the median
+    share of that gap DROID closes on those metrics."""
+    lines = [
+        "## Results at a glance",
+        "",
+        "| Domain | Experiment | wins | ties | losses | ceiling > floor | DROID's share of the gap |",
+        "|:---|:---|---:|---:|---:|---:|---:|",
+    ]
+    for domain, st in stats.items():
+        d = get_domain(domain)
+        verdicts = droid_verdicts(domain, st)
+        for experiment in EXPERIMENTS:
+            mine = [v for v in verdicts if v["experiment"] == experiment]
+            if not mine:
+                continue
+            if mine[0]["counted"]:
+                count = [str(sum(v["verdict"] == k for v in mine)) for k in ("win", "tie", "loss")]
+            else:
+                count = ["invalid"] * 3
+            head = st["headroom"].get(experiment, {})
+            separating = [h for h in head.values() if h["separates"]]
+            gaps = [h["gap_closed"].get("droid", float("nan")) for h in separating]
+            gaps = [g for g in gaps if np.isfinite(g)]
+            share = fmt(float(np.median(gaps)), 2) if gaps else "—"
+            lines.append(
+                f"| {d.label} | {EXPERIMENTS[experiment]} | " + " | ".join(count)
+                + f" | {len(separating)} of {len(head)} metrics | {share} |"
+            )
+    lines += [
+        "",
+        ("wins / ties / losses: DROID against the baselines (and, on Experiments 1-2 where they "
+        "ran, the ablations) on every metric; win or loss is a significant Nemenyi test after a "
+        "significant Friedman test, α = 0.05; *invalid*: Experiment 3's validity check failed, so "
+        "it is not counted. ceiling > floor: the metrics on which the demonstrators' own policies "
+        "are significantly better than uniform random; DROID's share of the gap: the median over "
+        "those metrics of (DROID − floor) / (ceiling − floor)."),
+        "",
+    ]
+    return lines
+
+
 def summary_lines(domain: str, stats: dict) -> list[str]:
     """The plain-words summary of one domain, generated from the tests: a win / tie / loss grid
     and the list of every significant win and loss."""
@@ -226,31 +304,19 @@ def summary_lines(domain: str, stats: dict) -> list[str]:
     ]
     total, wins, losses = {"win": 0, "tie": 0, "loss": 0}, [], []
     excluded = stats.get("experiment3_valid") is False
-    for kind, methods, experiments in (
-        ("paper", PAPER_METHODS, list(EXPERIMENTS)),
-        ("ablation", ABLATIONS, [EXP1, EXP2]),
-    ):
-        for experiment in experiments:
-            comps = stats[kind].get(experiment)
-            if not comps:
-                continue
-            for m in (m for m in methods if m != REFERENCE):
-                cells = []
-                for metric in d.metrics:
-                    if metric not in comps:
-                        cells.append("—")
-                        continue
-                    v = verdict(comps[metric], LABEL[m])
-                    if excluded and experiment == EXP3:
-                        cells.append(f"({v}: invalid)")
-                        continue
-                    total[v] += 1
-                    where = f"{METRIC_LABEL[metric]} ({EXPERIMENTS[experiment]}, vs {LABEL[m]})"
-                    (wins if v == "win" else losses if v == "loss" else []).append(where)
-                    cells.append({"win": "win", "tie": "tie", "loss": "**loss**"}[v])
-                lines.append(
-                    f"| {EXPERIMENTS[experiment]} | {LABEL[m]} | " + " | ".join(cells) + " |"
-                )
+    rows: dict[tuple[str, str], list[str]] = {}
+    for v in droid_verdicts(domain, stats):
+        cells = rows.setdefault((v["experiment"], v["method"]), ["—"] * len(d.metrics))
+        col = d.metrics.index(v["metric"])
+        if not v["counted"]:
+            cells[col] = f"({v['verdict']}: invalid)"
+            continue
+        total[v["verdict"]] += 1
+        where = f"{METRIC_LABEL[v['metric']]} ({EXPERIMENTS[v['experiment']]}, vs {LABEL[v['method']]})"
+        (wins if v["verdict"] == "win" else losses if v["verdict"] == "loss" else []).append(where)
+        cells[col] = {"win": "win", "tie": "tie", "loss": "**loss**"}[v["verdict"]]
+    for (experiment, m), cells in rows.items():
+        lines.append(f"| {EXPERIMENTS[experiment]} | {LABEL[m]} | " + " | ".join(cells) + " |")
     lines += [
         "",
         (
@@ -470,7 +536,8 @@ def render_report(
         ),
         "",
     ]
-    lines += validity_lines(stats)
+    lines += validity_lines(stats)  # first: it says whether Experiment 3 counts at all
+    lines += glance_lines(stats)
     lines += ["## Summary (generated from the tests, α = 0.05)", ""]
     for domain, st in stats.items():
         lines += summary_lines(domain, st)
