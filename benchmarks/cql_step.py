@@ -11,9 +11,13 @@ processes hits both alike; figures are medians over ``--steps`` steps each.
 
 A third entry, ``ours_foreach``, is our loss with the target update ``train_cql`` uses,
 :class:`~droid_rl.objectives.target.ForeachSoftUpdate` (bitwise TorchRL's ``SoftUpdate``, in one
-lerp), against our loss with TorchRL's ``SoftUpdate``.
+lerp), against our loss with TorchRL's ``SoftUpdate``. ``--compile`` adds ``ours_compiled``: that
+step (forward, backward, Adam, target update) as one ``torch.compile`` function, and the JSON gains
+``speedup_compiled`` (ours_foreach / ours_compiled) and ``compiled_max_abs_diff_params``: after the
+same batches in the same order, the largest difference between the two runs' parameters (compiled
+kernels round differently, so the runs drift apart; they are not bitwise equal).
 
-    python benchmarks/cql_step.py [--steps 300] [--warmup 50] [--threads 1]
+    python benchmarks/cql_step.py [--steps 300] [--warmup 50] [--threads 1] [--compile]
 
 The last line printed is one JSON object:
 ``{"ratio_vs_torchrl_discrete_cql": ours/theirs, "speedup_foreach_soft_update": ours/ours_foreach,
@@ -58,8 +62,9 @@ def make_batch(batch: int, generator: torch.Generator) -> TensorDict:
     )
 
 
-def make_step(loss: nn.Module, updater_cls: type = SoftUpdate):
-    """One optimisation step of ``loss``: forward, backward, Adam, soft target update."""
+def make_step(loss: nn.Module, updater_cls: type = SoftUpdate, compile: bool = False):
+    """One optimisation step of ``loss``: forward, backward, Adam, soft target update
+    (``compile``: the whole step as one ``torch.compile`` function)."""
     optim = torch.optim.Adam(loss.parameters(), lr=1e-3)
     updater = updater_cls(loss, tau=0.005)
 
@@ -71,7 +76,7 @@ def make_step(loss: nn.Module, updater_cls: type = SoftUpdate):
         optim.step()
         updater.step()
 
-    return step
+    return torch.compile(step) if compile else step
 
 
 def main() -> None:
@@ -79,6 +84,8 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=300, help="timed steps per loss")
     parser.add_argument("--warmup", type=int, default=50, help="untimed steps per loss")
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
+    parser.add_argument("--compile", action="store_true",
+                        help="also time our whole step (with ForeachSoftUpdate) under torch.compile")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -103,8 +110,12 @@ def main() -> None:
     theirs = DiscreteCQLLoss(
         QValueActor(mlp, in_keys=["observation"], spec=spec), action_space=spec
     )
+    losses = {"ours_foreach": our_loss()}
     steps = {"ours": make_step(our_loss()), "torchrl": make_step(theirs),
-             "ours_foreach": make_step(our_loss(), ForeachSoftUpdate)}
+             "ours_foreach": make_step(losses["ours_foreach"], ForeachSoftUpdate)}
+    if args.compile:
+        losses["ours_compiled"] = our_loss()
+        steps["ours_compiled"] = make_step(losses["ours_compiled"], ForeachSoftUpdate, compile=True)
 
     gen = torch.Generator().manual_seed(0)
     batches = [make_batch(BATCH, gen) for _ in range(16)]
@@ -124,6 +135,14 @@ def main() -> None:
     ours_ms = statistics.median(times["ours"])
     torchrl_ms = statistics.median(times["torchrl"])
     foreach_ms = statistics.median(times["ours_foreach"])
+    extra = {}
+    if args.compile:
+        compiled_ms = statistics.median(times["ours_compiled"])
+        # the same batches in the same order: how far rounding has moved the compiled run
+        diff = max(float((a - b).abs().max()) for a, b in zip(
+            losses["ours_foreach"].parameters(), losses["ours_compiled"].parameters(), strict=True))
+        extra = {"speedup_compiled": round(foreach_ms / compiled_ms, 3),
+                 "ours_compiled_ms": round(compiled_ms, 3), "compiled_max_abs_diff_params": diff}
     print(
         f"torch {torch.__version__}, threads={torch.get_num_threads()}, cpus={os.cpu_count()}, "
         f"batch={BATCH}, hidden={HIDDEN}, steps={args.steps} (+{args.warmup} warm-up) each"
@@ -142,6 +161,7 @@ def main() -> None:
                 "ours_ms": round(ours_ms, 3),
                 "ours_foreach_ms": round(foreach_ms, 3),
                 "torchrl_ms": round(torchrl_ms, 3),
+                **extra,
             }
         )
     )
