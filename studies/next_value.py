@@ -16,6 +16,10 @@ test. The presets stay as docs/method.md defines them.
 
     python studies/next_value.py --out out/next_value                      # paper sizes, both domains
     python studies/next_value.py --domains cartpole --seeds 0 --out /tmp/nv
+
+``OUT/next_value.json`` is rewritten after every run, with the sizes it was made at. A study
+started again with the same ``--out`` and sizes skips the (domain, seed, reading) runs already in
+it, so a long Mars study can be stopped and resumed; other sizes are refused rather than mixed.
 """
 
 from __future__ import annotations
@@ -70,20 +74,36 @@ def run(domain_name: str, seed: int, reading: str, data: dict, config: ProtocolC
     return out
 
 
+def sizes(config: ProtocolConfig) -> dict:
+    """The settings a run depends on (the config without the seeds)."""
+    return {k: v for k, v in config.as_dict().items() if k != "seeds"}
+
+
 def main(argv=None) -> list[dict]:
     args = parse_args(argv)
     torch.set_num_threads(1)
     config = (ProtocolConfig.quick if args.quick else ProtocolConfig.paper)(seeds=tuple(args.seeds))
     args.out.mkdir(parents=True, exist_ok=True)
-    rows = []
-    start = time.time()
+    path = args.out / "next_value.json"
+    rows, seconds = [], 0.0
+    if path.exists():  # resume: keep the runs already made at these sizes
+        kept = json.loads(path.read_text())
+        if kept.get("sizes") != sizes(config):
+            raise SystemExit(f"error: --out: {path} holds runs at other sizes; use another folder")
+        rows, seconds = kept["rows"], kept["seconds"]
+    done = {(r["domain"], r["seed"], r["reading"]) for r in rows}
     for domain_name in args.domains:
         for seed in args.seeds:
+            todo = [r for r in READINGS if (domain_name, seed, r) not in done]
+            if not todo:
+                continue
             data = get_domain(domain_name).prepare(seed, config)
-            for reading in READINGS:
+            for reading in todo:
+                start = time.time()
                 rows.append(run(domain_name, seed, reading, data, config))
+                seconds += time.time() - start
                 print(json.dumps(rows[-1]), flush=True)
-    (args.out / "next_value.json").write_text(json.dumps({"rows": rows, "seconds": time.time() - start}, indent=1))
+                path.write_text(json.dumps({"sizes": sizes(config), "rows": rows, "seconds": seconds}, indent=1))
     print(table(rows))
     return rows
 
