@@ -13,14 +13,16 @@ A third entry, ``ours_foreach``, is our loss with the target update ``train_cql`
 :class:`~droid_rl.objectives.target.ForeachSoftUpdate` (bitwise TorchRL's ``SoftUpdate``, in one
 lerp), against our loss with TorchRL's ``SoftUpdate``. ``--compile`` adds ``ours_compiled``: that
 step (forward, backward, Adam, target update) as one ``torch.compile`` function, and the JSON gains
-``speedup_compiled`` (ours_foreach / ours_compiled) and ``compiled_max_abs_diff_params``: after the
-same batches in the same order, the largest difference between the two runs' parameters (compiled
-kernels round differently, so the runs drift apart; they are not bitwise equal).
+``speedup_compiled`` (ours_foreach / ours_compiled, paired like the other speedup) and
+``compiled_max_abs_diff_params``: after the same batches in the same order, the largest difference
+between the two runs' parameters (compiled kernels round differently, so the runs drift apart;
+they are not bitwise equal).
 
     python benchmarks/cql_step.py [--steps 300] [--warmup 50] [--threads 1] [--compile]
 
 The last line printed is one JSON object:
-``{"ratio_vs_torchrl_discrete_cql": ours/theirs, "speedup_foreach_soft_update": ours/ours_foreach,
+``{"ratio_vs_torchrl_discrete_cql": ours/theirs (of the medians), "speedup_foreach_soft_update":
+ours/ours_foreach (the median of the ratios of steps timed in the same iteration),
 "ours_ms": ..., "ours_foreach_ms": ..., "torchrl_ms": ...}``.
 """
 
@@ -135,13 +137,19 @@ def main() -> None:
     ours_ms = statistics.median(times["ours"])
     torchrl_ms = statistics.median(times["torchrl"])
     foreach_ms = statistics.median(times["ours_foreach"])
+
+    def speedup(slow: str, fast: str) -> float:
+        """The median ratio of the two steps timed in the same iteration (robust to load that
+        changes during the run, unlike a ratio of medians)."""
+        return round(statistics.median(a / b for a, b in zip(times[slow], times[fast], strict=True)), 3)
+
     extra = {}
     if args.compile:
         compiled_ms = statistics.median(times["ours_compiled"])
         # the same batches in the same order: how far rounding has moved the compiled run
         diff = max(float((a - b).abs().max()) for a, b in zip(
             losses["ours_foreach"].parameters(), losses["ours_compiled"].parameters(), strict=True))
-        extra = {"speedup_compiled": round(foreach_ms / compiled_ms, 3),
+        extra = {"speedup_compiled": speedup("ours_foreach", "ours_compiled"),
                  "ours_compiled_ms": round(compiled_ms, 3), "compiled_max_abs_diff_params": diff}
     print(
         f"torch {torch.__version__}, threads={torch.get_num_threads()}, cpus={os.cpu_count()}, "
@@ -157,7 +165,7 @@ def main() -> None:
         json.dumps(
             {
                 "ratio_vs_torchrl_discrete_cql": round(ours_ms / torchrl_ms, 3),
-                "speedup_foreach_soft_update": round(ours_ms / foreach_ms, 3),
+                "speedup_foreach_soft_update": speedup("ours", "ours_foreach"),
                 "ours_ms": round(ours_ms, 3),
                 "ours_foreach_ms": round(foreach_ms, 3),
                 "torchrl_ms": round(torchrl_ms, 3),

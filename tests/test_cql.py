@@ -479,6 +479,27 @@ def test_foreach_soft_update_is_bitwise_torchrl_soft_update(features):
     assert any(not torch.equal(a, b) for a, b in zip(moved, theirs))
 
 
+def test_foreach_soft_update_follows_a_moved_loss():
+    """A loss moved (here to float64) after its updater was made: ForeachSoftUpdate updates the
+    moved parameters, as TorchRL's SoftUpdate does, not the data they had before."""
+    from droid_rl.objectives.target import ForeachSoftUpdate
+
+    def run(updater_cls):
+        torch.manual_seed(0)
+        loss = DistributionalCQLLoss(make_cql_actor(4, 2, n_atoms=11, hidden=(8,)))
+        updater = updater_cls(loss, tau=0.5)
+        updater.step()
+        loss.to(torch.float64)
+        _perturb_online(loss)
+        updater.step()
+        return [t.clone() for _, t in _param_pairs(loss)]
+
+    theirs, ours = run(SoftUpdate), run(ForeachSoftUpdate)
+    assert all(t.dtype == torch.float64 for t in ours)
+    for a, b in zip(ours, theirs, strict=True):
+        assert torch.equal(a, b)
+
+
 def test_hard_update_copies_online_into_target_every_n_steps():
     interval = 3
     loss = DistributionalCQLLoss(make_cql_actor(4, 2, n_atoms=11, hidden=(16,)))

@@ -23,13 +23,14 @@ class ForeachSoftUpdate(SoftUpdate):
     """
 
     def _pairs(self) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+        """The source and target parameters, paired in TorchRL's order (found once)."""
         pairs = self.__dict__.get("_foreach_pairs")
         if pairs is None:
             sources, targets = [], []
             for key, source in self._sources.items(True, True):
                 key = key if isinstance(key, tuple) else (key,)
-                sources.append(source.data)
-                targets.append(self._targets.get(("target_" + key[0], *key[1:])).data)
+                sources.append(source)
+                targets.append(self._targets.get(("target_" + key[0], *key[1:])))
             pairs = self.__dict__["_foreach_pairs"] = (sources, targets)
         return pairs
 
@@ -37,6 +38,6 @@ class ForeachSoftUpdate(SoftUpdate):
         if not self.initialized:
             raise RuntimeError(f"{type(self).__name__} must be initialized (init_()) before step()")
         sources, targets = self._pairs()
-        # ``.data`` views share storage with the parameters, so the cached lists stay current
-        # while the optimiser updates the sources in place
-        torch._foreach_lerp_(targets, sources, 1 - self.eps)
+        # ``.data`` read at every step, as TorchRL's step does, so that a later move of the loss
+        # (``loss.to(dtype or device)`` swaps each parameter's data) is followed
+        torch._foreach_lerp_([t.data for t in targets], [s.data for s in sources], 1 - self.eps)
