@@ -216,9 +216,9 @@ def headroom_lines(d, stats: dict, experiments: list[str]) -> list[str]:
 def droid_verdicts(domain: str, stats: dict) -> list[dict]:
     """Every comparison of DROID in one domain's tests, in the report's order: the paper
     methods in every experiment, then the ablations in Experiments 1-2. Each is a dict with
-    ``kind`` ("paper" / "ablation"), ``experiment``, ``method``, ``metric``, ``verdict`` ("win" /
-    "tie" / "loss", :func:`~droid_rl.protocol.analysis.verdict`) and ``counted`` (False for an
-    Experiment 3 whose validity check failed: shown, not counted)."""
+    ``experiment``, ``method``, ``metric``, ``verdict`` ("win" / "tie" / "loss",
+    :func:`~droid_rl.protocol.analysis.verdict`) and ``counted`` (False for an Experiment 3 whose
+    validity check failed: shown, not counted)."""
     d = get_domain(domain)
     excluded = stats.get("experiment3_valid") is False
     out = []
@@ -233,8 +233,8 @@ def droid_verdicts(domain: str, stats: dict) -> list[dict]:
             for m in (m for m in methods if m != REFERENCE):
                 for metric in d.metrics:
                     if metric in comps:
-                        out.append({"kind": kind, "experiment": experiment, "method": m,
-                                    "metric": metric, "verdict": verdict(comps[metric], LABEL[m]),
+                        out.append({"experiment": experiment, "method": m, "metric": metric,
+                                    "verdict": verdict(comps[metric], LABEL[m]),
                                     "counted": not (excluded and experiment == EXP3)})
     return out
 
