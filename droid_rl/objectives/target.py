@@ -29,8 +29,11 @@ class ForeachSoftUpdate(SoftUpdate):
             sources, targets = [], []
             for key, source in self._sources.items(True, True):
                 key = key if isinstance(key, tuple) else (key,)
+                target = self._targets.get(("target_" + key[0], *key[1:]))
+                if target.requires_grad:  # TorchRL's guard, checked once rather than every step
+                    raise RuntimeError("the target parameter is part of a graph.")
                 sources.append(source)
-                targets.append(self._targets.get(("target_" + key[0], *key[1:])))
+                targets.append(target)
             pairs = self.__dict__["_foreach_pairs"] = (sources, targets)
         return pairs
 
