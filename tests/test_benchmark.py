@@ -396,9 +396,9 @@ def test_cache_damaged_unit_file_runs_the_unit_again(benchmark, tmp_path, monkey
 
 
 def test_kept_unit_files_are_whole(benchmark):
-    """The protocol pieces kept in docs/runs/protocol (revision 1) and docs/runs/protocol2
-    (revision 2, as its units finish) load cleanly and hold their own domain and seed."""
-    files = sorted(f for folder in ("protocol", "protocol2")
+    """The protocol pieces kept in docs/runs/protocol (revision 2) and docs/runs/revision1/protocol
+    (revision 1) load cleanly and hold their own domain and seed."""
+    files = sorted(f for folder in ("protocol", "revision1/protocol")
                    for f in (ROOT / "docs" / "runs" / folder).rglob("unit-*.json.gz"))
     assert files
     for f in files:
