@@ -20,7 +20,7 @@ from droid_rl import protocol
 from droid_rl.errors import ConfigError
 from droid_rl.methods import ABLATIONS, PAPER_METHODS
 from droid_rl.protocol import backends, experiments, jobs
-from droid_rl.protocol.cache import JobSpec
+from droid_rl.protocol.cache import JobSpec, library_versions
 from droid_rl.protocol.config import ProtocolConfig
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -409,6 +409,27 @@ def test_kept_unit_files_are_whole(benchmark):
         assert out["jobs"] == out["cached_jobs"] > 0 and out["seconds"] > 0
         assert {(r["domain"], r["seed"]) for r in out["records"]} == {(domain, seed)}
         assert {r["experiment"] for r in out["records"]} == set(benchmark.EXPERIMENTS)
+
+
+#: The library versions docs/runs/protocol's units were made with (docs/runs/README.md).
+KEPT_UNITS_LIBRARIES = {"torch": "2.13.0+cpu", "numpy": "2.4.6", "scipy": "1.17.1",
+                        "tensordict": "0.14.3", "torchrl": "0.14.1"}
+
+
+def test_kept_units_are_the_current_codes_own(benchmark):
+    """Each revision-2 unit kept in docs/runs/protocol is the very file the paper-size defaults look
+    for, so `--cache docs/runs/protocol` reads it back and trains nothing. A change to a default, a
+    job version or a library version changes the key, and this fails."""
+    if (here := library_versions()) != KEPT_UNITS_LIBRARIES:
+        pytest.skip(f"the kept units were made with {KEPT_UNITS_LIBRARIES}, this environment has {here}: "
+                    "unit keys hold the library versions, so a rebuild here would train again")
+    folder = ROOT / "docs" / "runs" / "protocol"
+    kept = sorted(folder.rglob("unit-*.json.gz"))
+    assert kept
+    config = benchmark.parse_args(["--cache", str(folder)])
+    for f in kept:
+        domain, seed = f.parts[-3], int(f.parts[-2].removeprefix("seed"))
+        assert unit_path(domain, seed, config) == f, f
 
 
 def test_unit_keys_follow_the_settings_a_unit_depends_on(benchmark, tmp_path, monkeypatch):
