@@ -432,6 +432,28 @@ def test_kept_units_are_the_current_codes_own(benchmark):
         assert unit_path(domain, seed, config) == f, f
 
 
+def test_kept_report_rebuilds_from_its_units_byte_for_byte(benchmark, tmp_path, monkeypatch):
+    """`python recipes/benchmark.py --cache docs/runs/protocol --out DIR` (with the kept report's
+    domains and seeds) reads every unit back, runs no job, and writes the kept `results.json` byte
+    for byte."""
+    kept = ROOT / "docs" / "runs" / "protocol_full" / "results.json"
+    if not kept.exists():
+        pytest.skip("docs/runs/protocol_full/results.json is built once the protocol's last unit is in")
+    if (here := library_versions()) != KEPT_UNITS_LIBRARIES:
+        pytest.skip(f"the kept units were made with {KEPT_UNITS_LIBRARIES}, this environment has {here}")
+
+    def no_training(units, config):
+        raise AssertionError(f"the kept units do not cover {[(u.domain, u.seed) for u in units]}")
+
+    monkeypatch.setattr(backends, "run_local", no_training)
+    monkeypatch.setattr(backends, "run_ray", no_training)
+    config = json.loads(kept.read_bytes())["config"]
+    benchmark.main(["--cache", str(ROOT / "docs" / "runs" / "protocol"), "--out", str(tmp_path),
+                    "--domains", *config["domains"], "--seeds", *map(str, config["seeds"]),
+                    "--no-progress"])
+    assert (tmp_path / "results.json").read_bytes() == kept.read_bytes()
+
+
 def test_unit_keys_follow_the_settings_a_unit_depends_on(benchmark, tmp_path, monkeypatch):
     base = ["--domains", "cartpole", "--cache", str(tmp_path), *TINY]
     key = unit_path("cartpole", 0, benchmark.parse_args(base))
