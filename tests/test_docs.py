@@ -72,3 +72,31 @@ def test_readme_usage_block_runs():
     scope: dict = {}
     exec(code.replace("iterations=1000", "iterations=5"), scope)  # noqa: S102 - our own README
     assert scope["mean"].shape == (5, 2) and scope["actions"].shape == (5,)
+
+
+def _first_table_after(text: str, heading: str) -> list[str]:
+    """The rows of the first Markdown table below ``heading``."""
+    rest = text.split(f"\n{heading}\n", 1)[1].splitlines()
+    start = next(i for i, line in enumerate(rest) if line.startswith("|"))
+    rows = []
+    for line in rest[start:]:
+        if not line.startswith("|"):
+            break
+        rows.append(line.strip())
+    return rows
+
+
+def test_readme_results_table_is_the_kept_reports():
+    """The README's results table is the kept full report's "Results at a glance", row for row."""
+    report = ROOT / "docs" / "runs" / "protocol_full" / "report.md"
+    if not report.exists():
+        pytest.skip("docs/runs/protocol_full/report.md is built once the protocol's last unit is in")
+    readme = (ROOT / "README.md").read_text(encoding="utf-8")
+    assert "docs/runs/protocol_full/report.md" in readme
+    heading = "## Results at a glance"
+    assert _first_table_after(readme, heading) == _first_table_after(report.read_text(encoding="utf-8"), heading)
+
+
+def test_first_table_after_reads_only_that_table():
+    text = "# x\n\n| a |\n|---|\n\n## Results at a glance\n\nsome words\n\n| b | c |\n|---|---|\n| 1 | 2 |\n\n| d |\n"
+    assert _first_table_after(text, "## Results at a glance") == ["| b | c |", "|---|---|", "| 1 | 2 |"]
