@@ -416,13 +416,17 @@ KEPT_UNITS_LIBRARIES = {"torch": "2.13.0+cpu", "numpy": "2.4.6", "scipy": "1.17.
                         "tensordict": "0.14.3", "torchrl": "0.14.1"}
 
 
+def skip_unless_kept_libraries() -> None:
+    if (here := library_versions()) != KEPT_UNITS_LIBRARIES:
+        pytest.skip(f"the kept units were made with {KEPT_UNITS_LIBRARIES}, this environment has {here}: "
+                    "unit keys hold the library versions, so a rebuild here would train again")
+
+
 def test_kept_units_are_the_current_codes_own(benchmark):
     """Each revision-2 unit kept in docs/runs/protocol is the very file the paper-size defaults look
     for, so `--cache docs/runs/protocol` reads it back and trains nothing. A change to a default, a
     job version or a library version changes the key, and this fails."""
-    if (here := library_versions()) != KEPT_UNITS_LIBRARIES:
-        pytest.skip(f"the kept units were made with {KEPT_UNITS_LIBRARIES}, this environment has {here}: "
-                    "unit keys hold the library versions, so a rebuild here would train again")
+    skip_unless_kept_libraries()
     folder = ROOT / "docs" / "runs" / "protocol"
     kept = sorted(folder.rglob("unit-*.json.gz"))
     assert kept
@@ -439,8 +443,7 @@ def test_kept_report_rebuilds_from_its_units_byte_for_byte(benchmark, tmp_path, 
     kept = ROOT / "docs" / "runs" / "protocol_full" / "results.json"
     if not kept.exists():
         pytest.skip("docs/runs/protocol_full/results.json is built once the protocol's last unit is in")
-    if (here := library_versions()) != KEPT_UNITS_LIBRARIES:
-        pytest.skip(f"the kept units were made with {KEPT_UNITS_LIBRARIES}, this environment has {here}")
+    skip_unless_kept_libraries()
 
     def no_training(units, config):
         raise AssertionError(f"the kept units do not cover {[(u.domain, u.seed) for u in units]}")

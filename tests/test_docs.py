@@ -7,6 +7,7 @@ one that exists here but that git would not commit.
 
 from __future__ import annotations
 
+import itertools
 import os
 import pathlib
 import re
@@ -77,13 +78,8 @@ def test_readme_usage_block_runs():
 def _first_table_after(text: str, heading: str) -> list[str]:
     """The rows of the first Markdown table below ``heading``."""
     rest = text.split(f"\n{heading}\n", 1)[1].splitlines()
-    start = next(i for i, line in enumerate(rest) if line.startswith("|"))
-    rows = []
-    for line in rest[start:]:
-        if not line.startswith("|"):
-            break
-        rows.append(line.strip())
-    return rows
+    table = itertools.dropwhile(lambda line: not line.startswith("|"), rest)
+    return [line.strip() for line in itertools.takewhile(lambda line: line.startswith("|"), table)]
 
 
 def test_readme_results_table_is_the_kept_reports():
