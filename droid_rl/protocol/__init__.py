@@ -5,7 +5,8 @@ One concept per module, bottom first: :mod:`.experiments` (names), :mod:`.config
 :class:`ProtocolConfig` and its presets), :mod:`.domains` (the :class:`Domain` interface, CartPole
 and Mars), :mod:`.cache` (versioned job specs, job and unit files), :mod:`.jobs` (the jobs and the
 job graph), :mod:`.backends` (local and Ray), :mod:`.analysis`, :mod:`.figures`, :mod:`.report`,
-:mod:`.tracking`, :mod:`.flags` (the command line) and :mod:`.sweep` (all of it, in order).
+:mod:`.tracking`, :mod:`.flags` (the command line) and :mod:`.sweep` (all of it, in order); beside
+them :mod:`.agreement` (whether two runs tell the same story).
 """
 
 import os
