@@ -61,3 +61,39 @@ def test_release_memory_frees_a_tensor_held_only_by_a_reference_cycle():
     finally:
         if was_enabled:
             gc.enable()
+
+
+def test_each_job_frees_its_own_cycles_and_leaves_nothing_frozen():
+    """run_job's released_after: a cycle made inside the job is freed as the job ends, although
+    only the job's own objects are scanned; what was frozen meanwhile is thawed, so a cycle that
+    was garbage before the job is still collected afterwards."""
+    import gc
+    import weakref
+
+    import torch
+
+    from droid_rl.protocol.jobs import released_after
+
+    class Holder:
+        pass
+
+    def cycle() -> weakref.ref:
+        holder = Holder()
+        holder.me, holder.tensor = holder, torch.ones(1000)
+        return weakref.ref(holder.tensor)
+
+    was_enabled = gc.isenabled()
+    gc.disable()
+    try:
+        frozen = gc.get_freeze_count()
+        before = cycle()
+        with released_after():
+            inside = cycle()
+            assert inside() is not None
+        assert inside() is None
+        assert gc.get_freeze_count() == frozen
+        gc.collect()
+        assert before() is None
+    finally:
+        if was_enabled:
+            gc.enable()

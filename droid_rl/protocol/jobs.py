@@ -10,10 +10,12 @@ demonstrator) for experiment 3, which needs that method's model. :func:`assemble
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import gc
 import random
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -121,10 +123,33 @@ def release_memory() -> None:
     the process back to its baseline. Where the C library has no ``malloc_trim`` (not glibc) only
     the collection runs."""
     gc.collect()
+    _trim_heap()
+
+
+def _trim_heap() -> None:
     try:
         ctypes.CDLL(None).malloc_trim(0)
     except (AttributeError, OSError):
         pass
+
+
+@contextlib.contextmanager
+def released_after() -> Iterator[None]:
+    """Run a job, then collect the reference cycles it left and trim the heap
+    (:func:`release_memory`), scanning only the objects created inside.
+
+    A full collection walks every object the process holds: torch's, scipy's and matplotlib's
+    modules make that about a quarter of a second, which is nothing beside a job of the paper's
+    sizes but about a third of a tiny protocol run of 56 jobs. Everything alive when the job starts
+    is frozen out of the collector's way meanwhile (``gc.freeze``, so the collection sees the
+    job's objects only) and thawed after; it is collected as usual later on."""
+    gc.freeze()
+    try:
+        yield
+    finally:
+        gc.collect()
+        gc.unfreeze()
+        _trim_heap()
 
 
 def train_method(
@@ -339,20 +364,20 @@ def run_job(
         if out is not None:
             return out
     seed_unit(spec.seed)
-    t = time.perf_counter()
-    if spec.kind == "prepare":
-        out = get_domain(spec.domain).prepare(spec.seed, config)
-    elif spec.kind == "method":
-        out = method_job(spec, data, config)
-    elif spec.kind == "reference":
-        out = reference_job(spec, data, config)
-    else:
-        out = cql_job(spec, data, method, config)
-    out["seconds"] = time.perf_counter() - t
-    out["cached"] = False
-    if path is not None:
-        cache.save_job(path, _keep_model(out) if spec.kind == "method" else out)
-    release_memory()
+    with released_after():
+        t = time.perf_counter()
+        if spec.kind == "prepare":
+            out = get_domain(spec.domain).prepare(spec.seed, config)
+        elif spec.kind == "method":
+            out = method_job(spec, data, config)
+        elif spec.kind == "reference":
+            out = reference_job(spec, data, config)
+        else:
+            out = cql_job(spec, data, method, config)
+        out["seconds"] = time.perf_counter() - t
+        out["cached"] = False
+        if path is not None:
+            cache.save_job(path, _keep_model(out) if spec.kind == "method" else out)
     return out
 
 
