@@ -500,6 +500,64 @@ def test_foreach_soft_update_follows_a_moved_loss():
         assert torch.equal(a, b)
 
 
+def _train(loss, features, steps: int = 6) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+    """``steps`` Adam steps with soft target updates: the losses and every parameter after."""
+    from droid_rl.objectives.target import ForeachSoftUpdate
+
+    updater, opt = ForeachSoftUpdate(loss, tau=0.3), torch.optim.Adam(loss.parameters(), lr=1e-2)
+    losses = []
+    for step in range(steps):
+        out = loss(make_batch(16, 4, 3, features=features, seed=step))
+        total = out["loss_qvalue"] + out["loss_cql"]
+        opt.zero_grad()
+        total.backward()
+        opt.step()
+        updater.step()
+        losses.append(total.detach())
+    return losses, [t.clone() for _, t in _param_pairs(loss)]
+
+
+@pytest.mark.parametrize("features", [None, 5])
+@pytest.mark.parametrize("double", [True, False])
+def test_online_network_runs_in_place_bitwise_as_with_the_swap(features, double, monkeypatch):
+    """The fast path runs the online network on the parameters it already holds (no to_module
+    swap): training is bitwise what the swap gives, losses and every parameter, target included."""
+    def make():
+        torch.manual_seed(0)
+        return DistributionalCQLLoss(make_cql_actor(4, 3, feature_dim=features, n_atoms=11, hidden=(16, 16)),
+                                     double=double)
+
+    in_place = make()
+    assert in_place._online_in_place()
+    ours = _train(in_place, features)
+    monkeypatch.setattr(DistributionalCQLLoss, "_online_in_place", lambda self: False)
+    swapped = _train(make(), features)
+    for a, b in zip([*ours[0], *ours[1]], [*swapped[0], *swapped[1]], strict=True):
+        assert torch.equal(a, b)
+
+
+def test_online_network_is_swapped_in_where_it_does_not_hold_the_parameters():
+    """After a move to float64 the network's buffers are not the loss's (the swap runs, and the
+    losses are the reference path's); a parameter replaced by hand in the network is noticed too."""
+    torch.manual_seed(0)
+    loss = DistributionalCQLLoss(make_cql_actor(4, 3, n_atoms=11, hidden=(16,)))
+    reference = copy.deepcopy(loss)
+    reference.fast = False
+    for m in (loss, reference):
+        m.to(torch.float64)
+    assert not loss._online_in_place()
+    batch = make_batch(16, 4, 3).apply(lambda t: t.double() if t.is_floating_point() else t)
+    ours, theirs = loss(batch.clone()), reference(batch.clone())
+    for key in ("loss_qvalue", "loss_cql"):
+        torch.testing.assert_close(ours[key], theirs[key], rtol=1e-12, atol=0)
+
+    fresh = DistributionalCQLLoss(make_cql_actor(4, 3, n_atoms=11, hidden=(16,)))
+    assert fresh._online_in_place()
+    layer = linears(fresh.value_network)[0]
+    layer.weight = nn.Parameter(layer.weight.detach().clone())
+    assert not fresh._online_in_place()
+
+
 def test_hard_update_copies_online_into_target_every_n_steps():
     interval = 3
     loss = DistributionalCQLLoss(make_cql_actor(4, 2, n_atoms=11, hidden=(16,)))

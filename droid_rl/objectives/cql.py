@@ -360,6 +360,29 @@ class DistributionalCQLLoss(LossModule):
         # shares storage with the online parameters, so optimiser steps are seen through it
         return self.value_network_params.detach()
 
+    @property
+    @_cache_values
+    def _online_slots(self) -> list[tuple[nn.Module, str, torch.Tensor]]:
+        """``(module, attribute, tensor)`` for every online parameter and buffer: where the
+        network holds it and the tensor the loss's parameter TensorDict holds."""
+        slots = []
+        for key, value in self.value_network_params.items(include_nested=True, leaves_only=True):
+            *path, name = (key,) if isinstance(key, str) else key
+            owner = self.value_network
+            for part in path:
+                owner = getattr(owner, part)
+            slots.append((owner, name, value))
+        return slots
+
+    def _online_in_place(self) -> bool:
+        """Whether the network holds the online parameters themselves (the very tensors the
+        optimiser steps): then it runs on them as it is, without :meth:`to_module`'s swap in and
+        out (about a tenth of a CartPole step; same tensors, same numbers).
+        ``convert_to_functional`` leaves the parameters in place, and the buffers as other tensor
+        objects on the same memory; where anything else does not (a module changed by hand), the
+        swap runs."""
+        return all(_same_tensor(getattr(owner, name, None), value) for owner, name, value in self._online_slots)
+
     def _action_values(self, td: TensorDictBase, params: TensorDictBase) -> torch.Tensor:
         """Run the network with ``params`` on ``td`` (in place); return its ``action_value``."""
         with params.to_module(self.value_network, preserve_module_state=False):
@@ -504,6 +527,12 @@ class DistributionalCQLLoss(LossModule):
         inputs = [tensordict.get(("next", k) if at_next else k) for k in self._qnet_in_keys]
         if rows is not None:
             inputs = [t[rows] for t in inputs]
+        # the detached online parameters are only ever used without gradient, where the
+        # parameters themselves give the same numbers
+        online = params is self.value_network_params or (
+            params is self._cached_detached_value_params and not torch.is_grad_enabled())
+        if online and self._online_in_place():
+            return self._qnet.logits(*inputs)
         with params.to_module(self.value_network, preserve_module_state=False):
             return self._qnet.logits(*inputs)
 
@@ -629,6 +658,18 @@ class DistributionalCQLLoss(LossModule):
         per_sample = -(target * log_p[rows, action]).sum(-1)
         q_all = log_p.exp() @ self.support  # [B, A] expected values, differentiable (CQL)
         return self._finish(tensordict, q_all, rows, action, target, per_sample)
+
+
+def _same_tensor(held: object, wanted: torch.Tensor) -> bool:
+    """Whether running a module that holds ``held`` is running it on ``wanted``: the very object for
+    a parameter (its gradient must land on the tensor the optimiser steps), the same memory seen the
+    same way for a buffer."""
+    if held is wanted:
+        return True
+    if isinstance(wanted, nn.Parameter) or not isinstance(held, torch.Tensor) or isinstance(held, nn.Parameter):
+        return False
+    return (held.data_ptr() == wanted.data_ptr() and held.shape == wanted.shape and held.stride() == wanted.stride()
+            and held.dtype == wanted.dtype and held.device == wanted.device)
 
 
 def _check_real(name: str, value: object, lo: float, hi: float) -> None:
