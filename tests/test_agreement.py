@@ -75,6 +75,17 @@ def test_a_mean_moved_past_its_standard_error_is_named():
     rows = [r for r in agreement(ref, fewer)["means"] if not r["within"]]
     assert [(r["method"], r["metric"], r["reference_n"], r["other_n"]) for r in rows] == [("avril_batch", "kl", 30, 29)]
 
+    # a metric with no finite value in either run is equally undefined in both; in one run only, not
+    def undefined(run):
+        out = json.loads(json.dumps(run))
+        for r in out["records"]:
+            if r["method"] == "msrd" and r["metric"] == "frechet":
+                r["value"] = float("nan")
+        return out
+    assert agreement(undefined(ref), undefined(ref))["means_within_se"]
+    rows = [r for r in agreement(ref, undefined(ref))["means"] if not r["within"]]
+    assert {(r["method"], r["metric"], r["other_n"]) for r in rows} == {("msrd", "frechet", 0)}
+
 
 def test_a_flipped_verdict_is_named_with_both_p_values():
     ref = synthetic()

@@ -112,7 +112,8 @@ def agreement(reference: dict, other: dict) -> dict:
         (ma, sa, na), (mb, sb, nb) = (a_means.get(key, (math.nan, math.nan, 0)),
                                       b_means.get(key, (math.nan, math.nan, 0)))
         diff, se = mb - ma, math.hypot(sa, sb)
-        within = na == nb and (diff == 0 or abs(diff) <= se)  # two equal constants: diff 0, se 0
+        # two equal constants: difference 0, s.e. 0; no finite value in either run: both undefined
+        within = na == nb and (diff == 0 or abs(diff) <= se or (na == 0 and math.isnan(diff)))
         mean_rows.append({"domain": key[0], "experiment": key[1], "method": key[2], "metric": key[3],
                           "reference_mean": ma, "reference_se": sa, "reference_n": na,
                           "other_mean": mb, "other_se": sb, "other_n": nb,
