@@ -531,8 +531,7 @@ class DistributionalCQLLoss(LossModule):
         # parameters themselves give the same numbers
         online = params is self.value_network_params or (
             params is self._cached_detached_value_params and not torch.is_grad_enabled())
-        # (a traced step keeps the swap: comparing storage is not traceable, and compiled code
-        # pays nothing for the swap's Python)
+        # (a traced step keeps the swap: Dynamo cannot trace the storage comparison)
         if online and not torch.compiler.is_compiling() and self._online_in_place():
             return self._qnet.logits(*inputs)
         with params.to_module(self.value_network, preserve_module_state=False):
