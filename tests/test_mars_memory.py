@@ -82,18 +82,28 @@ def test_each_job_frees_its_own_cycles_and_leaves_nothing_frozen():
         holder.me, holder.tensor = holder, torch.ones(1000)
         return weakref.ref(holder.tensor)
 
+    if gc.get_freeze_count():
+        pytest.skip("this process already froze objects")
     was_enabled = gc.isenabled()
     gc.disable()
     try:
-        frozen = gc.get_freeze_count()
         before = cycle()
         with released_after():
             inside = cycle()
             assert inside() is not None
         assert inside() is None
-        assert gc.get_freeze_count() == frozen
+        assert gc.get_freeze_count() == 0
         gc.collect()
         assert before() is None
+
+        # objects the process froze itself stay frozen, and the job's cycles are still freed
+        gc.freeze()
+        assert gc.get_freeze_count() > 0
+        with released_after():
+            inside = cycle()
+        assert inside() is None
+        assert gc.get_freeze_count() > 0  # (a frozen object freed by its refcount leaves the count)
     finally:
+        gc.unfreeze()
         if was_enabled:
             gc.enable()

@@ -142,13 +142,17 @@ def released_after() -> Iterator[None]:
     modules make that about a quarter of a second, which is nothing beside a job of the paper's
     sizes but about a third of a tiny protocol run of 56 jobs. Everything alive when the job starts
     is frozen out of the collector's way meanwhile (``gc.freeze``, so the collection sees the
-    job's objects only) and thawed after; it is collected as usual later on."""
-    gc.freeze()
+    job's objects only) and thawed after; it is collected as usual later on. A process that froze
+    objects itself (e.g. before forking) keeps them frozen: then the collection is a full one."""
+    own = gc.get_freeze_count() == 0  # thawing must not undo a freeze that is not ours
+    if own:
+        gc.freeze()
     try:
         yield
     finally:
         gc.collect()
-        gc.unfreeze()
+        if own:
+            gc.unfreeze()
         _trim_heap()
 
 
