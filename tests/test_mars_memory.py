@@ -66,7 +66,8 @@ def test_release_memory_frees_a_tensor_held_only_by_a_reference_cycle():
 def test_each_job_frees_its_own_cycles_and_leaves_nothing_frozen():
     """run_job's released_after: a cycle made inside the job is freed as the job ends, although
     only the job's own objects are scanned; what was frozen meanwhile is thawed, so a cycle that
-    was garbage before the job is still collected afterwards."""
+    was garbage before the job is still collected afterwards; a freeze the process made itself is
+    kept."""
     import gc
     import weakref
 
