@@ -35,36 +35,9 @@ def test_peak_counts_a_held_allocation_and_resets_after_it_is_freed():
     assert held - after >= 150e6
 
 
-def test_release_memory_frees_a_tensor_held_only_by_a_reference_cycle():
-    """What each protocol job does last: a buffer left in a cycle (as a finished CQL run leaves
-    its replay buffer) is freed then, not whenever Python's collector next runs."""
-    import gc
-    import weakref
-
-    import torch
-
-    from droid_rl.protocol.jobs import release_memory
-
-    class Holder:
-        pass
-
-    was_enabled = gc.isenabled()
-    gc.disable()  # the automatic collector must not free it first
-    try:
-        holder = Holder()
-        holder.me, holder.tensor = holder, torch.ones(1000)
-        alive = weakref.ref(holder.tensor)
-        del holder
-        assert alive() is not None
-        release_memory()
-        assert alive() is None
-    finally:
-        if was_enabled:
-            gc.enable()
-
-
 def test_each_job_frees_its_own_cycles_and_leaves_nothing_frozen():
-    """run_job's released_after: a cycle made inside the job is freed as the job ends, although
+    """What run_job does around each job (released_after): a buffer left in a cycle inside the job
+    (as a finished CQL run leaves its replay buffer) is freed as the job ends, although
     only the job's own objects are scanned; what was frozen meanwhile is thawed, so a cycle that
     was garbage before the job is still collected afterwards; a freeze the process made itself is
     kept."""

@@ -113,19 +113,6 @@ def single_threaded_blas() -> None:
     threadpool_limits(1)
 
 
-def release_memory() -> None:
-    """Hand what finished jobs freed back to the operating system.
-
-    Two things kept a local sweep's resident memory growing from job to job (measured by
-    ``benchmarks/mars_memory.py``; docs/speed.md "Memory"): each downstream CQL run leaves its
-    replay buffer in reference cycles, which Python's collector frees only when it next runs, and
-    glibc keeps freed heap memory mapped. A collection and a ``malloc_trim`` after every job bring
-    the process back to its baseline. Where the C library has no ``malloc_trim`` (not glibc) only
-    the collection runs."""
-    gc.collect()
-    _trim_heap()
-
-
 def _trim_heap() -> None:
     try:
         ctypes.CDLL(None).malloc_trim(0)
@@ -135,12 +122,19 @@ def _trim_heap() -> None:
 
 @contextlib.contextmanager
 def released_after() -> Iterator[None]:
-    """Run a job, then collect the reference cycles it left and trim the heap
-    (:func:`release_memory`), scanning only the objects created inside.
+    """Run a job, then collect the reference cycles it left and trim the heap, scanning only the
+    objects created inside.
+
+    Two things kept a local sweep's resident memory growing from job to job (measured by
+    ``benchmarks/mars_memory.py``; docs/speed.md "Memory"): each downstream CQL run leaves its
+    replay buffer in reference cycles, which Python's collector frees only when it next runs, and
+    glibc keeps freed heap memory mapped. A collection and a ``malloc_trim`` after every job bring
+    the process back to its baseline (where the C library has no ``malloc_trim``, not glibc, only
+    the collection runs).
 
     A full collection walks every object the process holds: torch's, scipy's and matplotlib's
     modules make that about a quarter of a second, which is nothing beside a job of the paper's
-    sizes but about a third of a tiny protocol run of 56 jobs. Everything alive when the job starts
+    sizes but about half of a tiny protocol run's sweep (56 jobs; docs/speed.md). Everything alive when the job starts
     is frozen out of the collector's way meanwhile (``gc.freeze``, so the collection sees the
     job's objects only) and thawed after; it is collected as usual later on. A process that froze
     objects itself (e.g. before forking) keeps them frozen: then the collection is a full one."""
