@@ -368,10 +368,7 @@ class DistributionalCQLLoss(LossModule):
         slots = []
         for key, value in self.value_network_params.items(include_nested=True, leaves_only=True):
             *path, name = (key,) if isinstance(key, str) else key
-            owner = self.value_network
-            for part in path:
-                owner = getattr(owner, part)
-            slots.append((owner, name, value))
+            slots.append((self.value_network.get_submodule(".".join(path)), name, value))
         return slots
 
     def _online_in_place(self) -> bool:
@@ -669,8 +666,8 @@ def _same_tensor(held: object, wanted: torch.Tensor) -> bool:
         return True
     if isinstance(wanted, nn.Parameter) or not isinstance(held, torch.Tensor) or isinstance(held, nn.Parameter):
         return False
-    return (held.data_ptr() == wanted.data_ptr() and held.shape == wanted.shape and held.stride() == wanted.stride()
-            and held.dtype == wanted.dtype and held.device == wanted.device)
+    # is_set_to: the same storage, offset, sizes and strides
+    return held.dtype == wanted.dtype and held.is_set_to(wanted)
 
 
 def _check_real(name: str, value: object, lo: float, hi: float) -> None:
