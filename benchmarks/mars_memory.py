@@ -27,6 +27,7 @@ import time
 from pathlib import Path
 
 from droid_rl.protocol import ProtocolConfig, backends
+from droid_rl.protocol import jobs as jobs_module
 from droid_rl.protocol.cache import JobSpec
 from droid_rl.protocol.jobs import build_graph, run_job
 
@@ -97,12 +98,13 @@ def main(argv=None) -> dict:
         reset_peak()  # what follows the last job is the unit's assembly
         return out
 
-    # the local backend's own unit runner, each of its jobs measured
-    backends.run_job = measured
+    # the local backend's own unit runner, each of its jobs measured (Mars's CQL runs one at a
+    # time, through the job module's run_job)
+    backends.run_job = jobs_module.run_job = measured
     try:
         backends.run_unit(unit, config)
     finally:
-        backends.run_job = run_job
+        backends.run_job = jobs_module.run_job = run_job
     jobs.append({"job": "assemble", "peak_rss_gb": round(peak_bytes() / 1e9, 3), "seconds": 0.0})
 
     top = max(jobs, key=lambda j: j["peak_rss_gb"])

@@ -8,6 +8,7 @@ them; the resulting policy is then rolled out like the imitation policies.
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -20,11 +21,12 @@ from droid_rl.errors import ConfigError, DemonstrationError
 from droid_rl.methods import input_normalisation
 from droid_rl.modules.distributional import make_cql_actor
 from droid_rl.objectives.cql import DistributionalCQLLoss
+from droid_rl.objectives.stacked_cql import StackedCQL
 from droid_rl.objectives.target import ForeachSoftUpdate
 from droid_rl.training import train_offline
-from droid_rl.validation import check_number, move_to_device
+from droid_rl.validation import check_int, check_number, move_to_device
 
-__all__ = ["CQLPolicy", "return_support", "train_cql"]
+__all__ = ["CQLPolicy", "return_support", "train_cql", "train_cql_stacked"]
 
 
 def return_support(
@@ -47,6 +49,47 @@ def return_support(
     hi = max(float(rewards.max()), 0.0) * scale
     pad = margin * max(hi - lo, 1e-3)
     return lo - pad, hi + pad
+
+
+def _check_tau(tau: float) -> float:
+    # TorchRL's SoftUpdate would reject it with its own message about "eps" (1 - tau)
+    return check_number("tau", tau, minimum=0.0, maximum=1.0, min_open=True)
+
+
+def _standardised(demos: TensorDictBase) -> tuple[TensorDictBase, tuple]:
+    """The transitions CQL trains on, inputs standardised as the imitation methods' are, and the
+    statistics ``(obs_loc, obs_scale, feature_loc, feature_scale)`` (the last two ``None`` without
+    per-action features)."""
+    if ("next", "reward") not in demos.keys(include_nested=True):
+        raise DemonstrationError("next/reward: required to train CQL; relabel the demonstrations first")
+    obs = demos.get("observation")
+    norm = input_normalisation(demos)  # the imitation methods' standardisation, computed alike
+    obs_loc, obs_scale = norm["obs_loc"], norm["obs_scale"]
+    data = demos.select("observation", "action", ("next", "observation"), ("next", "reward"),
+                        ("next", "terminated"), ("next", "done")).clone()
+    data.set("observation", (obs - obs_loc) / obs_scale)
+    data.set(("next", "observation"), (demos.get(("next", "observation")) - obs_loc) / obs_scale)
+    feature_loc = feature_scale = None
+    if "action_features" in demos:
+        feature_loc, feature_scale = norm["feature_loc"], norm["feature_scale"]
+        data.set("action_features", (demos.get("action_features") - feature_loc) / feature_scale)
+        data.set(("next", "action_features"),
+                 (demos.get(("next", "action_features")) - feature_loc) / feature_scale)
+    return data, (obs_loc, obs_scale, feature_loc, feature_scale)
+
+
+def _cql_loss(demos: TensorDictBase, norm: tuple, *, n_actions: int, n_atoms: int, dueling: bool,
+              double: bool, gamma: float, cql_weight: float, hidden: tuple[int, ...], seed: int):
+    """The actor and its loss, initialised from ``seed``; the support covers the returns of
+    ``demos``'s rewards."""
+    feature_dim = None if norm[2] is None else demos.get("action_features").shape[-1]
+    torch.manual_seed(seed)
+    # the longest remaining episode bounds every return (Mars: 2 steps; CartPole: up to 500)
+    horizon = int(demos.get("step").max()) + 1
+    v_min, v_max = return_support(demos.get(("next", "reward")), gamma, horizon)
+    actor = make_cql_actor(demos.get("observation").shape[-1], n_actions, feature_dim=feature_dim,
+                           n_atoms=n_atoms, v_min=v_min, v_max=v_max, dueling=dueling, hidden=hidden)
+    return actor, DistributionalCQLLoss(actor, gamma=gamma, cql_weight=cql_weight, double=double)
 
 
 @dataclass
@@ -141,33 +184,11 @@ def train_cql(
         device: where the networks train and the returned policy runs (default the CPU); the
             relabelled data stays in CPU memory and each batch is copied over.
     """
-    # TorchRL's SoftUpdate would reject it with its own message about "eps" (1 - tau)
-    tau = check_number("tau", tau, minimum=0.0, maximum=1.0, min_open=True)
-    if ("next", "reward") not in demos.keys(include_nested=True):
-        raise DemonstrationError("next/reward: required to train CQL; relabel the demonstrations first")
-    obs = demos.get("observation")
-    norm = input_normalisation(demos)  # the imitation methods' standardisation, computed alike
-    obs_loc, obs_scale = norm["obs_loc"], norm["obs_scale"]
-    data = demos.select("observation", "action", ("next", "observation"), ("next", "reward"),
-                        ("next", "terminated"), ("next", "done")).clone()
-    data.set("observation", (obs - obs_loc) / obs_scale)
-    data.set(("next", "observation"), (demos.get(("next", "observation")) - obs_loc) / obs_scale)
-    feature_loc = feature_scale = None
-    feature_dim = None
-    if "action_features" in demos:
-        feats = demos.get("action_features")
-        feature_dim = feats.shape[-1]
-        feature_loc, feature_scale = norm["feature_loc"], norm["feature_scale"]
-        data.set("action_features", (feats - feature_loc) / feature_scale)
-        data.set(("next", "action_features"), (demos.get(("next", "action_features")) - feature_loc) / feature_scale)
-
-    torch.manual_seed(seed)
-    # the longest remaining episode bounds every return (Mars: 2 steps; CartPole: up to 500)
-    horizon = int(demos.get("step").max()) + 1
-    v_min, v_max = return_support(demos.get(("next", "reward")), gamma, horizon)
-    actor = make_cql_actor(obs.shape[-1], n_actions, feature_dim=feature_dim, n_atoms=n_atoms,
-                           v_min=v_min, v_max=v_max, dueling=dueling, hidden=hidden)
-    loss = DistributionalCQLLoss(actor, gamma=gamma, cql_weight=cql_weight, double=double)
+    tau = _check_tau(tau)
+    data, norm = _standardised(demos)
+    actor, loss = _cql_loss(demos, norm, n_actions=n_actions, n_atoms=n_atoms, dueling=dueling,
+                            double=double, gamma=gamma, cql_weight=cql_weight, hidden=hidden, seed=seed)
+    obs_loc, obs_scale, feature_loc, feature_scale = norm
     device = move_to_device(loss, device)
     updater = ForeachSoftUpdate(loss, tau=tau)  # TorchRL's SoftUpdate, bitwise, in one lerp
     buffer = make_replay_buffer(data, batch_size=min(batch_size, len(data)), seed=seed)
@@ -182,3 +203,93 @@ def train_cql(
     moved = [None if t is None else t.to(device)
              for t in (obs_loc, obs_scale, feature_loc, feature_scale)]
     return CQLPolicy(actor, *moved)
+
+
+def train_cql_stacked(
+    runs: Sequence[TensorDictBase],
+    *,
+    n_actions: int,
+    iterations: int = 1000,
+    lr: float = 1e-4,
+    batch_size: int = 256,
+    n_atoms: int = 51,
+    gamma: float = 0.99,
+    cql_weight: float = 1.0,
+    tau: float = 0.005,
+    hidden: tuple[int, ...] = (64, 64),
+    seed: int = 0,
+    loggers: Sequence[Any | None] | None = None,
+    desc: str = "cql",
+) -> list[CQLPolicy]:
+    """:func:`train_cql` of several relabellings of the same transitions at once (CPU, vector
+    observations, distributional dueling double Q): one stacked computation per step
+    (:class:`~droid_rl.objectives.stacked_cql.StackedCQL`; docs/speed.md "Stacked CartPole CQL
+    runs").
+
+    Run ``k``'s policy and logged curve are bitwise those of ``train_cql(runs[k], ...)`` with the
+    same arguments: the runs share the seed, so their initial networks and sampled batches are the
+    same, and each run's arithmetic is its own.
+
+    Args:
+        runs: ``K`` relabelled demonstrations, batch ``[T]``, equal in every entry but
+            ``("next", "reward")``.
+        loggers: one TorchRL logger (or ``None``) per run.
+        the rest: as :func:`train_cql`.
+
+    Raises:
+        ConfigError: runs that differ in anything but their rewards, per-action features, a
+            ``loggers`` of another length, or a bad setting.
+        DemonstrationError: a run without ``("next", "reward")``.
+    """
+    runs = list(runs)
+    if not runs or not all(isinstance(r, TensorDictBase) for r in runs):
+        raise ConfigError("runs: expected a non-empty sequence of relabelled demonstrations (TensorDicts)")
+    loggers = [None] * len(runs) if loggers is None else list(loggers)
+    if len(loggers) != len(runs):
+        raise ConfigError(f"loggers: expected one per run ({len(runs)}), got {len(loggers)}")
+    iterations = check_int("iterations", iterations, minimum=0)
+    lr = check_number("lr", lr, minimum=0.0, min_open=True)
+    weight = 1 - (1 - _check_tau(tau))  # SoftUpdate's lerp weight, 1 - eps with eps = 1 - tau
+    first = runs[0]
+    if "action_features" in first:
+        raise ConfigError("runs: stacked CQL takes vector observations; train per-action features "
+                          "(Mars) with train_cql, one run at a time")
+    rewards = []
+    for k, run in enumerate(runs):
+        if ("next", "reward") not in run.keys(include_nested=True):
+            raise DemonstrationError(f"runs[{k}]: next/reward required; relabel the demonstrations first")
+        shared, reference = run.exclude(("next", "reward")), first.exclude(("next", "reward"))
+        if k and not (set(shared.keys(True, True)) == set(reference.keys(True, True))
+                      and bool((shared == reference).all())):
+            raise ConfigError(f"runs[{k}]: differs from runs[0] in more than ('next', 'reward')")
+        rewards.append(run.get(("next", "reward")).reshape(-1))
+    data, norm = _standardised(first)
+    built = [_cql_loss(run, norm, n_actions=n_actions, n_atoms=n_atoms, dueling=True, double=True,
+                       gamma=gamma, cql_weight=cql_weight, hidden=hidden, seed=seed) for run in runs]
+    model = StackedCQL([loss for _, loss in built])
+    # every run's rewards in one entry [T, K]: the buffer draws the same rows for all of them
+    data.set(("next", "reward"), torch.stack(rewards, -1))
+    buffer = make_replay_buffer(data, batch_size=min(batch_size, len(data)), seed=seed)
+    optimizer = torch.optim.Adam(list(model.parameters()), lr=lr)
+    lo, hi = torch.aminmax(data.get("action"))  # once here: the step itself does not check
+    if lo < 0 or hi >= n_actions:
+        raise ConfigError(f"n_actions: {n_actions}, but the data holds actions {int(lo)}..{int(hi)}")
+    for step in range(iterations):
+        batch = buffer.sample()
+        out = model(batch.get("observation"), batch.get("action").reshape(-1).long(),
+                    batch.get(("next", "observation")), batch.get(("next", "reward")).T.contiguous(),
+                    batch.get(("next", "terminated")).reshape(-1))
+        total = 0 + out["loss_qvalue"] + out["loss_cql"]  # each run's total_loss, in its order
+        optimizer.zero_grad(set_to_none=True)
+        total.sum().backward()  # d(sum)/d(total_k) = 1: each run's own gradient
+        optimizer.step()
+        model.update_targets(weight)
+        if step % 50 == 0 or step == iterations - 1:  # train_offline's log_interval
+            columns = {"loss": total.detach(), **{k: v.detach().reshape(len(runs)) for k, v in out.items()}}
+            values = {k: v.tolist() for k, v in columns.items()}
+            for k, logger in enumerate(loggers):
+                if logger is not None:
+                    for name, column in values.items():
+                        logger.log_scalar(f"{desc}/{name}", column[k], step=step)
+    model.write_back([actor_loss[1]._qnet for actor_loss in built])
+    return [CQLPolicy(actor, *norm) for actor, _ in built]

@@ -185,3 +185,9 @@ def test_scale_rewards_divides_by_the_largest_magnitude():
     bad = TensorDict({("next", "reward"): torch.tensor([[1.0], [float("nan")]])}, batch_size=[2])
     with pytest.raises(DroidInputError, match="finite"):
         scale_rewards(bad)
+
+
+def test_a_reward_with_too_few_actions_is_named_not_a_torch_crash():
+    td = demos()  # 3 actions
+    with pytest.raises(DroidInputError, match=r"reward_fn: expected a \[B, n_actions\] array, got 2 values"):
+        relabel_rewards(td, lambda obs, who, feats: obs[:, :2])

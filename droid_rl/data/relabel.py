@@ -59,6 +59,9 @@ def _rewards(td: TensorDictBase, reward_fn: RewardFn) -> torch.Tensor:
     if values.ndim != 2 or values.shape[0] != td.shape[0]:
         raise DroidInputError(f"reward_fn: expected a [B, n_actions] array, got shape {list(values.shape)}")
     action = td.get("action").long().reshape(-1, 1)
+    if len(action) and values.shape[1] <= int(action.max()):
+        raise DroidInputError(f"reward_fn: expected a [B, n_actions] array, got {values.shape[1]} values per "
+                              f"transition for data with action {int(action.max())}")
     return values.gather(-1, action)
 
 

@@ -16,7 +16,7 @@ from droid_rl.errors import ConfigError
 from droid_rl.protocol import cache
 from droid_rl.protocol.cache import JobSpec
 from droid_rl.protocol.config import ProtocolConfig
-from droid_rl.protocol.jobs import Unit, assemble, run_job
+from droid_rl.protocol.jobs import Unit, assemble, cql_groups, run_cql_group, run_job
 
 __all__ = ["RAY_MAX_RETRIES", "run_graph", "run_local", "run_ray", "write_ray_jobs"]
 
@@ -49,10 +49,11 @@ def run_unit(unit: Unit, config: ProtocolConfig) -> dict:
     ]
     method_of = dict(zip(unit.methods, methods))
     cqls = [
-        run_job(spec, config, data, method_of.get(spec.name))
-        for spec in tqdm(
-            unit.cql_specs(), desc=f"{where}: downstream CQL", disable=config.no_progress
+        out
+        for group in tqdm(
+            cql_groups(unit, config), desc=f"{where}: downstream CQL", disable=config.no_progress
         )
+        for out in run_cql_group(group, config, data, [method_of.get(s.name) for s in group])
     ]
     references = [run_job(spec, config, data) for spec in unit.reference_specs()]
     return assemble(unit, data, methods, cqls, references)
@@ -96,6 +97,18 @@ def _ray_job(
     out = run_job(spec, config, data, method)
     out["node"] = ray.get_runtime_context().get_node_id()
     return out
+
+
+def _ray_cql_group(
+    specs: list[JobSpec], config: ProtocolConfig, data: dict, *methods: dict | None
+) -> list[dict]:
+    """:func:`run_cql_group` in a Ray task (the methods' results as arguments of their own, so
+    that Ray resolves them), each result naming the node, as :func:`_ray_job`'s."""
+    import ray
+
+    outs = run_cql_group(specs, config, data, list(methods))
+    node = ray.get_runtime_context().get_node_id()
+    return [{**out, "node": node} for out in outs]
 
 
 def _job_row(spec: JobSpec, out: dict) -> dict:
@@ -190,9 +203,8 @@ def run_ray(units: list[Unit], config: ProtocolConfig) -> list[dict]:
             max_retries=RAY_MAX_RETRIES,
             retry_exceptions=False,
             scheduling_strategy="SPREAD",
-        )(
-            _ray_job
         )
+        task, group_task = task(_ray_job), task(_ray_cql_group)
         # every job of every unit is submitted at once; a job waits only for the results it takes
         # (its unit's data and, for experiment 3, its method's model), so Ray runs what is ready
         submitted = []
@@ -201,15 +213,16 @@ def run_ray(units: list[Unit], config: ProtocolConfig) -> list[dict]:
             methods = [task.remote(spec, config, data) for spec in unit.method_specs()]
             method_of = dict(zip(unit.methods, methods))
             cqls = [
-                task.remote(spec, config, data, method_of.get(spec.name))
-                for spec in unit.cql_specs()
+                group_task.remote(group, config, data, *[method_of.get(s.name) for s in group])
+                for group in cql_groups(unit, config)
             ]
             references = [task.remote(spec, config, data) for spec in unit.reference_specs()]
             submitted.append((unit, data, methods, cqls, references))
         outputs, rows = [], []
         for unit, data, methods, cqls, references in submitted:
             data, methods = ray.get(data), ray.get(methods)
-            cqls, references = ray.get(cqls), ray.get(references)
+            cqls = [out for group in ray.get(cqls) for out in group]
+            references = ray.get(references)
             outputs.append(assemble(unit, data, methods, cqls, references))
             specs = [
                 JobSpec("prepare", unit.domain, unit.seed),

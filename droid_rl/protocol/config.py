@@ -41,7 +41,8 @@ _SIZES = (
     "mars_cql_iterations",
     "mars_cql_batch_size",
 )
-EXECUTION_FIELDS = ("out", "no_progress", "cache", "backend", "address", "ray_cpus", "logger")
+EXECUTION_FIELDS = ("out", "no_progress", "cache", "backend", "address", "ray_cpus", "logger",
+                    "cql_stack")
 
 
 def check_cql_settings(lr: object, weight: object, reward_scale: object, *, flag: str) -> None:
@@ -117,6 +118,10 @@ class ProtocolConfig:
     address: str | None = None
     ray_cpus: int | None = None
     logger: str = "none"
+    # experiment 3's CPU runs of a unit trained together, this many at a time, where the domain's
+    # CQL takes vector observations (CartPole): bitwise the results of one run at a time, about
+    # twice as fast (docs/speed.md "Stacked CartPole CQL runs"); 1: one at a time
+    cql_stack: int = 12
 
     @classmethod
     def paper(cls, **overrides) -> ProtocolConfig:
@@ -241,6 +246,8 @@ class ProtocolConfig:
             raise ConfigError(
                 "--ray-cpus: only for a local Ray (an existing cluster has its own CPUs)"
             )
+        if isinstance(self.cql_stack, bool) or not isinstance(self.cql_stack, int) or self.cql_stack < 1:
+            raise ConfigError(f"--cql-stack: expected an integer >= 1, got {self.cql_stack!r}")
         if self.ray_cpus is not None and self.ray_cpus < 1:
             raise ConfigError(f"--ray-cpus: expected an integer >= 1, got {self.ray_cpus}")
         if (

@@ -44,6 +44,9 @@ class Domain(ABC):
     #: :func:`droid_rl.evaluation.validity.experiment3_validity` and the metric (of the true
     #: reward's CQL rows) that feeds it
     validity_criterion: tuple[str, str]
+    #: whether Experiment 3's CQL runs take vector observations, so that a unit's runs can train
+    #: stacked (:func:`droid_rl.downstream.train_cql_stacked`); per-action features cannot
+    cql_stackable: bool = False
 
     @property
     def label(self) -> str:
@@ -153,6 +156,7 @@ class CartPole(Domain):
     ``-> [k, 2]``."""
 
     name = "cartpole"
+    cql_stackable = True
     demonstration_key = "episode"
     demonstrator_key = "demonstrator"
     feature_description = "per-episode mean and standard deviation of each state dimension"

@@ -165,6 +165,13 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
         help="--backend ray without --address: CPUs of the local Ray (default: this machine's)",
     )
     g.add_argument(
+        "--cql-stack",
+        type=int,
+        default=None,
+        help="experiment 3: train this many of a unit's CartPole CQL runs together, on the CPU "
+        "(the same results, bit for bit, about twice as fast; default 12; 1: one at a time)",
+    )
+    g.add_argument(
         "--logger",
         choices=LOGGERS,
         default="none",

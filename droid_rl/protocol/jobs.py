@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from droid_rl.data import learned_reward_fn, make_replay_buffer, relabel_rewards, scale_rewards
-from droid_rl.downstream import train_cql
+from droid_rl.downstream import train_cql, train_cql_stacked
 from droid_rl.evaluation.model import LearnedModel
 from droid_rl.methods import build_loss
 from droid_rl.protocol import cache
@@ -39,7 +39,16 @@ from droid_rl.protocol.experiments import (
 )
 from droid_rl.training import train_offline
 
-__all__ = ["CurveRecorder", "Unit", "assemble", "build_graph", "run_job", "train_method"]
+__all__ = [
+    "CurveRecorder",
+    "Unit",
+    "assemble",
+    "build_graph",
+    "cql_groups",
+    "run_cql_group",
+    "run_job",
+    "train_method",
+]
 
 
 @dataclass(frozen=True)
@@ -327,6 +336,51 @@ def cql_job(spec: JobSpec, data: dict, method: dict | None, config: ProtocolConf
     }
 
 
+def cql_groups(unit: Unit, config: ProtocolConfig) -> list[list[JobSpec]]:
+    """Experiment 3's jobs of ``unit`` in the groups :func:`run_cql_group` trains together: runs
+    of ``config.cql_stack`` in their order where the domain's CQL stacks and runs on the CPU,
+    else one by one."""
+    specs = unit.cql_specs()
+    stack = config.cql_stack if get_domain(unit.domain).cql_stackable and config.device == "cpu" else 1
+    return [specs[i : i + stack] for i in range(0, len(specs), stack)]
+
+
+def cql_group_job(specs: list[JobSpec], data: dict, methods: list[dict | None],
+                  config: ProtocolConfig) -> list[dict]:
+    """:func:`cql_job` of several runs of one unit, their CQL trained stacked
+    (:func:`~droid_rl.downstream.train_cql_stacked`). Each run's result is bitwise its
+    :func:`cql_job`'s: it is relabelled after :func:`seed_unit`, and it is scored from the RNG
+    states its own job would have reached (its relabelling's Python and numpy states; torch's
+    after the network initialisation, which the runs share)."""
+    domain, seed = get_domain(specs[0].domain), specs[0].seed
+    lr, weight, reward_scale = config.cql_settings(domain.name)
+    runs, states = [], []
+    for spec, method in zip(specs, methods):
+        seed_unit(seed)
+        relabelled = relabel_rewards(
+            data["downstream"], _downstream_reward(domain, spec.name, spec.demonstrator, method))
+        runs.append(scale_rewards(relabelled) if reward_scale == "max" else relabelled)
+        states.append((random.getstate(), np.random.get_state()))
+    curves = [CurveRecorder(f"{domain.name}/seed{seed}/{s.name}/{domain.demonstrator_key}{s.demonstrator}")
+              for s in specs]
+    iterations, batch = domain.cql_sizes(config)
+    policies = train_cql_stacked(runs, n_actions=domain.n_actions, iterations=iterations,
+                                 batch_size=batch, seed=seed, lr=lr, cql_weight=weight, loggers=curves)
+    after_init = torch.get_rng_state()
+    outs = []
+    for spec, policy, (python_state, numpy_state), recorder in zip(specs, policies, states, curves):
+        random.setstate(python_state)
+        np.random.set_state(numpy_state)
+        torch.set_rng_state(after_init)
+        rows = domain.score(domain.cql_policy(policy), data["heldout"], data, seed=seed,
+                            config=config, demonstrators=[spec.demonstrator])
+        outs.append({
+            "records": to_records(rows, domain, seed=seed, experiment=EXP3, method=spec.name),
+            "curves": recorder.rows,
+        })
+    return outs
+
+
 def _keep_model(out: dict) -> dict:
     """A method job's result as plain data: its model kept as its loss's state dict (on the CPU,
     so that a file written on a GPU loads anywhere)."""
@@ -377,6 +431,34 @@ def run_job(
         if path is not None:
             cache.save_job(path, _keep_model(out) if spec.kind == "method" else out)
     return out
+
+
+def run_cql_group(
+    specs: list[JobSpec], config: ProtocolConfig, data: dict, methods: list[dict | None]
+) -> list[dict]:
+    """One group of :func:`cql_groups`: :func:`run_job` for a single run; else the runs the cache
+    does not hold, trained together by :func:`cql_group_job` and each saved to its own job file,
+    so that a cache written one way is read back the other. Each run's ``seconds`` is an equal
+    share of the group's time."""
+    if len(specs) == 1:
+        return [run_job(specs[0], config, data, methods[0])]
+    torch.set_num_threads(config.threads)
+    single_threaded_blas()
+    paths = [cache.job_path(spec, config) for spec in specs]
+    outs = [cache.load_job(p) if p is not None and p.exists() else None for p in paths]
+    todo = [j for j, out in enumerate(outs) if out is None]
+    if todo:
+        with released_after():
+            t = time.perf_counter()
+            results = cql_group_job([specs[j] for j in todo], data, [methods[j] for j in todo], config)
+            share = (time.perf_counter() - t) / len(todo)
+        for j, out in zip(todo, results):
+            out["seconds"] = share
+            out["cached"] = False
+            if paths[j] is not None:
+                cache.save_job(paths[j], out)
+            outs[j] = out
+    return outs
 
 
 def assemble(
