@@ -166,21 +166,35 @@ def test_flags_are_checked(benchmark, argv):
         benchmark.parse_args(argv)
 
 
+def spy_cql_runs(monkeypatch, record) -> None:
+    """Call ``record(relabelled data, settings)`` for every downstream CQL run, whether it trains
+    alone (``train_cql``) or stacked with others of its unit (``train_cql_stacked``)."""
+    real_cql, real_stacked = jobs.train_cql, jobs.train_cql_stacked
+
+    def alone(data, *a, **k):
+        record(data, k)
+        return real_cql(data, *a, **k)
+
+    def stacked(runs, *a, **k):
+        for data in runs:
+            record(data, k)
+        return real_stacked(runs, *a, **k)
+
+    monkeypatch.setattr(jobs, "train_cql", alone)
+    monkeypatch.setattr(jobs, "train_cql_stacked", stacked)
+
+
 def test_lr_reaches_every_method_and_cql(benchmark, monkeypatch):
     """--lr is the learning rate of every method alike, --cql-lr that of the downstream CQL."""
     seen = {"methods": set(), "cql": set()}
-    real_offline, real_cql = jobs.train_offline, jobs.train_cql
+    real_offline = jobs.train_offline
 
     def spy_offline(*a, lr, **k):
         seen["methods"].add(lr)
         return real_offline(*a, lr=lr, **k)
 
-    def spy_cql(*a, lr, **k):
-        seen["cql"].add(lr)
-        return real_cql(*a, lr=lr, **k)
-
     monkeypatch.setattr(jobs, "train_offline", spy_offline)
-    monkeypatch.setattr(jobs, "train_cql", spy_cql)
+    spy_cql_runs(monkeypatch, lambda data, k: seen["cql"].add(k["lr"]))
     args = benchmark.parse_args([*TINY, "--lr", "3e-3", "--cql-lr", "2e-4"])
     backends.run_unit(unit_of(args, "cartpole", 0), args)
     assert seen == {"methods": {3e-3}, "cql": {2e-4}}
@@ -192,13 +206,7 @@ def test_cql_weight_and_reward_scale_reach_every_cql_run(benchmark, monkeypatch,
     """--cql-weight and --cql-reward-scale apply to every downstream CQL run alike (learned rewards
     and the true-reward row); with 'max' every relabelled reward lies in [-1, 1] and reaches 1."""
     seen = []
-    real_cql = jobs.train_cql
-
-    def spy_cql(data, *a, cql_weight, **k):
-        seen.append((cql_weight, float(data["next", "reward"].abs().max())))
-        return real_cql(data, *a, cql_weight=cql_weight, **k)
-
-    monkeypatch.setattr(jobs, "train_cql", spy_cql)
+    spy_cql_runs(monkeypatch, lambda data, k: seen.append((k["cql_weight"], float(data["next", "reward"].abs().max()))))
     args = benchmark.parse_args([*TINY, *extra])
     backends.run_unit(unit_of(args, "cartpole", 0), args)
     assert len(seen) == 24 and {w for w, _ in seen} == {weight}
@@ -217,13 +225,7 @@ def test_per_domain_cql_flags_override_the_shared_ones(benchmark, monkeypatch):
     assert args.cql_settings("cartpole") == (5e-4, 0.3, "none")
     assert args.cql_settings("mars") == (1e-3, 0.7, "max")  # Mars's calibrated lr
     seen = set()
-    real_cql = jobs.train_cql
-
-    def spy_cql(data, *a, lr, cql_weight, **k):
-        seen.add((lr, cql_weight))
-        return real_cql(data, *a, lr=lr, cql_weight=cql_weight, **k)
-
-    monkeypatch.setattr(jobs, "train_cql", spy_cql)
+    spy_cql_runs(monkeypatch, lambda data, k: seen.add((k["lr"], k["cql_weight"])))
     backends.run_unit(unit_of(args, "cartpole", 0), args)
     assert seen == {(5e-4, 0.3)}
     with pytest.raises(ConfigError, match="--mars-cql-weight"):
@@ -249,18 +251,17 @@ def test_cartpole_ablations_flag(benchmark, tmp_path):
 def count_training(benchmark, monkeypatch) -> dict:
     """Spy on the training functions: how many methods and CQL runs actually train."""
     calls = {"methods": 0, "cql": 0}
-    real_offline, real_cql = jobs.train_offline, jobs.train_cql
+    real_offline = jobs.train_offline
 
     def spy_offline(*a, **k):
         calls["methods"] += 1
         return real_offline(*a, **k)
 
-    def spy_cql(*a, **k):
+    def count_cql(data, k):
         calls["cql"] += 1
-        return real_cql(*a, **k)
 
     monkeypatch.setattr(jobs, "train_offline", spy_offline)
-    monkeypatch.setattr(jobs, "train_cql", spy_cql)
+    spy_cql_runs(monkeypatch, count_cql)
     return calls
 
 
@@ -575,14 +576,9 @@ def test_downstream_data_is_one_set_for_every_reward(benchmark, monkeypatch, tmp
     """Every experiment-3 run of a unit trains on the same transitions (only the rewards differ),
     and on CartPole they include failing episodes that the demonstrations lack."""
     seen = []
-    real_cql = jobs.train_cql
-
-    def spy_cql(demos, **k):
-        seen.append((demos["observation"].numpy().tobytes(), demos["action"].numpy().tobytes(),
-                     bool(demos[("next", "terminated")].any()), len(demos)))
-        return real_cql(demos, **k)
-
-    monkeypatch.setattr(jobs, "train_cql", spy_cql)
+    spy_cql_runs(monkeypatch, lambda demos, k: seen.append((
+        demos["observation"].numpy().tobytes(), demos["action"].numpy().tobytes(),
+        bool(demos[("next", "terminated")].any()), len(demos))))
     config = benchmark.parse_args(["--domains", "cartpole", "--out", str(tmp_path), *TINY,
                                    "--cartpole-cql-random-action-share", "0.5"])
     from droid_rl.protocol.domains import get_domain

@@ -3,8 +3,10 @@
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import warnings
+from pathlib import Path
 
 import pytest
 import torch
@@ -21,6 +23,8 @@ from droid_rl.objectives.stacked_cql import StackedCQL, stacked_projection
 from droid_rl.protocol import cache, jobs
 from droid_rl.protocol.config import ProtocolConfig
 from droid_rl.training import total_loss
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def cartpole_like(episodes=(5, 4), steps=30, seed=0):
@@ -186,3 +190,49 @@ def test_cql_groups_follow_the_domain_and_the_device():
     assert all(len(g) == 1 for g in jobs.cql_groups(cartpole, config.replace(cql_stack=1)))
     with pytest.raises(ConfigError, match="--cql-stack: expected an integer >= 1"):
         config.replace(cql_stack=0)
+
+
+def test_the_benchmark_reports_a_bitwise_stacked_run():
+    spec = importlib.util.spec_from_file_location("cql_stack", ROOT / "benchmarks" / "cql_stack.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    # CartPole's batch of 256 over 100-step episodes: most batches have 255 live next states, an
+    # unaligned block per run; without aligned copies for its matrix-vector products run 3 parts
+    # from its own run at step 83 (a tie between the two actions' values broken the other way)
+    out = bench.main(["--runs", "4", "--iterations", "100", "--repeats", "1"])
+    assert out["bitwise"] is True and out["runs"] == 4 and out["speedup_stacked"] > 0
+
+
+def test_expected_values_are_each_runs_own_product_wherever_its_block_lies():
+    runs = runs_of(cartpole_like(), 4)
+    _, norm = _standardised(runs[0])
+    losses = [_cql_loss(r, norm, n_actions=2, n_atoms=51, dueling=True, double=True, gamma=0.99,
+                        cql_weight=0.1, hidden=(64, 64), seed=1)[1] for r in runs]
+    model = StackedCQL(losses)
+    g = torch.Generator().manual_seed(0)
+    for rows in (255, 253, 250, 256):  # blocks of rows x 2 x 51 floats: most start unaligned
+        probs = torch.softmax(torch.randn(4, rows, 2, 51, generator=g), -1)
+        got = model._expected(probs)
+        for k, loss in enumerate(losses):
+            assert torch.equal(got[k], probs[k].clone() @ loss.support), (rows, k)
+
+
+@pytest.mark.parametrize("rows", [255, 253, 64])
+def test_stacked_linear_is_each_runs_linear_forward_and_backward(rows):
+    # per-run blocks of rows x in / rows x out floats start unaligned inside the stack; each run's
+    # own F.linear runs on fresh tensors, as the loss alone does
+    g = torch.Generator().manual_seed(rows)
+    for fan_in, fan_out in ((4, 64), (64, 64), (64, 51), (64, 102)):
+        x = torch.randn(3, rows, fan_in, generator=g, requires_grad=True)
+        w = torch.randn(3, fan_out, fan_in, generator=g, requires_grad=True)
+        b = torch.randn(3, fan_out, generator=g, requires_grad=True)
+        up = torch.randn(3, rows, fan_out, generator=g)
+        out = StackedCQL._linear(x, w, b)
+        out.backward(up)
+        for k in range(3):
+            xk, wk, bk = (t[k].detach().clone().requires_grad_() for t in (x, w, b))
+            own = torch.nn.functional.linear(xk, wk, bk)
+            own.backward(up[k].clone())
+            assert torch.equal(own, out[k]), (fan_in, fan_out, k)
+            for mine, theirs in ((x.grad[k], xk.grad), (w.grad[k], wk.grad), (b.grad[k], bk.grad)):
+                assert torch.equal(mine, theirs), (fan_in, fan_out, k)

@@ -10,11 +10,12 @@ vector-input dueling network with their weights stacked ``[K, ...]`` and compute
 losses of one batch at once, with batched matrix products.
 
 Each run's losses, gradients and Adam steps are bitwise those of its own
-:class:`~droid_rl.objectives.DistributionalCQLLoss` (fast path) trained alone. Three rules keep
-them so, each checked by ``tests/test_stacked_cql.py``:
+:class:`~droid_rl.objectives.DistributionalCQLLoss` (fast path) trained alone, on the CPU. Three
+rules keep them so, each checked by ``tests/test_stacked_cql.py`` (where breaking it fails a test):
 
-- a batched product is one matrix product per run, as torch's CPU ``bmm`` computes it, so each
-  run gets the product its own ``addmm`` would;
+- a batched product is one matrix product per run, laid out as that run's own: torch's CPU
+  ``bmm`` computes one BLAS ``gemm`` per run, and :class:`_StackedLinear` takes the backward
+  products in ``F.linear``'s layout (a transposed product rounds differently);
 - CPU elementwise kernels treat the last few elements of a tensor with scalar code, whose
   transcendental functions (``exp``, ``erf``) round differently from the vector code. An
   elementwise op therefore runs on the stack only where each run's block is a whole number of
@@ -22,8 +23,9 @@ them so, each checked by ``tests/test_stacked_cql.py``:
   otherwise it runs run by run. Parameters follow the same rule: a stacked parameter for blocks of
   whole vector lengths, one parameter per run otherwise (for Adam and the target update, which are
   elementwise);
-- the expected values (``probabilities @ support``) are matrix-vector products with each run's
-  own support, taken run by run.
+- the expected values (``probabilities @ support``) are BLAS matrix-vector products, whose
+  summation order follows the memory alignment of their operands (unlike ``gemm``, which packs
+  its operands first): they are taken run by run, on fresh copies, as a run alone takes them.
 """
 
 from __future__ import annotations
@@ -189,6 +191,8 @@ class StackedCQL(nn.Module):
         self.register_buffer("gamma", first.gamma.clone())
         self.register_buffer("cql_weight", first.cql_weight.clone())
         self.register_buffer("support", torch.stack([loss.support for loss in losses]))  # [K, Z]
+        # and each run's own, in tensors of their own (see _expected)
+        self._supports = [loss.support.clone() for loss in losses]
         self._layers = self._layer_lists(nets)
         self._online = [self._slots(i, layers, False) for i, layers in enumerate(zip(*self._layers))]
         self._target = [self._slots(i, layers, True) for i, layers in enumerate(zip(*self._layers))]
@@ -222,8 +226,11 @@ class StackedCQL(nn.Module):
         return value.unsqueeze(-2) + adv - adv.mean(dim=-2, keepdim=True)
 
     def _expected(self, probs: torch.Tensor) -> torch.Tensor:
-        """``probs [K, *S, n_atoms] @ support`` run by run -> ``[K, *S]``."""
-        return torch.stack([p @ s for p, s in zip(probs.unbind(0), self.support.unbind(0))])
+        """``probs [K, *S, n_atoms] @ support`` run by run -> ``[K, *S]``. Each product is a BLAS
+        matrix-vector product, whose summation order follows its operands' memory alignment: a
+        run's block inside the stack starts wherever the runs before it end, so each is copied to
+        a fresh (aligned) tensor first, as its own run's tensors are."""
+        return torch.stack([p.clone() @ s for p, s in zip(probs.unbind(0), self._supports)])
 
     # --- the loss ------------------------------------------------------------------------------
 
