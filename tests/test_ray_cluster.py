@@ -37,8 +37,9 @@ pytestmark = [
 
 # CartPole only, one seed, experiment 3 included: 1 data job, 4 methods, 24 CQL runs and 2
 # reference rows, long enough (about a second each) that both nodes get some and a kill lands
-# between jobs
-REDUCED = ["--domains", "cartpole", "--seeds", "0", "--no-progress",
+# between jobs; the CQL runs one task each (--cql-stack 1), so that there are many tasks to spread
+# (stacked groups as Ray tasks: tests/test_benchmark_backends.py)
+REDUCED = ["--domains", "cartpole", "--seeds", "0", "--no-progress", "--cql-stack", "1",
            "--cartpole-train", "8", "--cartpole-heldout", "8", "--cartpole-max-steps", "30",
            "--cartpole-iterations", "60", "--cartpole-cql-iterations", "60",
            "--permutations", "149"]

@@ -49,7 +49,7 @@ from droid_rl.errors import ConfigError, DroidInputError
 from droid_rl.modules.distributional import DuelingDistributionalQNet
 from droid_rl.modules.ensemble import host_checks
 
-__all__ = ["DistributionalCQLLoss", "categorical_projection"]
+__all__ = ["DistributionalCQLLoss", "categorical_projection", "project_onto_support"]
 
 
 def categorical_projection(
@@ -92,8 +92,25 @@ def categorical_projection(
     for name, t in (("reward", reward), ("not_terminal", not_terminal)):
         if tuple(t.shape) != (batch,):
             raise DroidInputError(f"{name}: expected shape [{batch}], got {list(t.shape)}")
+    return project_onto_support(next_probs, reward, not_terminal, gamma, support, support[0], support[-1])
+
+
+def project_onto_support(
+    next_probs: torch.Tensor,
+    reward: torch.Tensor,
+    not_terminal: torch.Tensor,
+    gamma: float | torch.Tensor,
+    support: torch.Tensor,
+    v_min: torch.Tensor,
+    v_max: torch.Tensor,
+) -> torch.Tensor:
+    """:func:`categorical_projection`'s arithmetic, unchecked, for any shapes that broadcast:
+    ``next_probs [..., B, n_atoms]``, ``reward [..., B]``, ``not_terminal [B]``, ``support``,
+    ``v_min``, ``v_max`` broadcasting against ``[..., B, n_atoms]`` (e.g. ``[K, 1, n_atoms]`` and
+    ``[K, 1, 1]`` for ``K`` runs with supports of their own, each projected bit for bit as alone:
+    the arithmetic is elementwise and exactly rounded)."""
+    n_atoms = next_probs.shape[-1]
     dtype = next_probs.dtype
-    v_min, v_max = support[0], support[-1]
     delta_z = (v_max - v_min) / (n_atoms - 1)
     discount = gamma * not_terminal.to(dtype)
     tz = (reward.to(dtype).unsqueeze(-1) + discount.unsqueeze(-1) * support).clamp(v_min, v_max)

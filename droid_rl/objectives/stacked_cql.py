@@ -38,7 +38,7 @@ from torch import nn
 
 from droid_rl.errors import ConfigError
 from droid_rl.modules.distributional import DuelingDistributionalQNet
-from droid_rl.objectives.cql import DistributionalCQLLoss
+from droid_rl.objectives.cql import DistributionalCQLLoss, project_onto_support
 
 __all__ = ["ALIGN", "StackedCQL", "stacked_projection"]
 
@@ -73,24 +73,10 @@ def stacked_projection(
         gamma: a scalar tensor; support: ``[K, n_atoms]``, each run's own.
 
     Returns:
-        ``[K, B, n_atoms]`` projected probabilities (only exactly rounded arithmetic, so the stack
-        gives each run's numbers bit for bit).
+        ``[K, B, n_atoms]`` projected probabilities, each run's bit for bit.
     """
-    n_atoms = support.shape[-1]
-    dtype = next_probs.dtype
-    v_min, v_max = support[:, :1].unsqueeze(1), support[:, -1:].unsqueeze(1)  # [K, 1, 1]
-    delta_z = (v_max - v_min) / (n_atoms - 1)
-    discount = gamma * not_terminal.to(dtype)
-    tz = (reward.to(dtype).unsqueeze(-1) + discount.unsqueeze(-1) * support.unsqueeze(1)).clamp(
-        v_min, v_max)
-    b = (tz - v_min) / delta_z
-    lower = b.floor()
-    frac = b - lower
-    lower = lower.long().clamp(0, n_atoms - 1)
-    upper = (lower + 1).clamp(max=n_atoms - 1)
-    m = torch.zeros_like(next_probs)
-    m = m.scatter_add(-1, lower, next_probs * (1.0 - frac))
-    return m.scatter_add(-1, upper, next_probs * frac)
+    return project_onto_support(next_probs, reward, not_terminal, gamma, support.unsqueeze(1),
+                                support[:, :1].unsqueeze(1), support[:, -1:].unsqueeze(1))
 
 
 class _StackedLinear(torch.autograd.Function):

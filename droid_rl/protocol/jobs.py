@@ -4,7 +4,8 @@ A sweep is a list of units, one per (domain, seed). A unit is a small graph of j
 (``prepare``), then one ``method`` job per method (training, experiments 1-2, reward recovery),
 one ``reference`` job per reference row (the ceiling and floor policies, scored in every
 experiment), then one ``cql`` job per (paper method, true reward or negated true reward,
-demonstrator) for experiment 3, which needs that method's model. :func:`assemble` turns a unit's job results into the unit's output; a backend
+demonstrator) for experiment 3, which needs that method's model (on CartPole run in stacked groups,
+:func:`cql_groups`). :func:`assemble` turns a unit's job results into the unit's output; a backend
 (:mod:`droid_rl.protocol.backends`) decides where the jobs run.
 """
 
@@ -302,38 +303,54 @@ def _downstream_reward(domain: Domain, name: str, i: int, method: dict | None):
     return learned_reward_fn(method["model"], i)
 
 
+def _relabelled(domain: Domain, spec: JobSpec, data: dict, method: dict | None,
+                config: ProtocolConfig):
+    """Experiment 3's data of one run: the unit's downstream transitions relabelled with its
+    reward (see :func:`cql_job`), rescaled where the domain's setting says so."""
+    relabelled = relabel_rewards(
+        data["downstream"], _downstream_reward(domain, spec.name, spec.demonstrator, method))
+    return scale_rewards(relabelled) if config.cql_settings(domain.name)[2] == "max" else relabelled
+
+
+def _cql_curves(domain: Domain, spec: JobSpec) -> CurveRecorder:
+    return CurveRecorder(f"{domain.name}/seed{spec.seed}/{spec.name}/{domain.demonstrator_key}{spec.demonstrator}")
+
+
+def _cql_result(domain: Domain, spec: JobSpec, policy, data: dict, config: ProtocolConfig,
+                curves: CurveRecorder) -> dict:
+    """One run's records (its policy scored on its demonstrator's held-out demonstrations) and
+    curves."""
+    rows = domain.score(domain.cql_policy(policy), data["heldout"], data, seed=spec.seed,
+                        config=config, demonstrators=[spec.demonstrator])
+    return {
+        "records": to_records(rows, domain, seed=spec.seed, experiment=EXP3, method=spec.name),
+        "curves": curves.rows,
+    }
+
+
 def cql_job(spec: JobSpec, data: dict, method: dict | None, config: ProtocolConfig) -> dict:
     """Experiment 3 for one (method, demonstrator ``i``): CQL on every transition of the unit's
     downstream data relabelled with the method's learned reward of ``i`` (``method["model"]``,
     from :func:`method_job`; the true reward for ``TRUE_REWARD`` and its negation for
     ``NEGATED_REWARD``, the validity check, with ``method=None``), rescaled into [-1, 1] with
     the domain's ``<domain>_cql_reward_scale="max"``, scored on ``i``'s held-out demonstrations."""
-    domain, seed, name, i = get_domain(spec.domain), spec.seed, spec.name, spec.demonstrator
-    curves = CurveRecorder(f"{domain.name}/seed{seed}/{name}/{domain.demonstrator_key}{i}")
-    heldout = data["heldout"]
-    relabelled = relabel_rewards(data["downstream"], _downstream_reward(domain, name, i, method))
-    lr, weight, reward_scale = config.cql_settings(domain.name)
-    if reward_scale == "max":
-        relabelled = scale_rewards(relabelled)
+    domain = get_domain(spec.domain)
+    curves = _cql_curves(domain, spec)
+    relabelled = _relabelled(domain, spec, data, method, config)
+    lr, weight, _ = config.cql_settings(domain.name)
     iterations, batch = domain.cql_sizes(config)
     policy = train_cql(
         relabelled,
         n_actions=domain.n_actions,
         iterations=iterations,
         batch_size=batch,
-        seed=seed,
+        seed=spec.seed,
         lr=lr,
         cql_weight=weight,
         logger=curves,
         device=config.device,
     )
-    rows = domain.score(
-        domain.cql_policy(policy), heldout, data, seed=seed, config=config, demonstrators=[i]
-    )
-    return {
-        "records": to_records(rows, domain, seed=seed, experiment=EXP3, method=name),
-        "curves": curves.rows,
-    }
+    return _cql_result(domain, spec, policy, data, config, curves)
 
 
 def cql_groups(unit: Unit, config: ProtocolConfig) -> list[list[JobSpec]]:
@@ -353,16 +370,13 @@ def cql_group_job(specs: list[JobSpec], data: dict, methods: list[dict | None],
     states its own job would have reached (its relabelling's Python and numpy states; torch's
     after the network initialisation, which the runs share)."""
     domain, seed = get_domain(specs[0].domain), specs[0].seed
-    lr, weight, reward_scale = config.cql_settings(domain.name)
     runs, states = [], []
     for spec, method in zip(specs, methods):
         seed_unit(seed)
-        relabelled = relabel_rewards(
-            data["downstream"], _downstream_reward(domain, spec.name, spec.demonstrator, method))
-        runs.append(scale_rewards(relabelled) if reward_scale == "max" else relabelled)
+        runs.append(_relabelled(domain, spec, data, method, config))
         states.append((random.getstate(), np.random.get_state()))
-    curves = [CurveRecorder(f"{domain.name}/seed{seed}/{s.name}/{domain.demonstrator_key}{s.demonstrator}")
-              for s in specs]
+    curves = [_cql_curves(domain, spec) for spec in specs]
+    lr, weight, _ = config.cql_settings(domain.name)
     iterations, batch = domain.cql_sizes(config)
     policies = train_cql_stacked(runs, n_actions=domain.n_actions, iterations=iterations,
                                  batch_size=batch, seed=seed, lr=lr, cql_weight=weight, loggers=curves)
@@ -372,12 +386,7 @@ def cql_group_job(specs: list[JobSpec], data: dict, methods: list[dict | None],
         random.setstate(python_state)
         np.random.set_state(numpy_state)
         torch.set_rng_state(after_init)
-        rows = domain.score(domain.cql_policy(policy), data["heldout"], data, seed=seed,
-                            config=config, demonstrators=[spec.demonstrator])
-        outs.append({
-            "records": to_records(rows, domain, seed=seed, experiment=EXP3, method=spec.name),
-            "curves": recorder.rows,
-        })
+        outs.append(_cql_result(domain, spec, policy, data, config, recorder))
     return outs
 
 
