@@ -4,10 +4,11 @@
 from __future__ import annotations
 
 import importlib.util
-import json
+import random
 import warnings
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from tensordict import TensorDict
@@ -20,8 +21,11 @@ from droid_rl.downstream import _cql_loss, _standardised, train_cql, train_cql_s
 from droid_rl.errors import ConfigError
 from droid_rl.objectives.cql import categorical_projection
 from droid_rl.objectives.stacked_cql import StackedCQL, stacked_projection
-from droid_rl.protocol import cache, jobs
+from droid_rl.protocol import backends, cache, jobs
+from droid_rl.protocol.cache import JobSpec
 from droid_rl.protocol.config import ProtocolConfig
+from droid_rl.protocol.domains import CartPole
+from droid_rl.protocol.experiments import NEGATED_REWARD, TRUE_REWARD
 from droid_rl.training import total_loss
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -157,26 +161,34 @@ def test_the_buffer_draws_the_rows_train_cql_draws():
         assert torch.equal(a.sample()["index"], b.sample()["index"])
 
 
-def _sweep(tmp_path, name, stack, cache_dir=None):
+def _unit(tmp_path, stack: int) -> dict:
+    """A tiny CartPole unit's output, its jobs kept in ``tmp_path / f"cache-{stack}"``."""
+    return backends.run_unit(*_unit_and_config(tmp_path, stack, f"cache-{stack}"))
+
+
+def test_a_stacked_unit_gives_the_one_at_a_time_records_curves_and_job_files(tmp_path):
+    alone = _unit(tmp_path, 1)
+    stacked = _unit(tmp_path, 5)  # groups of 5, 5, 5, 5 and 4
+    for key in ("records", "curves", "recovery", "jobs"):
+        assert alone[key] == stacked[key], key
+    assert stacked["cached_jobs"] == 0
+    files = {p.name: p for p in (tmp_path / "cache-1").rglob("cql-*.pt")}
+    assert len(files) == 24
+    for path in (tmp_path / "cache-5").rglob("cql-*.pt"):
+        a, b = cache.load_job(files[path.name]), cache.load_job(path)
+        assert a["records"] == b["records"] and a["curves"] == b["curves"], path.name
+    # a cache written one run at a time is read back by a stacked sweep (and so the other way)
+    again = backends.run_unit(*_unit_and_config(tmp_path, 5, "cache-1"))
+    assert again["cached_jobs"] == again["jobs"] and again["records"] == alone["records"]
+
+
+def _unit_and_config(tmp_path, stack: int, folder: str):
     args = list(TINY)
     args[args.index("--cartpole-cql-iterations") + 1] = "60"
-    out = tmp_path / name
-    protocol.main(["--out", str(out), "--domains", "cartpole", "--cql-stack", str(stack),
-                   "--cache", str(cache_dir or tmp_path / f"cache-{name}"), *args])
-    return json.loads((out / "results.json").read_text())
-
-
-def test_a_stacked_sweep_gives_the_one_at_a_time_results_and_job_files(tmp_path):
-    alone = _sweep(tmp_path, "alone", 1)
-    stacked = _sweep(tmp_path, "stacked", 5)  # groups of 5, 5, 5, 5 and 4
-    assert alone == stacked  # records, tests, validity, config (the stack is not a result setting)
-    assert "cql_stack" not in stacked["config"]
-    files = {p.name: p for p in (tmp_path / "cache-alone").rglob("*.pt") if "cql" in p.name}
-    assert len(files) == 24
-    for path in (tmp_path / "cache-stacked").rglob("*.pt"):
-        if "cql" in path.name:
-            a, b = cache.load_job(files[path.name]), cache.load_job(path)
-            assert a["records"] == b["records"] and a["curves"] == b["curves"], path.name
+    config = protocol.parse_args([*args, "--domains", "cartpole", "--cql-stack", str(stack),
+                                  "--cache", str(tmp_path / folder)])
+    (unit,) = jobs.build_graph(config)
+    return unit, config
 
 
 def test_cql_groups_follow_the_domain_and_the_device():
@@ -236,3 +248,29 @@ def test_stacked_linear_is_each_runs_linear_forward_and_backward(rows):
             assert torch.equal(own, out[k]), (fan_in, fan_out, k)
             for mine, theirs in ((x.grad[k], xk.grad), (w.grad[k], wk.grad), (b.grad[k], bk.grad)):
                 assert torch.equal(mine, theirs), (fan_in, fan_out, k)
+
+
+def test_a_stacked_run_is_scored_from_the_rng_states_of_its_own_job(monkeypatch):
+    # a scoring that draws from every global RNG: each stacked run must see the draws its own job
+    # sees (after its relabelling and its network's initialisation), not the previous run's
+    real_score = CartPole.score
+
+    def drawing_score(self, *a, **k):
+        rows = real_score(self, *a, **k)
+        for row in rows:
+            row[self.metrics[0]] = float(torch.rand(())) + float(np.random.rand()) + random.random()
+        return rows
+
+    monkeypatch.setattr(CartPole, "score", drawing_score)
+    config = protocol.parse_args([*TINY, "--domains", "cartpole"])
+    data = CartPole().prepare(0, config)
+    specs = [JobSpec("cql", "cartpole", 0, name, i) for name in (TRUE_REWARD, NEGATED_REWARD) for i in (0, 1)]
+    alone = []
+    for spec in specs:
+        jobs.seed_unit(spec.seed)
+        alone.append(jobs.cql_job(spec, data, None, config))
+    stacked = jobs.cql_group_job(specs, data, [None] * len(specs), config)
+    for a, b in zip(alone, stacked):
+        assert a["records"] == b["records"] and a["curves"] == b["curves"]
+    first = CartPole().metrics[0]
+    assert len({r["value"] for out in stacked for r in out["records"] if r["metric"] == first}) > 1
