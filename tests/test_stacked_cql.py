@@ -183,9 +183,8 @@ def test_a_stacked_unit_gives_the_one_at_a_time_records_curves_and_job_files(tmp
 
 
 def _unit_and_config(tmp_path, stack: int, folder: str):
-    args = list(TINY)
-    args[args.index("--cartpole-cql-iterations") + 1] = "60"
-    config = protocol.parse_args([*args, "--domains", "cartpole", "--cql-stack", str(stack),
+    # TINY's 2 CQL steps: the training itself is compared over 60 and 100 steps above
+    config = protocol.parse_args([*TINY, "--domains", "cartpole", "--cql-stack", str(stack),
                                   "--cache", str(tmp_path / folder)])
     (unit,) = jobs.build_graph(config)
     return unit, config

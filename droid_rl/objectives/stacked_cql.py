@@ -179,9 +179,9 @@ class StackedCQL(nn.Module):
         self.register_buffer("support", torch.stack([loss.support for loss in losses]))  # [K, Z]
         # and each run's own, in tensors of their own (see _expected)
         self._supports = [loss.support.clone() for loss in losses]
-        self._layers = self._layer_lists(nets)
-        self._online = [self._slots(i, layers, False) for i, layers in enumerate(zip(*self._layers))]
-        self._target = [self._slots(i, layers, True) for i, layers in enumerate(zip(*self._layers))]
+        by_layer = list(zip(*self._layer_lists(nets)))  # per layer, its K runs' Linear modules
+        self._online = [self._slots(i, layers, False) for i, layers in enumerate(by_layer)]
+        self._target = [self._slots(i, layers, True) for i, layers in enumerate(by_layer)]
 
     @staticmethod
     def _layer_lists(nets: Sequence[DuelingDistributionalQNet]) -> list[list[nn.Linear]]:
