@@ -291,5 +291,5 @@ def train_cql_stacked(
                 if logger is not None:
                     for name, column in values.items():
                         logger.log_scalar(f"{desc}/{name}", column[k], step=step)
-    model.write_back([actor_loss[1]._qnet for actor_loss in built])
+    model.write_back([loss._qnet for _, loss in built])
     return [CQLPolicy(actor, *norm) for actor, _ in built]

@@ -211,12 +211,14 @@ class StackedCQL(nn.Module):
         value = self._linear(h, value_w, value_b)
         return value.unsqueeze(-2) + adv - adv.mean(dim=-2, keepdim=True)
 
-    def _expected(self, probs: torch.Tensor) -> torch.Tensor:
-        """``probs [K, *S, n_atoms] @ support`` run by run -> ``[K, *S]``. Each product is a BLAS
-        matrix-vector product, whose summation order follows its operands' memory alignment: a
-        run's block inside the stack starts wherever the runs before it end, so each is copied to
-        a fresh (aligned) tensor first, as its own run's tensors are."""
-        return torch.stack([p.clone() @ s for p, s in zip(probs.unbind(0), self._supports)])
+    def _expected(self, probs: torch.Tensor, of=torch.clone) -> torch.Tensor:
+        """``of(probs[k]) @ support_k`` run by run -> ``[K, *S]`` for ``probs [K, *S, n_atoms]``.
+        Each product is a BLAS matrix-vector product, whose summation order follows its
+        operands' memory alignment: a run's block inside the stack starts wherever the runs before
+        it end, so each product takes a fresh (aligned) tensor, as its own run's does. ``of``
+        makes it: a copy, or an elementwise op that makes one anyway (``torch.exp`` of
+        log-probabilities, run by run as :func:`_per_run` would for an unaligned block)."""
+        return torch.stack([of(p) @ s for p, s in zip(probs.unbind(0), self._supports)])
 
     # --- the loss ------------------------------------------------------------------------------
 
@@ -234,7 +236,7 @@ class StackedCQL(nn.Module):
             if not select or bool(live.any()):
                 obs = next_observation[live] if select else next_observation
                 pick = self._logits(obs, self._online)
-                picked = self._expected(_per_run(torch.exp, torch.log_softmax(pick, -1))).argmax(-1)
+                picked = self._expected(torch.log_softmax(pick, -1), of=torch.exp).argmax(-1)
                 target_log_p = torch.log_softmax(self._logits(obs, self._target), -1)
                 index = picked[..., None, None].expand(-1, -1, 1, self.n_atoms)
                 at = target_log_p.gather(2, index).squeeze(2)  # [K, L, n_atoms]
