@@ -254,11 +254,14 @@ def train_cql_stacked(
     if "action_features" in first:
         raise ConfigError("runs: stacked CQL takes vector observations; train per-action features "
                           "(Mars) with train_cql, one run at a time")
-    rewards = []
+    lo, hi = torch.aminmax(first.get("action"))  # once here: the step itself does not check
+    if lo < 0 or hi >= n_actions:
+        raise ConfigError(f"n_actions: {n_actions}, but the data holds actions {int(lo)}..{int(hi)}")
+    rewards, reference = [], first.exclude(("next", "reward"))
     for k, run in enumerate(runs):
         if ("next", "reward") not in run.keys(include_nested=True):
             raise DemonstrationError(f"runs[{k}]: next/reward required; relabel the demonstrations first")
-        shared, reference = run.exclude(("next", "reward")), first.exclude(("next", "reward"))
+        shared = run.exclude(("next", "reward"))
         if k and not (set(shared.keys(True, True)) == set(reference.keys(True, True))
                       and bool((shared == reference).all())):
             raise ConfigError(f"runs[{k}]: differs from runs[0] in more than ('next', 'reward')")
@@ -271,9 +274,6 @@ def train_cql_stacked(
     data.set(("next", "reward"), torch.stack(rewards, -1))
     buffer = make_replay_buffer(data, batch_size=min(batch_size, len(data)), seed=seed)
     optimizer = torch.optim.Adam(list(model.parameters()), lr=lr)
-    lo, hi = torch.aminmax(data.get("action"))  # once here: the step itself does not check
-    if lo < 0 or hi >= n_actions:
-        raise ConfigError(f"n_actions: {n_actions}, but the data holds actions {int(lo)}..{int(hi)}")
     for step in range(iterations):
         batch = buffer.sample()
         out = model(batch.get("observation"), batch.get("action").reshape(-1).long(),
@@ -285,8 +285,7 @@ def train_cql_stacked(
         optimizer.step()
         model.update_targets(weight)
         if step % 50 == 0 or step == iterations - 1:  # train_offline's log_interval
-            columns = {"loss": total.detach(), **{k: v.detach().reshape(len(runs)) for k, v in out.items()}}
-            values = {k: v.tolist() for k, v in columns.items()}
+            values = {name: v.reshape(len(runs)).tolist() for name, v in {"loss": total, **out}.items()}
             for k, logger in enumerate(loggers):
                 if logger is not None:
                     for name, column in values.items():
