@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import os
+import secrets
 import shutil
 import signal
 import socket
@@ -85,9 +86,14 @@ class Cluster:
         self.port = free_port()
         self.address = f"127.0.0.1:{self.port}"
         self.procs: dict[str, subprocess.Popen] = {}
+        # recent Ray (2.61 here) wants one token on every node and the driver (docs/scale_out.md);
+        # this cluster's own, in its folder, so that neither ~/.ray nor an earlier test's is used
+        token = self.root / "auth_token"
+        token.write_text(secrets.token_hex(32))
+        self.env = {"RAY_AUTH_TOKEN_PATH": str(token)}
 
     def start_node(self, name: str, *args: str) -> None:
-        env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1",
+        env = {**os.environ, **self.env, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1",
                "RAY_USAGE_STATS_ENABLED": "0"}
         log = self.root / f"{name}.log"
         self.procs[name] = subprocess.Popen(
@@ -102,20 +108,24 @@ class Cluster:
             time.sleep(0.3)
 
     def start(self) -> Cluster:
-        self.start_node("head", "--head", "--port", str(self.port), "--include-dashboard", "false")
+        # a lost node is declared dead about 1.5 s after its raylet stops answering (Ray's default:
+        # about 15 s), so that the rest of a short sweep outlasts it
+        health = json.dumps({"health_check_period_ms": 500, "health_check_failure_threshold": 3})
+        self.start_node("head", "--head", "--port", str(self.port), "--include-dashboard", "false",
+                        "--system-config", health)
         self.start_node("worker", "--address", self.address)
         return self
 
     def running_on_worker(self) -> int:
         """How many jobs run on the worker node now: its worker processes whose title Ray set to
-        the task's function (``ray::IDLE`` between tasks)."""
+        the task's function, ``_ray_job`` or ``_ray_cql_group`` (``ray::IDLE`` between tasks)."""
         n = 0
         for pid, _ in children(self.procs["worker"].pid):
             try:
                 title = Path(f"/proc/{pid}/cmdline").read_bytes()
             except OSError:
                 continue
-            n += title.startswith(b"ray::_ray_job")
+            n += title.startswith((b"ray::_ray_job", b"ray::_ray_cql_group"))
         return n
 
     def kill_worker_raylet(self) -> int:
@@ -160,8 +170,9 @@ def driver(cluster: Cluster, out: Path, cache_dir: Path | None = None) -> subpro
             "--backend", "ray", "--address", cluster.address, *REDUCED]
     if cache_dir is not None:
         argv += ["--cache", str(cache_dir)]
-    return subprocess.Popen(argv, env={**os.environ, "PYTHONPATH": str(ROOT)}, cwd=ROOT,
-                            stdout=subprocess.DEVNULL, stderr=(out.parent / f"{out.name}.err").open("w"))
+    env = {**os.environ, **cluster.env, "PYTHONPATH": str(ROOT)}
+    return subprocess.Popen(argv, env=env, cwd=ROOT, stdout=subprocess.DEVNULL,
+                            stderr=(out.parent / f"{out.name}.err").open("w"))
 
 
 def reap(proc: subprocess.Popen) -> None:
