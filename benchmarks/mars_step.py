@@ -13,7 +13,16 @@ steps of the two paths are interleaved (other processes slow both alike) after a
 speedup is the median over repeats of (reference time / fast time) of adjacent steps.
 
     python benchmarks/mars_step.py [--steps 10] [--warmup 2] [--threads 1] [--device cpu]
-        [--extra-methods avril_single,msrd] [--variants bf16,compile] [--profile]
+        [--extra-methods avril_single,msrd] [--variants bf16,compile,reference-kernels]
+        [--variant-methods droid,cql] [--profile]
+
+``--variants`` times opt-in variants of the fast step against the plain fast step, interleaved in
+the same way, for the methods of ``--variant-methods`` (default DROID): ``bf16`` (the forward under
+bfloat16 autocast), ``compile`` (the forward under :func:`torch.compile`) and
+``reference-kernels`` (the fast path's evaluations, each network only at the actions its terms
+read, run with the reference path's kernels: plain matmul and bias add, and BLAS for the narrow
+output layers; :func:`droid_rl.modules.ensemble.reference_kernels`). Which kernels are faster
+depends on the CPU and its BLAS (docs/speed.md).
 
 ``--profile`` also prints, for one fast DROID and one fast CQL step, the operators by self time
 (:mod:`torch.profiler`), and the JSON gains ``profile_ms``: per step, the milliseconds of matmuls,
@@ -34,6 +43,7 @@ path could gain here.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import copy
 import json
 import statistics
@@ -48,6 +58,7 @@ from torch.utils.flop_counter import FlopCounterMode
 from droid_rl.downstream import return_support
 from droid_rl.methods import build_loss
 from droid_rl.modules.distributional import make_cql_actor
+from droid_rl.modules.ensemble import reference_kernels
 from droid_rl.objectives.cql import DistributionalCQLLoss
 
 try:  # run as a script: benchmarks/ is on the path
@@ -63,17 +74,21 @@ def _total(out: TensorDict) -> torch.Tensor:
     return sum(v for k, v in out.items() if k.startswith("loss_"))
 
 
-def make_step(loss: torch.nn.Module, *, bf16: bool = False, compiled: bool = False):
+def make_step(loss: torch.nn.Module, *, bf16: bool = False, compiled: bool = False,
+              old_kernels: bool = False):
     """One optimisation step; ``bf16``: the forward under bfloat16 autocast; ``compiled``: the
-    forward under :func:`torch.compile` (both opt-in variants of the fast path)."""
+    forward under :func:`torch.compile`; ``old_kernels``: the forward with the reference path's
+    kernels, which its backward follows (all three opt-in variants of the fast path)."""
     optim = torch.optim.Adam(loss.parameters(), lr=1e-4)
     forward = torch.compile(loss) if compiled else loss
 
     def step(batch: TensorDict) -> None:
-        if bf16:
-            with torch.autocast(batch.device.type if batch.device else "cpu", dtype=torch.bfloat16):
-                total = _total(forward(batch))
-        else:
+        with contextlib.ExitStack() as stack:  # the kernels are picked in the forward
+            if bf16:
+                device = batch.device.type if batch.device else "cpu"
+                stack.enter_context(torch.autocast(device, dtype=torch.bfloat16))
+            if old_kernels:
+                stack.enter_context(reference_kernels())
             total = _total(forward(batch))
         optim.zero_grad(set_to_none=True)
         total.backward()
@@ -178,11 +193,27 @@ def main() -> None:
     parser.add_argument("--device", default="cpu", help="torch device (cpu, cuda, ...)")
     parser.add_argument("--extra-methods", default="", help="also time these presets of "
                         "droid_rl.methods.METHODS (a comma list, e.g. avril_single,msrd)")
-    parser.add_argument("--variants", default="", help="also time the fast DROID step with these "
-                        "opt-ins against plain fast: a comma list of bf16, compile")
+    parser.add_argument("--variants", default="", help="also time the fast step with these "
+                        "opt-ins against plain fast: a comma list of bf16, compile, "
+                        "reference-kernels")
+    parser.add_argument("--variant-methods", default="droid", help="the timed methods the "
+                        "variants run on (a comma list of droid, avril_batch, cql and the "
+                        "--extra-methods)")
     parser.add_argument("--profile", action="store_true", help="also profile one fast DROID and "
                         "one fast CQL step (operators by self time)")
     args = parser.parse_args()
+    known = {"bf16", "compile", "reference-kernels"}
+    chosen = set(filter(None, args.variants.split(",")))
+    if chosen - known:
+        parser.error(f"--variants: unknown {sorted(chosen - known)}; known: {sorted(known)}")
+    timed = {"droid", "avril_batch", "cql", *filter(None, args.extra_methods.split(","))}
+    on = set(filter(None, args.variant_methods.split(",")))
+    if on - timed:
+        parser.error(f"--variant-methods: {sorted(on - timed)} not timed; timed: {sorted(timed)}")
+    if "bf16" in chosen and "cql" in on:
+        parser.error("--variants bf16: the CQL loss does not run under bfloat16 autocast (an "
+                     "index_put of a bfloat16 source into a float32 tensor); leave cql out of "
+                     "--variant-methods")
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     warnings.filterwarnings("ignore")
@@ -226,15 +257,18 @@ def main() -> None:
               flush=True)
     variants = {}
     for variant in filter(None, args.variants.split(",")):
-        torch.manual_seed(0)
-        plain, other = _pair(makers["droid"])
-        plain.fast = True
-        kw = {"bf16": variant == "bf16", "compiled": variant == "compile"}
-        t = time_pair({"reference": make_step(plain), "fast": make_step(other, **kw)}, batch,
-                      args.steps, max(args.warmup, 1))
-        variants[variant] = {"fast_ms": t["reference_ms"], f"{variant}_ms": t["fast_ms"],
-                             "speedup_over_fast": t["speedup"]}
-        print(f"droid {variant}: {variants[variant]}", flush=True)
+        for method in filter(None, args.variant_methods.split(",")):
+            torch.manual_seed(0)
+            plain, other = _pair(makers[method])
+            plain.fast = True
+            kw = {"bf16": variant == "bf16", "compiled": variant == "compile",
+                  "old_kernels": variant == "reference-kernels"}
+            t = time_pair({"reference": make_step(plain), "fast": make_step(other, **kw)}, batch,
+                          args.steps, max(args.warmup, 1))
+            v = variants.setdefault(method, {})[variant] = {
+                "fast_ms": t["reference_ms"], f"{variant}_ms": t["fast_ms"],
+                "speedup_over_fast": t["speedup"]}
+            print(f"{method} {variant}: {v}", flush=True)
     matmul_rate = matmul_gflops(1024, 1024, 1024, args.device)
     # the step's matmul FLOPs at the large-matmul rate: no exact fp32 step can be faster, so
     # reference / floor bounds the speedup any such fast path can reach on this machine
