@@ -210,10 +210,6 @@ def main() -> None:
     on = set(filter(None, args.variant_methods.split(",")))
     if on - timed:
         parser.error(f"--variant-methods: {sorted(on - timed)} not timed; timed: {sorted(timed)}")
-    if "bf16" in chosen and "cql" in on:
-        parser.error("--variants bf16: the CQL loss does not run under bfloat16 autocast (an "
-                     "index_put of a bfloat16 source into a float32 tensor); leave cql out of "
-                     "--variant-methods")
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     warnings.filterwarnings("ignore")

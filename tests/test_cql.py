@@ -624,6 +624,33 @@ def test_mars_loss_runs_and_backpropagates():
     assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in loss.parameters())
 
 
+@pytest.mark.parametrize("fast", [True, False])
+@pytest.mark.parametrize("n_atoms,feature_dim,terminal", [(11, 3, "some"), (11, None, "none"),
+                                                          (1, 3, "some"), (1, None, "none")])
+def test_loss_runs_under_bfloat16_autocast(fast, n_atoms, feature_dim, terminal):
+    """Under CPU bfloat16 autocast the networks run in bfloat16 while the targets stay in the
+    reward's float32 (the target rows are written into a float32 tensor): the losses are float32,
+    near the float32 losses, and backpropagate."""
+    torch.manual_seed(0)
+    actor = make_cql_actor(3, 6, feature_dim=feature_dim, n_atoms=n_atoms, v_min=-3.0, v_max=3.0,
+                           hidden=(16,))
+    loss = DistributionalCQLLoss(actor, gamma=0.9, double=True, fast=fast)
+    data = make_batch(12, 3, 6, seed=5, features=feature_dim)
+    done = (torch.arange(12) % 3 == 0) if terminal == "some" else torch.zeros(12, dtype=torch.bool)
+    data["next", "terminated"] = done.unsqueeze(-1)
+    data["next", "done"] = done.unsqueeze(-1)
+    full = loss(data.clone())
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        half = loss(data.clone())
+        target, _ = loss.value_target(data.clone())
+    assert target.dtype == torch.float32
+    for key in ("loss_qvalue", "loss_cql"):
+        assert half[key].dtype == torch.float32
+        torch.testing.assert_close(half[key], full[key], rtol=0.05, atol=0.05)
+    (half["loss_qvalue"] + half["loss_cql"]).backward()
+    assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in loss.parameters())
+
+
 # --- TorchRL conventions -----------------------------------------------------------------------
 
 

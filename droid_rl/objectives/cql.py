@@ -520,11 +520,14 @@ class DistributionalCQLLoss(LossModule):
                         pick_from = self._actions_first(online_av).exp() @ self.support
                     picked = pick_from.argmax(-1)
                     rows = torch.arange(picked.shape[0], device=picked.device)
-                    next_probs[live] = target_log_p[rows, picked].exp()  # [L, n_atoms]
+                    # .to: the target stays in the reward's dtype under autocast (a no-op in fp32)
+                    next_probs[live] = target_log_p[rows, picked].exp().to(next_probs.dtype)
                 else:
                     pick_from = online_av if online_av is not None else target_av
                     picked = pick_from.argmax(-1)
-                    next_value[live] = target_av.gather(-1, picked.unsqueeze(-1)).squeeze(-1)
+                    next_value[live] = (
+                        target_av.gather(-1, picked.unsqueeze(-1)).squeeze(-1).to(next_value.dtype)
+                    )
                 next_action[live] = picked
             if self.distributional:
                 target = categorical_projection(next_probs, reward, not_terminal, self.gamma, self.support)
@@ -592,14 +595,15 @@ class DistributionalCQLLoss(LossModule):
                     at = pick_logits[torch.arange(picked.shape[0], device=picked.device), picked]
                     at = torch.log_softmax(at, -1) if self.distributional else at.squeeze(-1)
                 if self.distributional:
+                    # .to: the target stays in the reward's dtype under autocast (a no-op in fp32)
                     if rows is None:
-                        next_probs = at.exp()
+                        next_probs = at.exp().to(reward.dtype)
                     else:
-                        next_probs[rows] = at.exp()
+                        next_probs[rows] = at.exp().to(next_probs.dtype)
                 elif rows is None:
-                    next_value = at
+                    next_value = at.to(reward.dtype)
                 else:
-                    next_value[rows] = at
+                    next_value[rows] = at.to(next_value.dtype)
             if self.distributional:
                 return categorical_projection(next_probs, reward, not_terminal, self.gamma,
                                               self.support)
