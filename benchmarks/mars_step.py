@@ -203,13 +203,15 @@ def main() -> None:
                         "one fast CQL step (operators by self time)")
     args = parser.parse_args()
     known = {"bf16", "compile", "reference-kernels"}
-    chosen = set(filter(None, args.variants.split(",")))
-    if chosen - known:
-        parser.error(f"--variants: unknown {sorted(chosen - known)}; known: {sorted(known)}")
-    timed = {"droid", "avril_batch", "cql", *filter(None, args.extra_methods.split(","))}
-    on = set(filter(None, args.variant_methods.split(",")))
-    if on - timed:
-        parser.error(f"--variant-methods: {sorted(on - timed)} not timed; timed: {sorted(timed)}")
+    chosen = list(filter(None, args.variants.split(",")))
+    if set(chosen) - known:
+        parser.error(f"--variants: unknown {sorted(set(chosen) - known)}; known: {sorted(known)}")
+    extra = list(filter(None, args.extra_methods.split(",")))
+    timed = {"droid", "avril_batch", "cql", *extra}
+    on = list(filter(None, args.variant_methods.split(",")))
+    if set(on) - timed:
+        parser.error(f"--variant-methods: {sorted(set(on) - timed)} not timed; timed: "
+                     f"{sorted(timed)}")
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     warnings.filterwarnings("ignore")
@@ -227,7 +229,7 @@ def main() -> None:
                            v_max=v_max),
             gamma=0.99).to(device),
     }
-    for method in filter(None, args.extra_methods.split(",")):
+    for method in extra:
         makers[method] = lambda method=method: build_loss(
             method, n_demonstrators=N_DEMO, obs_dim=OBS_DIM, n_actions=N_ACTIONS,
             feature_dim=FEATURES, device=device)
@@ -252,8 +254,8 @@ def main() -> None:
               f"{r['speedup']} (loss diff {diffs[-1][0]:.1e}, grad diff {diffs[-1][1]:.1e})",
               flush=True)
     variants = {}
-    for variant in filter(None, args.variants.split(",")):
-        for method in filter(None, args.variant_methods.split(",")):
+    for variant in chosen:
+        for method in on:
             torch.manual_seed(0)
             plain, other = _pair(makers[method])
             plain.fast = True

@@ -511,6 +511,8 @@ class DistributionalCQLLoss(LossModule):
                 next_td = tensordict.get("next")
                 all_live = bool(live.all())
                 target_av, online_av = self._next_values(next_td if all_live else next_td[live])
+                # the target in the reward's dtype under autocast too (a no-op in float32)
+                target_av = target_av.to(reward.dtype)
                 if self.distributional:
                     target_log_p = self._actions_first(target_av)  # [L, A, n_atoms]
                     target_q = target_log_p.exp() @ self.support  # [L, A]
@@ -520,14 +522,11 @@ class DistributionalCQLLoss(LossModule):
                         pick_from = self._actions_first(online_av).exp() @ self.support
                     picked = pick_from.argmax(-1)
                     rows = torch.arange(picked.shape[0], device=picked.device)
-                    # .to: the target stays in the reward's dtype under autocast (a no-op in fp32)
-                    next_probs[live] = target_log_p[rows, picked].exp().to(next_probs.dtype)
+                    next_probs[live] = target_log_p[rows, picked].exp()  # [L, n_atoms]
                 else:
                     pick_from = online_av if online_av is not None else target_av
                     picked = pick_from.argmax(-1)
-                    next_value[live] = (
-                        target_av.gather(-1, picked.unsqueeze(-1)).squeeze(-1).to(next_value.dtype)
-                    )
+                    next_value[live] = target_av.gather(-1, picked.unsqueeze(-1)).squeeze(-1)
                 next_action[live] = picked
             if self.distributional:
                 target = categorical_projection(next_probs, reward, not_terminal, self.gamma, self.support)
@@ -594,16 +593,16 @@ class DistributionalCQLLoss(LossModule):
                 else:
                     at = pick_logits[torch.arange(picked.shape[0], device=picked.device), picked]
                     at = torch.log_softmax(at, -1) if self.distributional else at.squeeze(-1)
+                at = at.to(reward.dtype)  # the target in the reward's dtype under autocast too
                 if self.distributional:
-                    # .to: the target stays in the reward's dtype under autocast (a no-op in fp32)
                     if rows is None:
-                        next_probs = at.exp().to(reward.dtype)
+                        next_probs = at.exp()
                     else:
-                        next_probs[rows] = at.exp().to(next_probs.dtype)
+                        next_probs[rows] = at.exp()
                 elif rows is None:
-                    next_value = at.to(reward.dtype)
+                    next_value = at
                 else:
-                    next_value[rows] = at.to(next_value.dtype)
+                    next_value[rows] = at
             if self.distributional:
                 return categorical_projection(next_probs, reward, not_terminal, self.gamma,
                                               self.support)
