@@ -25,6 +25,7 @@ __all__ = [
     "check_number",
     "check_positive_int",
     "check_widths",
+    "finite_vector",
     "is_int",
     "is_number",
     "move_to_device",
@@ -140,6 +141,24 @@ def check_widths(
     if not all(is_int(h) and h >= 1 for h in widths):
         raise error(f"{name}: expected positive integer widths, got {widths!r}")
     return tuple(int(h) for h in widths)
+
+
+def finite_vector(x: object, name: str, *, min_len: int = 1) -> np.ndarray:
+    """``x`` as a finite float array [n] of at least ``min_len`` values.
+
+    Raises :class:`~droid_rl.errors.DroidInputError` naming ``name`` otherwise.
+    """
+    try:
+        arr = np.asarray(x, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise DroidInputError(f"{name}: expected a numeric array of shape [n], got {x!r}") from exc
+    if arr.ndim != 1 or arr.shape[0] < min_len:
+        raise DroidInputError(
+            f"{name}: expected shape [n] with n >= {min_len}, got shape {arr.shape}"
+        )
+    if not np.all(np.isfinite(arr)):
+        raise DroidInputError(f"{name}: expected finite values, found NaN or inf")
+    return arr
 
 
 def move_to_device(module, device: Any):

@@ -29,6 +29,7 @@ from scipy import linalg, special, stats
 from scipy.spatial.distance import cdist, directed_hausdorff
 
 from droid_rl.errors import DroidInputError
+from droid_rl.validation import finite_vector
 
 __all__ = [
     "RewardSamples",
@@ -85,21 +86,6 @@ def _same_dim(p: np.ndarray, q: np.ndarray, p_name: str, q_name: str) -> None:
             f"{p_name} and {q_name}: expected the same point dimension d, "
             f"got {p.shape[1]} and {q.shape[1]}"
         )
-
-
-def finite_vector(x: object, name: str, *, min_len: int = 1) -> np.ndarray:
-    """``x`` as a finite float array [n]."""
-    try:
-        arr = np.asarray(x, dtype=float)
-    except (TypeError, ValueError) as exc:
-        raise DroidInputError(f"{name}: expected a numeric array of shape [n], got {x!r}") from exc
-    if arr.ndim != 1 or arr.shape[0] < min_len:
-        raise DroidInputError(
-            f"{name}: expected shape [n] with n >= {min_len}, got shape {arr.shape}"
-        )
-    if not np.all(np.isfinite(arr)):
-        raise DroidInputError(f"{name}: expected finite values, found NaN or inf")
-    return arr
 
 
 # --------------------------------------------------------------------------------------------

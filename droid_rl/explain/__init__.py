@@ -6,8 +6,8 @@
   over the terrain (Figure 4);
 - :mod:`~droid_rl.explain.shapley`: exact Shapley attributions of a learned (or true) reward to
   feature groups, per-planner summaries and the ground-truth check;
-- :mod:`~droid_rl.explain.recommend`: a recommended path with its alternatives and explanation
-  (what ``droid-rl recommend`` writes).
+- :mod:`~droid_rl.explain.recommend`: a recommended path with its alternatives and explanation;
+- :mod:`~droid_rl.explain.report`: its files (what ``droid-rl recommend`` writes).
 
 All of it works on a trained Mars method (``LearnedModel`` or the loss of ``build_loss`` /
 ``load_method``); a planner is a demonstrator id of the model or ``"task"`` for the shared task
@@ -15,7 +15,8 @@ part alone. See ``docs/explain.md``.
 """
 
 from droid_rl.explain._common import PARTS, Query, make_query
-from droid_rl.explain.recommend import Recommendation, recommend_path, write_report
+from droid_rl.explain.recommend import Recommendation, recommend_path
+from droid_rl.explain.report import write_report
 from droid_rl.explain.shapley import (
     FEATURE_GROUPS,
     Attribution,

@@ -1,6 +1,6 @@
 """One self-contained interactive page per recommendation (docs/explain.md, "The planner's page").
 
-``recommendation.html`` holds what the PNGs of :func:`~droid_rl.explain.recommend.write_report`
+``recommendation.html`` holds what the PNGs of :func:`~droid_rl.explain.report.write_report`
 show, but can be turned around and hovered, and switches between planners:
 
 - the 3D terrain (unknown cells as a grey sheet at the lowest height), the recommended path

@@ -4,14 +4,13 @@ The path is the planner's greedy policy (supplement Eq. 2): from the start the m
 ``argmax_a Q_i(s_0, a)``, then from the midpoint the end ``argmax_a Q_i(s_1, a)``. At both decisions
 the top-k alternatives are kept; the path's learned score is explained with Shapley values
 (:func:`~droid_rl.explain.shapley.attribute_path`) and the reward uncertainty of the first decision
-is mapped (:mod:`~droid_rl.explain.uncertainty`).
+is mapped (:mod:`~droid_rl.explain.uncertainty`). :func:`~droid_rl.explain.report.write_report`
+writes the report's files.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
@@ -25,11 +24,11 @@ from droid_rl.explain._common import (
     resolve_part,
 )
 from droid_rl.explain.shapley import Attribution, PathAttribution, attribute_actions, attribute_path
-from droid_rl.explain.topk import TopK, render_top_k, top_k_from_query
-from droid_rl.explain.uncertainty import UncertaintyMap, render_uncertainty, uncertainty_from_query
+from droid_rl.explain.topk import TopK, top_k_from_query
+from droid_rl.explain.uncertainty import UncertaintyMap, uncertainty_from_query
 from envs.mars import Terrain, WaypointGrid, build_grid
 
-__all__ = ["Recommendation", "attribution_figure", "recommend_path", "write_report"]
+__all__ = ["Recommendation", "attribution_figure", "recommend_path"]
 
 
 @dataclass
@@ -154,54 +153,3 @@ def attribution_figure(att: PathAttribution, title: str | None = None):
     ax.set_title(title or f"Why this path: score {att.score:.2f} vs baseline {att.baseline_score:.2f}")
     fig.tight_layout()
     return fig
-
-
-def write_report(rec: Recommendation, terrain: Terrain, out: str | Path, *,
-                 grid: WaypointGrid | None = None, html: bool = False,
-                 alternatives: Sequence[Recommendation] = ()) -> dict[str, Path]:
-    """Write the PNGs and ``recommendation.json`` into ``out``; returns ``{name: path}``.
-
-    Files: ``topk_start.png`` and ``topk_midpoint.png`` (Figure-3 style, top-k of each decision),
-    ``uncertainty.png`` (Figure-4 style), ``attribution.png`` (Shapley bars),
-    ``recommendation.json`` (:meth:`Recommendation.to_dict` plus a ``files`` entry) and, with
-    ``html=True``, ``recommendation.html`` (:mod:`droid_rl.explain.html`: one self-contained
-    interactive page whose planner selector offers ``rec`` first, then ``alternatives``, e.g.
-    :func:`~droid_rl.explain.html.recommend_planners` for the other planners).
-
-    Raises:
-        ConfigError: ``html=True`` without the html extra (plotly), before anything is written.
-    """
-    import json
-
-    import matplotlib.pyplot as plt
-
-    if html:
-        from droid_rl.explain.html import HTML_NAME, require_plotly, write_html
-
-        require_plotly()
-        others = [a for a in alternatives if a.planner != rec.planner]
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    grid = build_grid(terrain) if grid is None else grid
-    files = {
-        "topk_start": render_top_k(terrain, grid, rec.top_k[0], out / "topk_start.png",
-                                   chosen=rec.path, expert=rec.expert),
-        "topk_midpoint": render_top_k(terrain, grid, rec.top_k[1], out / "topk_midpoint.png",
-                                      chosen=rec.path, expert=rec.expert),
-        "uncertainty": render_uncertainty(terrain, rec.uncertainty, out / "uncertainty.png"),
-    }
-    fig = attribution_figure(rec.attribution)
-    try:
-        fig.savefig(out / "attribution.png", dpi=90)
-    finally:
-        plt.close(fig)
-    files["attribution"] = out / "attribution.png"
-    if html:
-        files["html"] = write_html([rec, *others], terrain, out / HTML_NAME, grid=grid)
-    report = rec.to_dict()
-    report["files"] = {k: v.name for k, v in files.items()}
-    if html:
-        report["html_planners"] = [rec.planner, *(a.planner for a in others)]
-    (out / "recommendation.json").write_text(json.dumps(report, indent=1))
-    files["json"] = out / "recommendation.json"
-    return files

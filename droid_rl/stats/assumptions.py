@@ -13,8 +13,8 @@ import numpy as np
 from scipy import stats
 
 from droid_rl.errors import DroidInputError
-from droid_rl.evaluation.metrics import finite_vector
 from droid_rl.stats._validation import check_alpha
+from droid_rl.validation import finite_vector
 
 __all__ = ["AssumptionCheck", "homoscedasticity", "normality"]
 
