@@ -22,13 +22,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 from pathlib import Path
-
-# scikit-bio's OpenMP runtime reads this once, when it loads (through droid_rl.protocol)
-os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import torch
 

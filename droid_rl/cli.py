@@ -411,10 +411,7 @@ def _cmd_train(args) -> int:
 
 
 def _cmd_benchmark(args) -> int:
-    # imported here: the protocol loads the statistics stack, which the other commands never need;
-    # scikit-bio's OpenMP runtime reads OMP_NUM_THREADS when it loads (recipes/benchmark.py sets it
-    # the same way)
-    os.environ["OMP_NUM_THREADS"] = "1"
+    # imported here: the protocol loads the statistics stack, which the other commands never need
     from droid_rl.protocol import main as run_benchmark
 
     run_benchmark(list(args.recipe_args), prog="droid-rl benchmark")

@@ -40,12 +40,7 @@ The same sweep runs as ``droid-rl benchmark ARGS``. Choices the paper leaves ope
 
 from __future__ import annotations
 
-import os
 import sys
-
-# scikit-bio's PERMANOVA runs OpenMP loops that crawl when other processes share the cores; its
-# OpenMP runtime reads this once, when it loads (below, through droid_rl.protocol)
-os.environ["OMP_NUM_THREADS"] = "1"
 
 from droid_rl.errors import ConfigError
 from droid_rl.protocol import ProtocolConfig, parse_args, run_protocol

@@ -206,3 +206,63 @@ def test_envs_never_import_droid_rl():
                        if any(n == "droid_rl" or n.startswith("droid_rl.") for n in
                               _imported_names(ast.parse(path.read_text()), module, is_pkg)))
     assert not offenders, f"envs/ modules that import droid_rl: {offenders}"
+
+
+def _third_party_imports() -> list[str]:
+    """Every module outside ours that ``droid_rl`` and ``envs`` import at module level (what
+    importing them loads; ``from x import y`` gives ``x``), sorted."""
+    names = set()
+    for package in ("droid_rl", "envs"):
+        for path, _ in _modules(package).values():
+            stack = list(ast.parse(path.read_text()).body)
+            while stack:
+                node = stack.pop()
+                if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+                    continue
+                stack.extend(ast.iter_child_nodes(node))
+                if isinstance(node, ast.Import):
+                    names.update(alias.name for alias in node.names)
+                elif isinstance(node, ast.ImportFrom) and not node.level and node.module:
+                    names.add(node.module)
+    return sorted(n for n in names if n.split(".")[0] not in {"droid_rl", "envs", "__future__"})
+
+
+def test_importing_changes_no_environment_variable():
+    """Importing the package (``droid_rl.protocol`` and every other module) leaves ``os.environ``
+    as it was: settings such as ``OMP_NUM_THREADS`` are made at run time, by the entry point that
+    needs them (:func:`droid_rl.protocol.run_protocol`), never as a side effect of an import.
+
+    Some dependencies set variables of their own when they load (torch, tensordict, ...); they are
+    imported first, so the comparison sees what our modules add.
+    """
+    import json
+    import os
+    import subprocess
+    import sys
+
+    modules = sorted(m for m in _modules("droid_rl") if m != "droid_rl.protocol")
+    script = (
+        "import importlib, json, os\n"
+        f"for name in {_third_party_imports()!r}:\n"
+        "    try:\n"
+        "        importlib.import_module(name)\n"
+        "    except Exception:\n"  # an optional extra not installed, or a name, not a module
+        "        pass\n"
+        "before = dict(os.environ)\n"
+        "import droid_rl.protocol\n"
+        "after_protocol = dict(os.environ)\n"
+        f"for name in {modules!r}:\n"
+        "    importlib.import_module(name)\n"
+        "print(json.dumps([before, after_protocol, dict(os.environ)]))\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "OMP_NUM_THREADS"}
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(ROOT), env.get("PYTHONPATH")]))
+    done = subprocess.run([sys.executable, "-c", script], env=env, cwd=ROOT,
+                          capture_output=True, text=True, timeout=300, check=False)
+    assert done.returncode == 0, done.stderr[-3000:]
+    before, after_protocol, after_all = json.loads(done.stdout.strip().splitlines()[-1])
+    assert "OMP_NUM_THREADS" not in before
+    for label, after in (("import droid_rl.protocol", after_protocol),
+                         ("importing every droid_rl module", after_all)):
+        changed = sorted(k for k in before.keys() | after.keys() if before.get(k) != after.get(k))
+        assert not changed, f"{label} changed these environment variables: {changed}"

@@ -9,14 +9,6 @@ job graph), :mod:`.backends` (local and Ray), :mod:`.analysis`, :mod:`.figures`,
 them :mod:`.agreement` (whether two runs tell the same story).
 """
 
-import os
-
-# scikit-bio's PERMANOVA runs OpenMP loops that crawl when other processes share the cores; its
-# bundled OpenMP runtime reads this once, when skbio is first imported (via droid_rl.stats, below).
-# The benchmark's entry points (recipes/benchmark.py, droid-rl benchmark) set it before anything
-# loads; a program that imports the package keeps its own setting, if it has one.
-os.environ.setdefault("OMP_NUM_THREADS", "1")
-
 from droid_rl.protocol.config import ProtocolConfig
 from droid_rl.protocol.domains import Domain, get_domain
 from droid_rl.protocol.flags import build_parser, parse_args

@@ -4,6 +4,7 @@ report (docs/protocol.md). :func:`run_protocol` is what ``recipes/benchmark.py``
 
 from __future__ import annotations
 
+import os
 import sys
 import time
 from collections.abc import Sequence
@@ -24,7 +25,14 @@ __all__ = ["main", "run_protocol"]
 
 def run_protocol(config: ProtocolConfig) -> dict:
     """Run the sweep ``config`` describes and write results.json, timings.json, report.md,
-    tables.tex and figures/ into ``config.out``. Returns the results (results.json's content)."""
+    tables.tex and figures/ into ``config.out``. Returns the results (results.json's content).
+
+    Sets ``OMP_NUM_THREADS=1`` in this process's environment (the one place the package changes
+    it, and only here, at run time): the PERMANOVA of the analysis runs scikit-bio's OpenMP loops,
+    which crawl when other jobs share the cores, and its OpenMP runtime reads the variable once,
+    when :func:`~droid_rl.stats.permanova_pairwise` first loads it. Ray workers get the same
+    setting through their runtime environment (:mod:`.backends`)."""
+    os.environ["OMP_NUM_THREADS"] = "1"
     torch.set_num_threads(config.threads)
     figures_dir = config.out / "figures"
     figures_dir.mkdir(parents=True, exist_ok=True)

@@ -15,7 +15,6 @@ from itertools import combinations
 import numpy as np
 import pandas as pd
 from scipy.spatial.distance import pdist, squareform
-from skbio.stats.distance import DistanceMatrix, permanova
 from statsmodels.stats.multitest import multipletests
 
 from droid_rl.errors import DroidInputError
@@ -135,6 +134,11 @@ def permanova_pairwise(
             f"{len(pairs)}/(permutations + 1) = {floor:.3g} >= alpha = {alpha}; use at least "
             f"{int(np.ceil(len(pairs) / alpha))} permutations"
         )
+    # imported here, on first use: scikit-bio's bundled OpenMP runtime reads OMP_NUM_THREADS
+    # once, when it loads, so the value the caller set at run time (droid_rl.protocol.sweep) is
+    # the one it sees, not whatever the environment held when droid_rl.stats was imported
+    from skbio.stats.distance import DistanceMatrix, permanova
+
     children = np.random.SeedSequence(seed).spawn(len(pairs))
     raw = np.empty(len(pairs))
     fstat = np.empty(len(pairs))
