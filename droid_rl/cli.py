@@ -7,7 +7,7 @@ Subcommands:
   ``--html``, one self-contained interactive page);
 - ``check-attributions``: how often the feature group a synthetic planner truly weighs most ranks
   first in its learned reward (Shapley), on generated sols;
-- ``train``: front for the recipes (``recipes/<domain>.py``, e.g. ``cartpole``, ``mars``), or, with
+- ``train``: front for the recipes (:mod:`droid_rl.recipes`: ``cartpole``, ``mars``), or, with
   ``--data``, a method trained on your own demonstrations (a memory-mapped folder or a local Minari
   dataset, docs/own_data.md) and saved as a model file;
 - ``benchmark``: the paper's protocol (:mod:`droid_rl.protocol`, the same flags as
@@ -19,9 +19,7 @@ Bad input prints one line ``error: ...`` on stderr and exits with status 2 (no t
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
-import os
 import sys
 import time
 from collections.abc import Sequence
@@ -33,10 +31,6 @@ from droid_rl.errors import ConfigError, DroidInputError
 from envs.errors import EnvInputError
 
 __all__ = ["build_parser", "main"]
-
-#: Where ``train`` looks for recipe files (override with ``DROID_RL_RECIPES``).
-RECIPES_DIR = Path(__file__).resolve().parents[1] / "recipes"
-
 
 class _UsageError(Exception):
     """A command-line usage error (argparse's, made one line and exit status 2)."""
@@ -215,26 +209,8 @@ def _add_source_arg(parser) -> None:
 
 # ---- check-attributions ----------------------------------------------------------------------
 
-def _eval_states(sols, ids, log):
-    """Step-0 states at each sol's start and step-1 states halfway to the goal: ``[B, 9]``,
-    ``[B, 4096, 13]``."""
-    from droid_rl.explain import make_query
-
-    obs, feats = [], []
-    for i in ids:
-        s = sols.sol(int(i))
-        terrain = sols.terrain(s.sol)
-        start, goal = np.array(s.start), np.array(s.goal)
-        for step, cur in ((0, start), (1, 0.5 * (start + goal))):
-            q = make_query(terrain, cur, goal, step=step, start=start)
-            obs.append(q.state)
-            feats.append(q.features)
-    log(f"evaluation: {len(obs)} states from {len(ids)} sols")
-    return np.stack(obs), np.stack(feats)
-
-
 def _cmd_check(args) -> int:
-    from droid_rl.explain import ground_truth_check
+    from droid_rl.explain import check_states, ground_truth_check
     from droid_rl.explain._common import explained
     from droid_rl.explain.quick import train_mars_model
     from droid_rl.methods import load_method, save_method
@@ -262,7 +238,8 @@ def _cmd_check(args) -> int:
                                           "batch_size", "lr", "terrain_cells",
                                           "terrain_cell_size")}}
     ids = sols.split_ids("heldout")[: args.eval_sols]
-    obs, feats = _eval_states(sols, ids, log)
+    obs, feats = check_states(sols, ids)
+    log(f"evaluation: {len(obs)} states from {len(ids)} sols")
     res = ground_truth_check(loss, obs, feats, n_candidates=args.n_candidates, seed=args.seed,
                              source=args.source)
     res["model"] = model_info
@@ -279,30 +256,6 @@ def _cmd_check(args) -> int:
 
 
 # ---- train / benchmark -----------------------------------------------------------------------
-
-def _recipes_dir() -> Path:
-    return Path(os.environ.get("DROID_RL_RECIPES", RECIPES_DIR))
-
-
-def _run_recipe(name: str, argv: Sequence[str]) -> int:
-    path = _recipes_dir() / f"{name}.py"
-    if not path.is_file():
-        raise ConfigError(f"recipe {name!r} not found: no file {path} (recipes live in the "
-                          "repository's recipes/ folder; set DROID_RL_RECIPES to point elsewhere)")
-    # recipes/ is not a package: load the file as a module under a private name.
-    spec = importlib.util.spec_from_file_location(f"_droid_rl_recipe_{name}", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    if not callable(getattr(module, "main", None)):
-        raise ConfigError(f"recipe {path} has no main(argv) function")
-    module.main(list(argv))
-    return 0
-
-
-def _recipe_names() -> list[str]:
-    d = _recipes_dir()
-    return sorted(p.stem for p in d.glob("*.py") if p.stem != "benchmark") if d.is_dir() else []
-
 
 #: ``train --data`` options: (flag, argparse keywords). On the train parser they default to
 #: ``SUPPRESS``, so that without ``--data`` the ones given before the recipe name go on to the
@@ -402,7 +355,10 @@ def _cmd_train(args) -> int:
             dest = flag[2:].replace("-", "_")
             if dest in given:
                 forwarded += [flag] if spec.get("action") == "store_true" else [flag, str(given[dest])]
-        return _run_recipe(args.domain, [*forwarded, *args.recipe_args])
+        from droid_rl.recipes import run_recipe
+
+        run_recipe(args.domain, [*forwarded, *args.recipe_args])
+        return 0
     rest = ([args.domain] if args.domain is not None else []) + list(args.recipe_args)
     if rest:
         raise ConfigError(f"train --data: unrecognized arguments {' '.join(rest)} (see "
@@ -510,11 +466,13 @@ def build_parser() -> argparse.ArgumentParser:
     _add_dataset_args(c, n_sols=64, cells=128)
     c.set_defaults(func=_cmd_check)
 
-    names = ", ".join(_recipe_names()) or "none found"
+    from droid_rl.recipes import RECIPES  # names only: each recipe's module loads when it runs
+
+    names = ", ".join(sorted(RECIPES))
     t = sub.add_parser(
-        "train", help="run a training recipe (recipes/<domain>.py), or train on your own data (--data)",
-        description=f"Run recipes/<DOMAIN>.py's main() with the remaining arguments (available: "
-        f"{names}). Example: droid-rl train cartpole --quick --out out/cartpole. "
+        "train", help="run a training recipe (droid_rl.recipes), or train on your own data (--data)",
+        description=f"Run a recipe's main() (droid_rl.recipes) with the remaining arguments "
+        f"(available: {names}). Example: droid-rl train cartpole --quick --out out/cartpole. "
         "Use 'droid-rl train DOMAIN --help' for the recipe's own options. "
         "Or train a method on your own demonstrations and write a model file that "
         "droid_rl.methods.load_method (and, for Mars-shaped data, droid-rl recommend --model) loads: "

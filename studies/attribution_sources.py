@@ -31,10 +31,16 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from droid_rl.cli import _eval_states
-from droid_rl.explain._common import as_model, q_value_part, reward_part
+from droid_rl.explain import (
+    as_model,
+    check_states,
+    group_importance,
+    q_value_part,
+    ranking,
+    reward_part,
+    true_value_fn,
+)
 from droid_rl.explain.quick import train_mars_model
-from droid_rl.explain.shapley import _ranking, group_importance, true_value_fn
 from droid_rl.methods import load_method
 from envs.mars import PLANNERS, TerrainParams, generate_sols
 
@@ -88,18 +94,19 @@ def main() -> None:
         sols = generate_sols(a.n_sols, n_planners, a.seed, n_heldout=heldout, terrain_params=params)
     m = as_model(loss)
     ids = sols.split_ids("heldout")[: a.eval_sols]
-    obs, feats = _eval_states(sols, ids, print)
-    step = np.tile([0, 1], len(ids))  # _eval_states gives each sol's step-0 then step-1 state
+    obs, feats = check_states(sols, ids)
+    print(f"evaluation: {len(obs)} states from {len(ids)} sols")
+    step = np.tile([0, 1], len(ids))  # check_states gives each sol's step-0 then step-1 state
     res: dict = {}
     for states, sel in (("all", slice(None)), ("step0", step == 0), ("step1", step == 1)):
         o, f = obs[sel], feats[sel]
         for i in range(n_planners):
-            truth = _ranking(group_importance(true_value_fn(i, "strategy"), o, f))
+            truth = ranking(group_importance(true_value_fn(i, "strategy"), o, f))
             if not truth:  # no strategy ("direct")
                 continue
             for name, fn in quantities(m, i, n_planners).items():
                 imp = group_importance(fn, o, f)
-                learned = _ranking(imp)
+                learned = ranking(imp)
                 res.setdefault(states, {}).setdefault(name, {})[PLANNERS[i].name] = {
                     "true_top": truth[0], "learned_top": learned[0],
                     "rank": learned.index(truth[0]) + 1, "learned": imp}

@@ -523,9 +523,8 @@ def test_cache_must_be_a_folder(benchmark, tmp_path):
 
 
 def test_recipe_and_cli_run_the_package(tmp_path):
-    """recipes/benchmark.py and ``droid-rl benchmark`` take the same flags as the package, and the
-    command needs no recipes folder (it works from an installed package)."""
-    env = {**os.environ, "DROID_RL_RECIPES": str(tmp_path), "PYTHONPATH": str(ROOT)}  # no recipes
+    """recipes/benchmark.py and ``droid-rl benchmark`` take the same flags as the package."""
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
     r = subprocess.run([sys.executable, "-m", "droid_rl.cli", "benchmark", "--help"], cwd=tmp_path,
                        env=env, capture_output=True, text=True, timeout=120, check=False)
     assert r.returncode == 0, r.stderr

@@ -116,10 +116,8 @@ def test_bad_arguments_exit_2_with_one_line(argv, needle, quick_run, tmp_path, c
     assert needle in err, err
 
 
-def test_benchmark_needs_no_recipes_folder(tmp_path, monkeypatch, capsys):
-    """``benchmark`` runs droid_rl.protocol, not a recipe file: it works where no recipes exist
-    (an installed package), and a bad flag value is one line and status 2."""
-    monkeypatch.setenv("DROID_RL_RECIPES", str(tmp_path))
+def test_benchmark_runs_the_protocol(capsys):
+    """``benchmark`` runs droid_rl.protocol, and a bad flag value is one line and status 2."""
     assert main(["benchmark", "--help"]) == 0
     out = capsys.readouterr().out
     assert out.startswith("usage: droid-rl benchmark") and "--mars-cql-iterations" in out
@@ -129,17 +127,21 @@ def test_benchmark_needs_no_recipes_folder(tmp_path, monkeypatch, capsys):
 
 
 def test_train_fronts_the_recipe(tmp_path, monkeypatch, capsys):
-    """``train DOMAIN ARGS`` loads recipes/DOMAIN.py by path and calls main(ARGS)."""
-    (tmp_path / "toy.py").write_text(
+    """``train NAME ARGS`` imports the module droid_rl.recipes.RECIPES[NAME] names and calls its
+    main(ARGS, prog=...)."""
+    import droid_rl.recipes
+
+    (tmp_path / "toy_recipe.py").write_text(
         "import json, sys\n"
-        "def main(argv=None):\n"
-        "    print('toy recipe got', json.dumps(argv))\n"
+        "def main(argv=None, prog=None):\n"
+        "    print('toy recipe got', json.dumps(argv), prog)\n"
         "    if '--bad' in argv:\n"
         "        from droid_rl.errors import ConfigError\n"
         "        raise ConfigError('--bad: not a toy option')\n")
-    monkeypatch.setenv("DROID_RL_RECIPES", str(tmp_path))
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setitem(droid_rl.recipes.RECIPES, "toy", "toy_recipe")
     assert main(["train", "toy", "--quick", "--out", "x"]) == 0
-    assert 'toy recipe got ["--quick", "--out", "x"]' in capsys.readouterr().out
+    assert 'toy recipe got ["--quick", "--out", "x"] droid-rl train toy' in capsys.readouterr().out
     assert main(["train", "toy", "--bad"]) == 2
     assert capsys.readouterr().err.strip() == "error: --bad: not a toy option"
 

@@ -266,3 +266,32 @@ def test_importing_changes_no_environment_variable():
                          ("importing every droid_rl module", after_all)):
         changed = sorted(k for k in before.keys() | after.keys() if before.get(k) != after.get(k))
         assert not changed, f"{label} changed these environment variables: {changed}"
+
+
+def _private_imports(path: Path) -> list[str]:
+    """The private names (a ``_``-prefixed module or name) of ``droid_rl`` that ``path`` imports."""
+    found = []
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            pairs = [(alias.name, None) for alias in node.names]
+        elif isinstance(node, ast.ImportFrom) and not node.level and node.module:
+            pairs = [(node.module, alias.name) for alias in node.names]
+        else:
+            continue
+        for module, name in pairs:
+            parts = module.split(".")
+            if parts[0] == "droid_rl" and (any(p.startswith("_") for p in parts)
+                                           or (name or "").startswith("_")):
+                found.append(f"{path.name}:{node.lineno}: {module}" + (f".{name}" if name else ""))
+    return found
+
+
+def test_scripts_import_only_public_names(tmp_path):
+    """studies/, recipes/ and benchmarks/ are users of the library: they import what it publishes."""
+    private = [hit for folder in ("studies", "recipes", "benchmarks")
+               for path in sorted((ROOT / folder).glob("*.py")) for hit in _private_imports(path)]
+    assert not private, f"private names imported: {private}"
+    probe = tmp_path / "probe.py"
+    probe.write_text("from droid_rl.cli import _eval_states\nfrom droid_rl.explain._common import x\n"
+                     "import droid_rl.explain._common\nfrom droid_rl.explain import ranking\n")
+    assert len(_private_imports(probe)) == 3

@@ -396,10 +396,13 @@ def test_train_data_model_is_one_recommend_uses(tmp_path):
 
 
 def test_train_without_data_still_fronts_the_recipe(tmp_path, monkeypatch, capsys):
+    import droid_rl.recipes
     from droid_rl.cli import main
 
-    (tmp_path / "toy.py").write_text("import json\ndef main(argv=None):\n    print('got', json.dumps(argv))\n")
-    monkeypatch.setenv("DROID_RL_RECIPES", str(tmp_path))
+    (tmp_path / "toy_data_recipe.py").write_text(
+        "import json\ndef main(argv=None, prog=None):\n    print('got', json.dumps(argv))\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setitem(droid_rl.recipes.RECIPES, "toy", "toy_data_recipe")
     # options shared with --data, given before the recipe name, reach the recipe unchanged
     assert main(["train", "--iterations", "3", "--quiet", "toy", "--out", "x"]) == 0
     assert 'got ["--iterations", "3", "--quiet", "--out", "x"]' in capsys.readouterr().out

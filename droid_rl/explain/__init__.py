@@ -14,7 +14,7 @@ All of it works on a trained Mars method (``LearnedModel`` or the loss of ``buil
 part alone. See ``docs/explain.md``.
 """
 
-from droid_rl.explain._common import PARTS, Query, make_query
+from droid_rl.explain._common import PARTS, Query, as_model, make_query, q_value_part, reward_part
 from droid_rl.explain.recommend import Recommendation, recommend_path
 from droid_rl.explain.report import write_report
 from droid_rl.explain.shapley import (
@@ -24,10 +24,12 @@ from droid_rl.explain.shapley import (
     attribute_actions,
     attribute_path,
     candidate_baseline,
+    check_states,
     ground_truth_check,
     group_importance,
     learned_value_fn,
     planner_summaries,
+    ranking,
     shapley_matrix,
     shapley_values,
     true_value_fn,
@@ -49,9 +51,10 @@ from droid_rl.explain.uncertainty import (
 
 __all__ = [
     "FEATURE_GROUPS", "PARTS", "Attribution", "PathAttribution", "Query", "Recommendation", "TopK",
-    "UncertaintyMap", "attribute_actions", "attribute_path", "candidate_baseline",
-    "ground_truth_check", "group_importance", "learned_value_fn", "make_query",
-    "planner_summaries", "recommend_path", "render_top_k", "render_uncertainty", "shapley_matrix",
-    "shapley_values", "top_k_figure", "top_k_from_query", "top_k_waypoints", "true_value_fn",
-    "uncertainty_figure", "uncertainty_from_query", "uncertainty_map", "write_report",
+    "UncertaintyMap", "as_model", "attribute_actions", "attribute_path", "candidate_baseline",
+    "check_states", "ground_truth_check", "group_importance", "learned_value_fn", "make_query",
+    "planner_summaries", "q_value_part", "ranking", "recommend_path", "render_top_k",
+    "render_uncertainty", "reward_part", "shapley_matrix", "shapley_values", "top_k_figure",
+    "top_k_from_query", "top_k_waypoints", "true_value_fn", "uncertainty_figure",
+    "uncertainty_from_query", "uncertainty_map", "write_report",
 ]

@@ -71,12 +71,14 @@ __all__ = [
     "attribute_actions",
     "attribute_path",
     "candidate_baseline",
+    "check_states",
     "coalitions",
     "ground_truth_check",
     "group_importance",
     "group_masks",
     "learned_value_fn",
     "planner_summaries",
+    "ranking",
     "shapley_matrix",
     "shapley_values",
     "true_value_fn",
@@ -379,7 +381,10 @@ def group_importance(value_fn: ValueFn, observation, all_features, *, n_candidat
     return {g: float(v) for g, v in zip(att.groups, imp)}
 
 
-def _ranking(imp: Mapping[str, float], tol: float = 1e-9) -> list[str]:
+def ranking(imp: Mapping[str, float], tol: float = 1e-9) -> list[str]:
+    """The feature groups of ``imp`` (``{group: mean |phi_g|}``, as :func:`group_importance`
+    gives) from most to least important; empty when even the largest is at most ``tol`` (a
+    quantity that is zero everywhere ranks nothing first)."""
     order = sorted(imp, key=lambda g: -imp[g])
     return order if imp[order[0]] > tol else []
 
@@ -397,8 +402,30 @@ def planner_summaries(model, observation, all_features, planners: Sequence[Plann
     for p in planners:
         imp = group_importance(learned_value_fn(model, p, part, source), observation,
                                all_features, n_candidates=n_candidates, seed=seed)
-        out[p] = {"importance": imp, "ranking": _ranking(imp)}
+        out[p] = {"importance": imp, "ranking": ranking(imp)}
     return out
+
+
+def check_states(sols, ids: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
+    """The states :func:`ground_truth_check` is run on by ``droid-rl check-attributions``: for each
+    sol id, its step-0 state at the sol's start, then its step-1 state halfway to the goal.
+
+    Args:
+        sols: a :class:`~envs.mars.SolDataset`; ids: the sols' ids.
+
+    Returns:
+        ``(observation [2 * len(ids), 9], all_features [2 * len(ids), 4096, 13])``, numpy.
+    """
+    obs, feats = [], []
+    for i in ids:
+        s = sols.sol(int(i))
+        terrain = sols.terrain(s.sol)
+        start, goal = np.array(s.start), np.array(s.goal)
+        for step, cur in ((0, start), (1, 0.5 * (start + goal))):
+            q = make_query(terrain, cur, goal, step=step, start=start)
+            obs.append(q.state)
+            feats.append(q.features)
+    return np.stack(obs), np.stack(feats)
 
 
 def ground_truth_check(model, observation, all_features, *,
@@ -429,7 +456,7 @@ def ground_truth_check(model, observation, all_features, *,
                                    all_features, n_candidates=n_candidates, seed=seed)
         truth = group_importance(true_value_fn(int(p), true_part, true_planners), observation,
                                  all_features, n_candidates=n_candidates, seed=seed)
-        t_rank, l_rank = _ranking(truth), _ranking(learned)
+        t_rank, l_rank = ranking(truth), ranking(learned)
         row = {"name": true_planners[int(p)].name, "true_top": t_rank[0] if t_rank else None,
                "learned_top": l_rank[0] if l_rank else None,
                "true_top_rank": (l_rank.index(t_rank[0]) + 1) if t_rank and l_rank else None,
