@@ -310,14 +310,14 @@ def _train_on_data(source: str, opts: dict) -> int:
     """``train --data``: fit a method to the demonstrations and save it (droid_rl.methods.save_method)."""
     import torch
 
-    from droid_rl.data import make_replay_buffer
-    from droid_rl.methods import build_loss, get_method, network_inputs, save_method
-    from droid_rl.training import train_offline
+    from droid_rl.methods import get_method, network_inputs, save_method
+    from droid_rl.training import TrainingConfig, train_offline
 
     log = (lambda *a: None) if opts["quiet"] else (lambda *a: print(*a, flush=True))
     method = get_method(opts["method"])
-    if not (isinstance(opts["lr"], float) and np.isfinite(opts["lr"]) and opts["lr"] > 0):
-        raise ConfigError(f"--lr: expected a finite number > 0, got {opts['lr']!r}")
+    # the settings, checked before any data is read (a ConfigError names the field)
+    training = TrainingConfig(iterations=opts["iterations"], lr=opts["lr"],
+                              batch_size=opts["batch_size"], seed=opts["seed"])
     out = Path(opts["out"])
     if out.is_dir():
         raise ConfigError(f"--out: {out} is a folder; expected the path of the model file to write")
@@ -329,11 +329,10 @@ def _train_on_data(source: str, opts: dict) -> int:
     log(f"data: {demos.shape[0]} transitions, {len(torch.unique(demos['episode']))} episodes of "
         f"{n_demo} demonstrators {names}, {n_actions} actions ({time.perf_counter() - t:.1f} s)")
     torch.manual_seed(opts["seed"])
-    loss = build_loss(method, **net)
-    buffer = make_replay_buffer(demos, batch_size=opts["batch_size"], seed=opts["seed"])
+    loss = method.create(**net)
     t = time.perf_counter()
-    history = train_offline(loss, buffer, iterations=opts["iterations"], lr=opts["lr"],
-                            progress=not opts["quiet"], desc=method.name)
+    history = train_offline(loss, demos, training=training, progress=not opts["quiet"],
+                            desc=method.name)
     log(f"trained {method.name}: {opts['iterations']} steps of batch {opts['batch_size']} in "
         f"{time.perf_counter() - t:.1f} s, final loss {history[-1]['loss']:.4g}" if history else
         f"trained {method.name}: 0 steps")

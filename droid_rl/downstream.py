@@ -23,8 +23,8 @@ from droid_rl.modules.distributional import make_cql_actor
 from droid_rl.objectives.cql import DistributionalCQLLoss
 from droid_rl.objectives.stacked_cql import StackedCQL
 from droid_rl.objectives.target import ForeachSoftUpdate
-from droid_rl.training import train_offline
-from droid_rl.validation import check_int, check_number, move_to_device
+from droid_rl.training import TrainingConfig, train_offline
+from droid_rl.validation import check_number, move_to_device
 
 __all__ = ["CQLPolicy", "return_support", "train_cql", "train_cql_stacked"]
 
@@ -196,10 +196,11 @@ def train_cql(
     run_config = {"n_actions": n_actions, "batch_size": batch_size, "n_atoms": n_atoms, "dueling": dueling,
                   "double": double, "gamma": gamma, "cql_weight": cql_weight, "tau": tau,
                   "hidden": list(hidden), "seed": seed, "n_transitions": len(data)}
-    train_offline(loss, buffer, iterations=iterations, lr=lr, progress=progress, logger=logger,
-                  desc=desc, callback=lambda step, losses: updater.step(),
-                  checkpoint_dir=checkpoint_dir, checkpoint_interval=checkpoint_interval, resume=resume,
-                  config=run_config, state_objects={"target_updater": updater}, device=device)
+    training = TrainingConfig(iterations=iterations, lr=lr, batch_size=buffer.batch_size, seed=seed)
+    train_offline(loss, buffer, training=training, progress=progress, logger=logger, desc=desc,
+                  callback=lambda step, losses: updater.step(), checkpoint_dir=checkpoint_dir,
+                  checkpoint_interval=checkpoint_interval, resume=resume, config=run_config,
+                  state_objects={"target_updater": updater}, device=device)
     moved = [None if t is None else t.to(device)
              for t in (obs_loc, obs_scale, feature_loc, feature_scale)]
     return CQLPolicy(actor, *moved)
@@ -247,8 +248,8 @@ def train_cql_stacked(
     loggers = [None] * len(runs) if loggers is None else list(loggers)
     if len(loggers) != len(runs):
         raise ConfigError(f"loggers: expected one per run ({len(runs)}), got {len(loggers)}")
-    iterations = check_int("iterations", iterations, minimum=0)
-    lr = check_number("lr", lr, minimum=0.0, min_open=True)
+    settings = TrainingConfig(iterations=iterations, lr=lr)  # validated where train_cql's are
+    iterations, lr = settings.iterations, settings.lr
     weight = 1 - (1 - _check_tau(tau))  # SoftUpdate's lerp weight, 1 - eps with eps = 1 - tau
     first = runs[0]
     if "action_features" in first:

@@ -28,6 +28,7 @@ from tensordict import TensorDictBase
 from droid_rl.errors import CheckpointError, ConfigError
 from droid_rl.modules import PerActionNet, QHead, RewardHead, reward_module, value_module
 from droid_rl.objectives import DROIDLoss
+from droid_rl.objectives.avril import KL_ACTION_REDUCTIONS
 from droid_rl.training import load_model, save_model
 from droid_rl.validation import (
     check_bool,
@@ -54,8 +55,6 @@ __all__ = [
     "save_method",
 ]
 
-#: How Enhancement 1 combines the per-action KLs (docs/method.md#avril).
-KL_ACTION_REDUCTIONS = ("mean", "sum")
 #: The next value of the Bellman target: ``Q(s', a')`` for the demonstrated ``a'``, the policy's
 #: expectation ``sum_b pi(b|s') Q(s', b)``, or the soft maximum
 #: ``(1/beta) logsumexp(beta Q(s', .))``
@@ -199,15 +198,26 @@ class MethodConfig:
         obs_scale: torch.Tensor | None = None,
         feature_loc: torch.Tensor | None = None,
         feature_scale: torch.Tensor | None = None,
+        hidden: Sequence[int] | None = None,
+        gamma: float | None = None,
+        device: torch.device | str = "cpu",
     ) -> DROIDLoss:
-        """Build this method's networks and the loss that trains them.
+        """Build this method's networks and the loss that trains them (the one builder).
 
         Either from ``demonstrations`` (a validated TensorDict, see
         :func:`~droid_rl.data.make_demonstrations`): the sizes and the input standardisation come
         from the data (:func:`network_inputs`); ``n_actions`` is needed only without
         ``action_features``, ``n_demonstrators`` only to ask for more than the data holds. Or from
-        the sizes themselves (``n_demonstrators``, ``obs_dim``, ``n_actions``, optionally
-        ``feature_dim`` and the ``*_loc`` / ``*_scale`` standardisation; default: none).
+        the sizes themselves (``n_demonstrators``, ``obs_dim`` (CartPole 4, Mars 9),
+        ``n_actions`` (CartPole 2, Mars 4096), optionally ``feature_dim``, the per-action feature
+        width of ``[state, features(s, a)]`` networks, and the ``*_loc`` / ``*_scale``
+        standardisation of :func:`input_normalisation`; default: none).
+
+        ``hidden`` and ``gamma``, when given and different from this config's, build the variant
+        ``dataclasses.replace(self, hidden=..., gamma=...)`` instead (so ``loss.method`` and a
+        saved file say what was built). ``device``: where the networks live (default the CPU;
+        e.g. ``"cuda"``); the batches must be on the same device, and the saved config does not
+        record it.
 
         Returns:
             A :class:`~droid_rl.objectives.DROIDLoss` whose ``reward_network`` / ``value_network``
@@ -228,7 +238,17 @@ class MethodConfig:
             net = {"n_demonstrators": n_demonstrators, "obs_dim": obs_dim, "n_actions": n_actions,
                    "feature_dim": feature_dim, "obs_loc": obs_loc, "obs_scale": obs_scale,
                    "feature_loc": feature_loc, "feature_scale": feature_scale}
-        return _build(self, **net)
+        cfg = self
+        changes: dict[str, Any] = {}
+        if hidden is not None and (not isinstance(hidden, Sequence) or tuple(hidden) != cfg.hidden):
+            changes["hidden"] = hidden
+        if gamma is not None and gamma != cfg.bellman_target()[0]:
+            changes["gamma"] = gamma
+        if changes:
+            cfg = dataclasses.replace(cfg, **changes)
+        loss = _build(cfg, **net)
+        move_to_device(loss, device)
+        return loss
 
 
 def _build(
@@ -383,54 +403,10 @@ def network_inputs(
             "feature_loc": norm.get("feature_loc"), "feature_scale": norm.get("feature_scale")}
 
 
-def build_loss(
-    method: str | MethodConfig,
-    *,
-    n_demonstrators: int,
-    obs_dim: int,
-    n_actions: int,
-    feature_dim: int | None = None,
-    hidden: Sequence[int] | None = None,
-    obs_loc: torch.Tensor | None = None,
-    obs_scale: torch.Tensor | None = None,
-    feature_loc: torch.Tensor | None = None,
-    feature_scale: torch.Tensor | None = None,
-    gamma: float | None = None,
-    device: torch.device | str = "cpu",
-) -> DROIDLoss:
-    """Build the networks of ``method`` and the loss that trains them, from explicit sizes.
-
-    The same as ``get_method(method).create(...)``; ``hidden`` and ``gamma``, when given, make the
-    variant ``dataclasses.replace(config, hidden=..., gamma=...)`` first (so ``loss.method`` and a
-    saved file say what was built).
-
-    Args:
-        method: a key of :data:`METHODS` or a :class:`MethodConfig`.
-        n_demonstrators: number of demonstrators ``N``.
-        obs_dim: observation width (CartPole 4, Mars 9).
-        n_actions: action count (CartPole 2, Mars 4096).
-        feature_dim: per-action feature width for ``[state, features(s, a)]`` networks (Mars);
-            ``None`` for vector-input networks.
-        hidden: hidden widths (default: the config's; Table 1: two layers of 64).
-        obs_loc, obs_scale, feature_loc, feature_scale: input standardisation
-            (:func:`input_normalisation` of the training data).
-        gamma: overrides the discount that ``enhancement_2`` implies (0.99 with it, 1 without).
-        device: where the networks live (default the CPU; e.g. ``"cuda"``). The batches must be on
-            the same device; the saved config does not record it.
-    """
-    cfg = get_method(method)
-    changes: dict[str, Any] = {}
-    if hidden is not None and (not isinstance(hidden, Sequence) or tuple(hidden) != cfg.hidden):
-        changes["hidden"] = hidden
-    if gamma is not None and gamma != cfg.bellman_target()[0]:
-        changes["gamma"] = gamma
-    if changes:
-        cfg = dataclasses.replace(cfg, **changes)
-    loss = _build(cfg, n_demonstrators=n_demonstrators, obs_dim=obs_dim, n_actions=n_actions,
-                  feature_dim=feature_dim, obs_loc=obs_loc, obs_scale=obs_scale,
-                  feature_loc=feature_loc, feature_scale=feature_scale)
-    move_to_device(loss, device)
-    return loss
+def build_loss(method: str | MethodConfig, *args: Any, **kwargs: Any) -> DROIDLoss:
+    """``get_method(method).create(*args, **kwargs)``: :meth:`MethodConfig.create` for a method
+    given by name (kept as the short form the docs use; it adds nothing of its own)."""
+    return get_method(method).create(*args, **kwargs)
 
 
 def _check_unchanged(loss: DROIDLoss) -> MethodConfig:

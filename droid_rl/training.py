@@ -126,21 +126,6 @@ class TrainingConfig:
                                   sampling=self.sampling, seed=self.seed)
 
 
-def _training_settings(
-    training: TrainingConfig | None, iterations: int | None, lr: float | None
-) -> tuple[TrainingConfig | None, int, float]:
-    """``(training, iterations, lr)``: the explicit keywords, or the config's; both must agree."""
-    if training is None:
-        return None, 1000 if iterations is None else iterations, 1e-4 if lr is None else lr
-    if not isinstance(training, TrainingConfig):
-        raise ConfigError(f"training: expected a TrainingConfig, got {type(training).__name__}")
-    for name, given in (("iterations", iterations), ("lr", lr)):
-        if given is not None and given != getattr(training, name):
-            raise ConfigError(f"{name}: {given!r} given beside training.{name}="
-                              f"{getattr(training, name)!r}; give it in one place")
-    return training, training.iterations, training.lr
-
-
 def _run_config(loss_module: nn.Module, optimizer: torch.optim.Optimizer, config: dict | None,
                 training: TrainingConfig | None = None) -> dict[str, Any]:
     """What must not change between a run and its resumption (compared on resume)."""
@@ -154,7 +139,8 @@ def _run_config(loss_module: nn.Module, optimizer: torch.optim.Optimizer, config
         "user": config,
     }
     if training is not None:  # only then: checkpoints of runs without it still resume
-        run["training"] = training.to_dict()
+        # all but the length: a run may be resumed to go on for longer (checked on restore)
+        run["training"] = {k: v for k, v in training.to_dict().items() if k != "iterations"}
     check_plain(run, "config")
     # tuples come back from torch.load as tuples and from JSON-ish configs as lists: compare as lists
     return _listify(run)
@@ -270,8 +256,6 @@ def train_offline(
     replay_buffer: Any,
     *,
     training: TrainingConfig | None = None,
-    iterations: int | None = None,
-    lr: float | None = None,
     optimizer: torch.optim.Optimizer | None = None,
     logger: Any | None = None,
     log_interval: int = 50,
@@ -292,14 +276,12 @@ def train_offline(
         replay_buffer: anything with ``sample()`` returning a TensorDict batch, or validated
             demonstrations (a TensorDict, see :func:`~droid_rl.data.make_demonstrations`), drawn
             from by ``training.replay_buffer``.
-        training: a :class:`TrainingConfig`: iterations, lr and, for demonstrations given as
+        training: a :class:`TrainingConfig`, the one place the training settings are given:
+            iterations, lr (ignored when ``optimizer`` is given) and, for demonstrations given as
             ``replay_buffer``, the batch size, sampling and seed (a ready buffer has its own; its
             batch size must then be the config's). Default: ``TrainingConfig()``, i.e. Table 1.
-        iterations: optimisation steps (Table 1: 1000); the same as ``training.iterations``, to
-            be given in one place only.
-        lr: Adam learning rate (Table 1: 1e-4), like ``iterations``; ignored when ``optimizer``
-            is given.
-        optimizer: an optimiser over ``loss_module``'s parameters (default Adam).
+        optimizer: an optimiser over ``loss_module``'s parameters (default Adam with
+            ``training.lr``).
         logger: a TorchRL logger (see :func:`make_logger`), or ``None``.
         log_interval: log every this many steps.
         progress: show a tqdm progress bar.
@@ -333,15 +315,18 @@ def train_offline(
         CheckpointError: checkpoints that exist but none verifies, a checkpoint of a different
             run configuration, or existing checkpoints with ``resume=False``.
     """
-    training, iterations, lr = _training_settings(training, iterations, lr)
-    iterations = check_int("iterations", iterations, minimum=0)
+    explicit = training is not None  # a ready buffer must then draw the config's batch size
+    if training is None:
+        training = TrainingConfig()
+    elif not isinstance(training, TrainingConfig):
+        raise ConfigError(f"training: expected a TrainingConfig, got {type(training).__name__}")
+    iterations = training.iterations
     if not isinstance(loss_module, nn.Module):
         raise ConfigError("loss_module: expected a torch.nn.Module (a TorchRL loss), got "
                           f"{type(loss_module).__name__}")
     if isinstance(replay_buffer, TensorDictBase):
-        replay_buffer = (training or TrainingConfig(iterations=iterations, lr=lr)).replay_buffer(
-            replay_buffer)
-    elif training is not None and getattr(replay_buffer, "batch_size", None) not in (
+        replay_buffer = training.replay_buffer(replay_buffer)
+    elif explicit and getattr(replay_buffer, "batch_size", None) not in (
             None, training.batch_size):
         raise ConfigError(f"training.batch_size: {training.batch_size}, but the replay buffer draws "
                           f"{replay_buffer.batch_size}; pass the demonstrations instead of a buffer")
@@ -356,11 +341,10 @@ def train_offline(
     if callback is not None and not callable(callback):
         raise ConfigError(f"callback: expected a callable (step, losses), got {type(callback).__name__}")
     if optimizer is None:
-        lr = check_number("lr", lr, minimum=0.0, min_open=True)
         params = list(loss_module.parameters())
         if not params:
             raise ConfigError("loss_module: has no trainable parameters")
-        optimizer = torch.optim.Adam(params, lr=lr)
+        optimizer = torch.optim.Adam(params, lr=training.lr)
     elif not isinstance(optimizer, torch.optim.Optimizer):
         raise ConfigError(f"optimizer: expected a torch.optim.Optimizer, got {type(optimizer).__name__}")
     state_objects = dict(state_objects or {})
@@ -378,7 +362,7 @@ def train_offline(
         else:
             interval = check_positive_int("checkpoint_interval", checkpoint_interval)
             checkpointer = Checkpointer(checkpoint_dir, interval=interval)
-        run_config = _run_config(loss_module, optimizer, config, training)
+        run_config = _run_config(loss_module, optimizer, config, training if explicit else None)
         if resume:
             state = checkpointer.load_latest()
             if state is not None:

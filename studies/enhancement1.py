@@ -21,11 +21,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from droid_rl.data import make_demonstrations, make_replay_buffer
+from droid_rl.data import make_demonstrations
 from droid_rl.evaluation import LearnedModel
 from droid_rl.evaluation import mars as mars_eval
 from droid_rl.methods import get_method, network_inputs
-from droid_rl.training import train_offline
+from droid_rl.training import TrainingConfig, train_offline
 from envs.mars import generate_demonstrations, generate_sols
 from envs.mars.grid import N_ACTIONS
 
@@ -54,8 +54,9 @@ def main(argv=None) -> list[dict]:
     for reduction in ("sum", "mean"):
         torch.manual_seed(args.seed)
         loss = dataclasses.replace(get_method("droid"), kl_action_reduction=reduction).create(**net)
-        train_offline(loss, make_replay_buffer(train, batch_size=min(args.batch_size, len(train)), seed=args.seed),
-                      iterations=args.iterations, progress=False)
+        training = TrainingConfig(iterations=args.iterations,
+                                  batch_size=min(args.batch_size, len(train)), seed=args.seed)
+        train_offline(loss, train, training=training, progress=False)
         model = LearnedModel(loss)
         recovery = mars_eval.reward_recovery(model, heldout, args.planners)
         metrics = mars_eval.sol_metrics(model.act, model.log_probs, heldout, sols, seed=args.seed)

@@ -23,11 +23,11 @@ import numpy as np
 import torch
 
 import envs  # noqa: F401  (registers the environments)
-from droid_rl.data import make_demonstrations, make_replay_buffer
+from droid_rl.data import make_demonstrations
 from droid_rl.evaluation import LearnedModel
 from droid_rl.evaluation import cartpole as cartpole_eval
 from droid_rl.methods import get_method, network_inputs
-from droid_rl.training import train_offline
+from droid_rl.training import TrainingConfig, train_offline
 from envs.cartpole import generate_demonstrations
 
 METRICS = ("kl", "frechet", "hausdorff", "log_likelihood", "true_return")
@@ -74,8 +74,9 @@ def main(argv=None) -> list[dict]:
         for label in VARIANTS:
             torch.manual_seed(seed)
             loss = build(label, net)
-            buffer = make_replay_buffer(train, batch_size=256, seed=seed)
-            train_offline(loss, buffer, iterations=args.iterations, lr=args.lr, progress=False)
+            training = TrainingConfig(iterations=args.iterations, lr=args.lr, batch_size=256,
+                                      seed=seed)
+            train_offline(loss, train, training=training, progress=False)
             model = LearnedModel(loss)
             row = {"seed": seed, "variant": label, "gamma": loss.gamma, "next_action": loss.next_action}
             for split_name, split in (("train", train), ("heldout", heldout)):

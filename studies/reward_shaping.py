@@ -46,7 +46,7 @@ import numpy as np
 import torch
 
 import envs  # noqa: F401  (registers droid/MarsPathPlanning-v0)
-from droid_rl.data import make_demonstrations, make_replay_buffer
+from droid_rl.data import make_demonstrations
 from droid_rl.evaluation import LearnedModel
 from droid_rl.evaluation import mars as mars_eval
 from droid_rl.evaluation.shaping import (
@@ -56,8 +56,8 @@ from droid_rl.evaluation.shaping import (
     reward_returns,
     sol_paths,
 )
-from droid_rl.methods import METHODS, PAPER_METHODS, build_loss, network_inputs
-from droid_rl.training import train_offline
+from droid_rl.methods import METHODS, PAPER_METHODS, get_method, network_inputs
+from droid_rl.training import TrainingConfig, train_offline
 from envs.mars import generate_demonstrations, generate_sols
 from envs.mars.grid import N_ACTIONS
 from envs.mars.planners import true_reward
@@ -95,9 +95,10 @@ def main(argv=None) -> list[dict]:
     for name in args.methods:
         # 3. train the method exactly as the benchmark does
         torch.manual_seed(args.seed)
-        loss = build_loss(name, **net)
-        buffer = make_replay_buffer(train, batch_size=args.batch_size, seed=args.seed)
-        train_offline(loss, buffer, iterations=args.iterations, progress=False)
+        loss = get_method(name).create(**net)
+        training = TrainingConfig(iterations=args.iterations, batch_size=args.batch_size,
+                                  seed=args.seed)
+        train_offline(loss, train, training=training, progress=False)
         model = LearnedModel(loss)
         # 4. step r (the benchmark's reward recovery) and return r, per planner
         step_r = mars_eval.reward_recovery(model, heldout, args.planners)["per_demonstrator"]

@@ -44,7 +44,7 @@ from droid_rl.errors import DroidInputError
 from droid_rl.methods import MethodConfig, build_loss, load_method, save_method
 from droid_rl.modules.distributional import make_cql_actor
 from droid_rl.objectives.cql import DistributionalCQLLoss
-from droid_rl.training import load_model, save_model, train_offline
+from droid_rl.training import TrainingConfig, load_model, save_model, train_offline
 from envs.cartpole import HeteroCartPoleEnv
 from envs.errors import EnvInputError
 from envs.mars import (
@@ -154,10 +154,14 @@ def _cartpole_step(action):
 
 def _train(**kw):
     demos = _demos()
-    args = {"iterations": 1, "progress": False}
-    args.update(kw)
+    # the training settings go into their config (validated there), the rest to train_offline
+    settings = {"iterations": kw.pop("iterations", 1), "batch_size": 4, "seed": 0}
+    if "lr" in kw:
+        settings["lr"] = kw.pop("lr")
+    args = {"progress": False, **kw}
     buffer = args.pop("replay_buffer", make_replay_buffer(demos, batch_size=4, seed=0))
-    return train_offline(args.pop("loss_module", _loss()), buffer, **args)
+    return train_offline(args.pop("loss_module", _loss()), buffer,
+                         training=TrainingConfig(**settings), **args)
 
 
 def _model_file(tmp: Path, content: bytes | None = None) -> Path:

@@ -37,7 +37,7 @@ from droid_rl.checkpoint import (
 from droid_rl.data import make_demonstrations, make_replay_buffer, save_demonstrations
 from droid_rl.errors import CheckpointError, ConfigError
 from droid_rl.methods import build_loss
-from droid_rl.training import train_offline
+from droid_rl.training import TrainingConfig, train_offline
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -55,7 +55,7 @@ torch.set_num_threads(1)  # the same as the test process (conftest): same float 
 import droid_rl.downstream as downstream
 from droid_rl.data import load_demonstrations, make_replay_buffer
 from droid_rl.methods import build_loss
-from droid_rl.training import train_offline
+from droid_rl.training import TrainingConfig, train_offline
 
 ITERATIONS = 48
 INTERVAL = 7  # not a divisor of ITERATIONS: the last checkpoint is the final one
@@ -78,8 +78,8 @@ def run(mode, data, ckpt, delay=0.0, emit=None):
     if mode == "droid":
         torch.manual_seed(0)
         loss = build_loss("droid", n_demonstrators=2, obs_dim=4, n_actions=2, hidden=(16, 16))
-        buffer = make_replay_buffer(demos, batch_size=16, seed=0)
-        train_offline(loss, buffer, iterations=ITERATIONS, lr=1e-2, progress=False,
+        training = TrainingConfig(iterations=ITERATIONS, lr=1e-2, batch_size=16, seed=0)
+        train_offline(loss, demos, training=training, progress=False,
                       checkpoint_dir=ckpt, checkpoint_interval=INTERVAL,
                       callback=lambda step, losses: tick(step), config={"seed": 0})
         return loss.state_dict()
@@ -199,11 +199,15 @@ def demos():
     return make_demonstrations(raw_demos((3, 3), steps=6, obs_dim=4, n_actions=2, seed=5), n_actions=2)
 
 
+#: _train's settings, for 20 steps
+_TRAINING_20 = TrainingConfig(iterations=20, lr=1e-2, batch_size=8, seed=1)
+
+
 def _train(demos, iterations, ckpt=None, *, interval=5, hidden=(8,), config=None, resume=True, method="droid"):
     torch.manual_seed(0)
     loss = build_loss(method, n_demonstrators=2, obs_dim=4, n_actions=2, hidden=hidden)
-    buffer = make_replay_buffer(demos, batch_size=8, seed=1)
-    history = train_offline(loss, buffer, iterations=iterations, lr=1e-2, progress=False, log_interval=3,
+    training = TrainingConfig(iterations=iterations, lr=1e-2, batch_size=8, seed=1)
+    history = train_offline(loss, demos, training=training, progress=False, log_interval=3,
                             checkpoint_dir=ckpt, checkpoint_interval=interval, config=config, resume=resume)
     return loss, history
 
@@ -267,8 +271,8 @@ def test_all_checkpoints_damaged_raises_and_leaves_the_model_untouched(tmp_path,
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", CheckpointWarning)
         with pytest.raises(CheckpointError, match="checkpoint_dir: no valid checkpoint"):
-            train_offline(loss, make_replay_buffer(demos, batch_size=8, seed=1), iterations=20, lr=1e-2,
-                          progress=False, checkpoint_dir=tmp_path, checkpoint_interval=5)
+            train_offline(loss, demos, training=_TRAINING_20, progress=False,
+                          checkpoint_dir=tmp_path, checkpoint_interval=5)
     assert all(torch.equal(v, fresh[k]) for k, v in loss.state_dict().items())
 
 
@@ -278,8 +282,8 @@ def test_checkpoint_of_another_model_or_config_is_refused_without_touching_the_m
     other = build_loss("droid", n_demonstrators=2, obs_dim=4, n_actions=2, hidden=(6,))
     fresh = {k: v.clone() for k, v in other.state_dict().items()}
     with pytest.raises(CheckpointError, match="config"):
-        train_offline(other, make_replay_buffer(demos, batch_size=8, seed=1), iterations=20, lr=1e-2,
-                      progress=False, checkpoint_dir=tmp_path)
+        train_offline(other, demos, training=_TRAINING_20, progress=False,
+                      checkpoint_dir=tmp_path)
     assert all(torch.equal(v, fresh[k]) for k, v in other.state_dict().items())
     with pytest.raises(CheckpointError, match="config"):
         _train(demos, 20, tmp_path, config={"seed": 99})
@@ -300,8 +304,8 @@ def test_model_mismatch_with_matching_config_is_refused_before_loading(tmp_path,
     loss = build_loss("droid", n_demonstrators=2, obs_dim=4, n_actions=2, hidden=(8,))
     fresh = {k: v.clone() for k, v in loss.state_dict().items()}
     with pytest.raises(CheckpointError, match="model"):
-        train_offline(loss, make_replay_buffer(demos, batch_size=8, seed=1), iterations=20, lr=1e-2,
-                      progress=False, checkpoint_dir=tmp_path, checkpoint_interval=5)
+        train_offline(loss, demos, training=_TRAINING_20, progress=False,
+                      checkpoint_dir=tmp_path, checkpoint_interval=5)
     assert all(torch.equal(v, fresh[k]) for k, v in loss.state_dict().items())
 
 

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from droid_rl.data import make_demonstrations, make_replay_buffer
+from droid_rl.data import make_demonstrations
 from droid_rl.errors import DroidInputError
 from droid_rl.evaluation.model import LearnedModel
 from droid_rl.explain import (
@@ -35,7 +35,7 @@ from droid_rl.explain import (
 from droid_rl.explain.quick import normalisers
 from droid_rl.explain.shapley import coalitions, group_masks
 from droid_rl.methods import build_loss, get_method
-from droid_rl.training import train_offline
+from droid_rl.training import TrainingConfig, train_offline
 from envs.mars import (
     FEATURE_NAMES,
     PLANNERS,
@@ -86,7 +86,7 @@ def _train(method="droid"):
     torch.manual_seed(0)
     loss = build_loss(method, n_demonstrators=len(TEST_PLANNERS), obs_dim=9, n_actions=4096, feature_dim=F,
                       **normalisers(arrays))
-    train_offline(loss, make_replay_buffer(td, batch_size=2, seed=0), iterations=100, lr=1e-2,
+    train_offline(loss, td, training=TrainingConfig(iterations=100, lr=1e-2, batch_size=2, seed=0),
                   progress=False)
     return {"loss": loss, "model": LearnedModel(loss), "terrain": terrain, "grid": grid,
             "demos": demos}

@@ -292,32 +292,30 @@ def _trained(**kwargs):
     return history, _state(loss)
 
 
-def test_train_offline_with_a_training_config_equals_the_keyword_form():
+def test_train_offline_draws_the_batches_its_training_config_describes():
     demos = _demos()
     training = TrainingConfig(iterations=4, lr=1e-2, batch_size=5, sampling="balanced", seed=3)
     h_cfg, s_cfg = _trained(replay_buffer=demos, training=training)
-    h_kw, s_kw = _trained(replay_buffer=make_replay_buffer(demos, batch_size=5, sampling="balanced",
-                                                           seed=3), iterations=4, lr=1e-2)
-    assert h_cfg == h_kw and all(torch.equal(s_cfg[k], s_kw[k]) for k in s_cfg)
+    h_buf, s_buf = _trained(replay_buffer=make_replay_buffer(demos, batch_size=5, sampling="balanced",
+                                                             seed=3), training=training)
+    assert h_cfg == h_buf and all(torch.equal(s_cfg[k], s_buf[k]) for k in s_cfg)
     assert len(h_cfg) == 4
     # another seed samples other batches
     h_other, _ = _trained(replay_buffer=demos, training=dataclasses.replace(training, seed=4))
     assert h_other != h_cfg
 
 
-def test_train_offline_refuses_a_setting_given_twice_differently():
+def test_train_offline_takes_its_settings_in_one_place():
     demos = _demos()
     training = TrainingConfig(iterations=2, batch_size=4)
-    with pytest.raises(ConfigError, match="^iterations"):
-        _trained(replay_buffer=demos, training=training, iterations=3)
-    with pytest.raises(ConfigError, match="^lr"):
-        _trained(replay_buffer=demos, training=training, lr=1.0)
+    for setting in ({"iterations": 2}, {"lr": 1e-3}):  # no second way to give them
+        with pytest.raises(TypeError, match=next(iter(setting))):
+            _trained(replay_buffer=demos, training=training, **setting)
     with pytest.raises(ConfigError, match="batch_size"):
         _trained(replay_buffer=make_replay_buffer(demos, batch_size=8), training=training)
     with pytest.raises(ConfigError, match="^training"):
         _trained(replay_buffer=demos, training={"iterations": 2})
-    # the same value in both places is fine
-    assert len(_trained(replay_buffer=demos, training=training, iterations=2)[0]) == 2
+    assert len(_trained(replay_buffer=demos, training=training)[0]) == 2
 
 
 def test_a_resumed_run_must_have_the_same_training_config(tmp_path):

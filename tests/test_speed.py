@@ -13,7 +13,7 @@ import torch
 from tensordict import TensorDict
 
 from conftest import raw_demos
-from droid_rl.data import make_demonstrations, make_replay_buffer
+from droid_rl.data import make_demonstrations
 from droid_rl.downstream import train_cql
 from droid_rl.errors import ConfigError, DroidInputError
 from droid_rl.evaluation.model import LearnedModel
@@ -22,7 +22,7 @@ from droid_rl.modules import PerActionNet, QHead, RewardHead
 from droid_rl.modules.distributional import make_cql_actor
 from droid_rl.objectives import AVRILLoss
 from droid_rl.objectives.cql import DistributionalCQLLoss
-from droid_rl.training import train_offline
+from droid_rl.training import TrainingConfig, train_offline
 
 OBS, N_ACT, FEAT, N_DEMO, B = 9, 64, 13, 4, 8
 
@@ -364,7 +364,8 @@ def test_train_offline_train_cql_and_evaluation_on_cpu_equal_the_default():
         torch.manual_seed(0)
         loss = build_loss("droid", n_demonstrators=2, obs_dim=3, n_actions=3, feature_dim=4,
                           hidden=(8,))
-        history = train_offline(loss, make_replay_buffer(demos, batch_size=8, seed=0), iterations=5,
+        history = train_offline(loss, demos,
+                                training=TrainingConfig(iterations=5, batch_size=8, seed=0),
                                 log_interval=1, progress=False, **kw)
         model = LearnedModel(loss, **kw)
         policy = train_cql(demos, n_actions=3, iterations=3, batch_size=8, n_atoms=5,

@@ -16,6 +16,7 @@ from droid_rl.data import make_demonstrations, make_replay_buffer
 from droid_rl.errors import CheckpointError, ConfigError
 from droid_rl.methods import METHODS, build_loss, get_method, load_method, save_method
 from droid_rl.training import (
+    TrainingConfig,
     load_model,
     make_logger,
     make_offline_trainer,
@@ -72,8 +73,8 @@ def test_train_offline_lowers_the_loss_and_learns_the_policies():
     loss = build_loss("droid", n_demonstrators=2, obs_dim=OBS, n_actions=ACT, hidden=(16, 16))
     with torch.no_grad():
         before = loss(demos)
-    buffer = make_replay_buffer(demos, batch_size=32, seed=0)
-    history = train_offline(loss, buffer, iterations=200, lr=1e-2, progress=False, log_interval=50)
+    training = TrainingConfig(iterations=200, lr=1e-2, batch_size=32, seed=0)
+    history = train_offline(loss, demos, training=training, progress=False, log_interval=50)
     with torch.no_grad():
         after = loss(demos)
     assert float(total_loss(after)) < float(total_loss(before)) - 1.0
@@ -90,9 +91,10 @@ def test_train_offline_is_reproducible_and_depends_on_the_seeds():
     def run(init_seed, buffer_seed):
         torch.manual_seed(init_seed)
         loss = build_loss("msrd", n_demonstrators=2, obs_dim=OBS, n_actions=ACT, hidden=(8,))
-        buffer = make_replay_buffer(demos, batch_size=8, seed=buffer_seed, sampling="balanced")
+        training = TrainingConfig(iterations=15, lr=1e-2, batch_size=8, sampling="balanced",
+                                  seed=buffer_seed)
         torch.manual_seed(1234 + init_seed)  # the global RNG after building must not matter either
-        train_offline(loss, buffer, iterations=15, lr=1e-2, progress=False)
+        train_offline(loss, demos, training=training, progress=False)
         return _state(loss)
 
     a = run(0, 0)
@@ -107,10 +109,11 @@ def test_train_offline_counts_steps_and_uses_the_given_optimizer():
     buffer = make_replay_buffer(demos, batch_size=4, seed=0)
     calls = []
     start = _state(loss)
-    train_offline(loss, buffer, iterations=0, progress=False)
+    train_offline(loss, buffer, training=TrainingConfig(iterations=0, batch_size=4), progress=False)
     assert _same_state(start, _state(loss))
     opt = torch.optim.SGD(loss.parameters(), lr=0.0)  # a zero step: parameters stay put
-    train_offline(loss, buffer, iterations=6, optimizer=opt, progress=False,
+    train_offline(loss, buffer, training=TrainingConfig(iterations=6, batch_size=4), optimizer=opt,
+                  progress=False,
                   callback=lambda step, losses: calls.append(step))
     assert calls == list(range(6))
     assert _same_state(start, _state(loss))
@@ -121,7 +124,8 @@ def test_train_offline_refuses_bad_iterations(iterations):
     demos = learnable_demos(n_episodes=2, steps=2)
     loss = build_loss("msrd", n_demonstrators=2, obs_dim=OBS, n_actions=ACT, hidden=(4,))
     with pytest.raises(ConfigError, match="iterations"):
-        train_offline(loss, make_replay_buffer(demos, batch_size=2), iterations=iterations, progress=False)
+        train_offline(loss, demos, training=TrainingConfig(iterations=iterations, batch_size=2),
+                      progress=False)
 
 
 def test_total_loss_sums_only_loss_entries():
@@ -169,7 +173,8 @@ def test_trainer_step_is_the_train_offline_step():
     a, b = fresh(), fresh()
     trainer = make_offline_trainer(a, make_replay_buffer(demos, batch_size=6, seed=9), iterations=3, lr=1e-2)
     trainer.train()
-    train_offline(b, make_replay_buffer(demos, batch_size=6, seed=9), iterations=3, lr=1e-2, progress=False)
+    train_offline(b, demos, training=TrainingConfig(iterations=3, lr=1e-2, batch_size=6, seed=9),
+                  progress=False)
     assert _same_state(_state(a), _state(b))  # same objective (sum of loss_*), same Adam, same batches
 
 
@@ -305,7 +310,7 @@ def test_csv_logger_writes_the_training_log(tmp_path):
     demos = learnable_demos(n_episodes=2, steps=3)
     loss = build_loss("msrd", n_demonstrators=2, obs_dim=OBS, n_actions=ACT, hidden=(4,))
     logger = make_logger("csv", log_dir=tmp_path, exp_name="run1")
-    history = train_offline(loss, make_replay_buffer(demos, batch_size=4, seed=0), iterations=5,
+    history = train_offline(loss, demos, training=TrainingConfig(iterations=5, batch_size=4, seed=0),
                             logger=logger, log_interval=2, progress=False, desc="train")
     log = tmp_path / "run1" / "scalars" / "train" / "loss.csv"
     assert log.is_file()
@@ -338,7 +343,8 @@ def test_bad_configs_raise_config_error():
         make_replay_buffer(demos, sampling="x")
     loss = build_loss("msrd", n_demonstrators=2, obs_dim=OBS, n_actions=ACT, hidden=(4,))
     with pytest.raises(ConfigError, match="iterations"):
-        train_offline(loss, make_replay_buffer(demos, batch_size=2), iterations=-5, progress=False)
+        train_offline(loss, demos, training=TrainingConfig(iterations=-5, batch_size=2),
+                      progress=False)
     for n in (0, -1, 1.5):
         with pytest.raises(ConfigError, match="n_demonstrators"):
             build_loss("droid", n_demonstrators=n, obs_dim=OBS, n_actions=ACT)

@@ -34,8 +34,14 @@ from torchrl.objectives import LossModule
 from droid_rl.errors import ConfigError
 from droid_rl.modules.ensemble import host_checks, reference_kernels
 from droid_rl.modules.heads import PerActionNet, QHead, RewardHead
+from droid_rl.validation import check_choice
 
-__all__ = ["AVRIL_LOSS_KEYS", "AVRILLoss", "gaussian_kl_to_standard_normal", "next_key"]
+__all__ = ["AVRIL_LOSS_KEYS", "KL_ACTION_REDUCTIONS", "AVRILLoss", "gaussian_kl_to_standard_normal",
+           "next_key"]
+
+#: How Enhancement 1 combines the per-action KLs (docs/method.md#avril); the one list that
+#: MethodConfig and AVRILLoss both check against.
+KL_ACTION_REDUCTIONS = ("mean", "sum")
 
 #: The loss entries every AVRIL-type loss returns (summed by trainers).
 AVRIL_LOSS_KEYS = ("loss_policy", "loss_kl", "loss_bellman")
@@ -144,9 +150,9 @@ class AVRILLoss(LossModule):
         self.reward_network = reward_network
         self.value_network = value_network
         self.kl_all_actions = bool(kl_all_actions)
-        if kl_action_reduction not in ("sum", "mean"):
-            raise ConfigError(f"kl_action_reduction: expected 'sum' or 'mean', got {kl_action_reduction!r}")
-        self.kl_action_reduction = kl_action_reduction
+        # the same check as MethodConfig's: a loss built by hand is a public boundary too
+        self.kl_action_reduction = check_choice("kl_action_reduction", kl_action_reduction,
+                                                KL_ACTION_REDUCTIONS)
         self.gamma = float(gamma if gamma is not None else (0.99 if enhancement_2 else 1.0))
         self.terminal_mask = bool(terminal_mask if terminal_mask is not None else enhancement_2)
         self.next_action = next_action or ("expected" if enhancement_2 else "demonstrated")

@@ -38,7 +38,7 @@ from droid_rl.protocol.experiments import (
     REFERENCE_ROWS,
     TRUE_REWARD,
 )
-from droid_rl.training import train_offline
+from droid_rl.training import TrainingConfig, train_offline
 
 __all__ = [
     "CurveRecorder",
@@ -177,10 +177,9 @@ def train_method(
     torch.manual_seed(seed)
     loss = build_loss(name, **net_kwargs, device=device)
     buffer = make_replay_buffer(train, batch_size=min(batch_size, len(train)), seed=seed)
-    train_offline(
-        loss, buffer, iterations=iterations, lr=lr, progress=False, logger=logger, desc="train",
-        device=device,
-    )
+    training = TrainingConfig(iterations=iterations, lr=lr, batch_size=buffer.batch_size, seed=seed)
+    train_offline(loss, buffer, training=training, progress=False, logger=logger, desc="train",
+                  device=device)
     return LearnedModel(loss)
 
 
