@@ -35,6 +35,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from torch import nn
 
 from droid_rl.errors import CheckpointError, ConfigError
 from droid_rl.validation import check_positive_int
@@ -45,10 +46,14 @@ __all__ = [
     "Checkpointer",
     "atomic_write_bytes",
     "capture_rng_state",
+    "capture_training_state",
     "check_plain",
+    "check_rng_state",
     "load_checkpoint",
     "restore_rng_state",
+    "restore_training_state",
     "save_checkpoint",
+    "training_run_config",
 ]
 
 #: Value of the payload's ``"format"`` entry.
@@ -386,3 +391,166 @@ def restore_rng_state(state: dict[str, Any], replay_buffer: Any = None) -> None:
     gen = _generator_of(replay_buffer)
     if gen is not None:
         gen.set_state(state["replay_buffer"])
+
+
+# --------------------------------------------------------------------------------------------------
+# a training run's state: what train_offline checkpoints and restores
+# --------------------------------------------------------------------------------------------------
+
+
+def training_run_config(loss_module: nn.Module, optimizer: torch.optim.Optimizer,
+                        config: dict | None, training: Mapping[str, Any] | None = None
+                        ) -> dict[str, Any]:
+    """What must not change between a training run and its resumption (compared on resume): the
+    loss and optimiser types, the optimiser's hyperparameters, the loss's ``build_config``, the
+    user's ``config`` and ``training`` (a ``TrainingConfig.to_dict()``), as plain lists/dicts.
+
+    Raises:
+        ConfigError: something in it is not plain data.
+    """
+    groups = [{k: v for k, v in g.items() if k != "params"}
+              for g in optimizer.state_dict()["param_groups"]]
+    run = {
+        "loss": type(loss_module).__name__,
+        "optimizer": type(optimizer).__name__,
+        "param_groups": groups,
+        "build": getattr(loss_module, "build_config", None),
+        "user": config,
+    }
+    if training is not None:  # only then: checkpoints of runs without it still resume
+        # all but the length: a run may be resumed to go on for longer (checked on restore)
+        run["training"] = {k: v for k, v in training.items() if k != "iterations"}
+    check_plain(run, "config")
+    # tuples come back from torch.load as tuples and from JSON-ish configs as lists: compare as
+    # lists
+    return _listify(run)
+
+
+def _listify(value: Any) -> Any:
+    if isinstance(value, (list, tuple)):
+        return [_listify(v) for v in value]
+    if isinstance(value, dict):
+        return {k: _listify(v) for k, v in value.items()}
+    return value
+
+
+def _first_difference(a: Any, b: Any, where: str = "") -> tuple[str, Any, Any]:
+    """The first place where two nested configs differ: ``(path, a's value, b's value)``."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        for k in list(a) + [k for k in b if k not in a]:
+            if a.get(k, "<missing>") != b.get(k, "<missing>"):
+                return _first_difference(a.get(k, "<missing>"), b.get(k, "<missing>"),
+                                         f"{where}[{k!r}]")
+    if isinstance(a, list) and isinstance(b, list) and len(a) == len(b):
+        for i, (x, y) in enumerate(zip(a, b)):
+            if x != y:
+                return _first_difference(x, y, f"{where}[{i}]")
+    return where, a, b
+
+
+def _state_objects_dicts(state_objects: dict[str, Any]) -> dict[str, Any]:
+    return {name: obj.state_dict() for name, obj in state_objects.items()}
+
+
+def capture_training_state(history: list, loss_module: nn.Module,
+                           optimizer: torch.optim.Optimizer, replay_buffer: Any,
+                           state_objects: dict[str, Any], run_config: dict) -> dict[str, Any]:
+    """A training run's whole state, as :meth:`Checkpointer.save` stores it: the run's config
+    (:func:`training_run_config`), the loss module's and the optimiser's state dicts, every RNG
+    state, the ``state_objects``' state dicts and the logged ``history``."""
+    return {
+        "config": run_config,
+        "model": loss_module.state_dict(),
+        "optimizer": optimizer.state_dict(),
+        "rng": capture_rng_state(replay_buffer),
+        "state_objects": _state_objects_dicts(state_objects),
+        "history": history,
+    }
+
+
+def _check_state_dict(name: str, stored: Any, current: dict[str, torch.Tensor]) -> None:
+    if not isinstance(stored, dict):
+        raise CheckpointError(f"{name}: expected a state dict")
+    if set(stored) != set(current):
+        missing, extra = sorted(set(current) - set(stored)), sorted(set(stored) - set(current))
+        raise CheckpointError(f"{name}: keys differ from the module's (missing {missing[:5]}, "
+                              f"unexpected {extra[:5]})")
+    for k, v in current.items():
+        s = stored[k]
+        if not isinstance(s, torch.Tensor) or s.shape != v.shape or s.dtype != v.dtype:
+            got = (f"{type(s).__name__} {tuple(s.shape)} {s.dtype}"
+                   if isinstance(s, torch.Tensor) else type(s).__name__)
+            raise CheckpointError(f"{name}[{k!r}]: expected {tuple(v.shape)} {v.dtype}, got {got}")
+
+
+def _check_optimizer_state(stored: Any, optimizer: torch.optim.Optimizer) -> None:
+    current = optimizer.state_dict()
+    if (not isinstance(stored, dict) or not isinstance(stored.get("param_groups"), list)
+            or not isinstance(stored.get("state"), dict)):
+        raise CheckpointError("optimizer: expected an optimiser state dict")
+    if ([len(g.get("params", [])) for g in stored["param_groups"]]
+            != [len(g["params"]) for g in current["param_groups"]]):
+        raise CheckpointError("optimizer: parameter groups differ from the optimiser's")
+    params = [p for g in optimizer.param_groups for p in g["params"]]
+    for idx, st in stored["state"].items():
+        if not isinstance(idx, int) or not 0 <= idx < len(params) or not isinstance(st, dict):
+            raise CheckpointError(
+                f"optimizer['state'][{idx!r}]: not a state of this optimiser's parameters")
+        for key, v in st.items():
+            if isinstance(v, torch.Tensor) and v.ndim > 0 and v.shape != params[idx].shape:
+                raise CheckpointError(f"optimizer['state'][{idx}][{key!r}]: shape "
+                                      f"{tuple(v.shape)}, expected {tuple(params[idx].shape)}")
+
+
+def restore_training_state(state: dict[str, Any], loss_module: nn.Module,
+                           optimizer: torch.optim.Optimizer, replay_buffer: Any,
+                           state_objects: dict[str, Any], run_config: dict,
+                           iterations: int) -> tuple[int, list]:
+    """Validate everything in a loaded checkpoint (:func:`capture_training_state`'s dict), then
+    restore it into the run's objects; never restores half of it.
+
+    Returns:
+        ``(iteration, history)``: the step to go on from and the history logged so far.
+
+    Raises:
+        CheckpointError: a checkpoint of another run configuration, past ``iterations``, or whose
+            tensors, optimiser state, RNG states or state objects do not fit this run's.
+    """
+    stored_config = state.get("config")
+    if stored_config != run_config:
+        where, was, now = _first_difference(stored_config, run_config)
+        raise CheckpointError(
+            f"config: the checkpoint was written by a run with a different configuration (at "
+            f"config{where}: stored {was!r}, now {now!r}); resume with the same settings or use "
+            "another checkpoint_dir"
+        )
+    iteration = state["iteration"]
+    if not 0 <= iteration <= iterations:
+        raise CheckpointError(f"iterations: the checkpoint is at iteration {iteration}, past "
+                              f"iterations={iterations}")
+    _check_state_dict("model", state.get("model"), loss_module.state_dict())
+    _check_optimizer_state(state.get("optimizer"), optimizer)
+    check_rng_state(state.get("rng"), replay_buffer)
+    stored_objects = state.get("state_objects")
+    if not isinstance(stored_objects, dict) or set(stored_objects) != set(state_objects):
+        raise CheckpointError(f"state_objects: the checkpoint holds {sorted(stored_objects or {})}, "
+                              f"this run has {sorted(state_objects)}")
+    history = state.get("history")
+    if not isinstance(history, list) or not all(isinstance(r, dict) for r in history):
+        raise CheckpointError("history: expected a list of logged rows")
+
+    # Everything checked; keep a copy so that an unexpected failure mid-restore rolls back.
+    backup_model = {k: v.clone() for k, v in loss_module.state_dict().items()}
+    backup_optim = optimizer.state_dict()
+    try:
+        loss_module.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+        for name, obj in state_objects.items():
+            obj.load_state_dict(stored_objects[name])
+        restore_rng_state(state["rng"], replay_buffer)
+    except Exception as err:
+        loss_module.load_state_dict(backup_model)
+        optimizer.load_state_dict(backup_optim)
+        raise CheckpointError(
+            f"checkpoint: could not be restored ({type(err).__name__}: {err})") from err
+    return iteration, history

@@ -26,10 +26,10 @@ import torch
 from tensordict import TensorDictBase
 
 from droid_rl.errors import CheckpointError, ConfigError
+from droid_rl.model_file import load_model, save_model
 from droid_rl.modules import PerActionNet, QHead, RewardHead, reward_module, value_module
 from droid_rl.objectives import DROIDLoss
 from droid_rl.objectives.avril import KL_ACTION_REDUCTIONS
-from droid_rl.training import load_model, save_model
 from droid_rl.validation import (
     check_bool,
     check_choice,

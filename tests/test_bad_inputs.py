@@ -42,9 +42,10 @@ from droid_rl.data import (
 from droid_rl.downstream import train_cql
 from droid_rl.errors import DroidInputError
 from droid_rl.methods import MethodConfig, build_loss, load_method, save_method
+from droid_rl.model_file import load_model, save_model
 from droid_rl.modules.distributional import make_cql_actor
 from droid_rl.objectives.cql import DistributionalCQLLoss
-from droid_rl.training import TrainingConfig, load_model, save_model, train_offline
+from droid_rl.training import TrainingConfig, train_offline
 from envs.cartpole import HeteroCartPoleEnv
 from envs.errors import EnvInputError
 from envs.mars import (

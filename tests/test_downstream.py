@@ -21,7 +21,7 @@ from droid_rl.evaluation.model import LearnedModel
 from droid_rl.methods import build_loss
 from droid_rl.modules import make_cql_actor
 from droid_rl.objectives import DistributionalCQLLoss
-from droid_rl.training import make_offline_trainer
+from droid_rl.trainer import make_offline_trainer
 
 
 def demos(features=None):

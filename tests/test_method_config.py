@@ -23,7 +23,8 @@ from droid_rl.methods import (
     network_inputs,
     save_method,
 )
-from droid_rl.training import TrainingConfig, save_model, train_offline
+from droid_rl.model_file import save_model
+from droid_rl.training import TrainingConfig, train_offline
 from droid_rl.validation import check_bool, check_choice, check_int, check_number, check_widths
 
 OBS, ACT, FEAT = 3, 4, 5

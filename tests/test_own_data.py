@@ -347,7 +347,7 @@ def test_train_data_folder_writes_a_model_the_library_loads(cartpole, tmp_path, 
     from droid_rl.cli import main
     from droid_rl.data import save_demonstrations
     from droid_rl.methods import load_method
-    from droid_rl.training import load_model
+    from droid_rl.model_file import load_model
 
     folder = save_demonstrations(cartpole, tmp_path / "demos", n_actions=2,
                                  metadata={"demonstrators": ["left", "centre"]})

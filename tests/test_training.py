@@ -14,16 +14,11 @@ import torch
 
 from droid_rl.data import make_demonstrations, make_replay_buffer
 from droid_rl.errors import CheckpointError, ConfigError
+from droid_rl.loggers import make_logger
 from droid_rl.methods import METHODS, build_loss, get_method, load_method, save_method
-from droid_rl.training import (
-    TrainingConfig,
-    load_model,
-    make_logger,
-    make_offline_trainer,
-    save_model,
-    total_loss,
-    train_offline,
-)
+from droid_rl.model_file import load_model, save_model
+from droid_rl.trainer import make_offline_trainer
+from droid_rl.training import TrainingConfig, total_loss, train_offline
 
 OBS, ACT = 2, 2
 

@@ -9,15 +9,15 @@ import json
 import os
 from pathlib import Path
 
+from droid_rl.loggers import make_logger
 from droid_rl.protocol.analysis import comparison_rows, metric_means
 from droid_rl.protocol.config import ProtocolConfig
-from droid_rl.training import make_logger
 
 __all__ = ["log_curves", "log_wandb_summary", "make_tracker"]
 
 
 def make_tracker(config: ProtocolConfig):
-    """The ``--logger`` (``droid_rl.training.make_logger``), made before the sweep so that a
+    """The ``--logger`` (``droid_rl.loggers.make_logger``), made before the sweep so that a
     missing wandb fails fast; ``None`` for ``"none"``."""
     if config.logger == "none":
         return None

@@ -41,8 +41,9 @@ from droid_rl.downstream import train_cql
 from droid_rl.errors import ConfigError
 from droid_rl.evaluation.cartpole import METRICS, episode_metrics, reward_recovery
 from droid_rl.evaluation.model import LearnedModel
+from droid_rl.loggers import make_logger
 from droid_rl.methods import PAPER_METHODS, get_method, save_method
-from droid_rl.training import TrainingConfig, make_logger, train_offline
+from droid_rl.training import TrainingConfig, train_offline
 from envs.cartpole import generate_demonstrations, true_reward
 
 ENV_ID = "droid/HeteroCartPole-v0"

@@ -40,8 +40,9 @@ from droid_rl.data import make_demonstrations, save_demonstrations
 from droid_rl.errors import ConfigError
 from droid_rl.evaluation.mars import METRICS, demonstrated_paths, reward_recovery, sol_metrics
 from droid_rl.evaluation.model import LearnedModel
+from droid_rl.loggers import make_logger
 from droid_rl.methods import PAPER_METHODS, get_method, save_method
-from droid_rl.training import TrainingConfig, make_logger, train_offline
+from droid_rl.training import TrainingConfig, train_offline
 from envs.mars import generate_demonstrations, generate_sols
 from envs.mars.features import FEATURE_NAMES
 from envs.mars.grid import N_ACTIONS, build_grid
