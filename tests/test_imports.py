@@ -295,3 +295,17 @@ def test_scripts_import_only_public_names(tmp_path):
     probe.write_text("from droid_rl.cli import _eval_states\nfrom droid_rl.explain._common import x\n"
                      "import droid_rl.explain._common\nfrom droid_rl.explain import ranking\n")
     assert len(_private_imports(probe)) == 3
+
+
+#: Modules allowed past the limit, each with its reason.
+_LONG_MODULES = {
+    # the reference and fast CQL paths, being reduced to one path elsewhere
+    "droid_rl/objectives/cql.py",
+}
+
+
+def test_no_module_is_over_600_lines():
+    """One concept per module: none of droid_rl/ grows past 600 lines (split it by concept)."""
+    long = {str(p.relative_to(ROOT)): n for p in sorted((ROOT / "droid_rl").rglob("*.py"))
+            if (n := len(p.read_text().splitlines())) > 600}
+    assert set(long) <= _LONG_MODULES, f"modules over 600 lines: {long}"

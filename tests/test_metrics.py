@@ -12,17 +12,19 @@ from hypothesis.extra.numpy import arrays
 
 from droid_rl.errors import DroidInputError
 from droid_rl.evaluation.metrics import (
-    RewardSamples,
     average_log_likelihood,
-    epic_canonicalize,
-    epic_distance,
-    evaluate_reward_samples,
     final_distance,
     frechet_distance,
     hausdorff_distance,
-    independent_coverage,
     kde_kl_divergence,
     midpoint_distance,
+)
+from droid_rl.evaluation.reward_metrics import (
+    RewardSamples,
+    epic_canonicalize,
+    epic_distance,
+    evaluate_reward_samples,
+    independent_coverage,
     reward_correlation,
 )
 

@@ -2,9 +2,9 @@
 buffers, storage, relabelling."""
 
 from droid_rl.data.buffer import BalancedSampler, make_replay_buffer
-from droid_rl.data.convert import from_minari, from_tensordict, to_minari
 from droid_rl.data.demonstrations import make_demonstrations
 from droid_rl.data.io import load_demonstrations, save_demonstrations
+from droid_rl.data.minari_datasets import from_minari, to_minari
 from droid_rl.data.relabel import (
     LearnedRewardTransform,
     RewardRelabel,
@@ -13,6 +13,7 @@ from droid_rl.data.relabel import (
     scale_rewards,
 )
 from droid_rl.data.split import split_by_episode
+from droid_rl.data.tensordicts import from_tensordict
 
 __all__ = [
     "BalancedSampler",
