@@ -119,6 +119,7 @@ def test_runs_without_a_common_cell_are_refused():
         agreement(synthetic(seeds=(0,)), synthetic(seeds=(1,)))
 
 
+@pytest.mark.slow
 def test_device_seed_checks_a_unit_against_a_reference_report(tmp_path, capsys):
     """The script on the CPU, tiny sizes, against a report of the same unit: the same seed trains
     the same networks, so everything agrees; against a run of another size, config_differences

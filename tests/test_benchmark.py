@@ -62,6 +62,7 @@ def tiny_run(benchmark, tmp_path_factory):
     return out
 
 
+@pytest.mark.slow
 def test_results_have_every_field(benchmark, tiny_run):
     results = json.loads((tiny_run / "results.json").read_text())
     records = results["records"]
@@ -113,6 +114,7 @@ def test_results_have_every_field(benchmark, tiny_run):
         assert len(het["labels"]) == n_demo and len(het["p_adjusted"]) == n_demo
 
 
+@pytest.mark.slow
 def test_report_and_figures(tiny_run):
     report = (tiny_run / "report.md").read_text()
     for text in ("## Summary", "**CartPole: DROID vs baselines", "**Mars Path Planning: DROID vs baselines",
@@ -128,6 +130,7 @@ def test_report_and_figures(tiny_run):
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 5_000, name
 
 
+@pytest.mark.slow
 def test_results_at_a_glance_add_up_to_the_summary(tiny_run):
     """The report's glance table (the README's results table) counts every comparison of the
     summary, per domain and experiment, and states the ceiling / floor separation."""
@@ -154,6 +157,7 @@ def test_results_at_a_glance_add_up_to_the_summary(tiny_run):
             assert r[5].strip() == f"{n_sep} of {len(room)} metrics"
 
 
+@pytest.mark.slow
 def test_same_seed_gives_identical_results(benchmark, tiny_run, tmp_path):
     benchmark.main(["--out", str(tmp_path), *TINY])
     assert (tmp_path / "results.json").read_bytes() == (tiny_run / "results.json").read_bytes()
@@ -189,9 +193,9 @@ def test_lr_reaches_every_method_and_cql(benchmark, monkeypatch):
     seen = {"methods": set(), "cql": set()}
     real_offline = jobs.train_offline
 
-    def spy_offline(*a, lr, **k):
-        seen["methods"].add(lr)
-        return real_offline(*a, lr=lr, **k)
+    def spy_offline(*a, training, **k):
+        seen["methods"].add(training.lr)
+        return real_offline(*a, training=training, **k)
 
     monkeypatch.setattr(jobs, "train_offline", spy_offline)
     spy_cql_runs(monkeypatch, lambda data, k: seen["cql"].add(k["lr"]))
@@ -202,6 +206,7 @@ def test_lr_reaches_every_method_and_cql(benchmark, monkeypatch):
 
 @pytest.mark.parametrize("extra, weight, scaled", [([], ProtocolConfig.paper().cartpole_cql_weight, False),
                                                    (["--cql-weight", "0.3", "--cql-reward-scale", "max"], 0.3, True)])
+@pytest.mark.slow
 def test_cql_weight_and_reward_scale_reach_every_cql_run(benchmark, monkeypatch, extra, weight, scaled):
     """--cql-weight and --cql-reward-scale apply to every downstream CQL run alike (learned rewards
     and the true-reward row); with 'max' every relabelled reward lies in [-1, 1] and reaches 1."""
@@ -217,6 +222,7 @@ def test_cql_weight_and_reward_scale_reach_every_cql_run(benchmark, monkeypatch,
         assert any(abs(p - 1.0) > 1e-3 for p in peaks)
 
 
+@pytest.mark.slow
 def test_per_domain_cql_flags_override_the_shared_ones(benchmark, monkeypatch):
     """--<domain>-cql-* set one domain's downstream CQL and win over the shared --cql-* flags;
     each domain's CQL runs get their own settings (their calibrations differ)."""
@@ -234,6 +240,7 @@ def test_per_domain_cql_flags_override_the_shared_ones(benchmark, monkeypatch):
         benchmark.parse_args([*TINY, "--cql-lr", "0"])
 
 
+@pytest.mark.slow
 def test_cartpole_ablations_flag(benchmark, tmp_path):
     """--cartpole-ablations adds Ablations 1-6 to CartPole's experiments 1-2 and its ablation table."""
     results = benchmark.main(["--out", str(tmp_path), "--domains", "cartpole", "--cartpole-ablations", *TINY])
@@ -265,6 +272,7 @@ def count_training(benchmark, monkeypatch) -> dict:
     return calls
 
 
+@pytest.mark.slow
 def test_cache_resumes_with_identical_results(benchmark, tiny_run, tmp_path, monkeypatch):
     """A sweep with --cache writes the same results.json as one without; a rerun reads every job
     back without training, and one stopped part-way (entries missing) redoes only the missing jobs."""
@@ -306,6 +314,7 @@ def test_cache_resumes_with_identical_results(benchmark, tiny_run, tmp_path, mon
     assert (tmp_path / "c" / "results.json").read_bytes() == expected
 
 
+@pytest.mark.slow
 def test_no_cql_skips_experiment3_and_reuses_the_cached_methods(benchmark, tmp_path, monkeypatch):
     """--no-cql runs experiments 1-2 only; its method jobs have the keys of a full sweep's, so a
     full sweep's cached methods are read back, and its records are that sweep's minus experiment 3."""
@@ -329,6 +338,7 @@ def test_no_cql_skips_experiment3_and_reuses_the_cached_methods(benchmark, tmp_p
     assert "Ablation means" in report  # the ablation tables (experiments 1-2) are still there
 
 
+@pytest.mark.slow
 def test_cache_damaged_entry_runs_again(benchmark, tiny_run, tmp_path, monkeypatch):
     """A flipped byte in a cache entry is noticed (checksum), warned about, and the job reruns and
     replaces the entry: never a result read from a damaged file."""
@@ -348,6 +358,7 @@ def test_cache_damaged_entry_runs_again(benchmark, tiny_run, tmp_path, monkeypat
     assert protocol.cache.load_job(victim) is not None  # rewritten whole
 
 
+@pytest.mark.slow
 def test_units_run_apart_pool_into_the_report_of_one_run(benchmark, tmp_path, monkeypatch):
     """Seeds run in separate sweeps, their unit files alone (no job files) copied into one folder,
     give a two-seed sweep that trains nothing and writes exactly the results of one run of both."""
@@ -373,6 +384,7 @@ def test_units_run_apart_pool_into_the_report_of_one_run(benchmark, tmp_path, mo
     assert "jobs were read from the cache" in (tmp_path / "both" / "report.md").read_text()
 
 
+@pytest.mark.slow
 def test_cache_damaged_unit_file_runs_the_unit_again(benchmark, tmp_path, monkeypatch):
     """A truncated unit file is warned about and its unit is rebuilt from the job files (no
     training), with identical results, and the file is written whole again."""
@@ -437,6 +449,7 @@ def test_kept_units_are_the_current_codes_own(benchmark):
         assert unit_path(domain, seed, config) == f, f
 
 
+@pytest.mark.slow
 def test_kept_report_rebuilds_from_its_units_byte_for_byte(benchmark, tmp_path, monkeypatch):
     """`python recipes/benchmark.py --cache docs/runs/protocol --out DIR` (with the kept report's
     domains and seeds) reads every unit back, runs no job, and writes the kept `results.json` byte
@@ -477,6 +490,7 @@ def test_unit_keys_follow_the_settings_a_unit_depends_on(benchmark, tmp_path, mo
     assert unit_path("cartpole", 0, benchmark.parse_args(TINY)) is None
 
 
+@pytest.mark.slow
 def test_cache_keys_follow_the_settings_a_job_depends_on(benchmark, tmp_path, monkeypatch):
     """Other CQL settings reuse the trained methods but not the CQL runs; the other domain's sizes,
     the permutations and the seed list touch no entry; a bumped job version does, for its kind
@@ -522,6 +536,7 @@ def test_cache_must_be_a_folder(benchmark, tmp_path):
 
 
 
+@pytest.mark.slow
 def test_recipe_and_cli_run_the_package(tmp_path):
     """recipes/benchmark.py and ``droid-rl benchmark`` take the same flags as the package."""
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
@@ -549,6 +564,7 @@ def test_presets_are_the_flag_defaults(benchmark):
             protocol.ProtocolConfig.quick(**bad)
 
 
+@pytest.mark.slow
 def test_results_carry_the_validity_check_and_the_reference_rows(benchmark, tiny_run):
     results = json.loads((tiny_run / "results.json").read_text())
     for domain in ("cartpole", "mars"):
@@ -571,6 +587,7 @@ def test_results_carry_the_validity_check_and_the_reference_rows(benchmark, tiny
     assert "Too close to separate methods:" in report
 
 
+@pytest.mark.slow
 def test_downstream_data_is_one_set_for_every_reward(benchmark, monkeypatch, tmp_path):
     """Every experiment-3 run of a unit trains on the same transitions (only the rewards differ),
     and on CartPole they include failing episodes that the demonstrations lack."""
@@ -601,6 +618,7 @@ def test_device_cpu_is_the_default_and_a_bad_device_is_named(benchmark, tmp_path
 
 
 @pytest.mark.skipif(not __import__("torch").cuda.is_available(), reason="needs a CUDA device")
+@pytest.mark.slow
 def test_tiny_protocol_runs_on_cuda(benchmark, tmp_path):
     results = benchmark.main(["--domains", "cartpole", "--out", str(tmp_path), "--device", "cuda", *TINY])
     assert results["config"]["device"] == "cuda" and results["records"]

@@ -87,6 +87,7 @@ def logged(run_dir: Path) -> dict[str, dict]:
 # ------------------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_ray_backend_gives_identical_results(benchmark, wandb_run, tmp_path):
     ray = pytest.importorskip("ray")
     out = tmp_path / "ray"

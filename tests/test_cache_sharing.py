@@ -27,6 +27,8 @@ from droid_rl import protocol
 from droid_rl.checkpoint import load_checkpoint
 from droid_rl.protocol import cache
 
+# both tests read the shared cache that two benchmark drivers write at once (tens of seconds)
+pytestmark = pytest.mark.slow
 ROOT = Path(__file__).resolve().parents[1]
 BASE = ["--domains", "cartpole", *TINY[2:]]  # TINY without its "--seeds 0"
 A = ["--seeds", "0"]  # unit (cartpole, 0)

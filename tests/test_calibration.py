@@ -24,6 +24,7 @@ def _row(seed, w, valid, achieved, it=1000, lr=1e-4):
             "valid": valid, "achieved": achieved}
 
 
+@pytest.mark.slow
 def test_choice_prefers_settings_valid_on_every_seed_then_the_best_criterion(calibrate):
     grid = [dict(cql_weight=w, reward_scale="none", lr=1e-4, iterations=1000, coverage="yes") for w in (0.1, 1.0, 3.0)]
     rows = [_row(0, 0.1, True, 0.95), _row(1, 0.1, True, 0.93),
@@ -36,6 +37,7 @@ def test_choice_prefers_settings_valid_on_every_seed_then_the_best_criterion(cal
     assert choice["cql_weight"] == 1.0 and not choice["passes_everywhere"]
 
 
+@pytest.mark.slow
 def test_tiny_calibration_writes_its_table(calibrate, tmp_path):
     out = calibrate.main(["--domain", "cartpole", "--seeds", "3", "--train", "8", "--heldout", "8",
                           "--max-steps", "40", "--iterations", "20", "--cql-weights", "1", "--reward-scales", "none",

@@ -140,6 +140,7 @@ def _env() -> dict[str, str]:
 
 
 @pytest.mark.parametrize("mode", ["droid", "cql"])
+@pytest.mark.slow
 def test_sigkill_at_a_random_iteration_then_resume_is_bitwise_identical(tmp_path, mode, record_property):
     """A real process killed with SIGKILL mid-training and resumed ends bitwise equal to one never killed."""
     script, child = _child_module(tmp_path)

@@ -10,6 +10,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 
+@pytest.mark.slow
 def test_next_value_study_trains_each_reading(tmp_path, monkeypatch):
     spec = importlib.util.spec_from_file_location("next_value", ROOT / "studies" / "next_value.py")
     study = importlib.util.module_from_spec(spec)

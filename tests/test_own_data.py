@@ -422,6 +422,7 @@ def _blocks(text: str) -> list[tuple[str, str]]:
     return [(m.group(1), m.group(2)) for m in re.finditer(r"^```(\w*)\n(.*?)^```", text, re.DOTALL | re.MULTILINE)]
 
 
+@pytest.mark.slow
 def test_every_code_block_of_docs_own_data_runs(minari_root, tmp_path, monkeypatch):
     """The page's python blocks run in order in one namespace; its shell blocks run the CLI's
     ``main`` (what the ``droid-rl`` console script calls) in the same process."""

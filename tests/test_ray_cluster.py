@@ -32,6 +32,7 @@ ROOT = Path(__file__).resolve().parents[1]
 RAY = Path(sys.executable).with_name("ray")
 
 pytestmark = [
+    pytest.mark.slow,  # a two-node Ray cluster and a sweep on it: minutes
     pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc"),
     pytest.mark.skipif(not RAY.exists(), reason="no ray command beside this Python"),
 ]

@@ -29,6 +29,7 @@ def load_recipe(name: str):
     return module
 
 
+@pytest.mark.slow
 def test_cartpole_recipe_end_to_end(tmp_path):
     recipe = load_recipe("cartpole")
     results = recipe.main(["--out", str(tmp_path), "--max-steps", "20", "--iterations", "5",
@@ -47,6 +48,7 @@ def test_cartpole_recipe_end_to_end(tmp_path):
     assert (tmp_path / "droid.pt").is_file()
 
 
+@pytest.mark.slow
 def test_mars_recipe_end_to_end(tmp_path):
     recipe = load_recipe("mars")
     recipe.main(["--out", str(tmp_path), "--sols", "16", "--iterations", "2", "--batch-size", "2",
@@ -104,6 +106,7 @@ def test_enhancement2_recipe_sets_each_part_as_labelled(tmp_path):
     assert saved["rows"] == json.loads(json.dumps(rows))
 
 
+@pytest.mark.slow
 def test_enhancement1_recipe_compares_sum_and_mean(tmp_path):
     recipe = load_recipe("enhancement1")
     rows = recipe.main(["--sols", "8", "--planners", "2", "--iterations", "2", "--batch-size", "4",
@@ -115,6 +118,7 @@ def test_enhancement1_recipe_compares_sum_and_mean(tmp_path):
     assert json.loads((tmp_path / "enhancement1.json").read_text())["rows"] == rows
 
 
+@pytest.mark.slow
 def test_reward_shaping_recipe_end_to_end(tmp_path):
     recipe = load_recipe("reward_shaping")
     rows = recipe.main(["--sols", "10", "--planners", "2", "--iterations", "2", "--midpoints", "3",
@@ -157,6 +161,7 @@ def test_cql_reward_scale_lr_reaches_the_cql(tmp_path, monkeypatch):
             recipe.main([*small, "--lr", bad, "--out", str(tmp_path / "bad")])
 
 
+@pytest.mark.slow
 def test_cql_reward_scale_recipe(tmp_path):
     """studies/cql_reward_scale.py: every variant scored, and dividing by the largest magnitude removes a
     positive scale exactly where it should (the relabelled rewards of true and true x 0.01 then agree)."""
@@ -185,6 +190,7 @@ def test_cql_reward_scale_recipe(tmp_path):
     assert not torch.allclose(relabel_rewards(train, lambda o, w, f: 0.01 * true_reward(f, o, 0))["next", "reward"], one)
 
 
+@pytest.mark.slow
 def test_cql_reward_scale_scores_mars_paths_of_the_planner_whose_reward_it_learnt(tmp_path, monkeypatch):
     """The final distance is averaged over every held-out sol (the goal is no planner's); the midpoint
     distance and the log-likelihood only over planner --planner's sols, whose paths that reward made."""

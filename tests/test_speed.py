@@ -384,6 +384,7 @@ def test_train_offline_train_cql_and_evaluation_on_cpu_equal_the_default():
 
 
 @pytest.mark.parametrize("which", ["droid", "cql"])
+@pytest.mark.slow
 def test_the_step_compiles_as_one_graph(which):
     """No graph break in the fast step (``fullgraph=True`` raises at the first one): no host reads
     of values, no data-dependent shapes. The eager backend keeps the test to Dynamo's tracing,
