@@ -166,6 +166,7 @@ def _unit(tmp_path, stack: int) -> dict:
     return backends.run_unit(*_unit_and_config(tmp_path, stack, f"cache-{stack}"))
 
 
+@pytest.mark.slow
 def test_a_stacked_unit_gives_the_one_at_a_time_records_curves_and_job_files(tmp_path):
     alone = _unit(tmp_path, 1)
     stacked = _unit(tmp_path, 5)  # groups of 5, 5, 5, 5 and 4
@@ -203,6 +204,7 @@ def test_cql_groups_follow_the_domain_and_the_device():
         config.replace(cql_stack=0)
 
 
+@pytest.mark.slow
 def test_the_benchmark_reports_a_bitwise_stacked_run():
     spec = importlib.util.spec_from_file_location("cql_stack", ROOT / "benchmarks" / "cql_stack.py")
     bench = importlib.util.module_from_spec(spec)
