@@ -22,6 +22,7 @@ from droid_rl.methods import ABLATIONS, PAPER_METHODS
 from droid_rl.protocol import backends, experiments, jobs
 from droid_rl.protocol.cache import JobSpec, library_versions
 from droid_rl.protocol.config import ProtocolConfig
+from droid_rl.protocol.domains import get_domain
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -81,7 +82,7 @@ def test_results_have_every_field(benchmark, tiny_run):
              for r in records}
     assert len(index) == len(records)  # no duplicates
     for domain in ("cartpole", "mars"):
-        metrics = (*benchmark.METRICS[domain], *benchmark.EXTRA[domain])
+        metrics = (*get_domain(domain).metrics, *get_domain(domain).extra_metrics)
         imitation = [*PAPER_METHODS, *ABLATIONS] if domain == "mars" else list(PAPER_METHODS)
         imitation += benchmark.REFERENCE_ROWS
         downstream = [*PAPER_METHODS, benchmark.TRUE_REWARD, benchmark.NEGATED_REWARD, *benchmark.REFERENCE_ROWS]
@@ -200,7 +201,7 @@ def test_lr_reaches_every_method_and_cql(benchmark, monkeypatch):
     assert seen == {"methods": {3e-3}, "cql": {2e-4}}
 
 
-@pytest.mark.parametrize("extra, weight, scaled", [([], ProtocolConfig.paper().cartpole_cql_weight, False),
+@pytest.mark.parametrize("extra, weight, scaled", [([], ProtocolConfig.paper().settings("cartpole").cql_weight, False),
                                                    (["--cql-weight", "0.3", "--cql-reward-scale", "max"], 0.3, True)])
 def test_cql_weight_and_reward_scale_reach_every_cql_run(benchmark, monkeypatch, extra, weight, scaled):
     """--cql-weight and --cql-reward-scale apply to every downstream CQL run alike (learned rewards
@@ -559,7 +560,7 @@ def test_results_carry_the_validity_check_and_the_reference_rows(benchmark, tiny
                                   if r["domain"] == domain and r["experiment"] == benchmark.EXP3})
         for experiment in benchmark.EXPERIMENTS:
             room = results["headroom"][domain][experiment]
-            assert set(room) == set(benchmark.METRICS[domain])
+            assert set(room) == set(get_domain(domain).metrics)
             for metric, h in room.items():
                 assert set(h["gap_closed"]) >= set(PAPER_METHODS)
                 # the floor is uniform: its log-likelihood is -log A exactly
@@ -581,8 +582,6 @@ def test_downstream_data_is_one_set_for_every_reward(benchmark, monkeypatch, tmp
         bool(demos[("next", "terminated")].any()), len(demos))))
     config = benchmark.parse_args(["--domains", "cartpole", "--out", str(tmp_path), *TINY,
                                    "--cartpole-cql-random-action-share", "0.5"])
-    from droid_rl.protocol.domains import get_domain
-
     data = get_domain("cartpole").prepare(0, config)
     assert not bool(data["train"][("next", "terminated")].any())  # the experts never fail
     benchmark.main(["--domains", "cartpole", "--out", str(tmp_path), *TINY,

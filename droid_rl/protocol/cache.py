@@ -21,7 +21,6 @@ import numpy as np
 from droid_rl.checkpoint import atomic_write_bytes, load_checkpoint, save_checkpoint
 from droid_rl.errors import CheckpointError
 from droid_rl.protocol.config import ProtocolConfig
-from droid_rl.protocol.experiments import DOMAINS
 
 __all__ = [
     "JOB_VERSIONS",
@@ -83,20 +82,28 @@ def library_versions() -> dict[str, str]:
     return {lib.__name__: lib.__version__ for lib in (torch, np, scipy, tensordict, torchrl)}
 
 
+# the shared settings that say which units a sweep has and how it is analysed, not what a job
+# computes
+_EXTENT = ("domains", "seeds", "no_ablations", "permutations")
+# the shared settings that change experiment 3 only
+_EXPERIMENT3 = ("no_cql",)
+
+
 def job_settings(kind: str, domain: str, config: ProtocolConfig) -> dict:
     """The settings a ``kind`` job of ``domain`` depends on: the config's results part without the
-    sweep's extent (domains, seeds, which presets run), the statistics' permutations, the other
-    domain's sizes and, for a method, the downstream CQL's (a rerun with other CQL settings reuses
-    the trained methods)."""
-    other = tuple(f"{d}_" for d in DOMAINS if d != domain)  # the other domains' sizes
-    extent = ("domains", "seeds", "no_ablations", "cartpole_ablations", "permutations")
-    return {
+    sweep's extent (domains, seeds, which methods run), the statistics' permutations and the other
+    domains' settings and, for a method, the downstream CQL's (a rerun with other CQL settings
+    reuses the trained methods). Flat, as in results.json's ``config``."""
+    method = kind in ("method", "reference")
+    settings = config.settings(domain)
+    own = settings.flat(("sizes", "cql", "cql_data"), experiment3=not method)
+    domains_keys = {k for s in config.domain_settings.values() for k in s.flat()}
+    shared = {
         k: v
         for k, v in config.as_dict().items()
-        if k not in extent
-        and not k.startswith(other)
-        and not (kind in ("method", "reference") and "cql" in k)
+        if k not in domains_keys and k not in _EXTENT and not (method and k in _EXPERIMENT3)
     }
+    return {**shared, **own}
 
 
 def _key(doc: dict) -> str:

@@ -8,14 +8,15 @@ from __future__ import annotations
 import dataclasses
 import math
 import re
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
 from droid_rl.errors import ConfigError
 from droid_rl.methods import ABLATIONS, PAPER_METHODS
+from droid_rl.protocol.domains import DomainSettings, domain_names, get_domain
 from droid_rl.protocol.experiments import (
     BACKENDS,
-    DOMAINS,
     EXP1,
     EXP2,
     EXPERIMENTS,
@@ -24,85 +25,35 @@ from droid_rl.protocol.experiments import (
     TRUE_REWARD,
 )
 
-__all__ = ["ProtocolConfig", "check_cql_settings"]
+__all__ = ["ProtocolConfig"]
 
 # "auto", "host:port" (a head node's GCS) or "ray://host:port" (Ray Client); host: a name or an IPv4
 # address
 RAY_ADDRESS = re.compile(r"auto|(ray://)?[A-Za-z0-9]([A-Za-z0-9.-]*[A-Za-z0-9])?:\d{1,5}")
 # the settings that shape a sweep's execution and display, never its results (left out of
 # results.json's "config" and of every cache key)
-# the training sizes, each an integer >= 1
-_SIZES = (
-    "cartpole_iterations",
-    "cartpole_batch_size",
-    "cartpole_cql_iterations",
-    "mars_iterations",
-    "mars_batch_size",
-    "mars_cql_iterations",
-    "mars_cql_batch_size",
-)
 EXECUTION_FIELDS = ("out", "no_progress", "cache", "backend", "address", "ray_cpus", "logger",
                     "cql_stack")
 
 
-def check_cql_settings(lr: object, weight: object, reward_scale: object, *, flag: str) -> None:
-    """Experiment 3's CQL settings of a domain (``flag``: the flags' common prefix, e.g.
-    ``--mars-cql``, named in the error): an Adam learning rate > 0, a weight >= 0, a reward scale
-    'none' or 'max'."""
-    for key, value in (("lr", lr), ("weight", weight)):
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"{flag}-{key}: expected a number, got {value!r}")
-    if not math.isfinite(lr) or lr <= 0:
-        raise ConfigError(f"{flag}-lr: expected a finite number > 0, got {lr}")
-    if not math.isfinite(weight) or weight < 0:
-        raise ConfigError(f"{flag}-weight: expected a finite number >= 0, got {weight}")
-    if reward_scale not in ("none", "max"):
-        raise ConfigError(f"{flag}-reward-scale: expected 'none' or 'max', got {reward_scale!r}")
-
-
 @dataclass(frozen=True)
 class ProtocolConfig:
-    """Every setting of a sweep. The fields up to ``no_cql`` determine the results (they are
-    results.json's ``config``, in this order, ``preset`` as ``quick``: true or false); the rest
-    only say where and how it runs.
+    """Every setting of a sweep: the shared ones (fields up to ``device``), one
+    :class:`~droid_rl.protocol.domains.DomainSettings` per registered domain (``domain_settings``:
+    its sizes and experiment 3's CQL settings) and where and how it runs (the rest).
+    :meth:`as_dict` gives those that determine the results (results.json's ``config``).
 
-    Sizes are counts (episodes, sols, planners, optimiser steps, transitions per step); ``lr`` and
-    ``<domain>_cql_lr`` are Adam learning rates; ``permutations`` is the PERMANOVA's permutation count.
+    ``lr`` is the methods' Adam learning rate; ``permutations`` the PERMANOVA's permutation count.
+    :meth:`paper`, :meth:`quick` and :meth:`replace` also take a domain's field by its flat name
+    ``<domain>_<field>`` (e.g. ``mars_sols=40``), the name of its flag and of its results.json key.
     """
 
     preset: str = "paper"  # which preset the sizes start from: "paper" or "quick"
-    domains: tuple[str, ...] = DOMAINS
+    domains: tuple[str, ...] | None = None  # default: every registered domain
     seeds: tuple[int, ...] = (0, 1, 2)
-    no_ablations: bool = False  # Mars: skip Ablations 1-6
-    cartpole_ablations: bool = False  # CartPole: Ablations 1-6 as well (experiments 1-2)
-    cartpole_train: int = 40
-    cartpole_heldout: int = 20
-    cartpole_max_steps: int = 500
-    cartpole_iterations: int = 1000
-    cartpole_batch_size: int = 256
-    cartpole_cql_iterations: int = 50_000  # the calibration's (docs/protocol.md "Calibration")
-    mars_sols: int = 163
-    mars_planners: int = 8
-    mars_iterations: int = 1000
-    mars_batch_size: int = 16
-    mars_cql_iterations: int = 1000
-    mars_cql_batch_size: int = 16
+    # skip Ablations 1-6 where a domain runs them by default (Mars)
+    no_ablations: bool = False
     lr: float = 1e-4
-    # experiment 3's downstream CQL, per domain: Adam learning rate, weight of the conservative
-    # term and reward rescaling ("none" or "max"), the same for every reward of a domain
-    # (docs/protocol.md, "Calibration"): on each domain the calibration's choice, the one setting
-    # tried that passes the validity check on both calibration seeds (CartPole's also needs
-    # cartpole_cql_iterations = 50 000)
-    cartpole_cql_lr: float = 1e-3
-    cartpole_cql_weight: float = 0.001
-    cartpole_cql_reward_scale: str = "none"
-    mars_cql_lr: float = 1e-3
-    mars_cql_weight: float = 0.01
-    mars_cql_reward_scale: str = "none"
-    # experiment 3's CartPole data: the demonstrations plus this many perturbed expert rollouts
-    # (each action random with the given probability), so that the data shows failing
-    cartpole_cql_coverage_episodes: int = 40
-    cartpole_cql_random_action_share: float = 0.3
     permutations: int = 999
     threads: int = 1
     no_cql: bool = False  # experiments 1-2 only
@@ -110,6 +61,8 @@ class ProtocolConfig:
     # last digits of the results, so it enters results.json's config (and the cache keys) when
     # it is not the CPU
     device: str = "cpu"
+    # domain name -> its settings; a registered domain left out takes its preset's values
+    domain_settings: Mapping[str, DomainSettings] = dataclasses.field(default_factory=dict)
     # execution and tracking (never change results.json)
     out: Path = Path("out/benchmark")
     no_progress: bool = False
@@ -126,32 +79,58 @@ class ProtocolConfig:
     @classmethod
     def paper(cls, **overrides) -> ProtocolConfig:
         """The paper's protocol: 3 seeds and the paper's sizes (Table 1), every experiment."""
-        return cls(**overrides)
+        return cls._with_flat({"preset": "paper", **overrides})
 
     @classmethod
     def quick(cls, **overrides) -> ProtocolConfig:
         """One seed and small sizes: the whole protocol in a few minutes on 2 cores."""
-        small = {
-            "preset": "quick",
-            "seeds": (0,),
-            "cartpole_max_steps": 200,
-            "cartpole_iterations": 500,
-            "cartpole_cql_iterations": 300,
-            "mars_sols": 32,
-            "mars_planners": 4,
-            "mars_iterations": 100,
-            "mars_batch_size": 8,
-            "mars_cql_iterations": 10,
-            "mars_cql_batch_size": 8,
-            "permutations": 199,
-        }
-        return cls(**{**small, **overrides})
+        return cls._with_flat({"preset": "quick", "seeds": (0,), "permutations": 199, **overrides})
+
+    @classmethod
+    def _with_flat(cls, values: dict, base: ProtocolConfig | None = None) -> ProtocolConfig:
+        """A config from shared fields and flat ``<domain>_<field>`` names (on top of ``base``'s
+        settings, or of the preset's)."""
+        own = {f.name for f in dataclasses.fields(cls)}
+        shared = {k: v for k, v in values.items() if k in own}
+        flat = {k: v for k, v in values.items() if k not in own}
+        preset = shared.get("preset", base.preset if base is not None else "paper")
+        settings = dict(shared.get("domain_settings", base.domain_settings if base else {}))
+        for name in domain_names():
+            types = get_domain(name).settings_type.field_types()
+            mine = {k: flat.pop(k) for k in [f"{name}_{f}" for f in types] if k in flat}
+            if not mine:
+                continue
+            changes = {k.removeprefix(f"{name}_"): v for k, v in mine.items()}
+            if name in settings:
+                settings[name] = dataclasses.replace(settings[name], **changes)
+            else:
+                settings[name] = get_domain(name).settings_type.preset(preset, **changes)
+        if flat:
+            raise ConfigError(f"{min(flat)}: not a setting of the protocol or of a "
+                              f"registered domain ({list(domain_names())})")
+        shared["domain_settings"] = settings
+        return cls(**shared) if base is None else dataclasses.replace(base, **shared)
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__  # a frozen dataclass normalises its own fields here
-        set_(self, "domains", tuple(self.domains))
+        set_(self, "domains", domain_names() if self.domains is None else tuple(self.domains))
         set_(self, "seeds", tuple(int(s) for s in self.seeds))
         set_(self, "out", Path(self.out))
+        if self.preset not in ("paper", "quick"):
+            raise ConfigError(f"preset: expected 'paper' or 'quick', got {self.preset!r}")
+        given = dict(self.domain_settings)
+        unknown = sorted(set(given) - set(domain_names()))
+        if unknown:
+            raise ConfigError(f"domain_settings: {unknown[0]!r} is not a registered domain "
+                              f"({list(domain_names())})")
+        settings = {}
+        for name in domain_names():  # in the order of registration
+            kind = get_domain(name).settings_type
+            settings[name] = given.get(name) or kind.preset(self.preset)
+            if type(settings[name]) is not kind:
+                raise ConfigError(f"domain_settings[{name!r}]: expected a {kind.__name__}, got "
+                                  f"{type(settings[name]).__name__}")
+        set_(self, "domain_settings", settings)
         if self.cache is not None:
             cache = Path(self.cache)
             if cache.exists() and not cache.is_dir():
@@ -164,37 +143,19 @@ class ProtocolConfig:
         self._check()
 
     def _check(self) -> None:
-        if self.preset not in ("paper", "quick"):
-            raise ConfigError(f"preset: expected 'paper' or 'quick', got {self.preset!r}")
-        counts = (
-            "cartpole_train",
-            "cartpole_heldout",
-            "cartpole_max_steps",
-            "mars_sols",
-            "mars_planners",
-            "permutations",
-            "threads",
-            *_SIZES,
-        )
-        for name in counts:  # a programmatic config gets the checks argparse's types give flags
+        for name in ("permutations", "threads"):  # a programmatic config gets argparse's checks
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int):
-                raise ConfigError(f"--{name.replace('_', '-')}: expected an integer, got {value!r}")
+                raise ConfigError(f"--{name}: expected an integer, got {value!r}")
+            if value < 1:
+                raise ConfigError(f"--{name}: expected an integer >= 1, got {value}")
         if isinstance(self.lr, bool) or not isinstance(self.lr, (int, float)):
             raise ConfigError(f"--lr: expected a number, got {self.lr!r}")
-        bad = [d for d in self.domains if d not in DOMAINS]
+        bad = [d for d in self.domains if d not in domain_names()]
         if bad or not self.domains:
             raise ConfigError(
-                f"--domains: expected some of {list(DOMAINS)}, got {list(self.domains)}"
+                f"--domains: expected some of {list(domain_names())}, got {list(self.domains)}"
             )
-        for name in (*_SIZES, "permutations", "threads"):
-            if getattr(self, name) < 1:
-                raise ConfigError(
-                    f"--{name.replace('_', '-')}: expected an integer >= 1, got "
-                    f"{getattr(self, name)}"
-                )
-        for d in DOMAINS:
-            check_cql_settings(*self.cql_settings(d), flag=f"--{d}-cql")
         if not math.isfinite(self.lr) or self.lr <= 0:
             raise ConfigError(f"--lr: expected a finite number > 0, got {self.lr}")
         if not isinstance(self.device, str) or not self.device.strip():
@@ -205,27 +166,6 @@ class ProtocolConfig:
             torch.device(self.device)
         except (RuntimeError, TypeError) as err:
             raise ConfigError(f"--device: expected a torch device name like 'cpu' or 'cuda', got {self.device!r} ({err})") from err
-        if self.cartpole_cql_coverage_episodes != 0 and self.cartpole_cql_coverage_episodes < 4:
-            raise ConfigError(
-                "--cartpole-cql-coverage-episodes: expected 0 (none) or an integer >= 4 (one per "
-                f"demonstrator), got {self.cartpole_cql_coverage_episodes}"
-            )
-        share = self.cartpole_cql_random_action_share
-        if not (math.isfinite(share) and 0 <= share <= 1):
-            raise ConfigError(
-                f"--cartpole-cql-random-action-share: expected a number in [0, 1], got {share}"
-            )
-        if self.cartpole_max_steps < 2:
-            raise ConfigError("--cartpole-max-steps: expected >= 2")
-        if min(self.cartpole_train, self.cartpole_heldout) < 8:
-            raise ConfigError(
-                "--cartpole-train/--cartpole-heldout: expected >= 8 (2 per demonstrator)"
-            )
-        if self.mars_planners < 2 or self.mars_sols < 2 * self.mars_planners:
-            raise ConfigError(
-                f"--mars-planners >= 2 and --mars-sols >= 2 * planners, got "
-                f"{self.mars_planners} planners, {self.mars_sols} sols"
-            )
         if not self.seeds or len(set(self.seeds)) != len(self.seeds) or min(self.seeds) < 0:
             raise ConfigError(f"--seeds: expected distinct integers >= 0, got {list(self.seeds)}")
         self._check_execution()
@@ -258,24 +198,36 @@ class ProtocolConfig:
             raise ConfigError(f"--address: port out of range in {self.address!r}")
 
     def replace(self, **changes) -> ProtocolConfig:
-        """A copy with ``changes`` applied (and checked)."""
-        return dataclasses.replace(self, **changes)
+        """A copy with ``changes`` (shared fields or flat ``<domain>_<field>`` names) applied and
+        checked."""
+        return self._with_flat(changes, base=self)
+
+    def settings(self, domain: str) -> DomainSettings:
+        """The settings of ``domain``."""
+        return self.domain_settings[domain]
 
     # ---------------------------------------------------------------------------------------------
     # what the configuration implies
 
     def as_dict(self) -> dict:
-        """The settings that determine the results, in field order (results.json's ``config``).
-        ``no_cql`` appears only when set, so that a sweep with every experiment keeps the config
-        (and the cache keys) it had before the setting existed."""
-        out = {"quick": self.preset == "quick"}
-        for f in dataclasses.fields(self)[1:]:
-            if f.name in EXECUTION_FIELDS:
-                continue
-            value = getattr(self, f.name)
-            if (f.name == "no_cql" and not value) or (f.name == "device" and value == "cpu"):
-                continue
-            out[f.name] = list(value) if isinstance(value, tuple) else value
+        """The settings that determine the results (results.json's ``config``), flat: the shared
+        ones and every registered domain's as ``<domain>_<field>``, section by section
+        (:data:`~droid_rl.protocol.domains.SECTIONS`), the layout of the kept runs' results.json.
+        ``no_cql`` appears only when set and ``device`` only when not the CPU, so that a sweep with
+        every experiment on the CPU keeps the config (and the cache keys) it had before these
+        settings existed."""
+        def section(name: str) -> dict:
+            return {k: v for s in self.domain_settings.values() for k, v in s.flat((name,)).items()}
+
+        out = {"quick": self.preset == "quick", "domains": list(self.domains),
+               "seeds": list(self.seeds), "no_ablations": self.no_ablations}
+        out |= section("extent") | section("sizes") | {"lr": self.lr}
+        out |= section("cql") | section("cql_data")
+        out |= {"permutations": self.permutations, "threads": self.threads}
+        if self.no_cql:
+            out["no_cql"] = True
+        if self.device != "cpu":
+            out["device"] = self.device
         return out
 
     @property
@@ -285,18 +237,17 @@ class ProtocolConfig:
     def cql_settings(self, domain: str) -> tuple[float, float, str]:
         """Experiment 3's downstream CQL settings of ``domain``: (learning rate, weight of the
         conservative term, reward scale)."""
-        return tuple(getattr(self, f"{domain}_cql_{k}") for k in ("lr", "weight", "reward_scale"))
+        return self.settings(domain).cql
 
     def units(self) -> list[tuple[str, int]]:
         """The sweep's units, in the order their results are gathered: one per (domain, seed)."""
         return [(domain, seed) for domain in self.domains for seed in self.seeds]
 
     def methods_of(self, domain: str) -> list[str]:
-        """Experiments 1-2: the paper methods, plus the ablations on Mars (supplement Tables 4-5)
-        and, with ``cartpole_ablations``, on CartPole."""
-        if (domain == "mars" and not self.no_ablations) or (
-            domain == "cartpole" and self.cartpole_ablations
-        ):
+        """Experiments 1-2: the paper methods, plus the ablations where the domain runs them
+        (:meth:`~droid_rl.protocol.domains.Domain.runs_ablations`: on Mars, supplement Tables 4-5,
+        and with ``cartpole_ablations`` on CartPole)."""
+        if get_domain(domain).runs_ablations(self):
             return [*PAPER_METHODS, *ABLATIONS]
         return list(PAPER_METHODS)
 

@@ -1,29 +1,23 @@
-"""The protocol's names (docs/protocol.md): domains, experiments, methods' labels, metrics and their
-direction. Every other module of :mod:`droid_rl.protocol` reads these; this one imports nothing of
-the package, so that the package has no import cycle.
+"""The protocol's names (docs/protocol.md): experiments, methods' labels, the reference rows and the
+metrics' labels. Every other module of :mod:`droid_rl.protocol` reads these; this one imports
+nothing of the package, so that the package has no import cycle. Each domain's own tables (its
+metrics, their direction, its label) live in its plugin (:mod:`droid_rl.protocol.domains`).
 """
 
 from __future__ import annotations
 
-from droid_rl.evaluation import cartpole as cartpole_eval
-from droid_rl.evaluation import mars as mars_eval
 from droid_rl.methods import ABLATIONS
 
 __all__ = [
     "BACKENDS",
     "CEILING",
-    "DOMAINS",
-    "DOMAIN_LABEL",
     "EXP1",
     "EXP2",
     "EXP3",
     "EXPERIMENTS",
-    "EXTRA",
     "FLOOR",
-    "HIGHER_IS_BETTER",
     "LABEL",
     "LOGGERS",
-    "METRICS",
     "METRIC_LABEL",
     "NEGATED_REWARD",
     "REFERENCE",
@@ -31,8 +25,6 @@ __all__ = [
     "TRUE_REWARD",
 ]
 
-DOMAINS = ("cartpole", "mars")
-DOMAIN_LABEL = {"cartpole": "CartPole", "mars": "Mars Path Planning"}
 # experiment key -> the paper's name; experiments 1 and 2 score the imitation policies, 3 the CQL
 # ones
 EXPERIMENTS = {
@@ -60,23 +52,8 @@ LABEL = {
     FLOOR: "floor (uniform random)",
     **{a: f"Ablation {a.split('_')[1]}" for a in ABLATIONS},
 }
-# the tested metrics per domain, in the order of supplement Tables 2 and 3 (true return: beyond the
-# paper)
-METRICS = {
-    "cartpole": ("kl", "frechet", "hausdorff", "log_likelihood", "true_return"),
-    "mars": ("hausdorff", "midpoint_distance", "final_distance", "log_likelihood", "true_return"),
-}
-HIGHER_IS_BETTER = {"cartpole": cartpole_eval.HIGHER_IS_BETTER, "mars": mars_eval.HIGHER_IS_BETTER}
-METRIC_LABEL = {
-    "kl": "KL Divergence",
-    "frechet": "Fréchet Distance",
-    "hausdorff": "Undirected Hausdorff",
-    "log_likelihood": "Log Likelihood",
-    "true_return": "True Return",
-    "midpoint_distance": "Distance from Waypoint",
-    "final_distance": "Final Distance",
-}
-# recorded besides the tested metrics (context, not tested)
-EXTRA = {"cartpole": ("expert_true_return", "length"), "mars": ("expert_true_return",)}
+#: metric -> the report's label: every registered domain's metrics
+#: (:func:`droid_rl.protocol.domains.register_domain` adds them)
+METRIC_LABEL: dict[str, str] = {}
 BACKENDS = ("local", "ray")
 LOGGERS = ("none", "csv", "wandb")

@@ -1,7 +1,8 @@
 """The benchmark's command-line flags (``recipes/benchmark.py``, ``droid-rl benchmark``) and
 their translation into a :class:`~droid_rl.protocol.config.ProtocolConfig`: ``--quick`` picks the
 :meth:`~ProtocolConfig.quick` preset, otherwise :meth:`~ProtocolConfig.paper`, and every flag
-given overrides its field."""
+given overrides its field. Each registered domain's flags, ``--<domain>-<field>``, are made from
+its settings dataclass (:func:`domain_flags`): names, types, choices, defaults and help."""
 
 from __future__ import annotations
 
@@ -10,8 +11,15 @@ import dataclasses
 from collections.abc import Sequence
 from pathlib import Path
 
-from droid_rl.protocol.config import ProtocolConfig, check_cql_settings
-from droid_rl.protocol.experiments import BACKENDS, DOMAINS, LOGGERS
+from droid_rl.protocol.config import ProtocolConfig
+from droid_rl.protocol.domains import (
+    CQL_FIELDS,
+    DomainSettings,
+    check_cql_settings,
+    domain_names,
+    get_domain,
+)
+from droid_rl.protocol.experiments import BACKENDS, LOGGERS
 
 __all__ = ["build_parser", "parse_args"]
 
@@ -30,7 +38,7 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
         help="small sizes and few iterations (a few minutes on 2 cores)",
     )
     p.add_argument("--out", type=Path, default=Path("out/benchmark"), help="output folder")
-    p.add_argument("--domains", nargs="+", choices=DOMAINS, default=None)
+    p.add_argument("--domains", nargs="+", choices=domain_names(), default=None)
     p.add_argument(
         "--seeds", nargs="+", type=int, default=None, help="seeds (default 0 1 2; quick 0)"
     )
@@ -41,60 +49,12 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
         help="skip experiment 3 (the downstream CQL): experiments 1-2, ablations, "
         "heterogeneity and reward recovery only",
     )
-    p.add_argument(
-        "--cartpole-ablations",
-        action="store_true",
-        help="CartPole: run Ablations 1-6 as well (experiments 1-2; beyond the paper, "
-        "which has them on Mars)",
-    )
-    g = p.add_argument_group("CartPole sizes (defaults: full / quick)")
-    g.add_argument("--cartpole-train", type=int, default=None, help="training episodes (40)")
-    g.add_argument("--cartpole-heldout", type=int, default=None, help="held-out episodes (20)")
-    g.add_argument(
-        "--cartpole-max-steps", type=int, default=None, help="episode length cap (500 / 200)"
-    )
-    g.add_argument(
-        "--cartpole-iterations", type=int, default=None, help="training iterations (1000 / 500)"
-    )
-    g.add_argument(
-        "--cartpole-batch-size", type=int, default=None, help="transitions per step (256)"
-    )
-    g.add_argument(
-        "--cartpole-cql-iterations",
-        type=int,
-        default=None,
-        help="downstream CQL iterations (50000 / 300)",
-    )
-    g.add_argument(
-        "--cartpole-cql-coverage-episodes",
-        type=int,
-        default=None,
-        help="experiment 3: perturbed expert episodes added to the CQL data (40; 0: none)",
-    )
-    g.add_argument(
-        "--cartpole-cql-random-action-share",
-        type=float,
-        default=None,
-        help="experiment 3: per-step probability of a random action in those episodes (0.3)",
-    )
-    g = p.add_argument_group("Mars sizes (defaults: full / quick)")
-    g.add_argument("--mars-sols", type=int, default=None, help="sols (163 / 32)")
-    g.add_argument("--mars-planners", type=int, default=None, help="rover planners (8 / 4)")
-    g.add_argument(
-        "--mars-iterations", type=int, default=None, help="training iterations (1000 / 100)"
-    )
-    g.add_argument(
-        "--mars-batch-size", type=int, default=None, help="transitions per step (16 / 8)"
-    )
-    g.add_argument(
-        "--mars-cql-iterations",
-        type=int,
-        default=None,
-        help="downstream CQL iterations (1000 / 10)",
-    )
-    g.add_argument(
-        "--mars-cql-batch-size", type=int, default=None, help="downstream CQL batch (16 / 8)"
-    )
+    for name in domain_names():
+        domain = get_domain(name)
+        domain_flags(
+            p.add_argument_group(f"{domain.label} settings (defaults: full / quick)"),
+            domain.settings_type,
+        )
     p.add_argument(
         "--lr",
         type=float,
@@ -102,22 +62,14 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
         help="Adam learning rate of every method, baselines and DROID alike (Table 1: 1e-4)",
     )
     g = p.add_argument_group(
-        "experiment 3's downstream CQL (each flag sets both domains; --cartpole-... and --mars-... "
-        "one domain; defaults: docs/protocol.md, Calibration)")
+        "experiment 3's downstream CQL (each flag sets every domain's; --<domain>-cql-... one "
+        "domain's; defaults: docs/protocol.md, Calibration)")
     g.add_argument("--cql-lr", type=float, default=None, help="Adam learning rate")
     g.add_argument("--cql-weight", type=float, default=None,
                    help="weight of the conservative term, for every reward of a domain alike")
     g.add_argument("--cql-reward-scale", choices=("none", "max"), default=None,
                    help="rescale every relabelled reward (learned or true) into [-1, 1] before "
                         "CQL ('max'), or use it as learned ('none')")
-    paper = ProtocolConfig.paper()
-    for d in DOMAINS:
-        lr, weight, scale = paper.cql_settings(d)
-        g.add_argument(f"--{d}-cql-lr", type=float, default=None, help=f"{d} only ({lr:g})")
-        g.add_argument(f"--{d}-cql-weight", type=float, default=None,
-                       help=f"{d} only ({weight:g})")
-        g.add_argument(f"--{d}-cql-reward-scale", choices=("none", "max"), default=None,
-                       help=f"{d} only ({scale})")
     p.add_argument(
         "--permutations", type=int, default=None, help="PERMANOVA permutations (999 / 199)"
     )
@@ -182,20 +134,43 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     return p
 
 
+def _shown(value: object) -> str:
+    return f"{value:g}" if isinstance(value, float) else str(value)
+
+
+def domain_flags(group, settings_type: type[DomainSettings]) -> None:
+    """``--<domain>-<field>`` for every field of a domain's settings, into ``group``: its type
+    (a ``bool`` is a switch), choices and help, with the paper (and, where it differs, the quick)
+    preset's value; unset, a flag is ``None`` and the preset's value holds."""
+    types = settings_type.field_types()
+    for f in dataclasses.fields(settings_type):
+        flag, meta, kind = settings_type.flag(f.name), f.metadata, types[f.name]
+        if kind is bool:
+            group.add_argument(flag, action="store_true", default=None, help=meta["help"])
+            continue
+        shown = _shown(f.default)
+        if "quick" in meta and meta["quick"] != f.default:
+            shown += f" / {_shown(meta['quick'])}"
+        group.add_argument(flag, type=kind, default=None, choices=meta.get("choices"),
+                           help=f"{meta['help']} ({shown})")
+
+
 def parse_args(argv: Sequence[str] | None = None, prog: str | None = None) -> ProtocolConfig:
     """The config the flags ``argv`` describe (raises :class:`~droid_rl.errors.ConfigError`
     naming the flag for a bad value; argparse exits with status 2 on an unknown flag)."""
     a = vars(build_parser(prog).parse_args(argv))
-    fields = {f.name for f in dataclasses.fields(ProtocolConfig)}
-    shared = {k: a.pop(f"cql_{k}") for k in ("lr", "weight", "reward_scale")}
+    names = {f.name for f in dataclasses.fields(ProtocolConfig)}
+    for name in domain_names():
+        names |= {f"{name}_{f}" for f in get_domain(name).settings_type.field_types()}
+    shared = {key: a.pop(key) for key in CQL_FIELDS}
     if any(v is not None for v in shared.values()):  # checked under their own names
-        defaults = ProtocolConfig.paper().cql_settings(DOMAINS[0])
+        defaults = ProtocolConfig.paper().cql_settings(domain_names()[0])
         check_cql_settings(*(d if v is None else v for v, d in zip(shared.values(), defaults)),
                            flag="--cql")
     for key, value in shared.items():  # a shared CQL flag sets every domain's
-        for d in DOMAINS:
-            if a[f"{d}_cql_{key}"] is None:
-                a[f"{d}_cql_{key}"] = value
-    given = {k: v for k, v in a.items() if k in fields and v is not None}
+        for d in domain_names():
+            if a[f"{d}_{key}"] is None:
+                a[f"{d}_{key}"] = value
+    given = {k: v for k, v in a.items() if k in names and v is not None}
     preset = ProtocolConfig.quick if a["quick"] else ProtocolConfig.paper
     return preset(**given)

@@ -1,0 +1,154 @@
+"""The interface of one protocol domain (docs/domains.md): how a domain
+generates its demonstrations, prepares a unit's data, rolls a policy out and scores it, relabels
+with its true reward, measures reward recovery and draws its own figures, and what it names: its
+settings, metrics and labels.
+
+A domain is a :class:`Domain` subclass with a :class:`~.settings.DomainSettings` dataclass, made
+known to the protocol by :func:`~droid_rl.protocol.domains.register_domain`; nothing else in the
+package branches on the domain.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from droid_rl.evaluation.validity import experiment3_validity
+from droid_rl.protocol.domains.settings import DomainSettings
+
+if TYPE_CHECKING:  # the config holds the domains' settings: it imports this package, not back
+    from droid_rl.protocol.config import ProtocolConfig
+
+__all__ = ["Domain", "Policy"]
+
+#: ``(act, log_probs)`` of a policy in a domain's own calling convention (see each domain)
+Policy = tuple[Callable, Callable]
+
+
+class Domain(ABC):
+    """One domain of the protocol. Subclasses set the class attributes and the methods below."""
+
+    #: the domain's key (``--domains``, results.json's ``domain``, file names); the prefix of its
+    #: settings' flags
+    name: str
+    #: the report's name of the domain
+    label: str
+    #: its settings: a frozen :class:`~.settings.DomainSettings` dataclass
+    settings_type: type[DomainSettings]
+    #: the tested metrics, in the order of the report's tables
+    metrics: tuple[str, ...]
+    #: recorded besides the tested metrics (context, not tested)
+    extra_metrics: tuple[str, ...] = ()
+    #: metric -> whether higher is better, for every tested metric
+    higher_is_better: Mapping[str, bool]
+    #: metric -> the report's label, for every tested metric (a label shared with another domain
+    #: must be the same)
+    metric_labels: Mapping[str, str]
+    #: the size of the action set
+    n_actions: int
+    #: the record field of a demonstration's id in the domain's metric rows ("episode", "sol")
+    demonstration_key: str
+    #: who demonstrated it ("demonstrator", "planner"); also the word the report uses
+    demonstrator_key: str
+    #: what the heterogeneity test's features are, in the report's words
+    feature_description: str
+    #: Experiment 3's absolute validity criterion: the keyword of
+    #: :func:`droid_rl.evaluation.validity.experiment3_validity` and the metric (of the true
+    #: reward's CQL rows) that feeds it
+    validity_criterion: tuple[str, str]
+    #: whether Experiment 3's CQL runs take vector observations, so that a unit's runs can train
+    #: stacked (:func:`droid_rl.downstream.train_cql_stacked`); per-action features cannot
+    cql_stackable: bool = False
+
+    def settings(self, config: ProtocolConfig) -> DomainSettings:
+        """This domain's settings in ``config``."""
+        return config.settings(self.name)
+
+    def runs_ablations(self, config: ProtocolConfig) -> bool:
+        """Whether experiments 1-2 run Ablations 1-6 besides the paper methods."""
+        return False
+
+    @abstractmethod
+    def n_demonstrators(self, config: ProtocolConfig) -> int: ...
+
+    @abstractmethod
+    def training_sizes(self, config: ProtocolConfig) -> tuple[int, int]:
+        """(iterations, batch size) of every method."""
+
+    @abstractmethod
+    def cql_sizes(self, config: ProtocolConfig) -> tuple[int, int]:
+        """(iterations, batch size) of experiment 3's downstream CQL."""
+
+    @abstractmethod
+    def prepare(self, seed: int, config: ProtocolConfig) -> dict:
+        """A unit's data: ``train`` / ``heldout`` demonstrations, ``net`` (the network sizes and
+        input standardisation every method shares, keyword arguments of
+        :func:`droid_rl.methods.build_loss`), ``features`` (``[n, d]`` heterogeneity features and
+        ``[n]`` demonstrator ids), ``downstream`` (experiment 3's CQL data, the same for every
+        reward: the training demonstrations, with CartPole's perturbed rollouts added) and
+        whatever :meth:`score` needs besides (initial states, sols)."""
+
+    @abstractmethod
+    def score(
+        self,
+        policy: Policy,
+        split,
+        data: dict,
+        *,
+        seed: int,
+        config: ProtocolConfig,
+        demonstrators: list[int] | None = None,
+    ) -> list[dict]:
+        """Roll ``policy`` out against every demonstration of ``split`` (of ``demonstrators``
+        only, when given) and score it: one row per demonstration, with
+        :attr:`demonstration_key`, :attr:`demonstrator_key` and every metric."""
+
+    @abstractmethod
+    def cql_policy(self, policy) -> Policy:
+        """A downstream CQL policy (:func:`droid_rl.downstream.train_cql`) in :meth:`score`'s
+        calling convention."""
+
+    @abstractmethod
+    def true_reward(self, i: int) -> Callable:
+        """Demonstrator ``i``'s ground-truth reward as a relabelling function
+        ``(observation, demonstrator, action_features) -> [T, n_actions]`` for
+        :func:`droid_rl.data.relabel_rewards`."""
+
+    @abstractmethod
+    def reward_recovery(self, model, heldout, config: ProtocolConfig) -> dict:
+        """Correlation of the learned and true rewards (``droid_rl.evaluation.<domain>``)."""
+
+    def kept_paths(self, rows: list[dict]) -> dict[int, list]:
+        """From a method's experiment-2 rows, what the unit keeps for the domain's figures."""
+        return {}
+
+    def figure_summary(self, data: dict, paths: dict[str, dict]) -> dict | None:
+        """Plain data a unit keeps for :meth:`unit_figures` (``paths``: method -> its
+        :meth:`kept_paths`), or ``None``."""
+        return None
+
+    def unit_figures(
+        self, unit: dict, seed: int, folder: Path, config: ProtocolConfig
+    ) -> list[Path]:
+        """The domain's own figures of one unit's output, written into ``folder``."""
+        return []
+
+    @abstractmethod
+    def reference_policies(self, data: dict, seed: int) -> dict[str, Policy]:
+        """The reference rows' policies (:data:`~droid_rl.protocol.experiments.REFERENCE_ROWS`):
+        ``"ceiling"``, the demonstrators' own soft-optimal policies, and ``"floor"``, a
+        uniform-random one (:mod:`droid_rl.evaluation.reference`), scored like every method."""
+
+    def validity(self, true_rows: dict, negated_rows: dict, criterion: dict) -> dict:
+        """Experiment 3's validity check of one seed from ``demonstration -> value`` maps: the
+        true return under the true reward's and the negated reward's CQL policies, and the
+        :attr:`validity_criterion` metric (demonstrations that lack a value are left out)."""
+        ids = sorted(set(true_rows) & set(negated_rows) & set(criterion))
+        keyword, _ = self.validity_criterion
+        return experiment3_validity(
+            [true_rows[k] for k in ids],
+            [negated_rows[k] for k in ids],
+            **{keyword: [criterion[k] for k in ids]},
+        )
