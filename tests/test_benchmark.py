@@ -408,9 +408,9 @@ def test_kept_unit_files_are_whole(benchmark):
             warnings.simplefilter("error", benchmark.CacheWarning)
             out = benchmark.load_unit(f)
         domain, seed = f.parts[-3], int(f.parts[-2].removeprefix("seed"))
-        assert out["jobs"] == out["cached_jobs"] > 0 and out["seconds"] > 0
-        assert {(r["domain"], r["seed"]) for r in out["records"]} == {(domain, seed)}
-        assert {r["experiment"] for r in out["records"]} == set(benchmark.EXPERIMENTS)
+        assert out.jobs == out.cached_jobs > 0 and out.seconds > 0
+        assert {(r["domain"], r["seed"]) for r in out.records} == {(domain, seed)}
+        assert {r["experiment"] for r in out.records} == set(benchmark.EXPERIMENTS)
 
 
 #: The library versions docs/runs/protocol's units were made with (docs/runs/README.md).

@@ -161,7 +161,7 @@ def test_the_buffer_draws_the_rows_train_cql_draws():
         assert torch.equal(a.sample()["index"], b.sample()["index"])
 
 
-def _unit(tmp_path, stack: int) -> dict:
+def _unit(tmp_path, stack: int):
     """A tiny CartPole unit's output, its jobs kept in ``tmp_path / f"cache-{stack}"``."""
     return backends.run_unit(*_unit_and_config(tmp_path, stack, f"cache-{stack}"))
 
@@ -170,16 +170,16 @@ def test_a_stacked_unit_gives_the_one_at_a_time_records_curves_and_job_files(tmp
     alone = _unit(tmp_path, 1)
     stacked = _unit(tmp_path, 5)  # groups of 5, 5, 5, 5 and 4
     for key in ("records", "curves", "recovery", "jobs"):
-        assert alone[key] == stacked[key], key
-    assert stacked["cached_jobs"] == 0
+        assert getattr(alone, key) == getattr(stacked, key), key
+    assert stacked.cached_jobs == 0
     files = {p.name: p for p in (tmp_path / "cache-1").rglob("cql-*.pt")}
     assert len(files) == 24
     for path in (tmp_path / "cache-5").rglob("cql-*.pt"):
         a, b = cache.load_job(files[path.name]), cache.load_job(path)
-        assert a["records"] == b["records"] and a["curves"] == b["curves"], path.name
+        assert a.records == b.records and a.curves == b.curves, path.name
     # a cache written one run at a time is read back by a stacked sweep (and so the other way)
     again = backends.run_unit(*_unit_and_config(tmp_path, 5, "cache-1"))
-    assert again["cached_jobs"] == again["jobs"] and again["records"] == alone["records"]
+    assert again.cached_jobs == again.jobs and again.records == alone.records
 
 
 def _unit_and_config(tmp_path, stack: int, folder: str):
@@ -270,6 +270,6 @@ def test_a_stacked_run_is_scored_from_the_rng_states_of_its_own_job(monkeypatch)
         alone.append(jobs.cql_job(spec, data, None, config))
     stacked = jobs.cql_group_job(specs, data, [None] * len(specs), config)
     for a, b in zip(alone, stacked):
-        assert a["records"] == b["records"] and a["curves"] == b["curves"]
+        assert a.records == b.records and a.curves == b.curves
     first = CartPole().metrics[0]
-    assert len({r["value"] for out in stacked for r in out["records"] if r["metric"] == first}) > 1
+    assert len({r["value"] for out in stacked for r in out.records if r["metric"] == first}) > 1

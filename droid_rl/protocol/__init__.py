@@ -1,12 +1,13 @@
 """The paper's experimental protocol as a library (docs/protocol.md): a sweep over domains and
 seeds of every method, three experiments, their statistics and one report.
 
-One concept per module, bottom first: :mod:`.experiments` (names), :mod:`.config` (the
-:class:`ProtocolConfig` and its presets), :mod:`.domains` (the :class:`Domain` interface and its
-registry, one plugin module per domain: CartPole and Mars), :mod:`.cache` (versioned job specs, job and unit files), :mod:`.jobs` (the jobs and the
-job graph), :mod:`.backends` (local and Ray), :mod:`.analysis`, :mod:`.figures`, :mod:`.report`,
-:mod:`.tracking`, :mod:`.flags` (the command line) and :mod:`.sweep` (all of it, in order); beside
-them :mod:`.agreement` (whether two runs tell the same story).
+One concept per module, bottom first: :mod:`.experiments` (names), :mod:`.domains` (the
+:class:`Domain` interface, its settings and registry, one plugin module per domain: CartPole and
+Mars), :mod:`.config` (the :class:`ProtocolConfig` and its presets), :mod:`.results` (what jobs
+and units hand on), :mod:`.cache` (versioned job specs, job and unit files), :mod:`.jobs` (the
+jobs and the job graph), :mod:`.backends` (local and Ray), :mod:`.analysis`, :mod:`.figures`,
+:mod:`.report`, :mod:`.tracking`, :mod:`.flags` (the command line) and :mod:`.sweep` (all of it,
+in order); beside them :mod:`.agreement` (whether two runs tell the same story).
 """
 
 import os

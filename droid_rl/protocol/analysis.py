@@ -182,7 +182,7 @@ def analyse(domain: str, runs: list[dict], config: ProtocolConfig) -> dict:
     ``experiment3_valid`` (every seed passes; ``None`` without Experiment 3), ``headroom``
     (experiment -> metric -> :func:`headroom`) and the pooled ``records``.
     """
-    records = [r for run in runs for r in run["records"]]
+    records = [r for run in runs for r in run.records]
     paper = list(PAPER_METHODS)
     out = {"paper": {}, "ablation": {}, "tables": {}, "notes": [], "assumptions": {}}
     for experiment in config.experiments():
@@ -205,8 +205,8 @@ def analyse(domain: str, runs: list[dict], config: ProtocolConfig) -> dict:
         e: headroom(records, domain, e, paper + (ablation_entrants if e != EXP3 else []))
         for e in config.experiments()
     }
-    x = np.concatenate([run["features"][0] for run in runs])
-    groups = np.concatenate([run["features"][1] for run in runs])
+    x = np.concatenate([run.features[0] for run in runs])
+    groups = np.concatenate([run.features[1] for run in runs])
     out["heterogeneity"] = permanova_pairwise(
         x, groups, permutations=config.permutations, seed=config.seeds[0]
     )

@@ -6,6 +6,7 @@ results.json. :func:`run_graph` reads finished units back from their unit files 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 from pathlib import Path
@@ -17,11 +18,12 @@ from droid_rl.protocol import cache
 from droid_rl.protocol.cache import JobSpec
 from droid_rl.protocol.config import ProtocolConfig
 from droid_rl.protocol.jobs import Unit, assemble, cql_groups, run_cql_group, run_job
+from droid_rl.protocol.results import JobResult, MethodResult, UnitOutput
 
 __all__ = ["RAY_MAX_RETRIES", "run_graph", "run_local", "run_ray", "write_ray_jobs"]
 
 
-def run_graph(units: list[Unit], config: ProtocolConfig) -> list[dict]:
+def run_graph(units: list[Unit], config: ProtocolConfig) -> list[UnitOutput]:
     """Every unit's output, in order: read from its unit file where the cache has one, the others
     run on ``config.backend`` (and their unit files written)."""
     done = {}
@@ -39,7 +41,7 @@ def run_graph(units: list[Unit], config: ProtocolConfig) -> list[dict]:
     return [done[unit] for unit in units]
 
 
-def run_unit(unit: Unit, config: ProtocolConfig) -> dict:
+def run_unit(unit: Unit, config: ProtocolConfig) -> UnitOutput:
     """One unit, its jobs one after another in this process."""
     where = f"{unit.domain} seed {unit.seed}"
     data = run_job(JobSpec("prepare", unit.domain, unit.seed), config)
@@ -59,7 +61,7 @@ def run_unit(unit: Unit, config: ProtocolConfig) -> dict:
     return assemble(unit, data, methods, cqls, references)
 
 
-def run_local(units: list[Unit], config: ProtocolConfig) -> list[dict]:
+def run_local(units: list[Unit], config: ProtocolConfig) -> list[UnitOutput]:
     return [run_unit(unit, config) for unit in units]
 
 
@@ -88,30 +90,41 @@ RAY_MAX_RETRIES = 3
 
 
 def _ray_job(
-    spec: JobSpec, config: ProtocolConfig, data: dict | None = None, method: dict | None = None
-) -> dict:
-    """:func:`run_job` in a Ray task; its result also names the Ray node that ran it (``"node"``,
-    after the job file is written, so the cache never holds it), for ``ray_jobs.json``."""
+    spec: JobSpec,
+    config: ProtocolConfig,
+    data: dict | None = None,
+    method: MethodResult | None = None,
+) -> dict | JobResult:
+    """:func:`run_job` in a Ray task; its result also names the Ray node that ran it (its
+    ``node``, after the job file is written, so the cache never holds it), for
+    ``ray_jobs.json``."""
     import ray
 
     out = run_job(spec, config, data, method)
-    out["node"] = ray.get_runtime_context().get_node_id()
+    node = ray.get_runtime_context().get_node_id()
+    if isinstance(out, JobResult):
+        out.node = node
+    else:  # the unit's data
+        out["node"] = node
     return out
 
 
 def _ray_cql_group(
-    specs: list[JobSpec], config: ProtocolConfig, data: dict, *methods: dict | None
-) -> list[dict]:
+    specs: list[JobSpec], config: ProtocolConfig, data: dict, *methods: MethodResult | None
+) -> list[JobResult]:
     """:func:`run_cql_group` in a Ray task (the methods' results as arguments of their own, so
     that Ray resolves them), each result naming the node, as :func:`_ray_job`'s."""
     import ray
 
     outs = run_cql_group(specs, config, data, list(methods))
     node = ray.get_runtime_context().get_node_id()
-    return [{**out, "node": node} for out in outs]
+    return [dataclasses.replace(out, node=node) for out in outs]
 
 
-def _job_row(spec: JobSpec, out: dict) -> dict:
+def _job_row(spec: JobSpec, out: dict | JobResult) -> dict:
+    """``out``: the unit's data (a ``prepare`` job's) or a job's result."""
+    if isinstance(out, JobResult):
+        out = {"node": out.node, "cached": out.cached, "seconds": out.seconds}
     return {
         "kind": spec.kind,
         "domain": spec.domain,
@@ -145,7 +158,7 @@ def write_ray_jobs(path: Path, rows: list[dict], nodes: list[dict]) -> None:
     path.write_text(json.dumps(doc, indent=1))
 
 
-def run_ray(units: list[Unit], config: ProtocolConfig) -> list[dict]:
+def run_ray(units: list[Unit], config: ProtocolConfig) -> list[UnitOutput]:
     """Every job of every unit as a Ray task (1 CPU each) on a local Ray or the cluster at
     ``config.address``; ``ray.get`` returns the results in submission order and :func:`assemble`
     builds each unit's output as :func:`run_unit` does, so the report is built exactly as

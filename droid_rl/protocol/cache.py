@@ -21,6 +21,7 @@ import numpy as np
 from droid_rl.checkpoint import atomic_write_bytes, load_checkpoint, save_checkpoint
 from droid_rl.errors import CheckpointError
 from droid_rl.protocol.config import ProtocolConfig
+from droid_rl.protocol.results import JobResult, UnitOutput
 
 __all__ = [
     "JOB_VERSIONS",
@@ -159,28 +160,27 @@ def unit_path(
 
 
 def save_job(path: Path, out: dict) -> None:
-    """Write a finished job's plain-data result atomically (a droid-rl checkpoint file:
-    checksummed, loaded without pickled code)."""
+    """Write a finished job's plain-data result (:meth:`JobResult.to_plain`) atomically (a
+    droid-rl checkpoint file: checksummed, loaded without pickled code)."""
     save_checkpoint(path, {"job": out})
 
 
-def load_job(path: Path, rebuild=None) -> dict | None:
-    """A cached job's result (``rebuild(out)`` applied, e.g. to turn a stored state dict back into
-    a model), or ``None`` with a :class:`CacheWarning` when the file is damaged, so the job runs
+def load_job(path: Path, rebuild=JobResult.from_plain) -> JobResult | None:
+    """A cached job's result: ``rebuild`` of its plain data (its curves as tuples, marked as read
+    from the cache), e.g. :meth:`MethodResult.from_plain` with its model rebuilt from the stored
+    state dict; or ``None`` with a :class:`CacheWarning` when the file is damaged, so the job runs
     again and replaces it."""
     try:
-        out = load_checkpoint(path)["job"]
-        if rebuild is not None:
-            out = rebuild(out)
-    except (CheckpointError, KeyError, RuntimeError) as err:
+        doc = load_checkpoint(path)["job"]
+        doc["curves"], doc["cached"] = [tuple(c) for c in doc["curves"]], True
+        out = rebuild(doc)
+    except (CheckpointError, KeyError, RuntimeError, TypeError) as err:
         warnings.warn(
             f"--cache: ignoring the damaged entry {path} ({err}); running the job again",
             CacheWarning,
             stacklevel=2,
         )
         return None
-    out["curves"] = [tuple(c) for c in out["curves"]]
-    out["cached"] = True
     return out
 
 
@@ -190,20 +190,14 @@ def load_job(path: Path, rebuild=None) -> dict | None:
 # report: docs/protocol.md, "Running the protocol in pieces".
 
 
-def save_unit(path: Path, output: dict) -> None:
+def save_unit(path: Path, output: UnitOutput) -> None:
     """Write a unit's output (:func:`droid_rl.protocol.jobs.assemble`) as gzipped JSON, atomically:
-    everything the results, report and figures use (the feature arrays keep their dtype), but not
-    the training curves, which run to megabytes at full size and only feed ``--logger``."""
-    plain = {k: v for k, v in output.items() if k not in ("features", "cached_jobs", "curves")}
-    plain["features"] = [
-        {"dtype": str(a.dtype), "shape": list(a.shape), "data": a.ravel().tolist()}
-        for a in output["features"]
-    ]
-    body = json.dumps({"format": UNIT_FORMAT, "unit": plain}).encode()
+    everything the results, report and figures use (:meth:`UnitOutput.to_plain`)."""
+    body = json.dumps({"format": UNIT_FORMAT, "unit": output.to_plain()}).encode()
     atomic_write_bytes(path, gzip.compress(body, mtime=0))
 
 
-def load_unit(path: Path) -> dict | None:
+def load_unit(path: Path) -> UnitOutput | None:
     """A finished unit's output (with no training curves), or ``None`` with a
     :class:`CacheWarning` when the file is damaged, so the unit's jobs run (or are read from their
     own cache files) again and the file is replaced."""
@@ -211,11 +205,7 @@ def load_unit(path: Path) -> dict | None:
         doc = json.loads(gzip.decompress(path.read_bytes()).decode("utf-8"))
         if doc.get("format") != UNIT_FORMAT:
             raise ValueError(f"format {doc.get('format')!r}, expected {UNIT_FORMAT!r}")
-        out = doc["unit"]
-        out["features"] = tuple(
-            np.asarray(f["data"], dtype=f["dtype"]).reshape(f["shape"]) for f in out["features"]
-        )
-        out["curves"], out["cached_jobs"] = [], out["jobs"]
+        out = UnitOutput.from_plain(doc["unit"])
     except (
         OSError,
         EOFError,

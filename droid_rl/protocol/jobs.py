@@ -38,6 +38,7 @@ from droid_rl.protocol.experiments import (
     REFERENCE_ROWS,
     TRUE_REWARD,
 )
+from droid_rl.protocol.results import JobResult, MethodResult, UnitOutput
 from droid_rl.training import train_offline
 
 __all__ = [
@@ -244,7 +245,7 @@ def imitation_records(
     return records, paths
 
 
-def method_job(spec: JobSpec, data: dict, config: ProtocolConfig) -> dict:
+def method_job(spec: JobSpec, data: dict, config: ProtocolConfig) -> MethodResult:
     """Train one method; experiments 1-2 and reward recovery. Returns its records, the model (for
     experiment 3) and what the domain keeps of its held-out paths for the figures."""
     domain, seed, name = get_domain(spec.domain), spec.seed, spec.name
@@ -268,16 +269,10 @@ def method_job(spec: JobSpec, data: dict, config: ProtocolConfig) -> dict:
     recovery = recovery_records(
         domain.reward_recovery(model, heldout, config), domain, seed=seed, method=name
     )
-    return {
-        "records": records,
-        "recovery": recovery,
-        "model": model,
-        "paths": paths,
-        "curves": curves.rows,
-    }
+    return MethodResult(records, curves.rows, recovery=recovery, paths=paths, model=model)
 
 
-def reference_job(spec: JobSpec, data: dict, config: ProtocolConfig) -> dict:
+def reference_job(spec: JobSpec, data: dict, config: ProtocolConfig) -> JobResult:
     """One reference row (``spec.name``: ``"ceiling"`` or ``"floor"``) scored exactly like a
     method, on the training demonstrations (experiment 1) and the held-out ones (experiment 2).
     Nothing is trained. :func:`assemble` repeats the held-out rows for experiment 3, whose CQL
@@ -285,7 +280,7 @@ def reference_job(spec: JobSpec, data: dict, config: ProtocolConfig) -> dict:
     domain, seed, name = get_domain(spec.domain), spec.seed, spec.name
     policy = domain.reference_policies(data, seed)[name]
     records, _ = imitation_records(domain, policy, name, data, seed, config)
-    return {"records": records, "curves": []}
+    return JobResult(records)
 
 
 def _with_experiment3(records: list[dict]) -> list[dict]:
@@ -293,17 +288,17 @@ def _with_experiment3(records: list[dict]) -> list[dict]:
     return records + [{**r, "experiment": EXP3} for r in records if r["experiment"] == EXP2]
 
 
-def _downstream_reward(domain: Domain, name: str, i: int, method: dict | None):
+def _downstream_reward(domain: Domain, name: str, i: int, method: MethodResult | None):
     """Experiment 3's relabelling function of one run (see :func:`cql_job`)."""
     if name == TRUE_REWARD:
         return domain.true_reward(i)
     if name == NEGATED_REWARD:
         true = domain.true_reward(i)
         return lambda obs, who, feats: -true(obs, who, feats)
-    return learned_reward_fn(method["model"], i)
+    return learned_reward_fn(method.model, i)
 
 
-def _relabelled(domain: Domain, spec: JobSpec, data: dict, method: dict | None,
+def _relabelled(domain: Domain, spec: JobSpec, data: dict, method: MethodResult | None,
                 config: ProtocolConfig):
     """Experiment 3's data of one run: the unit's downstream transitions relabelled with its
     reward (see :func:`cql_job`), rescaled where the domain's setting says so."""
@@ -317,20 +312,19 @@ def _cql_curves(domain: Domain, spec: JobSpec) -> CurveRecorder:
 
 
 def _cql_result(domain: Domain, spec: JobSpec, policy, data: dict, config: ProtocolConfig,
-                curves: CurveRecorder) -> dict:
+                curves: CurveRecorder) -> JobResult:
     """One run's records (its policy scored on its demonstrator's held-out demonstrations) and
     curves."""
     rows = domain.score(domain.cql_policy(policy), data["heldout"], data, seed=spec.seed,
                         config=config, demonstrators=[spec.demonstrator])
-    return {
-        "records": to_records(rows, domain, seed=spec.seed, experiment=EXP3, method=spec.name),
-        "curves": curves.rows,
-    }
+    return JobResult(to_records(rows, domain, seed=spec.seed, experiment=EXP3, method=spec.name),
+                     curves.rows)
 
 
-def cql_job(spec: JobSpec, data: dict, method: dict | None, config: ProtocolConfig) -> dict:
+def cql_job(spec: JobSpec, data: dict, method: MethodResult | None,
+            config: ProtocolConfig) -> JobResult:
     """Experiment 3 for one (method, demonstrator ``i``): CQL on every transition of the unit's
-    downstream data relabelled with the method's learned reward of ``i`` (``method["model"]``,
+    downstream data relabelled with the method's learned reward of ``i`` (``method.model``,
     from :func:`method_job`; the true reward for ``TRUE_REWARD`` and its negation for
     ``NEGATED_REWARD``, the validity check, with ``method=None``), rescaled into [-1, 1] with
     the domain's ``<domain>_cql_reward_scale="max"``, scored on ``i``'s held-out demonstrations."""
@@ -362,8 +356,8 @@ def cql_groups(unit: Unit, config: ProtocolConfig) -> list[list[JobSpec]]:
     return [specs[i : i + stack] for i in range(0, len(specs), stack)]
 
 
-def cql_group_job(specs: list[JobSpec], data: dict, methods: list[dict | None],
-                  config: ProtocolConfig) -> list[dict]:
+def cql_group_job(specs: list[JobSpec], data: dict, methods: list[MethodResult | None],
+                  config: ProtocolConfig) -> list[JobResult]:
     """:func:`cql_job` of several runs of one unit, their CQL trained stacked
     (:func:`~droid_rl.downstream.train_cql_stacked`). Each run's result is bitwise its
     :func:`cql_job`'s: it is relabelled after :func:`seed_unit`, and it is scored from the RNG
@@ -390,37 +384,37 @@ def cql_group_job(specs: list[JobSpec], data: dict, methods: list[dict | None],
     return outs
 
 
-def _keep_model(out: dict) -> dict:
-    """A method job's result as plain data: its model kept as its loss's state dict (on the CPU,
-    so that a file written on a GPU loads anywhere)."""
-    keep = {k: v for k, v in out.items() if k != "model"}
-    keep["model_state"] = {k: v.cpu() for k, v in out["model"].loss.state_dict().items()}
-    return keep
-
-
 def _model_back(name: str, data: dict, device: str = "cpu"):
-    """A stored method job's model, rebuilt from its preset and the unit's network sizes."""
+    """A stored method job's result, its model rebuilt from its preset and the unit's network
+    sizes."""
 
-    def rebuild(out: dict) -> dict:
+    def rebuild(doc: dict) -> MethodResult:
         loss = build_loss(name, **data["net"], device=device)
-        loss.load_state_dict(out.pop("model_state"))
-        out["model"] = LearnedModel(loss)
-        return out
+        loss.load_state_dict(doc["model_state"])
+        return MethodResult.from_plain(doc, model=LearnedModel(loss))
 
     return rebuild
 
 
 def run_job(
-    spec: JobSpec, config: ProtocolConfig, data: dict | None = None, method: dict | None = None
-) -> dict:
+    spec: JobSpec,
+    config: ProtocolConfig,
+    data: dict | None = None,
+    method: MethodResult | None = None,
+) -> dict | JobResult:
     """One job; its result depends on its arguments only. Every global RNG is seeded from the
     seed, torch's threads are set and the BLAS is pinned to one thread before it starts, whichever
-    jobs ran before it in the same process. With a cache, a finished job is read back instead."""
+    jobs ran before it in the same process. With a cache, a finished job is read back instead.
+
+    Returns the unit's data (the domain's :meth:`~Domain.prepare`, with its ``seconds`` and
+    ``cached``) for a ``prepare`` job, else its :class:`JobResult` (a method's:
+    :class:`MethodResult`)."""
     torch.set_num_threads(config.threads)
     single_threaded_blas()
     path = cache.job_path(spec, config)
     if path is not None and path.exists():
-        rebuild = _model_back(spec.name, data, config.device) if spec.kind == "method" else None
+        rebuild = (_model_back(spec.name, data, config.device) if spec.kind == "method"
+                   else JobResult.from_plain)
         out = cache.load_job(path, rebuild)
         if out is not None:
             return out
@@ -429,22 +423,23 @@ def run_job(
         t = time.perf_counter()
         if spec.kind == "prepare":
             out = get_domain(spec.domain).prepare(spec.seed, config)
-        elif spec.kind == "method":
+            out["seconds"], out["cached"] = time.perf_counter() - t, False
+            return out
+        if spec.kind == "method":
             out = method_job(spec, data, config)
         elif spec.kind == "reference":
             out = reference_job(spec, data, config)
         else:
             out = cql_job(spec, data, method, config)
-        out["seconds"] = time.perf_counter() - t
-        out["cached"] = False
+        out.seconds, out.cached = time.perf_counter() - t, False
         if path is not None:
-            cache.save_job(path, _keep_model(out) if spec.kind == "method" else out)
+            cache.save_job(path, out.to_plain())
     return out
 
 
 def run_cql_group(
-    specs: list[JobSpec], config: ProtocolConfig, data: dict, methods: list[dict | None]
-) -> list[dict]:
+    specs: list[JobSpec], config: ProtocolConfig, data: dict, methods: list[MethodResult | None]
+) -> list[JobResult]:
     """One group of :func:`cql_groups`: :func:`run_job` for a single run; else the runs the cache
     does not hold, trained together by :func:`cql_group_job` and each saved to its own job file,
     so that a cache written one way is read back the other. Each run's ``seconds`` is an equal
@@ -454,7 +449,8 @@ def run_cql_group(
     torch.set_num_threads(config.threads)
     single_threaded_blas()
     paths = [cache.job_path(spec, config) for spec in specs]
-    outs = [cache.load_job(p) if p is not None and p.exists() else None for p in paths]
+    outs = [cache.load_job(p, JobResult.from_plain) if p is not None and p.exists() else None
+            for p in paths]
     todo = [j for j, out in enumerate(outs) if out is None]
     if todo:
         with released_after():
@@ -462,40 +458,40 @@ def run_cql_group(
             results = cql_group_job([specs[j] for j in todo], data, [methods[j] for j in todo], config)
             share = (time.perf_counter() - t) / len(todo)
         for j, out in zip(todo, results):
-            out["seconds"] = share
-            out["cached"] = False
+            out.seconds, out.cached = share, False
             if paths[j] is not None:
-                cache.save_job(paths[j], out)
+                cache.save_job(paths[j], out.to_plain())
             outs[j] = out
     return outs
 
 
 def assemble(
-    unit: Unit, data: dict, methods: list[dict], cqls: list[dict], references: list[dict]
-) -> dict:
+    unit: Unit,
+    data: dict,
+    methods: list[MethodResult],
+    cqls: list[JobResult],
+    references: list[JobResult],
+) -> UnitOutput:
     """A unit's output from its jobs' results, in a fixed order: the methods' records, then
     experiment 3's, then the reference rows'. ``seconds`` adds up the jobs' run times."""
     jobs = [*methods, *cqls, *references]
-    reference_records = [r for out in references for r in out["records"]]
-    output = {
-        "records": [r for out in (*methods, *cqls) for r in out["records"]]
+    reference_records = [r for out in references for r in out.records]
+    return UnitOutput(
+        records=[r for out in (*methods, *cqls) for r in out.records]
         + (_with_experiment3(reference_records) if unit.cql_runs else reference_records),
-        "recovery": [r for out in methods for r in out["recovery"]],
-        "features": data["features"],
-        "curves": [c for out in jobs for c in out["curves"]],
-        "seconds": data["seconds"] + sum(out["seconds"] for out in jobs),
-        "cached_jobs": sum(out["cached"] for out in jobs),
-        "jobs": len(jobs),
-        "stage_seconds": {
+        recovery=[r for out in methods for r in out.recovery],
+        features=data["features"],
+        curves=[c for out in jobs for c in out.curves],
+        seconds=data["seconds"] + sum(out.seconds for out in jobs),
+        cached_jobs=sum(out.cached for out in jobs),
+        jobs=len(jobs),
+        stage_seconds={
             "data": data["seconds"],
-            "methods": sum(out["seconds"] for out in methods),
-            "downstream CQL": sum(out["seconds"] for out in cqls),
-            "reference rows": sum(out["seconds"] for out in references),
+            "methods": sum(out.seconds for out in methods),
+            "downstream CQL": sum(out.seconds for out in cqls),
+            "reference rows": sum(out.seconds for out in references),
         },
-    }
-    summary = get_domain(unit.domain).figure_summary(
-        data, {name: out["paths"] for name, out in zip(unit.methods, methods)}
+        figure_summary=get_domain(unit.domain).figure_summary(
+            data, {name: out.paths for name, out in zip(unit.methods, methods)}
+        ),
     )
-    if summary is not None:
-        output["sol_figure"] = summary
-    return output

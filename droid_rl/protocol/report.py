@@ -50,8 +50,8 @@ def results_of(config: ProtocolConfig, runs: dict, stats: dict) -> dict:
     """``results.json``: the config, the experiments and metrics, every record, the reward
     recovery and the heterogeneity tests. Timings live apart (``timings.json``), so that two runs
     with the same seed write identical bytes."""
-    records = [r for d in config.domains for run in runs[d] for r in run["records"]]
-    recovery = [r for d in config.domains for run in runs[d] for r in run["recovery"]]
+    records = [r for d in config.domains for run in runs[d] for r in run.records]
+    recovery = [r for d in config.domains for run in runs[d] for r in run.recovery]
     return {
         "config": config.as_dict(),
         "experiments": {e: EXPERIMENTS[e] for e in config.experiments()},

@@ -38,20 +38,20 @@ def run_protocol(config: ProtocolConfig) -> dict:
     runs = {
         d: [out for unit, out in zip(units, outputs) if unit.domain == d] for d in config.domains
     }
-    seconds = {d: sum(run["seconds"] for run in runs[d]) for d in config.domains}  # job time
+    seconds = {d: sum(run.seconds for run in runs[d]) for d in config.domains}  # job time
     seconds[f"sweep ({config.backend})"] = time.perf_counter() - t0
-    cached = sum(run["cached_jobs"] for d in config.domains for run in runs[d])
+    cached = sum(run.cached_jobs for d in config.domains for run in runs[d])
     if config.cache is not None:  # a cached job's seconds are those measured when it ran
         print(
-            f"--cache: {cached} of {sum(run['jobs'] for d in config.domains for run in runs[d])} "
+            f"--cache: {cached} of {sum(run.jobs for d in config.domains for run in runs[d])} "
             f"jobs read from {config.cache}",
             file=sys.stderr,
         )
     # where the time goes, per domain and stage (summed over seeds): timings.json only
     stages = {
-        f"{d}: {stage}": sum(run["stage_seconds"][stage] for run in runs[d])
+        f"{d}: {stage}": sum(run.stage_seconds[stage] for run in runs[d])
         for d in config.domains
-        for stage in runs[d][0]["stage_seconds"]
+        for stage in runs[d][0].stage_seconds
     }
 
     # 3. the statistics, per domain over its seeds, and the figures

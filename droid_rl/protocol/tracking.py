@@ -37,7 +37,7 @@ def log_curves(logger, runs: dict) -> int:
     n = 0
     for domain_runs in runs.values():
         for run in domain_runs:
-            for name, step, value in run["curves"]:
+            for name, step, value in run.curves:
                 logger.log_scalar(name, value, step=step)
                 n += 1
     return n

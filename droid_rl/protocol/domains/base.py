@@ -20,6 +20,7 @@ from droid_rl.protocol.domains.settings import DomainSettings
 
 if TYPE_CHECKING:  # the config holds the domains' settings: it imports this package, not back
     from droid_rl.protocol.config import ProtocolConfig
+    from droid_rl.protocol.results import UnitOutput
 
 __all__ = ["Domain", "Policy"]
 
@@ -130,7 +131,7 @@ class Domain(ABC):
         return None
 
     def unit_figures(
-        self, unit: dict, seed: int, folder: Path, config: ProtocolConfig
+        self, unit: UnitOutput, seed: int, folder: Path, config: ProtocolConfig
     ) -> list[Path]:
         """The domain's own figures of one unit's output, written into ``folder``."""
         return []

@@ -24,6 +24,7 @@ if TYPE_CHECKING:
     from pathlib import Path
 
     from droid_rl.protocol.config import ProtocolConfig
+    from droid_rl.protocol.results import UnitOutput
 
 __all__ = ["Mars", "MarsSettings"]
 
@@ -164,7 +165,8 @@ class Mars(Domain):
             "paths": {name: kept[sol_id] for name, kept in paths.items()},
         }
 
-    def unit_figures(self, unit: dict, seed: int, folder: Path, config: ProtocolConfig) -> list[Path]:
+    def unit_figures(self, unit: UnitOutput, seed: int, folder: Path,
+                     config: ProtocolConfig) -> list[Path]:
         """The first held-out sol with the planner's path and every method's (experiment 2) path:
         the paper methods in one figure, DROID and the ablations in another. The terrain is
         regenerated from the seed."""
@@ -173,7 +175,7 @@ class Mars(Domain):
         from envs.mars.grid import build_grid
         from envs.mars.render import render_paths
 
-        summary = unit["sol_figure"]
+        summary = unit.figure_summary
         sol_id = summary["sol"]
         terrain = self.sols(seed, config).terrain(sol_id)
         grid = build_grid(terrain)

@@ -163,7 +163,9 @@ def check_settings_type(settings_type: type) -> None:
     """A settings class is well-formed: a frozen :class:`DomainSettings` dataclass with a
     ``domain``, the :data:`CQL_FIELDS` and only :func:`setting` fields of a supported type."""
     if not (isinstance(settings_type, type) and issubclass(settings_type, DomainSettings)):
-        raise ConfigError(f"settings_type: expected a DomainSettings subclass, got {settings_type!r}")
+        raise ConfigError(
+            f"settings_type: expected a DomainSettings subclass, got {settings_type!r}"
+        )
     if not dataclasses.is_dataclass(settings_type) or not settings_type.__dataclass_params__.frozen:
         raise ConfigError(f"{settings_type.__name__}: expected a frozen dataclass")
     if not isinstance(getattr(settings_type, "domain", None), str):
