@@ -26,6 +26,7 @@ from droid_rl.protocol.experiments import (
     REFERENCE,
     TRUE_REWARD,
 )
+from droid_rl.protocol.results import DomainAnalysis, UnitOutput
 from droid_rl.stats import compare_methods, homoscedasticity, normality, permanova_pairwise
 from droid_rl.stats.headroom import gap_closed, separates
 
@@ -173,15 +174,9 @@ def headroom(records: list[dict], domain: str, experiment: str, methods: list[st
     return out
 
 
-def analyse(domain: str, runs: list[dict], config: ProtocolConfig) -> dict:
-    """Every statistic of one domain, from the pooled records of its seeds' unit outputs.
-
-    Returns ``paper`` / ``ablation`` (experiment -> metric -> comparison), ``tables``
-    ((experiment, kind) -> metric -> block table), ``notes``, ``assumptions``, ``heterogeneity``
-    (the PERMANOVA result), ``validity`` (seed -> Experiment 3's check) and
-    ``experiment3_valid`` (every seed passes; ``None`` without Experiment 3), ``headroom``
-    (experiment -> metric -> :func:`headroom`) and the pooled ``records``.
-    """
+def analyse(domain: str, runs: list[UnitOutput], config: ProtocolConfig) -> DomainAnalysis:
+    """Every statistic of one domain (:class:`~droid_rl.protocol.results.DomainAnalysis`), from
+    the pooled records of its seeds' unit outputs."""
     records = [r for run in runs for r in run.records]
     paper = list(PAPER_METHODS)
     out = {"paper": {}, "ablation": {}, "tables": {}, "notes": [], "assumptions": {}}
@@ -211,7 +206,7 @@ def analyse(domain: str, runs: list[dict], config: ProtocolConfig) -> dict:
         x, groups, permutations=config.permutations, seed=config.seeds[0]
     )
     out["records"] = records
-    return out
+    return DomainAnalysis(**out)
 
 
 def metric_means(records: list[dict]) -> list[tuple]:
@@ -230,13 +225,13 @@ def metric_means(records: list[dict]) -> list[tuple]:
     return out
 
 
-def comparison_rows(stats: dict) -> list[tuple]:
+def comparison_rows(stats: dict[str, DomainAnalysis]) -> list[tuple]:
     """The report's DROID-vs tables as rows: Friedman and Nemenyi per domain, kind, experiment,
     metric."""
     rows = []
     for domain, st in stats.items():
         for kind in ("paper", "ablation"):
-            for experiment, comps in st[kind].items():
+            for experiment, comps in getattr(st, kind).items():
                 for metric, c in comps.items():
                     for baseline, post in c.posthoc.items():
                         rows.append(

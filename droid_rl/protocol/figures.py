@@ -16,12 +16,18 @@ from droid_rl.protocol.analysis import verdict
 from droid_rl.protocol.config import ProtocolConfig
 from droid_rl.protocol.domains import get_domain
 from droid_rl.protocol.experiments import EXP1, EXP2, EXPERIMENTS, LABEL, METRIC_LABEL, REFERENCE
+from droid_rl.protocol.results import DomainAnalysis, UnitOutput
 
 __all__ = ["bar_chart", "draw_figures", "heterogeneity_figure"]
 
 
 def bar_chart(
-    stats: dict, domain: str, kind: str, methods: list[str], experiments: list[str], path: Path
+    stats: DomainAnalysis,
+    domain: str,
+    kind: str,
+    methods: list[str],
+    experiments: list[str],
+    path: Path,
 ) -> None:
     """Mean ± s.e.m. over blocks of each metric per method (supplement Figures 1-2); a star over
     each method whose Nemenyi test against DROID is significant (after a significant Friedman
@@ -39,7 +45,7 @@ def bar_chart(
         for m in methods
     ]
     for row, experiment in enumerate(experiments):
-        comps, tables = stats[kind][experiment], stats["tables"][(experiment, kind)]
+        comps, tables = getattr(stats, kind)[experiment], stats.tables[(experiment, kind)]
         for col, metric in enumerate(metrics):
             ax, table = axes[row, col], tables[metric]
             if len(table) == 0:
@@ -110,7 +116,12 @@ def heterogeneity_figure(result, domain: str, path: Path) -> None:
     plt.close(fig)
 
 
-def draw_figures(stats: dict, runs: dict, config: ProtocolConfig, folder: Path) -> list[Path]:
+def draw_figures(
+    stats: dict[str, DomainAnalysis],
+    runs: dict[str, list[UnitOutput]],
+    config: ProtocolConfig,
+    folder: Path,
+) -> list[Path]:
     """Every figure of a sweep, written into ``folder``: per domain the methods' and (where run)
     the ablations' bar charts and the heterogeneity map, then each domain's own figures of its
     first seed's unit."""
@@ -119,12 +130,12 @@ def draw_figures(stats: dict, runs: dict, config: ProtocolConfig, folder: Path) 
         path = folder / f"{domain}_methods.png"
         bar_chart(st, domain, "paper", list(PAPER_METHODS), config.experiments(), path)
         figures.append(path)
-        if st["ablation"]:
+        if st.ablation:
             path = folder / f"{domain}_ablations.png"
             bar_chart(st, domain, "ablation", [*ABLATIONS, REFERENCE], [EXP1, EXP2], path)
             figures.append(path)
         path = folder / f"{domain}_heterogeneity.png"
-        heterogeneity_figure(st["heterogeneity"], domain, path)
+        heterogeneity_figure(st.heterogeneity, domain, path)
         figures.append(path)
     for domain in config.domains:
         figures += get_domain(domain).unit_figures(runs[domain][0], config.seeds[0], folder, config)

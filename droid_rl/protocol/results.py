@@ -1,6 +1,6 @@
-"""What a sweep's jobs and units hand on (docs/protocol.md "Execution backends"): a finished
-job's result (:class:`JobResult`, :class:`MethodResult`) and a finished unit's output
-(:class:`UnitOutput`).
+"""What a sweep's jobs, units and statistics hand on (docs/protocol.md "Execution backends"): a
+finished job's result (:class:`JobResult`, :class:`MethodResult`), a finished unit's output
+(:class:`UnitOutput`) and one domain's statistics (:class:`DomainAnalysis`).
 
 Their records stay the rows of results.json (``domain``, ``seed``, ``experiment``, ``method``,
 ``demonstration``, ``demonstrator``, ``metric``, ``value``), which the statistics filter and
@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["JobResult", "MethodResult", "UnitOutput"]
+__all__ = ["DomainAnalysis", "JobResult", "MethodResult", "UnitOutput"]
 
 #: a training-curve point: (name, step, value)
 Curve = tuple[str, int, float]
@@ -116,3 +116,39 @@ class UnitOutput:
         return cls(records=doc["records"], recovery=doc["recovery"], features=features,
                    curves=[], seconds=doc["seconds"], cached_jobs=doc["jobs"], jobs=doc["jobs"],
                    stage_seconds=doc["stage_seconds"], figure_summary=doc.get("sol_figure"))
+
+
+@dataclass
+class DomainAnalysis:
+    """Every statistic of one domain over its seeds (:func:`droid_rl.protocol.analysis.analyse`).
+
+    ``paper`` / ``ablation``: experiment -> metric -> the Friedman + Nemenyi comparison
+    (:class:`droid_rl.stats.MetricComparison`) of DROID with the baselines / the ablations;
+    ``tables``: (experiment, "paper" or "ablation") -> metric -> its ``[blocks, methods]`` table;
+    ``notes``: what the tests left out and why; ``assumptions``: experiment -> the Shapiro-Wilk
+    and Levene rows; ``validity``: seed -> Experiment 3's validity check, ``experiment3_valid``
+    whether every seed passes (``None`` without Experiment 3); ``headroom``: experiment -> metric
+    -> ceiling, floor, their separation and each method's share of the gap; ``heterogeneity``: the
+    pairwise PERMANOVA; ``records``: the pooled records of every seed.
+
+    The report reads it by key too (``stats["paper"]``, ``stats.get(...)``), as it read the dict
+    this class replaces."""
+
+    paper: dict
+    ablation: dict
+    tables: dict
+    notes: list[str]
+    assumptions: dict
+    validity: dict
+    experiment3_valid: bool | None
+    headroom: dict
+    heterogeneity: Any
+    records: list[dict]
+
+    def __getitem__(self, key: str) -> Any:
+        if key not in self.__dataclass_fields__:
+            raise KeyError(key)
+        return getattr(self, key)
+
+    def get(self, key: str, default: Any = None) -> Any:
+        return getattr(self, key) if key in self.__dataclass_fields__ else default
