@@ -2,9 +2,10 @@
 
 The benchmark's reward recovery (``droid_rl.evaluation.mars.reward_recovery``) is the Pearson r of
 learned and true rewards at every action of the held-out states. An AVRIL-type reward is identified
-only up to potential shaping, ``R'(s, a) = R(s, a) + Φ(s') − Φ(s)`` (docs/protocol.md), and on Mars the next
-state ``s'`` is the chosen waypoint, so ``Φ(s')`` differs from action to action: a perfectly shaped
-reward can have a low, even negative, step r. Over a whole episode shaping telescopes. A Mars
+only up to potential shaping, ``R'(s, a) = R(s, a) + Φ(s') − Φ(s)``
+(docs/findings/reward_shaping.md), and on Mars the next state ``s'`` is the chosen waypoint, so
+``Φ(s')`` differs from action to action: a perfectly shaped reward can have a low, even negative,
+step r. Over a whole episode shaping telescopes. A Mars
 episode is ``start → midpoint m → end w`` with the terminal state's potential 0, so the return of
 the path ``(m, w)`` is (the metrics live in ``droid_rl.evaluation.shaping``)
 

@@ -1,5 +1,5 @@
 """One ``--cache`` folder shared by two sweeps at once, and damaged cache files
-(docs/reliability.md, "Scale-out"; docs/protocol.md "Long runs").
+(docs/reliability.md, "Scale-out" and "The protocol's cache").
 
 Cache files are written by :func:`droid_rl.checkpoint.atomic_write_bytes`: a temporary file named
 after the writing process, fsync-ed, then ``os.replace``-d over the final name. A reader sees no

@@ -17,7 +17,7 @@ import subprocess
 import pytest
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").rglob("*.md"))]
 
 # Markdown link targets, and bare paths that start at one of the repository's top-level folders.
 _LINK = re.compile(r"\]\(([^)\s]+)\)")
@@ -96,3 +96,81 @@ def test_readme_results_table_is_the_kept_reports():
 def test_first_table_after_reads_only_that_table():
     text = "# x\n\n| a |\n|---|\n\n## Results at a glance\n\nsome words\n\n| b | c |\n|---|---|\n| 1 | 2 |\n\n| d |\n"
     assert _first_table_after(text, "## Results at a glance") == ["| b | c |", "|---|---|", "| 1 | 2 |"]
+
+
+# Section links: a moved or renamed heading must not leave a dead `page.md#anchor` behind.
+_HEADING = re.compile(r"^#{1,6}\s+(.*?)\s*#*\s*$")
+_HTML_ANCHOR = re.compile(r"<a\s+(?:id|name)=\"([^\"]+)\"")
+_MD_LINK_TEXT = re.compile(r"\[([^\]]*)\]\([^)]*\)")
+# `docs/<page>.md#<anchor>` named in code, docstrings and prose, resolved against the repository.
+_CITED_SECTION = re.compile(r"(?<![\w/.])(docs/[\w./-]*\.md)#([\w-]+)")
+_CODE_FOLDERS = ("droid_rl", "envs", "recipes", "studies", "benchmarks", "tests")
+
+
+def heading_anchors(markdown: str) -> set[str]:
+    """The anchors GitHub gives a page's headings (lower case, punctuation dropped, spaces to
+    hyphens, a repeated heading suffixed -1, -2, ...), plus explicit `<a id="...">` anchors.
+    Lines inside fenced code blocks are not headings."""
+    anchors, seen, fenced = set(), {}, False
+    for line in markdown.splitlines():
+        if line.lstrip().startswith(("```", "~~~")):
+            fenced = not fenced
+            continue
+        m = None if fenced else _HEADING.match(line)
+        if m:
+            text = _MD_LINK_TEXT.sub(r"\1", m.group(1)).strip().lower()
+            slug = re.sub(r"[^\w\- ]", "", text).replace(" ", "-")
+            anchors.add(f"{slug}-{seen[slug]}" if slug in seen else slug)
+            seen[slug] = seen.get(slug, 0) + 1
+    return anchors | set(_HTML_ANCHOR.findall(markdown))
+
+
+def section_links(doc: pathlib.Path) -> list[tuple[pathlib.Path, str]]:
+    """Every (page, anchor) that `doc`'s Markdown links point at; a bare `#x` is `doc` itself."""
+    out = []
+    for match in _LINK.finditer(doc.read_text(encoding="utf-8")):
+        target = match.group(1)
+        if "#" not in target or "://" in target or target.startswith("mailto:"):
+            continue
+        page, anchor = target.split("#", 1)
+        path = (doc.parent / page).resolve() if page else doc
+        if path.suffix == ".md":
+            out.append((path, anchor))
+    return out
+
+
+def test_heading_anchors_follow_github():
+    text = ("# The full protocol on revision 2's code (3 seeds, paper sizes)\n"
+            "## Long runs: `--cache DIR`\n## 4. The cache: [unit files](x.md)\n## Notes\n## Notes\n"
+            "```\n# a comment, not a heading\n```\n<a id=\"kept\"></a>\n")
+    assert heading_anchors(text) == {
+        "the-full-protocol-on-revision-2s-code-3-seeds-paper-sizes", "long-runs---cache-dir",
+        "4-the-cache-unit-files", "notes", "notes-1", "kept"}
+
+
+def test_section_links_see_relative_and_local_anchors(tmp_path):
+    (tmp_path / "sub").mkdir()
+    doc = tmp_path / "sub" / "a.md"
+    doc.write_text("[x](../b.md#top) [y](#here) [z](c.py#L3) [w](https://e.org/d.md#e) [v](b.md)",
+                   encoding="utf-8")
+    assert section_links(doc) == [((tmp_path / "b.md").resolve(), "top"), (doc, "here")]
+
+
+@pytest.mark.parametrize("doc", DOCS, ids=lambda p: p.relative_to(ROOT).as_posix())
+def test_every_section_a_doc_links_exists(doc):
+    dead = sorted(f"{os.path.relpath(page, ROOT)}#{anchor}" for page, anchor in section_links(doc)
+                  if page.exists() and anchor not in heading_anchors(page.read_text(encoding="utf-8")))
+    assert not dead, f"{doc.name} links sections that no heading has: {dead}"
+
+
+def test_every_section_code_and_docs_cite_exists():
+    sources = [ROOT / "README.md", *(ROOT / "docs").rglob("*.md")]
+    for folder in _CODE_FOLDERS:
+        sources += (p for p in (ROOT / folder).rglob("*.py") if p.name != "test_docs.py")
+    dead = set()
+    for source in sources:
+        for page, anchor in _CITED_SECTION.findall(source.read_text(encoding="utf-8")):
+            path = ROOT / page
+            if not path.exists() or anchor not in heading_anchors(path.read_text(encoding="utf-8")):
+                dead.add(f"{source.relative_to(ROOT)}: {page}#{anchor}")
+    assert not dead, sorted(dead)

@@ -1,6 +1,6 @@
 """droid_rl.evaluation.shaping: path-return metrics of a Mars reward that potential shaping cannot
-move (docs/protocol.md), on tiny held-out sols: invariance to shaping and scaling, sensitivity to
-any other change, and the Q-implied reward's Bellman identity."""
+move (docs/findings/reward_shaping.md), on tiny held-out sols: invariance to shaping and scaling,
+sensitivity to any other change, and the Q-implied reward's Bellman identity."""
 
 from __future__ import annotations
 

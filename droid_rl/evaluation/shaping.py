@@ -1,5 +1,5 @@
 """Is a learned Mars reward wrong, or only shaped? Path-return metrics that potential shaping
-cannot move (docs/protocol.md, "Why the Mars reward heads recover so little").
+cannot move (docs/findings/reward_shaping.md).
 
 An AVRIL-type reward is identified only up to potential shaping,
 ``R'(s, a) = R(s, a) + Φ(s') − Φ(s)``; on Mars the next state ``s'`` is the chosen waypoint, so a

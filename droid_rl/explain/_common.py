@@ -30,7 +30,8 @@ from envs.mars.terrain import check_inside
 PlannerSpec = int | str
 #: Reward parts the tools can look at.
 PARTS = ("auto", "total", "strategy", "task")
-#: What an attribution explains (docs/explain.md#what-the-attributions-explain): ``"policy"``, the
+#: What an attribution explains
+#: (docs/explain.md#what-the-attributions-explain-the-policys-action-values): ``"policy"``, the
 #: planner's learned action values ``Q_i(s, a)`` (what its choices maximise; their Shapley values
 #: equal those of the reward the policy implies, ``Q_i(s, a) - gamma V_i(s')``), or ``"reward"``,
 #: the posterior-mean reward of the reward network.

@@ -21,8 +21,9 @@ others at a *baseline* ``b``: ``v(S) = r(s, [x_S, b_-S])``. ``r`` is, by default
 maximise. Its Shapley values are those of the reward the policy implies,
 ``Q_i(s, a) - gamma V_i(s')``, because the next state ``s'`` is the candidate's own in every
 coalition, so ``V_i(s')`` cancels from each marginal contribution. ``source="reward"`` explains
-the reward network's posterior mean instead (docs/explain.md#what-the-attributions-explain says
-why that is not the default). The Shapley value of group ``g`` is
+the reward network's posterior mean instead
+(docs/explain.md#what-the-attributions-explain-the-policys-action-values says why that is not
+the default). The Shapley value of group ``g`` is
 
     phi_g = sum_{S not containing g} |S|! (G - |S| - 1)! / G! * (v(S + g) - v(S)),
 

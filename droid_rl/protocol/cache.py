@@ -1,4 +1,4 @@
-"""The job cache (``--cache DIR``, docs/protocol.md "Long runs"): finished jobs and finished units
+"""The job cache (``--cache DIR``, docs/reliability.md, section 4): finished jobs and finished units
 on disk, so that a stopped sweep resumes where it stopped and seeds run apart pool into one report.
 
 A cache entry is keyed by its :class:`JobSpec` (which job), the settings it depends on (read from
@@ -180,7 +180,7 @@ def load_job(path: Path, rebuild=None) -> dict | None:
 # Finished units: beside its jobs' files, each (domain, seed) unit's output is kept as one small
 # gzipped JSON file. A unit read back needs none of its jobs, so these files alone (git ignores the
 # .pt job files) let a later run, on another day or machine, pool seeds that ran apart into one
-# report: docs/protocol.md, "Running the protocol in pieces".
+# report: docs/reliability.md#running-the-protocol-in-pieces-unit-files.
 
 
 def save_unit(path: Path, output: dict) -> None:

@@ -80,7 +80,7 @@ class ProtocolConfig:
     cartpole_max_steps: int = 500
     cartpole_iterations: int = 1000
     cartpole_batch_size: int = 256
-    cartpole_cql_iterations: int = 50_000  # the calibration's (docs/protocol.md "Calibration")
+    cartpole_cql_iterations: int = 50_000  # the calibration's (docs/findings/calibration.md)
     mars_sols: int = 163
     mars_planners: int = 8
     mars_iterations: int = 1000
@@ -90,7 +90,7 @@ class ProtocolConfig:
     lr: float = 1e-4
     # experiment 3's downstream CQL, per domain: Adam learning rate, weight of the conservative
     # term and reward rescaling ("none" or "max"), the same for every reward of a domain
-    # (docs/protocol.md, "Calibration"): on each domain the calibration's choice, the one setting
+    # (docs/findings/calibration.md): on each domain the calibration's choice, the one setting
     # tried that passes the validity check on both calibration seeds (CartPole's also needs
     # cartpole_cql_iterations = 50 000)
     cartpole_cql_lr: float = 1e-3

@@ -1,4 +1,4 @@
-"""The sweep's jobs and their graph (docs/protocol.md "Execution").
+"""The sweep's jobs and their graph (docs/protocol.md#backends).
 
 A sweep is a list of units, one per (domain, seed). A unit is a small graph of jobs: its data
 (``prepare``), then one ``method`` job per method (training, experiments 1-2, reward recovery),
