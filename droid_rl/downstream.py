@@ -290,5 +290,5 @@ def train_cql_stacked(
                 if logger is not None:
                     for name, column in values.items():
                         logger.log_scalar(f"{desc}/{name}", column[k], step=step)
-    model.write_back([loss._qnet for _, loss in built])
+    model.write_back([loss.q_network for _, loss in built])
     return [CQLPolicy(actor, *norm) for actor, _ in built]

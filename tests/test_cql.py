@@ -22,6 +22,7 @@ from torchrl.objectives import (
     ValueEstimators,
 )
 
+from cql_reference import reference_cql
 from droid_rl.errors import ConfigError, DroidInputError
 from droid_rl.modules.distributional import (
     DuelingDistributionalQNet,
@@ -500,62 +501,16 @@ def test_foreach_soft_update_follows_a_moved_loss():
         assert torch.equal(a, b)
 
 
-def _train(loss, features, steps: int = 6) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
-    """``steps`` Adam steps with soft target updates: the losses and every parameter after."""
-    from droid_rl.objectives.target import ForeachSoftUpdate
-
-    updater, opt = ForeachSoftUpdate(loss, tau=0.3), torch.optim.Adam(loss.parameters(), lr=1e-2)
-    losses = []
-    for step in range(steps):
-        out = loss(make_batch(16, 4, 3, features=features, seed=step))
-        total = out["loss_qvalue"] + out["loss_cql"]
-        opt.zero_grad()
-        total.backward()
-        opt.step()
-        updater.step()
-        losses.append(total.detach())
-    return losses, [t.clone() for _, t in _param_pairs(loss)]
-
-
-@pytest.mark.parametrize("features", [None, 5])
-@pytest.mark.parametrize("double", [True, False])
-def test_online_network_runs_in_place_bitwise_as_with_the_swap(features, double, monkeypatch):
-    """The fast path runs the online network on the parameters it already holds (no to_module
-    swap): training is bitwise what the swap gives, losses and every parameter, target included."""
-    def make():
-        torch.manual_seed(0)
-        return DistributionalCQLLoss(make_cql_actor(4, 3, feature_dim=features, n_atoms=11, hidden=(16, 16)),
-                                     double=double)
-
-    in_place = make()
-    assert in_place._online_in_place()
-    ours = _train(in_place, features)
-    monkeypatch.setattr(DistributionalCQLLoss, "_online_in_place", lambda self: False)
-    swapped = _train(make(), features)
-    for a, b in zip([*ours[0], *ours[1]], [*swapped[0], *swapped[1]], strict=True):
-        assert torch.equal(a, b)
-
-
-def test_online_network_is_swapped_in_where_it_does_not_hold_the_parameters():
-    """After a move to float64 the network's buffers are not the loss's (the swap runs, and the
-    losses are the reference path's); a parameter replaced by hand in the network is noticed too."""
+def test_a_loss_moved_to_float64_equals_the_reference_in_float64():
+    """After ``loss.to(float64)`` the parameters swapped into the network are the moved ones: the
+    losses are the reference's to float64 rounding."""
     torch.manual_seed(0)
-    loss = DistributionalCQLLoss(make_cql_actor(4, 3, n_atoms=11, hidden=(16,)))
-    reference = copy.deepcopy(loss)
-    reference.fast = False
-    for m in (loss, reference):
-        m.to(torch.float64)
-    assert not loss._online_in_place()
+    loss = DistributionalCQLLoss(make_cql_actor(4, 3, n_atoms=11, hidden=(16,))).to(torch.float64)
     batch = make_batch(16, 4, 3).apply(lambda t: t.double() if t.is_floating_point() else t)
-    ours, theirs = loss(batch.clone()), reference(batch.clone())
+    ours, theirs = loss(batch.clone()), reference_cql(loss, batch.clone())
     for key in ("loss_qvalue", "loss_cql"):
+        assert ours[key].dtype == torch.float64
         torch.testing.assert_close(ours[key], theirs[key], rtol=1e-12, atol=0)
-
-    fresh = DistributionalCQLLoss(make_cql_actor(4, 3, n_atoms=11, hidden=(16,)))
-    assert fresh._online_in_place()
-    layer = linears(fresh.value_network)[0]
-    layer.weight = nn.Parameter(layer.weight.detach().clone())
-    assert not fresh._online_in_place()
 
 
 def test_hard_update_copies_online_into_target_every_n_steps():
@@ -624,17 +579,16 @@ def test_mars_loss_runs_and_backpropagates():
     assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in loss.parameters())
 
 
-@pytest.mark.parametrize("fast", [True, False])
 @pytest.mark.parametrize("n_atoms,feature_dim,terminal", [(11, 3, "some"), (11, None, "none"),
                                                           (1, 3, "some"), (1, None, "none")])
-def test_loss_runs_under_bfloat16_autocast(fast, n_atoms, feature_dim, terminal):
+def test_loss_runs_under_bfloat16_autocast(n_atoms, feature_dim, terminal):
     """Under CPU bfloat16 autocast the networks run in bfloat16 while the targets stay in the
     reward's float32 (the target rows are written into a float32 tensor): the losses are float32,
     near the float32 losses, and backpropagate."""
     torch.manual_seed(0)
     actor = make_cql_actor(3, 6, feature_dim=feature_dim, n_atoms=n_atoms, v_min=-3.0, v_max=3.0,
                            hidden=(16,))
-    loss = DistributionalCQLLoss(actor, gamma=0.9, double=True, fast=fast)
+    loss = DistributionalCQLLoss(actor, gamma=0.9, double=True)
     data = make_batch(12, 3, 6, seed=5, features=feature_dim)
     done = (torch.arange(12) % 3 == 0) if terminal == "some" else torch.zeros(12, dtype=torch.bool)
     data["next", "terminated"] = done.unsqueeze(-1)
@@ -693,10 +647,53 @@ def test_loss_keys_reduction_and_priority():
     flat = {
         "_".join(k) if isinstance(k, tuple) else k: v
         for k, v in renamed.items(True, True)
-        if k != "td_error"
+        if k not in ("td_error", "pred_val")
     }
     loss_qvalue, _loss_cql = loss(**flat)
     torch.testing.assert_close(loss_qvalue, out["loss_qvalue"])
+
+
+@pytest.mark.parametrize("n_atoms", [1, 11])
+def test_term_methods_compose_forward(n_atoms):
+    """value_loss and cql_loss, called in turn as in TorchRL's DiscreteCQLLoss, are forward's two
+    losses and gradients; cql_loss reads the expected values value_loss wrote."""
+    loss = DistributionalCQLLoss(make_cql_actor(4, 3, n_atoms=n_atoms, hidden=(16,)), cql_weight=0.5)
+    data = make_batch(12, 4, 3)
+    whole = loss(data.clone())
+    td = data.clone()
+    loss_qvalue, metadata = loss.value_loss(td)
+    assert td["pred_val"].shape == (12, 3) and td["pred_val"].requires_grad
+    loss_cql, extra = loss.cql_loss(td)
+    assert extra == {}
+    assert set(metadata) == {"td_error", "pred_value", "target_value"}
+    torch.testing.assert_close(loss_qvalue, whole["loss_qvalue"], rtol=0, atol=0)
+    torch.testing.assert_close(loss_cql, whole["loss_cql"], rtol=0, atol=0)
+    for key, value in metadata.items():
+        torch.testing.assert_close(value, whole[key], rtol=0, atol=0)
+    params = list(loss.parameters())
+    for ours, theirs in ((loss_qvalue, whole["loss_qvalue"]), (loss_cql, whole["loss_cql"])):
+        for a, b in zip(torch.autograd.grad(ours, params, allow_unused=True, retain_graph=True),
+                        torch.autograd.grad(theirs, params, allow_unused=True, retain_graph=True)):
+            assert (a is None) == (b is None) and (a is None or torch.equal(a, b))
+    # the conservative term is the gap between the soft maximum and the data action's value
+    q = td["pred_val"].detach()
+    gap = torch.logsumexp(q, -1) - q[torch.arange(12), data["action"]]
+    torch.testing.assert_close(loss_cql.detach(), 0.5 * gap.mean())
+    with pytest.raises(DroidInputError, match="pred_val.*value_loss"):
+        loss.cql_loss(data.clone())
+
+
+def test_the_loss_needs_a_dueling_distributional_q_net():
+    """The loss calls its DuelingDistributionalQNet directly: a TorchRL actor around another
+    network is refused at construction, naming the argument."""
+    spec = Categorical(3)
+    actor = QValueActor(MLP(in_features=4, out_features=3, num_cells=[8]), in_keys=["observation"],
+                        spec=spec)
+    with pytest.raises(ConfigError, match="value_network: expected an actor around one "
+                                          "DuelingDistributionalQNet"):
+        DistributionalCQLLoss(actor)
+    loss = DistributionalCQLLoss(make_cql_actor(4, 3, n_atoms=5, hidden=(8,)))
+    assert loss.q_network is inner_net(loss)
 
 
 # --- bad input ---------------------------------------------------------------------------------

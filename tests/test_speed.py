@@ -1,6 +1,7 @@
-"""The fast training step (docs/speed.md): the same losses and gradients as the reference path,
-each network evaluated only at the actions its terms read, no host reads in a compiled step, and
-``device=`` placement."""
+"""The fast training step (docs/speed.md): the same losses and gradients as the reference (AVRIL's
+and DROID's ``fast=False`` path; for CQL the test oracle, tests/cql_reference.py), each network
+evaluated only at the actions its terms read, no host reads in a compiled step, and ``device=``
+placement."""
 
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ import torch
 from tensordict import TensorDict
 
 from conftest import raw_demos
+from cql_reference import ReferenceCQLLoss
 from droid_rl.data import make_demonstrations, make_replay_buffer
 from droid_rl.downstream import train_cql
 from droid_rl.errors import ConfigError, DroidInputError
@@ -120,25 +122,36 @@ def _cql(atoms: int, dueling: bool, double: bool, features: bool) -> Distributio
     return loss
 
 
+def cql_and_reference(loss: DistributionalCQLLoss) -> tuple[torch.nn.Module, DistributionalCQLLoss]:
+    """The test oracle (tests/cql_reference.py) on ``loss``'s own weights, and ``loss``."""
+    torch.manual_seed(0)
+    return ReferenceCQLLoss(loss), loss
+
+
 @pytest.mark.parametrize(("atoms", "dueling", "double"),
                          [(51, True, True), (51, False, True), (51, True, False), (1, False, False),
                           (1, True, True)])
 @pytest.mark.parametrize("terminal", ["some", "all", "none"])
-def test_fast_cql_equals_reference(atoms, dueling, double, terminal):
-    reference, fast = fast_and_reference(lambda: _cql(atoms, dueling, double, features=True))
-    assert_same_step(reference, fast, mars_batch(terminal=terminal, reward=True))
+def test_cql_equals_the_reference(atoms, dueling, double, terminal):
+    torch.manual_seed(0)
+    reference, loss = cql_and_reference(_cql(atoms, dueling, double, features=True))
+    assert_same_step(reference, loss, mars_batch(terminal=terminal, reward=True))
     # the per-sample priority written into the batch agrees too
     a, b = mars_batch(terminal=terminal, reward=True), mars_batch(terminal=terminal, reward=True)
-    reference(a), fast(b)
+    reference(a), loss(b)
     torch.testing.assert_close(b["td_error"], a["td_error"], rtol=1e-5, atol=1e-6)
 
 
-def test_fast_cql_equals_reference_for_vector_input():
-    reference, fast = fast_and_reference(lambda: _cql(51, True, True, features=False))
-    assert_same_step(reference, fast, mars_batch(features=False, reward=True))
+@pytest.mark.parametrize(("atoms", "dueling", "double"),
+                         [(51, True, True), (51, False, False), (1, False, False), (1, True, True)])
+@pytest.mark.parametrize("terminal", ["some", "all", "none"])
+def test_cql_equals_the_reference_for_vector_input(atoms, dueling, double, terminal):
+    torch.manual_seed(0)
+    reference, loss = cql_and_reference(_cql(atoms, dueling, double, features=False))
+    assert_same_step(reference, loss, mars_batch(features=False, terminal=terminal, reward=True))
 
 
-def test_fast_cql_bad_action_still_raises_on_cpu():
+def test_cql_bad_action_still_raises_on_cpu():
     loss = _cql(51, True, True, features=True)
     bad = mars_batch(reward=True)
     bad["action"][0] = N_ACT
@@ -347,8 +360,8 @@ def test_fast_step_on_cuda_equals_cpu():
         torch.testing.assert_close(out_g[k].cpu(), out_c[k], rtol=1e-4, atol=1e-5)
     for a, b in zip(g_g, g_c):
         torch.testing.assert_close(a.cpu(), b, rtol=1e-4, atol=1e-5)
-    reference, fast = fast_and_reference(lambda: _cql(51, True, True, features=True).to("cuda"))
-    assert_same_step(reference, fast, mars_batch(reward=True).to("cuda"))
+    reference, loss = cql_and_reference(_cql(51, True, True, features=True).to("cuda"))
+    assert_same_step(reference, loss, mars_batch(reward=True).to("cuda"))
 
 
 def _relabelled_demos():

@@ -109,7 +109,7 @@ def test_one_stacked_step_gives_each_runs_losses_and_gradients(live):
         total_loss(losses).backward()
         for name in ("loss_qvalue", "loss_cql", "td_error", "pred_value", "target_value"):
             assert torch.equal(losses[name].reshape(-1), out[name][k].reshape(-1)), (k, name)
-        net = loss._qnet
+        net = loss.q_network
         layers = [net.torso[0], net.torso[2], net.value_head, net.advantage_head]
         for i, (layer, slots) in enumerate(zip(layers, model._online)):
             for what, slot in zip(("weight", "bias"), slots):

@@ -7,13 +7,21 @@ of :class:`~torchrl.objectives.DiscreteCQLLoss` and
 ``convert_to_functional(..., create_target_params=True)`` (so TorchRL's ``SoftUpdate`` and
 ``HardUpdate`` drive it), and ``forward(tensordict)`` returning ``loss_qvalue``, ``loss_cql`` and
 diagnostics. The objective to minimise is ``loss_qvalue + loss_cql`` (the CQL weight is already
-inside ``loss_cql``).
+inside ``loss_cql``). As in ``DiscreteCQLLoss``, each term has its public method:
+:meth:`~DistributionalCQLLoss.value_loss` (which also writes the expected values ``pred_val``) and
+:meth:`~DistributionalCQLLoss.cql_loss` (which reads them); ``forward`` calls the two in turn.
+
+The loss calls its :class:`~droid_rl.modules.distributional.DuelingDistributionalQNet` directly, so
+that each evaluation reads only what a term needs (docs/speed.md "What each term reads"): the
+target network at the double-Q picked next action only, the log-probabilities at the data action
+only, and no network on a terminal next state. ``tests/cql_reference.py`` is the plain version the
+tests hold it to: every network at every action through the TorchRL actor.
 
 Reduction to TorchRL's ``DiscreteCQLLoss`` (checked in ``tests/test_cql.py``): with a 1-atom,
 non-dueling network and ``double=False`` the two losses are the same function of the batch:
 
 - ``loss_qvalue = mean_b 0.5 * (Q(s, a) - y)^2``: TorchRL's ``0.5 * distance_loss(..., "l2")``,
-  i.e. ``F.mse_loss(reduction="none")``, then ``_reduce_loss`` with ``reduction="mean"``; the TD(0)
+  i.e. ``F.mse_loss(reduction="none")``, then the mean over the batch; the TD(0)
   target is ``y = r + gamma * (1 - terminated) * max_a' Q_bootstrap(s', a')`` with no gradient
   through ``y`` and ``gamma = 0.99`` (TorchRL's TD0 default);
 - ``loss_cql = mean_b [logsumexp_a Q(s, a) - Q(s, a_data)]``: TorchRL has no weight (weight 1,
@@ -36,14 +44,8 @@ import torch
 from tensordict import TensorDict, TensorDictBase, TensorDictParams
 from tensordict.nn import TensorDictModule, TensorDictModuleBase, dispatch
 from tensordict.utils import NestedKey, unravel_key
-from torch import nn
-from torchrl.modules.models.models import DuelingCnnDQNet, DuelingMlpDQNet
-from torchrl.modules.tensordict_module.actors import (
-    DistributionalQValueModule,
-    QValueModule,
-)
 from torchrl.objectives.common import LossModule
-from torchrl.objectives.utils import ValueEstimators, _cache_values, distance_loss
+from torchrl.objectives.utils import ValueEstimators, distance_loss
 
 from droid_rl.errors import ConfigError, DroidInputError
 from droid_rl.modules.distributional import DuelingDistributionalQNet
@@ -126,24 +128,17 @@ def project_onto_support(
     return m.scatter_add(-1, upper, next_probs * frac)
 
 
-def _is_dueling(module: nn.Module) -> bool:
-    for sub in module.modules():
-        if isinstance(sub, DuelingDistributionalQNet):
-            return sub.dueling
-        if isinstance(sub, (DuelingMlpDQNet, DuelingCnnDQNet)):
-            return True
-    return False
-
-
 class DistributionalCQLLoss(LossModule):
     """Discrete CQL with a distributional (C51), dueling, double-Q value network.
 
     Args:
-        value_network: a TorchRL Q-value actor writing ``"action_value"``: a
+        value_network: a TorchRL Q-value actor around a
+            :class:`~droid_rl.modules.distributional.DuelingDistributionalQNet`, as
+            :func:`droid_rl.modules.distributional.make_cql_actor` builds it: a
             :class:`~torchrl.modules.DistributionalQValueActor` (log-probs ``[B, n_atoms, A]``,
             buffer ``support``) for the distributional loss, or a
-            :class:`~torchrl.modules.QValueActor` (Q ``[B, A]``) for the scalar one, e.g. from
-            :func:`droid_rl.modules.distributional.make_cql_actor`. Actions are categorical indices.
+            :class:`~torchrl.modules.QValueActor` (Q ``[B, A]``) for the scalar one. Actions are
+            categorical indices.
 
     Keyword Args:
         gamma: discount factor in ``[0, 1]``, default 0.99 (also settable through
@@ -161,12 +156,6 @@ class DistributionalCQLLoss(LossModule):
             the distributional loss is always the cross-entropy
             ``-sum_z m(z) log p(s, a_data, z)`` to the projected target ``m``.
         reduction: ``"mean"`` (default), ``"sum"`` or ``"none"`` over the batch.
-        fast: the fast path (default): with a :class:`DuelingDistributionalQNet` the target
-            network is evaluated at the double-Q picked next action only
-            (:meth:`DuelingDistributionalQNet.at_action`), and the expected values come from one
-            softmax over the atoms. ``False`` is the reference path: every network at every
-            action through the actor. Both give the same losses and gradients
-            (``tests/test_speed.py``).
 
     Input (batch ``[B]``): the network's in-keys (``"observation"``, and ``"action_features"``
     ``[B, A, F]`` for Mars) at the root and under ``"next"``; ``"action"`` int64 ``[B]``
@@ -176,9 +165,9 @@ class DistributionalCQLLoss(LossModule):
     Output (batch ``[]``): ``loss_qvalue`` and ``loss_cql`` (scalars for ``reduction != "none"``),
     ``td_error`` ``[1]`` (mean squared TD error of the expected values, as in ``DiscreteCQLLoss``),
     ``pred_value`` (mean expected Q over the batch and all actions), ``target_value`` (mean expected
-    target). The per-sample priority (key ``td_error``, ``[B, 1]``: the squared TD error, or for
-    the distributional loss the cross-entropy, as ``DistributionalDQNLoss`` does) is written into
-    the input tensordict, detached.
+    target). Written into the input tensordict: the per-sample priority (key ``td_error``,
+    ``[B, 1]``, detached: the squared TD error, or for the distributional loss the cross-entropy,
+    as ``DistributionalDQNLoss`` does) and the expected values ``pred_val`` ``[B, A]``.
     """
 
     @dataclass
@@ -191,6 +180,8 @@ class DistributionalCQLLoss(LossModule):
             action: the data action, int64 index ``[B]``. Defaults to ``"action"``.
             priority: where the per-sample priority ``[B, 1]`` is written. Defaults to
                 ``"td_error"``.
+            pred_val: where :meth:`value_loss` writes the expected values ``[B, A]`` (with
+                gradient) that :meth:`cql_loss` reads. Defaults to ``"pred_val"``.
             reward: reward, read under ``"next"``. Defaults to ``"reward"``.
             done: episode end, read under ``"next"``. Defaults to ``"done"``.
             terminated: terminal ``s'`` (no bootstrap), read under ``"next"``.
@@ -200,6 +191,7 @@ class DistributionalCQLLoss(LossModule):
         action_value: NestedKey = "action_value"
         action: NestedKey = "action"
         priority: NestedKey = "td_error"
+        pred_val: NestedKey = "pred_val"
         reward: NestedKey = "reward"
         done: NestedKey = "done"
         terminated: NestedKey = "terminated"
@@ -224,17 +216,23 @@ class DistributionalCQLLoss(LossModule):
         delay_value: bool = True,
         loss_function: str = "l2",
         reduction: str = "mean",
-        fast: bool = True,
     ) -> None:
         self._in_keys = None
         super().__init__()
-        self.fast = bool(fast)
         if not isinstance(value_network, TensorDictModuleBase) or "action_value" not in [
             unravel_key(k) for k in value_network.out_keys
         ]:
             raise ConfigError(
                 "value_network: expected a TorchRL QValueActor / DistributionalQValueActor "
                 "(a TensorDictModule writing 'action_value')"
+            )
+        found = [(name, m) for name, m in value_network.named_modules()
+                 if isinstance(m, TensorDictModule) and isinstance(m.module, DuelingDistributionalQNet)]
+        if len(found) != 1:
+            raise ConfigError(
+                "value_network: expected an actor around one DuelingDistributionalQNet "
+                "(droid_rl.modules.distributional.make_cql_actor), got "
+                f"{type(value_network).__name__} with {len(found)}"
             )
         _check_real("gamma", gamma, 0.0, 1.0)
         _check_real("cql_weight", cql_weight, 0.0, math.inf)
@@ -281,40 +279,26 @@ class DistributionalCQLLoss(LossModule):
         self.delay_value = bool(delay_value)
         self.loss_function = loss_function
         self.reduction = reduction
-        self._dueling = _is_dueling(value_network)
         self.register_buffer("gamma", torch.tensor(float(gamma)))
         self.register_buffer("cql_weight", torch.tensor(float(cql_weight)))
-
-        # The loss only needs "action_value": run the actor's modules up to (not including) its
-        # QValueModule, which would compute argmax/greedy actions (and, for the distributional
-        # module, a host-syncing sanity check) that the loss recomputes from the values anyway.
         self.convert_to_functional(
             value_network, "value_network", create_target_params=self.delay_value
         )
-        subs = list(getattr(value_network, "module", []))
-        cut = next(
-            (
-                i
-                for i, m in enumerate(subs)
-                if isinstance(m, (QValueModule, DistributionalQValueModule))
-            ),
-            None,
-        )
-        # a plain list (or None), so nn.Module registers nothing twice: the modules' parameters are
-        # the functional "value_network" params above
-        self._value_head = subs[:cut] if cut else None
-        # the fast path calls the network itself. It must stay out of nn.Module's registry (its
-        # parameters are the functional ones swapped in by to_module), and nn.Module offers no
-        # public way to hold an unregistered module but a __dict__ entry
-        wrapper = next((m for m in value_network.modules() if isinstance(m, TensorDictModule)
-                        and isinstance(m.module, DuelingDistributionalQNet)), None)
-        self.__dict__["_qnet"] = None if wrapper is None else wrapper.module
-        self._qnet_in_keys = None if wrapper is None else list(wrapper.in_keys)
+        # where the network sits in the actor, and its inputs, in the order it takes them
+        (path, wrapper), = found
+        self._q_network_path = f"{path}.module" if path else "module"
+        self._q_network_in_keys = list(wrapper.in_keys)
+
+    @property
+    def q_network(self) -> DuelingDistributionalQNet:
+        """The network inside ``value_network``. The loss calls it directly, with the online or
+        the target parameters swapped in (``to_module``), as TorchRL's losses run their actors."""
+        return self.value_network.get_submodule(self._q_network_path)
 
     @property
     def dueling(self) -> bool:
         """Whether the value network combines value and advantage streams (a network property)."""
-        return self._dueling
+        return self.q_network.dueling
 
     # --- TorchRL plumbing ----------------------------------------------------------------------
 
@@ -363,55 +347,12 @@ class DistributionalCQLLoss(LossModule):
     def _default_value_estimator(self) -> None:
         self.make_value_estimator(ValueEstimators.TD0)
 
-    # _cache_values: TorchRL's own losses (DQNLoss, CQLLoss) cache their detached parameter views
-    # with it; it is not public, and LossModule clears that cache (_erase_cache) whenever the
-    # parameters move (.to, .cuda), which a functools cache would not know to do.
-    @property
-    @_cache_values
-    def _cached_detached_target_value_params(self) -> TensorDictBase:
-        return self.target_value_network_params.detach()
-
-    @property
-    @_cache_values
-    def _cached_detached_value_params(self) -> TensorDictBase:
-        # shares storage with the online parameters, so optimiser steps are seen through it
-        return self.value_network_params.detach()
-
-    @property
-    @_cache_values
-    def _online_slots(self) -> list[tuple[nn.Module, str, torch.Tensor]]:
-        """``(module, attribute, tensor)`` for every online parameter and buffer: where the
-        network holds it and the tensor the loss's parameter TensorDict holds."""
-        slots = []
-        for key, value in self.value_network_params.items(include_nested=True, leaves_only=True):
-            *path, name = (key,) if isinstance(key, str) else key
-            slots.append((self.value_network.get_submodule(".".join(path)), name, value))
-        return slots
-
-    def _online_in_place(self) -> bool:
-        """Whether the network holds the online parameters themselves (the very tensors the
-        optimiser steps): then it runs on them as it is, without :meth:`to_module`'s swap in and
-        out (about a tenth of a CartPole step; same tensors, same numbers).
-        ``convert_to_functional`` leaves the parameters in place, and the buffers as other tensor
-        objects on the same memory; where anything else does not (a module changed by hand), the
-        swap runs."""
-        return all(_same_tensor(getattr(owner, name, None), value) for owner, name, value in self._online_slots)
-
-    def _action_values(self, td: TensorDictBase, params: TensorDictBase) -> torch.Tensor:
-        """Run the network with ``params`` on ``td`` (in place); return its ``action_value``."""
-        with params.to_module(self.value_network, preserve_module_state=False):
-            if self._value_head is None:
-                self.value_network(td)
-            else:
-                for module in self._value_head:
-                    td = module(td)
-        return td.get(self.tensor_keys.action_value)
-
     # --- input checking ------------------------------------------------------------------------
 
     def _read_inputs(
         self, tensordict: TensorDictBase
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(action [B] int64, reward [B], terminated [B])``, checked."""
         if tensordict.batch_dims != 1:
             raise DroidInputError(
                 f"tensordict: expected a batch of transitions with batch size [B], "
@@ -453,27 +394,44 @@ class DistributionalCQLLoss(LossModule):
                 f"got values in {int(lo)}..{int(hi)}"
             )
 
-    # --- the loss ------------------------------------------------------------------------------
+    # --- the network ---------------------------------------------------------------------------
 
-    def _online_values(self, tensordict: TensorDictBase) -> torch.Tensor:
-        """Online action values at ``s``, with gradient."""
-        current = tensordict.select(*self.value_network.in_keys)
-        return self._action_values(current, self.value_network_params)
+    def _inputs(self, tensordict: TensorDictBase, *, at_next: bool,
+                rows: torch.Tensor | None = None) -> list[torch.Tensor]:
+        """The network's inputs at ``s`` or ``s'`` (``rows``: a bool selection of the batch)."""
+        inputs = [tensordict.get(("next", k) if at_next else k) for k in self._q_network_in_keys]
+        return inputs if rows is None else [t[rows] for t in inputs]
 
-    def _next_values(self, next_td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """``(target-network action values at s', online ones or None)``, no grad."""
-        in_keys = self.value_network.in_keys
-        with torch.no_grad():
-            target = self._action_values(next_td.select(*in_keys), self._cached_detached_target_value_params)
-            online_next = None
-            if self.double and self.delay_value:
-                online_next = self._action_values(next_td.select(*in_keys), self._cached_detached_value_params)
-        return target, online_next
+    def _logits(self, inputs: list[torch.Tensor], params: TensorDictBase) -> torch.Tensor:
+        """The network's combined logits ``[B, A, n_atoms]`` (``n_atoms = 1``: Q values) with
+        ``params``."""
+        with params.to_module(self.value_network, preserve_module_state=False):
+            return self.q_network.logits(*inputs)
 
-    @staticmethod
-    def _actions_first(action_value: torch.Tensor) -> torch.Tensor:
-        """``[B, n_atoms, A]`` -> ``[B, A, n_atoms]`` view (contiguous for our networks)."""
-        return action_value.transpose(-1, -2)
+    def _expected(self, logits: torch.Tensor) -> torch.Tensor:
+        """Expected values ``[B, A]`` for the greedy pick, as ``exp(log_softmax) @ support``: the
+        arithmetic of the actor's own greedy action (its log-probabilities exponentiated), so that
+        the two pick alike, ties included."""
+        if not self.distributional:
+            return logits.squeeze(-1)
+        return torch.log_softmax(logits, dim=-1).exp() @ self.support
+
+    def _picked_next(self, tensordict: TensorDictBase,
+                     rows: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(a* [L], the target network's output at a*)`` at the next states of ``rows`` (every
+        row for ``None``): log-probs ``[L, n_atoms]`` or Q values ``[L]``. No gradient."""
+        inputs = self._inputs(tensordict, at_next=True, rows=rows)
+        target_params = self.target_value_network_params
+        double = self.double and self.delay_value
+        pick_logits = self._logits(inputs, self.value_network_params if double else target_params)
+        picked = self._expected(pick_logits).argmax(-1)
+        if double:  # the target network at a* only (docs/speed.md "What each term reads")
+            with target_params.to_module(self.value_network, preserve_module_state=False):
+                return picked, self.q_network.at_action(*inputs, action=picked)
+        at = pick_logits[torch.arange(picked.shape[0], device=picked.device), picked]
+        return picked, torch.log_softmax(at, -1) if self.distributional else at.squeeze(-1)
+
+    # --- the target ----------------------------------------------------------------------------
 
     def value_target(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
         """The bootstrapped target and the next action it uses (no gradient).
@@ -482,212 +440,123 @@ class DistributionalCQLLoss(LossModule):
             ``(target, next_action)``: ``target`` is the projected distribution ``[B, n_atoms]``
             (distributional) or the scalar TD(0) target ``[B]``; ``next_action`` ``[B]`` is ``a*``
             (picked by the online network when ``double`` and ``delay_value``, else by the target;
-            0 where ``s'`` is terminal, which is not evaluated).
+            0 where ``s'`` is terminal).
         """
         _, reward, terminated = self._read_inputs(tensordict)
         return self._value_target(tensordict, reward, terminated)
 
-    def _value_target(
-        self,
-        tensordict: TensorDictBase,
-        reward: torch.Tensor,
-        terminated: torch.Tensor,
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        not_terminal = (~terminated.bool()).to(reward.dtype)
-        # A terminal s' contributes nothing to the target, so the networks run on the live rows
-        # only: half of every Mars batch (2-step episodes), where each row is 4096 actions wide.
-        # Terminal rows get a = 0 and, distributionally, any distribution (all its atoms project
-        # onto clip(r)).
-        live = not_terminal.bool()
+    def _value_target(self, tensordict: TensorDictBase, reward: torch.Tensor,
+                      terminated: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        live = ~terminated.bool()
+        not_terminal = live.to(reward.dtype)
         batch = live.shape[0]
-        next_action = torch.zeros(batch, dtype=torch.long, device=reward.device)
+        # A terminal s' contributes nothing to the target, so in eager mode on the CPU the
+        # networks run on the live rows only (half of every Mars batch, each row 4096 actions
+        # wide). Elsewhere a data-dependent shape would cost a host read: every row runs, and a
+        # terminal row's distribution projects onto clip(r) whatever it is.
+        rows = live if host_checks(live) and not bool(live.all()) else None
         with torch.no_grad():
             if self.distributional:
                 n_atoms = self.support.numel()
-                next_probs = torch.full((batch, n_atoms), 1.0 / n_atoms, dtype=reward.dtype, device=reward.device)
+                bootstrap = torch.full((batch, n_atoms), 1.0 / n_atoms, dtype=reward.dtype,
+                                       device=reward.device)
             else:
-                next_value = torch.zeros_like(reward)
-            if live.any():
-                next_td = tensordict.get("next")
-                all_live = bool(live.all())
-                target_av, online_av = self._next_values(next_td if all_live else next_td[live])
-                # the target in the reward's dtype under autocast too (a no-op in float32)
-                target_av = target_av.to(reward.dtype)
-                if self.distributional:
-                    target_log_p = self._actions_first(target_av)  # [L, A, n_atoms]
-                    target_q = target_log_p.exp() @ self.support  # [L, A]
-                    if online_av is None:
-                        pick_from = target_q
-                    else:
-                        pick_from = self._actions_first(online_av).exp() @ self.support
-                    picked = pick_from.argmax(-1)
-                    rows = torch.arange(picked.shape[0], device=picked.device)
-                    next_probs[live] = target_log_p[rows, picked].exp()  # [L, n_atoms]
+                bootstrap = torch.zeros_like(reward)
+            next_action = torch.zeros(batch, dtype=torch.long, device=reward.device)
+            if rows is None or bool(rows.any()):
+                picked, at = self._picked_next(tensordict, rows)
+                at = at.to(reward.dtype)  # the target in the reward's dtype under autocast too
+                at = at.exp() if self.distributional else at
+                if rows is None:
+                    bootstrap, next_action = at, picked.masked_fill(~live, 0)
                 else:
-                    pick_from = online_av if online_av is not None else target_av
-                    picked = pick_from.argmax(-1)
-                    next_value[live] = target_av.gather(-1, picked.unsqueeze(-1)).squeeze(-1)
-                next_action[live] = picked
+                    bootstrap[rows], next_action[rows] = at, picked
             if self.distributional:
-                target = categorical_projection(next_probs, reward, not_terminal, self.gamma, self.support)
+                target = categorical_projection(bootstrap, reward, not_terminal, self.gamma,
+                                                self.support)
             else:
-                target = reward + self.gamma * not_terminal * next_value
+                target = reward + self.gamma * not_terminal * bootstrap
         return target, next_action
 
-    # --- the fast path ------------------------------------------------------------------------
+    # --- the two terms -------------------------------------------------------------------------
 
-    def _logits(self, tensordict: TensorDictBase, params: TensorDictBase, *, at_next: bool = False,
-                rows: torch.Tensor | None = None) -> torch.Tensor:
-        """The network's combined logits ``[B, A, n_atoms]`` with ``params`` (``rows``: a bool
-        selection of the batch)."""
-        inputs = [tensordict.get(("next", k) if at_next else k) for k in self._qnet_in_keys]
-        if rows is not None:
-            inputs = [t[rows] for t in inputs]
-        # the detached online parameters are only ever used without gradient, where the
-        # parameters themselves give the same numbers
-        online = params is self.value_network_params or (
-            params is self._cached_detached_value_params and not torch.is_grad_enabled())
-        # (a traced step keeps the swap: Dynamo cannot trace the storage comparison)
-        if online and not torch.compiler.is_compiling() and self._online_in_place():
-            return self._qnet.logits(*inputs)
-        with params.to_module(self.value_network, preserve_module_state=False):
-            return self._qnet.logits(*inputs)
+    def _reduce(self, per_sample: torch.Tensor) -> torch.Tensor:
+        # (TorchRL's LossModule._reduce_loss does this and is not public; the three reductions
+        # are one line each)
+        if self.reduction == "none":
+            return per_sample
+        return per_sample.mean() if self.reduction == "mean" else per_sample.sum()
 
-    def _expected(self, logits: torch.Tensor) -> torch.Tensor:
-        """Expected values ``[B, A]`` from logits, computed as the reference path does
-        (``exp(log_softmax) @ support``) so that the greedy pick is the same bit for bit."""
-        if not self.distributional:
-            return logits.squeeze(-1)
-        return torch.log_softmax(logits, dim=-1).exp() @ self.support
+    def value_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """The TD term ``loss_qvalue``: the cross-entropy to the projected target (distributional)
+        or ``0.5 * distance(Q(s, a), y)`` (scalar), reduced over the batch.
 
-    def _fast_value_target(self, tensordict: TensorDictBase, reward: torch.Tensor,
-                           terminated: torch.Tensor) -> torch.Tensor:
-        """:meth:`_value_target` with the target network at the picked action only."""
-        not_terminal = (~terminated.bool()).to(reward.dtype)
-        live = not_terminal.bool()
-        batch = live.shape[0]
-        # eager CPU: evaluate the live rows only (a data-dependent shape); elsewhere every row
-        # (a terminal row's distribution projects onto clip(r) whatever it is)
-        select = host_checks(live) and not bool(live.all())
-        with torch.no_grad():
-            if self.distributional:
-                n_atoms = self.support.numel()
-                next_probs = torch.full((batch, n_atoms), 1.0 / n_atoms, dtype=reward.dtype,
-                                        device=reward.device)
-            else:
-                next_value = torch.zeros_like(reward)
-            if not select or bool(live.any()):
-                rows = live if select else None
-                double = self.double and self.delay_value
-                pick_params = (self._cached_detached_value_params if double
-                               else self._cached_detached_target_value_params)
-                pick_logits = self._logits(tensordict, pick_params, at_next=True, rows=rows)
-                picked = self._expected(pick_logits).argmax(-1)
-                if double:
-                    inputs = [tensordict.get(("next", k)) for k in self._qnet_in_keys]
-                    if rows is not None:
-                        inputs = [t[rows] for t in inputs]
-                    with self._cached_detached_target_value_params.to_module(
-                            self.value_network, preserve_module_state=False):
-                        at = self._qnet.at_action(*inputs, action=picked)  # [L, n_atoms] or [L]
-                else:
-                    at = pick_logits[torch.arange(picked.shape[0], device=picked.device), picked]
-                    at = torch.log_softmax(at, -1) if self.distributional else at.squeeze(-1)
-                at = at.to(reward.dtype)  # the target in the reward's dtype under autocast too
-                if self.distributional:
-                    if rows is None:
-                        next_probs = at.exp()
-                    else:
-                        next_probs[rows] = at.exp()
-                elif rows is None:
-                    next_value = at
-                else:
-                    next_value[rows] = at
-            if self.distributional:
-                return categorical_projection(next_probs, reward, not_terminal, self.gamma,
-                                              self.support)
-            return reward + self.gamma * not_terminal * next_value
+        Writes into ``tensordict`` the per-sample priority ``[B, 1]`` (detached) and the expected
+        values ``pred_val`` ``[B, A]`` (with gradient), which :meth:`cql_loss` reads.
 
-    def _fast_forward(self, tensordict: TensorDictBase) -> TensorDict:
+        Returns:
+            ``(loss_qvalue, metadata)``, metadata holding the diagnostics ``td_error`` ``[1]``,
+            ``pred_value`` and ``target_value`` (scalars, detached), as ``DiscreteCQLLoss``'s.
+        """
         action, reward, terminated = self._read_inputs(tensordict)
-        batch = action.shape[0]
-        logits = self._logits(tensordict, self.value_network_params)  # [B, A, n_atoms]
+        logits = self._logits(self._inputs(tensordict, at_next=False), self.value_network_params)
         self._check_action_range(action, logits.shape[-2])
-        target = self._fast_value_target(tensordict, reward, terminated)
-        rows = torch.arange(batch, device=action.device)
+        target, _ = self._value_target(tensordict, reward, terminated)
+        rows = torch.arange(action.shape[0], device=action.device)
         if self.distributional:
-            # the cross-entropy reads the log-probabilities at the data action only; the CQL term
-            # the expected values everywhere: one softmax over the atoms, no log_softmax + exp
-            log_p_a = torch.log_softmax(logits[rows, action], dim=-1)  # [B, n_atoms]
-            per_sample = -(target * log_p_a).sum(-1)
+            # the log-probabilities at the data action only; the expected values everywhere from
+            # one softmax over the atoms (no log_softmax + exp over [B, A, n_atoms])
+            per_sample = -(target * torch.log_softmax(logits[rows, action], dim=-1)).sum(-1)
             q_all = torch.softmax(logits, dim=-1) @ self.support  # [B, A]
-            return self._finish(tensordict, q_all, rows, action, target, per_sample)
-        return self._finish(tensordict, logits.squeeze(-1), rows, action, target, None)
-
-    def _finish(self, tensordict: TensorDictBase, q_all: torch.Tensor, rows: torch.Tensor,
-                action: torch.Tensor, target: torch.Tensor,
-                per_sample: torch.Tensor | None) -> TensorDict:
-        """The losses and diagnostics from the expected values ``[B, A]`` and the target."""
-        if self.distributional:
             target_value = target @ self.support  # expected value of the projected target [B]
-            priority = per_sample.detach().unsqueeze(-1)
         else:
-            target_value = target
+            q_all, target_value = logits.squeeze(-1), target
         q_a = q_all[rows, action]
         td_error = (q_a.detach() - target_value).pow(2).unsqueeze(-1)  # [B, 1]
-        if not self.distributional:
-            per_sample = 0.5 * distance_loss(q_a, target_value, self.loss_function)
-            priority = td_error
+        if self.distributional:
+            priority = per_sample.detach().unsqueeze(-1)
+        else:
+            per_sample, priority = 0.5 * distance_loss(q_a, target_value, self.loss_function), td_error
         tensordict.set(self.tensor_keys.priority, priority, inplace=True)
+        tensordict.set(self.tensor_keys.pred_val, q_all)
+        metadata = {"td_error": td_error.mean(0), "pred_value": q_all.detach().mean(),
+                    "target_value": target_value.mean()}
+        return self._reduce(per_sample), metadata
 
-        loss_qvalue = self._reduce_loss(per_sample, tensordict=tensordict)
-        # CQL regulariser on expected values: push all actions down (soft max), the data's up.
-        gap = torch.logsumexp(q_all, dim=-1) - q_a
-        loss_cql = self.cql_weight * self._reduce_loss(gap, tensordict=tensordict)
-        return TensorDict(
-            {
-                "loss_qvalue": loss_qvalue,
-                "loss_cql": loss_cql,
-                "td_error": td_error.mean(0),
-                "pred_value": q_all.detach().mean(),
-                "target_value": target_value.mean(),
-            },
-            batch_size=[],
-        )
+    def cql_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """The conservative term ``loss_cql = cql_weight * (logsumexp_a Q(s, a) - Q(s, a_data))``
+        on the expected values, reduced over the batch: it pushes every action's value down (a
+        soft maximum) and the data action's up.
+
+        Reads the expected values ``pred_val`` ``[B, A]`` that :meth:`value_loss` wrote.
+
+        Returns:
+            ``(loss_cql, {})``.
+
+        Raises:
+            DroidInputError: ``pred_val`` is missing (:meth:`value_loss` has not run on this
+                tensordict).
+        """
+        q_all = tensordict.get(self.tensor_keys.pred_val, None)
+        if q_all is None:
+            raise DroidInputError(
+                f"{self.tensor_keys.pred_val}: missing from the input tensordict; call "
+                "value_loss(tensordict) first, which writes it")
+        action = tensordict.get(self.tensor_keys.action).reshape(-1).long()
+        gap = torch.logsumexp(q_all, dim=-1) - q_all.gather(-1, action.unsqueeze(-1)).squeeze(-1)
+        return self.cql_weight * self._reduce(gap), {}
 
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         """Compute ``loss_qvalue``, ``loss_cql`` and diagnostics on a batch of transitions ``[B]``.
 
-        Also writes the per-sample priority ``[B, 1]`` under ``tensor_keys.priority`` in the input.
+        Also writes the per-sample priority ``[B, 1]`` under ``tensor_keys.priority`` and the
+        expected values under ``tensor_keys.pred_val`` in the input.
         """
-        if self.fast and self._qnet is not None:
-            return self._fast_forward(tensordict)
-        action, reward, terminated = self._read_inputs(tensordict)
-        batch = action.shape[0]
-        av = self._online_values(tensordict)
-        self._check_action_range(action, av.shape[-1])
-        target, _ = self._value_target(tensordict, reward, terminated)
-        rows = torch.arange(batch, device=action.device)
-        if not self.distributional:
-            return self._finish(tensordict, av, rows, action, target, None)
-        log_p = self._actions_first(av)  # [B, A, n_atoms]
-        # cross-entropy to the projected target
-        per_sample = -(target * log_p[rows, action]).sum(-1)
-        q_all = log_p.exp() @ self.support  # [B, A] expected values, differentiable (CQL)
-        return self._finish(tensordict, q_all, rows, action, target, per_sample)
-
-
-def _same_tensor(held: object, wanted: torch.Tensor) -> bool:
-    """Whether running a module that holds ``held`` is running it on ``wanted``: the very object for
-    a parameter (its gradient must land on the tensor the optimiser steps), the same memory seen the
-    same way for a buffer."""
-    if held is wanted:
-        return True
-    if isinstance(wanted, nn.Parameter) or not isinstance(held, torch.Tensor) or isinstance(held, nn.Parameter):
-        return False
-    # is_set_to: the same storage, offset, sizes and strides
-    return held.dtype == wanted.dtype and held.is_set_to(wanted)
+        loss_qvalue, metadata = self.value_loss(tensordict)
+        loss_cql, _ = self.cql_loss(tensordict)
+        return TensorDict({"loss_qvalue": loss_qvalue, "loss_cql": loss_cql, **metadata},
+                          batch_size=[])
 
 
 def _check_real(name: str, value: object, lo: float, hi: float) -> None:

@@ -10,7 +10,7 @@ vector-input dueling network with their weights stacked ``[K, ...]`` and compute
 losses of one batch at once, with batched matrix products.
 
 Each run's losses, gradients and Adam steps are bitwise those of its own
-:class:`~droid_rl.objectives.DistributionalCQLLoss` (fast path) trained alone, on the CPU. Three
+:class:`~droid_rl.objectives.DistributionalCQLLoss` trained alone, on the CPU. Three
 rules keep them so, each checked by ``tests/test_stacked_cql.py`` (where breaking it fails a test):
 
 - a batched product is one matrix product per run, laid out as that run's own: torch's CPU
@@ -128,7 +128,7 @@ class _Slot:
 
 class StackedCQL(nn.Module):
     """``K`` :class:`~droid_rl.objectives.DistributionalCQLLoss` runs (distributional, dueling,
-    double Q, vector observations, the fast path) on one batch of shared transitions with ``K``
+    double Q, vector observations) on one batch of shared transitions with ``K``
     rewards.
 
     Args:
@@ -149,30 +149,29 @@ class StackedCQL(nn.Module):
         for i, loss in enumerate(losses):
             if not isinstance(loss, DistributionalCQLLoss):
                 raise ConfigError(f"losses[{i}]: expected a DistributionalCQLLoss, got {type(loss).__name__}")
-            net = loss._qnet
+            net = loss.q_network
             checks = {
-                "a DuelingDistributionalQNet value network": isinstance(net, DuelingDistributionalQNet),
-                "vector observations (feature_dim=None)": net is not None and net.feature_dim is None,
-                "dueling": net is not None and net.dueling,
+                "vector observations (feature_dim=None)": net.feature_dim is None,
+                "dueling": net.dueling,
                 "distributional (n_atoms >= 2)": loss.distributional,
                 "double Q with a target network": loss.double and loss.delay_value,
-                "the fast path (fast=True)": loss.fast,
                 "reduction='mean'": loss.reduction == "mean",
                 "float32 parameters on the CPU": all(
                     p.dtype == torch.float32 and p.device.type == "cpu" for p in loss.parameters()),
-                "GELU activations": net is not None and all(
+                "GELU activations": all(
                     isinstance(m, nn.GELU) and m.approximate == "none"
                     for m in net.torso if not isinstance(m, nn.Linear)),
             }
             for what, ok in checks.items():
                 if not ok:
                     raise ConfigError(f"losses[{i}]: stacked CQL needs {what}")
-            if i and (net.obs_dim, net.n_actions, net.n_atoms, net.hidden) != (
-                    first._qnet.obs_dim, first._qnet.n_actions, first._qnet.n_atoms, first._qnet.hidden):
+            sizes = first.q_network.obs_dim, first.q_network.n_actions, first.q_network.n_atoms
+            if i and ((net.obs_dim, net.n_actions, net.n_atoms) != sizes
+                      or net.hidden != first.q_network.hidden):
                 raise ConfigError(f"losses[{i}]: network sizes differ from losses[0]'s")
             if i and not (torch.equal(loss.gamma, first.gamma) and torch.equal(loss.cql_weight, first.cql_weight)):
                 raise ConfigError(f"losses[{i}]: gamma and cql_weight must equal losses[0]'s")
-        nets = [loss._qnet for loss in losses]
+        nets = [loss.q_network for loss in losses]
         self.n_runs, self.n_actions, self.n_atoms = len(losses), nets[0].n_actions, nets[0].n_atoms
         self.register_buffer("gamma", first.gamma.clone())
         self.register_buffer("cql_weight", first.cql_weight.clone())
@@ -224,8 +223,8 @@ class StackedCQL(nn.Module):
 
     def _value_target(self, next_observation: torch.Tensor, reward: torch.Tensor,
                       terminated: torch.Tensor) -> torch.Tensor:
-        """The projected double-Q targets ``[K, B, n_atoms]`` (no gradient), as the loss's fast
-        path computes them: the networks on the live rows only."""
+        """The projected double-Q targets ``[K, B, n_atoms]`` (no gradient), as the loss computes
+        them: the networks on the live rows only."""
         not_terminal = (~terminated.bool()).to(reward.dtype)
         live = not_terminal.bool()
         batch = live.shape[0]
