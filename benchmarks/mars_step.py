@@ -2,9 +2,11 @@
 
 The reference path (``fast=False``) evaluates every network at every action, as the losses did
 before the fast path existed; the fast path (``fast=True``, the default) evaluates each network
-only at the actions its terms read (docs/speed.md). Both run on the Mars-shaped batch of
-``benchmarks/terminal_skip.py`` (16 transitions, 8 demonstrators, 4096 actions, 13 features, every
-other transition terminal): one optimisation step is forward, backward and Adam.
+only at the actions its terms read (docs/speed.md). ``DistributionalCQLLoss`` has the fast path
+only: its reference is the tests' oracle, ``tests/cql_reference.py`` (imported from there, so that
+the benchmark times the very computation the tests hold the loss to). Both run on the Mars-shaped
+batch of ``benchmarks/terminal_skip.py`` (16 transitions, 8 demonstrators, 4096 actions, 13
+features, every other transition terminal): one optimisation step is forward, backward and Adam.
 
 Before timing, the two paths compute the loss and its gradient on the same batch and the same
 weights; ``max_rel_diff_loss`` / ``max_rel_diff_grad`` are the largest differences, relative to the
@@ -21,7 +23,8 @@ the same way, for the methods of ``--variant-methods`` (default DROID): ``bf16``
 bfloat16 autocast), ``compile`` (the forward under :func:`torch.compile`) and
 ``reference-kernels`` (the fast path's evaluations, each network only at the actions its terms
 read, run with the reference path's kernels: plain matmul and bias add, and BLAS for the narrow
-output layers; :func:`droid_rl.modules.ensemble.reference_kernels`). Which kernels are faster
+output layers; :func:`droid_rl.modules.ensemble.reference_kernels` on the loss; CQL's network has
+no ensemble layers, so this variant leaves it as it is). Which kernels are faster
 depends on the CPU and its BLAS (docs/speed.md).
 
 ``--profile`` also prints, for one fast DROID and one fast CQL step, the operators by self time
@@ -47,6 +50,7 @@ import contextlib
 import copy
 import json
 import statistics
+import sys
 import time
 import warnings
 from pathlib import Path
@@ -64,10 +68,10 @@ from droid_rl.objectives.cql import DistributionalCQLLoss
 try:  # run as a script: benchmarks/ is on the path
     from terminal_skip import BATCH, FEATURES, N_ACTIONS, N_DEMO, OBS_DIM, make_batch
 except ImportError:  # imported from the repository root
-    import sys
-
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     from terminal_skip import BATCH, FEATURES, N_ACTIONS, N_DEMO, OBS_DIM, make_batch
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from cql_reference import ReferenceCQLLoss  # CQL's reference step: the tests' oracle
 
 
 def _total(out: TensorDict) -> torch.Tensor:
@@ -88,7 +92,7 @@ def make_step(loss: torch.nn.Module, *, bf16: bool = False, compiled: bool = Fal
                 device = batch.device.type if batch.device else "cpu"
                 stack.enter_context(torch.autocast(device, dtype=torch.bfloat16))
             if old_kernels:
-                stack.enter_context(reference_kernels())
+                stack.enter_context(reference_kernels(loss))
             total = _total(forward(batch))
         optim.zero_grad(set_to_none=True)
         total.backward()
@@ -177,12 +181,26 @@ def profile_step(step, batch: TensorDict, name: str) -> dict:
 
 
 def _pair(make) -> tuple[torch.nn.Module, torch.nn.Module]:
-    """The reference and the fast loss with the same weights."""
-    reference = make()
+    """The reference and the fast loss with the same weights (each its own copy, for its own
+    optimiser)."""
+    fast = make()
+    reference = copy.deepcopy(fast)
+    if isinstance(fast, DistributionalCQLLoss):
+        return ReferenceCQLLoss(reference), fast
     reference.fast = False
-    fast = copy.deepcopy(reference)
-    fast.fast = True
     return reference, fast
+
+
+def _cql_loss(v_min: float, v_max: float, device: torch.device) -> DistributionalCQLLoss:
+    """Mars CQL, its target network apart from the online one, as after training."""
+    loss = DistributionalCQLLoss(
+        make_cql_actor(OBS_DIM, N_ACTIONS, feature_dim=FEATURES, n_atoms=51, v_min=v_min,
+                       v_max=v_max),
+        gamma=0.99).to(device)
+    with torch.no_grad():
+        for p in loss.target_value_network_params.values(True, True):
+            p.add_(0.01 * torch.randn_like(p))
+    return loss
 
 
 def main() -> None:
@@ -224,10 +242,7 @@ def main() -> None:
                                     n_actions=N_ACTIONS, feature_dim=FEATURES, device=device),
         "avril_batch": lambda: build_loss("avril_batch", n_demonstrators=N_DEMO, obs_dim=OBS_DIM,
                                           n_actions=N_ACTIONS, feature_dim=FEATURES, device=device),
-        "cql": lambda: DistributionalCQLLoss(
-            make_cql_actor(OBS_DIM, N_ACTIONS, feature_dim=FEATURES, n_atoms=51, v_min=v_min,
-                           v_max=v_max),
-            gamma=0.99).to(device),
+        "cql": lambda: _cql_loss(v_min, v_max, device),
     }
     for method in extra:
         makers[method] = lambda method=method: build_loss(
@@ -238,11 +253,6 @@ def main() -> None:
     for name, make in makers.items():
         torch.manual_seed(0)
         reference, fast = _pair(make)
-        if name == "cql":  # a target network apart from the online one, as after training
-            with torch.no_grad():
-                for p in fast.target_value_network_params.values(True, True):
-                    p.add_(0.01 * torch.randn_like(p))
-            reference.load_state_dict(fast.state_dict())
         diffs.append(differences(reference, fast, batch))
         if name == "droid":
             flops = step_flops(fast, batch)
@@ -257,8 +267,8 @@ def main() -> None:
     for variant in chosen:
         for method in on:
             torch.manual_seed(0)
-            plain, other = _pair(makers[method])
-            plain.fast = True
+            plain = makers[method]()
+            other = copy.deepcopy(plain)
             kw = {"bf16": variant == "bf16", "compiled": variant == "compile",
                   "old_kernels": variant == "reference-kernels"}
             t = time_pair({"reference": make_step(plain), "fast": make_step(other, **kw)}, batch,

@@ -37,7 +37,9 @@ def reference_cql(loss: DistributionalCQLLoss, tensordict: TensorDictBase) -> Te
     with torch.no_grad():
         target_av = _action_values(loss, tensordict["next"], loss.target_value_network_params)
         double = loss.double and loss.delay_value
-        pick_av = _action_values(loss, tensordict["next"], loss.value_network_params) if double else target_av
+        pick_av = target_av
+        if double:
+            pick_av = _action_values(loss, tensordict["next"], loss.value_network_params)
 
         if loss.distributional:
             z = loss.support

@@ -3,6 +3,7 @@ task + strategy decomposition (docs/method.md#droid) and the TensorDict wrappers
 
 from __future__ import annotations
 
+import copy
 from collections import Counter
 
 import numpy as np
@@ -23,7 +24,7 @@ from droid_rl.modules import (
     reward_module,
     value_module,
 )
-from droid_rl.modules.ensemble import GATHER_MIN_ROWS
+from droid_rl.modules.ensemble import GATHER_MIN_ROWS, reference_kernels
 
 torch.set_default_dtype(torch.float32)
 
@@ -102,6 +103,30 @@ def test_ensemble_linear_without_member_uses_member_zero():
     member = torch.tensor([2, 0, 1, 2, 1])
     mixed = torch.stack([x[i] @ lin.weight[m] + lin.bias[m] for i, m in enumerate(member.tolist())])
     torch.testing.assert_close(lin(x, member), mixed, rtol=1e-12, atol=1e-12)
+
+
+def test_reference_kernels_switch_the_given_module_only():
+    """The kernel choice is an attribute of each ensemble layer, set for the modules inside the
+    one given and restored after: a module outside it keeps the fast kernels (here the narrow
+    output layer's matrix-vector products), and both give the same function."""
+    torch.manual_seed(3)
+    a = nn.ModuleList([EnsembleMLP(3, 8, 1, hidden=(16,))])
+    b = copy.deepcopy(a)
+    x, member = torch.randn(4, 8, 8), torch.tensor([0, 1, 2, 0])
+
+    def last_kernel(net):
+        return type(net[0].layers[-1](torch.randn(4, 8, 16, requires_grad=True), member).grad_fn).__name__
+
+    fast = a[0](x, member)
+    assert last_kernel(a) == last_kernel(b) == "_NarrowLinearBackward"
+    with reference_kernels(a):
+        assert all(m.reference_kernels for m in (a[0], *a[0].layers))
+        assert not any(m.reference_kernels for m in (b[0], *b[0].layers))
+        assert last_kernel(a) != "_NarrowLinearBackward"
+        assert last_kernel(b) == "_NarrowLinearBackward"
+        torch.testing.assert_close(a[0](x, member), fast, rtol=1e-5, atol=1e-6)
+    assert not any(m.reference_kernels for m in (a[0], *a[0].layers))
+    assert last_kernel(a) == "_NarrowLinearBackward"
 
 
 @pytest.mark.parametrize("member", [[1, 1, 1, 1], [2], [0, 3, 3, 0, 3, 0, 0], None])

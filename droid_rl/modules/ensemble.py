@@ -33,19 +33,24 @@ GATHER_MIN_ROWS = 64
 # (docs/speed.md), ``[k, 64] @ [64, M]`` fast.
 SKINNY_MAX_OUT = 4
 
-_REFERENCE = [False]
-
 
 @contextlib.contextmanager
-def reference_kernels() -> Iterator[None]:
-    """Run the layers as they ran before the fast path: plain matmul + bias add, and BLAS for the
-    narrow output layer. The losses' ``fast=False`` reference path runs inside it."""
-    previous = _REFERENCE[0]
-    _REFERENCE[0] = True
+def reference_kernels(module: nn.Module) -> Iterator[None]:
+    """Run the ensemble layers inside ``module`` as they ran before the fast path: plain matmul +
+    bias add, and BLAS for the narrow output layer (same function, other rounding; which kernels
+    are faster depends on the CPU, docs/speed.md). Sets the ``reference_kernels`` attribute of
+    every :class:`EnsembleLinear` and :class:`EnsembleMLP` in ``module`` for the duration, and
+    restores it after: the choice belongs to the modules (no global switch), so modules outside
+    ``module`` keep theirs. AVRIL's ``fast=False`` reference path runs inside it."""
+    layers = [m for m in module.modules() if isinstance(m, (EnsembleLinear, EnsembleMLP))]
+    previous = [m.reference_kernels for m in layers]
+    for m in layers:
+        m.reference_kernels = True
     try:
         yield
     finally:
-        _REFERENCE[0] = previous
+        for m, value in zip(layers, previous):
+            m.reference_kernels = value
 
 
 class _NarrowLinear(torch.autograd.Function):
@@ -97,11 +102,16 @@ class EnsembleLinear(nn.Module):
     """``E`` independent linear layers with weights stacked as ``[E, in, out]``.
 
     Initialised like :class:`torch.nn.Linear` (uniform in ``±1/sqrt(in)``), member by member.
+
+    Attributes:
+        reference_kernels: ``False`` (default): the fast kernels; ``True``: the kernels used
+            before them (see :func:`reference_kernels`).
     """
 
     def __init__(self, n_members: int, in_features: int, out_features: int) -> None:
         super().__init__()
         self.n_members, self.in_features, self.out_features = n_members, in_features, out_features
+        self.reference_kernels = False
         self.weight = nn.Parameter(torch.empty(n_members, in_features, out_features))
         self.bias = nn.Parameter(torch.empty(n_members, out_features))
         self.reset_parameters()
@@ -122,9 +132,9 @@ class EnsembleLinear(nn.Module):
         Returns:
             ``[B, M, out]``.
         """
-        narrow = self.out_features <= SKINNY_MAX_OUT and x.ndim == 3 and not _REFERENCE[0]
+        narrow = self.out_features <= SKINNY_MAX_OUT and x.ndim == 3 and not self.reference_kernels
         if member is None or self.n_members == 1:
-            if _REFERENCE[0]:
+            if self.reference_kernels:
                 return torch.matmul(x, self.weight[0]) + self.bias[0]
             if narrow:  # every row as one group
                 out = _NarrowLinear.apply(x.reshape(1, -1, x.shape[-1]), self.weight[:1],
@@ -135,7 +145,7 @@ class EnsembleLinear(nn.Module):
                 *x.shape[:-1], self.out_features)
         if narrow:
             return _NarrowLinear.apply(x, self.weight[member], self.bias[member].unsqueeze(1))
-        if _REFERENCE[0]:
+        if self.reference_kernels:
             return torch.baddbmm(self.bias[member].unsqueeze(1), x, self.weight[member])
         # baddbmm first copies the broadcast bias into the output, as slowly as the matmul itself
         # (docs/speed.md); an in-place add after bmm costs one pass (bmm saves its inputs only)
@@ -153,6 +163,10 @@ class EnsembleMLP(nn.Module):
         in_features: input width.
         out_features: output width.
         hidden: widths of the hidden layers.
+
+    Attributes:
+        reference_kernels: as :class:`EnsembleLinear`'s, for :meth:`forward_shared`'s first
+            layer (see :func:`reference_kernels`).
     """
 
     def __init__(
@@ -169,6 +183,7 @@ class EnsembleMLP(nn.Module):
         )
         self.activation = nn.GELU()
         self.n_members = n_members
+        self.reference_kernels = False
 
     def _layers(self, x: torch.Tensor, member: torch.Tensor | None, grouped: bool, start: int = 0) -> torch.Tensor:
         for i, layer in enumerate(self.layers):
@@ -213,7 +228,7 @@ class EnsembleMLP(nn.Module):
             bias = bias - torch.einsum("f,efh->eh", rows_loc / rows_scale, w_rows)
             w_rows = w_rows / rows_scale[:, None]
         if member is None or self.n_members == 1:
-            if _REFERENCE[0]:
+            if self.reference_kernels:
                 h = torch.matmul(rows, w_rows[0]) + (shared @ w_shared[0] + bias[0]).unsqueeze(-2)
             else:  # one matmul over every row, the state part added in place
                 base = torch.addmm(bias[0], shared, w_shared[0]).unsqueeze(-2)  # [B, 1, H]
@@ -221,7 +236,7 @@ class EnsembleMLP(nn.Module):
                 h = h.view(*rows.shape[:-1], -1).add_(base)
         else:
             base = torch.bmm(shared.unsqueeze(1), w_shared[member]) + bias[member].unsqueeze(1)
-            if _REFERENCE[0]:
+            if self.reference_kernels:
                 h = torch.baddbmm(base, rows, w_rows[member])
             else:
                 h = torch.bmm(rows, w_rows[member]).add_(base)

@@ -380,7 +380,7 @@ class AVRILLoss(LossModule):
         """Compute the AVRIL loss on a batch of demonstrated transitions (batch ``[B]``)."""
         if self.fast and self._heads() is not None:
             return self._output(*self._fast_parts(tensordict)[:2])
-        with reference_kernels():
+        with reference_kernels(self):
             return self._output(*self._avril_terms(*self._evaluate(tensordict)))
 
     def _output(self, losses: dict[str, torch.Tensor], diagnostics: dict[str, torch.Tensor]) -> TensorDict:

@@ -1,4 +1,5 @@
-"""Offline conservative Q-learning with Rainbow parts (docs/method.md#cql): distributional, dueling, double.
+"""Offline conservative Q-learning with Rainbow parts (docs/method.md#cql): distributional,
+dueling, double.
 
 :class:`DistributionalCQLLoss` is a TorchRL :class:`~torchrl.objectives.LossModule` in the style
 of :class:`~torchrl.objectives.DiscreteCQLLoss` and
@@ -94,7 +95,8 @@ def categorical_projection(
     for name, t in (("reward", reward), ("not_terminal", not_terminal)):
         if tuple(t.shape) != (batch,):
             raise DroidInputError(f"{name}: expected shape [{batch}], got {list(t.shape)}")
-    return project_onto_support(next_probs, reward, not_terminal, gamma, support, support[0], support[-1])
+    return project_onto_support(next_probs, reward, not_terminal, gamma, support, support[0],
+                                support[-1])
 
 
 def project_onto_support(
@@ -226,8 +228,8 @@ class DistributionalCQLLoss(LossModule):
                 "value_network: expected a TorchRL QValueActor / DistributionalQValueActor "
                 "(a TensorDictModule writing 'action_value')"
             )
-        found = [(name, m) for name, m in value_network.named_modules()
-                 if isinstance(m, TensorDictModule) and isinstance(m.module, DuelingDistributionalQNet)]
+        found = [(name, m) for name, m in value_network.named_modules() if
+                 isinstance(m, TensorDictModule) and isinstance(m.module, DuelingDistributionalQNet)]
         if len(found) != 1:
             raise ConfigError(
                 "value_network: expected an actor around one DuelingDistributionalQNet "
@@ -309,7 +311,8 @@ class DistributionalCQLLoss(LossModule):
         keys = {
             unravel_key(self.tensor_keys.action),
             unravel_key(("next", self.tensor_keys.reward)),
-            # done is required as in TorchRL's DiscreteCQLLoss, though only terminated stops bootstrapping
+            # done is required as in TorchRL's DiscreteCQLLoss, though only terminated stops
+            # bootstrapping
             unravel_key(("next", self.tensor_keys.done)),
             unravel_key(("next", self.tensor_keys.terminated)),
             *[unravel_key(k) for k in self.value_network.in_keys],
@@ -487,7 +490,9 @@ class DistributionalCQLLoss(LossModule):
             return per_sample
         return per_sample.mean() if self.reduction == "mean" else per_sample.sum()
 
-    def value_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    def value_loss(
+        self, tensordict: TensorDictBase
+    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """The TD term ``loss_qvalue``: the cross-entropy to the projected target (distributional)
         or ``0.5 * distance(Q(s, a), y)`` (scalar), reduced over the batch.
 
@@ -516,7 +521,8 @@ class DistributionalCQLLoss(LossModule):
         if self.distributional:
             priority = per_sample.detach().unsqueeze(-1)
         else:
-            per_sample, priority = 0.5 * distance_loss(q_a, target_value, self.loss_function), td_error
+            per_sample = 0.5 * distance_loss(q_a, target_value, self.loss_function)
+            priority = td_error
         tensordict.set(self.tensor_keys.priority, priority, inplace=True)
         tensordict.set(self.tensor_keys.pred_val, q_all)
         metadata = {"td_error": td_error.mean(0), "pred_value": q_all.detach().mean(),

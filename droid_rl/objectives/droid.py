@@ -95,7 +95,7 @@ class DROIDLoss(AVRILLoss):
             losses, diagnostics, r_strategy, q_strategy = self._fast_parts(
                 tensordict, reward_strategy_everywhere=self.reward_distillation)
         else:
-            with reference_kernels():
+            with reference_kernels(self):
                 td, nxt, live = self._evaluate(tensordict)
                 losses, diagnostics = self._avril_terms(td, nxt, live)
             keys = self.tensor_keys
