@@ -11,11 +11,7 @@ processes hits both alike; figures are medians over ``--steps`` steps each.
 
 A third entry, ``ours_foreach``, is our loss with the target update ``train_cql`` uses,
 :class:`~droid_rl.objectives.target.ForeachSoftUpdate` (bitwise TorchRL's ``SoftUpdate``, in one
-lerp), against our loss with TorchRL's ``SoftUpdate``. ``ours_swapped`` is that step with the
-online network swapped in and out of the network on every call (``to_module``), as the loss ran it
-before it ran on the parameters the network already holds; the JSON's
-``speedup_online_in_place`` is ours_swapped / ours_foreach and ``online_in_place_bitwise`` whether
-the two trained bitwise the same parameters. ``--compile`` adds ``ours_compiled``: that
+lerp), against our loss with TorchRL's ``SoftUpdate``. ``--compile`` adds ``ours_compiled``: that
 step (forward, backward, Adam, target update) as one ``torch.compile`` function, and the JSON gains
 ``speedup_compiled`` (ours_foreach / ours_compiled, paired like the other speedup) and
 ``compiled_max_abs_diff_params``: after the same batches in the same order, the largest difference
@@ -116,12 +112,9 @@ def main() -> None:
     theirs = DiscreteCQLLoss(
         QValueActor(mlp, in_keys=["observation"], spec=spec), action_space=spec
     )
-    losses = {"ours_foreach": our_loss(), "ours_swapped": our_loss()}
-    # as the step ran before the online network ran in place: swapped in and out on every call
-    losses["ours_swapped"]._online_in_place = lambda: False
+    losses = {"ours_foreach": our_loss()}
     steps = {"ours": make_step(our_loss()), "torchrl": make_step(theirs),
-             "ours_foreach": make_step(losses["ours_foreach"], ForeachSoftUpdate),
-             "ours_swapped": make_step(losses["ours_swapped"], ForeachSoftUpdate)}
+             "ours_foreach": make_step(losses["ours_foreach"], ForeachSoftUpdate)}
     if args.compile:
         losses["ours_compiled"] = our_loss()
         steps["ours_compiled"] = make_step(losses["ours_compiled"], ForeachSoftUpdate, compile=True)
@@ -150,11 +143,7 @@ def main() -> None:
         changes during the run, unlike a ratio of medians)."""
         return round(statistics.median(a / b for a, b in zip(times[slow], times[fast], strict=True)), 3)
 
-    # the same batches in the same order: the in-place online network trains bitwise the same
-    in_place_bitwise = all(torch.equal(a, b) for a, b in zip(
-        losses["ours_foreach"].parameters(), losses["ours_swapped"].parameters(), strict=True))
-    extra = {"speedup_online_in_place": speedup("ours_swapped", "ours_foreach"),
-             "online_in_place_bitwise": in_place_bitwise}
+    extra = {}
     if args.compile:
         compiled_ms = statistics.median(times["ours_compiled"])
         # the same batches in the same order: how far rounding has moved the compiled run
