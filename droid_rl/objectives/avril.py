@@ -376,12 +376,31 @@ class AVRILLoss(LossModule):
         losses, diagnostics = self._terms(tensordict, q, action, mean_a, log_std_a, kl, v_next)
         return losses, diagnostics, r_strategy, q_strategy
 
+    def _per_transition(self, tensordict: TensorDictBase):
+        """The losses and diagnostics per transition, two dicts of ``[B]`` tensors, by the fast
+        path or the reference path."""
+        if self.fast and self._heads() is not None:
+            return self._fast_parts(tensordict)[:2]
+        with reference_kernels(self):
+            return self._avril_terms(*self._evaluate(tensordict))
+
+    def terms(self, tensordict: TensorDictBase) -> TensorDict:
+        """The loss's terms per transition, before the reduction over the batch.
+
+        Returns:
+            a TensorDict of batch ``[B]`` with the ``loss_*`` entries of :meth:`forward` (here
+            ``loss_policy``, ``loss_kl``, ``loss_bellman``, ``lmbda`` included) and the
+            diagnostics (detached). :meth:`forward` is their mean over the batch
+            (``reduction="sum"``: their sum; the diagnostics are always means).
+        """
+        losses, diagnostics = self._per_transition(tensordict)
+        out = {f"loss_{k}": v for k, v in losses.items()}
+        out.update({k: v.detach() for k, v in diagnostics.items()})
+        return TensorDict(out, batch_size=losses["policy"].shape[:1])
+
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         """Compute the AVRIL loss on a batch of demonstrated transitions (batch ``[B]``)."""
-        if self.fast and self._heads() is not None:
-            return self._output(*self._fast_parts(tensordict)[:2])
-        with reference_kernels(self):
-            return self._output(*self._avril_terms(*self._evaluate(tensordict)))
+        return self._output(*self._per_transition(tensordict))
 
     def _output(self, losses: dict[str, torch.Tensor], diagnostics: dict[str, torch.Tensor]) -> TensorDict:
         out = {f"loss_{k}": self._reduce(v) for k, v in losses.items()}

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule
 from tensordict.utils import NestedKey
 
@@ -89,8 +89,9 @@ class DROIDLoss(AVRILLoss):
             keys.append("loss_policy_distillation")
         return keys
 
-    def forward(self, tensordict: TensorDictBase) -> TensorDict:
-        """The DROID loss on a batch of demonstrated transitions (batch ``[B]``)."""
+    def _per_transition(self, tensordict: TensorDictBase):
+        """AVRIL's losses and diagnostics per transition, plus the distillation regularisers
+        (``[B]`` each; :meth:`~AVRILLoss.terms` and :meth:`~AVRILLoss.forward` read them)."""
         if self.fast and self._heads() is not None:
             losses, diagnostics, r_strategy, q_strategy = self._fast_parts(
                 tensordict, reward_strategy_everywhere=self.reward_distillation)
@@ -105,4 +106,4 @@ class DROIDLoss(AVRILLoss):
             losses["reward_distillation"] = self.alpha * r_strategy.pow(2).mean(-1)
         if self.policy_distillation:
             losses["policy_distillation"] = self.beta * q_strategy.pow(2).mean(-1)
-        return self._output(losses, diagnostics)
+        return losses, diagnostics

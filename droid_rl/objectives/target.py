@@ -23,7 +23,13 @@ class ForeachSoftUpdate(SoftUpdate):
     """
 
     def _pairs(self) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
-        """The source and target parameters, paired in TorchRL's order (found once)."""
+        """The source and target parameters, paired in TorchRL's order (found once).
+
+        The one place that reads TorchRL's private ``_sources`` / ``_targets``: TorchRL has no
+        public view of the pairs an updater steps, and these are exactly them (``init_`` keeps
+        only the trainable sources with a target of their own), so that the fused step updates
+        the very tensors, in the very order, that ``SoftUpdate.step`` does.
+        """
         pairs = self.__dict__.get("_foreach_pairs")
         if pairs is None:
             sources, targets = [], []
