@@ -234,7 +234,7 @@ class DistributionalCQLLoss(LossModule):
             raise ConfigError(
                 "value_network: expected an actor around one DuelingDistributionalQNet "
                 "(droid_rl.modules.distributional.make_cql_actor), got "
-                f"{type(value_network).__name__} with {len(found)}"
+                f"a {type(value_network).__name__} holding {len(found)}"
             )
         _check_real("gamma", gamma, 0.0, 1.0)
         _check_real("cql_weight", cql_weight, 0.0, math.inf)
