@@ -47,6 +47,7 @@ __all__ = [
     "PAPER_METHODS",
     "MethodConfig",
     "build_loss",
+    "check_methods",
     "get_method",
     "input_normalisation",
     "load_method",
@@ -296,6 +297,27 @@ def get_method(method: str | MethodConfig) -> MethodConfig:
     if not isinstance(method, str) or method not in METHODS:
         raise ConfigError(f"method: expected one of {sorted(METHODS)}, got {method!r}")
     return METHODS[method]
+
+
+def check_methods(methods: Sequence[str]) -> tuple[str, ...]:
+    """Validate a list of method names (a benchmark's ``--methods``): every unknown name at once.
+
+    Returns:
+        The names, in the order given.
+
+    Raises:
+        ConfigError: ``methods: ...`` for an empty list, a repeated name or a name not in
+            :data:`METHODS`.
+    """
+    if isinstance(methods, str) or not isinstance(methods, Sequence) or not methods:
+        raise ConfigError(f"methods: expected a non-empty list of method names, got {methods!r}")
+    unknown = [m for m in methods if not isinstance(m, str) or m not in METHODS]
+    if unknown:
+        raise ConfigError(f"methods: {unknown} are not methods; expected names from {sorted(METHODS)}")
+    repeated = sorted({m for m in methods if list(methods).count(m) > 1})
+    if repeated:
+        raise ConfigError(f"methods: {repeated} are given more than once; expected each method once")
+    return tuple(methods)
 
 
 # ---- what the networks take from the data ------------------------------------------------------

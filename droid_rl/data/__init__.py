@@ -1,5 +1,5 @@
-"""Offline heterogeneous demonstrations: validation, conversion (Minari, TorchRL), splitting, replay
-buffers, storage, relabelling."""
+"""Offline heterogeneous demonstrations: validation, conversion (Minari, TorchRL), a user's data set
+from any of its sources, splitting, replay buffers, storage, relabelling."""
 
 from droid_rl.data.buffer import BalancedSampler, make_replay_buffer
 from droid_rl.data.convert import from_minari, from_tensordict, to_minari
@@ -12,15 +12,26 @@ from droid_rl.data.relabel import (
     relabel_rewards,
     scale_rewards,
 )
+from droid_rl.data.sources import (
+    DemonstrationSet,
+    DemonstrationSplit,
+    check_env,
+    load_demonstration_set,
+    split_demonstration_set,
+)
 from droid_rl.data.split import split_by_episode
 
 __all__ = [
     "BalancedSampler",
+    "DemonstrationSet",
+    "DemonstrationSplit",
     "LearnedRewardTransform",
     "RewardRelabel",
+    "check_env",
     "from_minari",
     "from_tensordict",
     "learned_reward_fn",
+    "load_demonstration_set",
     "load_demonstrations",
     "make_demonstrations",
     "make_replay_buffer",
@@ -28,5 +39,6 @@ __all__ = [
     "save_demonstrations",
     "scale_rewards",
     "split_by_episode",
+    "split_demonstration_set",
     "to_minari",
 ]
