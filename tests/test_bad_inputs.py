@@ -660,6 +660,68 @@ CASES += [
          r"--out"),
 ]
 
+def _data_set(episodes=(2, 2), source=None, **kw):
+    """``load_demonstration_set`` of CartPole-shaped demonstrations (``episodes`` per demonstrator)."""
+    from droid_rl.data import load_demonstration_set
+
+    if source is None:
+        source = make_demonstrations(raw_demos(episodes, steps=4, obs_dim=4, n_actions=2, seed=0), n_actions=2)
+    return load_demonstration_set(source, n_actions=2, **kw)
+
+
+def _data_set_env(env, scale: float = 0.01, obs_dim: int = 4):
+    """``check_env`` of a valid data set (observations times ``scale``) against ``env``."""
+    from droid_rl.data import check_env
+
+    raw = raw_demos((2, 2), steps=4, obs_dim=obs_dim, n_actions=2, seed=0)
+    for key in ("observation", "next/observation"):
+        raw[key] = raw[key] * scale
+    return check_env(_data_set(source=make_demonstrations(raw, n_actions=2)), env)
+
+
+def _one_source_each(*obs_dims):
+    return [make_demonstrations(raw_demos((2,), steps=4, obs_dim=d, n_actions=2, seed=0), n_actions=2)
+            for d in obs_dims]
+
+
+def _mixed_sources(tmp: Path):
+    from droid_rl.data import load_demonstration_set
+
+    _minari_ds("m-v0")
+    return load_demonstration_set(["m-v0", str(_saved_demos(tmp))])
+
+
+def _incomplete_reset_seeds(tmp: Path):
+    from droid_rl.data import load_demonstration_set
+
+    return load_demonstration_set(save_demonstrations(_demos(), tmp / "seeds", n_actions=2,
+                                                      metadata={"reset_seeds": {0: 7}}))
+
+
+def _check_methods(methods):
+    from droid_rl.methods import check_methods
+
+    return check_methods(methods)
+
+
+CASES += [
+    Case("data-set-one-demonstrator", lambda t: _data_set((3,)), r"demonstrator"),
+    Case("data-set-demonstrator-with-one-episode", lambda t: _data_set((3, 1)), r"demonstrator"),
+    Case("data-set-continuous-actions", lambda t: _data_set(
+        source=[_td_rollout(action=torch.rand(6, 1)), _td_rollout(action=torch.rand(6, 1))]), r"action"),
+    Case("data-set-mismatched-observations", lambda t: _data_set(source=_one_source_each(4, 5)),
+         r"observation_space"),
+    Case("data-set-mixed-source-kinds", lambda t: _in_minari(t, lambda: _mixed_sources(t)), r"sources"),
+    Case("data-set-not-a-source", lambda t: _data_set(source=t), r"sources"),
+    Case("data-set-incomplete-reset-seeds", _incomplete_reset_seeds, r"reset_seeds"),
+    Case("data-set-env-action-space", lambda t: _data_set_env("MountainCar-v0"), r"env"),
+    Case("data-set-env-observation-space", lambda t: _data_set_env("CartPole-v1", obs_dim=5), r"env"),
+    Case("data-set-env-bounds", lambda t: _data_set_env("CartPole-v1", scale=10.0), r"env"),
+    Case("data-set-env-unknown-id", lambda t: _data_set_env("NoSuchEnv-v0"), r"env"),
+    Case("benchmark-unknown-method", lambda t: _check_methods(["droid", "avril"]), r"methods"),
+    Case("benchmark-repeated-method", lambda t: _check_methods(["droid", "droid"]), r"methods"),
+]
+
 #: argparse rows: the flag is rejected by argparse itself (usage error, exit status 2).
 ARGPARSE_CASES: list[tuple[str, list[str], str]] = [
     ("recipe-unknown-logger", ["--logger", "foo"], "--logger"),
