@@ -313,10 +313,12 @@ def check_methods(methods: Sequence[str]) -> tuple[str, ...]:
         raise ConfigError(f"methods: expected a non-empty list of method names, got {methods!r}")
     unknown = [m for m in methods if not isinstance(m, str) or m not in METHODS]
     if unknown:
-        raise ConfigError(f"methods: {unknown} are not methods; expected names from {sorted(METHODS)}")
+        raise ConfigError(
+            f"methods: {unknown} are not methods; expected names from {sorted(METHODS)}")
     repeated = sorted({m for m in methods if list(methods).count(m) > 1})
     if repeated:
-        raise ConfigError(f"methods: {repeated} are given more than once; expected each method once")
+        raise ConfigError(
+            f"methods: {repeated} are given more than once; expected each method once")
     return tuple(methods)
 
 

@@ -661,11 +661,12 @@ CASES += [
 ]
 
 def _data_set(episodes=(2, 2), source=None, **kw):
-    """``load_demonstration_set`` of CartPole-shaped demonstrations (``episodes`` per demonstrator)."""
+    """``load_demonstration_set`` of CartPole-shaped demonstrations, ``episodes`` per demonstrator."""
     from droid_rl.data import load_demonstration_set
 
     if source is None:
-        source = make_demonstrations(raw_demos(episodes, steps=4, obs_dim=4, n_actions=2, seed=0), n_actions=2)
+        raw = raw_demos(episodes, steps=4, obs_dim=4, n_actions=2, seed=0)
+        source = make_demonstrations(raw, n_actions=2)
     return load_demonstration_set(source, n_actions=2, **kw)
 
 
@@ -680,8 +681,8 @@ def _data_set_env(env, scale: float = 0.01, obs_dim: int = 4):
 
 
 def _one_source_each(*obs_dims):
-    return [make_demonstrations(raw_demos((2,), steps=4, obs_dim=d, n_actions=2, seed=0), n_actions=2)
-            for d in obs_dims]
+    return [make_demonstrations(raw_demos((2,), steps=4, obs_dim=d, n_actions=2, seed=0),
+                                n_actions=2) for d in obs_dims]
 
 
 def _mixed_sources(tmp: Path):
@@ -708,14 +709,17 @@ CASES += [
     Case("data-set-one-demonstrator", lambda t: _data_set((3,)), r"demonstrator"),
     Case("data-set-demonstrator-with-one-episode", lambda t: _data_set((3, 1)), r"demonstrator"),
     Case("data-set-continuous-actions", lambda t: _data_set(
-        source=[_td_rollout(action=torch.rand(6, 1)), _td_rollout(action=torch.rand(6, 1))]), r"action"),
+        source=[_td_rollout(action=torch.rand(6, 1)), _td_rollout(action=torch.rand(6, 1))]),
+         r"action"),
     Case("data-set-mismatched-observations", lambda t: _data_set(source=_one_source_each(4, 5)),
          r"observation_space"),
-    Case("data-set-mixed-source-kinds", lambda t: _in_minari(t, lambda: _mixed_sources(t)), r"sources"),
+    Case("data-set-mixed-source-kinds", lambda t: _in_minari(t, lambda: _mixed_sources(t)),
+         r"sources"),
     Case("data-set-not-a-source", lambda t: _data_set(source=t), r"sources"),
     Case("data-set-incomplete-reset-seeds", _incomplete_reset_seeds, r"reset_seeds"),
     Case("data-set-env-action-space", lambda t: _data_set_env("MountainCar-v0"), r"env"),
-    Case("data-set-env-observation-space", lambda t: _data_set_env("CartPole-v1", obs_dim=5), r"env"),
+    Case("data-set-env-observation-space", lambda t: _data_set_env("CartPole-v1", obs_dim=5),
+         r"env"),
     Case("data-set-env-bounds", lambda t: _data_set_env("CartPole-v1", scale=10.0), r"env"),
     Case("data-set-env-unknown-id", lambda t: _data_set_env("NoSuchEnv-v0"), r"env"),
     Case("benchmark-unknown-method", lambda t: _check_methods(["droid", "avril"]), r"methods"),

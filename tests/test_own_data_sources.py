@@ -30,11 +30,14 @@ from droid_rl.stats import demonstrator_heterogeneity, episode_features, permano
 
 # ---- operators on CartPole-v1 ----------------------------------------------------------------
 
+
 def drifting(x_pref: float):
     """Balance the pole and keep the cart near ``x_pref`` (metres)."""
+
     def act(obs, rng):
         x, x_dot, theta, theta_dot = obs
         return int(10 * theta + 2 * theta_dot + 0.5 * (x - x_pref) + x_dot > 0)
+
     return act
 
 
@@ -74,10 +77,19 @@ def record(policies, n_episodes: int, seed: int, *, steps: int = 50, share_rando
             s, a = np.array(states), np.array(actions)
             t = len(a)
             last = np.arange(t) == t - 1
-            parts.append({"observation": s[:-1], "action": a, "next/observation": s[1:],
-                          "next/action": np.append(a[1:], a[-1]),
-                          "next/terminated": last & terminated, "next/done": last,
-                          "demonstrator": np.full(t, d), "episode": np.full(t, e), "step": np.arange(t)})
+            parts.append(
+                {
+                    "observation": s[:-1],
+                    "action": a,
+                    "next/observation": s[1:],
+                    "next/action": np.append(a[1:], a[-1]),
+                    "next/terminated": last & terminated,
+                    "next/done": last,
+                    "demonstrator": np.full(t, d),
+                    "episode": np.full(t, e),
+                    "step": np.arange(t),
+                }
+            )
     arrays = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
     return make_demonstrations(arrays, n_actions=2), seeds
 
@@ -110,6 +122,7 @@ def _quiet_to_minari(*args, **kwargs):
 
 # ---- heterogeneity -----------------------------------------------------------------------------
 
+
 def test_permanova_separates_two_different_operators(two_operators):
     demos, _ = two_operators
     result = demonstrator_heterogeneity(demos, names=["left", "right"], permutations=999, seed=0)
@@ -129,8 +142,9 @@ def test_permanova_does_not_separate_two_copies_of_one_operator():
         significant += bool(result.significant.loc["0", "1"])
         # the same test with steps as units, counting an episode's correlated steps as independent
         # samples, calls the copies different: why an episode is the unit
-        steps = permanova_pairwise(demos["observation"].numpy(), demos["demonstrator"].numpy(),
-                                   permutations=199, seed=seed)
+        steps = permanova_pairwise(
+            demos["observation"].numpy(), demos["demonstrator"].numpy(), permutations=199, seed=seed
+        )
         by_step += bool(steps.significant.iloc[0, 1])
     assert significant <= 1
     assert by_step >= 4
@@ -142,7 +156,10 @@ def test_episode_features_are_one_row_per_episode_in_storage_order(two_operators
     assert feats.values.shape == (12, 4 + 4 + 2)
     assert feats.columns[:2] == ("mean observation[0]", "mean observation[1]")
     assert feats.columns[4] == "std observation[0]" and feats.columns[-1] == "share action=1"
-    assert feats.episodes.tolist() == list(range(12)) and feats.demonstrators.tolist() == [0] * 6 + [1] * 6
+    assert (
+        feats.episodes.tolist() == list(range(12))
+        and feats.demonstrators.tolist() == [0] * 6 + [1] * 6
+    )
     rows = demos["episode"] == 7
     obs = demos["observation"][rows].double().numpy()
     np.testing.assert_allclose(feats.values[7, :4], obs.mean(0))
@@ -156,6 +173,7 @@ def test_episode_features_are_one_row_per_episode_in_storage_order(two_operators
 
 # ---- loading -----------------------------------------------------------------------------------
 
+
 def _by_demonstrator(demos: TensorDict) -> list[TensorDict]:
     return [demos[demos["demonstrator"] == d] for d in demos["demonstrator"].unique().tolist()]
 
@@ -163,20 +181,45 @@ def _by_demonstrator(demos: TensorDict) -> list[TensorDict]:
 def test_every_source_kind_gives_the_same_demonstrations(two_operators, tmp_path, minari_root):
     demos, seeds = two_operators
     names = ["left", "right"]
-    save_demonstrations(demos, tmp_path / "folder", n_actions=2,
-                        metadata={"demonstrators": names, "reset_seeds": seeds})
+    save_demonstrations(
+        demos,
+        tmp_path / "folder",
+        n_actions=2,
+        metadata={"demonstrators": names, "reset_seeds": seeds},
+    )
     demos.memmap(tmp_path / "saved_td")
-    torchrl_layout = [td.select("observation", "action", ("next", "observation"), ("next", "done"),
-                                ("next", "terminated")) for td in _by_demonstrator(demos)]
+    torchrl_layout = [
+        td.select(
+            "observation",
+            "action",
+            ("next", "observation"),
+            ("next", "done"),
+            ("next", "terminated"),
+        )
+        for td in _by_demonstrator(demos)
+    ]
     for d, part in enumerate(_by_demonstrator(demos)):
-        save_demonstrations(part.clone().set("demonstrator", torch.zeros_like(part["demonstrator"])),
-                            tmp_path / f"per_demo_{d}", n_actions=2,
-                            metadata={"demonstrators": [names[d]]})
-    _quiet_to_minari(demos, "ops/all-v0", n_actions=2, env="CartPole-v1", demonstrators=names,
-                     demonstrator_field="operator")
+        save_demonstrations(
+            part.clone().set("demonstrator", torch.zeros_like(part["demonstrator"])),
+            tmp_path / f"per_demo_{d}",
+            n_actions=2,
+            metadata={"demonstrators": [names[d]]},
+        )
+    _quiet_to_minari(
+        demos,
+        "ops/all-v0",
+        n_actions=2,
+        env="CartPole-v1",
+        demonstrators=names,
+        demonstrator_field="operator",
+    )
     for d, part in enumerate(_by_demonstrator(demos)):  # to_minari keeps the episode ids
-        _quiet_to_minari(part.clone().set("demonstrator", torch.zeros_like(part["demonstrator"])),
-                         f"one/{names[d]}-v0", n_actions=2, env="CartPole-v1")
+        _quiet_to_minari(
+            part.clone().set("demonstrator", torch.zeros_like(part["demonstrator"])),
+            f"one/{names[d]}-v0",
+            n_actions=2,
+            env="CartPole-v1",
+        )
 
     loaded = {
         "memory": load_demonstration_set(demos, n_actions=2),
@@ -205,7 +248,9 @@ def test_rewards_are_kept_where_the_data_has_them(two_operators):
     demos, _ = two_operators
     with_reward = demos.clone().set(("next", "reward"), torch.ones(demos.shape[0], 1))
     dset = load_demonstration_set(with_reward, n_actions=2)
-    assert dset.has_rewards and torch.equal(dset.demos["next", "reward"], with_reward["next", "reward"])
+    assert dset.has_rewards and torch.equal(
+        dset.demos["next", "reward"], with_reward["next", "reward"]
+    )
 
 
 def test_stored_reset_seeds_must_cover_every_episode(two_operators, tmp_path):
@@ -217,6 +262,7 @@ def test_stored_reset_seeds_must_cover_every_episode(two_operators, tmp_path):
 
 
 # ---- bad inputs --------------------------------------------------------------------------------
+
 
 def _one_demonstrator(demos):
     return demos[demos["demonstrator"] == 0]
@@ -234,7 +280,9 @@ def test_one_demonstrator_only_is_refused(two_operators, tmp_path, minari_root):
 def test_a_demonstrator_with_one_episode_is_refused(two_operators):
     demos, _ = two_operators
     keep = (demos["demonstrator"] == 0) | (demos["episode"] == 6)  # demonstrator 1: episode 6 only
-    with pytest.raises(DemonstrationError, match="demonstrator: '1' has 1 episode; expected at least 2"):
+    with pytest.raises(
+        DemonstrationError, match="demonstrator: '1' has 1 episode; expected at least 2"
+    ):
         load_demonstration_set(demos[keep], n_actions=2)
 
 
@@ -243,7 +291,9 @@ def test_continuous_actions_are_refused(two_operators, minari_root):
     from minari_data import make_dataset, random_episodes
 
     demos, _ = two_operators
-    td = demos.select("observation", ("next", "observation"), ("next", "done"), ("next", "terminated"))
+    td = demos.select(
+        "observation", ("next", "observation"), ("next", "done"), ("next", "terminated")
+    )
     td["action"] = torch.rand(demos.shape[0])
     with pytest.raises(DemonstrationError, match="action: expected discrete actions"):
         load_demonstration_set([td[:100], td[100:]])
@@ -251,10 +301,19 @@ def test_continuous_actions_are_refused(two_operators, minari_root):
     schema["action"] = schema["action"].float() + 0.5
     with pytest.raises(DemonstrationError, match="action: expected an integer array"):
         load_demonstration_set(schema, n_actions=2)
-    eps = [dict(e, actions=np.random.default_rng(0).normal(size=(len(e["actions"]), 1)).astype(np.float32))
-           for e in random_episodes(3)]
-    make_dataset("cont-v0", eps, observation_space=spaces.Box(-np.inf, np.inf, (4,), np.float32),
-                 action_space=spaces.Box(-1, 1, (1,), np.float32))
+    eps = [
+        dict(
+            e,
+            actions=np.random.default_rng(0).normal(size=(len(e["actions"]), 1)).astype(np.float32),
+        )
+        for e in random_episodes(3)
+    ]
+    make_dataset(
+        "cont-v0",
+        eps,
+        observation_space=spaces.Box(-np.inf, np.inf, (4,), np.float32),
+        action_space=spaces.Box(-1, 1, (1,), np.float32),
+    )
     with pytest.raises(DemonstrationError, match="action_space: dataset 'cont-v0' has Box"):
         load_demonstration_set(["cont-v0", "cont-v0"])
 
@@ -266,13 +325,24 @@ def test_mismatched_spaces_across_sources_are_refused(two_operators, tmp_path, m
     demos, _ = two_operators
     a, b = _by_demonstrator(demos)
     b = b.clone().set("demonstrator", torch.zeros_like(b["demonstrator"]))
-    wide = make_demonstrations({**{k: b[k] for k in ("action", "demonstrator", "episode", "step")},
-                                "observation": torch.cat([b["observation"], b["observation"][:, :1]], 1),
-                                "next": {"observation": torch.cat([b["next", "observation"],
-                                                                   b["next", "observation"][:, :1]], 1),
-                                         "action": b["next", "action"], "done": b["next", "done"],
-                                         "terminated": b["next", "terminated"]}}, n_actions=2)
-    with pytest.raises(DemonstrationError, match=r"observation_space: tensordict 1 has observation of shape \(5,\)"):
+    wide = make_demonstrations(
+        {
+            **{k: b[k] for k in ("action", "demonstrator", "episode", "step")},
+            "observation": torch.cat([b["observation"], b["observation"][:, :1]], 1),
+            "next": {
+                "observation": torch.cat(
+                    [b["next", "observation"], b["next", "observation"][:, :1]], 1
+                ),
+                "action": b["next", "action"],
+                "done": b["next", "done"],
+                "terminated": b["next", "terminated"],
+            },
+        },
+        n_actions=2,
+    )
+    with pytest.raises(
+        DemonstrationError, match=r"observation_space: tensordict 1 has observation of shape \(5,\)"
+    ):
         load_demonstration_set([a, wide], n_actions=2)
     save_demonstrations(a, tmp_path / "a", n_actions=2)
     save_demonstrations(b, tmp_path / "b3", n_actions=3)
@@ -280,8 +350,12 @@ def test_mismatched_spaces_across_sources_are_refused(two_operators, tmp_path, m
         load_demonstration_set([tmp_path / "a", tmp_path / "b3"])
     box = spaces.Box(-np.inf, np.inf, (4,), np.float32)
     make_dataset("a-v0", random_episodes(3), observation_space=box, action_space=spaces.Discrete(2))
-    make_dataset("b-v0", random_episodes(3, obs_dim=5), action_space=spaces.Discrete(2),
-                 observation_space=spaces.Box(-np.inf, np.inf, (5,), np.float32))
+    make_dataset(
+        "b-v0",
+        random_episodes(3, obs_dim=5),
+        action_space=spaces.Discrete(2),
+        observation_space=spaces.Box(-np.inf, np.inf, (5,), np.float32),
+    )
     with pytest.raises(DemonstrationError, match="observation_space: dataset 'b-v0'"):
         load_demonstration_set(["a-v0", "b-v0"])
     with pytest.raises(DemonstrationError, match="sources: mix Minari datasets with other sources"):
@@ -291,7 +365,9 @@ def test_mismatched_spaces_across_sources_are_refused(two_operators, tmp_path, m
 def test_sources_that_are_not_data_are_refused(tmp_path, minari_root):
     (tmp_path / "empty").mkdir()
     (tmp_path / "file.txt").write_text("x")
-    with pytest.raises(DemonstrationError, match="sources: .*empty is neither a demonstration folder"):
+    with pytest.raises(
+        DemonstrationError, match="sources: .*empty is neither a demonstration folder"
+    ):
         load_demonstration_set(tmp_path / "empty")
     with pytest.raises(DemonstrationError, match="sources: .*file.txt is a file"):
         load_demonstration_set(tmp_path / "file.txt")
@@ -314,11 +390,15 @@ def test_an_env_whose_spaces_do_not_match_the_data_is_refused(two_operators):
         observation_space = spaces.Box(-np.inf, np.inf, (5,), np.float32)
         action_space = spaces.Discrete(2)
 
-    with pytest.raises(DemonstrationError, match=r"env: its observation space is Box.*\(5,\).*shape \(4,\)"):
+    with pytest.raises(
+        DemonstrationError, match=r"env: its observation space is Box.*\(5,\).*shape \(4,\)"
+    ):
         check_env(dset, FiveNumbers())
     tilted = demos.clone()
     tilted["observation"][:, 2] += 1.0  # a pole angle CartPole-v1 never shows (bound ±0.42 rad)
-    with pytest.raises(DemonstrationError, match="env: observation dimension 2 of the data reaches"):
+    with pytest.raises(
+        DemonstrationError, match="env: observation dimension 2 of the data reaches"
+    ):
         check_env(load_demonstration_set(tilted, n_actions=2), "CartPole-v1")
     with pytest.raises(ConfigError, match="env: 'NoSuchEnv-v0' is not a Gymnasium environment"):
         check_env(dset, "NoSuchEnv-v0")
@@ -336,11 +416,16 @@ def test_an_unknown_method_is_refused():
 
 # ---- the split ---------------------------------------------------------------------------------
 
+
 def test_the_split_holds_out_episodes_of_every_demonstrator_deterministically(tmp_path):
     demos, seeds = record([drifting(-1.0), drifting(1.0)], 10, seed=1, steps=20)
     demos = demos[(demos["demonstrator"] == 0) | (demos["episode"] < 12)]  # 10 and 2 episodes
-    save_demonstrations(demos, tmp_path / "f", n_actions=2,
-                        metadata={"reset_seeds": {e: seeds[e] for e in range(12)}})
+    save_demonstrations(
+        demos,
+        tmp_path / "f",
+        n_actions=2,
+        metadata={"reset_seeds": {e: seeds[e] for e in range(12)}},
+    )
     dset = load_demonstration_set(tmp_path / "f")
     split = split_demonstration_set(dset, seed=3)
     for d, (n_train, n_held) in enumerate([(8, 2), (1, 1)]):  # 0.8 of 10; one each of 2
@@ -360,6 +445,7 @@ def test_the_split_holds_out_episodes_of_every_demonstrator_deterministically(tm
 
 # ---- recorded with minari.DataCollector --------------------------------------------------------
 
+
 def test_two_cartpole_operators_recorded_with_minari_data_collector(minari_root):
     pytest.importorskip("jax")  # minari.DataCollector needs minari[create]
     import minari
@@ -374,7 +460,8 @@ def test_two_cartpole_operators_recorded_with_minari_data_collector(minari_root)
                 episode_rng = np.random.default_rng([k, len(name)])
                 while True:
                     obs, _, terminated, truncated, _ = recorder.step(
-                        act_with_noise(policy, obs, episode_rng, 0.2))
+                        act_with_noise(policy, obs, episode_rng, 0.2)
+                    )
                     if terminated or truncated:
                         break
         with warnings.catch_warnings():
@@ -392,13 +479,21 @@ def test_two_cartpole_operators_recorded_with_minari_data_collector(minari_root)
     assert by_field.env_id == "CartPole-v1" and by_field.env_spec.max_episode_steps == 100
     assert by_field.has_rewards and bool((by_field.demos["next", "reward"] == 1).all())
     assert per_operator.reset_seeds == by_field.reset_seeds
-    assert sorted(by_field.reset_seeds.values()) == sorted(1000 * len(n) + k for n in operators
-                                                           for k in range(6))
+    assert sorted(by_field.reset_seeds.values()) == sorted(
+        1000 * len(n) + k for n in operators for k in range(6)
+    )
     env = check_env(by_field, by_field.env_spec)
-    for e, seed in by_field.reset_seeds.items():  # a reset seed gives back the episode's first state
-        first = by_field.demos["observation"][(by_field.demos["episode"] == e) & (by_field.demos["step"] == 0)]
+    for (
+        e,
+        seed,
+    ) in by_field.reset_seeds.items():  # a reset seed gives back the episode's first state
+        first = by_field.demos["observation"][
+            (by_field.demos["episode"] == e) & (by_field.demos["step"] == 0)
+        ]
         assert torch.equal(torch.as_tensor(env.reset(seed=seed)[0]), first[0])
     split = split_demonstration_set(by_field, seed=0)
     assert [len(split.heldout.episodes(d)) for d in range(2)] == [1, 1]
-    result = demonstrator_heterogeneity(by_field.demos, names=by_field.demonstrators, permutations=999)
+    result = demonstrator_heterogeneity(
+        by_field.demos, names=by_field.demonstrators, permutations=999
+    )
     assert result.p_adjusted.loc["angle", "spin"] < 0.05

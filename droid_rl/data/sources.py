@@ -56,7 +56,7 @@ _SCHEMA_MARKERS = ("episode", "step", ("next", "action"))
 
 @dataclass(frozen=True, eq=False)  # a TensorDict has no truth value: compare fields yourself
 class DemonstrationSet:
-    """Validated demonstrations of several demonstrators, and what is known about where they came from.
+    """Validated demonstrations of several demonstrators, and what is known of where they came from.
 
     Attributes:
         demos: the demonstrations, batch ``[T]`` (docs/schema.md), demonstrator ids ``0..N-1``.
@@ -136,6 +136,7 @@ class DemonstrationSplit:
 
 # ---- loading ---------------------------------------------------------------------------------
 
+
 @dataclass
 class _Part:
     """One non-Minari source read into the schema."""
@@ -153,7 +154,7 @@ def _is_minari_folder(path: Path) -> bool:
 
 
 def _minari_folders(root: Path) -> list[Path]:
-    """The Minari dataset folders at or below ``root`` (a dataset is a folder with data/), sorted."""
+    """The Minari dataset folders at or below ``root`` (a folder with data/ in it), sorted."""
     if _is_minari_folder(root):
         return [root]
     return sorted({meta.parent.parent for meta in root.rglob("data/metadata.json")})
@@ -176,16 +177,19 @@ def _minari_items(source, minari) -> list | None:
     if path.exists():
         return None  # a file: refused below with the other kinds
     if minari is None:
-        raise DemonstrationError(f"sources: {str(source)!r} is not a folder, and Minari is not "
-                                 'installed to read it as a Minari dataset id (pip install '
-                                 '"droid-rl[minari]")')
+        raise DemonstrationError(
+            f"sources: {str(source)!r} is not a folder, and Minari is not "
+            "installed to read it as a Minari dataset id (pip install "
+            '"droid-rl[minari]")'
+        )
     from minari.storage.datasets_root_dir import get_dataset_path
 
     if not (get_dataset_path(str(source)) / "data").is_dir():
         raise DemonstrationError(
             f"sources: {str(source)!r} is neither a folder (demonstrations, a saved TensorDict, "
             f"Minari datasets) nor a local Minari dataset id (Minari looked in "
-            f"{get_dataset_path(str(source))})")
+            f"{get_dataset_path(str(source))})"
+        )
     return [str(source)]
 
 
@@ -194,35 +198,49 @@ def _schema_layout(td: TensorDictBase) -> bool:
     return all(k in keys for k in _SCHEMA_MARKERS)
 
 
-def _tensordict_part(td: TensorDictBase, label: str, demonstrator_field: str | None,
-                     n_actions: int | None, last_action: str) -> _Part:
+def _tensordict_part(
+    td: TensorDictBase,
+    label: str,
+    demonstrator_field: str | None,
+    n_actions: int | None,
+    last_action: str,
+) -> _Part:
     if _schema_layout(td):
         if demonstrator_field not in (None, "demonstrator"):
             raise DemonstrationError(
-                f"demonstrator_field: {label} follows the demonstration schema, whose demonstrator is "
-                f"the 'demonstrator' field; got {demonstrator_field!r}")
+                f"demonstrator_field: {label} follows the demonstration schema, whose demonstrator "
+                "is "
+                f"the 'demonstrator' field; got {demonstrator_field!r}"
+            )
         if n_actions is None:
-            raise DemonstrationError(f"n_actions: required to read {label} (index actions; the "
-                                     "size of the discrete action set)")
+            raise DemonstrationError(
+                f"n_actions: required to read {label} (index actions; the "
+                "size of the discrete action set)"
+            )
         demos = make_demonstrations(td, n_actions=int(n_actions))
     else:
         rewards = td.get(("next", "reward"), None) is not None
-        who = 0 if demonstrator_field is None else demonstrator_field  # one source, one demonstrator
-        demos = from_tensordict(td, who, n_actions=n_actions,
-                                last_action=last_action, rewards=rewards)
+        who = (
+            0 if demonstrator_field is None else demonstrator_field
+        )  # one source, one demonstrator
+        demos = from_tensordict(
+            td, who, n_actions=n_actions, last_action=last_action, rewards=rewards
+        )
         if n_actions is None:  # read from the one-hot width by from_tensordict
             n_actions = int(td.get("action").shape[-1])
     n_demo = int(demos["demonstrator"].max()) + 1
     return _Part(demos, int(n_actions), [str(i) for i in range(n_demo)], None, label)
 
 
-def _folder_part(path: Path, demonstrator_field: str | None, n_actions: int | None,
-                 last_action: str) -> _Part:
+def _folder_part(
+    path: Path, demonstrator_field: str | None, n_actions: int | None, last_action: str
+) -> _Part:
     if (path / "droid_rl.json").is_file():
         if demonstrator_field not in (None, "demonstrator"):
             raise DemonstrationError(
                 f"demonstrator_field: {path} is a demonstration folder, whose demonstrator is the "
-                f"'demonstrator' field; got {demonstrator_field!r}")
+                f"'demonstrator' field; got {demonstrator_field!r}"
+            )
         demos, meta = load_demonstrations(path)
         n_demo = int(demos["demonstrator"].max()) + 1
         extra = meta.get("metadata") or {}
@@ -231,20 +249,27 @@ def _folder_part(path: Path, demonstrator_field: str | None, n_actions: int | No
         if names is None:
             names = list(range(n_demo))
         if not isinstance(names, list) or len(names) != n_demo:
-            raise DemonstrationError(f"demonstrators: {path} stores {names!r}; expected a list of "
-                                     f"{n_demo} names (one per demonstrator id)")
+            raise DemonstrationError(
+                f"demonstrators: {path} stores {names!r}; expected a list of "
+                f"{n_demo} names (one per demonstrator id)"
+            )
         seeds = _stored_seeds(extra.get(RESET_SEEDS_FIELD), demos, str(path))
-        return _Part(demos, int(meta["n_actions"]), [str(n) for n in names], seeds, str(path), named)
+        return _Part(
+            demos, int(meta["n_actions"]), [str(n) for n in names], seeds, str(path), named
+        )
     if (path / "meta.json").is_file():
         try:
             td = TensorDict.load_memmap(path, allow_pickle=False).to_tensordict()
         except Exception as err:  # tensordict raises a variety of errors on damaged folders
-            raise DemonstrationError(f"sources: {path} could not be read as a saved TensorDict "
-                                     f"({type(err).__name__}: {err})") from err
+            raise DemonstrationError(
+                f"sources: {path} could not be read as a saved TensorDict "
+                f"({type(err).__name__}: {err})"
+            ) from err
         return _tensordict_part(td, str(path), demonstrator_field, n_actions, last_action)
     raise DemonstrationError(
         f"sources: {path} is neither a demonstration folder (droid_rl.data.save_demonstrations), a "
-        "saved TensorDict (TensorDict.memmap) nor a folder of Minari datasets")
+        "saved TensorDict (TensorDict.memmap) nor a folder of Minari datasets"
+    )
 
 
 def _stored_seeds(stored, demos: TensorDict, where: str) -> dict[int, int] | None:
@@ -256,12 +281,15 @@ def _stored_seeds(stored, demos: TensorDict, where: str) -> dict[int, int] | Non
     try:
         seeds = {int(k): int(v) for k, v in dict(stored).items()}
     except (TypeError, ValueError):
-        raise DemonstrationError(f"{RESET_SEEDS_FIELD}: {where} stores {stored!r}; expected "
-                                 "{episode id: integer seed}") from None
+        raise DemonstrationError(
+            f"{RESET_SEEDS_FIELD}: {where} stores {stored!r}; expected {{episode id: integer seed}}"
+        ) from None
     if set(seeds) != episodes:
         missing = sorted(episodes - set(seeds))[:5]
-        raise DemonstrationError(f"{RESET_SEEDS_FIELD}: {where} gives seeds for episodes that are not "
-                                 f"its episodes, or none for {missing}; expected one per episode")
+        raise DemonstrationError(
+            f"{RESET_SEEDS_FIELD}: {where} gives seeds for episodes that are not "
+            f"its episodes, or none for {missing}; expected one per episode"
+        )
     return seeds
 
 
@@ -272,8 +300,9 @@ def _episode_order(demos: TensorDict) -> np.ndarray:
 
 
 def _load_minari(items: list, demonstrator_field: str | None, last_action: str, minari):
-    demos, info = from_minari(items, demonstrator_field=demonstrator_field, last_action=last_action,
-                              rewards=True)
+    demos, info = from_minari(
+        items, demonstrator_field=demonstrator_field, last_action=last_action, rewards=True
+    )
     loaded = [minari.load_dataset(i, download=False) if isinstance(i, str) else i for i in items]
     # from_minari reads dataset after dataset, episode after episode: the k-th episode of the
     # result is the k-th episode metadata read here
@@ -288,8 +317,10 @@ def _load_minari(items: list, demonstrator_field: str | None, last_action: str, 
         names = [str(n) for n in info["demonstrators"]]
     specs = {d.env_spec.id: d.env_spec for d in loaded if d.env_spec is not None}
     if len(specs) > 1:
-        raise DemonstrationError(f"env_spec: the datasets were recorded in different environments "
-                                 f"{sorted(specs)}; expected one")
+        raise DemonstrationError(
+            f"env_spec: the datasets were recorded in different environments "
+            f"{sorted(specs)}; expected one"
+        )
     spec = next(iter(specs.values()), None)
     return demos, int(info["n_actions"]), names, seeds, spec, [str(d.id) for d in loaded]
 
@@ -303,8 +334,10 @@ def _merge_parts(parts: list[_Part], demonstrator_field: str | None):
     first = parts[0]
     for p in parts[1:]:
         if p.n_actions != first.n_actions:
-            raise DemonstrationError(f"action_space: {p.label} has {p.n_actions} actions, {first.label} "
-                                     f"{first.n_actions}; expected the same action space")
+            raise DemonstrationError(
+                f"action_space: {p.label} has {p.n_actions} actions, {first.label} "
+                f"{first.n_actions}; expected the same action space"
+            )
         for key in ("observation", "action_features"):
             a, b = p.demos.get(key, None), first.demos.get(key, None)
             shape_a = None if a is None else tuple(a.shape[1:])
@@ -312,10 +345,15 @@ def _merge_parts(parts: list[_Part], demonstrator_field: str | None):
             if shape_a != shape_b:
                 raise DemonstrationError(
                     f"observation_space: {p.label} has {key} of shape {shape_a}, {first.label} "
-                    f"{shape_b}; expected the same observation space")
-        if (("next", "reward") in p.demos.keys(True)) != (("next", "reward") in first.demos.keys(True)):
-            raise DemonstrationError(f"next/reward: {p.label} and {first.label} differ in having "
-                                     "rewards; expected all sources with rewards or none")
+                    f"{shape_b}; expected the same observation space"
+                )
+        if (("next", "reward") in p.demos.keys(True)) != (
+            ("next", "reward") in first.demos.keys(True)
+        ):
+            raise DemonstrationError(
+                f"next/reward: {p.label} and {first.label} differ in having "
+                "rewards; expected all sources with rewards or none"
+            )
     out, names, seeds, offset = [], [], {}, 0
     for k, p in enumerate(parts):
         td = p.demos.clone()
@@ -323,8 +361,10 @@ def _merge_parts(parts: list[_Part], demonstrator_field: str | None):
         if demonstrator_field is None:
             if n_demo != 1:
                 raise DemonstrationError(
-                    f"demonstrator: {p.label} holds {n_demo} demonstrators; with several sources and "
-                    "no demonstrator_field, each source is one demonstrator")
+                    f"demonstrator: {p.label} holds {n_demo} demonstrators; with several sources "
+                    "and "
+                    "no demonstrator_field, each source is one demonstrator"
+                )
             td["demonstrator"] = torch.full_like(td["demonstrator"], k)
             names.append(p.names[0] if p.named else p.label)
         # episode ids must be unique across the whole set: shift each part past the previous ones
@@ -338,7 +378,9 @@ def _merge_parts(parts: list[_Part], demonstrator_field: str | None):
         out.append(td)
     if demonstrator_field is not None:
         names = [str(i) for i in range(max(int(t["demonstrator"].max()) for t in out) + 1)]
-    demos = make_demonstrations(torch.cat(out), n_actions=first.n_actions, n_demonstrators=len(names))
+    demos = make_demonstrations(
+        torch.cat(out), n_actions=first.n_actions, n_demonstrators=len(names)
+    )
     return demos, first.n_actions, names, seeds
 
 
@@ -385,13 +427,16 @@ def load_demonstration_set(
     as_minari = [_minari_items(s, minari) for s in items]
     kinds = {m is not None for m in as_minari}
     if len(kinds) > 1:
-        raise DemonstrationError("sources: mix Minari datasets with other sources; convert them to one "
-                                 "kind first (droid_rl.data.to_minari or from_minari)")
+        raise DemonstrationError(
+            "sources: mix Minari datasets with other sources; convert them to one "
+            "kind first (droid_rl.data.to_minari or from_minari)"
+        )
     spec = None
     if kinds == {True}:
         flat = [x for m in as_minari for x in m]
-        demos, n_act, names, seeds, spec, labels = _load_minari(flat, demonstrator_field, last_action,
-                                                                minari)
+        demos, n_act, names, seeds, spec, labels = _load_minari(
+            flat, demonstrator_field, last_action, minari
+        )
     else:
         parts = []
         for k, s in enumerate(items):
@@ -401,24 +446,37 @@ def load_demonstration_set(
             elif isinstance(s, (str, os.PathLike)) and Path(s).is_dir():
                 parts.append(_folder_part(Path(s), demonstrator_field, n_actions, last_action))
             elif isinstance(s, (str, os.PathLike)):
-                raise DemonstrationError(f"sources: {s} is a file; expected a folder (demonstrations, "
-                                         "a saved TensorDict, Minari datasets) or a Minari dataset id")
+                raise DemonstrationError(
+                    f"sources: {s} is a file; expected a folder (demonstrations, "
+                    "a saved TensorDict, Minari datasets) or a Minari dataset id"
+                )
             else:
-                raise DemonstrationError(f"sources: expected dataset ids, paths, MinariDatasets or "
-                                         f"TensorDicts, got {type(s).__name__}")
+                raise DemonstrationError(
+                    f"sources: expected dataset ids, paths, MinariDatasets or "
+                    f"TensorDicts, got {type(s).__name__}"
+                )
         demos, n_act, names, seeds = _merge_parts(parts, demonstrator_field)
         labels = [p.label for p in parts]
     if n_actions is not None and int(n_actions) != n_act:
         raise DemonstrationError(f"n_actions: given {n_actions}, but the data has {n_act} actions")
     if len(set(names)) != len(names):
-        raise DemonstrationError(f"demonstrators: names {names} collide as strings; expected distinct")
+        raise DemonstrationError(
+            f"demonstrators: names {names} collide as strings; expected distinct"
+        )
     has_rewards = ("next", "reward") in demos.keys(True)
     if has_rewards and not bool(demos["next", "reward"].ne(0).any()):
         demos = demos.exclude(("next", "reward"))  # all zeros: no reward was recorded
         has_rewards = False
-    dset = DemonstrationSet(demos=demos, n_actions=n_act, obs_dim=int(demos["observation"].shape[1]),
-                            demonstrators=tuple(names), reset_seeds=seeds, has_rewards=has_rewards,
-                            env_spec=spec, sources=tuple(labels))
+    dset = DemonstrationSet(
+        demos=demos,
+        n_actions=n_act,
+        obs_dim=int(demos["observation"].shape[1]),
+        demonstrators=tuple(names),
+        reset_seeds=seeds,
+        has_rewards=has_rewards,
+        env_spec=spec,
+        sources=tuple(labels),
+    )
     _check_comparable(dset)
     return dset
 
@@ -429,16 +487,19 @@ def _check_comparable(dset: DemonstrationSet) -> None:
         raise DemonstrationError(
             f"demonstrator: the data holds 1 demonstrator ({dset.demonstrators[0]!r}); comparing "
             "demonstrators needs at least 2: give one source per demonstrator, or a "
-            "demonstrator_field naming each episode's demonstrator")
+            "demonstrator_field naming each episode's demonstrator"
+        )
     for i, name in enumerate(dset.demonstrators):
         n = len(dset.episodes(i))
         if n < 2:
             raise DemonstrationError(
                 f"demonstrator: {name!r} has {n} episode; expected at least 2, one to train on and "
-                "one to hold out")
+                "one to hold out"
+            )
 
 
 # ---- the environment -------------------------------------------------------------------------
+
 
 def check_env(dset: DemonstrationSet, env):
     """Check that an environment is one the demonstrations could come from, and return it made.
@@ -467,16 +528,21 @@ def check_env(dset: DemonstrationSet, env):
         try:
             made = gym.make(env)
         except gym.error.Error as err:
-            raise ConfigError(f"env: {env if isinstance(env, str) else env.id!r} is not a Gymnasium "
-                              f"environment that can be made here ({err})") from None
+            raise ConfigError(
+                f"env: {env if isinstance(env, str) else env.id!r} is not a Gymnasium "
+                f"environment that can be made here ({err})"
+            ) from None
     elif isinstance(env, gym.Env):
         made = env
     else:
-        raise ConfigError(f"env: expected a Gymnasium env id, EnvSpec or Env, got {type(env).__name__}")
+        raise ConfigError(
+            f"env: expected a Gymnasium env id, EnvSpec or Env, got {type(env).__name__}"
+        )
     act = made.action_space
     if not isinstance(act, spaces.Discrete) or int(act.n) != dset.n_actions or int(act.start) != 0:
-        raise DemonstrationError(f"env: its action space is {act}; the data has "
-                                 f"Discrete({dset.n_actions}) actions")
+        raise DemonstrationError(
+            f"env: its action space is {act}; the data has Discrete({dset.n_actions}) actions"
+        )
     obs_space = made.observation_space
     feats = dset.feature_shape
     if isinstance(obs_space, spaces.Dict):
@@ -486,27 +552,34 @@ def check_env(dset: DemonstrationSet, env):
     else:
         box, env_feats = obs_space, None
     if not isinstance(box, spaces.Box) or tuple(box.shape) != (dset.obs_dim,) or env_feats != feats:
-        expected = f"a Box of shape ({dset.obs_dim},)" + ("" if feats is None else
-                                                          f" with action_features {feats}")
-        raise DemonstrationError(f"env: its observation space is {obs_space}; the data has {expected}")
+        expected = f"a Box of shape ({dset.obs_dim},)" + (
+            "" if feats is None else f" with action_features {feats}"
+        )
+        raise DemonstrationError(
+            f"env: its observation space is {obs_space}; the data has {expected}"
+        )
     obs = torch.cat([dset.demos["observation"], dset.demos["next", "observation"]]).numpy()
     low, high = np.asarray(box.low, np.float32), np.asarray(box.high, np.float32)
     outside = ~((obs >= low) & (obs <= high))
     if outside.any():
         dim = int(np.flatnonzero(outside.any(0))[0])
         worst = obs[outside[:, dim], dim]
+        worst = float(worst[np.abs(worst).argmax()])
         raise DemonstrationError(
-            f"env: observation dimension {dim} of the data reaches {float(worst[np.abs(worst).argmax()]):.4g}, "
-            f"outside the env's bounds [{float(low[dim]):.4g}, {float(high[dim]):.4g}] "
-            f"({int(outside.any(1).sum())} of {len(obs)} observations); the data does not come from "
-            "this environment")
+            f"env: observation dimension {dim} of the data reaches {worst:.4g}, outside the env's "
+            f"bounds [{float(low[dim]):.4g}, {float(high[dim]):.4g}] "
+            f"({int(outside.any(1).sum())} of {len(obs)} observations); the data does not come "
+            "from this environment"
+        )
     return made
 
 
 # ---- the split -------------------------------------------------------------------------------
 
-def split_demonstration_set(dset: DemonstrationSet, *, seed: int,
-                            train_fraction: float = 0.8) -> DemonstrationSplit:
+
+def split_demonstration_set(
+    dset: DemonstrationSet, *, seed: int, train_fraction: float = 0.8
+) -> DemonstrationSplit:
     """Split whole episodes into training and held-out, per demonstrator, with a seeded permutation.
 
     Each demonstrator keeps ``max(1, round((1 - train_fraction) * n_episodes))`` episodes out and at
@@ -515,12 +588,21 @@ def split_demonstration_set(dset: DemonstrationSet, *, seed: int,
     """
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise ConfigError(f"seed: expected an integer >= 0, got {seed!r}")
-    if isinstance(train_fraction, bool) or not isinstance(train_fraction, (int, float)) or \
-            not math.isfinite(train_fraction):
+    if (
+        isinstance(train_fraction, bool)
+        or not isinstance(train_fraction, (int, float))
+        or not math.isfinite(train_fraction)
+    ):
         raise ConfigError(f"train_fraction: expected a number in (0, 1), got {train_fraction!r}")
-    _, heldout = split_by_episode(dset.demos, train_fraction=float(train_fraction), min_heldout=1,
-                                      seed=int(seed))
-    held = torch.from_numpy(np.isin(dset.demos["episode"].numpy(),
-                                    np.unique(heldout["episode"].numpy())))
-    return DemonstrationSplit(train=dset.subset(~held), heldout=dset.subset(held), seed=int(seed),
-                              train_fraction=float(train_fraction))
+    _, heldout = split_by_episode(
+        dset.demos, train_fraction=float(train_fraction), min_heldout=1, seed=int(seed)
+    )
+    held = torch.from_numpy(
+        np.isin(dset.demos["episode"].numpy(), np.unique(heldout["episode"].numpy()))
+    )
+    return DemonstrationSplit(
+        train=dset.subset(~held),
+        heldout=dset.subset(held),
+        seed=int(seed),
+        train_fraction=float(train_fraction),
+    )

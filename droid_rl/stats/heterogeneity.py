@@ -50,11 +50,14 @@ def _key(key) -> tuple[str, ...]:
         return tuple(key.split("/"))
     if isinstance(key, tuple) and key and all(isinstance(k, str) for k in key):
         return key
-    raise DroidInputError(f"keys: expected field names like 'observation' or 'next/reward', got {key!r}")
+    raise DroidInputError(
+        f"keys: expected field names like 'observation' or 'next/reward', got {key!r}"
+    )
 
 
 def episode_features(demos: TensorDictBase, keys: Sequence = ("observation",)) -> EpisodeFeatures:
-    """Per-episode summaries of per-transition fields, the units of :func:`demonstrator_heterogeneity`.
+    """Per-episode summaries of per-transition fields: the samples of
+    :func:`demonstrator_heterogeneity`.
 
     A float field ``[T]`` or ``[T, ...]`` gives the mean and the (population) standard deviation of
     each of its columns over the episode's transitions; ``action`` and ``("next", "action")`` give
@@ -75,7 +78,8 @@ def episode_features(demos: TensorDictBase, keys: Sequence = ("observation",)) -
     ids, inverse = torch.unique(episode, return_inverse=True)
     # storage order of first appearance, as everywhere else in droid-rl
     first = torch.full((len(ids),), len(episode), dtype=torch.long).scatter_reduce(
-        0, inverse, torch.arange(len(episode)), reduce="amin")
+        0, inverse, torch.arange(len(episode)), reduce="amin"
+    )
     order = torch.argsort(first)
     counts = torch.bincount(inverse, minlength=len(ids)).double().unsqueeze(1)
     blocks, columns = [], []
@@ -86,7 +90,9 @@ def episode_features(demos: TensorDictBase, keys: Sequence = ("observation",)) -
         lookup = key[0] if len(key) == 1 else key
         if lookup not in present:
             fields = sorted("/".join((k,) if isinstance(k, str) else k) for k in present)
-            raise DroidInputError(f"keys: no field {name!r} in the demonstrations (fields: {fields})")
+            raise DroidInputError(
+                f"keys: no field {name!r} in the demonstrations (fields: {fields})"
+            )
         x = demos.get(lookup)
         if key in _CHOICE_KEYS:
             x = torch.nn.functional.one_hot(x.long(), int(x.max()) + 1).double()
@@ -106,8 +112,12 @@ def episode_features(demos: TensorDictBase, keys: Sequence = ("observation",)) -
         columns += [f"std {name}[{j}]" for j in range(x.shape[1])]
     values = torch.cat(blocks, dim=1)[order]
     who = torch.zeros(len(ids), dtype=torch.long).scatter_(0, inverse, demos["demonstrator"])[order]
-    return EpisodeFeatures(values=values.numpy(), demonstrators=who.numpy(),
-                           episodes=ids[order].numpy(), columns=tuple(columns))
+    return EpisodeFeatures(
+        values=values.numpy(),
+        demonstrators=who.numpy(),
+        episodes=ids[order].numpy(),
+        columns=tuple(columns),
+    )
 
 
 def demonstrator_heterogeneity(
@@ -141,4 +151,6 @@ def demonstrator_heterogeneity(
     if len(names) != n_demo or len(set(names)) != n_demo:
         raise DroidInputError(f"names: expected {n_demo} distinct demonstrator names, got {names}")
     groups = np.asarray(names, dtype=object)[feats.demonstrators]
-    return permanova_pairwise(feats.values, groups, permutations=permutations, seed=seed, alpha=alpha)
+    return permanova_pairwise(
+        feats.values, groups, permutations=permutations, seed=seed, alpha=alpha
+    )
