@@ -160,9 +160,20 @@ def _minari_folders(root: Path) -> list[Path]:
     return sorted({meta.parent.parent for meta in root.rglob("data/metadata.json")})
 
 
-def _minari_items(source, minari) -> list | None:
-    """``source`` as Minari datasets (ids or loaded datasets), or None when it is not Minari."""
-    if minari is not None and isinstance(source, minari.MinariDataset):
+def _import_minari():
+    try:
+        import minari
+    except ImportError:  # an optional extra
+        return None
+    return minari
+
+
+def _minari_items(source) -> list | None:
+    """``source`` as Minari datasets (ids or loaded datasets), or None when it is not Minari.
+
+    Minari is imported only for a source that can be Minari data, so that TensorDict sources need
+    neither the extra nor its import time."""
+    if type(source).__name__ == "MinariDataset":
         return [source]
     if not isinstance(source, (str, os.PathLike)):
         return None
@@ -171,16 +182,16 @@ def _minari_items(source, minari) -> list | None:
         folders = _minari_folders(path)
         if not folders:
             return None
+        minari = _import_minari()
         if minari is None:
             raise ImportError('Minari is not installed: pip install "droid-rl[minari]"')
         return [minari.MinariDataset(f / "data") for f in folders]
     if path.exists():
         return None  # a file: refused below with the other kinds
-    if minari is None:
+    if _import_minari() is None:
         raise DemonstrationError(
-            f"sources: {str(source)!r} is not a folder, and Minari is not "
-            "installed to read it as a Minari dataset id (pip install "
-            '"droid-rl[minari]")'
+            f"sources: {str(source)!r} is not a folder, and Minari is not installed to read it "
+            'as a Minari dataset id (pip install "droid-rl[minari]")'
         )
     from minari.storage.datasets_root_dir import get_dataset_path
 
@@ -208,9 +219,8 @@ def _tensordict_part(
     if _schema_layout(td):
         if demonstrator_field not in (None, "demonstrator"):
             raise DemonstrationError(
-                f"demonstrator_field: {label} follows the demonstration schema, whose demonstrator "
-                "is "
-                f"the 'demonstrator' field; got {demonstrator_field!r}"
+                f"demonstrator_field: {label} follows the demonstration schema, whose "
+                f"demonstrator is the 'demonstrator' field; got {demonstrator_field!r}"
             )
         if n_actions is None:
             raise DemonstrationError(
@@ -220,9 +230,8 @@ def _tensordict_part(
         demos = make_demonstrations(td, n_actions=int(n_actions))
     else:
         rewards = td.get(("next", "reward"), None) is not None
-        who = (
-            0 if demonstrator_field is None else demonstrator_field
-        )  # one source, one demonstrator
+        # without a field, the source is one demonstrator
+        who = 0 if demonstrator_field is None else demonstrator_field
         demos = from_tensordict(
             td, who, n_actions=n_actions, last_action=last_action, rewards=rewards
         )
@@ -299,7 +308,9 @@ def _episode_order(demos: TensorDict) -> np.ndarray:
     return episode[np.sort(first)]
 
 
-def _load_minari(items: list, demonstrator_field: str | None, last_action: str, minari):
+def _load_minari(items: list, demonstrator_field: str | None, last_action: str):
+    import minari
+
     demos, info = from_minari(
         items, demonstrator_field=demonstrator_field, last_action=last_action, rewards=True
     )
@@ -362,8 +373,7 @@ def _merge_parts(parts: list[_Part], demonstrator_field: str | None):
             if n_demo != 1:
                 raise DemonstrationError(
                     f"demonstrator: {p.label} holds {n_demo} demonstrators; with several sources "
-                    "and "
-                    "no demonstrator_field, each source is one demonstrator"
+                    "and no demonstrator_field, each source is one demonstrator"
                 )
             td["demonstrator"] = torch.full_like(td["demonstrator"], k)
             names.append(p.names[0] if p.named else p.label)
@@ -420,11 +430,7 @@ def load_demonstration_set(
     items = list(sources) if isinstance(sources, (list, tuple)) else [sources]
     if not items:
         raise DemonstrationError("sources: expected at least one data source")
-    try:
-        import minari
-    except ImportError:
-        minari = None
-    as_minari = [_minari_items(s, minari) for s in items]
+    as_minari = [_minari_items(s) for s in items]
     kinds = {m is not None for m in as_minari}
     if len(kinds) > 1:
         raise DemonstrationError(
@@ -435,7 +441,7 @@ def load_demonstration_set(
     if kinds == {True}:
         flat = [x for m in as_minari for x in m]
         demos, n_act, names, seeds, spec, labels = _load_minari(
-            flat, demonstrator_field, last_action, minari
+            flat, demonstrator_field, last_action
         )
     else:
         parts = []
