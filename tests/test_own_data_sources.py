@@ -242,6 +242,14 @@ def test_every_source_kind_gives_the_same_demonstrations(two_operators, tmp_path
     assert loaded["memory"].demonstrators == ("0", "1")
     assert loaded["folder"].reset_seeds == seeds and loaded["memory"].reset_seeds is None
     assert loaded["minari field"].env_id == "CartPole-v1" and loaded["folder"].env_id is None
+    # the content fingerprint: equal for equal content, whatever the source
+    assert loaded["memory"].fingerprint() == loaded["saved tensordict"].fingerprint()
+    assert loaded["folder"].fingerprint() != loaded["memory"].fingerprint()  # names and seeds
+    changed = demos.clone()
+    changed["observation"][5, 1] += 1e-3
+    assert (
+        load_demonstration_set(changed, n_actions=2).fingerprint() != loaded["memory"].fingerprint()
+    )
 
 
 def test_rewards_are_kept_where_the_data_has_them(two_operators):

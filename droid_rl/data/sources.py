@@ -20,6 +20,8 @@ naming the field, raised before anything is written anywhere.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import json
 import math
 import os
 from collections.abc import Mapping
@@ -38,6 +40,7 @@ from droid_rl.data.split import split_by_episode
 from droid_rl.errors import ConfigError, DemonstrationError
 
 __all__ = [
+    "RESET_SEEDS_FIELD",
     "DemonstrationSet",
     "DemonstrationSplit",
     "check_env",
@@ -106,6 +109,24 @@ class DemonstrationSet:
             episode = episode[self.demos["demonstrator"].numpy() == int(demonstrator)]
         _, first = np.unique(episode, return_index=True)
         return episode[np.sort(first)]
+
+    def fingerprint(self) -> str:
+        """SHA-256 (hex) of the content: every field's name, dtype, shape and bytes, the action set,
+        the demonstrator names, the reset seeds and the env id. The same data read from another
+        source kind has the same fingerprint; a cache can key a benchmark's jobs on it."""
+        h = hashlib.sha256()
+        head = {
+            "n_actions": self.n_actions,
+            "demonstrators": list(self.demonstrators),
+            "reset_seeds": None if self.reset_seeds is None else sorted(self.reset_seeds.items()),
+            "env_id": self.env_id,
+        }
+        h.update(json.dumps(head, sort_keys=True).encode())
+        leaves = self.demos.items(include_nested=True, leaves_only=True)
+        for key, value in sorted(leaves, key=lambda kv: str(kv[0])):
+            h.update(f"{key}|{value.dtype}|{list(value.shape)}".encode())
+            h.update(value.contiguous().numpy().tobytes())
+        return h.hexdigest()
 
     def subset(self, mask: torch.Tensor) -> DemonstrationSet:
         """The same set restricted to the transitions of ``mask`` (bool ``[T]``, whole episodes),
