@@ -241,6 +241,7 @@ def test_every_source_kind_gives_the_same_demonstrations(two_operators, tmp_path
     assert loaded["minari folder"].demonstrators == loaded["minari ids"].demonstrators
     assert loaded["memory"].demonstrators == ("0", "1")
     assert loaded["folder"].reset_seeds == seeds and loaded["memory"].reset_seeds is None
+    assert loaded["minari field"].reset_seeds is None  # to_minari records no reset seeds
     assert loaded["minari field"].env_id == "CartPole-v1" and loaded["folder"].env_id is None
     # the content fingerprint: equal for equal content, whatever the source
     assert loaded["memory"].fingerprint() == loaded["saved tensordict"].fingerprint()
