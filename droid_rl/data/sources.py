@@ -33,7 +33,6 @@ import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-from droid_rl.data.convert import from_minari, from_tensordict
 from droid_rl.data.demonstrations import make_demonstrations
 from droid_rl.data.io import load_demonstrations
 from droid_rl.data.split import split_by_episode
@@ -253,6 +252,8 @@ def _tensordict_part(
         rewards = td.get(("next", "reward"), None) is not None
         # without a field, the source is one demonstrator
         who = 0 if demonstrator_field is None else demonstrator_field
+        from droid_rl.data import from_tensordict  # the package's converter, wherever it lives
+
         demos = from_tensordict(
             td, who, n_actions=n_actions, last_action=last_action, rewards=rewards
         )
@@ -331,6 +332,8 @@ def _episode_order(demos: TensorDict) -> np.ndarray:
 
 def _load_minari(items: list, demonstrator_field: str | None, last_action: str):
     import minari
+
+    from droid_rl.data import from_minari  # the package's converter, wherever it lives
 
     demos, info = from_minari(
         items, demonstrator_field=demonstrator_field, last_action=last_action, rewards=True
@@ -437,7 +440,7 @@ def load_demonstration_set(
         n_actions: the size of the action set, where the data cannot tell (a TensorDict of index
             actions); Minari datasets and demonstration folders store it.
         last_action: the next-action rule of an episode's last transition, ``"repeat"`` or
-            ``"drop"`` (:mod:`droid_rl.data.convert`).
+            ``"drop"`` (as for :func:`~droid_rl.data.from_minari`).
 
     Returns:
         The :class:`DemonstrationSet`.
