@@ -1,9 +1,11 @@
 """The paper's methods and ablations as presets of one complete config (docs/method.md#presets).
 
-A method is one :class:`MethodConfig`: every switch of its loss (distillation, Enhancement 1 and its
-reduction, the Bellman target's discount, terminal mask and next-action mode, the weights) and its
-network sizes. :meth:`MethodConfig.create` builds the networks and the
-:class:`~droid_rl.objectives.DROIDLoss` that trains them, with the sizes and the input
+A method is one :class:`MethodConfig`: its objective (AVRIL-type, or one of the anchors
+behavioural cloning and IQ-Learn, docs/method.md#anchors), every switch of its loss (distillation,
+Enhancement 1 and its reduction, the Bellman target's discount, terminal mask and next-action mode,
+the weights) and its network sizes. :meth:`MethodConfig.create` builds the networks and the loss
+that trains them (:class:`~droid_rl.objectives.DROIDLoss`, :class:`~droid_rl.objectives.BCLoss`
+or :class:`~droid_rl.objectives.IQLearnLoss`), with the sizes and the input
 standardisation taken from the demonstrations (:func:`network_inputs`, the one place they are
 computed). No method has code of its own, and nothing is changed on a loss after it is built: a
 variant is a new config::
@@ -24,10 +26,11 @@ from typing import Any
 
 import torch
 from tensordict import TensorDictBase
+from torchrl.objectives import LossModule
 
 from droid_rl.errors import CheckpointError, ConfigError
 from droid_rl.modules import PerActionNet, QHead, RewardHead, reward_module, value_module
-from droid_rl.objectives import DROIDLoss
+from droid_rl.objectives import BCLoss, DROIDLoss, IQLearnLoss
 from droid_rl.training import load_model, save_model
 from droid_rl.validation import (
     check_bool,
@@ -41,9 +44,11 @@ from droid_rl.validation import (
 
 __all__ = [
     "ABLATIONS",
+    "ANCHORS",
     "KL_ACTION_REDUCTIONS",
     "METHODS",
     "NEXT_ACTIONS",
+    "OBJECTIVES",
     "PAPER_METHODS",
     "MethodConfig",
     "build_loss",
@@ -61,6 +66,10 @@ KL_ACTION_REDUCTIONS = ("mean", "sum")
 #: ``(1/beta) logsumexp(beta Q(s', .))``
 #: (docs/method.md#avril).
 NEXT_ACTIONS = ("demonstrated", "expected", "soft")
+
+#: What a method's loss optimises: the AVRIL-type objective (docs/method.md#avril, #droid),
+#: behavioural cloning (#bc) or offline IQ-Learn (#iq-learn).
+OBJECTIVES = ("avril", "bc", "iq_learn")
 
 # What Enhancement 2 sets, and what the reference AVRIL uses without it (docs/method.md#avril).
 _ENHANCEMENT_2 = {True: (0.99, True, "expected"), False: (1.0, False, "demonstrated")}
@@ -100,6 +109,12 @@ class MethodConfig:
         beta: strategy-Q regularisation weight (Table 1: 0.001).
         inverse_temperature: ``beta`` of the Boltzmann policy ``softmax(beta * Q)`` (1).
         hidden: hidden-layer widths of every network (Table 1: two layers of 64).
+        objective: one of :data:`OBJECTIVES`. ``"bc"`` and ``"iq_learn"`` train the Q ensemble
+            alone (no reward network): they take ``per_demonstrator``, ``policy_distillation``
+            (with ``beta``), ``inverse_temperature`` and ``hidden``; IQ-Learn also ``gamma``
+            (default 0.99), ``terminal_mask`` (default on), ``next_action`` (only ``"soft"``) and
+            ``chi2_weight``. Every AVRIL-only switch must keep its default there.
+        chi2_weight: IQ-Learn's chi-squared regulariser weight ``1 / (4 alpha)`` (0.5).
     """
 
     name: str
@@ -118,6 +133,8 @@ class MethodConfig:
     lmbda: float = 1.0
     inverse_temperature: float = 1.0
     hidden: tuple[int, ...] = (64, 64)
+    objective: str = "avril"
+    chi2_weight: float = 0.5
 
     def __post_init__(self) -> None:
         # normalise in place (frozen: object.__setattr__), so that equal configs compare equal
@@ -146,19 +163,54 @@ class MethodConfig:
             check_number("inverse_temperature", self.inverse_temperature, minimum=0.0,
                          min_open=True))
         put("hidden", check_widths("hidden", self.hidden))
+        check_choice("objective", self.objective, OBJECTIVES)
+        put("chi2_weight", check_number("chi2_weight", self.chi2_weight, minimum=0.0))
+        self._check_objective()
+
+    def _check_objective(self) -> None:
+        """The anchors train a Q ensemble only: an AVRIL-only switch away from its default would
+        be silently ignored, so it is refused (docs/method.md#anchors)."""
+        if self.objective == "avril":
+            if self.chi2_weight != 0.5:
+                raise ConfigError(f"{self.name}: chi2_weight is IQ-Learn's; expected 0.5 (the "
+                                  f"default) for objective 'avril', got {self.chi2_weight!r}")
+            return
+        ignored = {"reward_distillation": False, "kl_all_actions": False, "enhancement_2": False,
+                   "kl_action_reduction": "mean", "lmbda": 1.0, "alpha": 0.01}
+        if self.objective == "bc":
+            ignored.update(gamma=None, terminal_mask=None, next_action=None, chi2_weight=0.5)
+        for field, default in ignored.items():
+            if getattr(self, field) != default:
+                raise ConfigError(
+                    f"{field}: {getattr(self, field)!r} has no meaning for objective "
+                    f"{self.objective!r} (a Q ensemble without a reward network); expected "
+                    f"{default!r}")
+        if self.objective == "iq_learn" and self.next_action not in (None, "soft"):
+            raise ConfigError(f"next_action: IQ-Learn's next value is the soft value; expected "
+                              f"'soft' or None, got {self.next_action!r}")
 
     # ---- the loss's switches, with what enhancement_2 implies filled in --------------------------
 
     def bellman_target(self) -> tuple[float, bool, str]:
-        """``(gamma, terminal_mask, next_action)`` of the Bellman target, ``None`` resolved."""
+        """``(gamma, terminal_mask, next_action)`` of the Bellman target, ``None`` resolved
+        (IQ-Learn: 0.99, the mask and the soft value unless set; BC has no Bellman target and
+        reports the reference AVRIL's)."""
         gamma, mask, nxt = _ENHANCEMENT_2[self.enhancement_2]
+        if self.objective == "iq_learn":
+            gamma, mask, nxt = 0.99, True, "soft"
         return (gamma if self.gamma is None else self.gamma,
                 mask if self.terminal_mask is None else self.terminal_mask,
                 nxt if self.next_action is None else self.next_action)
 
     def loss_kwargs(self) -> dict[str, Any]:
-        """The keyword arguments of :class:`~droid_rl.objectives.DROIDLoss` this config sets."""
+        """The keyword arguments of the loss this config builds (:class:`~droid_rl.objectives.DROIDLoss`,
+        :class:`~droid_rl.objectives.BCLoss` or :class:`~droid_rl.objectives.IQLearnLoss`)."""
         gamma, mask, nxt = self.bellman_target()
+        if self.objective == "bc":
+            return {"beta": self.beta, "inverse_temperature": self.inverse_temperature}
+        if self.objective == "iq_learn":
+            return {"gamma": gamma, "terminal_mask": mask, "chi2_weight": self.chi2_weight,
+                    "beta": self.beta, "inverse_temperature": self.inverse_temperature}
         return {"alpha": self.alpha, "beta": self.beta, "kl_all_actions": self.kl_all_actions,
                 "kl_action_reduction": self.kl_action_reduction, "gamma": gamma,
                 "terminal_mask": mask, "next_action": nxt, "lmbda": self.lmbda,
@@ -199,7 +251,7 @@ class MethodConfig:
         obs_scale: torch.Tensor | None = None,
         feature_loc: torch.Tensor | None = None,
         feature_scale: torch.Tensor | None = None,
-    ) -> DROIDLoss:
+    ) -> LossModule:
         """Build this method's networks and the loss that trains them.
 
         Either from ``demonstrations`` (a validated TensorDict, see
@@ -211,8 +263,10 @@ class MethodConfig:
 
         Returns:
             A :class:`~droid_rl.objectives.DROIDLoss` whose ``reward_network`` / ``value_network``
-            hold the method's networks, ``loss.method`` this config and ``loss.build_config`` the
-            plain data :func:`save_method` stores.
+            hold the method's networks (for the anchors a :class:`~droid_rl.objectives.BCLoss` or
+            :class:`~droid_rl.objectives.IQLearnLoss` with a ``value_network`` only),
+            ``loss.method`` this config and ``loss.build_config`` the plain data
+            :func:`save_method` stores.
         """
         if demonstrations is not None:
             given = {k: v for k, v in (("obs_dim", obs_dim), ("feature_dim", feature_dim),
@@ -242,7 +296,7 @@ def _build(
     obs_scale: torch.Tensor | None = None,
     feature_loc: torch.Tensor | None = None,
     feature_scale: torch.Tensor | None = None,
-) -> DROIDLoss:
+) -> LossModule:
     sizes = {"n_demonstrators": check_positive_int("n_demonstrators", n_demonstrators),
              "obs_dim": check_positive_int("obs_dim", obs_dim),
              "n_actions": check_positive_int("n_actions", n_actions),
@@ -257,13 +311,20 @@ def _build(
         return PerActionNet(n_members, sizes["obs_dim"], sizes["n_actions"], k, **net_kwargs)
 
     # the order of construction fixes the initial weights under a seed: keep it
-    reward_head = RewardHead(net(members, 2), net(1, 2) if cfg.reward_distillation else None)
+    if cfg.objective == "avril":
+        reward_head = RewardHead(net(members, 2), net(1, 2) if cfg.reward_distillation else None)
     q_head = QHead(net(members, 1), net(1, 1) if cfg.policy_distillation else None)
-    loss = DROIDLoss(reward_module(reward_head), value_module(q_head), **cfg.loss_kwargs())
+    if cfg.objective == "avril":
+        loss = DROIDLoss(reward_module(reward_head), value_module(q_head), **cfg.loss_kwargs())
+    else:
+        loss = _ANCHOR_LOSS[cfg.objective](value_module(q_head), **cfg.loss_kwargs())
     loss.method = cfg
     # what it takes to rebuild the same networks (the normalisers come back with the state dict)
     loss.build_config = {"method": cfg.to_dict(), "build": sizes}
     return loss
+
+
+_ANCHOR_LOSS = {"bc": BCLoss, "iq_learn": IQLearnLoss}
 
 
 def _preset(name: str, *, enhancement_1: bool = False, **switches: Any) -> MethodConfig:
@@ -284,9 +345,15 @@ METHODS: dict[str, MethodConfig] = {m.name: m for m in [
     _preset("ablation_4", enhancement_1=True, enhancement_2=True),
     _preset("ablation_5", reward_distillation=True, enhancement_1=True, enhancement_2=True),
     _preset("ablation_6", policy_distillation=True, enhancement_1=True, enhancement_2=True),
+    # anchors beyond the paper (docs/method.md#anchors): the same per-demonstrator Q networks
+    _preset("bc", objective="bc"),
+    _preset("bc_pooled", objective="bc", per_demonstrator=False),
+    _preset("iq_learn", objective="iq_learn"),
 ]}
 PAPER_METHODS = ("avril_batch", "avril_single", "msrd", "droid")
 ABLATIONS = tuple(f"ablation_{i}" for i in range(1, 7))
+#: What a researcher would try instead of an IRL method (docs/method.md#anchors).
+ANCHORS = ("bc", "bc_pooled", "iq_learn")
 
 
 def get_method(method: str | MethodConfig) -> MethodConfig:
@@ -397,7 +464,7 @@ def build_loss(
     feature_scale: torch.Tensor | None = None,
     gamma: float | None = None,
     device: torch.device | str = "cpu",
-) -> DROIDLoss:
+) -> LossModule:
     """Build the networks of ``method`` and the loss that trains them, from explicit sizes.
 
     The same as ``get_method(method).create(...)``; ``hidden`` and ``gamma``, when given, make the
@@ -433,7 +500,7 @@ def build_loss(
     return loss
 
 
-def _check_unchanged(loss: DROIDLoss) -> MethodConfig:
+def _check_unchanged(loss: LossModule) -> MethodConfig:
     """The loss's config, after checking that its switches are still the ones it was built with."""
     cfg = getattr(loss, "method", None)
     built = getattr(loss, "build_config", None)
@@ -449,7 +516,7 @@ def _check_unchanged(loss: DROIDLoss) -> MethodConfig:
     return cfg
 
 
-def save_method(path: str | os.PathLike, loss: DROIDLoss, **extra) -> Path:
+def save_method(path: str | os.PathLike, loss: LossModule, **extra) -> Path:
     """Save a loss built by :meth:`MethodConfig.create` / :func:`build_loss`: its weights, its whole
     config and its sizes (loads with ``weights_only=True``). ``extra``: plain data kept alongside.
 
@@ -471,10 +538,11 @@ def _method_from_file(config: dict) -> tuple[MethodConfig, dict]:
     return MethodConfig.from_dict(method), build
 
 
-def load_method(path: str | os.PathLike) -> DROIDLoss:
+def load_method(path: str | os.PathLike) -> LossModule:
     """Rebuild and load a loss saved by :func:`save_method`, without executing pickled code.
 
-    The loss is built from the saved config, so a variant comes back as that variant.
+    The loss is built from the saved config, so a variant comes back as that variant; a file
+    written before configs held an ``objective`` loads as the AVRIL-type method it is.
     """
     config, state_dict = load_model(path)
     try:

@@ -18,7 +18,7 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 
 from droid_rl.errors import ConfigError
-from droid_rl.methods import METHODS, MethodConfig, build_loss
+from droid_rl.methods import ANCHORS, METHODS, MethodConfig, build_loss
 from droid_rl.modules import PerActionNet, QHead, RewardHead, reward_module, value_module
 from droid_rl.objectives import AVRILLoss, DROIDLoss
 
@@ -481,7 +481,8 @@ N_DEMO, OBS, ACT = 3, 2, 4
 
 
 def test_methods_table_is_the_spec_table():
-    assert set(METHODS) == set(PRESET_TABLE)
+    # the anchors beyond the paper are checked in tests/test_anchors.py
+    assert set(METHODS) - set(ANCHORS) == set(PRESET_TABLE)
     for name, (per, rd, pd, e1, e2) in PRESET_TABLE.items():
         m = METHODS[name]
         assert (m.per_demonstrator, m.reward_distillation, m.policy_distillation, m.kl_all_actions,

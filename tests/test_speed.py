@@ -88,7 +88,8 @@ def fast_and_reference(make):
 # --- fast == reference --------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("method", sorted(METHODS))
+# the anchors (BC, IQ-Learn) have one path only: nothing to compare
+@pytest.mark.parametrize("method", sorted(m for m, c in METHODS.items() if c.objective == "avril"))
 @pytest.mark.parametrize("features", [True, False])
 def test_fast_path_equals_reference_for_every_preset(method, features):
     kw = {"feature_dim": FEAT} if features else {}

@@ -14,7 +14,7 @@ import torch
 
 from droid_rl.data import make_demonstrations, make_replay_buffer
 from droid_rl.errors import CheckpointError, ConfigError
-from droid_rl.methods import METHODS, build_loss, get_method, load_method, save_method
+from droid_rl.methods import ANCHORS, METHODS, build_loss, get_method, load_method, save_method
 from droid_rl.training import (
     load_model,
     make_logger,
@@ -137,12 +137,13 @@ def test_total_loss_sums_only_loss_entries():
 # --------------------------------------------------------------------------------------------------
 
 
-def test_losses_run_inside_the_torchrl_trainer():
+@pytest.mark.parametrize("name", ["droid", *ANCHORS])
+def test_losses_run_inside_the_torchrl_trainer(name):
     from torchrl.trainers import Trainer
 
     demos = learnable_demos(n_episodes=4, steps=4)
     torch.manual_seed(0)
-    loss = build_loss("droid", n_demonstrators=2, obs_dim=OBS, n_actions=ACT, hidden=(8,))
+    loss = build_loss(name, n_demonstrators=2, obs_dim=OBS, n_actions=ACT, hidden=(8,))
     buffer = make_replay_buffer(demos, batch_size=5, seed=3)
     seen = []
     loss.register_forward_pre_hook(lambda module, args: seen.append(args[0].batch_size))
@@ -202,7 +203,8 @@ def test_save_load_method_round_trip(tmp_path, name):
     loaded = load_method(path)
     want = dataclasses.replace(get_method(name), hidden=(5,), **({"gamma": 0.9} if name == "droid" else {}))
     assert loaded.method == loss.method == want
-    assert loaded.gamma == loss.gamma and loaded.kl_all_actions == loss.kl_all_actions
+    for switch in loss.method.loss_kwargs():  # the anchors' losses have fewer switches
+        assert getattr(loaded, switch) == getattr(loss, switch), switch
     assert _same_state(_state(loss), _state(loaded))
     batch = _eval_batch()
     out, out_loaded = loss(batch), loaded(batch)
@@ -210,7 +212,7 @@ def test_save_load_method_round_trip(tmp_path, name):
     for k in out.keys():
         assert torch.equal(out[k], out_loaded[k]), k
     # the normalisers came back with the weights
-    head = loaded.reward_network.module.members
+    head = loaded.value_network.module.members  # every method has a Q ensemble
     assert torch.equal(head.obs_loc, loc) and torch.equal(head.obs_scale, scale)
     # the file is plain data: it loads without executing pickled code
     payload = torch.load(path, weights_only=True)

@@ -7,6 +7,11 @@ TorchRL transform: :class:`RewardRelabel` (any reward function) or :class:`Learn
 (a trained model's posterior mean or a posterior sample). Either one relabels every sampled batch of
 a replay buffer (``buffer.append_transform``); :class:`LearnedRewardTransform` also works inside a
 ``TransformedEnv``, so that any TorchRL algorithm can train online on a learned reward.
+
+IQ-Learn's reward ``Q(s, a) - gamma (1 - terminated) V(s')`` (docs/method.md#iq-learn) needs the
+next state: it reaches the data through :class:`LearnedRewardTransform`, which reads
+``("next", "observation")`` and ``("next", "terminated")`` of each transition (and, in a
+``TransformedEnv``, of each step).
 """
 
 from __future__ import annotations
@@ -15,7 +20,7 @@ from collections.abc import Callable
 
 import numpy as np
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from torchrl.envs.transforms import Transform
 
 from droid_rl.errors import DroidInputError
@@ -35,7 +40,13 @@ def learned_reward_fn(model, demonstrator: int | str = "own") -> RewardFn:
         demonstrator: ``"own"`` (each transition's own demonstrator), an id ``i`` (everyone's
             transitions scored with ``R_i``), or ``"task"`` (the shared task reward; methods with
             reward distillation only).
+
+    Raises:
+        DroidInputError: a method without a reward posterior (behavioural cloning; IQ-Learn, whose
+            transition reward :class:`LearnedRewardTransform` writes).
     """
+    if not model.has_reward:
+        model.reward(None, None)  # raises the model's own explanation
     if demonstrator == "task":
         if not model.has_task_reward:
             raise DroidInputError("demonstrator: 'task' needs a method with reward distillation")
@@ -138,7 +149,11 @@ class LearnedRewardTransform(Transform):
 
     The reward of a transition is read at its state ``s`` and action ``a``: the posterior mean
     (default) or, with ``sample=True``, a draw from the Gaussian posterior ``N(mu, sigma^2)``,
-    independent per transition. It works in two places:
+    independent per transition. For IQ-Learn (docs/method.md#iq-learn) it is the point estimate
+    ``Q_i(s, a) - gamma (1 - terminated) V_i(s')``, which also reads the next state:
+    ``("next", "observation")``, ``("next", "terminated")`` (and ``("next", "action_features")``)
+    of a transition, or the observation and ``terminated`` an env step returns. It works in two
+    places:
 
     - a replay buffer (``buffer.append_transform(t)``) or a tensordict of transitions
       (``t(td)``, :func:`relabel_rewards`): ``observation``, ``action`` (and ``action_features``,
@@ -169,6 +184,11 @@ class LearnedRewardTransform(Transform):
         action_features_key="action_features",
         demonstrator_key="demonstrator",
     ) -> None:
+        if not (model.has_reward or model.has_transition_reward):
+            model.reward(None, None)  # behavioural cloning: raises the model's own explanation
+        if sample and not model.has_reward:
+            raise DroidInputError(f"sample: {model.method_name}'s reward is a point estimate with "
+                                  "no posterior to sample from")
         if demonstrator == "task":
             if not model.has_task_reward:
                 raise DroidInputError("demonstrator: 'task' needs a method with reward distillation")
@@ -183,44 +203,76 @@ class LearnedRewardTransform(Transform):
         super().__init__(in_keys=[observation_key, action_key], out_keys=["reward"])
         self.model, self.demonstrator, self.sample, self.generator = model, demonstrator, bool(sample), generator
         self._keys = (observation_key, action_key, action_features_key, demonstrator_key)
-        self._features = getattr(model.reward_head.members, "feature_dim", None) is not None
+        head = model.reward_head if model.has_reward else model.q_head
+        self._features = getattr(head.members, "feature_dim", None) is not None
+
+    def _features_of(self, td: TensorDictBase, feat_key) -> torch.Tensor | None:
+        if not self._features:
+            return None
+        feats = td.get(feat_key, None)
+        if feats is None:
+            name = feat_key if isinstance(feat_key, str) else "/".join(feat_key)
+            raise DroidInputError(f"{name}: required by this model's per-action-feature reward")
+        return feats.reshape(-1, *feats.shape[-2:]).to(torch.float32)
+
+    def _who(self, td: TensorDictBase, n: int) -> torch.Tensor:
+        who_key = self._keys[3]
+        if self.demonstrator == "own":
+            who = td.get(who_key, None)
+            if who is None:
+                name = who_key if isinstance(who_key, str) else "/".join(who_key)
+                raise DroidInputError(f"{name}: missing; demonstrator='own' reads each transition's "
+                                      "demonstrator (in an env, give an id or 'task')")
+            who = who.reshape(-1).long()
+        else:
+            who = torch.full((n,), int(self.demonstrator), dtype=torch.int64)
+        if self.model.n_members == 1:  # a pooled model answers the same for everyone
+            who = torch.zeros_like(who)
+        return who
 
     @torch.no_grad()
-    def reward(self, td: TensorDictBase) -> torch.Tensor:
-        """The reward of each transition of ``td`` (batch ``[*B]``): ``[*B, 1]`` float32."""
-        obs_key, act_key, feat_key, who_key = self._keys
+    def reward(self, td: TensorDictBase, next_td: TensorDictBase | None = None) -> torch.Tensor:
+        """The reward of each transition of ``td`` (batch ``[*B]``): ``[*B, 1]`` float32.
+
+        ``next_td``: where the next state is read for IQ-Learn (default ``td["next"]``)."""
+        obs_key, act_key, feat_key, _ = self._keys
         obs = td.get(obs_key)
         lead = obs.shape[:-1]
         flat = obs.reshape(-1, obs.shape[-1]).to(torch.float32)
-        feats = None
-        if self._features:
-            feats = td.get(feat_key, None)
-            if feats is None:
-                name = feat_key if isinstance(feat_key, str) else "/".join(feat_key)
-                raise DroidInputError(f"{name}: required by this model's per-action-feature reward")
-            feats = feats.reshape(-1, *feats.shape[-2:]).to(torch.float32)
+        feats = self._features_of(td, feat_key)
+        if not self.model.has_reward:
+            return self._transition_reward(td, next_td, flat, feats, lead)
         head = self.model.reward_head
         if self.demonstrator == "task":
             mean, log_std = head.task_part(flat, feats)
         else:
-            if self.demonstrator == "own":
-                who = td.get(who_key, None)
-                if who is None:
-                    name = who_key if isinstance(who_key, str) else "/".join(who_key)
-                    raise DroidInputError(f"{name}: missing; demonstrator='own' reads each transition's "
-                                          "demonstrator (in an env, give an id or 'task')")
-                who = who.reshape(-1).long()
-            else:
-                who = torch.full((flat.shape[0],), int(self.demonstrator), dtype=torch.int64)
-            if self.model.n_members == 1:  # a pooled model answers the same for everyone
-                who = torch.zeros_like(who)
-            mean, log_std = head(flat, who, feats)[:2]
+            mean, log_std = head(flat, self._who(td, flat.shape[0]), feats)[:2]
         action = _action_index(td.get(act_key), self.model.n_actions, lead).reshape(-1, 1)
         r = mean.gather(-1, action)
         if self.sample:
             noise = torch.randn(r.shape, generator=self.generator, dtype=r.dtype)
             r = r + log_std.gather(-1, action).exp() * noise
         return r.reshape(*lead, 1)
+
+    def _transition_reward(self, td, next_td, flat, feats, lead) -> torch.Tensor:
+        """IQ-Learn's ``Q(s, a) - gamma (1 - terminated) V(s')`` of each transition."""
+        obs_key, act_key, feat_key, _ = self._keys
+        nxt = td.get("next", None) if next_td is None else next_td
+        if nxt is None or obs_key not in nxt.keys(include_nested=True) or (
+                "terminated" not in nxt.keys()):
+            name = obs_key if isinstance(obs_key, str) else "/".join(obs_key)
+            raise DroidInputError(f"next/{name}, next/terminated: required by "
+                                  f"{self.model.method_name}'s reward, which reads the next state")
+        n = flat.shape[0]
+        action = _action_index(td.get(act_key), self.model.n_actions, lead).reshape(-1)
+        root = {"observation": flat, "action": action, "demonstrator": self._who(td, n)}
+        nexts = {"observation": nxt.get(obs_key).reshape(n, -1).to(torch.float32),
+                 "terminated": nxt.get("terminated").reshape(n, 1).bool()}
+        if feats is not None:
+            root["action_features"] = feats
+            nexts["action_features"] = self._features_of(nxt, feat_key)
+        batch = TensorDict({**root, "next": TensorDict(nexts, [n])}, [n])
+        return self.model.loss.reward(batch).reshape(*lead, 1)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         tensordict.set(("next", "reward"), self.reward(tensordict))
@@ -230,8 +282,9 @@ class LearnedRewardTransform(Transform):
         return tensordict
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
-        # R(s, a): the state the step started from and the action taken, both in the root tensordict
-        reward = self.reward(tensordict)
+        # R(s, a): the state the step started from and the action taken, both in the root
+        # tensordict (IQ-Learn also reads the state the step reached)
+        reward = self.reward(tensordict, next_tensordict)
         old = next_tensordict.get("reward", None)
         next_tensordict.set("reward", reward if old is None else reward.reshape(old.shape).to(old.dtype))
         return next_tensordict

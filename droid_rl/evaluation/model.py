@@ -4,7 +4,9 @@
 answers in numpy-friendly form, without gradients. Demonstrator ``i``'s policy is
 ``argmax_a Q_i(s, a)`` for rollouts (supplement Eq. 2) and ``softmax(beta * Q_i(s, .))`` for
 likelihoods; the task parts alone (when the method distils) give the demonstrator-agnostic reward
-and policy. :meth:`LearnedModel.policy` gives either policy as a TorchRL actor (a
+and policy. The anchors (docs/method.md#anchors) have no reward posterior: behavioural cloning has
+no reward at all, and IQ-Learn's reward ``Q(s, a) - gamma (1 - terminated) V(s')`` is a point
+estimate read at a transition (:meth:`LearnedModel.transition_reward`). :meth:`LearnedModel.policy` gives either policy as a TorchRL actor (a
 ``TensorDictModule``) for ``env.rollout(..., policy=...)`` and TorchRL's collectors.
 """
 
@@ -12,6 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+from tensordict import TensorDict
 from tensordict.nn import InteractionType, TensorDictModule
 from torch import nn
 
@@ -64,7 +67,10 @@ class LearnedModel:
     """Numpy-friendly, gradient-free access to a trained method.
 
     Args:
-        loss: a :class:`~droid_rl.objectives.DROIDLoss` from :func:`~droid_rl.methods.build_loss`.
+        loss: a loss from :func:`~droid_rl.methods.build_loss`: a
+            :class:`~droid_rl.objectives.DROIDLoss`, or an anchor's
+            :class:`~droid_rl.objectives.BCLoss` / :class:`~droid_rl.objectives.IQLearnLoss`
+            (``reward_head`` is then ``None``).
         device: where the networks run (default: where the loss's parameters are, the CPU unless
             moved); inputs are moved there and answers come back as numpy arrays.
     """
@@ -74,15 +80,42 @@ class LearnedModel:
             loss = loss.to(torch.device(device))
         self.device = next(loss.parameters()).device
         self.loss = loss
-        self.reward_head = loss.reward_network.module
+        reward_network = getattr(loss, "reward_network", None)
+        self.reward_head = None if reward_network is None else reward_network.module
         self.q_head = loss.value_network.module
         self.n_members = self.q_head.members.n_members
         self.n_actions = self.q_head.members.n_actions
         self.inverse_temperature = loss.inverse_temperature
 
     @property
+    def method_name(self) -> str:
+        method = getattr(self.loss, "method", None)
+        return method.name if method is not None else type(self.loss).__name__
+
+    @property
+    def has_reward(self) -> bool:
+        """Whether the method has a reward posterior ``R_i(s, .)`` (:meth:`reward`)."""
+        return self.reward_head is not None
+
+    @property
+    def has_transition_reward(self) -> bool:
+        """Whether the method's reward is read at transitions (IQ-Learn,
+        :meth:`transition_reward`)."""
+        return callable(getattr(self.loss, "reward", None)) and not self.has_reward
+
+    def _no_reward(self, what: str) -> DroidInputError:
+        if self.has_transition_reward:
+            return DroidInputError(
+                f"{what}: {self.method_name} has no reward posterior R(s, .): its reward "
+                "Q(s, a) - gamma (1 - terminated) V(s') needs the next state of each transition; "
+                "use transition_reward(...), or LearnedRewardTransform / relabel_rewards on "
+                "transitions")
+        return DroidInputError(f"{what}: {self.method_name} has no reward (behavioural cloning "
+                               "learns a policy only)")
+
+    @property
     def has_task_reward(self) -> bool:
-        return self.reward_head.distilled
+        return self.reward_head is not None and self.reward_head.distilled
 
     @property
     def has_task_policy(self) -> bool:
@@ -106,13 +139,56 @@ class LearnedModel:
 
     @torch.no_grad()
     def reward(self, observation, demonstrator, action_features=None) -> tuple[np.ndarray, np.ndarray]:
-        """Posterior ``(mean, log_std)`` of ``R_i(s, .)``, each ``[B, A]``."""
+        """Posterior ``(mean, log_std)`` of ``R_i(s, .)``, each ``[B, A]``.
+
+        Raises:
+            DroidInputError: the method has no reward posterior: behavioural cloning has no
+                reward, and IQ-Learn's reward is a point estimate, with no posterior, that needs
+                each transition's next state (:meth:`transition_reward`).
+        """
+        if not self.has_reward:
+            raise self._no_reward("reward")
         out = self.reward_head(*self._inputs(observation, demonstrator, action_features))
         return _numpy(out[0]), _numpy(out[1])
 
     @torch.no_grad()
+    def transition_reward(self, observation, action, next_observation, terminated, demonstrator,
+                          action_features=None, next_action_features=None) -> np.ndarray:
+        """IQ-Learn's reward ``r_i(s, a, s') = Q_i(s, a) - gamma (1 - terminated) V_i(s')``, ``[B]``.
+
+        A point estimate, with no posterior (no ``log_std``). ``observation`` / ``next_observation``
+        ``[B, obs_dim]``, ``action`` ``[B]`` indices, ``terminated`` ``[B]`` bools, ``demonstrator``
+        one id or ``[B]`` ids, ``action_features`` / ``next_action_features`` ``[B, A, F]`` for
+        per-action-feature networks (Mars).
+
+        Raises:
+            DroidInputError: the method's reward is not read at transitions (an AVRIL-type
+                method: :meth:`reward`; behavioural cloning: no reward).
+        """
+        if not self.has_transition_reward:
+            if self.has_reward:
+                raise DroidInputError(f"transition_reward: {self.method_name} has a reward "
+                                      "posterior R(s, .); use reward(...)")
+            raise self._no_reward("transition_reward")
+        obs, who, feats = self._inputs(observation, demonstrator, action_features)
+        nxt, _, next_feats = self._inputs(next_observation, demonstrator, next_action_features)
+        act = torch.as_tensor(np.asarray(action), dtype=torch.int64, device=self.device).reshape(-1)
+        done = torch.as_tensor(np.asarray(terminated), dtype=torch.bool, device=self.device)
+        if act.numel() != obs.shape[0] or done.numel() != obs.shape[0] or nxt.shape != obs.shape:
+            raise DroidInputError(f"action, terminated, next_observation: expected {obs.shape[0]} "
+                                  "transitions like observation")
+        root = {"observation": obs, "action": act, "demonstrator": who}
+        nexts = {"observation": nxt, "terminated": done.reshape(-1, 1)}
+        if feats is not None:
+            root["action_features"], nexts["action_features"] = feats, next_feats
+        td = TensorDict({**root, "next": TensorDict(nexts, [obs.shape[0]])}, [obs.shape[0]])
+        return _numpy(self.loss.reward(td))
+
+    @torch.no_grad()
     def task_reward(self, observation, action_features=None) -> tuple[np.ndarray, np.ndarray]:
         """Posterior ``(mean, log_std)`` of the shared task reward (distilling methods only)."""
+        if not self.has_reward:
+            raise self._no_reward("task_reward")
         if not self.has_task_reward:
             raise DroidInputError("task_reward: this method has no task reward (no reward distillation)")
         mean, log_std = self.reward_head.task_part(_tensor(observation, device=self.device),

@@ -151,6 +151,9 @@ def resolve_part(model: LearnedModel, planner: PlannerSpec, part: str, source: s
     if part not in PARTS:
         raise DroidInputError(f"part: expected one of {list(PARTS)}, got {part!r}")
     check_source(source)
+    if source == "reward" and not model.has_reward:
+        raise DroidInputError(f"source: {model.method_name} has no reward posterior to explain "
+                              "(docs/method.md#anchors); use source='policy'")
     distilled = model.has_task_policy if source == "policy" else model.has_task_reward
     what = "Q values (policy distillation)" if source == "policy" else "reward (reward distillation)"
     if planner == "task":
@@ -185,6 +188,9 @@ def reward_part(model: LearnedModel, planner: PlannerSpec, part: str, observatio
             (the per-action networks share weights across actions, so ``M`` need not be 4096).
     """
     head = model.reward_head
+    if head is None:
+        raise DroidInputError(f"source: {model.method_name} has no reward posterior to explain "
+                              "(docs/method.md#anchors); use source='policy'")
     if part == "task":
         return head.task_part(observation, features)
     demo = _members(model, planner, observation)
