@@ -15,7 +15,12 @@ from scipy.stats import spearmanr
 from tensordict import TensorDict
 
 from conftest import raw_demos
-from droid_rl.data import LearnedRewardTransform, learned_reward_fn, make_demonstrations, relabel_rewards
+from droid_rl.data import (
+    LearnedRewardTransform,
+    learned_reward_fn,
+    make_demonstrations,
+    relabel_rewards,
+)
 from droid_rl.errors import ConfigError, DroidInputError
 from droid_rl.evaluation import LearnedModel
 from droid_rl.methods import ANCHORS, METHODS, MethodConfig, build_loss, load_method, save_method
@@ -298,8 +303,9 @@ def test_iq_learn_reward_reaches_transitions_and_not_states(features):
 
 
 def test_iq_learn_reward_inside_an_env():
-    import envs  # noqa: F401
     from torchrl.envs import GymEnv, TransformedEnv
+
+    import envs  # noqa: F401
 
     torch.manual_seed(0)
     model = LearnedModel(build_loss("iq_learn", n_demonstrators=4, obs_dim=4, n_actions=2))
