@@ -34,7 +34,12 @@ import numpy as np
 import torch
 
 import envs  # noqa: F401  (registers droid/HeteroCartPole-v0)
-from droid_rl.data import learned_reward_fn, make_demonstrations, relabel_rewards
+from droid_rl.data import (
+    LearnedRewardTransform,
+    learned_reward_fn,
+    make_demonstrations,
+    relabel_rewards,
+)
 from droid_rl.downstream import train_cql
 from droid_rl.errors import ConfigError
 from droid_rl.evaluation.cartpole import METRICS, episode_metrics, reward_recovery
@@ -143,15 +148,18 @@ def main(argv=None) -> dict:
         for split_name, split in (("train", train), ("heldout", heldout)):
             rows = episode_metrics(model.act, model.log_probs, split, starts, max_steps=args.max_steps, seed=args.seed)
             res[split_name] = {"episodes": rows, "summary": summarise(rows)}
-        res["reward_recovery"] = reward_recovery(model, heldout, n_demo)
+        # the anchors have no reward posterior to correlate (docs/method.md#anchors)
+        res["reward_recovery"] = reward_recovery(model, heldout, n_demo) if model.has_reward else None
         results["methods"][name] = res
         s = res["heldout"]["summary"]
         print(f"{name:>13}: {train_s:5.1f} s  held-out loglik {s['log_likelihood']:.3f}  "
               f"return {s['true_return']:.1f} (expert {s['expert_true_return']:.1f})")
 
-        if not args.no_downstream:
+        # behavioural cloning has no reward; IQ-Learn's reads each transition's next state
+        if not args.no_downstream and (model.has_reward or model.has_transition_reward):
             t = time.perf_counter()
-            res["downstream"] = downstream(lambda i, m=model: learned_reward_fn(m, i), train, heldout,
+            reward = learned_reward_fn if model.has_reward else LearnedRewardTransform
+            res["downstream"] = downstream(lambda i, m=model: reward(m, i), train, heldout,
                                            starts, n_demo, args)
             print(f"{'':>13}  downstream CQL on its learned reward: {time.perf_counter() - t:.1f} s")
 
@@ -189,6 +197,9 @@ def render_report(results: dict) -> str:
               "| method | mean over demonstrators | task part |", "|---|---|---|"]
     for name, res in results["methods"].items():
         rr = res["reward_recovery"]
+        if rr is None:
+            lines.append(f"| {name} | n/a (no reward posterior) | n/a |")
+            continue
         task = f"{rr['task']:.3f}" if "task" in rr else "n/a"
         lines.append(f"| {name} | {rr['mean']:.3f} | {task} |")
     if "downstream_true_reward" in results:

@@ -124,7 +124,9 @@ def main(argv=None) -> dict:
         for split_name, split in (("train", train), ("heldout", heldout)):
             rows = sol_metrics(model.act, model.log_probs, split, sols, seed=args.seed)
             res[split_name] = {"sols": rows, "summary": {m: float(np.mean([r[m] for r in rows])) for m in SUMMARY}}
-        res["reward_recovery"] = reward_recovery(model, heldout, args.planners)
+        # the anchors have no reward posterior to correlate (docs/method.md#anchors)
+        res["reward_recovery"] = (reward_recovery(model, heldout, args.planners) if model.has_reward
+                                  else None)
         results["methods"][name] = res
         s = res["heldout"]["summary"]
         print(f"{name:>13}: {train_s:5.1f} s  held-out midpoint {s['midpoint_distance']:.1f} m  "
@@ -166,6 +168,9 @@ def render_report(results: dict) -> str:
               "| method | mean over planners | task part |", "|---|---|---|"]
     for name, res in results["methods"].items():
         rr = res["reward_recovery"]
+        if rr is None:
+            lines.append(f"| {name} | n/a (no reward posterior) | n/a |")
+            continue
         task = f"{rr['task']:.3f}" if "task" in rr else "n/a"
         lines.append(f"| {name} | {rr['mean']:.3f} | {task} |")
     lines += ["", "![held-out sol](heldout_sol.png)"]

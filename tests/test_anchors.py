@@ -316,3 +316,20 @@ def test_iq_learn_reward_inside_an_env():
     want = model.transition_reward(roll["observation"], action, roll["next", "observation"],
                                    roll["next", "terminated"].reshape(-1), 1)
     np.testing.assert_allclose(roll["next", "reward"].reshape(-1).numpy(), want, rtol=1e-6)
+
+
+# --- the recipes behind droid-rl train ----------------------------------------------------------
+
+
+def test_cartpole_recipe_trains_the_anchors(tmp_path):
+    from test_recipes import load_recipe
+
+    results = load_recipe("cartpole").main([
+        "--out", str(tmp_path), "--max-steps", "20", "--iterations", "3", "--cql-iterations", "2",
+        "--methods", "bc", "iq_learn", "--logger", "none", "--no-progress"])
+    bc, iq = results["methods"]["bc"], results["methods"]["iq_learn"]
+    assert bc["reward_recovery"] is None and "downstream" not in bc  # no reward
+    assert iq["reward_recovery"] is None and set(iq["downstream"]) == {0, 1, 2, 3}
+    assert -1e9 < bc["heldout"]["summary"]["log_likelihood"] < 0
+    assert "| bc | n/a (no reward posterior)" in (tmp_path / "report.md").read_text()
+    assert type(load_method(tmp_path / "iq_learn.pt")) is IQLearnLoss
