@@ -159,7 +159,7 @@ def main(argv=None) -> dict:
         if not args.no_downstream and (model.has_reward or model.has_transition_reward):
             t = time.perf_counter()
             reward = learned_reward_fn if model.has_reward else LearnedRewardTransform
-            res["downstream"] = downstream(lambda i, m=model: reward(m, i), train, heldout,
+            res["downstream"] = downstream(lambda i, m=model, f=reward: f(m, i), train, heldout,
                                            starts, n_demo, args)
             print(f"{'':>13}  downstream CQL on its learned reward: {time.perf_counter() - t:.1f} s")
 
