@@ -41,7 +41,7 @@ from droid_rl.data import (
 )
 from droid_rl.downstream import train_cql
 from droid_rl.errors import DroidInputError
-from droid_rl.methods import MethodConfig, build_loss, load_method, save_method
+from droid_rl.methods import ANCHORS, MethodConfig, build_loss, load_method, save_method
 from droid_rl.modules.distributional import make_cql_actor
 from droid_rl.objectives.cql import DistributionalCQLLoss
 from droid_rl.training import load_model, save_model, train_offline
@@ -364,6 +364,25 @@ CASES: list[Case] = [
         raw_demos((1, 1, 1), steps=4, obs_dim=4, n_actions=2), n_actions=2)), r"demonstrator"),
     Case("loss-observation-width", lambda t: _loss()(make_demonstrations(
         raw_demos((2, 2), steps=4, obs_dim=3, n_actions=2), n_actions=2)), r"observation"),
+    # --- the anchors (BCLoss, IQLearnLoss): the loss rows above again, and their own -------------
+    *[Case(f"{m.replace('_', '-')}-loss-demonstrator-beyond-n", lambda t, m=m: _loss(m)(
+        make_demonstrations(raw_demos((1, 1, 1), steps=4, obs_dim=4, n_actions=2), n_actions=2)),
+        r"demonstrator") for m in ("bc", "iq_learn")],  # a pooled model takes any id, as AVRIL Batch
+    *[Case(f"{m.replace('_', '-')}-loss-observation-width", lambda t, m=m: _loss(m)(
+        make_demonstrations(raw_demos((2, 2), steps=4, obs_dim=3, n_actions=2), n_actions=2)),
+        r"observation") for m in ANCHORS],
+    Case("method-unknown-objective", lambda t: MethodConfig("x", objective="gail"), r"objective"),
+    Case("bc-with-reward-distillation", lambda t: MethodConfig("x", objective="bc", reward_distillation=True),
+         r"reward_distillation"),
+    Case("bc-build-gamma", lambda t: _loss("bc", gamma=0.9), r"gamma"),
+    Case("iq-learn-build-gamma-above-one", lambda t: _loss("iq_learn", gamma=1.5), r"gamma"),
+    Case("iq-learn-next-action-expected", lambda t: MethodConfig("x", objective="iq_learn", next_action="expected"),
+         r"next_action"),
+    Case("iq-learn-negative-chi2-weight", lambda t: MethodConfig("x", objective="iq_learn", chi2_weight=-1.0),
+         r"chi2_weight"),
+    Case("iq-learn-loss-without-next", lambda t: _loss("iq_learn")(_demos().exclude("next")), r"next"),
+    Case("iq-learn-loss-without-terminated", lambda t: _loss("iq_learn")(_demos().exclude(("next", "terminated"))),
+         r"next/terminated"),
     # --- configs: train_offline ------------------------------------------------------------------
     Case("train-negative-iterations", lambda t: _train(iterations=-1), r"iterations"),
     Case("train-negative-lr", lambda t: _train(lr=-1.0), r"lr"),
@@ -650,6 +669,13 @@ CASES += [
         _demos(), _model("avril_single"), "task"), r"demonstrator"),
     Case("reward-transform-continuous-action", lambda t: _reward_transform(
         _demos().set("action", torch.rand(16)), _model(), 0), r"action"),
+    Case("bc-model-reward", lambda t: _model("bc").reward(np.zeros((2, 4)), 0), r"reward"),
+    Case("iq-learn-model-reward", lambda t: _model("iq_learn").reward(np.zeros((2, 4)), 0), r"reward"),
+    Case("bc-reward-transform", lambda t: _reward_transform(_demos(), _model("bc"), 0), r"reward"),
+    Case("iq-learn-reward-transform-sample", lambda t: _reward_transform(
+        _demos(), _model("iq_learn"), 0, sample=True), r"sample"),
+    Case("iq-learn-reward-transform-without-next", lambda t: _reward_transform(
+        _demos().exclude("next"), _model("iq_learn"), 0), r"next/observation"),
     Case("train-data-not-found", lambda t: _cli_train(["--data", str(t / "none"), "--out", str(t / "m.pt")]),
          r"--data"),
     Case("train-data-is-a-file", lambda t: _cli_train(["--data", str(_model_file(t)), "--out", str(t / "m.pt")]),

@@ -25,12 +25,14 @@ from droid_rl.protocol.config import ProtocolConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 
-# both domains, one seed, few episodes / sols, 2-3 iterations: seconds per run
+# both domains, one seed, few episodes / sols, 2-3 iterations: seconds per run; the paper's
+# protocol without the anchors (tests/test_anchors.py and the anchors tests below add them)
 TINY = ["--seeds", "0", "--no-progress",
         "--cartpole-train", "8", "--cartpole-heldout", "8", "--cartpole-max-steps", "30",
         "--cartpole-iterations", "3", "--cartpole-cql-iterations", "2",
         "--mars-sols", "10", "--mars-planners", "2", "--mars-iterations", "3", "--mars-batch-size", "4",
-        "--mars-cql-iterations", "2", "--mars-cql-batch-size", "4", "--permutations", "149"]
+        "--mars-cql-iterations", "2", "--mars-cql-batch-size", "4", "--permutations", "149",
+        "--no-anchors"]
 
 
 def load_benchmark() -> types.SimpleNamespace:
@@ -431,7 +433,7 @@ def test_kept_units_are_the_current_codes_own(benchmark):
     folder = ROOT / "docs" / "runs" / "protocol"
     kept = sorted(folder.rglob("unit-*.json.gz"))
     assert kept
-    config = benchmark.parse_args(["--cache", str(folder)])
+    config = benchmark.parse_args(["--cache", str(folder), "--no-anchors"])  # they predate them
     for f in kept:
         domain, seed = f.parts[-3], int(f.parts[-2].removeprefix("seed"))
         assert unit_path(domain, seed, config) == f, f
@@ -454,7 +456,7 @@ def test_kept_report_rebuilds_from_its_units_byte_for_byte(benchmark, tmp_path, 
     config = json.loads(kept.read_bytes())["config"]
     benchmark.main(["--cache", str(ROOT / "docs" / "runs" / "protocol"), "--out", str(tmp_path),
                     "--domains", *config["domains"], "--seeds", *map(str, config["seeds"]),
-                    "--no-progress"])
+                    "--no-progress", "--anchors" if config.get("anchors") else "--no-anchors"])
     assert (tmp_path / "results.json").read_bytes() == kept.read_bytes()
 
 
@@ -465,7 +467,7 @@ def test_unit_keys_follow_the_settings_a_unit_depends_on(benchmark, tmp_path, mo
     assert key == unit_path("cartpole", 0, benchmark.parse_args(
         [*base, "--mars-iterations", "7", "--permutations", "199", "--seeds", "0", "5"]))
     for extra in (["--cartpole-cql-iterations", "3"], ["--cartpole-ablations"], ["--no-cql"],
-                  ["--lr", "1e-3"]):
+                  ["--lr", "1e-3"], ["--anchors"]):
         assert key != unit_path("cartpole", 0, benchmark.parse_args([*base, *extra])), extra
     assert key != unit_path("cartpole", 1, benchmark.parse_args(base))
     # a bumped version of either job kind starts a fresh unit file
@@ -496,6 +498,9 @@ def test_cache_keys_follow_the_settings_a_job_depends_on(benchmark, tmp_path, mo
     method, cql = JobSpec("method", "cartpole", 0, "droid"), JobSpec("cql", "cartpole", 0, "droid", 1)
     key = {spec.kind: protocol.cache.job_path(spec, args) for spec in (method, cql)}
     assert key["method"] == protocol.cache.job_path(method, benchmark.parse_args(base))
+    # the anchors add jobs, but change no job of the paper's protocol
+    with_anchors = benchmark.parse_args([*base, "--anchors"])
+    assert key == {spec.kind: protocol.cache.job_path(spec, with_anchors) for spec in (method, cql)}
     assert key["method"] != protocol.cache.job_path(JobSpec("method", "cartpole", 1, "droid"), args)
     assert key["cql"] != protocol.cache.job_path(JobSpec("cql", "cartpole", 0, "droid", 2), args)
     lr = benchmark.parse_args([*base, "--lr", "1e-3"])
@@ -605,3 +610,64 @@ def test_device_cpu_is_the_default_and_a_bad_device_is_named(benchmark, tmp_path
 def test_tiny_protocol_runs_on_cuda(benchmark, tmp_path):
     results = benchmark.main(["--domains", "cartpole", "--out", str(tmp_path), "--device", "cuda", *TINY])
     assert results["config"]["device"] == "cuda" and results["records"]
+
+
+# --------------------------------------------------------------------------------------------------
+# the anchors (docs/protocol.md "Anchors")
+# --------------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def anchors_run(benchmark, tmp_path_factory):
+    out = tmp_path_factory.mktemp("anchors")
+    benchmark.main(["--out", str(out), *TINY, "--anchors"])
+    return out
+
+
+def test_anchors_write_their_section_and_results_entries(benchmark, anchors_run, tiny_run):
+    from droid_rl.methods import ANCHORS
+
+    results = json.loads((anchors_run / "results.json").read_text())
+    report = (anchors_run / "report.md").read_text()
+    assert results["config"]["anchors"] is True
+    anchors = results["anchors"]
+    assert anchors["methods"] == list(ANCHORS)
+    records = anchors["records"]
+    assert records and not {r["method"] for r in results["records"]} & set(ANCHORS)
+    for domain in ("cartpole", "mars"):
+        mine = {(r["experiment"], r["method"]) for r in records if r["domain"] == domain}
+        imitation = {(e, m) for e in (benchmark.EXP1, benchmark.EXP2) for m in ANCHORS}
+        assert mine == imitation | {(benchmark.EXP3, "iq_learn")}  # BC has no reward
+        comps = anchors["comparisons"][domain]
+        assert set(comps) == set(benchmark.EXPERIMENTS)
+        for experiment, metrics in comps.items():
+            for c in metrics.values():
+                want = ["iq_learn"] if experiment == benchmark.EXP3 else list(ANCHORS)
+                assert list(c["posthoc"]) == [benchmark.LABEL[a] for a in want]
+                assert c["friedman"]["dof"] == 3 + len(want)  # the paper's four + the anchors
+        assert {v["method"] for v in anchors["verdicts"][domain]} == set(ANCHORS)
+        label = "CartPole" if domain == "cartpole" else "Mars Path Planning"
+        assert f"### Anchors ({label})" in report and f"**{label}: DROID vs the anchors**" in report
+    assert report.index("## Anchors") > report.index("### Reward recovery (Mars Path Planning)")
+    assert "| Policy Transferability | IQ-Learn |" in report
+    # without the flag: neither
+    assert "anchors" not in json.loads((tiny_run / "results.json").read_text())
+    assert "Anchors" not in (tiny_run / "report.md").read_text()
+
+
+def test_anchors_leave_the_papers_tables_as_they_are(anchors_run, tiny_run):
+    """results.json without its anchors entry, report.md without its Anchors section (and the
+    header's wall time and sizes) and tables.tex are a sweep's without the anchors, byte for
+    byte."""
+    results = json.loads((anchors_run / "results.json").read_text())
+    results.pop("anchors")
+    results["config"].pop("anchors")
+    assert json.dumps(results, indent=1) == (tiny_run / "results.json").read_text()
+    assert (anchors_run / "tables.tex").read_bytes() == (tiny_run / "tables.tex").read_bytes()
+    report = (anchors_run / "report.md").read_text()
+    report = report[:report.index("## Anchors")] + report[report.index("## Figures"):]
+    lines, plain = report.splitlines(), (tiny_run / "report.md").read_text().splitlines()
+    assert len(lines) == len(plain)
+    differ = [i for i, (a, b) in enumerate(zip(lines, plain)) if a != b]
+    assert lines[4].replace(", `anchors=True`", "") == plain[4]  # the sizes line names the flag
+    assert set(differ) <= {2, 4}  # this run's wall time, and the sizes

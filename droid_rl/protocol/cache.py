@@ -89,7 +89,7 @@ def job_settings(kind: str, domain: str, config: ProtocolConfig) -> dict:
     domain's sizes and, for a method, the downstream CQL's (a rerun with other CQL settings reuses
     the trained methods)."""
     other = tuple(f"{d}_" for d in DOMAINS if d != domain)  # the other domains' sizes
-    extent = ("domains", "seeds", "no_ablations", "cartpole_ablations", "permutations")
+    extent = ("domains", "seeds", "no_ablations", "cartpole_ablations", "anchors", "permutations")
     return {
         k: v
         for k, v in config.as_dict().items()

@@ -106,6 +106,10 @@ class ProtocolConfig:
     permutations: int = 999
     threads: int = 1
     no_cql: bool = False  # experiments 1-2 only
+    # the anchors beyond the paper (behavioural cloning, IQ-Learn; docs/protocol.md "Anchors"),
+    # trained like every method and compared with DROID in a section of their own; on at the
+    # paper's sizes, off in the quick preset
+    anchors: bool = True
     # where the networks train and run ("cpu", "cuda", "cuda:1"); another device may change the
     # last digits of the results, so it enters results.json's config (and the cache keys) when
     # it is not the CPU
@@ -144,6 +148,7 @@ class ProtocolConfig:
             "mars_cql_iterations": 10,
             "mars_cql_batch_size": 8,
             "permutations": 199,
+            "anchors": False,
         }
         return cls(**{**small, **overrides})
 
@@ -180,6 +185,8 @@ class ProtocolConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int):
                 raise ConfigError(f"--{name.replace('_', '-')}: expected an integer, got {value!r}")
+        if not isinstance(self.anchors, bool):
+            raise ConfigError(f"--anchors: expected true or false, got {self.anchors!r}")
         if isinstance(self.lr, bool) or not isinstance(self.lr, (int, float)):
             raise ConfigError(f"--lr: expected a number, got {self.lr!r}")
         bad = [d for d in self.domains if d not in DOMAINS]
@@ -266,14 +273,16 @@ class ProtocolConfig:
 
     def as_dict(self) -> dict:
         """The settings that determine the results, in field order (results.json's ``config``).
-        ``no_cql`` appears only when set, so that a sweep with every experiment keeps the config
-        (and the cache keys) it had before the setting existed."""
+        ``no_cql`` and ``anchors`` appear only when set, so that a sweep with every experiment and
+        without the anchors keeps the config (and the cache keys) it had before the settings
+        existed."""
         out = {"quick": self.preset == "quick"}
         for f in dataclasses.fields(self)[1:]:
             if f.name in EXECUTION_FIELDS:
                 continue
             value = getattr(self, f.name)
-            if (f.name == "no_cql" and not value) or (f.name == "device" and value == "cpu"):
+            if (f.name in ("no_cql", "anchors") and not value) or (
+                    f.name == "device" and value == "cpu"):
                 continue
             out[f.name] = list(value) if isinstance(value, tuple) else value
         return out

@@ -59,6 +59,10 @@ LABEL = {
     CEILING: "ceiling (demonstrators)",
     FLOOR: "floor (uniform random)",
     **{a: f"Ablation {a.split('_')[1]}" for a in ABLATIONS},
+    # the anchors beyond the paper (droid_rl.protocol.anchors)
+    "bc": "BC",
+    "bc_pooled": "BC Pooled",
+    "iq_learn": "IQ-Learn",
 }
 # the tested metrics per domain, in the order of supplement Tables 2 and 3 (true return: beyond the
 # paper)

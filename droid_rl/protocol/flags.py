@@ -42,6 +42,14 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
         "heterogeneity and reward recovery only",
     )
     p.add_argument(
+        "--anchors",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="train the anchors beyond the paper (bc, bc_pooled, iq_learn) on every domain and "
+        "seed and compare DROID with them in a section of their own (default: on at the paper's "
+        "sizes, off with --quick)",
+    )
+    p.add_argument(
         "--cartpole-ablations",
         action="store_true",
         help="CartPole: run Ablations 1-6 as well (experiments 1-2; beyond the paper, "

@@ -22,11 +22,18 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from droid_rl.data import learned_reward_fn, make_replay_buffer, relabel_rewards, scale_rewards
+from droid_rl.data import (
+    LearnedRewardTransform,
+    learned_reward_fn,
+    make_replay_buffer,
+    relabel_rewards,
+    scale_rewards,
+)
 from droid_rl.downstream import train_cql, train_cql_stacked
 from droid_rl.evaluation.model import LearnedModel
 from droid_rl.methods import build_loss
 from droid_rl.protocol import cache
+from droid_rl.protocol.anchors import anchor_cql_runs, anchor_methods
 from droid_rl.protocol.cache import JobSpec
 from droid_rl.protocol.config import ProtocolConfig
 from droid_rl.protocol.domains import Domain, get_domain
@@ -83,11 +90,10 @@ def build_graph(config: ProtocolConfig) -> list[Unit]:
     units = []
     for domain, seed in config.units():
         n = get_domain(domain).n_demonstrators(config)
-        units.append(
-            Unit(
-                domain, seed, tuple(config.methods_of(domain)), tuple(config.cql_runs_of(domain, n))
-            )
-        )
+        # the anchors (when on) after every method and run of the paper's protocol
+        methods = [*config.methods_of(domain), *anchor_methods(config)]
+        runs = [*config.cql_runs_of(domain, n), *anchor_cql_runs(config, n)]
+        units.append(Unit(domain, seed, tuple(methods), tuple(runs)))
     return units
 
 
@@ -265,9 +271,10 @@ def method_job(spec: JobSpec, data: dict, config: ProtocolConfig) -> dict:
     records, paths = imitation_records(
         domain, (model.act, model.log_probs), name, data, seed, config
     )
+    # the anchors have no reward posterior to correlate (docs/method.md#anchors)
     recovery = recovery_records(
         domain.reward_recovery(model, heldout, config), domain, seed=seed, method=name
-    )
+    ) if model.has_reward else []
     return {
         "records": records,
         "recovery": recovery,
@@ -300,6 +307,8 @@ def _downstream_reward(domain: Domain, name: str, i: int, method: dict | None):
     if name == NEGATED_REWARD:
         true = domain.true_reward(i)
         return lambda obs, who, feats: -true(obs, who, feats)
+    if not method["model"].has_reward:  # IQ-Learn: its reward reads each transition's next state
+        return LearnedRewardTransform(method["model"], i)
     return learned_reward_fn(method["model"], i)
 
 

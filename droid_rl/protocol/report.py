@@ -5,6 +5,7 @@ summary generated from the statistics), ``tables.tex`` and ``timings.json``."""
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -500,9 +501,11 @@ def render_report(
     seconds: dict,
     figures: list[str],
     cached: int = 0,
+    sections: Sequence[str] = (),
 ) -> str:
-    """``report.md``: the run's mode, sizes and times, the summary, one section per domain and
-    the figures. ``seconds``: per domain the job time, per stage this run's wall time, ``total``."""
+    """``report.md``: the run's mode, sizes and times, the summary, one section per domain, the
+    lines of ``sections`` (e.g. the anchors', :mod:`droid_rl.protocol.anchors`) and the figures.
+    ``seconds``: per domain the job time, per stage this run's wall time, ``total``."""
     # a domain's job time is stored with each job, so it can far exceed this run's wall time when
     # the jobs were read back; the two are stated apart so that the line does not read as a
     # contradiction
@@ -543,6 +546,7 @@ def render_report(
         lines += summary_lines(domain, st)
     for domain, st in stats.items():
         lines += domain_section(domain, st, recovery, config)
+    lines += list(sections)
     lines += (
         ["## Figures", ""] + [f"![{Path(f).stem}](figures/{Path(f).name})" for f in figures] + [""]
     )

@@ -11,6 +11,7 @@ from collections.abc import Sequence
 import torch
 
 from droid_rl.protocol.analysis import analyse
+from droid_rl.protocol.anchors import analyse_anchors, anchor_results, anchors_section
 from droid_rl.protocol.backends import run_graph
 from droid_rl.protocol.config import ProtocolConfig
 from droid_rl.protocol.figures import draw_figures
@@ -57,14 +58,18 @@ def run_protocol(config: ProtocolConfig) -> dict:
     # 3. the statistics, per domain over its seeds, and the figures
     t = time.perf_counter()
     stats = {d: analyse(d, runs[d], config) for d in config.domains}
+    anchors = {d: analyse_anchors(d, stats[d], config) for d in config.domains} if config.anchors else {}
     figures = draw_figures(stats, runs, config, figures_dir)
     seconds["statistics and figures"] = time.perf_counter() - t
     seconds["total"] = time.perf_counter() - t0
 
     # 4. the outputs
     results = results_of(config, runs, stats)
+    if anchors:  # their records and tests apart from the paper's (droid_rl.protocol.anchors)
+        results = anchor_results(results, anchors)
     report = render_report(
-        stats, results["reward_recovery"], config, seconds, [str(f) for f in figures], cached
+        stats, results["reward_recovery"], config, seconds, [str(f) for f in figures], cached,
+        sections=anchors_section(anchors, config) if anchors else [],
     )
     write_outputs(
         config.out,
