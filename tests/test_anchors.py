@@ -333,3 +333,26 @@ def test_cartpole_recipe_trains_the_anchors(tmp_path):
     assert -1e9 < bc["heldout"]["summary"]["log_likelihood"] < 0
     assert "| bc | n/a (no reward posterior)" in (tmp_path / "report.md").read_text()
     assert type(load_method(tmp_path / "iq_learn.pt")) is IQLearnLoss
+
+
+def test_droid_rl_train_data_trains_an_anchor(tmp_path):
+    from droid_rl.cli import build_parser
+    from droid_rl.data import save_demonstrations
+
+    folder = save_demonstrations(_demos(), tmp_path / "demos", n_actions=ACT)
+    args = build_parser().parse_args(["train", "--data", str(folder), "--method", "iq_learn",
+                                      "--iterations", "2", "--out", str(tmp_path / "m.pt"), "--quiet"])
+    assert args.func(args) == 0
+    loaded = load_method(tmp_path / "m.pt")
+    assert type(loaded) is IQLearnLoss and loaded.method == METHODS["iq_learn"]
+
+
+def test_explaining_a_reward_the_method_does_not_have_is_refused():
+    from droid_rl.explain._common import as_model, resolve_part
+
+    torch.manual_seed(0)
+    model = as_model(build_loss("bc", n_demonstrators=2, obs_dim=9, n_actions=4096, feature_dim=13,
+                                hidden=(4,)))
+    with pytest.raises(DroidInputError, match="source"):
+        resolve_part(model, 0, "auto", "reward")
+    assert resolve_part(model, 0, "auto", "policy") == "total"  # its policy can be explained
