@@ -172,8 +172,8 @@ class MethodConfig:
         be silently ignored, so it is refused (docs/method.md#anchors)."""
         if self.objective == "avril":
             if self.chi2_weight != 0.5:
-                raise ConfigError(f"{self.name}: chi2_weight is IQ-Learn's; expected 0.5 (the "
-                                  f"default) for objective 'avril', got {self.chi2_weight!r}")
+                raise ConfigError(f"chi2_weight: IQ-Learn's weight has no meaning for objective "
+                                  f"'avril'; expected 0.5 (the default), got {self.chi2_weight!r}")
             return
         ignored = {"reward_distillation": False, "kl_all_actions": False, "enhancement_2": False,
                    "kl_action_reduction": "mean", "lmbda": 1.0, "alpha": 0.01}
