@@ -356,3 +356,15 @@ def test_explaining_a_reward_the_method_does_not_have_is_refused():
     with pytest.raises(DroidInputError, match="source"):
         resolve_part(model, 0, "auto", "reward")
     assert resolve_part(model, 0, "auto", "policy") == "total"  # its policy can be explained
+
+
+def test_iq_learn_skipping_terminal_rows_equals_masking_them(monkeypatch):
+    """Where reading the mask is not free (an accelerator, torch.compile) every next state runs
+    and the mask multiplies the terminal ones by 0: the same rewards and losses."""
+    loss = IQLearnLoss(_q_net(), gamma=0.9)
+    td = _batch()
+    skipped = loss(td)
+    monkeypatch.setattr("droid_rl.objectives.iq_learn.host_checks", lambda tensor: False)
+    masked = loss(td)
+    for k in skipped.keys():
+        torch.testing.assert_close(masked[k], skipped[k])
