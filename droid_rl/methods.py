@@ -28,6 +28,7 @@ from tensordict import TensorDictBase
 from droid_rl.errors import CheckpointError, ConfigError
 from droid_rl.modules import PerActionNet, QHead, RewardHead, reward_module, value_module
 from droid_rl.objectives import DROIDLoss
+from droid_rl.objectives.avril import KL_ACTION_REDUCTIONS
 from droid_rl.training import load_model, save_model
 from droid_rl.validation import (
     check_bool,
@@ -54,8 +55,6 @@ __all__ = [
     "save_method",
 ]
 
-#: How Enhancement 1 combines the per-action KLs (docs/method.md#avril).
-KL_ACTION_REDUCTIONS = ("mean", "sum")
 #: The next value of the Bellman target: ``Q(s', a')`` for the demonstrated ``a'``, the policy's
 #: expectation ``sum_b pi(b|s') Q(s', b)``, or the soft maximum
 #: ``(1/beta) logsumexp(beta Q(s', .))``
@@ -88,8 +87,10 @@ class MethodConfig:
         policy_distillation: shared task Q + per-demonstrator strategy Q, regulariser ``beta``.
         kl_all_actions: Enhancement 1, the KL to the prior on every action of the demonstrated
             state.
-        kl_action_reduction: how Enhancement 1 combines the per-action KLs: ``"mean"`` (every
-            preset, docs/method.md#avril) or ``"sum"``.
+        kl_action_reduction: how Enhancement 1 combines the per-action KLs, one of
+            :data:`KL_ACTION_REDUCTIONS`: ``"anchored"`` (the default and every preset with
+            Enhancement 1, docs/method.md#avril), ``"mean"`` or ``"sum"``. Read only with
+            ``kl_all_actions``.
         enhancement_2: Enhancement 2: sets ``gamma`` 0.99, ``terminal_mask`` and ``next_action``
             ``"expected"``; ``False``: the reference AVRIL's 1, no mask, ``"demonstrated"``.
         gamma: discount of the Bellman target, in [0, 1]; ``None``: what ``enhancement_2`` sets.
@@ -109,7 +110,7 @@ class MethodConfig:
     # the first nine in the order of the earlier config, so that positional use keeps working
     kl_all_actions: bool = False
     enhancement_2: bool = False
-    kl_action_reduction: str = "mean"
+    kl_action_reduction: str = "anchored"
     alpha: float = 0.01
     beta: float = 0.001
     gamma: float | None = None
@@ -271,7 +272,8 @@ def _preset(name: str, *, enhancement_1: bool = False, **switches: Any) -> Metho
 
 
 #: docs/method.md#presets: name -> config. Ablation numbering follows supplement §3.2.7. Every
-#: other field keeps its default (Table 1; Enhancement 1's KL averaged over the actions).
+#: other field keeps its default (Table 1; Enhancement 1 anchored: AVRIL's KL at the demonstrated
+#: action plus the mean over every action).
 METHODS: dict[str, MethodConfig] = {m.name: m for m in [
     _preset("avril_batch", per_demonstrator=False),
     _preset("avril_single"),

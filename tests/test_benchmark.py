@@ -423,10 +423,17 @@ def skip_unless_kept_libraries() -> None:
                     "unit keys hold the library versions, so a rebuild here would train again")
 
 
-def test_kept_units_are_the_current_codes_own(benchmark):
+#: The job versions docs/runs/protocol's units were made under: revision 2's code
+#: (docs/runs/README.md). Revision 3 bumped the method version, so today's code trains those units
+#: afresh instead of taking them for its own; a rebuild of the kept report reads them under these.
+KEPT_UNITS_JOB_VERSIONS = {"method": 2, "cql": 2, "reference": 1}
+
+
+def test_kept_units_are_the_files_their_code_looked_for(benchmark, monkeypatch):
     """Each revision-2 unit kept in docs/runs/protocol is the very file the paper-size defaults look
-    for, so `--cache docs/runs/protocol` reads it back and trains nothing. A change to a default, a
-    job version or a library version changes the key, and this fails."""
+    for under revision 2's job versions, so `--cache docs/runs/protocol` read with those reads it
+    back and trains nothing. A change to a default or a library version changes the key, and this
+    fails. Under today's job versions the key differs: today's code never takes them for its own."""
     skip_unless_kept_libraries()
     folder = ROOT / "docs" / "runs" / "protocol"
     kept = sorted(folder.rglob("unit-*.json.gz"))
@@ -434,13 +441,17 @@ def test_kept_units_are_the_current_codes_own(benchmark):
     config = benchmark.parse_args(["--cache", str(folder)])
     for f in kept:
         domain, seed = f.parts[-3], int(f.parts[-2].removeprefix("seed"))
+        assert unit_path(domain, seed, config) != f, f
+    monkeypatch.setattr(protocol.cache, "JOB_VERSIONS", dict(KEPT_UNITS_JOB_VERSIONS))
+    for f in kept:
+        domain, seed = f.parts[-3], int(f.parts[-2].removeprefix("seed"))
         assert unit_path(domain, seed, config) == f, f
 
 
 def test_kept_report_rebuilds_from_its_units_byte_for_byte(benchmark, tmp_path, monkeypatch):
     """`python recipes/benchmark.py --cache docs/runs/protocol --out DIR` (with the kept report's
-    domains and seeds) reads every unit back, runs no job, and writes the kept `results.json` byte
-    for byte."""
+    domains and seeds, under the job versions the units were made with) reads every unit back, runs
+    no job, and writes the kept `results.json` byte for byte."""
     kept = ROOT / "docs" / "runs" / "protocol_full" / "results.json"
     if not kept.exists():
         pytest.skip("docs/runs/protocol_full/results.json is built once the protocol's last unit is in")
@@ -451,6 +462,7 @@ def test_kept_report_rebuilds_from_its_units_byte_for_byte(benchmark, tmp_path, 
 
     monkeypatch.setattr(backends, "run_local", no_training)
     monkeypatch.setattr(backends, "run_ray", no_training)
+    monkeypatch.setattr(protocol.cache, "JOB_VERSIONS", dict(KEPT_UNITS_JOB_VERSIONS))
     config = json.loads(kept.read_bytes())["config"]
     benchmark.main(["--cache", str(ROOT / "docs" / "runs" / "protocol"), "--out", str(tmp_path),
                     "--domains", *config["domains"], "--seeds", *map(str, config["seeds"]),

@@ -20,6 +20,7 @@ from torch import nn
 from droid_rl.errors import ConfigError
 from droid_rl.methods import METHODS, MethodConfig, build_loss
 from droid_rl.modules import PerActionNet, QHead, RewardHead, reward_module, value_module
+from droid_rl.modules.heads import LOG_STD_BOUND
 from droid_rl.objectives import AVRILLoss, DROIDLoss
 
 # --------------------------------------------------------------------------------------------------
@@ -87,7 +88,7 @@ def batch_td(b=BATCH):
     }, [n])
 
 
-def reference(b=BATCH, *, kl_all=False, kl_reduction="mean", gamma=1.0, mask=False, next_action="demonstrated", lmbda=1.0,
+def reference(b=BATCH, *, kl_all=False, kl_reduction="anchored", gamma=1.0, mask=False, next_action="demonstrated", lmbda=1.0,
               beta=1.0, reduction="mean", alpha=None, beta_q=None, mean_t=MEAN_TABLE, q_t=Q_TABLE):
     """docs/method.md written out in numpy/scipy, float64."""
     d, s, s2, a, a2 = b["d"], b["s"], b["s2"], b["a"], b["a2"]
@@ -98,7 +99,9 @@ def reference(b=BATCH, *, kl_all=False, kl_reduction="mean", gamma=1.0, mask=Fal
     policy = -log_pi[rows, a]
     # KL(N(mu, sigma^2) || N(0, 1)) = log(1/sigma) + (sigma^2 + mu^2) / 2 - 1/2
     kl_each = np.log(1 / sigma) + (sigma ** 2 + mu ** 2) / 2 - 0.5
-    kl = (kl_each.mean(1) if kl_reduction == "mean" else kl_each.sum(1)) if kl_all else kl_each[rows, a]
+    kl_all_reduced = {"mean": kl_each.mean(1), "sum": kl_each.sum(1),
+                      "anchored": kl_each[rows, a] + kl_each.mean(1)}[kl_reduction]
+    kl = kl_all_reduced if kl_all else kl_each[rows, a]
     if next_action == "demonstrated":
         v2 = q2[rows, a2]
     else:
@@ -168,7 +171,7 @@ def test_avril_loss_equals_hand_computation(kl_all, gamma, mask, next_action, lm
                                   lmbda=lmbda, beta=beta, reduction=reduction))
 
 
-@pytest.mark.parametrize("reduction", ["mean", "sum"])
+@pytest.mark.parametrize("reduction", ["anchored", "mean", "sum"])
 def test_enhancement_1_reduction_equals_hand_computation(reduction):
     loss = AVRILLoss(*table_networks(), kl_all_actions=True, kl_action_reduction=reduction)
     assert_matches(loss(batch_td()), reference(kl_all=True, kl_reduction=reduction))
@@ -349,7 +352,7 @@ def test_next_state_is_scored_with_the_transitions_demonstrator():
 # --------------------------------------------------------------------------------------------------
 
 
-def _train_toy(kl_all_actions, steps=300, kl_action_reduction="mean"):
+def _train_toy(kl_all_actions, steps=300, kl_action_reduction="anchored"):
     """One state, three actions, only action 0 demonstrated; real PerActionNets trained with Adam.
 
     The reward posterior of every action starts far from the prior: mean ~3, variance ~0.02.
@@ -384,11 +387,12 @@ def _train_toy(kl_all_actions, steps=300, kl_action_reduction="mean"):
     return [t[0] for t in start], mean[0], torch.exp(2 * log_std[0])
 
 
-@pytest.mark.parametrize("reduction", ["mean", "sum"])
+@pytest.mark.parametrize("reduction", ["anchored", "mean", "sum"])
 def test_enhancement_1_pulls_undemonstrated_actions_to_the_prior(reduction):
-    """Corollary 1.1, with the presets' mean over actions and with the sum."""
-    # the mean weighs each action's KL by 1/3 here, so it takes about 3x the steps to the same optimum
-    steps = 900 if reduction == "mean" else 300
+    """Corollary 1.1, with the presets' anchored form, the plain mean over actions and the sum."""
+    # the mean weighs each undemonstrated action's KL by 1/3 here (anchored too), so it takes about
+    # 3x the steps to the same optimum
+    steps = 300 if reduction == "sum" else 900
     (m0, ls0), mean, var = _train_toy(kl_all_actions=True, steps=steps, kl_action_reduction=reduction)
     assert torch.all(m0[1:] > 2.5) and torch.all(torch.exp(2 * ls0[1:]) < 0.05)  # started far away
     assert torch.all(mean[1:].abs() < 0.02), mean
@@ -402,6 +406,111 @@ def test_without_enhancement_1_undemonstrated_actions_stay_away_from_the_prior()
     kl = 0.5 * (mean[1:] ** 2 + var[1:] - 1) - 0.5 * torch.log(var[1:])
     assert torch.all(kl > 1.0), (mean, var)
     assert torch.all(mean[1:] > 1.5), mean
+
+
+class LeafPosterior(nn.Module):
+    """A reward posterior given directly as parameters ``[B, A]`` (row ``b`` of the batch): the
+    loss's gradient with respect to each (state, action) posterior, read off by autograd."""
+
+    def __init__(self, mean, log_std):
+        super().__init__()
+        self.mean = nn.Parameter(torch.as_tensor(mean, dtype=torch.float64).clone())
+        self.log_std = nn.Parameter(torch.as_tensor(log_std, dtype=torch.float64).clone())
+
+    def forward(self, observation, demonstrator):
+        return self.mean, self.log_std
+
+
+@pytest.mark.parametrize("reduction", ["anchored", "mean"])
+def test_undemonstrated_posteriors_get_gradient_from_the_kl_only(reduction):
+    """Corollary 1.1 term by term: at an action not demonstrated at a state, the policy and
+    Bellman terms give the posterior no gradient, the KL gives it (1/A) of the KL's own gradient
+    (per row of the batch mean); at the demonstrated action the anchored KL's gradient is (1 + 1/A)
+    times the KL's, the plain mean's 1/A of it."""
+    rows, a = np.arange(len(BATCH["s"])), BATCH["a"]
+    mean0, log_std0 = MEAN_TABLE[BATCH["d"], BATCH["s"]], LOG_STD_TABLE[BATCH["d"], BATCH["s"]]
+    posterior = LeafPosterior(mean0, log_std0)
+    reward = TensorDictModule(posterior, in_keys=["observation", "demonstrator"],
+                              out_keys=["reward_mean", "reward_log_std"])
+    loss = AVRILLoss(reward, table_networks()[1], kl_all_actions=True, kl_action_reduction=reduction,
+                     enhancement_2=True)
+    out = loss(batch_td())
+    params = [posterior.mean, posterior.log_std]
+    grads = {}
+    for k in ("loss_policy", "loss_bellman", "loss_kl"):
+        got = (torch.autograd.grad(out[k], params, allow_unused=True, retain_graph=True)
+               if out[k].requires_grad else [None, None])  # the policy term: Q tables only
+        grads[k] = [torch.zeros_like(p) if g is None else g for p, g in zip(params, got)]
+    demonstrated = np.zeros_like(mean0, dtype=bool)
+    demonstrated[rows, a] = True
+    n, n_actions = mean0.shape
+    # d KL(N(mu, sigma^2) || N(0, 1)) / d mu = mu, / d log sigma = sigma^2 - 1; the batch mean: 1/n
+    own = [mean0 / n, (np.exp(2 * log_std0) - 1) / n]
+    weight = np.where(demonstrated, (1 + 1 / n_actions) if reduction == "anchored" else 1 / n_actions,
+                      1 / n_actions)
+    for j in range(2):
+        for k in ("loss_policy", "loss_bellman"):
+            assert np.all(grads[k][j].numpy()[~demonstrated] == 0), k
+        np.testing.assert_allclose(grads["loss_kl"][j].numpy(), weight * own[j], rtol=1e-12)
+    assert np.abs(grads["loss_bellman"][1].numpy()[demonstrated]).min() > 0
+
+
+def _zero_residual_loss(method):
+    """``method``'s networks (2 demonstrators, 2 actions) with ``Q = 0`` everywhere and every
+    reward mean 0: the TD error is 0 and the posterior means sit at their optimum, 0, for good (the
+    mean rows of the reward heads' output layers start at 0 and get no gradient there). What is
+    left to learn is the log-std, from the KL and the Bellman term alone."""
+    torch.manual_seed(0)
+    loss = dataclasses.replace(method, hidden=(16,)).create(n_demonstrators=2, obs_dim=4,
+                                                            n_actions=2)
+    with torch.no_grad():
+        for p in loss.value_network.parameters():
+            p.zero_()
+        head = loss.reward_network.module
+        for part in (head.members, head.task):
+            last = part.mlp.layers[-1]  # outputs (action, [mean, raw log-std]) flattened
+            last.weight[..., 0::2] = 0
+            last.bias[..., 0::2] = 0
+    return loss
+
+
+def _train_log_std(loss, batch, steps=150, lr=0.05):
+    opt = torch.optim.Adam(loss.reward_network.parameters(), lr=lr)  # Q stays 0
+    for _ in range(steps):
+        out = loss(batch)
+        opt.zero_grad()
+        loss_total(out).backward()
+        opt.step()
+    with torch.no_grad():
+        head = loss.reward_network.module
+        mean, log_std = head(batch["observation"], batch["demonstrator"])[:2]
+        action = batch["action"].unsqueeze(-1)
+        return mean.gather(-1, action).squeeze(-1), log_std.gather(-1, action).squeeze(-1)
+
+
+def test_the_plain_mean_drives_the_demonstrated_log_std_to_its_bound_and_the_preset_does_not():
+    """At a demonstrated pair whose TD error the posterior mean matches, the plain mean over the
+    actions leaves ``(1 - 1/A) log sigma`` of the Bellman term uncancelled, and sigma falls to the
+    reward head's bound; the preset's anchored KL cancels it, and sigma settles at the optimum
+    ``sigma^2 = 1 / (A + 1)`` of ``-(1/A) log sigma + (1 + 1/A) sigma^2 / 2``."""
+    droid = METHODS["droid"]
+    batch = TensorDict({
+        "observation": torch.randn(8, 4, generator=torch.Generator().manual_seed(0)),
+        "action": torch.tensor([0, 1, 1, 0, 1, 0, 0, 1]),
+        "demonstrator": torch.arange(8) % 2,
+        "next": {"observation": torch.randn(8, 4, generator=torch.Generator().manual_seed(1)),
+                 "action": torch.tensor([1, 0, 0, 1, 1, 0, 1, 0]),
+                 "terminated": (torch.arange(8) % 2 == 1).unsqueeze(-1)},
+    }, [8])
+    bound = -LOG_STD_BOUND
+    mean_mean, log_std_mean = _train_log_std(
+        _zero_residual_loss(dataclasses.replace(droid, kl_action_reduction="mean")), batch)
+    mean_preset, log_std_preset = _train_log_std(_zero_residual_loss(droid), batch)
+    assert torch.all(mean_mean == 0) and torch.all(mean_preset == 0)
+    assert torch.all(log_std_mean < bound + 0.1), log_std_mean
+    assert torch.all(log_std_preset > bound + 1), log_std_preset
+    torch.testing.assert_close(log_std_preset, torch.full((8,), -0.5 * math.log(3)), atol=0.02,
+                               rtol=0)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -771,19 +880,30 @@ def test_terminal_rows_skip_the_next_state_network_exactly(method, features, ter
             torch.testing.assert_close(g, r)
 
 
-def test_kl_action_reduction_mean_divides_the_enhancement_1_term_by_the_action_count():
+def test_kl_action_reductions_of_enhancement_1_against_each_other():
+    """On the same weights: the mean is the sum over the actions divided by their count, and the
+    presets' anchored form is that mean plus AVRIL's own KL at the demonstrated action (the loss
+    without Enhancement 1)."""
     torch.manual_seed(0)
-    configs = {"mean": METHODS["droid"],  # the preset's own reduction
-               "sum": dataclasses.replace(METHODS["droid"], kl_action_reduction="sum", hidden=(8,))}
+    droid = METHODS["droid"]
+    configs = {"anchored": droid,  # the preset's own reduction
+               "mean": dataclasses.replace(droid, kl_action_reduction="mean"),
+               "sum": dataclasses.replace(droid, kl_action_reduction="sum"),
+               "avril_kl": dataclasses.replace(droid, kl_all_actions=False)}
     losses = {r: build_loss(cfg, n_demonstrators=N_DEMO, obs_dim=OBS, n_actions=ACT, hidden=(8,))
               for r, cfg in configs.items()}
-    losses["mean"].load_state_dict(losses["sum"].state_dict())
-    assert {r: loss.kl_action_reduction for r, loss in losses.items()} == {"mean": "mean", "sum": "sum"}
+    for r in ("anchored", "mean", "avril_kl"):
+        losses[r].load_state_dict(losses["sum"].state_dict())
+    assert {r: losses[r].kl_action_reduction for r in ("anchored", "mean", "sum")} == {
+        "anchored": "anchored", "mean": "mean", "sum": "sum"}
     batch = _method_batch([0, 1, 2, 0, 1, 2])
     out = {r: loss(batch) for r, loss in losses.items()}
-    assert out["sum"]["loss_kl"] > 0
+    assert out["sum"]["loss_kl"] > 0 and out["avril_kl"]["loss_kl"] > 0
     torch.testing.assert_close(out["mean"]["loss_kl"], out["sum"]["loss_kl"] / ACT)
+    torch.testing.assert_close(out["anchored"]["loss_kl"],
+                               out["mean"]["loss_kl"] + out["avril_kl"]["loss_kl"])
     for k in ("loss_policy", "loss_bellman"):
-        torch.testing.assert_close(out["mean"][k], out["sum"][k])
+        for r in ("anchored", "mean", "avril_kl"):
+            torch.testing.assert_close(out[r][k], out["sum"][k])
     with pytest.raises(ConfigError, match="kl_action_reduction"):
         AVRILLoss(*table_networks(), kl_all_actions=True, kl_action_reduction="max")

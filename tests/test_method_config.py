@@ -55,10 +55,11 @@ def test_every_loss_switch_and_the_network_sizes_are_fields():
                       "kl_all_actions", "kl_action_reduction", "enhancement_2", "gamma",
                       "terminal_mask", "next_action", "lmbda", "alpha", "beta",
                       "inverse_temperature", "hidden"}
-    # every preset keeps Table 1's values and averages Enhancement 1's KL over the actions
+    # every preset keeps Table 1's values and anchors Enhancement 1's mean KL over the actions at
+    # AVRIL's own KL of the demonstrated action
     for cfg in METHODS.values():
         assert (cfg.kl_action_reduction, cfg.lmbda, cfg.alpha, cfg.beta, cfg.inverse_temperature,
-                cfg.hidden) == ("mean", 1.0, 0.01, 0.001, 1.0, (64, 64)), cfg.name
+                cfg.hidden) == ("anchored", 1.0, 0.01, 0.001, 1.0, (64, 64)), cfg.name
         assert (cfg.gamma, cfg.terminal_mask, cfg.next_action) == (None, None, None), cfg.name
 
 
@@ -237,7 +238,7 @@ def test_save_load_round_trips_a_non_preset_variant_exactly(tmp_path):
     _same_outputs(loss, loaded, demos)
     # and the variant is not the preset: the preset's loss differs on the same weights
     preset = get_method("droid").create(demos, n_actions=ACT)
-    assert preset.kl_action_reduction == "mean" and preset.gamma == 0.99
+    assert preset.kl_action_reduction == "anchored" and preset.gamma == 0.99
 
 
 def test_save_method_refuses_a_loss_changed_after_it_was_built(tmp_path):

@@ -5,6 +5,7 @@ each network evaluated only at the actions its terms read, no host reads in a co
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 
 import numpy as np
@@ -108,6 +109,15 @@ def test_fast_path_equals_reference_for_each_next_value(terminal, next_action):
 
     reference, fast = fast_and_reference(make)
     assert_same_step(reference, fast, mars_batch(terminal=terminal))
+
+
+@pytest.mark.parametrize("reduction", ["anchored", "mean", "sum"])
+def test_fast_path_equals_reference_for_each_kl_action_reduction(reduction):
+    reference, fast = fast_and_reference(lambda: build_loss(
+        dataclasses.replace(METHODS["ablation_4"], kl_action_reduction=reduction),
+        n_demonstrators=N_DEMO, obs_dim=OBS, n_actions=N_ACT, feature_dim=FEAT, hidden=(16, 16)))
+    assert fast.kl_action_reduction == reduction
+    assert_same_step(reference, fast, mars_batch())
 
 
 def _cql(atoms: int, dueling: bool, double: bool, features: bool) -> DistributionalCQLLoss:

@@ -13,8 +13,9 @@ terminal mask), ``V(s') = sum_b pi(b | s') Q(s', b)`` ("expected") or the soft v
 ``R = Q - gamma V(s')`` of a soft-optimal, maximum-entropy demonstrator; it exceeds the expected
 value by the policy's entropy over ``beta`` and tends to ``max_b Q(s', b)`` as ``beta`` grows).
 
-Enhancement 1 applies the KL to every action at the demonstrated state, averaged over the actions. Enhancement 2 — which the
-supplement names but does not define — is droid-rl's interpretation: the discounted, terminal-aware,
+Enhancement 1 adds the KL at every action of the demonstrated state, averaged over the actions, to
+AVRIL's own KL at the demonstrated action ("anchored", docs/method.md#avril). Enhancement 2
+— which the supplement names but does not define — is droid-rl's interpretation: the discounted, terminal-aware,
 policy-expected target ``td = Q(s,a) - gamma (1 - terminated) E_{a'~pi}[Q(s',a')]``, gamma 0.99,
 i.e. the Bellman identity the supplement writes for AVRIL with terminal states handled. The three
 parts (``gamma``, ``terminal_mask``, ``next_action``) can be set one by one.
@@ -35,10 +36,20 @@ from droid_rl.errors import ConfigError
 from droid_rl.modules.ensemble import host_checks, reference_kernels
 from droid_rl.modules.heads import PerActionNet, QHead, RewardHead
 
-__all__ = ["AVRIL_LOSS_KEYS", "AVRILLoss", "gaussian_kl_to_standard_normal", "next_key"]
+__all__ = [
+    "AVRIL_LOSS_KEYS",
+    "KL_ACTION_REDUCTIONS",
+    "AVRILLoss",
+    "gaussian_kl_to_standard_normal",
+    "next_key",
+]
 
 #: The loss entries every AVRIL-type loss returns (summed by trainers).
 AVRIL_LOSS_KEYS = ("loss_policy", "loss_kl", "loss_bellman")
+#: How Enhancement 1 combines the per-action KLs (docs/method.md#avril): ``"anchored"``
+#: (AVRIL's KL at the demonstrated action plus the mean over every action), ``"mean"`` (the mean
+#: alone) or ``"sum"``.
+KL_ACTION_REDUCTIONS = ("anchored", "mean", "sum")
 
 _HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
 
@@ -66,10 +77,13 @@ class AVRILLoss(LossModule):
 
     Keyword Args:
         kl_all_actions: Enhancement 1: KL on every action at the demonstrated state.
-        kl_action_reduction: how Enhancement 1 combines the per-action KLs: ``"mean"`` (the
-            default, docs/method.md#avril: the reference AVRIL's KL is a mean per transition, and the
-            mean keeps the prior's weight independent of the action count) or ``"sum"`` (``A`` times
-            the mean; at Mars's 4096 actions hundreds of times the policy NLL).
+        kl_action_reduction: how Enhancement 1 combines the per-action KLs (one of
+            :data:`KL_ACTION_REDUCTIONS`): ``"anchored"`` (the default,
+            docs/method.md#avril): ``KL(s, a) + (1 / A) sum_b KL(s, b)``, AVRIL's own KL at
+            the demonstrated action at weight 1 plus the mean over every action; ``"mean"``:
+            ``(1 / A) sum_b KL(s, b)`` alone, which leaves the demonstrated pair's KL at weight
+            ``1 / A`` and lets its posterior collapse to the log-std bound; ``"sum"``: ``A`` times
+            the mean (at Mars's 4096 actions hundreds of times the policy NLL).
         enhancement_2: shorthand setting ``gamma=0.99``, ``terminal_mask=True``,
             ``next_action="expected"``; ``False`` sets the reference ``gamma=1``, no mask,
             ``"demonstrated"``. Explicit values of the three parts override it.
@@ -129,7 +143,7 @@ class AVRILLoss(LossModule):
         value_network: TensorDictModule,
         *,
         kl_all_actions: bool = False,
-        kl_action_reduction: str = "mean",
+        kl_action_reduction: str = "anchored",
         enhancement_2: bool = False,
         gamma: float | None = None,
         terminal_mask: bool | None = None,
@@ -144,8 +158,9 @@ class AVRILLoss(LossModule):
         self.reward_network = reward_network
         self.value_network = value_network
         self.kl_all_actions = bool(kl_all_actions)
-        if kl_action_reduction not in ("sum", "mean"):
-            raise ConfigError(f"kl_action_reduction: expected 'sum' or 'mean', got {kl_action_reduction!r}")
+        if kl_action_reduction not in KL_ACTION_REDUCTIONS:
+            raise ConfigError(f"kl_action_reduction: expected one of {KL_ACTION_REDUCTIONS}, got "
+                              f"{kl_action_reduction!r}")
         self.kl_action_reduction = kl_action_reduction
         self.gamma = float(gamma if gamma is not None else (0.99 if enhancement_2 else 1.0))
         self.terminal_mask = bool(terminal_mask if terminal_mask is not None else enhancement_2)
@@ -237,7 +252,7 @@ class AVRILLoss(LossModule):
         mean, log_std = td.get(keys.reward_mean), td.get(keys.reward_log_std)
         mean_a, log_std_a = mean.gather(-1, action).squeeze(-1), log_std.gather(-1, action).squeeze(-1)
         if self.kl_all_actions:
-            kl = self._kl_all(mean, log_std)
+            kl = self._kl_all(mean, log_std, mean_a, log_std_a)
         else:
             kl = gaussian_kl_to_standard_normal(mean_a, log_std_a)
         if live is not None and nxt.batch_size[0] == 0:  # every next state is terminal
@@ -254,10 +269,18 @@ class AVRILLoss(LossModule):
             v_next = self._scatter_live(v_next, live, q.shape[0])
         return self._terms(td, q, action, mean_a, log_std_a, kl, v_next)
 
-    def _kl_all(self, mean: torch.Tensor, log_std: torch.Tensor) -> torch.Tensor:
-        """Enhancement 1: the KL at every action ``[B, A]``, summed or averaged to ``[B]``."""
+    def _kl_all(self, mean: torch.Tensor, log_std: torch.Tensor, mean_a: torch.Tensor,
+                log_std_a: torch.Tensor) -> torch.Tensor:
+        """Enhancement 1's KL ``[B]`` from the posterior at every action (``[B, A]``) and at the
+        demonstrated one (``[B]``): summed, averaged, or averaged plus AVRIL's own KL at the
+        demonstrated action ("anchored": its ``-log sigma`` keeps cancelling the Bellman term's
+        ``+log sigma``, docs/method.md#avril)."""
         kl = gaussian_kl_to_standard_normal(mean, log_std)
-        return kl.sum(-1) if self.kl_action_reduction == "sum" else kl.mean(-1)
+        if self.kl_action_reduction == "sum":
+            return kl.sum(-1)
+        if self.kl_action_reduction == "mean":
+            return kl.mean(-1)
+        return gaussian_kl_to_standard_normal(mean_a, log_std_a) + kl.mean(-1)
 
     def _next_value(self, q_next: torch.Tensor) -> torch.Tensor:
         """``V(s') [L]`` from ``Q(s', .) [L, A]``: the policy's expectation, or the soft maximum
@@ -348,7 +371,7 @@ class AVRILLoss(LossModule):
             r_out = reward_head(*r_inputs)
             mean_a = r_out[0].gather(-1, action).squeeze(-1)
             log_std_a = r_out[1].gather(-1, action).squeeze(-1)
-            kl = self._kl_all(r_out[0], r_out[1])
+            kl = self._kl_all(r_out[0], r_out[1], mean_a, log_std_a)
             r_strategy = r_out[2] if len(r_out) > 2 else None
         else:
             if reward_strategy_everywhere and reward_head.distilled:

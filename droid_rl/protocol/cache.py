@@ -45,8 +45,10 @@ __all__ = [
 #: job's key holds the method and CQL versions, as it reads a method's model. A bumped version
 #: starts fresh entries instead of mixing two codes.
 #: History: method 2, cql 2 — Enhancement 1 averaged over actions; experiment 3 on the
-#: downstream data (CartPole coverage) with the negated-reward validity runs.
-JOB_VERSIONS = {"method": 2, "cql": 2, "reference": 1}
+#: downstream data (CartPole coverage) with the negated-reward validity runs. method 3 —
+#: Enhancement 1 anchored at the demonstrated action's own KL; a method job returns its reward
+#: posterior's diagnostic.
+JOB_VERSIONS = {"method": 3, "cql": 2, "reference": 1}
 UNIT_FORMAT = "droid-rl benchmark unit 1"
 
 
