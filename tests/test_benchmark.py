@@ -113,6 +113,27 @@ def test_results_have_every_field(benchmark, tiny_run):
         assert len(het["labels"]) == n_demo and len(het["p_adjusted"]) == n_demo
 
 
+def test_every_method_reports_its_reward_posterior(tiny_run):
+    """The posterior diagnostic of every (domain, seed, method): the final training step's mean
+    log-std at the demonstrated pairs (inside the head's bounds) and the share of them at the
+    bound, in results.json and in one table per domain of the report."""
+    results = json.loads((tiny_run / "results.json").read_text())
+    rows = results["posterior_diagnostic"]
+    want = {("cartpole", m) for m in PAPER_METHODS} | {("mars", m) for m in (*PAPER_METHODS, *ABLATIONS)}
+    assert {(r["domain"], r["method"]) for r in rows} == want and len(rows) == len(want)
+    for r in rows:
+        assert -5 <= r["reward_log_std"] <= 5 and 0 <= r["reward_log_std_at_bound"] <= 1, r
+        assert r["step"] == 2 and r["seed"] == 0  # the last of the tiny run's 3 iterations
+    report = (tiny_run / "report.md").read_text()
+    for label in ("CartPole", "Mars Path Planning"):
+        head = f"### Reward posterior at the demonstrated pairs ({label})"
+        assert head in report
+        table = report[report.index(head):].split("\n\n")[2].splitlines()
+        assert table[0] == "| Method | mean log-std | share at the bound |"
+        droid = next(r for r in rows if r["method"] == "droid" and r["domain"] == label.split()[0].lower())
+        assert f"| DROID | {droid['reward_log_std']:.2f} | {droid['reward_log_std_at_bound']:.2f} |" in table
+
+
 def test_report_and_figures(tiny_run):
     report = (tiny_run / "report.md").read_text()
     for text in ("## Summary", "**CartPole: DROID vs baselines", "**Mars Path Planning: DROID vs baselines",

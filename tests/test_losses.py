@@ -113,6 +113,7 @@ def reference(b=BATCH, *, kl_all=False, kl_reduction="anchored", gamma=1.0, mask
     red = np.mean if reduction == "mean" else np.sum
     out = {"loss_policy": red(policy), "loss_kl": red(kl), "loss_bellman": red(bellman),
            "reward_mean": mu[rows, a].mean(), "reward_log_std": np.log(sigma[rows, a]).mean(),
+           "reward_log_std_at_bound": (np.log(sigma[rows, a]) <= 0.1 - 5.0).mean(),
            "policy_accuracy": (q.argmax(1) == a).mean(), "td_mean": td.mean()}
     if alpha is not None:
         out["loss_reward_distillation"] = red(alpha * (STRAT_MEAN_TABLE[d, s] ** 2).mean(1))
@@ -475,6 +476,8 @@ def _zero_residual_loss(method):
 
 
 def _train_log_std(loss, batch, steps=150, lr=0.05):
+    """The posterior mean and log-std at the demonstrated pairs ``[B]`` after ``steps`` Adam steps
+    on the reward network, and the loss's diagnostics then."""
     opt = torch.optim.Adam(loss.reward_network.parameters(), lr=lr)  # Q stays 0
     for _ in range(steps):
         out = loss(batch)
@@ -485,7 +488,8 @@ def _train_log_std(loss, batch, steps=150, lr=0.05):
         head = loss.reward_network.module
         mean, log_std = head(batch["observation"], batch["demonstrator"])[:2]
         action = batch["action"].unsqueeze(-1)
-        return mean.gather(-1, action).squeeze(-1), log_std.gather(-1, action).squeeze(-1)
+        out = loss(batch)
+        return mean.gather(-1, action).squeeze(-1), log_std.gather(-1, action).squeeze(-1), out
 
 
 def test_the_plain_mean_drives_the_demonstrated_log_std_to_its_bound_and_the_preset_does_not():
@@ -503,14 +507,35 @@ def test_the_plain_mean_drives_the_demonstrated_log_std_to_its_bound_and_the_pre
                  "terminated": (torch.arange(8) % 2 == 1).unsqueeze(-1)},
     }, [8])
     bound = -LOG_STD_BOUND
-    mean_mean, log_std_mean = _train_log_std(
+    mean_mean, log_std_mean, out_mean = _train_log_std(
         _zero_residual_loss(dataclasses.replace(droid, kl_action_reduction="mean")), batch)
-    mean_preset, log_std_preset = _train_log_std(_zero_residual_loss(droid), batch)
+    mean_preset, log_std_preset, out_preset = _train_log_std(_zero_residual_loss(droid), batch)
     assert torch.all(mean_mean == 0) and torch.all(mean_preset == 0)
     assert torch.all(log_std_mean < bound + 0.1), log_std_mean
     assert torch.all(log_std_preset > bound + 1), log_std_preset
     torch.testing.assert_close(log_std_preset, torch.full((8,), -0.5 * math.log(3)), atol=0.02,
                                rtol=0)
+    # the loss's own diagnostic says so
+    assert (out_mean["reward_log_std_at_bound"].item(), out_preset["reward_log_std_at_bound"].item()
+            ) == (1.0, 0.0)
+    torch.testing.assert_close(out_mean["reward_log_std"], log_std_mean.mean())
+    torch.testing.assert_close(out_preset["reward_log_std"], log_std_preset.mean())
+
+
+def test_the_posterior_diagnostic_counts_the_demonstrated_pairs_at_the_bound():
+    """``reward_log_std_at_bound``: the share of demonstrated pairs with log-std within 0.1 of the
+    head's lower bound -5, whatever the other actions' log-stds."""
+    log_std = LOG_STD_TABLE.copy()
+    rows, d, s, a = np.arange(5), BATCH["d"], BATCH["s"], BATCH["a"]
+    log_std[d, s, a] = [-4.95, -4.85, -5.0, 0.3, -4.9]  # at, not at, at, not at, at the margin
+    others = np.ones_like(log_std, dtype=bool)
+    others[d, s, a] = False
+    log_std[others] = -5.0  # undemonstrated pairs at the bound do not count
+    r_net = TensorDictModule(Table(MEAN_TABLE, log_std), in_keys=["observation", "demonstrator"],
+                             out_keys=["reward_mean", "reward_log_std"])
+    out = AVRILLoss(r_net, table_networks()[1], kl_all_actions=True)(batch_td())
+    assert out["reward_log_std_at_bound"].item() == pytest.approx(3 / 5, abs=1e-12)
+    assert out["reward_log_std"].item() == pytest.approx(log_std[d, s, a][rows].mean(), abs=1e-12)
 
 
 # --------------------------------------------------------------------------------------------------

@@ -34,9 +34,10 @@ from torchrl.objectives import LossModule
 
 from droid_rl.errors import ConfigError
 from droid_rl.modules.ensemble import host_checks, reference_kernels
-from droid_rl.modules.heads import PerActionNet, QHead, RewardHead
+from droid_rl.modules.heads import LOG_STD_BOUND, PerActionNet, QHead, RewardHead
 
 __all__ = [
+    "AT_BOUND_MARGIN",
     "AVRIL_LOSS_KEYS",
     "KL_ACTION_REDUCTIONS",
     "AVRILLoss",
@@ -50,6 +51,9 @@ AVRIL_LOSS_KEYS = ("loss_policy", "loss_kl", "loss_bellman")
 #: (AVRIL's KL at the demonstrated action plus the mean over every action), ``"mean"`` (the mean
 #: alone) or ``"sum"``.
 KL_ACTION_REDUCTIONS = ("anchored", "mean", "sum")
+#: A demonstrated pair's reward log-std counts as at its bound within this margin of
+#: ``-LOG_STD_BOUND`` (the ``reward_log_std_at_bound`` diagnostic, docs/method.md#the-posterior-diagnostic).
+AT_BOUND_MARGIN = 0.1
 
 _HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
 
@@ -106,8 +110,12 @@ class AVRILLoss(LossModule):
     ``"next"``, at the next state.
 
     Output: ``loss_policy``, ``loss_kl``, ``loss_bellman`` and the diagnostics ``reward_mean``
-    (posterior mean at the demonstrated pairs), ``reward_log_std``, ``policy_accuracy`` (share of
-    demonstrated actions that are the policy's argmax) and ``td_mean``.
+    (posterior mean at the demonstrated pairs), ``reward_log_std`` (the posterior's mean log-std at
+    the demonstrated pairs), ``reward_log_std_at_bound`` (the share of demonstrated pairs whose
+    log-std lies within :data:`AT_BOUND_MARGIN` of the reward head's lower bound
+    ``-LOG_STD_BOUND``: a posterior collapsed onto it, docs/method.md#the-posterior-diagnostic),
+    ``policy_accuracy`` (share of demonstrated actions that are the policy's argmax) and
+    ``td_mean``.
     """
 
     @dataclass
@@ -319,6 +327,8 @@ class AVRILLoss(LossModule):
         diagnostics = {
             "reward_mean": mean_a.detach(),
             "reward_log_std": log_std_a.detach(),
+            "reward_log_std_at_bound": (log_std_a.detach()
+                                        <= AT_BOUND_MARGIN - LOG_STD_BOUND).to(log_std_a.dtype),
             "policy_accuracy": (q.argmax(-1) == action.squeeze(-1)).float(),
             "td_mean": td_err.detach(),
         }

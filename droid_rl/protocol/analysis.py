@@ -180,7 +180,9 @@ def analyse(domain: str, runs: list[dict], config: ProtocolConfig) -> dict:
     ((experiment, kind) -> metric -> block table), ``notes``, ``assumptions``, ``heterogeneity``
     (the PERMANOVA result), ``validity`` (seed -> Experiment 3's check) and
     ``experiment3_valid`` (every seed passes; ``None`` without Experiment 3), ``headroom``
-    (experiment -> metric -> :func:`headroom`) and the pooled ``records``.
+    (experiment -> metric -> :func:`headroom`), the pooled ``records`` and ``posterior`` (the
+    methods' reward-posterior diagnostics, one per seed and method; empty for units kept from
+    before it was recorded).
     """
     records = [r for run in runs for r in run["records"]]
     paper = list(PAPER_METHODS)
@@ -211,6 +213,7 @@ def analyse(domain: str, runs: list[dict], config: ProtocolConfig) -> dict:
         x, groups, permutations=config.permutations, seed=config.seeds[0]
     )
     out["records"] = records
+    out["posterior"] = [p for run in runs for p in run.get("posterior", [])]
     return out
 
 

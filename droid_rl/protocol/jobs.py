@@ -41,6 +41,7 @@ from droid_rl.protocol.experiments import (
 from droid_rl.training import train_offline
 
 __all__ = [
+    "POSTERIOR_DIAGNOSTIC",
     "CurveRecorder",
     "Unit",
     "assemble",
@@ -204,6 +205,22 @@ def to_records(
     ]
 
 
+#: The reward posterior's diagnostic a method job keeps from its training log: the mean log-std at
+#: the demonstrated pairs and the share of them at the bound (docs/method.md#the-posterior-diagnostic).
+POSTERIOR_DIAGNOSTIC = ("reward_log_std", "reward_log_std_at_bound")
+
+
+def posterior_record(curves: CurveRecorder, domain: Domain, *, seed: int, method: str) -> dict:
+    """The posterior diagnostic at the last logged training step (the final iteration's batch),
+    read from the method's training curves."""
+    last = {}
+    for name, step, value in curves.rows:  # in step order
+        for key in POSTERIOR_DIAGNOSTIC:
+            if name == f"{curves.prefix}/train/{key}":
+                last[key], last["step"] = value, step
+    return {"domain": domain.name, "seed": seed, "method": method, **last}
+
+
 def recovery_records(rr: dict, domain: Domain, *, seed: int, method: str) -> list[dict]:
     out = [
         {
@@ -245,8 +262,9 @@ def imitation_records(
 
 
 def method_job(spec: JobSpec, data: dict, config: ProtocolConfig) -> dict:
-    """Train one method; experiments 1-2 and reward recovery. Returns its records, the model (for
-    experiment 3) and what the domain keeps of its held-out paths for the figures."""
+    """Train one method; experiments 1-2 and reward recovery. Returns its records, its reward
+    posterior's diagnostic, the model (for experiment 3) and what the domain keeps of its held-out
+    paths for the figures."""
     domain, seed, name = get_domain(spec.domain), spec.seed, spec.name
     curves = CurveRecorder(f"{domain.name}/seed{seed}/{name}")
     train, heldout = data["train"], data["heldout"]
@@ -271,6 +289,7 @@ def method_job(spec: JobSpec, data: dict, config: ProtocolConfig) -> dict:
     return {
         "records": records,
         "recovery": recovery,
+        "posterior": posterior_record(curves, domain, seed=seed, method=name),
         "model": model,
         "paths": paths,
         "curves": curves.rows,
@@ -481,6 +500,7 @@ def assemble(
         "records": [r for out in (*methods, *cqls) for r in out["records"]]
         + (_with_experiment3(reference_records) if unit.cql_runs else reference_records),
         "recovery": [r for out in methods for r in out["recovery"]],
+        "posterior": [out["posterior"] for out in methods],
         "features": data["features"],
         "curves": [c for out in jobs for c in out["curves"]],
         "seconds": data["seconds"] + sum(out["seconds"] for out in jobs),

@@ -10,6 +10,8 @@ from pathlib import Path
 import numpy as np
 
 from droid_rl.methods import ABLATIONS, PAPER_METHODS
+from droid_rl.modules.heads import LOG_STD_BOUND
+from droid_rl.objectives.avril import AT_BOUND_MARGIN
 from droid_rl.protocol.analysis import verdict
 from droid_rl.protocol.config import ProtocolConfig
 from droid_rl.protocol.domains import get_domain
@@ -52,6 +54,10 @@ def results_of(config: ProtocolConfig, runs: dict, stats: dict) -> dict:
     with the same seed write identical bytes."""
     records = [r for d in config.domains for run in runs[d] for r in run["records"]]
     recovery = [r for d in config.domains for run in runs[d] for r in run["recovery"]]
+    posterior = [p for d in config.domains for p in stats[d]["posterior"]]
+    # units kept from before the posterior diagnostic was recorded have none: their results.json
+    # stays as it was written
+    extra = {"posterior_diagnostic": posterior} if posterior else {}
     return {
         "config": config.as_dict(),
         "experiments": {e: EXPERIMENTS[e] for e in config.experiments()},
@@ -78,6 +84,7 @@ def results_of(config: ProtocolConfig, runs: dict, stats: dict) -> dict:
             }
             for d, st in stats.items()
         },
+        **extra,
     }
 
 
@@ -402,6 +409,7 @@ def domain_section(
     lines += headroom_lines(d, stats, config.experiments())
     lines += _assumptions(d, stats) + _heterogeneity(d, stats["heterogeneity"])
     lines += _recovery(d, recovery, config)
+    lines += _posterior(d, stats["posterior"], config)
     return lines
 
 
@@ -490,6 +498,38 @@ def _recovery(d, recovery: list[dict], config: ProtocolConfig) -> list[str]:
             f"| {LABEL[m]} | {fmt(float(np.mean(per_seed)))}{spread} | "
             f"{fmt(float(np.nanmean(task))) if task else 'n/a'} |"
         )
+    return lines + [""]
+
+
+def _posterior(d, posterior: list[dict], config: ProtocolConfig) -> list[str]:
+    """The reward posterior's diagnostic per method: its mean log-std at the demonstrated pairs and
+    the share of those pairs at the bound, at the last training step, mean over seeds. Nothing for
+    units kept from before it was recorded."""
+    rows = [p for p in posterior if p["domain"] == d.name]
+    if not rows:
+        return []
+    lines = [
+        f"### Reward posterior at the demonstrated pairs ({d.label})",
+        "",
+        (
+            "The learned reward posterior's mean log-std at the demonstrated (state, action) pairs "
+            f"and the share of those pairs within {AT_BOUND_MARGIN:g} of the reward head's lower "
+            f"bound ({-LOG_STD_BOUND:g}), in the last training step's batch; mean over seeds. A "
+            "share near 1 is a posterior collapsed onto its bound (docs/method.md, \"The "
+            "posterior diagnostic\")."
+        ),
+        "",
+        "| Method | mean log-std | share at the bound |",
+        "|:---|---:|---:|",
+    ]
+    for m in config.methods_of(d.name):
+        mine = [p for p in rows if p["method"] == m]
+        cells = [
+            fmt(float(np.mean(v)), digits) if (v := [p[k] for p in mine if k in p]) else "—"
+            for k, digits in (("reward_log_std", 2), ("reward_log_std_at_bound", 2))
+        ]
+        if mine:
+            lines.append(f"| {LABEL[m]} | " + " | ".join(cells) + " |")
     return lines + [""]
 
 
