@@ -28,7 +28,7 @@ from tensordict import TensorDictBase
 from droid_rl.errors import CheckpointError, ConfigError
 from droid_rl.modules import PerActionNet, QHead, RewardHead, reward_module, value_module
 from droid_rl.objectives import DROIDLoss
-from droid_rl.objectives.avril import KL_ACTION_REDUCTIONS
+from droid_rl.objectives.avril import KL_ACTION_REDUCTIONS, NEXT_VALUE_GRADIENTS
 from droid_rl.training import load_model, save_model
 from droid_rl.validation import (
     check_bool,
@@ -45,6 +45,7 @@ __all__ = [
     "KL_ACTION_REDUCTIONS",
     "METHODS",
     "NEXT_ACTIONS",
+    "NEXT_VALUE_GRADIENTS",
     "PAPER_METHODS",
     "MethodConfig",
     "build_loss",
@@ -69,7 +70,7 @@ _MIN_SCALE = 1e-3
 
 # The loss switches stored in a config, compared with the built loss by save_method.
 _LOSS_SWITCHES = ("kl_all_actions", "kl_action_reduction", "gamma", "terminal_mask", "next_action",
-                  "lmbda", "inverse_temperature", "alpha", "beta")
+                  "next_value_gradient", "lmbda", "inverse_temperature", "alpha", "beta")
 
 
 @dataclass(frozen=True)
@@ -96,6 +97,9 @@ class MethodConfig:
         gamma: discount of the Bellman target, in [0, 1]; ``None``: what ``enhancement_2`` sets.
         terminal_mask: no bootstrapping from terminal next states; ``None``: ``enhancement_2``.
         next_action: one of :data:`NEXT_ACTIONS`; ``None``: what ``enhancement_2`` sets.
+        next_value_gradient: ``"through"`` (every preset: the Bellman term's gradient flows through
+            ``V(s')``, as in the reference AVRIL) or ``"detached"`` (``V(s')`` a constant target),
+            one of :data:`NEXT_VALUE_GRADIENTS` (docs/method.md#avril).
         lmbda: weight ``lambda`` of the Bellman-consistency term (Table 1: 1).
         alpha: strategy-reward regularisation weight (Table 1: 0.01).
         beta: strategy-Q regularisation weight (Table 1: 0.001).
@@ -119,6 +123,7 @@ class MethodConfig:
     lmbda: float = 1.0
     inverse_temperature: float = 1.0
     hidden: tuple[int, ...] = (64, 64)
+    next_value_gradient: str = "through"
 
     def __post_init__(self) -> None:
         # normalise in place (frozen: object.__setattr__), so that equal configs compare equal
@@ -140,6 +145,7 @@ class MethodConfig:
             put("terminal_mask", check_bool("terminal_mask", self.terminal_mask))
         if self.next_action is not None:
             check_choice("next_action", self.next_action, NEXT_ACTIONS)
+        check_choice("next_value_gradient", self.next_value_gradient, NEXT_VALUE_GRADIENTS)
         put("lmbda", check_number("lmbda", self.lmbda, minimum=0.0))
         put("alpha", check_number("alpha", self.alpha, minimum=0.0))
         put("beta", check_number("beta", self.beta, minimum=0.0))
@@ -162,7 +168,8 @@ class MethodConfig:
         gamma, mask, nxt = self.bellman_target()
         return {"alpha": self.alpha, "beta": self.beta, "kl_all_actions": self.kl_all_actions,
                 "kl_action_reduction": self.kl_action_reduction, "gamma": gamma,
-                "terminal_mask": mask, "next_action": nxt, "lmbda": self.lmbda,
+                "terminal_mask": mask, "next_action": nxt,
+                "next_value_gradient": self.next_value_gradient, "lmbda": self.lmbda,
                 "inverse_temperature": self.inverse_temperature}
 
     # ---- plain data ------------------------------------------------------------------------------

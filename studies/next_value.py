@@ -1,25 +1,30 @@
-"""Enhancement 2's three readings of the next value, side by side (a study, not a preset change).
+"""Enhancement 2's next value, four readings side by side (a study, not a preset change).
 
 Both domains' data generators are soft-optimal (maximum-entropy), so their exact identity is
 ``R(s, a) = Q(s, a) - gamma V(s')`` with the *soft* value ``V(s') = (1/beta) logsumexp_b beta
 Q(s', b)``. DROID's preset reads the next value as the policy's expectation ``sum_b pi(b|s')
 Q(s', b)``, which is the soft value minus the policy's entropy (with 4096 Mars actions, that gap can
-be nats wide). This study trains DROID with each reading, everything else equal (the protocol's
-data, networks, iterations, learning rate and seed):
+be nats wide), and lets the Bellman term's gradient flow through it, as the reference AVRIL does.
+This study crosses the two values with the two gradient conventions and trains DROID with each,
+everything else equal (the protocol's data, networks, iterations, learning rate and seed):
 
-- ``demonstrated``: ``Q(s', a')`` at the demonstrated next action;
-- ``expected``: ``sum_b pi(b|s') Q(s', b)`` (the preset);
-- ``soft``: ``(1/beta) logsumexp_b beta Q(s', b)``;
+- ``expected/through``: ``sum_b pi(b|s') Q(s', b)``, differentiated (the preset);
+- ``expected/detached``: the same value as a constant target (the semi-gradient of TD learning);
+- ``soft/through``: ``(1/beta) logsumexp_b beta Q(s', b)``, differentiated;
+- ``soft/detached``: the soft value as a constant target;
 
-and reports Experiments 1-2's metric means and the reward recovery. It is not part of any Friedman
-test. The presets stay as docs/method.md defines them.
+beside Ablation 3 (DROID without Enhancement 2: no discount, no terminal mask, ``Q(s', a')`` at the
+demonstrated next action). For each it reports Experiments 1-2's metric means, the reward recovery
+and the reward posterior's diagnostic at the last training step (docs/method.md, "The posterior
+diagnostic"). It is not part of any Friedman test. The presets stay as docs/method.md defines them.
 
     python studies/next_value.py --out out/next_value                      # paper sizes, both domains
     python studies/next_value.py --domains cartpole --seeds 0 --out /tmp/nv
 
 ``OUT/next_value.json`` is rewritten after every run, with the sizes it was made at. A study
 started again with the same ``--out`` and sizes skips the (domain, seed, reading) runs already in
-it, so a long Mars study can be stopped and resumed; other sizes are refused rather than mixed.
+it, so a long Mars study can be stopped and resumed; other sizes, and files of the earlier
+three-reading study, are refused rather than mixed.
 """
 
 from __future__ import annotations
@@ -40,7 +45,19 @@ from droid_rl.protocol.domains import get_domain
 from droid_rl.protocol.experiments import EXP1, EXP2
 from droid_rl.training import TrainingConfig, train_offline
 
-READINGS = ("demonstrated", "expected", "soft")
+#: The readings: ``next_action/next_value_gradient`` of DROID, and Ablation 3 beside them.
+READINGS = ("expected/through", "expected/detached", "soft/through", "soft/detached", "ablation_3")
+#: The study's file format: 1 held the three next-action readings of revision 2's code.
+STUDY_VERSION = 2
+
+
+def method_of(reading: str):
+    """The method config a reading trains."""
+    if reading == "ablation_3":
+        return get_method("ablation_3")
+    next_action, gradient = reading.split("/")
+    return dataclasses.replace(get_method("droid"), next_action=next_action,
+                               next_value_gradient=gradient)
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -53,17 +70,18 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 
 def run(domain_name: str, seed: int, reading: str, data: dict, config: ProtocolConfig) -> dict:
-    """Train DROID with one next-value reading and score it like the protocol scores a method."""
+    """Train one reading and score it like the protocol scores a method."""
     domain = get_domain(domain_name)
     iterations, batch = domain.training_sizes(config)
     torch.manual_seed(seed)
-    method = dataclasses.replace(get_method("droid"), next_action=reading)
     net = {k: v for k, v in data["net"].items()}
-    loss = method.create(**net)
-    train_offline(loss, data["train"], training=TrainingConfig(iterations=iterations, lr=config.lr,
-                                                               batch_size=batch, seed=seed), progress=False)
+    loss = method_of(reading).create(**net)
+    history = train_offline(loss, data["train"], training=TrainingConfig(
+        iterations=iterations, lr=config.lr, batch_size=batch, seed=seed), progress=False)
     model = LearnedModel(loss)
     out = {"domain": domain_name, "seed": seed, "reading": reading}
+    for key in ("reward_log_std", "reward_log_std_at_bound"):  # at the last training step
+        out[key] = history[-1][key]
     for experiment, split in ((EXP1, "train"), (EXP2, "heldout")):
         rows = domain.score((model.act, model.log_probs), data[split], data, seed=seed, config=config)
         for m in domain.metrics:
@@ -88,6 +106,9 @@ def main(argv=None) -> list[dict]:
     rows, seconds = [], 0.0
     if path.exists():  # resume: keep the runs already made at these sizes
         kept = json.loads(path.read_text())
+        if kept.get("version") != STUDY_VERSION:
+            raise SystemExit(f"error: --out: {path} holds the earlier next-value study's runs; "
+                             "use another folder")
         if kept.get("sizes") != sizes(config):
             raise SystemExit(f"error: --out: {path} holds runs at other sizes; use another folder")
         rows, seconds = kept["rows"], kept["seconds"]
@@ -103,7 +124,8 @@ def main(argv=None) -> list[dict]:
                 rows.append(run(domain_name, seed, reading, data, config))
                 seconds += time.time() - start
                 print(json.dumps(rows[-1]), flush=True)
-                path.write_text(json.dumps({"sizes": sizes(config), "rows": rows, "seconds": seconds}, indent=1))
+                path.write_text(json.dumps({"version": STUDY_VERSION, "sizes": sizes(config),
+                                            "rows": rows, "seconds": seconds}, indent=1))
     print(table(rows))
     return rows
 
@@ -112,10 +134,13 @@ def table(rows: list[dict]) -> str:
     """Means over seeds per domain and reading, one column per metric."""
     lines = []
     for domain_name in dict.fromkeys(r["domain"] for r in rows):
-        keys = [k for k in next(r for r in rows if r["domain"] == domain_name) if "/" in k or k.startswith("reward_r")]
+        keys = [k for k in next(r for r in rows if r["domain"] == domain_name)
+                if "/" in k or k.startswith("reward_")]
         lines += [f"**{domain_name}**", "", "| reading | " + " | ".join(keys) + " |", "|---|" + "---:|" * len(keys)]
         for reading in READINGS:
             sel = [r for r in rows if r["domain"] == domain_name and r["reading"] == reading]
+            if not sel:
+                continue
             lines.append(f"| {reading} | " + " | ".join(f"{np.nanmean([r[k] for r in sel]):.3f}" for k in keys) + " |")
         lines.append("")
     return "\n".join(lines)

@@ -538,6 +538,53 @@ def test_the_posterior_diagnostic_counts_the_demonstrated_pairs_at_the_bound():
     assert out["reward_log_std"].item() == pytest.approx(log_std[d, s, a][rows].mean(), abs=1e-12)
 
 
+def _hand_bellman(loss, batch, *, detach):
+    """DROID's Bellman term written out from its heads (gamma 0.99, terminal mask, expected next
+    value), with ``V(s')`` detached by hand or not."""
+    r_head, q_head = loss.reward_network.module, loss.value_network.module
+    obs, demo, a = batch["observation"], batch["demonstrator"], batch["action"].unsqueeze(-1)
+    mean, log_std = (x.gather(-1, a).squeeze(-1) for x in r_head(obs, demo)[:2])
+    q = q_head(obs, demo)[0]
+    q_next = q_head(batch["next", "observation"], demo)[0]
+    v_next = (torch.softmax(q_next, -1) * q_next).sum(-1)
+    if detach:
+        v_next = v_next.detach()
+    v_next = v_next * (~batch["next", "terminated"].reshape(-1)).float()
+    td = q.gather(-1, a).squeeze(-1) - 0.99 * v_next
+    return (0.5 * math.log(2 * math.pi) + log_std
+            + 0.5 * ((td - mean) * torch.exp(-log_std)).pow(2)).mean()
+
+
+@pytest.mark.parametrize("fast", [True, False])
+def test_a_detached_next_value_stops_the_bellman_gradient_there(fast):
+    """``next_value_gradient="detached"``: the value network's gradient from ``loss_bellman`` is
+    the one with ``V(s')`` detached by hand; ``"through"`` (the preset) is the undetached one, and
+    the two differ. The losses themselves are equal."""
+    torch.manual_seed(0)
+    losses = {g: build_loss(dataclasses.replace(METHODS["droid"], next_value_gradient=g),
+                            n_demonstrators=N_DEMO, obs_dim=OBS, n_actions=ACT, hidden=(8,))
+              for g in ("through", "detached")}
+    losses["detached"].load_state_dict(losses["through"].state_dict())
+    assert METHODS["droid"].next_value_gradient == "through"
+    batch = _method_batch([0, 1, 2, 0, 1, 2])
+    grads = {}
+    for g, loss in losses.items():
+        loss.fast = fast
+        params = list(loss.value_network.parameters())
+        out = loss(batch.clone())
+        hand = _hand_bellman(loss, batch, detach=g == "detached")
+        torch.testing.assert_close(out["loss_bellman"], hand)
+        grads[g] = torch.autograd.grad(out["loss_bellman"], params)
+        for got, want in zip(grads[g], torch.autograd.grad(hand, params)):
+            torch.testing.assert_close(got, want)
+    torch.testing.assert_close(losses["through"](batch)["loss_bellman"],
+                               losses["detached"](batch)["loss_bellman"])
+    diff = max(float((a - b).abs().max()) for a, b in zip(grads["through"], grads["detached"]))
+    assert diff > 1e-3, diff
+    with pytest.raises(ConfigError, match="next_value_gradient"):
+        AVRILLoss(*table_networks(), next_value_gradient="stopped")
+
+
 # --------------------------------------------------------------------------------------------------
 # DROID with one demonstrator and zero strategy parts vs AVRIL
 # --------------------------------------------------------------------------------------------------

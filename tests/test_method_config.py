@@ -54,13 +54,14 @@ def test_every_loss_switch_and_the_network_sizes_are_fields():
     assert fields >= {"per_demonstrator", "reward_distillation", "policy_distillation",
                       "kl_all_actions", "kl_action_reduction", "enhancement_2", "gamma",
                       "terminal_mask", "next_action", "lmbda", "alpha", "beta",
-                      "inverse_temperature", "hidden"}
+                      "inverse_temperature", "hidden", "next_value_gradient"}
     # every preset keeps Table 1's values and anchors Enhancement 1's mean KL over the actions at
     # AVRIL's own KL of the demonstrated action
     for cfg in METHODS.values():
         assert (cfg.kl_action_reduction, cfg.lmbda, cfg.alpha, cfg.beta, cfg.inverse_temperature,
                 cfg.hidden) == ("anchored", 1.0, 0.01, 0.001, 1.0, (64, 64)), cfg.name
         assert (cfg.gamma, cfg.terminal_mask, cfg.next_action) == (None, None, None), cfg.name
+        assert cfg.next_value_gradient == "through", cfg.name
 
 
 @pytest.mark.parametrize("field, value", [
@@ -69,6 +70,7 @@ def test_every_loss_switch_and_the_network_sizes_are_fields():
     ("gamma", True), ("gamma", "0.9"), ("terminal_mask", 0), ("next_action", "greedy"),
     ("lmbda", -1.0), ("lmbda", math.inf), ("alpha", -0.01), ("beta", math.nan),
     ("inverse_temperature", 0.0), ("hidden", (0,)), ("hidden", "64"), ("hidden", (8, 2.5)),
+    ("next_value_gradient", "stopped"), ("next_value_gradient", None),
 ])
 def test_a_bad_field_raises_a_config_error_naming_it(field, value):
     with pytest.raises(ConfigError, match=f"^{field}: expected"):
@@ -116,8 +118,9 @@ def test_the_built_loss_has_every_switch_of_its_config():
     cfg = MethodConfig(name="custom", reward_distillation=True, kl_all_actions=True,
                        kl_action_reduction="sum", gamma=0.5, terminal_mask=True,
                        next_action="expected", lmbda=0.25, alpha=0.2, beta=0.3,
-                       inverse_temperature=2.0, hidden=(7, 3))
+                       inverse_temperature=2.0, hidden=(7, 3), next_value_gradient="detached")
     loss = cfg.create(_demos(), n_actions=ACT)
+    assert loss.next_value_gradient == "detached"
     for key, want in cfg.loss_kwargs().items():
         assert getattr(loss, key) == want, key
     assert (loss.reward_distillation, loss.policy_distillation) == (True, False)
@@ -227,24 +230,27 @@ def _perturbed(loss):
 
 def test_save_load_round_trips_a_non_preset_variant_exactly(tmp_path):
     cfg = dataclasses.replace(get_method("droid"), name="droid_sum", kl_action_reduction="sum",
-                              gamma=0.9, lmbda=0.5, inverse_temperature=2.0, hidden=(6, 5))
+                              gamma=0.9, lmbda=0.5, inverse_temperature=2.0, hidden=(6, 5),
+                              next_value_gradient="detached")
     demos = _demos()
     torch.manual_seed(0)
     loss = _perturbed(cfg.create(demos, n_actions=ACT))
     loaded = load_method(save_method(tmp_path / "v.pt", loss))
     assert loaded.method == cfg and loaded.method != get_method("droid")
-    assert (loaded.kl_action_reduction, loaded.gamma, loaded.lmbda, loaded.inverse_temperature) == (
-        "sum", 0.9, 0.5, 2.0)
+    assert (loaded.kl_action_reduction, loaded.gamma, loaded.lmbda, loaded.inverse_temperature,
+            loaded.next_value_gradient) == ("sum", 0.9, 0.5, 2.0, "detached")
     _same_outputs(loss, loaded, demos)
     # and the variant is not the preset: the preset's loss differs on the same weights
     preset = get_method("droid").create(demos, n_actions=ACT)
     assert preset.kl_action_reduction == "anchored" and preset.gamma == 0.99
 
 
-def test_save_method_refuses_a_loss_changed_after_it_was_built(tmp_path):
+@pytest.mark.parametrize("switch, value", [("kl_action_reduction", "sum"),
+                                           ("next_value_gradient", "detached")])
+def test_save_method_refuses_a_loss_changed_after_it_was_built(tmp_path, switch, value):
     loss = get_method("droid").create(_demos(), n_actions=ACT)
-    loss.kl_action_reduction = "sum"
-    with pytest.raises(ConfigError, match="kl_action_reduction"):
+    setattr(loss, switch, value)
+    with pytest.raises(ConfigError, match=switch):
         save_method(tmp_path / "m.pt", loss)
     assert not (tmp_path / "m.pt").exists()
 

@@ -120,6 +120,16 @@ def test_fast_path_equals_reference_for_each_kl_action_reduction(reduction):
     assert_same_step(reference, fast, mars_batch())
 
 
+@pytest.mark.parametrize("next_action", ["expected", "soft"])
+def test_fast_path_equals_reference_with_a_detached_next_value(next_action):
+    reference, fast = fast_and_reference(lambda: build_loss(
+        dataclasses.replace(METHODS["droid"], next_action=next_action,
+                            next_value_gradient="detached"),
+        n_demonstrators=N_DEMO, obs_dim=OBS, n_actions=N_ACT, feature_dim=FEAT, hidden=(16, 16)))
+    assert fast.next_value_gradient == "detached"
+    assert_same_step(reference, fast, mars_batch())
+
+
 def _cql(atoms: int, dueling: bool, double: bool, features: bool) -> DistributionalCQLLoss:
     actor = make_cql_actor(OBS, N_ACT, feature_dim=FEAT if features else None, n_atoms=atoms,
                            v_min=-1.0, v_max=2.0, dueling=dueling, hidden=(16, 16))

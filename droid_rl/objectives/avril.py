@@ -40,6 +40,7 @@ __all__ = [
     "AT_BOUND_MARGIN",
     "AVRIL_LOSS_KEYS",
     "KL_ACTION_REDUCTIONS",
+    "NEXT_VALUE_GRADIENTS",
     "AVRILLoss",
     "gaussian_kl_to_standard_normal",
     "next_key",
@@ -51,6 +52,10 @@ AVRIL_LOSS_KEYS = ("loss_policy", "loss_kl", "loss_bellman")
 #: (AVRIL's KL at the demonstrated action plus the mean over every action), ``"mean"`` (the mean
 #: alone) or ``"sum"``.
 KL_ACTION_REDUCTIONS = ("anchored", "mean", "sum")
+#: Whether the Bellman term's gradient flows through the next value ``V(s')`` (``"through"``, as
+#: in the reference AVRIL, whose TD term differentiates through both Q values) or stops there
+#: (``"detached"``, the semi-gradient of TD learning; docs/method.md#avril).
+NEXT_VALUE_GRADIENTS = ("through", "detached")
 #: A demonstrated pair's reward log-std counts as at its bound within this margin of
 #: ``-LOG_STD_BOUND`` (the ``reward_log_std_at_bound`` diagnostic, docs/method.md#the-posterior-diagnostic).
 AT_BOUND_MARGIN = 0.1
@@ -96,6 +101,10 @@ class AVRILLoss(LossModule):
         next_action: ``"demonstrated"`` (``Q(s', a')``), ``"expected"`` (``E_pi[Q(s', .)]``) or
             ``"soft"`` (the soft value ``(1 / beta) logsumexp_b beta Q(s', b)``, the value of a
             maximum-entropy demonstrator; it tends to ``max_b Q(s', b)`` as ``beta`` grows).
+        next_value_gradient: ``"through"`` (default, the reference AVRIL) lets the Bellman term's
+            gradient flow into the value network through ``V(s')`` as well as ``Q(s, a)``;
+            ``"detached"`` treats ``V(s')`` as a constant target (the semi-gradient of TD
+            learning). The policy term is the same either way.
         lmbda: weight ``lambda`` of the Bellman-consistency term (Table 1: 1).
         inverse_temperature: ``beta`` of the Boltzmann policy ``softmax(beta * Q)`` (1).
         reduction: ``"mean"`` (default) or ``"sum"`` over the batch.
@@ -156,6 +165,7 @@ class AVRILLoss(LossModule):
         gamma: float | None = None,
         terminal_mask: bool | None = None,
         next_action: str | None = None,
+        next_value_gradient: str = "through",
         lmbda: float = 1.0,
         inverse_temperature: float = 1.0,
         reduction: str = "mean",
@@ -176,6 +186,10 @@ class AVRILLoss(LossModule):
         if self.next_action not in ("demonstrated", "expected", "soft"):
             raise ConfigError(
                 f"next_action: expected 'demonstrated', 'expected' or 'soft', got {next_action!r}")
+        if next_value_gradient not in NEXT_VALUE_GRADIENTS:
+            raise ConfigError(f"next_value_gradient: expected one of {NEXT_VALUE_GRADIENTS}, got "
+                              f"{next_value_gradient!r}")
+        self.next_value_gradient = next_value_gradient
         if not float(inverse_temperature) > 0:
             raise ConfigError(
                 f"inverse_temperature: expected a number > 0, got {inverse_temperature!r}")
@@ -316,6 +330,8 @@ class AVRILLoss(LossModule):
         keys = self.tensor_keys
         log_pi = torch.log_softmax(self.inverse_temperature * q, dim=-1)
         nll = -log_pi.gather(-1, action).squeeze(-1)
+        if self.next_value_gradient == "detached":
+            v_next = v_next.detach()
         if self.terminal_mask:
             not_terminal = (~td.get(next_key(keys.terminated)).reshape(-1)).to(v_next.dtype)
             v_next = v_next * not_terminal
