@@ -2,10 +2,13 @@
 test per experiment and metric with (seed, demonstration) blocks, the Nemenyi post-hoc test of
 DROID against each baseline and each ablation, Shapiro-Wilk and Levene checks, and the pairwise
 PERMANOVA of the demonstrators' heterogeneity; beside the tests, Experiment 3's validity check
-per seed and the headroom of every metric between the reference rows (ceiling and floor).
+per seed (Experiment 3 pools the seeds that pass it, :func:`experiment3_pool`) and the headroom of
+every metric between the reference rows (ceiling and floor).
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -30,11 +33,13 @@ from droid_rl.stats import compare_methods, homoscedasticity, normality, permano
 from droid_rl.stats.headroom import gap_closed, separates
 
 __all__ = [
+    "Experiment3Pool",
     "analyse",
     "assumption_rows",
     "block_table",
     "compare",
     "comparison_rows",
+    "experiment3_pool",
     "headroom",
     "metric_means",
     "validity",
@@ -150,6 +155,35 @@ def validity(records: list[dict], domain: str, seeds) -> dict[int, dict]:
     return out
 
 
+@dataclass(frozen=True)
+class Experiment3Pool:
+    """Which seeds one domain's Experiment 3 pools, and whether it counts.
+
+    Attributes:
+        seeds: the seeds pooled into Experiment 3's tests: those whose validity check passes (every
+            seed when none passes: its comparisons are then only shown).
+        left_out: the seeds whose validity check fails.
+        counts: Experiment 3 enters the win / tie / loss counts: at least two thirds of the seeds
+            (rounded up: 2 of 3, 1 of 1) pass.
+    """
+
+    seeds: tuple[int, ...]
+    left_out: tuple[int, ...]
+    counts: bool
+
+
+def experiment3_pool(checks: dict[int, dict]) -> Experiment3Pool:
+    """Experiment 3's pooling rule (docs/protocol.md, Experiment 3's validity check) from the
+    validity check of each seed (:func:`validity`): pool the seeds that pass; count the experiment
+    when they are at least two thirds of the seeds run, rounded up, so that a majority of the
+    seeds, and at least two of them wherever two or more ran, stand behind its tests."""
+    valid = tuple(s for s, c in checks.items() if c["valid"])
+    left_out = tuple(s for s in checks if s not in valid)
+    needed = -(-2 * len(checks) // 3)  # ceil(2 n / 3) in integers
+    return Experiment3Pool(seeds=valid or tuple(checks), left_out=left_out,
+                           counts=bool(valid) and len(valid) >= needed)
+
+
 def headroom(records: list[dict], domain: str, experiment: str, methods: list[str]) -> dict:
     """Per metric of one experiment: whether the ceiling is significantly better than the floor
     (:func:`droid_rl.stats.headroom.separates`, over the (seed, demonstration) blocks) and the
@@ -178,15 +212,23 @@ def analyse(domain: str, runs: list[dict], config: ProtocolConfig) -> dict:
 
     Returns ``paper`` / ``ablation`` (experiment -> metric -> comparison), ``tables``
     ((experiment, kind) -> metric -> block table), ``notes``, ``assumptions``, ``heterogeneity``
-    (the PERMANOVA result), ``validity`` (seed -> Experiment 3's check) and
-    ``experiment3_valid`` (every seed passes; ``None`` without Experiment 3), ``headroom``
-    (experiment -> metric -> :func:`headroom`), the pooled ``records`` and ``posterior`` (the
-    methods' reward-posterior diagnostics, one per seed and method; empty for units kept from
-    before it was recorded).
+    (the PERMANOVA result), ``validity`` (seed -> Experiment 3's check), ``experiment3_pool``
+    (:class:`Experiment3Pool`; ``None`` without Experiment 3) and ``experiment3_valid`` (whether
+    Experiment 3 counts; ``None`` without it), ``headroom`` (experiment -> metric ->
+    :func:`headroom`), the pooled ``records`` (Experiment 3's from the pooled seeds only) and
+    ``posterior`` (the methods' reward-posterior diagnostics, one per seed and method; empty for
+    units kept from before it was recorded).
     """
     records = [r for run in runs for r in run["records"]]
-    paper = list(PAPER_METHODS)
     out = {"paper": {}, "ablation": {}, "tables": {}, "notes": [], "assumptions": {}}
+    out["validity"], out["experiment3_valid"], out["experiment3_pool"] = {}, None, None
+    if config.runs_experiment3:
+        out["validity"] = validity(records, domain, config.seeds)
+        pool = experiment3_pool(out["validity"])
+        out["experiment3_pool"], out["experiment3_valid"] = pool, pool.counts
+        # Experiment 3's tests, means and headroom read the pooled seeds only
+        records = [r for r in records if r["experiment"] != EXP3 or r["seed"] in pool.seeds]
+    paper = list(PAPER_METHODS)
     for experiment in config.experiments():
         comps, tables, notes = compare(records, domain, experiment, paper)
         out["paper"][experiment], out["tables"][(experiment, "paper")] = comps, tables
@@ -198,10 +240,6 @@ def analyse(domain: str, runs: list[dict], config: ProtocolConfig) -> dict:
             comps, tables, notes = compare(records, domain, experiment, [*ablations, REFERENCE])
             out["ablation"][experiment], out["tables"][(experiment, "ablation")] = comps, tables
             out["notes"] += [f"ablations, {EXPERIMENTS[experiment]}: {n}" for n in notes]
-    out["validity"], out["experiment3_valid"] = {}, None
-    if config.runs_experiment3:
-        out["validity"] = validity(records, domain, config.seeds)
-        out["experiment3_valid"] = all(v["valid"] for v in out["validity"].values())
     ablation_entrants = [m for m in config.methods_of(domain) if m not in PAPER_METHODS]
     out["headroom"] = {
         e: headroom(records, domain, e, paper + (ablation_entrants if e != EXP3 else []))

@@ -4,6 +4,7 @@ summary generated from the statistics), ``tables.tex`` and ``timings.json``."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -71,6 +72,11 @@ def results_of(config: ProtocolConfig, runs: dict, stats: dict) -> dict:
         "experiment3_validity": {
             d: {str(seed): check for seed, check in st["validity"].items()}
             for d, st in stats.items()
+        },
+        "experiment3_pool": {
+            d: dataclasses.asdict(st["experiment3_pool"])
+            for d, st in stats.items()
+            if st["experiment3_pool"] is not None
         },
         "headroom": {d: st["headroom"] for d, st in stats.items()},
         "records": records,
@@ -149,7 +155,8 @@ def reference_lines(stats: dict, domain: str, experiment: str) -> list[str]:
 
 
 def validity_lines(stats: dict) -> list[str]:
-    """The report's first table: Experiment 3's validity check per domain and seed."""
+    """The report's first table: Experiment 3's validity check per domain and seed, then which
+    seeds each domain's Experiment 3 pools and every seed it leaves out, with that seed's check."""
     rows = [(d, seed, c) for d, st in stats.items() for seed, c in st["validity"].items()]
     if not rows:
         return []
@@ -162,7 +169,9 @@ def validity_lines(stats: dict) -> list[str]:
             "the significantly higher true return (one-sided Wilcoxon signed-rank, α = 0.05) *and* "
             "reaches 90 % of the demonstrators' own true return (CartPole) or the goal on 90 % of "
             "the held-out sols (Mars). Where it fails, Experiment 3 cannot tell a reward from its "
-            "negation: its comparisons are shown but kept out of the win/tie/loss counts."
+            "negation on that seed: Experiment 3 pools only the seeds that pass, and counts for a "
+            "domain when at least two thirds of its seeds pass (two of three); otherwise its "
+            "comparisons are shown but kept out of the win/tie/loss counts."
         ),
         "",
         (
@@ -178,7 +187,35 @@ def validity_lines(stats: dict) -> list[str]:
             f"(≥ {c['required']:.2f}) | {fmt(c['achieved'], 2)} | "
             f"{'yes' if c['valid'] else '**no**'} |"
         )
+    lines.append("")
+    for d, st in stats.items():
+        pool = st["experiment3_pool"]
+        if pool is None:
+            continue
+        seeds = ", ".join(map(str, pool.seeds))
+        if not pool.left_out:
+            lines.append(f"- {get_domain(d).label}: Experiment 3 pools every seed ({seeds}).")
+            continue
+        why = "; ".join(_left_out(seed, st["validity"][seed]) for seed in pool.left_out)
+        verdict_text = ("counts" if pool.counts else
+                        "does not count (fewer than two thirds of the seeds pass)")
+        pooled = f"pools seeds {seeds}" if pool.seeds != tuple(st["validity"]) else (
+            f"pools every seed ({seeds}) for display only")
+        lines.append(f"- {get_domain(d).label}: Experiment 3 {pooled} and {verdict_text}; "
+                     f"left out: {why}.")
     return lines + [""]
+
+
+def _left_out(seed: int, c: dict) -> str:
+    """One left-out seed and its check's figures: which part failed."""
+    failed = []
+    if not c["significant"]:
+        failed.append(f"the true reward's policy is not significantly better (p {c['p_value']:.3g})")
+    if not c["absolute_ok"]:
+        failed.append(f"{c['criterion']} {fmt(c['achieved'], 2)}, short of {c['required']:.2f}")
+    return (f"seed {seed} (true return {num(c['true_return_mean'])} against "
+            f"{num(c['negated_return_mean'])} for the negated reward, p {c['p_value']:.3g}; "
+            + ", ".join(failed) + ")")
 
 
 def headroom_lines(d, stats: dict, experiments: list[str]) -> list[str]:
@@ -281,8 +318,8 @@ def glance_lines(stats: dict) -> list[str]:
         "",
         ("wins / ties / losses: DROID against the baselines (and, on Experiments 1-2 where they "
         "ran, the ablations) on every metric; win or loss is a significant Nemenyi test after a "
-        "significant Friedman test, α = 0.05; *invalid*: Experiment 3's validity check failed, so "
-        "it is not counted. ceiling > floor: the metrics on which the demonstrators' own policies "
+        "significant Friedman test, α = 0.05; *invalid*: fewer than two thirds of the seeds pass "
+        "Experiment 3's validity check, so it is not counted. ceiling > floor: the metrics on which the demonstrators' own policies "
         "are significantly better than uniform random; DROID's share of the gap: the median over "
         "those metrics of (DROID − floor) / (ceiling − floor)."),
         "",
@@ -335,8 +372,8 @@ def summary_lines(domain: str, stats: dict) -> list[str]:
     ]
     if excluded:
         lines.append(
-            f"Experiment 3 is invalid on {d.label} (its validity check fails on at least one "
-            "seed), so its comparisons are left out of these counts."
+            f"Experiment 3 is invalid on {d.label} (fewer than two thirds of its seeds pass the "
+            "validity check), so its comparisons are left out of these counts."
         )
     lines.append("Significantly better: " + ("; ".join(wins) if wins else "nowhere") + ".")
     lines.append("Significantly worse: " + ("; ".join(losses) if losses else "nowhere") + ".")
@@ -567,7 +604,8 @@ def render_report(
         "Sizes: " + sizes,
         "",
         "Blocks are (seed, demonstration) pairs: the seeds' demonstrations are pooled into one "
-        "Friedman test per experiment and metric. "
+        "Friedman test per experiment and metric (Experiment 3: the seeds whose validity check "
+        "passes). "
         + (
             "Experiment 3 scores, for each held-out demonstration, the CQL policy trained on its "
             "own demonstrator's learned reward."
