@@ -119,7 +119,8 @@ def test_every_method_reports_its_reward_posterior(tiny_run):
     bound, in results.json and in one table per domain of the report."""
     results = json.loads((tiny_run / "results.json").read_text())
     rows = results["posterior_diagnostic"]
-    want = {("cartpole", m) for m in PAPER_METHODS} | {("mars", m) for m in (*PAPER_METHODS, *ABLATIONS)}
+    want = ({("cartpole", m) for m in PAPER_METHODS}
+            | {("mars", m) for m in (*PAPER_METHODS, *ABLATIONS)})
     assert {(r["domain"], r["method"]) for r in rows} == want and len(rows) == len(want)
     for r in rows:
         assert -5 <= r["reward_log_std"] <= 5 and 0 <= r["reward_log_std_at_bound"] <= 1, r
@@ -130,8 +131,10 @@ def test_every_method_reports_its_reward_posterior(tiny_run):
         assert head in report
         table = report[report.index(head):].split("\n\n")[2].splitlines()
         assert table[0] == "| Method | mean log-std | share at the bound |"
-        droid = next(r for r in rows if r["method"] == "droid" and r["domain"] == label.split()[0].lower())
-        assert f"| DROID | {droid['reward_log_std']:.2f} | {droid['reward_log_std_at_bound']:.2f} |" in table
+        domain = label.split()[0].lower()
+        droid = next(r for r in rows if r["method"] == "droid" and r["domain"] == domain)
+        cells = f"{droid['reward_log_std']:.2f} | {droid['reward_log_std_at_bound']:.2f}"
+        assert f"| DROID | {cells} |" in table
 
 
 def test_report_and_figures(tiny_run):

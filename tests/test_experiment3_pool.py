@@ -89,7 +89,8 @@ def test_experiment3_tests_pool_the_valid_seeds_and_the_report_names_the_rest(in
     runs = _runs(invalid)
     stats = analyse("cartpole", runs, CONFIG)
     valid = [s for s in SEEDS if s not in invalid]
-    assert {s: c["valid"] for s, c in stats["validity"].items()} == {s: s not in invalid for s in SEEDS}
+    assert ({s: c["valid"] for s, c in stats["validity"].items()}
+            == {s: s not in invalid for s in SEEDS})
     pool = stats["experiment3_pool"]
     assert pool.seeds == tuple(valid) and pool.left_out == tuple(sorted(invalid))
     assert stats["experiment3_valid"] == (len(valid) >= 2)
@@ -114,7 +115,8 @@ def test_experiment3_tests_pool_the_valid_seeds_and_the_report_names_the_rest(in
         for seed in invalid:  # each left-out seed, with its check's figures
             c = stats["validity"][seed]
             assert f"seed {seed} (true return {c['true_return_mean']:.3f} against " in lines
-            assert f"p {c['p_value']:.3g}; the true reward's policy is not significantly better" in lines
+            assert (f"p {c['p_value']:.3g}; the true reward's policy is not significantly "
+                    "better") in lines
         assert f"pools seeds {', '.join(map(str, valid))}" in lines
     assert ("Experiment 3 is invalid on CartPole" in summary) == (len(valid) < 2)
     if len(valid) == 1:

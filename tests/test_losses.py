@@ -433,8 +433,8 @@ def test_undemonstrated_posteriors_get_gradient_from_the_kl_only(reduction):
     posterior = LeafPosterior(mean0, log_std0)
     reward = TensorDictModule(posterior, in_keys=["observation", "demonstrator"],
                               out_keys=["reward_mean", "reward_log_std"])
-    loss = AVRILLoss(reward, table_networks()[1], kl_all_actions=True, kl_action_reduction=reduction,
-                     enhancement_2=True)
+    loss = AVRILLoss(reward, table_networks()[1], kl_all_actions=True,
+                     kl_action_reduction=reduction, enhancement_2=True)
     out = loss(batch_td())
     params = [posterior.mean, posterior.log_std]
     grads = {}
@@ -447,8 +447,8 @@ def test_undemonstrated_posteriors_get_gradient_from_the_kl_only(reduction):
     n, n_actions = mean0.shape
     # d KL(N(mu, sigma^2) || N(0, 1)) / d mu = mu, / d log sigma = sigma^2 - 1; the batch mean: 1/n
     own = [mean0 / n, (np.exp(2 * log_std0) - 1) / n]
-    weight = np.where(demonstrated, (1 + 1 / n_actions) if reduction == "anchored" else 1 / n_actions,
-                      1 / n_actions)
+    at_demonstrated = (1 + 1 / n_actions) if reduction == "anchored" else 1 / n_actions
+    weight = np.where(demonstrated, at_demonstrated, 1 / n_actions)
     for j in range(2):
         for k in ("loss_policy", "loss_bellman"):
             assert np.all(grads[k][j].numpy()[~demonstrated] == 0), k

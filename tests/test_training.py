@@ -312,15 +312,16 @@ def test_csv_logger_writes_the_training_log(tmp_path):
     rows = list(csv.reader(io.StringIO(log.read_text())))
     assert [int(float(r[0])) for r in rows] == [0, 2, 4]
     np.testing.assert_allclose([float(r[1]) for r in rows], [h["loss"] for h in history], rtol=1e-6)
-    for name in ("loss_policy", "loss_kl", "loss_bellman", "loss_reward_distillation", "policy_accuracy",
-                 "reward_log_std", "reward_log_std_at_bound"):
+    for name in ("loss_policy", "loss_kl", "loss_bellman", "loss_reward_distillation",
+                 "policy_accuracy", "reward_log_std", "reward_log_std_at_bound"):
         assert (tmp_path / "run1" / "scalars" / "train" / f"{name}.csv").is_file(), name
     # the posterior diagnostic of every logged step: the demonstrated pairs' mean log-std and the
     # share of them at the bound, logged as the history has them
     for name in ("reward_log_std", "reward_log_std_at_bound"):
         rows = list(csv.reader(io.StringIO(
             (tmp_path / "run1" / "scalars" / "train" / f"{name}.csv").read_text())))
-        np.testing.assert_allclose([float(r[1]) for r in rows], [h[name] for h in history], rtol=1e-6)
+        np.testing.assert_allclose([float(r[1]) for r in rows], [h[name] for h in history],
+                                   rtol=1e-6)
     assert all(-5 <= h["reward_log_std"] <= 5 and 0 <= h["reward_log_std_at_bound"] <= 1
                for h in history)
 

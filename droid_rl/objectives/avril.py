@@ -14,11 +14,13 @@ terminal mask), ``V(s') = sum_b pi(b | s') Q(s', b)`` ("expected") or the soft v
 value by the policy's entropy over ``beta`` and tends to ``max_b Q(s', b)`` as ``beta`` grows).
 
 Enhancement 1 adds the KL at every action of the demonstrated state, averaged over the actions, to
-AVRIL's own KL at the demonstrated action ("anchored", docs/method.md#avril). Enhancement 2
-— which the supplement names but does not define — is droid-rl's interpretation: the discounted, terminal-aware,
-policy-expected target ``td = Q(s,a) - gamma (1 - terminated) E_{a'~pi}[Q(s',a')]``, gamma 0.99,
-i.e. the Bellman identity the supplement writes for AVRIL with terminal states handled. The three
-parts (``gamma``, ``terminal_mask``, ``next_action``) can be set one by one.
+AVRIL's own KL at the demonstrated action ("anchored", docs/method.md#avril). Enhancement 2 —
+which the supplement names but does not define — is droid-rl's interpretation: the discounted,
+terminal-aware, policy-expected target
+``td = Q(s,a) - gamma (1 - terminated) E_{a'~pi}[Q(s',a')]``, gamma 0.99, i.e. the Bellman identity
+the supplement writes for AVRIL with terminal states handled. The three parts (``gamma``,
+``terminal_mask``, ``next_action``) can be set one by one, and ``next_value_gradient`` says whether
+the Bellman term's gradient flows through ``V(s')``.
 """
 
 from __future__ import annotations
@@ -57,7 +59,8 @@ KL_ACTION_REDUCTIONS = ("anchored", "mean", "sum")
 #: (``"detached"``, the semi-gradient of TD learning; docs/method.md#avril).
 NEXT_VALUE_GRADIENTS = ("through", "detached")
 #: A demonstrated pair's reward log-std counts as at its bound within this margin of
-#: ``-LOG_STD_BOUND`` (the ``reward_log_std_at_bound`` diagnostic, docs/method.md#the-posterior-diagnostic).
+#: ``-LOG_STD_BOUND`` (the ``reward_log_std_at_bound`` diagnostic,
+#: docs/method.md#the-posterior-diagnostic).
 AT_BOUND_MARGIN = 0.1
 
 _HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)

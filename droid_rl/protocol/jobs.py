@@ -206,7 +206,8 @@ def to_records(
 
 
 #: The reward posterior's diagnostic a method job keeps from its training log: the mean log-std at
-#: the demonstrated pairs and the share of them at the bound (docs/method.md#the-posterior-diagnostic).
+#: the demonstrated pairs and the share of them at the bound
+#: (docs/method.md#the-posterior-diagnostic).
 POSTERIOR_DIAGNOSTIC = ("reward_log_std", "reward_log_std_at_bound")
 
 

@@ -210,7 +210,8 @@ def _left_out(seed: int, c: dict) -> str:
     """One left-out seed and its check's figures: which part failed."""
     failed = []
     if not c["significant"]:
-        failed.append(f"the true reward's policy is not significantly better (p {c['p_value']:.3g})")
+        failed.append("the true reward's policy is not significantly better "
+                      f"(p {c['p_value']:.3g})")
     if not c["absolute_ok"]:
         failed.append(f"{c['criterion']} {fmt(c['achieved'], 2)}, short of {c['required']:.2f}")
     return (f"seed {seed} (true return {num(c['true_return_mean'])} against "
@@ -319,7 +320,8 @@ def glance_lines(stats: dict) -> list[str]:
         ("wins / ties / losses: DROID against the baselines (and, on Experiments 1-2 where they "
         "ran, the ablations) on every metric; win or loss is a significant Nemenyi test after a "
         "significant Friedman test, α = 0.05; *invalid*: fewer than two thirds of the seeds pass "
-        "Experiment 3's validity check, so it is not counted. ceiling > floor: the metrics on which the demonstrators' own policies "
+        "Experiment 3's validity check, so it is not counted. "
+        "ceiling > floor: the metrics on which the demonstrators' own policies "
         "are significantly better than uniform random; DROID's share of the gap: the median over "
         "those metrics of (DROID − floor) / (ceiling − floor)."),
         "",
