@@ -31,6 +31,7 @@ from torchrl.objectives import LossModule
 from droid_rl.errors import CheckpointError, ConfigError
 from droid_rl.modules import PerActionNet, QHead, RewardHead, reward_module, value_module
 from droid_rl.objectives import BCLoss, DROIDLoss, IQLearnLoss
+from droid_rl.objectives.avril import KL_ACTION_REDUCTIONS, NEXT_VALUE_GRADIENTS
 from droid_rl.training import load_model, save_model
 from droid_rl.validation import (
     check_bool,
@@ -48,6 +49,7 @@ __all__ = [
     "KL_ACTION_REDUCTIONS",
     "METHODS",
     "NEXT_ACTIONS",
+    "NEXT_VALUE_GRADIENTS",
     "OBJECTIVES",
     "PAPER_METHODS",
     "MethodConfig",
@@ -60,8 +62,6 @@ __all__ = [
     "save_method",
 ]
 
-#: How Enhancement 1 combines the per-action KLs (docs/method.md#avril).
-KL_ACTION_REDUCTIONS = ("mean", "sum")
 #: The next value of the Bellman target: ``Q(s', a')`` for the demonstrated ``a'``, the policy's
 #: expectation ``sum_b pi(b|s') Q(s', b)``, or the soft maximum
 #: ``(1/beta) logsumexp(beta Q(s', .))``
@@ -80,7 +80,7 @@ _MIN_SCALE = 1e-3
 
 # The loss switches stored in a config, compared with the built loss by save_method.
 _LOSS_SWITCHES = ("kl_all_actions", "kl_action_reduction", "gamma", "terminal_mask", "next_action",
-                  "lmbda", "inverse_temperature", "alpha", "beta")
+                  "next_value_gradient", "lmbda", "inverse_temperature", "alpha", "beta")
 
 
 @dataclass(frozen=True)
@@ -98,13 +98,18 @@ class MethodConfig:
         policy_distillation: shared task Q + per-demonstrator strategy Q, regulariser ``beta``.
         kl_all_actions: Enhancement 1, the KL to the prior on every action of the demonstrated
             state.
-        kl_action_reduction: how Enhancement 1 combines the per-action KLs: ``"mean"`` (every
-            preset, docs/method.md#avril) or ``"sum"``.
+        kl_action_reduction: how Enhancement 1 combines the per-action KLs, one of
+            :data:`KL_ACTION_REDUCTIONS`: ``"anchored"`` (the default and every preset with
+            Enhancement 1, docs/method.md#avril), ``"mean"`` or ``"sum"``. Read only with
+            ``kl_all_actions``.
         enhancement_2: Enhancement 2: sets ``gamma`` 0.99, ``terminal_mask`` and ``next_action``
             ``"expected"``; ``False``: the reference AVRIL's 1, no mask, ``"demonstrated"``.
         gamma: discount of the Bellman target, in [0, 1]; ``None``: what ``enhancement_2`` sets.
         terminal_mask: no bootstrapping from terminal next states; ``None``: ``enhancement_2``.
         next_action: one of :data:`NEXT_ACTIONS`; ``None``: what ``enhancement_2`` sets.
+        next_value_gradient: ``"through"`` (every preset: the Bellman term's gradient flows through
+            ``V(s')``, as in the reference AVRIL) or ``"detached"`` (``V(s')`` a constant target),
+            one of :data:`NEXT_VALUE_GRADIENTS` (docs/method.md#avril).
         lmbda: weight ``lambda`` of the Bellman-consistency term (Table 1: 1).
         alpha: strategy-reward regularisation weight (Table 1: 0.01).
         beta: strategy-Q regularisation weight (Table 1: 0.001).
@@ -125,7 +130,7 @@ class MethodConfig:
     # the first nine in the order of the earlier config, so that positional use keeps working
     kl_all_actions: bool = False
     enhancement_2: bool = False
-    kl_action_reduction: str = "mean"
+    kl_action_reduction: str = "anchored"
     alpha: float = 0.01
     beta: float = 0.001
     gamma: float | None = None
@@ -134,6 +139,7 @@ class MethodConfig:
     lmbda: float = 1.0
     inverse_temperature: float = 1.0
     hidden: tuple[int, ...] = (64, 64)
+    next_value_gradient: str = "through"
     objective: str = "avril"
     chi2_weight: float = 0.5
 
@@ -157,6 +163,7 @@ class MethodConfig:
             put("terminal_mask", check_bool("terminal_mask", self.terminal_mask))
         if self.next_action is not None:
             check_choice("next_action", self.next_action, NEXT_ACTIONS)
+        check_choice("next_value_gradient", self.next_value_gradient, NEXT_VALUE_GRADIENTS)
         put("lmbda", check_number("lmbda", self.lmbda, minimum=0.0))
         put("alpha", check_number("alpha", self.alpha, minimum=0.0))
         put("beta", check_number("beta", self.beta, minimum=0.0))
@@ -176,11 +183,13 @@ class MethodConfig:
                 raise ConfigError(f"chi2_weight: IQ-Learn's weight has no meaning for objective "
                                   f"'avril'; expected 0.5 (the default), got {self.chi2_weight!r}")
             return
-        ignored = {"reward_distillation": False, "kl_all_actions": False, "enhancement_2": False,
-                   "kl_action_reduction": "mean", "lmbda": 1.0, "alpha": 0.01}
+        ignored = ["reward_distillation", "kl_all_actions", "enhancement_2",
+                   "kl_action_reduction", "next_value_gradient", "lmbda", "alpha"]
         if self.objective == "bc":
-            ignored.update(gamma=None, terminal_mask=None, next_action=None, chi2_weight=0.5)
-        for field, default in ignored.items():
+            ignored += ["gamma", "terminal_mask", "next_action", "chi2_weight"]
+        defaults = {f.name: f.default for f in dataclasses.fields(self)}
+        for field in ignored:
+            default = defaults[field]
             if getattr(self, field) != default:
                 raise ConfigError(
                     f"{field}: {getattr(self, field)!r} has no meaning for objective "
@@ -214,7 +223,8 @@ class MethodConfig:
                     "beta": self.beta, "inverse_temperature": self.inverse_temperature}
         return {"alpha": self.alpha, "beta": self.beta, "kl_all_actions": self.kl_all_actions,
                 "kl_action_reduction": self.kl_action_reduction, "gamma": gamma,
-                "terminal_mask": mask, "next_action": nxt, "lmbda": self.lmbda,
+                "terminal_mask": mask, "next_action": nxt,
+                "next_value_gradient": self.next_value_gradient, "lmbda": self.lmbda,
                 "inverse_temperature": self.inverse_temperature}
 
     # ---- plain data ------------------------------------------------------------------------------
@@ -333,7 +343,8 @@ def _preset(name: str, *, enhancement_1: bool = False, **switches: Any) -> Metho
 
 
 #: docs/method.md#presets: name -> config. Ablation numbering follows supplement §3.2.7. Every
-#: other field keeps its default (Table 1; Enhancement 1's KL averaged over the actions).
+#: other field keeps its default (Table 1; Enhancement 1 anchored: AVRIL's KL at the demonstrated
+#: action plus the mean over every action).
 METHODS: dict[str, MethodConfig] = {m.name: m for m in [
     _preset("avril_batch", per_demonstrator=False),
     _preset("avril_single"),

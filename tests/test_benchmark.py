@@ -115,6 +115,30 @@ def test_results_have_every_field(benchmark, tiny_run):
         assert len(het["labels"]) == n_demo and len(het["p_adjusted"]) == n_demo
 
 
+def test_every_method_reports_its_reward_posterior(tiny_run):
+    """The posterior diagnostic of every (domain, seed, method): the final training step's mean
+    log-std at the demonstrated pairs (inside the head's bounds) and the share of them at the
+    bound, in results.json and in one table per domain of the report."""
+    results = json.loads((tiny_run / "results.json").read_text())
+    rows = results["posterior_diagnostic"]
+    want = ({("cartpole", m) for m in PAPER_METHODS}
+            | {("mars", m) for m in (*PAPER_METHODS, *ABLATIONS)})
+    assert {(r["domain"], r["method"]) for r in rows} == want and len(rows) == len(want)
+    for r in rows:
+        assert -5 <= r["reward_log_std"] <= 5 and 0 <= r["reward_log_std_at_bound"] <= 1, r
+        assert r["step"] == 2 and r["seed"] == 0  # the last of the tiny run's 3 iterations
+    report = (tiny_run / "report.md").read_text()
+    for label in ("CartPole", "Mars Path Planning"):
+        head = f"### Reward posterior at the demonstrated pairs ({label})"
+        assert head in report
+        table = report[report.index(head):].split("\n\n")[2].splitlines()
+        assert table[0] == "| Method | mean log-std | share at the bound |"
+        domain = label.split()[0].lower()
+        droid = next(r for r in rows if r["method"] == "droid" and r["domain"] == domain)
+        cells = f"{droid['reward_log_std']:.2f} | {droid['reward_log_std_at_bound']:.2f}"
+        assert f"| DROID | {cells} |" in table
+
+
 def test_report_and_figures(tiny_run):
     report = (tiny_run / "report.md").read_text()
     for text in ("## Summary", "**CartPole: DROID vs baselines", "**Mars Path Planning: DROID vs baselines",
@@ -425,10 +449,17 @@ def skip_unless_kept_libraries() -> None:
                     "unit keys hold the library versions, so a rebuild here would train again")
 
 
-def test_kept_units_are_the_current_codes_own(benchmark):
+#: The job versions docs/runs/protocol's units were made under: revision 2's code
+#: (docs/runs/README.md). Revision 3 bumped the method version, so today's code trains those units
+#: afresh instead of taking them for its own; a rebuild of the kept report reads them under these.
+KEPT_UNITS_JOB_VERSIONS = {"method": 2, "cql": 2, "reference": 1}
+
+
+def test_kept_units_are_the_files_their_code_looked_for(benchmark, monkeypatch):
     """Each revision-2 unit kept in docs/runs/protocol is the very file the paper-size defaults look
-    for, so `--cache docs/runs/protocol` reads it back and trains nothing. A change to a default, a
-    job version or a library version changes the key, and this fails."""
+    for under revision 2's job versions, so `--cache docs/runs/protocol` read with those reads it
+    back and trains nothing. A change to a default or a library version changes the key, and this
+    fails. Under today's job versions the key differs: today's code never takes them for its own."""
     skip_unless_kept_libraries()
     folder = ROOT / "docs" / "runs" / "protocol"
     kept = sorted(folder.rglob("unit-*.json.gz"))
@@ -436,13 +467,17 @@ def test_kept_units_are_the_current_codes_own(benchmark):
     config = benchmark.parse_args(["--cache", str(folder), "--no-anchors"])  # they predate them
     for f in kept:
         domain, seed = f.parts[-3], int(f.parts[-2].removeprefix("seed"))
+        assert unit_path(domain, seed, config) != f, f
+    monkeypatch.setattr(protocol.cache, "JOB_VERSIONS", dict(KEPT_UNITS_JOB_VERSIONS))
+    for f in kept:
+        domain, seed = f.parts[-3], int(f.parts[-2].removeprefix("seed"))
         assert unit_path(domain, seed, config) == f, f
 
 
 def test_kept_report_rebuilds_from_its_units_byte_for_byte(benchmark, tmp_path, monkeypatch):
     """`python recipes/benchmark.py --cache docs/runs/protocol --out DIR` (with the kept report's
-    domains and seeds) reads every unit back, runs no job, and writes the kept `results.json` byte
-    for byte."""
+    domains and seeds, under the job versions the units were made with) reads every unit back, runs
+    no job, and writes the kept `results.json` byte for byte."""
     kept = ROOT / "docs" / "runs" / "protocol_full" / "results.json"
     if not kept.exists():
         pytest.skip("docs/runs/protocol_full/results.json is built once the protocol's last unit is in")
@@ -453,6 +488,7 @@ def test_kept_report_rebuilds_from_its_units_byte_for_byte(benchmark, tmp_path, 
 
     monkeypatch.setattr(backends, "run_local", no_training)
     monkeypatch.setattr(backends, "run_ray", no_training)
+    monkeypatch.setattr(protocol.cache, "JOB_VERSIONS", dict(KEPT_UNITS_JOB_VERSIONS))
     config = json.loads(kept.read_bytes())["config"]
     benchmark.main(["--cache", str(ROOT / "docs" / "runs" / "protocol"), "--out", str(tmp_path),
                     "--domains", *config["domains"], "--seeds", *map(str, config["seeds"]),

@@ -6,6 +6,7 @@ placement."""
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 
 import numpy as np
@@ -111,6 +112,25 @@ def test_fast_path_equals_reference_for_each_next_value(terminal, next_action):
 
     reference, fast = fast_and_reference(make)
     assert_same_step(reference, fast, mars_batch(terminal=terminal))
+
+
+@pytest.mark.parametrize("reduction", ["anchored", "mean", "sum"])
+def test_fast_path_equals_reference_for_each_kl_action_reduction(reduction):
+    reference, fast = fast_and_reference(lambda: build_loss(
+        dataclasses.replace(METHODS["ablation_4"], kl_action_reduction=reduction),
+        n_demonstrators=N_DEMO, obs_dim=OBS, n_actions=N_ACT, feature_dim=FEAT, hidden=(16, 16)))
+    assert fast.kl_action_reduction == reduction
+    assert_same_step(reference, fast, mars_batch())
+
+
+@pytest.mark.parametrize("next_action", ["expected", "soft"])
+def test_fast_path_equals_reference_with_a_detached_next_value(next_action):
+    reference, fast = fast_and_reference(lambda: build_loss(
+        dataclasses.replace(METHODS["droid"], next_action=next_action,
+                            next_value_gradient="detached"),
+        n_demonstrators=N_DEMO, obs_dim=OBS, n_actions=N_ACT, feature_dim=FEAT, hidden=(16, 16)))
+    assert fast.next_value_gradient == "detached"
+    assert_same_step(reference, fast, mars_batch())
 
 
 def _cql(atoms: int, dueling: bool, double: bool, features: bool) -> DistributionalCQLLoss:
