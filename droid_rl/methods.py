@@ -1,9 +1,11 @@
 """The paper's methods and ablations as presets of one complete config (docs/method.md#presets).
 
-A method is one :class:`MethodConfig`: every switch of its loss (distillation, Enhancement 1 and its
-reduction, the Bellman target's discount, terminal mask and next-action mode, the weights) and its
-network sizes. :meth:`MethodConfig.create` builds the networks and the
-:class:`~droid_rl.objectives.DROIDLoss` that trains them, with the sizes and the input
+A method is one :class:`MethodConfig`: its objective (AVRIL-type, or one of the anchors
+behavioural cloning and IQ-Learn, docs/method.md#anchors), every switch of its loss (distillation,
+Enhancement 1 and its reduction, the Bellman target's discount, terminal mask and next-action mode,
+the weights) and its network sizes. :meth:`MethodConfig.create` builds the networks and the loss
+that trains them (:class:`~droid_rl.objectives.DROIDLoss`, :class:`~droid_rl.objectives.BCLoss`
+or :class:`~droid_rl.objectives.IQLearnLoss`), with the sizes and the input
 standardisation taken from the demonstrations (:func:`network_inputs`, the one place they are
 computed). No method has code of its own, and nothing is changed on a loss after it is built: a
 variant is a new config::
@@ -24,10 +26,12 @@ from typing import Any
 
 import torch
 from tensordict import TensorDictBase
+from torchrl.objectives import LossModule
 
 from droid_rl.errors import CheckpointError, ConfigError
 from droid_rl.modules import PerActionNet, QHead, RewardHead, reward_module, value_module
-from droid_rl.objectives import DROIDLoss
+from droid_rl.objectives import BCLoss, DROIDLoss, IQLearnLoss
+from droid_rl.objectives.avril import KL_ACTION_REDUCTIONS, NEXT_VALUE_GRADIENTS
 from droid_rl.training import load_model, save_model
 from droid_rl.validation import (
     check_bool,
@@ -41,12 +45,16 @@ from droid_rl.validation import (
 
 __all__ = [
     "ABLATIONS",
+    "ANCHORS",
     "KL_ACTION_REDUCTIONS",
     "METHODS",
     "NEXT_ACTIONS",
+    "NEXT_VALUE_GRADIENTS",
+    "OBJECTIVES",
     "PAPER_METHODS",
     "MethodConfig",
     "build_loss",
+    "check_methods",
     "get_method",
     "input_normalisation",
     "load_method",
@@ -54,13 +62,15 @@ __all__ = [
     "save_method",
 ]
 
-#: How Enhancement 1 combines the per-action KLs (docs/method.md#avril).
-KL_ACTION_REDUCTIONS = ("mean", "sum")
 #: The next value of the Bellman target: ``Q(s', a')`` for the demonstrated ``a'``, the policy's
 #: expectation ``sum_b pi(b|s') Q(s', b)``, or the soft maximum
 #: ``(1/beta) logsumexp(beta Q(s', .))``
 #: (docs/method.md#avril).
 NEXT_ACTIONS = ("demonstrated", "expected", "soft")
+
+#: What a method's loss optimises: the AVRIL-type objective (docs/method.md#avril, #droid),
+#: behavioural cloning (#bc) or offline IQ-Learn (#iq-learn).
+OBJECTIVES = ("avril", "bc", "iq_learn")
 
 # What Enhancement 2 sets, and what the reference AVRIL uses without it (docs/method.md#avril).
 _ENHANCEMENT_2 = {True: (0.99, True, "expected"), False: (1.0, False, "demonstrated")}
@@ -70,7 +80,7 @@ _MIN_SCALE = 1e-3
 
 # The loss switches stored in a config, compared with the built loss by save_method.
 _LOSS_SWITCHES = ("kl_all_actions", "kl_action_reduction", "gamma", "terminal_mask", "next_action",
-                  "lmbda", "inverse_temperature", "alpha", "beta")
+                  "next_value_gradient", "lmbda", "inverse_temperature", "alpha", "beta")
 
 
 @dataclass(frozen=True)
@@ -88,18 +98,29 @@ class MethodConfig:
         policy_distillation: shared task Q + per-demonstrator strategy Q, regulariser ``beta``.
         kl_all_actions: Enhancement 1, the KL to the prior on every action of the demonstrated
             state.
-        kl_action_reduction: how Enhancement 1 combines the per-action KLs: ``"mean"`` (every
-            preset, docs/method.md#avril) or ``"sum"``.
+        kl_action_reduction: how Enhancement 1 combines the per-action KLs, one of
+            :data:`KL_ACTION_REDUCTIONS`: ``"anchored"`` (the default and every preset with
+            Enhancement 1, docs/method.md#avril), ``"mean"`` or ``"sum"``. Read only with
+            ``kl_all_actions``.
         enhancement_2: Enhancement 2: sets ``gamma`` 0.99, ``terminal_mask`` and ``next_action``
             ``"expected"``; ``False``: the reference AVRIL's 1, no mask, ``"demonstrated"``.
         gamma: discount of the Bellman target, in [0, 1]; ``None``: what ``enhancement_2`` sets.
         terminal_mask: no bootstrapping from terminal next states; ``None``: ``enhancement_2``.
         next_action: one of :data:`NEXT_ACTIONS`; ``None``: what ``enhancement_2`` sets.
+        next_value_gradient: ``"through"`` (every preset: the Bellman term's gradient flows through
+            ``V(s')``, as in the reference AVRIL) or ``"detached"`` (``V(s')`` a constant target),
+            one of :data:`NEXT_VALUE_GRADIENTS` (docs/method.md#avril).
         lmbda: weight ``lambda`` of the Bellman-consistency term (Table 1: 1).
         alpha: strategy-reward regularisation weight (Table 1: 0.01).
         beta: strategy-Q regularisation weight (Table 1: 0.001).
         inverse_temperature: ``beta`` of the Boltzmann policy ``softmax(beta * Q)`` (1).
         hidden: hidden-layer widths of every network (Table 1: two layers of 64).
+        objective: one of :data:`OBJECTIVES`. ``"bc"`` and ``"iq_learn"`` train the Q ensemble
+            alone (no reward network): they take ``per_demonstrator``, ``policy_distillation``
+            (with ``beta``), ``inverse_temperature`` and ``hidden``; IQ-Learn also ``gamma``
+            (default 0.99), ``terminal_mask`` (default on), ``next_action`` (only ``"soft"``) and
+            ``chi2_weight``. Every AVRIL-only switch must keep its default there.
+        chi2_weight: IQ-Learn's chi-squared regulariser weight ``1 / (4 alpha)`` (0.5).
     """
 
     name: str
@@ -109,7 +130,7 @@ class MethodConfig:
     # the first nine in the order of the earlier config, so that positional use keeps working
     kl_all_actions: bool = False
     enhancement_2: bool = False
-    kl_action_reduction: str = "mean"
+    kl_action_reduction: str = "anchored"
     alpha: float = 0.01
     beta: float = 0.001
     gamma: float | None = None
@@ -118,6 +139,9 @@ class MethodConfig:
     lmbda: float = 1.0
     inverse_temperature: float = 1.0
     hidden: tuple[int, ...] = (64, 64)
+    next_value_gradient: str = "through"
+    objective: str = "avril"
+    chi2_weight: float = 0.5
 
     def __post_init__(self) -> None:
         # normalise in place (frozen: object.__setattr__), so that equal configs compare equal
@@ -139,6 +163,7 @@ class MethodConfig:
             put("terminal_mask", check_bool("terminal_mask", self.terminal_mask))
         if self.next_action is not None:
             check_choice("next_action", self.next_action, NEXT_ACTIONS)
+        check_choice("next_value_gradient", self.next_value_gradient, NEXT_VALUE_GRADIENTS)
         put("lmbda", check_number("lmbda", self.lmbda, minimum=0.0))
         put("alpha", check_number("alpha", self.alpha, minimum=0.0))
         put("beta", check_number("beta", self.beta, minimum=0.0))
@@ -146,22 +171,60 @@ class MethodConfig:
             check_number("inverse_temperature", self.inverse_temperature, minimum=0.0,
                          min_open=True))
         put("hidden", check_widths("hidden", self.hidden))
+        check_choice("objective", self.objective, OBJECTIVES)
+        put("chi2_weight", check_number("chi2_weight", self.chi2_weight, minimum=0.0))
+        self._check_objective()
+
+    def _check_objective(self) -> None:
+        """The anchors train a Q ensemble only: an AVRIL-only switch away from its default would
+        be silently ignored, so it is refused (docs/method.md#anchors)."""
+        if self.objective == "avril":
+            if self.chi2_weight != 0.5:
+                raise ConfigError(f"chi2_weight: IQ-Learn's weight has no meaning for objective "
+                                  f"'avril'; expected 0.5 (the default), got {self.chi2_weight!r}")
+            return
+        ignored = ["reward_distillation", "kl_all_actions", "enhancement_2",
+                   "kl_action_reduction", "next_value_gradient", "lmbda", "alpha"]
+        if self.objective == "bc":
+            ignored += ["gamma", "terminal_mask", "next_action", "chi2_weight"]
+        defaults = {f.name: f.default for f in dataclasses.fields(self)}
+        for field in ignored:
+            default = defaults[field]
+            if getattr(self, field) != default:
+                raise ConfigError(
+                    f"{field}: {getattr(self, field)!r} has no meaning for objective "
+                    f"{self.objective!r} (a Q ensemble without a reward network); expected "
+                    f"{default!r}")
+        if self.objective == "iq_learn" and self.next_action not in (None, "soft"):
+            raise ConfigError(f"next_action: IQ-Learn's next value is the soft value; expected "
+                              f"'soft' or None, got {self.next_action!r}")
 
     # ---- the loss's switches, with what enhancement_2 implies filled in --------------------------
 
     def bellman_target(self) -> tuple[float, bool, str]:
-        """``(gamma, terminal_mask, next_action)`` of the Bellman target, ``None`` resolved."""
+        """``(gamma, terminal_mask, next_action)`` of the Bellman target, ``None`` resolved
+        (IQ-Learn: 0.99, the mask and the soft value unless set; BC has no Bellman target and
+        reports the reference AVRIL's)."""
         gamma, mask, nxt = _ENHANCEMENT_2[self.enhancement_2]
+        if self.objective == "iq_learn":
+            gamma, mask, nxt = 0.99, True, "soft"
         return (gamma if self.gamma is None else self.gamma,
                 mask if self.terminal_mask is None else self.terminal_mask,
                 nxt if self.next_action is None else self.next_action)
 
     def loss_kwargs(self) -> dict[str, Any]:
-        """The keyword arguments of :class:`~droid_rl.objectives.DROIDLoss` this config sets."""
+        """The keyword arguments of the loss this config builds (:class:`~droid_rl.objectives.DROIDLoss`,
+        :class:`~droid_rl.objectives.BCLoss` or :class:`~droid_rl.objectives.IQLearnLoss`)."""
         gamma, mask, nxt = self.bellman_target()
+        if self.objective == "bc":
+            return {"beta": self.beta, "inverse_temperature": self.inverse_temperature}
+        if self.objective == "iq_learn":
+            return {"gamma": gamma, "terminal_mask": mask, "chi2_weight": self.chi2_weight,
+                    "beta": self.beta, "inverse_temperature": self.inverse_temperature}
         return {"alpha": self.alpha, "beta": self.beta, "kl_all_actions": self.kl_all_actions,
                 "kl_action_reduction": self.kl_action_reduction, "gamma": gamma,
-                "terminal_mask": mask, "next_action": nxt, "lmbda": self.lmbda,
+                "terminal_mask": mask, "next_action": nxt,
+                "next_value_gradient": self.next_value_gradient, "lmbda": self.lmbda,
                 "inverse_temperature": self.inverse_temperature}
 
     # ---- plain data ------------------------------------------------------------------------------
@@ -199,7 +262,7 @@ class MethodConfig:
         obs_scale: torch.Tensor | None = None,
         feature_loc: torch.Tensor | None = None,
         feature_scale: torch.Tensor | None = None,
-    ) -> DROIDLoss:
+    ) -> LossModule:
         """Build this method's networks and the loss that trains them.
 
         Either from ``demonstrations`` (a validated TensorDict, see
@@ -211,8 +274,10 @@ class MethodConfig:
 
         Returns:
             A :class:`~droid_rl.objectives.DROIDLoss` whose ``reward_network`` / ``value_network``
-            hold the method's networks, ``loss.method`` this config and ``loss.build_config`` the
-            plain data :func:`save_method` stores.
+            hold the method's networks (for the anchors a :class:`~droid_rl.objectives.BCLoss` or
+            :class:`~droid_rl.objectives.IQLearnLoss` with a ``value_network`` only),
+            ``loss.method`` this config and ``loss.build_config`` the plain data
+            :func:`save_method` stores.
         """
         if demonstrations is not None:
             given = {k: v for k, v in (("obs_dim", obs_dim), ("feature_dim", feature_dim),
@@ -242,7 +307,7 @@ def _build(
     obs_scale: torch.Tensor | None = None,
     feature_loc: torch.Tensor | None = None,
     feature_scale: torch.Tensor | None = None,
-) -> DROIDLoss:
+) -> LossModule:
     sizes = {"n_demonstrators": check_positive_int("n_demonstrators", n_demonstrators),
              "obs_dim": check_positive_int("obs_dim", obs_dim),
              "n_actions": check_positive_int("n_actions", n_actions),
@@ -257,13 +322,20 @@ def _build(
         return PerActionNet(n_members, sizes["obs_dim"], sizes["n_actions"], k, **net_kwargs)
 
     # the order of construction fixes the initial weights under a seed: keep it
-    reward_head = RewardHead(net(members, 2), net(1, 2) if cfg.reward_distillation else None)
+    if cfg.objective == "avril":
+        reward_head = RewardHead(net(members, 2), net(1, 2) if cfg.reward_distillation else None)
     q_head = QHead(net(members, 1), net(1, 1) if cfg.policy_distillation else None)
-    loss = DROIDLoss(reward_module(reward_head), value_module(q_head), **cfg.loss_kwargs())
+    if cfg.objective == "avril":
+        loss = DROIDLoss(reward_module(reward_head), value_module(q_head), **cfg.loss_kwargs())
+    else:
+        loss = _ANCHOR_LOSS[cfg.objective](value_module(q_head), **cfg.loss_kwargs())
     loss.method = cfg
     # what it takes to rebuild the same networks (the normalisers come back with the state dict)
     loss.build_config = {"method": cfg.to_dict(), "build": sizes}
     return loss
+
+
+_ANCHOR_LOSS = {"bc": BCLoss, "iq_learn": IQLearnLoss}
 
 
 def _preset(name: str, *, enhancement_1: bool = False, **switches: Any) -> MethodConfig:
@@ -271,7 +343,8 @@ def _preset(name: str, *, enhancement_1: bool = False, **switches: Any) -> Metho
 
 
 #: docs/method.md#presets: name -> config. Ablation numbering follows supplement §3.2.7. Every
-#: other field keeps its default (Table 1; Enhancement 1's KL averaged over the actions).
+#: other field keeps its default (Table 1; Enhancement 1 anchored: AVRIL's KL at the demonstrated
+#: action plus the mean over every action).
 METHODS: dict[str, MethodConfig] = {m.name: m for m in [
     _preset("avril_batch", per_demonstrator=False),
     _preset("avril_single"),
@@ -284,9 +357,15 @@ METHODS: dict[str, MethodConfig] = {m.name: m for m in [
     _preset("ablation_4", enhancement_1=True, enhancement_2=True),
     _preset("ablation_5", reward_distillation=True, enhancement_1=True, enhancement_2=True),
     _preset("ablation_6", policy_distillation=True, enhancement_1=True, enhancement_2=True),
+    # anchors beyond the paper (docs/method.md#anchors): the same per-demonstrator Q networks
+    _preset("bc", objective="bc"),
+    _preset("bc_pooled", objective="bc", per_demonstrator=False),
+    _preset("iq_learn", objective="iq_learn"),
 ]}
 PAPER_METHODS = ("avril_batch", "avril_single", "msrd", "droid")
 ABLATIONS = tuple(f"ablation_{i}" for i in range(1, 7))
+#: What a researcher would try instead of an IRL method (docs/method.md#anchors).
+ANCHORS = ("bc", "bc_pooled", "iq_learn")
 
 
 def get_method(method: str | MethodConfig) -> MethodConfig:
@@ -296,6 +375,29 @@ def get_method(method: str | MethodConfig) -> MethodConfig:
     if not isinstance(method, str) or method not in METHODS:
         raise ConfigError(f"method: expected one of {sorted(METHODS)}, got {method!r}")
     return METHODS[method]
+
+
+def check_methods(methods: Sequence[str]) -> tuple[str, ...]:
+    """Validate a list of method names (a benchmark's ``--methods``): every unknown name at once.
+
+    Returns:
+        The names, in the order given.
+
+    Raises:
+        ConfigError: ``methods: ...`` for an empty list, a repeated name or a name not in
+            :data:`METHODS`.
+    """
+    if isinstance(methods, str) or not isinstance(methods, Sequence) or not methods:
+        raise ConfigError(f"methods: expected a non-empty list of method names, got {methods!r}")
+    unknown = [m for m in methods if not isinstance(m, str) or m not in METHODS]
+    if unknown:
+        raise ConfigError(
+            f"methods: {unknown} are not methods; expected names from {sorted(METHODS)}")
+    repeated = sorted({m for m in methods if list(methods).count(m) > 1})
+    if repeated:
+        raise ConfigError(
+            f"methods: {repeated} are given more than once; expected each method once")
+    return tuple(methods)
 
 
 # ---- what the networks take from the data ------------------------------------------------------
@@ -397,7 +499,7 @@ def build_loss(
     feature_scale: torch.Tensor | None = None,
     gamma: float | None = None,
     device: torch.device | str = "cpu",
-) -> DROIDLoss:
+) -> LossModule:
     """Build the networks of ``method`` and the loss that trains them, from explicit sizes.
 
     The same as ``get_method(method).create(...)``; ``hidden`` and ``gamma``, when given, make the
@@ -433,7 +535,7 @@ def build_loss(
     return loss
 
 
-def _check_unchanged(loss: DROIDLoss) -> MethodConfig:
+def _check_unchanged(loss: LossModule) -> MethodConfig:
     """The loss's config, after checking that its switches are still the ones it was built with."""
     cfg = getattr(loss, "method", None)
     built = getattr(loss, "build_config", None)
@@ -449,7 +551,7 @@ def _check_unchanged(loss: DROIDLoss) -> MethodConfig:
     return cfg
 
 
-def save_method(path: str | os.PathLike, loss: DROIDLoss, **extra) -> Path:
+def save_method(path: str | os.PathLike, loss: LossModule, **extra) -> Path:
     """Save a loss built by :meth:`MethodConfig.create` / :func:`build_loss`: its weights, its whole
     config and its sizes (loads with ``weights_only=True``). ``extra``: plain data kept alongside.
 
@@ -471,10 +573,11 @@ def _method_from_file(config: dict) -> tuple[MethodConfig, dict]:
     return MethodConfig.from_dict(method), build
 
 
-def load_method(path: str | os.PathLike) -> DROIDLoss:
+def load_method(path: str | os.PathLike) -> LossModule:
     """Rebuild and load a loss saved by :func:`save_method`, without executing pickled code.
 
-    The loss is built from the saved config, so a variant comes back as that variant.
+    The loss is built from the saved config, so a variant comes back as that variant; a file
+    written before configs held an ``objective`` loads as the AVRIL-type method it is.
     """
     config, state_dict = load_model(path)
     try:

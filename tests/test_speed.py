@@ -1,10 +1,12 @@
-"""The fast training step (docs/speed.md): the same losses and gradients as the reference path,
-each network evaluated only at the actions its terms read, no host reads in a compiled step, and
-``device=`` placement."""
+"""The fast training step (docs/speed.md): the same losses and gradients as the reference (AVRIL's
+and DROID's ``fast=False`` path; for CQL the test oracle, tests/cql_reference.py), each network
+evaluated only at the actions its terms read, no host reads in a compiled step, and ``device=``
+placement."""
 
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 
 import numpy as np
@@ -13,6 +15,7 @@ import torch
 from tensordict import TensorDict
 
 from conftest import raw_demos
+from cql_reference import ReferenceCQLLoss
 from droid_rl.data import make_demonstrations, make_replay_buffer
 from droid_rl.downstream import train_cql
 from droid_rl.errors import ConfigError, DroidInputError
@@ -88,7 +91,8 @@ def fast_and_reference(make):
 # --- fast == reference --------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("method", sorted(METHODS))
+# the anchors (BC, IQ-Learn) have one path only: nothing to compare
+@pytest.mark.parametrize("method", sorted(m for m, c in METHODS.items() if c.objective == "avril"))
 @pytest.mark.parametrize("features", [True, False])
 def test_fast_path_equals_reference_for_every_preset(method, features):
     kw = {"feature_dim": FEAT} if features else {}
@@ -110,6 +114,25 @@ def test_fast_path_equals_reference_for_each_next_value(terminal, next_action):
     assert_same_step(reference, fast, mars_batch(terminal=terminal))
 
 
+@pytest.mark.parametrize("reduction", ["anchored", "mean", "sum"])
+def test_fast_path_equals_reference_for_each_kl_action_reduction(reduction):
+    reference, fast = fast_and_reference(lambda: build_loss(
+        dataclasses.replace(METHODS["ablation_4"], kl_action_reduction=reduction),
+        n_demonstrators=N_DEMO, obs_dim=OBS, n_actions=N_ACT, feature_dim=FEAT, hidden=(16, 16)))
+    assert fast.kl_action_reduction == reduction
+    assert_same_step(reference, fast, mars_batch())
+
+
+@pytest.mark.parametrize("next_action", ["expected", "soft"])
+def test_fast_path_equals_reference_with_a_detached_next_value(next_action):
+    reference, fast = fast_and_reference(lambda: build_loss(
+        dataclasses.replace(METHODS["droid"], next_action=next_action,
+                            next_value_gradient="detached"),
+        n_demonstrators=N_DEMO, obs_dim=OBS, n_actions=N_ACT, feature_dim=FEAT, hidden=(16, 16)))
+    assert fast.next_value_gradient == "detached"
+    assert_same_step(reference, fast, mars_batch())
+
+
 def _cql(atoms: int, dueling: bool, double: bool, features: bool) -> DistributionalCQLLoss:
     actor = make_cql_actor(OBS, N_ACT, feature_dim=FEAT if features else None, n_atoms=atoms,
                            v_min=-1.0, v_max=2.0, dueling=dueling, hidden=(16, 16))
@@ -120,25 +143,36 @@ def _cql(atoms: int, dueling: bool, double: bool, features: bool) -> Distributio
     return loss
 
 
+def cql_and_reference(loss: DistributionalCQLLoss) -> tuple[torch.nn.Module, DistributionalCQLLoss]:
+    """The test oracle (tests/cql_reference.py) on ``loss``'s own weights, and ``loss``."""
+    torch.manual_seed(0)
+    return ReferenceCQLLoss(loss), loss
+
+
 @pytest.mark.parametrize(("atoms", "dueling", "double"),
                          [(51, True, True), (51, False, True), (51, True, False), (1, False, False),
                           (1, True, True)])
 @pytest.mark.parametrize("terminal", ["some", "all", "none"])
-def test_fast_cql_equals_reference(atoms, dueling, double, terminal):
-    reference, fast = fast_and_reference(lambda: _cql(atoms, dueling, double, features=True))
-    assert_same_step(reference, fast, mars_batch(terminal=terminal, reward=True))
+def test_cql_equals_the_reference(atoms, dueling, double, terminal):
+    torch.manual_seed(0)
+    reference, loss = cql_and_reference(_cql(atoms, dueling, double, features=True))
+    assert_same_step(reference, loss, mars_batch(terminal=terminal, reward=True))
     # the per-sample priority written into the batch agrees too
     a, b = mars_batch(terminal=terminal, reward=True), mars_batch(terminal=terminal, reward=True)
-    reference(a), fast(b)
+    reference(a), loss(b)
     torch.testing.assert_close(b["td_error"], a["td_error"], rtol=1e-5, atol=1e-6)
 
 
-def test_fast_cql_equals_reference_for_vector_input():
-    reference, fast = fast_and_reference(lambda: _cql(51, True, True, features=False))
-    assert_same_step(reference, fast, mars_batch(features=False, reward=True))
+@pytest.mark.parametrize(("atoms", "dueling", "double"),
+                         [(51, True, True), (51, False, False), (1, False, False), (1, True, True)])
+@pytest.mark.parametrize("terminal", ["some", "all", "none"])
+def test_cql_equals_the_reference_for_vector_input(atoms, dueling, double, terminal):
+    torch.manual_seed(0)
+    reference, loss = cql_and_reference(_cql(atoms, dueling, double, features=False))
+    assert_same_step(reference, loss, mars_batch(features=False, terminal=terminal, reward=True))
 
 
-def test_fast_cql_bad_action_still_raises_on_cpu():
+def test_cql_bad_action_still_raises_on_cpu():
     loss = _cql(51, True, True, features=True)
     bad = mars_batch(reward=True)
     bad["action"][0] = N_ACT
@@ -347,8 +381,8 @@ def test_fast_step_on_cuda_equals_cpu():
         torch.testing.assert_close(out_g[k].cpu(), out_c[k], rtol=1e-4, atol=1e-5)
     for a, b in zip(g_g, g_c):
         torch.testing.assert_close(a.cpu(), b, rtol=1e-4, atol=1e-5)
-    reference, fast = fast_and_reference(lambda: _cql(51, True, True, features=True).to("cuda"))
-    assert_same_step(reference, fast, mars_batch(reward=True).to("cuda"))
+    reference, loss = cql_and_reference(_cql(51, True, True, features=True).to("cuda"))
+    assert_same_step(reference, loss, mars_batch(reward=True).to("cuda"))
 
 
 def _relabelled_demos():

@@ -13,11 +13,14 @@ terminal mask), ``V(s') = sum_b pi(b | s') Q(s', b)`` ("expected") or the soft v
 ``R = Q - gamma V(s')`` of a soft-optimal, maximum-entropy demonstrator; it exceeds the expected
 value by the policy's entropy over ``beta`` and tends to ``max_b Q(s', b)`` as ``beta`` grows).
 
-Enhancement 1 applies the KL to every action at the demonstrated state, averaged over the actions. Enhancement 2 — which the
-supplement names but does not define — is droid-rl's interpretation: the discounted, terminal-aware,
-policy-expected target ``td = Q(s,a) - gamma (1 - terminated) E_{a'~pi}[Q(s',a')]``, gamma 0.99,
-i.e. the Bellman identity the supplement writes for AVRIL with terminal states handled. The three
-parts (``gamma``, ``terminal_mask``, ``next_action``) can be set one by one.
+Enhancement 1 adds the KL at every action of the demonstrated state, averaged over the actions, to
+AVRIL's own KL at the demonstrated action ("anchored", docs/method.md#avril). Enhancement 2 —
+which the supplement names but does not define — is droid-rl's interpretation: the discounted,
+terminal-aware, policy-expected target
+``td = Q(s,a) - gamma (1 - terminated) E_{a'~pi}[Q(s',a')]``, gamma 0.99, i.e. the Bellman identity
+the supplement writes for AVRIL with terminal states handled. The three parts (``gamma``,
+``terminal_mask``, ``next_action``) can be set one by one, and ``next_value_gradient`` says whether
+the Bellman term's gradient flows through ``V(s')``.
 """
 
 from __future__ import annotations
@@ -33,12 +36,32 @@ from torchrl.objectives import LossModule
 
 from droid_rl.errors import ConfigError
 from droid_rl.modules.ensemble import host_checks, reference_kernels
-from droid_rl.modules.heads import PerActionNet, QHead, RewardHead
+from droid_rl.modules.heads import LOG_STD_BOUND, PerActionNet, QHead, RewardHead
 
-__all__ = ["AVRIL_LOSS_KEYS", "AVRILLoss", "gaussian_kl_to_standard_normal", "next_key"]
+__all__ = [
+    "AT_BOUND_MARGIN",
+    "AVRIL_LOSS_KEYS",
+    "KL_ACTION_REDUCTIONS",
+    "NEXT_VALUE_GRADIENTS",
+    "AVRILLoss",
+    "gaussian_kl_to_standard_normal",
+    "next_key",
+]
 
 #: The loss entries every AVRIL-type loss returns (summed by trainers).
 AVRIL_LOSS_KEYS = ("loss_policy", "loss_kl", "loss_bellman")
+#: How Enhancement 1 combines the per-action KLs (docs/method.md#avril): ``"anchored"``
+#: (AVRIL's KL at the demonstrated action plus the mean over every action), ``"mean"`` (the mean
+#: alone) or ``"sum"``.
+KL_ACTION_REDUCTIONS = ("anchored", "mean", "sum")
+#: Whether the Bellman term's gradient flows through the next value ``V(s')`` (``"through"``, as
+#: in the reference AVRIL, whose TD term differentiates through both Q values) or stops there
+#: (``"detached"``, the semi-gradient of TD learning; docs/method.md#avril).
+NEXT_VALUE_GRADIENTS = ("through", "detached")
+#: A demonstrated pair's reward log-std counts as at its bound within this margin of
+#: ``-LOG_STD_BOUND`` (the ``reward_log_std_at_bound`` diagnostic,
+#: docs/method.md#the-posterior-diagnostic).
+AT_BOUND_MARGIN = 0.1
 
 _HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
 
@@ -66,10 +89,13 @@ class AVRILLoss(LossModule):
 
     Keyword Args:
         kl_all_actions: Enhancement 1: KL on every action at the demonstrated state.
-        kl_action_reduction: how Enhancement 1 combines the per-action KLs: ``"mean"`` (the
-            default, docs/method.md#avril: the reference AVRIL's KL is a mean per transition, and the
-            mean keeps the prior's weight independent of the action count) or ``"sum"`` (``A`` times
-            the mean; at Mars's 4096 actions hundreds of times the policy NLL).
+        kl_action_reduction: how Enhancement 1 combines the per-action KLs (one of
+            :data:`KL_ACTION_REDUCTIONS`): ``"anchored"`` (the default,
+            docs/method.md#avril): ``KL(s, a) + (1 / A) sum_b KL(s, b)``, AVRIL's own KL at
+            the demonstrated action at weight 1 plus the mean over every action; ``"mean"``:
+            ``(1 / A) sum_b KL(s, b)`` alone, which leaves the demonstrated pair's KL at weight
+            ``1 / A`` and lets its posterior collapse to the log-std bound; ``"sum"``: ``A`` times
+            the mean (at Mars's 4096 actions hundreds of times the policy NLL).
         enhancement_2: shorthand setting ``gamma=0.99``, ``terminal_mask=True``,
             ``next_action="expected"``; ``False`` sets the reference ``gamma=1``, no mask,
             ``"demonstrated"``. Explicit values of the three parts override it.
@@ -78,6 +104,10 @@ class AVRILLoss(LossModule):
         next_action: ``"demonstrated"`` (``Q(s', a')``), ``"expected"`` (``E_pi[Q(s', .)]``) or
             ``"soft"`` (the soft value ``(1 / beta) logsumexp_b beta Q(s', b)``, the value of a
             maximum-entropy demonstrator; it tends to ``max_b Q(s', b)`` as ``beta`` grows).
+        next_value_gradient: ``"through"`` (default, the reference AVRIL) lets the Bellman term's
+            gradient flow into the value network through ``V(s')`` as well as ``Q(s, a)``;
+            ``"detached"`` treats ``V(s')`` as a constant target (the semi-gradient of TD
+            learning). The policy term is the same either way.
         lmbda: weight ``lambda`` of the Bellman-consistency term (Table 1: 1).
         inverse_temperature: ``beta`` of the Boltzmann policy ``softmax(beta * Q)`` (1).
         reduction: ``"mean"`` (default) or ``"sum"`` over the batch.
@@ -92,8 +122,12 @@ class AVRILLoss(LossModule):
     ``"next"``, at the next state.
 
     Output: ``loss_policy``, ``loss_kl``, ``loss_bellman`` and the diagnostics ``reward_mean``
-    (posterior mean at the demonstrated pairs), ``reward_log_std``, ``policy_accuracy`` (share of
-    demonstrated actions that are the policy's argmax) and ``td_mean``.
+    (posterior mean at the demonstrated pairs), ``reward_log_std`` (the posterior's mean log-std at
+    the demonstrated pairs), ``reward_log_std_at_bound`` (the share of demonstrated pairs whose
+    log-std lies within :data:`AT_BOUND_MARGIN` of the reward head's lower bound
+    ``-LOG_STD_BOUND``: a posterior collapsed onto it, docs/method.md#the-posterior-diagnostic),
+    ``policy_accuracy`` (share of demonstrated actions that are the policy's argmax) and
+    ``td_mean``.
     """
 
     @dataclass
@@ -129,11 +163,12 @@ class AVRILLoss(LossModule):
         value_network: TensorDictModule,
         *,
         kl_all_actions: bool = False,
-        kl_action_reduction: str = "mean",
+        kl_action_reduction: str = "anchored",
         enhancement_2: bool = False,
         gamma: float | None = None,
         terminal_mask: bool | None = None,
         next_action: str | None = None,
+        next_value_gradient: str = "through",
         lmbda: float = 1.0,
         inverse_temperature: float = 1.0,
         reduction: str = "mean",
@@ -144,8 +179,9 @@ class AVRILLoss(LossModule):
         self.reward_network = reward_network
         self.value_network = value_network
         self.kl_all_actions = bool(kl_all_actions)
-        if kl_action_reduction not in ("sum", "mean"):
-            raise ConfigError(f"kl_action_reduction: expected 'sum' or 'mean', got {kl_action_reduction!r}")
+        if kl_action_reduction not in KL_ACTION_REDUCTIONS:
+            raise ConfigError(f"kl_action_reduction: expected one of {KL_ACTION_REDUCTIONS}, got "
+                              f"{kl_action_reduction!r}")
         self.kl_action_reduction = kl_action_reduction
         self.gamma = float(gamma if gamma is not None else (0.99 if enhancement_2 else 1.0))
         self.terminal_mask = bool(terminal_mask if terminal_mask is not None else enhancement_2)
@@ -153,6 +189,10 @@ class AVRILLoss(LossModule):
         if self.next_action not in ("demonstrated", "expected", "soft"):
             raise ConfigError(
                 f"next_action: expected 'demonstrated', 'expected' or 'soft', got {next_action!r}")
+        if next_value_gradient not in NEXT_VALUE_GRADIENTS:
+            raise ConfigError(f"next_value_gradient: expected one of {NEXT_VALUE_GRADIENTS}, got "
+                              f"{next_value_gradient!r}")
+        self.next_value_gradient = next_value_gradient
         if not float(inverse_temperature) > 0:
             raise ConfigError(
                 f"inverse_temperature: expected a number > 0, got {inverse_temperature!r}")
@@ -237,7 +277,7 @@ class AVRILLoss(LossModule):
         mean, log_std = td.get(keys.reward_mean), td.get(keys.reward_log_std)
         mean_a, log_std_a = mean.gather(-1, action).squeeze(-1), log_std.gather(-1, action).squeeze(-1)
         if self.kl_all_actions:
-            kl = self._kl_all(mean, log_std)
+            kl = self._kl_all(mean, log_std, mean_a, log_std_a)
         else:
             kl = gaussian_kl_to_standard_normal(mean_a, log_std_a)
         if live is not None and nxt.batch_size[0] == 0:  # every next state is terminal
@@ -254,10 +294,18 @@ class AVRILLoss(LossModule):
             v_next = self._scatter_live(v_next, live, q.shape[0])
         return self._terms(td, q, action, mean_a, log_std_a, kl, v_next)
 
-    def _kl_all(self, mean: torch.Tensor, log_std: torch.Tensor) -> torch.Tensor:
-        """Enhancement 1: the KL at every action ``[B, A]``, summed or averaged to ``[B]``."""
+    def _kl_all(self, mean: torch.Tensor, log_std: torch.Tensor, mean_a: torch.Tensor,
+                log_std_a: torch.Tensor) -> torch.Tensor:
+        """Enhancement 1's KL ``[B]`` from the posterior at every action (``[B, A]``) and at the
+        demonstrated one (``[B]``): summed, averaged, or averaged plus AVRIL's own KL at the
+        demonstrated action ("anchored": its ``-log sigma`` keeps cancelling the Bellman term's
+        ``+log sigma``, docs/method.md#avril)."""
         kl = gaussian_kl_to_standard_normal(mean, log_std)
-        return kl.sum(-1) if self.kl_action_reduction == "sum" else kl.mean(-1)
+        if self.kl_action_reduction == "sum":
+            return kl.sum(-1)
+        if self.kl_action_reduction == "mean":
+            return kl.mean(-1)
+        return gaussian_kl_to_standard_normal(mean_a, log_std_a) + kl.mean(-1)
 
     def _next_value(self, q_next: torch.Tensor) -> torch.Tensor:
         """``V(s') [L]`` from ``Q(s', .) [L, A]``: the policy's expectation, or the soft maximum
@@ -285,6 +333,8 @@ class AVRILLoss(LossModule):
         keys = self.tensor_keys
         log_pi = torch.log_softmax(self.inverse_temperature * q, dim=-1)
         nll = -log_pi.gather(-1, action).squeeze(-1)
+        if self.next_value_gradient == "detached":
+            v_next = v_next.detach()
         if self.terminal_mask:
             not_terminal = (~td.get(next_key(keys.terminated)).reshape(-1)).to(v_next.dtype)
             v_next = v_next * not_terminal
@@ -296,6 +346,8 @@ class AVRILLoss(LossModule):
         diagnostics = {
             "reward_mean": mean_a.detach(),
             "reward_log_std": log_std_a.detach(),
+            "reward_log_std_at_bound": (log_std_a.detach()
+                                        <= AT_BOUND_MARGIN - LOG_STD_BOUND).to(log_std_a.dtype),
             "policy_accuracy": (q.argmax(-1) == action.squeeze(-1)).float(),
             "td_mean": td_err.detach(),
         }
@@ -348,7 +400,7 @@ class AVRILLoss(LossModule):
             r_out = reward_head(*r_inputs)
             mean_a = r_out[0].gather(-1, action).squeeze(-1)
             log_std_a = r_out[1].gather(-1, action).squeeze(-1)
-            kl = self._kl_all(r_out[0], r_out[1])
+            kl = self._kl_all(r_out[0], r_out[1], mean_a, log_std_a)
             r_strategy = r_out[2] if len(r_out) > 2 else None
         else:
             if reward_strategy_everywhere and reward_head.distilled:
@@ -376,12 +428,31 @@ class AVRILLoss(LossModule):
         losses, diagnostics = self._terms(tensordict, q, action, mean_a, log_std_a, kl, v_next)
         return losses, diagnostics, r_strategy, q_strategy
 
+    def _per_transition(self, tensordict: TensorDictBase):
+        """The losses and diagnostics per transition, two dicts of ``[B]`` tensors, by the fast
+        path or the reference path."""
+        if self.fast and self._heads() is not None:
+            return self._fast_parts(tensordict)[:2]
+        with reference_kernels(self):
+            return self._avril_terms(*self._evaluate(tensordict))
+
+    def terms(self, tensordict: TensorDictBase) -> TensorDict:
+        """The loss's terms per transition, before the reduction over the batch.
+
+        Returns:
+            a TensorDict of batch ``[B]`` with the ``loss_*`` entries of :meth:`forward` (here
+            ``loss_policy``, ``loss_kl``, ``loss_bellman``, ``lmbda`` included) and the
+            diagnostics (detached). :meth:`forward` is their mean over the batch
+            (``reduction="sum"``: their sum; the diagnostics are always means).
+        """
+        losses, diagnostics = self._per_transition(tensordict)
+        out = {f"loss_{k}": v for k, v in losses.items()}
+        out.update({k: v.detach() for k, v in diagnostics.items()})
+        return TensorDict(out, batch_size=losses["policy"].shape[:1])
+
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         """Compute the AVRIL loss on a batch of demonstrated transitions (batch ``[B]``)."""
-        if self.fast and self._heads() is not None:
-            return self._output(*self._fast_parts(tensordict)[:2])
-        with reference_kernels():
-            return self._output(*self._avril_terms(*self._evaluate(tensordict)))
+        return self._output(*self._per_transition(tensordict))
 
     def _output(self, losses: dict[str, torch.Tensor], diagnostics: dict[str, torch.Tensor]) -> TensorDict:
         out = {f"loss_{k}": self._reduce(v) for k, v in losses.items()}

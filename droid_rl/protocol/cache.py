@@ -1,4 +1,4 @@
-"""The job cache (``--cache DIR``, docs/protocol.md "Long runs"): finished jobs and finished units
+"""The job cache (``--cache DIR``, docs/reliability.md, section 4): finished jobs and finished units
 on disk, so that a stopped sweep resumes where it stopped and seeds run apart pool into one report.
 
 A cache entry is keyed by its :class:`JobSpec` (which job), the settings it depends on (read from
@@ -45,8 +45,10 @@ __all__ = [
 #: job's key holds the method and CQL versions, as it reads a method's model. A bumped version
 #: starts fresh entries instead of mixing two codes.
 #: History: method 2, cql 2 — Enhancement 1 averaged over actions; experiment 3 on the
-#: downstream data (CartPole coverage) with the negated-reward validity runs.
-JOB_VERSIONS = {"method": 2, "cql": 2, "reference": 1}
+#: downstream data (CartPole coverage) with the negated-reward validity runs. method 3 —
+#: Enhancement 1 anchored at the demonstrated action's own KL; a method job returns its reward
+#: posterior's diagnostic.
+JOB_VERSIONS = {"method": 3, "cql": 2, "reference": 1}
 UNIT_FORMAT = "droid-rl benchmark unit 1"
 
 
@@ -85,7 +87,7 @@ def library_versions() -> dict[str, str]:
 
 # the shared settings that say which units a sweep has and how it is analysed, not what a job
 # computes
-_EXTENT = ("domains", "seeds", "no_ablations", "permutations")
+_EXTENT = ("domains", "seeds", "no_ablations", "anchors", "permutations")
 # the shared settings that change experiment 3 only
 _EXPERIMENT3 = ("no_cql",)
 
@@ -187,7 +189,7 @@ def load_job(path: Path, rebuild=JobResult.from_plain) -> JobResult | None:
 # Finished units: beside its jobs' files, each (domain, seed) unit's output is kept as one small
 # gzipped JSON file. A unit read back needs none of its jobs, so these files alone (git ignores the
 # .pt job files) let a later run, on another day or machine, pool seeds that ran apart into one
-# report: docs/protocol.md, "Running the protocol in pieces".
+# report: docs/reliability.md#running-the-protocol-in-pieces-unit-files.
 
 
 def save_unit(path: Path, output: UnitOutput) -> None:

@@ -57,6 +57,10 @@ class ProtocolConfig:
     permutations: int = 999
     threads: int = 1
     no_cql: bool = False  # experiments 1-2 only
+    # the anchors beyond the paper (behavioural cloning, IQ-Learn; docs/protocol.md "Anchors"),
+    # trained like every method and compared with DROID in a section of their own; on at the
+    # paper's sizes, off in the quick preset
+    anchors: bool = True
     # where the networks train and run ("cpu", "cuda", "cuda:1"); another device may change the
     # last digits of the results, so it enters results.json's config (and the cache keys) when
     # it is not the CPU
@@ -84,7 +88,9 @@ class ProtocolConfig:
     @classmethod
     def quick(cls, **overrides) -> ProtocolConfig:
         """One seed and small sizes: the whole protocol in a few minutes on 2 cores."""
-        return cls._with_flat({"preset": "quick", "seeds": (0,), "permutations": 199, **overrides})
+        return cls._with_flat(
+            {"preset": "quick", "seeds": (0,), "permutations": 199, "anchors": False, **overrides}
+        )
 
     @classmethod
     def _with_flat(cls, values: dict, base: ProtocolConfig | None = None) -> ProtocolConfig:
@@ -149,6 +155,8 @@ class ProtocolConfig:
                 raise ConfigError(f"--{name}: expected an integer, got {value!r}")
             if value < 1:
                 raise ConfigError(f"--{name}: expected an integer >= 1, got {value}")
+        if not isinstance(self.anchors, bool):
+            raise ConfigError(f"--anchors: expected true or false, got {self.anchors!r}")
         if isinstance(self.lr, bool) or not isinstance(self.lr, (int, float)):
             raise ConfigError(f"--lr: expected a number, got {self.lr!r}")
         bad = [d for d in self.domains if d not in domain_names()]
@@ -213,9 +221,9 @@ class ProtocolConfig:
         """The settings that determine the results (results.json's ``config``), flat: the shared
         ones and every registered domain's as ``<domain>_<field>``, section by section
         (:data:`~droid_rl.protocol.domains.SECTIONS`), the layout of the kept runs' results.json.
-        ``no_cql`` appears only when set and ``device`` only when not the CPU, so that a sweep with
-        every experiment on the CPU keeps the config (and the cache keys) it had before these
-        settings existed."""
+        ``no_cql`` and ``anchors`` appear only when set and ``device`` only when not the CPU, so that
+        a sweep with every experiment, without the anchors and on the CPU keeps the config (and the
+        cache keys) it had before these settings existed."""
         def section(name: str) -> dict:
             return {k: v for s in self.domain_settings.values() for k, v in s.flat((name,)).items()}
 
@@ -226,6 +234,8 @@ class ProtocolConfig:
         out |= {"permutations": self.permutations, "threads": self.threads}
         if self.no_cql:
             out["no_cql"] = True
+        if self.anchors:
+            out["anchors"] = True
         if self.device != "cpu":
             out["device"] = self.device
         return out

@@ -51,6 +51,10 @@ LABEL = {
     CEILING: "ceiling (demonstrators)",
     FLOOR: "floor (uniform random)",
     **{a: f"Ablation {a.split('_')[1]}" for a in ABLATIONS},
+    # the anchors beyond the paper (droid_rl.protocol.anchors)
+    "bc": "BC",
+    "bc_pooled": "BC Pooled",
+    "iq_learn": "IQ-Learn",
 }
 #: metric -> the report's label: every registered domain's metrics
 #: (:func:`droid_rl.protocol.domains.register_domain` adds them)

@@ -49,6 +49,14 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
         help="skip experiment 3 (the downstream CQL): experiments 1-2, ablations, "
         "heterogeneity and reward recovery only",
     )
+    p.add_argument(
+        "--anchors",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="train the anchors beyond the paper (bc, bc_pooled, iq_learn) on every domain and "
+        "seed and compare DROID with them in a section of their own (default: on at the paper's "
+        "sizes, off with --quick)",
+    )
     for name in domain_names():
         domain = get_domain(name)
         domain_flags(

@@ -1,4 +1,4 @@
-"""The sweep's jobs and their graph (docs/protocol.md "Execution").
+"""The sweep's jobs and their graph (docs/protocol.md#backends).
 
 A sweep is a list of units, one per (domain, seed). A unit is a small graph of jobs: its data
 (``prepare``), then one ``method`` job per method (training, experiments 1-2, reward recovery),
@@ -22,11 +22,18 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from droid_rl.data import learned_reward_fn, make_replay_buffer, relabel_rewards, scale_rewards
+from droid_rl.data import (
+    LearnedRewardTransform,
+    learned_reward_fn,
+    make_replay_buffer,
+    relabel_rewards,
+    scale_rewards,
+)
 from droid_rl.downstream import train_cql, train_cql_stacked
 from droid_rl.evaluation.model import LearnedModel
 from droid_rl.methods import build_loss
 from droid_rl.protocol import cache
+from droid_rl.protocol.anchors import anchor_cql_runs, anchor_methods
 from droid_rl.protocol.cache import JobSpec
 from droid_rl.protocol.config import ProtocolConfig
 from droid_rl.protocol.domains import Domain, get_domain
@@ -42,6 +49,7 @@ from droid_rl.protocol.results import JobResult, MethodResult, UnitOutput
 from droid_rl.training import train_offline
 
 __all__ = [
+    "POSTERIOR_DIAGNOSTIC",
     "CurveRecorder",
     "Unit",
     "assemble",
@@ -84,11 +92,10 @@ def build_graph(config: ProtocolConfig) -> list[Unit]:
     units = []
     for domain, seed in config.units():
         n = get_domain(domain).n_demonstrators(config)
-        units.append(
-            Unit(
-                domain, seed, tuple(config.methods_of(domain)), tuple(config.cql_runs_of(domain, n))
-            )
-        )
+        # the anchors (when on) after every method and run of the paper's protocol
+        methods = [*config.methods_of(domain), *anchor_methods(config)]
+        runs = [*config.cql_runs_of(domain, n), *anchor_cql_runs(config, n)]
+        units.append(Unit(domain, seed, tuple(methods), tuple(runs)))
     return units
 
 
@@ -205,6 +212,23 @@ def to_records(
     ]
 
 
+#: The reward posterior's diagnostic a method job keeps from its training log: the mean log-std at
+#: the demonstrated pairs and the share of them at the bound
+#: (docs/method.md#the-posterior-diagnostic).
+POSTERIOR_DIAGNOSTIC = ("reward_log_std", "reward_log_std_at_bound")
+
+
+def posterior_record(curves: CurveRecorder, domain: Domain, *, seed: int, method: str) -> dict:
+    """The posterior diagnostic at the last logged training step (the final iteration's batch),
+    read from the method's training curves."""
+    last = {}
+    for name, step, value in curves.rows:  # in step order
+        for key in POSTERIOR_DIAGNOSTIC:
+            if name == f"{curves.prefix}/train/{key}":
+                last[key], last["step"] = value, step
+    return {"domain": domain.name, "seed": seed, "method": method, **last}
+
+
 def recovery_records(rr: dict, domain: Domain, *, seed: int, method: str) -> list[dict]:
     out = [
         {
@@ -246,8 +270,9 @@ def imitation_records(
 
 
 def method_job(spec: JobSpec, data: dict, config: ProtocolConfig) -> MethodResult:
-    """Train one method; experiments 1-2 and reward recovery. Returns its records, the model (for
-    experiment 3) and what the domain keeps of its held-out paths for the figures."""
+    """Train one method; experiments 1-2 and reward recovery. Returns its records, its reward
+    posterior's diagnostic, the model (for experiment 3) and what the domain keeps of its held-out
+    paths for the figures."""
     domain, seed, name = get_domain(spec.domain), spec.seed, spec.name
     curves = CurveRecorder(f"{domain.name}/seed{seed}/{name}")
     train, heldout = data["train"], data["heldout"]
@@ -266,10 +291,18 @@ def method_job(spec: JobSpec, data: dict, config: ProtocolConfig) -> MethodResul
     records, paths = imitation_records(
         domain, (model.act, model.log_probs), name, data, seed, config
     )
+    # the anchors have no reward posterior to correlate (docs/method.md#anchors)
     recovery = recovery_records(
         domain.reward_recovery(model, heldout, config), domain, seed=seed, method=name
+    ) if model.has_reward else []
+    return MethodResult(
+        records,
+        curves.rows,
+        recovery=recovery,
+        posterior=posterior_record(curves, domain, seed=seed, method=name),
+        paths=paths,
+        model=model,
     )
-    return MethodResult(records, curves.rows, recovery=recovery, paths=paths, model=model)
 
 
 def reference_job(spec: JobSpec, data: dict, config: ProtocolConfig) -> JobResult:
@@ -295,6 +328,8 @@ def _downstream_reward(domain: Domain, name: str, i: int, method: MethodResult |
     if name == NEGATED_REWARD:
         true = domain.true_reward(i)
         return lambda obs, who, feats: -true(obs, who, feats)
+    if not method.model.has_reward:  # IQ-Learn: its reward reads each transition's next state
+        return LearnedRewardTransform(method.model, i)
     return learned_reward_fn(method.model, i)
 
 
@@ -480,6 +515,7 @@ def assemble(
         records=[r for out in (*methods, *cqls) for r in out.records]
         + (_with_experiment3(reference_records) if unit.cql_runs else reference_records),
         recovery=[r for out in methods for r in out.recovery],
+        posterior=[out.posterior for out in methods],
         features=data["features"],
         curves=[c for out in jobs for c in out.curves],
         seconds=data["seconds"] + sum(out.seconds for out in jobs),

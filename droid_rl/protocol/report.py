@@ -4,12 +4,16 @@ summary generated from the statistics), ``tables.tex`` and ``timings.json``."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
 from droid_rl.methods import ABLATIONS, PAPER_METHODS
+from droid_rl.modules.heads import LOG_STD_BOUND
+from droid_rl.objectives.avril import AT_BOUND_MARGIN
 from droid_rl.protocol.analysis import verdict
 from droid_rl.protocol.config import ProtocolConfig
 from droid_rl.protocol.domains import get_domain
@@ -52,6 +56,10 @@ def results_of(config: ProtocolConfig, runs: dict, stats: dict) -> dict:
     with the same seed write identical bytes."""
     records = [r for d in config.domains for run in runs[d] for r in run.records]
     recovery = [r for d in config.domains for run in runs[d] for r in run.recovery]
+    posterior = [p for d in config.domains for p in stats[d].posterior]
+    # units kept from before the posterior diagnostic was recorded have none: their results.json
+    # stays as it was written
+    extra = {"posterior_diagnostic": posterior} if posterior else {}
     return {
         "config": config.as_dict(),
         "experiments": {e: EXPERIMENTS[e] for e in config.experiments()},
@@ -66,6 +74,11 @@ def results_of(config: ProtocolConfig, runs: dict, stats: dict) -> dict:
             d: {str(seed): check for seed, check in st["validity"].items()}
             for d, st in stats.items()
         },
+        "experiment3_pool": {
+            d: dataclasses.asdict(st["experiment3_pool"])
+            for d, st in stats.items()
+            if st["experiment3_pool"] is not None
+        },
         "headroom": {d: st["headroom"] for d, st in stats.items()},
         "records": records,
         "reward_recovery": recovery,
@@ -78,6 +91,7 @@ def results_of(config: ProtocolConfig, runs: dict, stats: dict) -> dict:
             }
             for d, st in stats.items()
         },
+        **extra,
     }
 
 
@@ -142,7 +156,8 @@ def reference_lines(stats: dict, domain: str, experiment: str) -> list[str]:
 
 
 def validity_lines(stats: dict) -> list[str]:
-    """The report's first table: Experiment 3's validity check per domain and seed."""
+    """The report's first table: Experiment 3's validity check per domain and seed, then which
+    seeds each domain's Experiment 3 pools and every seed it leaves out, with that seed's check."""
     rows = [(d, seed, c) for d, st in stats.items() for seed, c in st["validity"].items()]
     if not rows:
         return []
@@ -155,7 +170,9 @@ def validity_lines(stats: dict) -> list[str]:
             "the significantly higher true return (one-sided Wilcoxon signed-rank, α = 0.05) *and* "
             "reaches 90 % of the demonstrators' own true return (CartPole) or the goal on 90 % of "
             "the held-out sols (Mars). Where it fails, Experiment 3 cannot tell a reward from its "
-            "negation: its comparisons are shown but kept out of the win/tie/loss counts."
+            "negation on that seed: Experiment 3 pools only the seeds that pass, and counts for a "
+            "domain when at least two thirds of its seeds pass (two of three); otherwise its "
+            "comparisons are shown but kept out of the win/tie/loss counts."
         ),
         "",
         (
@@ -171,7 +188,36 @@ def validity_lines(stats: dict) -> list[str]:
             f"(≥ {c['required']:.2f}) | {fmt(c['achieved'], 2)} | "
             f"{'yes' if c['valid'] else '**no**'} |"
         )
+    lines.append("")
+    for d, st in stats.items():
+        pool = st["experiment3_pool"]
+        if pool is None:
+            continue
+        seeds = ", ".join(map(str, pool.seeds))
+        if not pool.left_out:
+            lines.append(f"- {get_domain(d).label}: Experiment 3 pools every seed ({seeds}).")
+            continue
+        why = "; ".join(_left_out(seed, st["validity"][seed]) for seed in pool.left_out)
+        verdict_text = ("counts" if pool.counts else
+                        "does not count (fewer than two thirds of the seeds pass)")
+        pooled = f"pools seeds {seeds}" if pool.seeds != tuple(st["validity"]) else (
+            f"pools every seed ({seeds}) for display only")
+        lines.append(f"- {get_domain(d).label}: Experiment 3 {pooled} and {verdict_text}; "
+                     f"left out: {why}.")
     return lines + [""]
+
+
+def _left_out(seed: int, c: dict) -> str:
+    """One left-out seed and its check's figures: which part failed."""
+    failed = []
+    if not c["significant"]:
+        failed.append("the true reward's policy is not significantly better "
+                      f"(p {c['p_value']:.3g})")
+    if not c["absolute_ok"]:
+        failed.append(f"{c['criterion']} {fmt(c['achieved'], 2)}, short of {c['required']:.2f}")
+    return (f"seed {seed} (true return {num(c['true_return_mean'])} against "
+            f"{num(c['negated_return_mean'])} for the negated reward, p {c['p_value']:.3g}; "
+            + ", ".join(failed) + ")")
 
 
 def headroom_lines(d, stats: dict, experiments: list[str]) -> list[str]:
@@ -274,8 +320,9 @@ def glance_lines(stats: dict) -> list[str]:
         "",
         ("wins / ties / losses: DROID against the baselines (and, on Experiments 1-2 where they "
         "ran, the ablations) on every metric; win or loss is a significant Nemenyi test after a "
-        "significant Friedman test, α = 0.05; *invalid*: Experiment 3's validity check failed, so "
-        "it is not counted. ceiling > floor: the metrics on which the demonstrators' own policies "
+        "significant Friedman test, α = 0.05; *invalid*: fewer than two thirds of the seeds pass "
+        "Experiment 3's validity check, so it is not counted. "
+        "ceiling > floor: the metrics on which the demonstrators' own policies "
         "are significantly better than uniform random; DROID's share of the gap: the median over "
         "those metrics of (DROID − floor) / (ceiling − floor)."),
         "",
@@ -328,8 +375,8 @@ def summary_lines(domain: str, stats: dict) -> list[str]:
     ]
     if excluded:
         lines.append(
-            f"Experiment 3 is invalid on {d.label} (its validity check fails on at least one "
-            "seed), so its comparisons are left out of these counts."
+            f"Experiment 3 is invalid on {d.label} (fewer than two thirds of its seeds pass the "
+            "validity check), so its comparisons are left out of these counts."
         )
     lines.append("Significantly better: " + ("; ".join(wins) if wins else "nowhere") + ".")
     lines.append("Significantly worse: " + ("; ".join(losses) if losses else "nowhere") + ".")
@@ -402,6 +449,7 @@ def domain_section(
     lines += headroom_lines(d, stats, config.experiments())
     lines += _assumptions(d, stats) + _heterogeneity(d, stats["heterogeneity"])
     lines += _recovery(d, recovery, config)
+    lines += _posterior(d, stats["posterior"], config)
     return lines
 
 
@@ -493,6 +541,38 @@ def _recovery(d, recovery: list[dict], config: ProtocolConfig) -> list[str]:
     return lines + [""]
 
 
+def _posterior(d, posterior: list[dict], config: ProtocolConfig) -> list[str]:
+    """The reward posterior's diagnostic per method: its mean log-std at the demonstrated pairs and
+    the share of those pairs at the bound, at the last training step, mean over seeds. Nothing for
+    units kept from before it was recorded."""
+    rows = [p for p in posterior if p["domain"] == d.name]
+    if not rows:
+        return []
+    lines = [
+        f"### Reward posterior at the demonstrated pairs ({d.label})",
+        "",
+        (
+            "The learned reward posterior's mean log-std at the demonstrated (state, action) pairs "
+            f"and the share of those pairs within {AT_BOUND_MARGIN:g} of the reward head's lower "
+            f"bound ({-LOG_STD_BOUND:g}), in the last training step's batch; mean over seeds. A "
+            "share near 1 is a posterior collapsed onto its bound (docs/method.md, \"The "
+            "posterior diagnostic\")."
+        ),
+        "",
+        "| Method | mean log-std | share at the bound |",
+        "|:---|---:|---:|",
+    ]
+    for m in config.methods_of(d.name):
+        mine = [p for p in rows if p["method"] == m]
+        cells = [
+            fmt(float(np.mean(v)), digits) if (v := [p[k] for p in mine if k in p]) else "—"
+            for k, digits in (("reward_log_std", 2), ("reward_log_std_at_bound", 2))
+        ]
+        if mine:
+            lines.append(f"| {LABEL[m]} | " + " | ".join(cells) + " |")
+    return lines + [""]
+
+
 def render_report(
     stats: dict,
     recovery: list[dict],
@@ -500,9 +580,11 @@ def render_report(
     seconds: dict,
     figures: list[str],
     cached: int = 0,
+    sections: Sequence[str] = (),
 ) -> str:
-    """``report.md``: the run's mode, sizes and times, the summary, one section per domain and
-    the figures. ``seconds``: per domain the job time, per stage this run's wall time, ``total``."""
+    """``report.md``: the run's mode, sizes and times, the summary, one section per domain, the
+    lines of ``sections`` (e.g. the anchors', :mod:`droid_rl.protocol.anchors`) and the figures.
+    ``seconds``: per domain the job time, per stage this run's wall time, ``total``."""
     # a domain's job time is stored with each job, so it can far exceed this run's wall time when
     # the jobs were read back; the two are stated apart so that the line does not read as a
     # contradiction
@@ -527,7 +609,8 @@ def render_report(
         "Sizes: " + sizes,
         "",
         "Blocks are (seed, demonstration) pairs: the seeds' demonstrations are pooled into one "
-        "Friedman test per experiment and metric. "
+        "Friedman test per experiment and metric (Experiment 3: the seeds whose validity check "
+        "passes). "
         + (
             "Experiment 3 scores, for each held-out demonstration, the CQL policy trained on its "
             "own demonstrator's learned reward."
@@ -543,6 +626,7 @@ def render_report(
         lines += summary_lines(domain, st)
     for domain, st in stats.items():
         lines += domain_section(domain, st, recovery, config)
+    lines += list(sections)
     lines += (
         ["## Figures", ""] + [f"![{Path(f).stem}](figures/{Path(f).name})" for f in figures] + [""]
     )

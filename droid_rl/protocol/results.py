@@ -12,9 +12,12 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+if TYPE_CHECKING:  # analysis imports this module
+    from droid_rl.protocol.analysis import Experiment3Pool
 
 __all__ = ["DomainAnalysis", "JobResult", "MethodResult", "UnitOutput"]
 
@@ -48,10 +51,13 @@ class JobResult:
 @dataclass
 class MethodResult(JobResult):
     """A finished method job: besides its records (experiments 1-2), its reward-recovery rows,
-    what the domain keeps of its held-out paths for the figures and its trained model (a
+    its reward posterior's diagnostic (:func:`droid_rl.protocol.jobs.posterior_record`: domain,
+    seed, method and the last logged :data:`~droid_rl.protocol.jobs.POSTERIOR_DIAGNOSTIC`
+    values), what the domain keeps of its held-out paths for the figures and its trained model (a
     :class:`~droid_rl.evaluation.model.LearnedModel`, which experiment 3 relabels with)."""
 
     recovery: list[dict] = field(default_factory=list)
+    posterior: dict = field(default_factory=dict)
     paths: dict = field(default_factory=dict)
     model: Any = None
 
@@ -59,16 +65,19 @@ class MethodResult(JobResult):
         """The job file's content: the model as its loss's state dict, on the CPU (so that a file
         written on a GPU loads anywhere)."""
         state = {k: v.cpu() for k, v in self.model.loss.state_dict().items()}
-        return {"records": self.records, "recovery": self.recovery, "paths": self.paths,
-                "curves": self.curves, "seconds": self.seconds, "cached": self.cached,
-                "model_state": state}
+        return {"records": self.records, "recovery": self.recovery,
+                "posterior": self.posterior, "paths": self.paths, "curves": self.curves,
+                "seconds": self.seconds, "cached": self.cached, "model_state": state}
 
     @classmethod
     def from_plain(cls, doc: dict, model: Any = None) -> MethodResult:
-        """``model``: the job's model, rebuilt from ``doc["model_state"]`` by the caller."""
+        """``model``: the job's model, rebuilt from ``doc["model_state"]`` by the caller. Every
+        method job file of this code has its posterior diagnostic (older ones have another
+        method version, hence another cache key)."""
         base = JobResult.from_plain(doc)
         return cls(**{f.name: getattr(base, f.name) for f in dataclasses.fields(JobResult)},
-                   recovery=doc["recovery"], paths=doc["paths"], model=model)
+                   recovery=doc["recovery"], posterior=doc["posterior"], paths=doc["paths"],
+                   model=model)
 
 
 @dataclass
@@ -76,6 +85,8 @@ class UnitOutput:
     """One (domain, seed) unit's output, assembled from its jobs' results
     (:func:`droid_rl.protocol.jobs.assemble`).
 
+    ``posterior``: each method job's posterior diagnostic (:attr:`MethodResult.posterior`), in
+    the order of the unit's methods (empty for a unit file written before it existed);
     ``features``: the heterogeneity test's ``[n, d]`` features and ``[n]`` demonstrator ids;
     ``seconds``: its jobs' time added up, ``stage_seconds`` the same per stage; ``jobs`` and
     ``cached_jobs``: how many jobs it has and how many were read from the cache;
@@ -91,13 +102,14 @@ class UnitOutput:
     jobs: int
     stage_seconds: dict[str, float]
     figure_summary: dict | None = None
+    posterior: list[dict] = field(default_factory=list)
 
     def to_plain(self) -> dict:
         """The unit file's content: everything but the training curves (they run to megabytes
         at full size and only feed ``--logger``), the feature arrays with their dtype. The figure
         summary keeps the key the first unit files (Mars's sols) gave it."""
-        out = {"records": self.records, "recovery": self.recovery, "seconds": self.seconds,
-               "jobs": self.jobs, "stage_seconds": self.stage_seconds}
+        out = {"records": self.records, "recovery": self.recovery, "posterior": self.posterior,
+               "seconds": self.seconds, "jobs": self.jobs, "stage_seconds": self.stage_seconds}
         if self.figure_summary is not None:
             out["sol_figure"] = self.figure_summary
         out["features"] = [
@@ -109,13 +121,14 @@ class UnitOutput:
     @classmethod
     def from_plain(cls, doc: dict) -> UnitOutput:
         """A unit read back from its file: no curves, every job counted as read from the
-        cache."""
+        cache; no posterior diagnostics where the file was written before they existed."""
         features = tuple(
             np.asarray(f["data"], dtype=f["dtype"]).reshape(f["shape"]) for f in doc["features"]
         )
         return cls(records=doc["records"], recovery=doc["recovery"], features=features,
                    curves=[], seconds=doc["seconds"], cached_jobs=doc["jobs"], jobs=doc["jobs"],
-                   stage_seconds=doc["stage_seconds"], figure_summary=doc.get("sol_figure"))
+                   stage_seconds=doc["stage_seconds"], figure_summary=doc.get("sol_figure"),
+                   posterior=doc.get("posterior", []))
 
 
 @dataclass
@@ -126,10 +139,14 @@ class DomainAnalysis:
     (:class:`droid_rl.stats.MetricComparison`) of DROID with the baselines / the ablations;
     ``tables``: (experiment, "paper" or "ablation") -> metric -> its ``[blocks, methods]`` table;
     ``notes``: what the tests left out and why; ``assumptions``: experiment -> the Shapiro-Wilk
-    and Levene rows; ``validity``: seed -> Experiment 3's validity check, ``experiment3_valid``
-    whether every seed passes (``None`` without Experiment 3); ``headroom``: experiment -> metric
-    -> ceiling, floor, their separation and each method's share of the gap; ``heterogeneity``: the
-    pairwise PERMANOVA; ``records``: the pooled records of every seed.
+    and Levene rows; ``validity``: seed -> Experiment 3's validity check; ``experiment3_pool``:
+    which seeds Experiment 3 pools and whether it counts
+    (:class:`~droid_rl.protocol.analysis.Experiment3Pool`), ``experiment3_valid`` whether it
+    counts (both ``None`` without Experiment 3); ``headroom``: experiment -> metric -> ceiling,
+    floor, their separation and each method's share of the gap; ``heterogeneity``: the pairwise
+    PERMANOVA; ``records``: the pooled records of every seed (Experiment 3's from the pooled seeds
+    only); ``posterior``: the methods' reward-posterior diagnostics, one per seed and method
+    (:attr:`UnitOutput.posterior`; none for units kept from before they were recorded).
 
     The report reads it by key too (``stats["paper"]``, ``stats.get(...)``), as it read the dict
     this class replaces."""
@@ -141,9 +158,11 @@ class DomainAnalysis:
     assumptions: dict
     validity: dict
     experiment3_valid: bool | None
+    experiment3_pool: Experiment3Pool | None
     headroom: dict
     heterogeneity: Any
     records: list[dict]
+    posterior: list[dict]
 
     def __getitem__(self, key: str) -> Any:
         if key not in self.__dataclass_fields__:
