@@ -251,7 +251,9 @@ def analyse(domain: str, runs: list[dict], config: ProtocolConfig) -> dict:
         x, groups, permutations=config.permutations, seed=config.seeds[0]
     )
     out["records"] = records
-    out["posterior"] = [p for run in runs for p in run.get("posterior", [])]
+    # a method without a reward posterior (the anchors) logs no diagnostic: its record says nothing
+    out["posterior"] = [p for run in runs for p in run.get("posterior", [])
+                        if "reward_log_std" in p]
     return out
 
 
