@@ -1,5 +1,7 @@
 """The AVRIL-type losses' public per-transition terms (``AVRILLoss.terms``, inherited by
-``DROIDLoss``): ``forward`` is their reduction over the batch, whichever path computes them."""
+``DROIDLoss``): ``forward`` is their reduction over the batch, whichever way the networks are
+evaluated (heads called at the actions the terms read, or any module at every action), and they
+are the tests' oracle's terms (tests/avril_reference.py)."""
 
 from __future__ import annotations
 
@@ -7,7 +9,9 @@ import pytest
 import torch
 from tensordict import TensorDict
 
+from avril_reference import opaque_networks, reference_terms
 from droid_rl.methods import METHODS, build_loss
+from droid_rl.objectives import AVRILLoss
 
 B, OBS, N_ACT, FEAT, N_DEMO = 6, 4, 5, 3, 3
 
@@ -27,15 +31,21 @@ def batch(features: bool) -> TensorDict:
     return TensorDict(data, batch_size=[B])
 
 
-@pytest.mark.parametrize("fast", [True, False])
+# "generic": the AVRIL-type presets' networks behind modules that take no action= (the loss runs
+# them at every action); the anchors (BC, IQ-Learn) read every action of their network anyway
+CASES = [(m, n) for m in sorted(METHODS)
+         for n in (("heads", "generic") if METHODS[m].objective == "avril" else ("heads",))]
+
+
 @pytest.mark.parametrize("features", [True, False])
-@pytest.mark.parametrize("method", sorted(METHODS))
-def test_forward_is_the_terms_reduced_over_the_batch(method, features, fast):
+@pytest.mark.parametrize(("method", "networks"), CASES)
+def test_forward_is_the_terms_reduced_over_the_batch(method, networks, features):
     torch.manual_seed(0)
     kw = {"feature_dim": FEAT} if features else {}
     loss = build_loss(method, n_demonstrators=N_DEMO, obs_dim=OBS, n_actions=N_ACT, hidden=(8,),
                       **kw)
-    loss.fast = fast
+    if networks == "generic":
+        opaque_networks(loss)
     data = batch(features)
     out, terms = loss(data.clone()), loss.terms(data.clone())
     assert terms.batch_size == torch.Size([B])
@@ -53,6 +63,11 @@ def test_forward_is_the_terms_reduced_over_the_batch(method, features, fast):
         assert (a is None) == (b is None) and (a is None or torch.equal(a, b))
     # the terms are per transition: the policy term is each transition's own NLL
     assert not torch.equal(terms["loss_policy"], terms["loss_policy"].mean().expand(B))
+    if isinstance(loss, AVRILLoss):  # ... and the oracle's, transition by transition
+        oracle = reference_terms(loss, data.clone())
+        assert set(oracle.keys()) == set(terms.keys())
+        for key in terms.keys():
+            torch.testing.assert_close(terms[key], oracle[key], rtol=1e-5, atol=1e-6, msg=key)
 
 
 def test_a_summed_loss_is_the_terms_summed():

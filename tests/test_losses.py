@@ -17,6 +17,7 @@ from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torch import nn
 
+from avril_reference import reference_avril
 from droid_rl.errors import ConfigError
 from droid_rl.methods import ANCHORS, METHODS, MethodConfig, build_loss
 from droid_rl.modules import PerActionNet, QHead, RewardHead, reward_module, value_module
@@ -167,9 +168,10 @@ SWITCHES = list(itertools.product(
 def test_avril_loss_equals_hand_computation(kl_all, gamma, mask, next_action, lmbda, beta, reduction):
     loss = AVRILLoss(*table_networks(), kl_all_actions=kl_all, gamma=gamma, terminal_mask=mask,
                      next_action=next_action, lmbda=lmbda, inverse_temperature=beta, reduction=reduction)
-    out = loss(batch_td())
-    assert_matches(out, reference(kl_all=kl_all, gamma=gamma, mask=mask, next_action=next_action,
-                                  lmbda=lmbda, beta=beta, reduction=reduction))
+    want = reference(kl_all=kl_all, gamma=gamma, mask=mask, next_action=next_action, lmbda=lmbda,
+                     beta=beta, reduction=reduction)
+    assert_matches(loss(batch_td()), want)
+    assert_matches(reference_avril(loss, batch_td()), want)  # the tests' oracle, too
 
 
 @pytest.mark.parametrize("reduction", ["anchored", "mean", "sum"])
@@ -555,11 +557,12 @@ def _hand_bellman(loss, batch, *, detach):
             + 0.5 * ((td - mean) * torch.exp(-log_std)).pow(2)).mean()
 
 
-@pytest.mark.parametrize("fast", [True, False])
-def test_a_detached_next_value_stops_the_bellman_gradient_there(fast):
+@pytest.mark.parametrize("which", ["loss", "oracle"])
+def test_a_detached_next_value_stops_the_bellman_gradient_there(which):
     """``next_value_gradient="detached"``: the value network's gradient from ``loss_bellman`` is
     the one with ``V(s')`` detached by hand; ``"through"`` (the preset) is the undetached one, and
-    the two differ. The losses themselves are equal."""
+    the two differ. The losses themselves are equal. The same holds for the tests' oracle
+    (tests/avril_reference.py)."""
     torch.manual_seed(0)
     losses = {g: build_loss(dataclasses.replace(METHODS["droid"], next_value_gradient=g),
                             n_demonstrators=N_DEMO, obs_dim=OBS, n_actions=ACT, hidden=(8,))
@@ -569,9 +572,8 @@ def test_a_detached_next_value_stops_the_bellman_gradient_there(fast):
     batch = _method_batch([0, 1, 2, 0, 1, 2])
     grads = {}
     for g, loss in losses.items():
-        loss.fast = fast
         params = list(loss.value_network.parameters())
-        out = loss(batch.clone())
+        out = loss(batch.clone()) if which == "loss" else reference_avril(loss, batch.clone())
         hand = _hand_bellman(loss, batch, detach=g == "detached")
         torch.testing.assert_close(out["loss_bellman"], hand)
         grads[g] = torch.autograd.grad(out["loss_bellman"], params)
@@ -902,16 +904,6 @@ def test_set_keys_on_avril_loss_with_a_terminal_key():
 # --- the terminal mask skips the next-state network on terminal rows, exactly -------------------
 
 
-def _full_evaluation(loss, batch):
-    """The unskipped computation: the value network on every next state, masked afterwards."""
-    td = batch.clone(False)
-    loss.reward_network(td)
-    loss.value_network(td)
-    nxt = loss._next_tensordict(batch)
-    loss.value_network(nxt)
-    return loss._avril_terms(td, nxt, None)
-
-
 @pytest.mark.parametrize("method", ["droid", "ablation_2", "ablation_4"])  # presets with Enhancement 2
 @pytest.mark.parametrize("features", [None, 3])
 @pytest.mark.parametrize("terminal", ["some", "all"])
@@ -920,7 +912,6 @@ def test_terminal_rows_skip_the_next_state_network_exactly(method, features, ter
     b, n_actions, n_demo = 10, 5, 3
     kw = dict(feature_dim=features) if features else {}
     loss = build_loss(method, n_demonstrators=n_demo, obs_dim=4, n_actions=n_actions, hidden=(8, 8), **kw)
-    loss.fast = False  # the reference path runs value_network, whose calls the hook counts
     assert loss.terminal_mask
     done = torch.arange(b) % 2 == 0 if terminal == "some" else torch.ones(b, dtype=torch.bool)
     data = {"observation": torch.randn(b, 4), "action": torch.randint(0, n_actions, (b,)),
@@ -932,18 +923,18 @@ def test_terminal_rows_skip_the_next_state_network_exactly(method, features, ter
         data[("next", "action_features")] = torch.randn(b, n_actions, features)
     batch = TensorDict(data, batch_size=[b])
 
-    rows = []
-    hook = loss.value_network.register_forward_hook(lambda m, args, out: rows.append(out.batch_size[0]))
+    rows = []  # the batch rows of each call of the Q head (its observation's first dimension)
+    hook = loss.value_network.module.register_forward_hook(
+        lambda m, args, out: rows.append(args[0].shape[0]))
     out = loss(batch)
     hook.remove()
     assert rows == ([b, b // 2] if terminal == "some" else [b])  # s, then the live s' only
     total = sum(v for k, v in out.items() if k.startswith("loss_"))
     grads = torch.autograd.grad(total, list(loss.parameters()), allow_unused=True)
 
-    losses, _ = _full_evaluation(loss, batch)
-    # the distillation terms see the state only, which the skip does not touch
-    ref_total = sum(v for k, v in loss(batch).items() if k.endswith("_distillation"))
-    ref_total = ref_total + sum(loss._reduce(v) for v in losses.values())
+    # the unskipped computation (tests/avril_reference.py): the value network on every next
+    # state, masked afterwards
+    ref_total = loss_total(reference_avril(loss, batch))
     torch.testing.assert_close(total, ref_total)
     ref_grads = torch.autograd.grad(ref_total, list(loss.parameters()), allow_unused=True)
     for g, r in zip(grads, ref_grads):

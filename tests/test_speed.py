@@ -1,7 +1,7 @@
-"""The fast training step (docs/speed.md): the same losses and gradients as the reference (AVRIL's
-and DROID's ``fast=False`` path; for CQL the test oracle, tests/cql_reference.py), each network
-evaluated only at the actions its terms read, no host reads in a compiled step, and ``device=``
-placement."""
+"""The fast training step (docs/speed.md): the same losses and gradients as the test oracles
+(tests/avril_reference.py for AVRIL and DROID, tests/cql_reference.py for CQL: every network at
+every action), each network evaluated only at the actions its terms read, no host reads in a
+compiled step, and ``device=`` placement."""
 
 from __future__ import annotations
 
@@ -14,6 +14,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
+from avril_reference import ReferenceAVRILLoss, opaque_networks, reference_avril
 from conftest import raw_demos
 from cql_reference import ReferenceCQLLoss
 from droid_rl.data import make_demonstrations, make_replay_buffer
@@ -24,6 +25,7 @@ from droid_rl.methods import METHODS, build_loss
 from droid_rl.modules import PerActionNet, QHead, RewardHead
 from droid_rl.modules.distributional import make_cql_actor
 from droid_rl.objectives import AVRILLoss
+from droid_rl.objectives.avril import takes_actions
 from droid_rl.objectives.cql import DistributionalCQLLoss
 from droid_rl.training import train_offline
 
@@ -80,24 +82,30 @@ def assert_same_step(reference: torch.nn.Module, fast: torch.nn.Module, batch: T
 
 
 def fast_and_reference(make):
+    """The test oracle (tests/avril_reference.py) on the loss's own weights, and the loss."""
     torch.manual_seed(0)
-    fast = make()
-    reference = copy.deepcopy(fast)
-    reference.fast = False
-    assert fast.fast
-    return reference, fast
+    loss = make()
+    return ReferenceAVRILLoss(loss), loss
 
 
-# --- fast == reference --------------------------------------------------------------------------
+# --- the loss == its oracle ---------------------------------------------------------------------
 
 
-# the anchors (BC, IQ-Learn) have one path only: nothing to compare
+# the anchors (BC, IQ-Learn) read every action of one network anyway: nothing to compare
 @pytest.mark.parametrize("method", sorted(m for m, c in METHODS.items() if c.objective == "avril"))
 @pytest.mark.parametrize("features", [True, False])
-def test_fast_path_equals_reference_for_every_preset(method, features):
+@pytest.mark.parametrize("networks", ["heads", "generic"])
+def test_fast_path_equals_reference_for_every_preset(method, features, networks):
+    """``"generic"``: the same networks behind modules that take no ``action=``, which the loss
+    evaluates at every action (its path for any TensorDictModule)."""
     kw = {"feature_dim": FEAT} if features else {}
     reference, fast = fast_and_reference(lambda: build_loss(
         method, n_demonstrators=N_DEMO, obs_dim=OBS, n_actions=N_ACT, hidden=(16, 16), **kw))
+    if networks == "generic":
+        opaque_networks(fast)
+        assert not takes_actions(fast.reward_network) and not takes_actions(fast.value_network)
+    else:
+        assert takes_actions(fast.reward_network) and takes_actions(fast.value_network)
     assert_same_step(reference, fast, mars_batch(features=features))
 
 
@@ -296,13 +304,12 @@ def _soft_loss(beta: float, gamma: float = 0.9) -> AVRILLoss:
                      next_action="soft", inverse_temperature=beta)
 
 
-@pytest.mark.parametrize("fast", [True, False])
-def test_soft_next_value_is_the_hand_computed_logsumexp(fast):
+@pytest.mark.parametrize("which", ["loss", "oracle"])
+def test_soft_next_value_is_the_hand_computed_logsumexp(which):
     beta, gamma = 2.5, 0.9
     loss = _soft_loss(beta, gamma)
-    loss.fast = fast
     batch = mars_batch()
-    out = loss(batch)
+    out = loss(batch) if which == "loss" else reference_avril(loss, batch)
     reward, q = loss.reward_network.module, loss.value_network.module
     with torch.no_grad():
         args = batch["observation"], batch["demonstrator"], batch["action_features"]

@@ -31,11 +31,11 @@ from dataclasses import dataclass
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
-from tensordict.utils import NestedKey
+from tensordict.utils import NestedKey, unravel_key
 from torchrl.objectives import LossModule
 
 from droid_rl.errors import ConfigError
-from droid_rl.modules.ensemble import host_checks, reference_kernels
+from droid_rl.modules.ensemble import host_checks
 from droid_rl.modules.heads import LOG_STD_BOUND, PerActionNet, QHead, RewardHead
 
 __all__ = [
@@ -46,6 +46,7 @@ __all__ = [
     "AVRILLoss",
     "gaussian_kl_to_standard_normal",
     "next_key",
+    "takes_actions",
 ]
 
 #: The loss entries every AVRIL-type loss returns (summed by trainers).
@@ -74,6 +75,31 @@ def next_key(key: NestedKey) -> tuple:
 def gaussian_kl_to_standard_normal(mean: torch.Tensor, log_std: torch.Tensor) -> torch.Tensor:
     """``KL(N(mean, exp(log_std)^2) || N(0, 1))``, elementwise."""
     return 0.5 * (mean.pow(2) + torch.exp(2 * log_std) - 1.0) - log_std
+
+
+def takes_actions(network: TensorDictModule) -> bool:
+    """Whether the loss can call ``network``'s module at given actions (``action=`` ``[B, K]``):
+    a :class:`~droid_rl.modules.RewardHead` or :class:`~droid_rl.modules.QHead` whose parts are
+    :class:`~droid_rl.modules.PerActionNet` s. Its in-keys are the head's positional inputs
+    (observation, demonstrator and, for per-action features, the features), as
+    :func:`~droid_rl.modules.reward_module` and :func:`~droid_rl.modules.value_module` set them."""
+    head = network.module
+    if not isinstance(head, (RewardHead, QHead)):
+        return False
+    return all(p is None or isinstance(p, PerActionNet) for p in (head.members, head.task))
+
+
+@dataclass
+class _Reads:
+    """What the AVRIL terms read from the networks on a batch ``[B]`` (``A`` actions)."""
+
+    q: torch.Tensor  # Q(s, .) [B, A]
+    values: dict  # the value network's outputs at s by unravelled key, [B, A] each
+    mean_a: torch.Tensor  # posterior mean at the demonstrated pair [B]
+    log_std_a: torch.Tensor  # posterior log-std at the demonstrated pair [B]
+    kl: torch.Tensor  # the KL term [B]
+    reward_strategy: torch.Tensor | None  # the strategy reward mean [B, A], when asked for
+    v_next: torch.Tensor  # V(s') [B], 0 at skipped terminal rows
 
 
 class AVRILLoss(LossModule):
@@ -111,11 +137,14 @@ class AVRILLoss(LossModule):
         lmbda: weight ``lambda`` of the Bellman-consistency term (Table 1: 1).
         inverse_temperature: ``beta`` of the Boltzmann policy ``softmax(beta * Q)`` (1).
         reduction: ``"mean"`` (default) or ``"sum"`` over the batch.
-        fast: evaluate each network only at the actions its terms read (default). ``False`` is the
-            reference path: every network at every action, then gathered. Both give the same
-            losses and gradients (``tests/test_speed.py``); the fast path applies to networks built
-            from :class:`~droid_rl.modules.RewardHead` / :class:`~droid_rl.modules.QHead` and
-            falls back to the reference path for any other module.
+
+    Each network runs only at the actions its terms read (docs/speed.md "What each term reads")
+    when it takes ``action=`` (:func:`takes_actions`: a :class:`~droid_rl.modules.RewardHead` /
+    :class:`~droid_rl.modules.QHead` of :class:`~droid_rl.modules.PerActionNet` parts, as
+    :func:`~droid_rl.modules.reward_module` and :func:`~droid_rl.modules.value_module` wrap them);
+    any other TensorDictModule writing the same keys runs at every action, and the terms read its
+    outputs where they need them. ``tests/avril_reference.py`` is the plain version the tests hold
+    the loss to: every network at every action, the terms written from docs/method.md.
 
     Input keys (see ``docs/schema.md``): ``action``, ``("next", "action")``,
     ``("next", "terminated")``, ``demonstrator`` and the networks' ``in_keys`` at the state and, under
@@ -172,10 +201,8 @@ class AVRILLoss(LossModule):
         lmbda: float = 1.0,
         inverse_temperature: float = 1.0,
         reduction: str = "mean",
-        fast: bool = True,
     ) -> None:
         super().__init__()
-        self.fast = bool(fast)
         self.reward_network = reward_network
         self.value_network = value_network
         self.kl_all_actions = bool(kl_all_actions)
@@ -222,77 +249,113 @@ class AVRILLoss(LossModule):
     def _reduce(self, x: torch.Tensor) -> torch.Tensor:
         return x.mean() if self.reduction == "mean" else x.sum()
 
-    def _next_tensordict(self, tensordict: TensorDictBase) -> TensorDictBase:
-        nxt = tensordict.get("next").clone(False)
-        key = self.tensor_keys.demonstrator
-        if key in tensordict.keys(include_nested=True):
-            nxt.set(key, tensordict.get(key))
-        return nxt
+    def _run(self, network: TensorDictModule, tensordict: TensorDictBase, *,
+             at_next: bool = False, rows: torch.Tensor | None = None,
+             action: torch.Tensor | None = None) -> dict:
+        """``network``'s outputs by (unravelled) out-key, at the state or, ``at_next``, at the next
+        state (the demonstrator read at the root), on the batch rows ``rows`` (a bool ``[B]``
+        selection; every row for ``None``): each ``[L, A]``, or ``[L, K]`` at ``action [L, K]``.
 
-    def _evaluate(
-        self, tensordict: TensorDictBase
-    ) -> tuple[TensorDictBase, TensorDictBase, torch.Tensor | None]:
-        """Run the networks at the state and the next state, at every action (the reference path).
-
-        Returns ``(td, nxt, live)``. With the terminal mask on, the value network runs only on the
-        non-terminal next states (their values are multiplied by 0 otherwise): ``nxt`` then holds
-        those rows and ``live`` ``[B]`` marks them; ``live`` is ``None`` when ``nxt`` has every row.
-        On Mars half the next states are terminal and each is 4096 actions wide.
+        A head that takes ``action=`` (:func:`takes_actions`) runs at those actions only; any
+        other module runs at every action and its outputs are gathered there (the same function).
         """
-        td = tensordict.clone(False)
-        self.reward_network(td)
-        self.value_network(td)
-        nxt = self._next_tensordict(tensordict)
-        live = self._live_rows(tensordict)
-        if live is not None:
-            nxt = nxt[live]
-        if nxt.batch_size[0] > 0:
-            self.value_network(nxt)
-        return td, nxt, live
+        demo = self.tensor_keys.demonstrator
+        inputs = [tensordict[next_key(k) if at_next and k != demo else k]
+                  for k in network.in_keys]
+        if rows is not None:  # index the inputs only, not the whole batch
+            inputs = [t[rows] for t in inputs]
+        if takes_actions(network):
+            args = inputs + [None] * (3 - len(inputs))  # vector input: no action features
+            outputs = network.module(*args) if action is None else network.module(*args, action)
+        else:
+            td = TensorDict(batch_size=inputs[0].shape[:1])
+            for k, t in zip(network.in_keys, inputs):
+                td.set(k, t)
+            td = network(td)
+            outputs = [td[k] for k in network.out_keys]
+            if action is not None:
+                outputs = [t.gather(-1, action) for t in outputs]
+        return {unravel_key(k): t for k, t in zip(network.out_keys, outputs)}
 
     def _live_rows(self, tensordict: TensorDictBase) -> torch.Tensor | None:
         """``[B]`` bool: the non-terminal next states, when the terminal mask is on and some are
         terminal; ``None`` when every next state is evaluated.
 
-        Skipping the terminal rows (a data-dependent shape) happens only where reading the mask is
-        free (eager, CPU: :func:`~droid_rl.modules.ensemble.host_checks`); elsewhere every row is
-        evaluated and the mask multiplies the terminal values by 0, which gives the same loss.
+        A terminal next state's value is multiplied by 0, so the value network skips those rows
+        (on Mars half of them, each 4096 actions wide). Skipping them (a data-dependent shape)
+        happens only where reading the mask is free (eager, CPU:
+        :func:`~droid_rl.modules.ensemble.host_checks`); elsewhere every row is evaluated and the
+        mask multiplies the terminal values by 0, which gives the same loss.
         """
         if not self.terminal_mask:
             return None
-        mask = ~tensordict.get(next_key(self.tensor_keys.terminated)).reshape(-1).bool()
+        mask = ~tensordict[next_key(self.tensor_keys.terminated)].reshape(-1).bool()
         if not host_checks(mask) or bool(mask.all()):
             return None
         return mask
 
-    def _avril_terms(self, td: TensorDictBase, nxt: TensorDictBase, live: torch.Tensor | None = None):
-        """Per-sample AVRIL loss terms and diagnostics from the all-action outputs of
-        :meth:`_evaluate`: two dicts of ``[B]`` tensors.
+    def _evaluate(self, tensordict: TensorDictBase,
+                  reward_strategy: NestedKey | None = None) -> _Reads:
+        """What the terms read from the two networks on a batch ``[B]``, each network at the
+        actions those terms need (docs/speed.md "What each term reads"):
 
-        ``nxt`` holds the next states marked by ``live`` (every row when ``None``), see ``_evaluate``.
+        - ``Q(s, .)`` at every action (the policy likelihood normalises over them);
+        - the reward posterior at every action with Enhancement 1, otherwise at the demonstrated
+          action, and the strategy mean ``reward_strategy`` (a key; ``None``: not read) at every
+          action (the reward-distillation regulariser reads it there);
+        - ``Q(s', .)`` at the demonstrated next action for ``next_action="demonstrated"``, at every
+          action for the expected and soft values, and on the live rows only
+          (:meth:`_live_rows`).
         """
         keys = self.tensor_keys
-        action = td.get(keys.action).long().reshape(-1, 1)
-        q = td.get(keys.action_value)  # [B, A]
-        mean, log_std = td.get(keys.reward_mean), td.get(keys.reward_log_std)
-        mean_a, log_std_a = mean.gather(-1, action).squeeze(-1), log_std.gather(-1, action).squeeze(-1)
-        if self.kl_all_actions:
-            kl = self._kl_all(mean, log_std, mean_a, log_std_a)
+        action = tensordict[keys.action].long().reshape(-1, 1)
+        batch = action.shape[0]
+        values = self._run(self.value_network, tensordict)
+        q = values[unravel_key(keys.action_value)]
+        mean_a, log_std_a, kl, strategy = self._posterior(tensordict, action, reward_strategy)
+
+        live = self._live_rows(tensordict)
+        next_action = tensordict[next_key(keys.action)].long().reshape(-1, 1)
+        if live is not None:
+            next_action = next_action[live]
+        if next_action.shape[0] == 0:  # every next state is terminal
+            v_next = q.new_zeros(batch)
         else:
-            kl = gaussian_kl_to_standard_normal(mean_a, log_std_a)
-        if live is not None and nxt.batch_size[0] == 0:  # every next state is terminal
-            v_next = q.new_zeros(q.shape[0])
-        else:
-            q_next = nxt.get(keys.action_value)
+            value_key = unravel_key(keys.action_value)
             if self.next_action == "demonstrated":
-                next_action = td.get(next_key(keys.action)).long().reshape(-1, 1)
-                if live is not None:
-                    next_action = next_action[live]
-                v_next = q_next.gather(-1, next_action).squeeze(-1)
+                v_next = self._run(self.value_network, tensordict, at_next=True, rows=live,
+                                   action=next_action)[value_key].squeeze(-1)
             else:
-                v_next = self._next_value(q_next)
-            v_next = self._scatter_live(v_next, live, q.shape[0])
-        return self._terms(td, q, action, mean_a, log_std_a, kl, v_next)
+                v_next = self._next_value(
+                    self._run(self.value_network, tensordict, at_next=True, rows=live)[value_key])
+            if live is not None:  # back to [B], 0 at the terminal rows (as the mask makes them)
+                v_next = v_next.new_zeros(batch).index_copy(0, live.nonzero().squeeze(-1), v_next)
+        return _Reads(q, values, mean_a, log_std_a, kl, strategy, v_next)
+
+    def _posterior(self, tensordict: TensorDictBase, action: torch.Tensor,
+                   strategy_key: NestedKey | None):
+        """``(mean [B], log_std [B])`` at the demonstrated action ``[B, 1]``, the KL ``[B]``, and
+        the strategy mean ``[B, A]`` under ``strategy_key`` (``None`` when not asked for)."""
+        keys = self.tensor_keys
+        network = self.reward_network
+        if self.kl_all_actions or (strategy_key is not None and not takes_actions(network)):
+            out = self._run(network, tensordict)
+            mean, log_std = out[unravel_key(keys.reward_mean)], out[unravel_key(keys.reward_log_std)]
+            mean_a = mean.gather(-1, action).squeeze(-1)
+            log_std_a = log_std.gather(-1, action).squeeze(-1)
+            strategy = None if strategy_key is None else out[unravel_key(strategy_key)]
+            if self.kl_all_actions:
+                return mean_a, log_std_a, self._kl_all(mean, log_std, mean_a, log_std_a), strategy
+        elif strategy_key is not None:  # the task part at one action, the strategy everywhere
+            inputs = [tensordict[k] for k in network.in_keys]
+            mean_a, log_std_a, strategy = network.module.at_action_with_strategy(
+                *inputs, *[None] * (3 - len(inputs)), action.squeeze(-1))
+        else:
+            out = self._run(network, tensordict, action=action)
+            mean_a = out[unravel_key(keys.reward_mean)].squeeze(-1)
+            log_std_a = out[unravel_key(keys.reward_log_std)].squeeze(-1)
+            strategy = None
+        return mean_a, log_std_a, gaussian_kl_to_standard_normal(mean_a, log_std_a), strategy
 
     def _kl_all(self, mean: torch.Tensor, log_std: torch.Tensor, mean_a: torch.Tensor,
                 log_std_a: torch.Tensor) -> torch.Tensor:
@@ -316,33 +379,24 @@ class AVRILLoss(LossModule):
         pi_next = torch.softmax(beta * q_next, dim=-1)
         return (pi_next * q_next).sum(-1)
 
-    @staticmethod
-    def _scatter_live(v_live: torch.Tensor, live: torch.Tensor | None, batch: int) -> torch.Tensor:
-        """Values of the live rows ``[L]`` back to ``[B]``, 0 at terminal rows (as the mask makes
-        them)."""
-        if live is None:
-            return v_live
-        return v_live.new_zeros(batch).index_copy(0, live.nonzero().squeeze(-1), v_live)
-
-    def _terms(self, td: TensorDictBase, q: torch.Tensor, action: torch.Tensor,
-               mean_a: torch.Tensor, log_std_a: torch.Tensor, kl: torch.Tensor,
-               v_next: torch.Tensor):
-        """The AVRIL terms from ``Q(s, .) [B, A]``, ``action [B, 1]``, the posterior at the
-        demonstrated pairs ``[B]``, the KL ``[B]`` and ``V(s') [B]`` (0 at skipped terminal
-        rows)."""
+    def _terms(self, tensordict: TensorDictBase, reads: _Reads):
+        """The AVRIL losses and diagnostics per transition (two dicts of ``[B]`` tensors) from
+        what :meth:`_evaluate` read."""
         keys = self.tensor_keys
+        q, mean_a, log_std_a, v_next = reads.q, reads.mean_a, reads.log_std_a, reads.v_next
+        action = tensordict[keys.action].long().reshape(-1, 1)
         log_pi = torch.log_softmax(self.inverse_temperature * q, dim=-1)
         nll = -log_pi.gather(-1, action).squeeze(-1)
         if self.next_value_gradient == "detached":
             v_next = v_next.detach()
         if self.terminal_mask:
-            not_terminal = (~td.get(next_key(keys.terminated)).reshape(-1)).to(v_next.dtype)
+            not_terminal = (~tensordict[next_key(keys.terminated)].reshape(-1)).to(v_next.dtype)
             v_next = v_next * not_terminal
         td_err = q.gather(-1, action).squeeze(-1) - self.gamma * v_next
         # -log N(td; mu, sigma)
         bellman = _HALF_LOG_2PI + log_std_a + 0.5 * ((td_err - mean_a) * torch.exp(-log_std_a)).pow(2)
 
-        losses = {"policy": nll, "kl": kl, "bellman": self.lmbda * bellman}
+        losses = {"policy": nll, "kl": reads.kl, "bellman": self.lmbda * bellman}
         diagnostics = {
             "reward_mean": mean_a.detach(),
             "reward_log_std": log_std_a.detach(),
@@ -353,88 +407,9 @@ class AVRILLoss(LossModule):
         }
         return losses, diagnostics
 
-    # --- the fast path: every network at the actions its terms read, and nowhere else ----------
-
-    def _heads(self) -> tuple[RewardHead, QHead] | None:
-        """The heads behind the two networks when the fast path can call them directly."""
-        reward, value = self.reward_network.module, self.value_network.module
-        if not (isinstance(reward, RewardHead) and isinstance(value, QHead)):
-            return None
-        parts = (reward.members, reward.task, value.members, value.task)
-        if all(p is None or isinstance(p, PerActionNet) for p in parts):  # they take action=
-            return reward, value
-        return None
-
-    def _head_inputs(self, tensordict: TensorDictBase, module: TensorDictModule, *, at_next: bool):
-        """The head's positional inputs (observation, demonstrator, features) from the batch;
-        at the next state the demonstrator comes from the root."""
-        demo = self.tensor_keys.demonstrator
-        inputs = [tensordict[k] if k == demo or not at_next else tensordict[next_key(k)]
-                  for k in module.in_keys]
-        return inputs + [None] * (3 - len(inputs))  # vector input: no action features
-
-    def _fast_parts(self, tensordict: TensorDictBase, *, reward_strategy_everywhere: bool = False):
-        """The fast path's inputs to :meth:`_terms`, plus the strategy parts the distillation
-        regularisers read (each ``[B, A]`` or ``None``).
-
-        Which actions each network sees (docs/method.md#avril, #droid):
-
-        - ``Q(s, .)`` at every action (the policy likelihood normalises over them);
-        - the reward posterior at every action with Enhancement 1; otherwise at the demonstrated
-          action, except a distilled strategy mean at every action when
-          ``reward_strategy_everywhere`` (the reward-distillation regulariser reads it there);
-        - ``Q(s', .)`` at the demonstrated next action only for ``next_action="demonstrated"``, at
-          every action for the expected and soft values, and on the live rows only (see
-          :meth:`_live_rows`).
-        """
-        reward_head, q_head = self._heads()
-        keys = self.tensor_keys
-        action = tensordict[keys.action].long().reshape(-1, 1)
-        batch = action.shape[0]
-        q_out = q_head(*self._head_inputs(tensordict, self.value_network, at_next=False))
-        q = q_out[0]
-        q_strategy = q_out[1] if len(q_out) > 1 else None
-        r_inputs = self._head_inputs(tensordict, self.reward_network, at_next=False)
-        r_strategy = None
-        if self.kl_all_actions:
-            r_out = reward_head(*r_inputs)
-            mean_a = r_out[0].gather(-1, action).squeeze(-1)
-            log_std_a = r_out[1].gather(-1, action).squeeze(-1)
-            kl = self._kl_all(r_out[0], r_out[1], mean_a, log_std_a)
-            r_strategy = r_out[2] if len(r_out) > 2 else None
-        else:
-            if reward_strategy_everywhere and reward_head.distilled:
-                mean_a, log_std_a, r_strategy = reward_head.at_action_with_strategy(
-                    *r_inputs, action)
-            else:
-                r_out = reward_head(*r_inputs, action)
-                mean_a, log_std_a = r_out[0].squeeze(-1), r_out[1].squeeze(-1)
-            kl = gaussian_kl_to_standard_normal(mean_a, log_std_a)
-
-        live = self._live_rows(tensordict)
-        n_inputs = self._head_inputs(tensordict, self.value_network, at_next=True)
-        next_action = tensordict[next_key(keys.action)].long().reshape(-1, 1)
-        if live is not None:  # index the inputs only, not the whole batch
-            n_inputs = [t if t is None else t[live] for t in n_inputs]
-            next_action = next_action[live]
-        if next_action.shape[0] == 0:  # every next state is terminal
-            v_next = q.new_zeros(batch)
-        else:
-            if self.next_action == "demonstrated":
-                v_next = q_head(*n_inputs, next_action)[0].squeeze(-1)
-            else:
-                v_next = self._next_value(q_head(*n_inputs)[0])
-            v_next = self._scatter_live(v_next, live, batch)
-        losses, diagnostics = self._terms(tensordict, q, action, mean_a, log_std_a, kl, v_next)
-        return losses, diagnostics, r_strategy, q_strategy
-
     def _per_transition(self, tensordict: TensorDictBase):
-        """The losses and diagnostics per transition, two dicts of ``[B]`` tensors, by the fast
-        path or the reference path."""
-        if self.fast and self._heads() is not None:
-            return self._fast_parts(tensordict)[:2]
-        with reference_kernels(self):
-            return self._avril_terms(*self._evaluate(tensordict))
+        """The losses and diagnostics per transition, two dicts of ``[B]`` tensors."""
+        return self._terms(tensordict, self._evaluate(tensordict))
 
     def terms(self, tensordict: TensorDictBase) -> TensorDict:
         """The loss's terms per transition, before the reduction over the batch.

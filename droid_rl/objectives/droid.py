@@ -18,10 +18,9 @@ from dataclasses import dataclass
 
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule
-from tensordict.utils import NestedKey
+from tensordict.utils import NestedKey, unravel_key
 
 from droid_rl.errors import ConfigError
-from droid_rl.modules.ensemble import reference_kernels
 from droid_rl.objectives.avril import AVRIL_LOSS_KEYS, AVRILLoss
 
 __all__ = ["DROIDLoss"]
@@ -92,18 +91,13 @@ class DROIDLoss(AVRILLoss):
     def _per_transition(self, tensordict: TensorDictBase):
         """AVRIL's losses and diagnostics per transition, plus the distillation regularisers
         (``[B]`` each; :meth:`~AVRILLoss.terms` and :meth:`~AVRILLoss.forward` read them)."""
-        if self.fast and self._heads() is not None:
-            losses, diagnostics, r_strategy, q_strategy = self._fast_parts(
-                tensordict, reward_strategy_everywhere=self.reward_distillation)
-        else:
-            with reference_kernels(self):
-                td, nxt, live = self._evaluate(tensordict)
-                losses, diagnostics = self._avril_terms(td, nxt, live)
-            keys = self.tensor_keys
-            r_strategy = td.get(keys.reward_strategy_mean) if self.reward_distillation else None
-            q_strategy = td.get(keys.action_value_strategy) if self.policy_distillation else None
+        keys = self.tensor_keys
+        reads = self._evaluate(
+            tensordict, keys.reward_strategy_mean if self.reward_distillation else None)
+        losses, diagnostics = self._terms(tensordict, reads)
         if self.reward_distillation:
-            losses["reward_distillation"] = self.alpha * r_strategy.pow(2).mean(-1)
+            losses["reward_distillation"] = self.alpha * reads.reward_strategy.pow(2).mean(-1)
         if self.policy_distillation:
+            q_strategy = reads.values[unravel_key(keys.action_value_strategy)]
             losses["policy_distillation"] = self.beta * q_strategy.pow(2).mean(-1)
         return losses, diagnostics
