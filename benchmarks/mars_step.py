@@ -1,12 +1,13 @@
-"""One Mars training step, the reference path against the fast path (DROID, AVRIL Batch, Mars CQL).
+"""One Mars training step, the reference against the fast path (DROID, AVRIL Batch, Mars CQL).
 
-The reference path (``fast=False``) evaluates every network at every action, as the losses did
-before the fast path existed; the fast path (``fast=True``, the default) evaluates each network
-only at the actions its terms read (docs/speed.md). ``DistributionalCQLLoss`` has the fast path
-only: its reference is the tests' oracle, ``tests/cql_reference.py`` (imported from there, so that
-the benchmark times the very computation the tests hold the loss to). Both run on the Mars-shaped
-batch of ``benchmarks/terminal_skip.py`` (16 transitions, 8 demonstrators, 4096 actions, 13
-features, every other transition terminal): one optimisation step is forward, backward and Adam.
+The losses have one path, the fast one: each network evaluated only at the actions its terms read
+(docs/speed.md). The reference is the tests' oracle, ``tests/avril_reference.py`` for DROID and
+AVRIL Batch (every network at every action, with the ensemble layers' old kernels and, under the
+terminal mask, the terminal next states skipped: as the losses ran before the fast path), and
+``tests/cql_reference.py`` for CQL, imported from there, so that the benchmark times the very
+computation the tests hold the losses to. Both run on the Mars-shaped batch of
+``benchmarks/terminal_skip.py`` (16 transitions, 8 demonstrators, 4096 actions, 13 features, every
+other transition terminal): one optimisation step is forward, backward and Adam.
 
 Before timing, the two paths compute the loss and its gradient on the same batch and the same
 weights; ``max_rel_diff_loss`` / ``max_rel_diff_grad`` are the largest differences, relative to the
@@ -22,7 +23,7 @@ speedup is the median over repeats of (reference time / fast time) of adjacent s
 the same way, for the methods of ``--variant-methods`` (default DROID): ``bf16`` (the forward under
 bfloat16 autocast), ``compile`` (the forward under :func:`torch.compile`) and
 ``reference-kernels`` (the fast path's evaluations, each network only at the actions its terms
-read, run with the reference path's kernels: plain matmul and bias add, and BLAS for the narrow
+read, run with the reference's kernels: plain matmul and bias add, and BLAS for the narrow
 output layers; :func:`droid_rl.modules.ensemble.reference_kernels` on the loss; CQL's network has
 no ensemble layers, so this variant leaves it as it is). Which kernels are faster
 depends on the CPU and its BLAS (docs/speed.md).
@@ -71,7 +72,9 @@ except ImportError:  # imported from the repository root
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     from terminal_skip import BATCH, FEATURES, N_ACTIONS, N_DEMO, OBS_DIM, make_batch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-from cql_reference import ReferenceCQLLoss  # CQL's reference step: the tests' oracle
+# the reference steps: the tests' oracles
+from avril_reference import ReferenceAVRILLoss
+from cql_reference import ReferenceCQLLoss
 
 
 def _total(out: TensorDict) -> torch.Tensor:
@@ -81,7 +84,7 @@ def _total(out: TensorDict) -> torch.Tensor:
 def make_step(loss: torch.nn.Module, *, bf16: bool = False, compiled: bool = False,
               old_kernels: bool = False):
     """One optimisation step; ``bf16``: the forward under bfloat16 autocast; ``compiled``: the
-    forward under :func:`torch.compile`; ``old_kernels``: the forward with the reference path's
+    forward under :func:`torch.compile`; ``old_kernels``: the forward with the reference's
     kernels, which its backward follows (all three opt-in variants of the fast path)."""
     optim = torch.optim.Adam(loss.parameters(), lr=1e-4)
     forward = torch.compile(loss) if compiled else loss
@@ -187,8 +190,9 @@ def _pair(make) -> tuple[torch.nn.Module, torch.nn.Module]:
     reference = copy.deepcopy(fast)
     if isinstance(fast, DistributionalCQLLoss):
         return ReferenceCQLLoss(reference), fast
-    reference.fast = False
-    return reference, fast
+    # terminal next states skipped, as the losses ran before the fast path and as docs/speed.md's
+    # figures were measured
+    return ReferenceAVRILLoss(reference, skip_terminal=True), fast
 
 
 def _cql_loss(v_min: float, v_max: float, device: torch.device) -> DistributionalCQLLoss:

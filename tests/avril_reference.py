@@ -10,7 +10,10 @@ alike.
 
 The ensemble layers run with the kernels they ran with before the loss read only what each term
 needs (:func:`~droid_rl.modules.ensemble.reference_kernels`), so this is also the reference step
-that ``benchmarks/mars_step.py`` times.
+that ``benchmarks/mars_step.py`` times. There it runs with ``skip_terminal=True``: under the
+terminal mask the value network sees the non-terminal next states only, as the losses ran before
+the fast path (``benchmarks/terminal_skip.py``), so that its reference step stays the one
+docs/speed.md's figures were measured against.
 
 ``ReferenceAVRILLoss(loss)`` runs on ``loss``'s own parameters: its ``parameters()`` are
 ``loss.parameters()``, in the same order.
@@ -31,25 +34,34 @@ from droid_rl.objectives import AVRILLoss, DROIDLoss
 from droid_rl.objectives.avril import AT_BOUND_MARGIN, next_key
 
 
-def _outputs(loss: AVRILLoss, tensordict: TensorDictBase) -> tuple[TensorDict, TensorDict]:
-    """Both networks at the state and the value network at every next state (the demonstrator
-    copied in from the root), every action."""
-    demo = loss.tensor_keys.demonstrator
+def _outputs(loss: AVRILLoss, tensordict: TensorDictBase,
+             skip_terminal: bool) -> tuple[TensorDict, torch.Tensor]:
+    """Both networks at the state, and ``Q(s', .) [B, A]`` from the value network at every next
+    state (the demonstrator copied in from the root), every action. ``skip_terminal`` (with the
+    terminal mask on): at the non-terminal next states only, 0 at the others."""
+    keys = loss.tensor_keys
     with reference_kernels(loss):
         at_s = tensordict.clone(False)
         loss.reward_network(at_s)
         loss.value_network(at_s)
         at_next = tensordict["next"].clone(False)
-        if demo in tensordict.keys(include_nested=True):
-            at_next.set(demo, tensordict[demo])
-        loss.value_network(at_next)
-    return at_s, at_next
+        if keys.demonstrator in tensordict.keys(include_nested=True):
+            at_next.set(keys.demonstrator, tensordict[keys.demonstrator])
+        if not (skip_terminal and loss.terminal_mask):
+            return at_s, loss.value_network(at_next)[keys.action_value]
+        live = ~tensordict[next_key(keys.terminated)].reshape(-1).bool()
+        q_next = at_s[keys.action_value].new_zeros(at_s[keys.action_value].shape)
+        if bool(live.any()):
+            q_live = loss.value_network(at_next[live])[keys.action_value]
+            q_next = q_next.index_copy(0, live.nonzero().squeeze(-1), q_live)
+        return at_s, q_next
 
 
-def reference_terms(loss: AVRILLoss, tensordict: TensorDictBase) -> TensorDict:
+def reference_terms(loss: AVRILLoss, tensordict: TensorDictBase, *,
+                    skip_terminal: bool = False) -> TensorDict:
     """``loss.terms(tensordict)``, computed the plain way: batch ``[B]``."""
     keys = loss.tensor_keys
-    at_s, at_next = _outputs(loss, tensordict)
+    at_s, q_next = _outputs(loss, tensordict, skip_terminal)
     a = tensordict[keys.action].long().reshape(-1, 1)
     a_next = tensordict[next_key(keys.action)].long().reshape(-1, 1)
     terminated = tensordict[next_key(keys.terminated)].reshape(-1).float()
@@ -58,7 +70,7 @@ def reference_terms(loss: AVRILLoss, tensordict: TensorDictBase) -> TensorDict:
     def at_a(x: torch.Tensor) -> torch.Tensor:  # [B, A] -> [B] at the demonstrated action
         return x.gather(-1, a).squeeze(-1)
 
-    q, q_next = at_s[keys.action_value], at_next[keys.action_value]  # [B, A]
+    q = at_s[keys.action_value]  # [B, A]
     mu, log_sigma = at_s[keys.reward_mean], at_s[keys.reward_log_std]  # [B, A]
 
     # policy: - log softmax(beta Q(s, .))[a]
@@ -112,10 +124,11 @@ def reference_terms(loss: AVRILLoss, tensordict: TensorDictBase) -> TensorDict:
     return TensorDict(out, batch_size=a.shape[:1])
 
 
-def reference_avril(loss: AVRILLoss, tensordict: TensorDictBase) -> TensorDict:
+def reference_avril(loss: AVRILLoss, tensordict: TensorDictBase, *,
+                    skip_terminal: bool = False) -> TensorDict:
     """``loss(tensordict)``'s outputs, computed the plain way: the losses reduced over the batch
     as ``loss.reduction`` says, the diagnostics averaged."""
-    terms = reference_terms(loss, tensordict)
+    terms = reference_terms(loss, tensordict, skip_terminal=skip_terminal)
     reduce = torch.mean if loss.reduction == "mean" else torch.sum
     return TensorDict({k: reduce(v) if k.startswith("loss_") else v.mean()
                        for k, v in terms.items()}, batch_size=[])
@@ -124,12 +137,12 @@ def reference_avril(loss: AVRILLoss, tensordict: TensorDictBase) -> TensorDict:
 class ReferenceAVRILLoss(nn.Module):
     """:func:`reference_avril` as a module on ``loss``'s parameters (``forward(tensordict)``)."""
 
-    def __init__(self, loss: AVRILLoss) -> None:
+    def __init__(self, loss: AVRILLoss, *, skip_terminal: bool = False) -> None:
         super().__init__()
-        self.loss = loss
+        self.loss, self.skip_terminal = loss, skip_terminal
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
-        return reference_avril(self.loss, tensordict)
+        return reference_avril(self.loss, tensordict, skip_terminal=self.skip_terminal)
 
 
 class _Opaque(nn.Module):

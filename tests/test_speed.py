@@ -107,6 +107,9 @@ def test_fast_path_equals_reference_for_every_preset(method, features, networks)
     else:
         assert takes_actions(fast.reward_network) and takes_actions(fast.value_network)
     assert_same_step(reference, fast, mars_batch(features=features))
+    # the oracle as benchmarks/mars_step.py times it: terminal next states skipped
+    assert_same_step(ReferenceAVRILLoss(fast, skip_terminal=True), fast,
+                     mars_batch(features=features))
 
 
 @pytest.mark.parametrize("terminal", ["none", "all"])

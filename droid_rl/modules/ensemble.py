@@ -41,7 +41,8 @@ def reference_kernels(module: nn.Module) -> Iterator[None]:
     are faster depends on the CPU, docs/speed.md). Sets the ``reference_kernels`` attribute of
     every :class:`EnsembleLinear` and :class:`EnsembleMLP` in ``module`` for the duration, and
     restores it after: the choice belongs to the modules (no global switch), so modules outside
-    ``module`` keep theirs. AVRIL's ``fast=False`` reference path runs inside it."""
+    ``module`` keep theirs. The tests' AVRIL oracle (``tests/avril_reference.py``), the reference
+    step ``benchmarks/mars_step.py`` times, runs inside it."""
     layers = [m for m in module.modules() if isinstance(m, (EnsembleLinear, EnsembleMLP))]
     previous = [m.reference_kernels for m in layers]
     for m in layers:
