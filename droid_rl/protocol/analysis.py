@@ -244,7 +244,8 @@ def analyse(domain: str, runs: list[UnitOutput], config: ProtocolConfig) -> Doma
         x, groups, permutations=config.permutations, seed=config.seeds[0]
     )
     out["records"] = records
-    out["posterior"] = [p for run in runs for p in run.posterior]
+    # a method without a reward posterior (the anchors) logs no diagnostic: its record says nothing
+    out["posterior"] = [p for run in runs for p in run.posterior if "reward_log_std" in p]
     return DomainAnalysis(**out)
 
 

@@ -145,8 +145,9 @@ class DomainAnalysis:
     counts (both ``None`` without Experiment 3); ``headroom``: experiment -> metric -> ceiling,
     floor, their separation and each method's share of the gap; ``heterogeneity``: the pairwise
     PERMANOVA; ``records``: the pooled records of every seed (Experiment 3's from the pooled seeds
-    only); ``posterior``: the methods' reward-posterior diagnostics, one per seed and method
-    (:attr:`UnitOutput.posterior`; none for units kept from before they were recorded).
+    only); ``posterior``: the reward-posterior diagnostics, one per seed and method with a reward
+    posterior (:attr:`UnitOutput.posterior`; none for units kept from before they were
+    recorded).
 
     The report reads it by key too (``stats["paper"]``, ``stats.get(...)``), as it read the dict
     this class replaces."""
