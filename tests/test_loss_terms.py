@@ -61,8 +61,10 @@ def test_forward_is_the_terms_reduced_over_the_batch(method, networks, features)
     want = torch.autograd.grad(sum(out[k] for k in loss.out_keys), params, allow_unused=True)
     for a, b in zip(got, want):
         assert (a is None) == (b is None) and (a is None or torch.equal(a, b))
-    # the terms are per transition: the policy term is each transition's own NLL
-    assert not torch.equal(terms["loss_policy"], terms["loss_policy"].mean().expand(B))
+    # the terms are per transition: the first term (the policy NLL; IQ-Learn's -r) is each
+    # transition's own
+    first = loss.out_keys[0]
+    assert not torch.equal(terms[first], terms[first].mean().expand(B))
     if isinstance(loss, AVRILLoss):  # ... and the oracle's, transition by transition
         oracle = reference_terms(loss, data.clone())
         assert set(oracle.keys()) == set(terms.keys())

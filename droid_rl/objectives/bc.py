@@ -23,7 +23,14 @@ from torchrl.objectives import LossModule
 
 from droid_rl.errors import ConfigError
 
-__all__ = ["BCLoss", "check_soft_q_settings"]
+__all__ = ["BCLoss", "check_soft_q_settings", "reduce_terms"]
+
+
+def reduce_terms(terms: TensorDictBase, reduce) -> TensorDict:
+    """A loss's output from its per-transition ``terms`` (batch ``[B]``): ``reduce`` (the mean or
+    the sum) of each ``loss_*`` entry, the mean of each diagnostic."""
+    return TensorDict({k: reduce(v) if k.startswith("loss_") else v.mean()
+                       for k, v in terms.items()}, batch_size=[])
 
 
 def check_soft_q_settings(inverse_temperature: float, reduction: str, beta: float) -> None:
@@ -118,18 +125,24 @@ class BCLoss(LossModule):
     def _reduce(self, x: torch.Tensor) -> torch.Tensor:
         return x.mean() if self.reduction == "mean" else x.sum()
 
-    def forward(self, tensordict: TensorDictBase) -> TensorDict:
-        """The BC loss on a batch of demonstrated transitions (batch ``[B]``)."""
+    def terms(self, tensordict: TensorDictBase) -> TensorDict:
+        """The loss's terms per transition, before the reduction over the batch: a TensorDict of
+        batch ``[B]`` with the ``loss_*`` entries of :meth:`forward` and the diagnostics
+        (detached). :meth:`forward` is their mean (``reduction="sum"``: the losses' sum)."""
         keys = self.tensor_keys
         td = self.value_network(tensordict.clone(False))
         q = td.get(keys.action_value)  # [B, A]
         action = td.get(keys.action).long().reshape(-1, 1)
         log_pi = torch.log_softmax(self.inverse_temperature * q, dim=-1)
-        out = {"loss_policy": self._reduce(-log_pi.gather(-1, action).squeeze(-1))}
+        out = {"loss_policy": -log_pi.gather(-1, action).squeeze(-1)}
         if self.policy_distillation:
             strategy = td.get(keys.action_value_strategy)
-            out["loss_policy_distillation"] = self._reduce(self.beta * strategy.pow(2).mean(-1))
+            out["loss_policy_distillation"] = self.beta * strategy.pow(2).mean(-1)
         with torch.no_grad():
-            out["policy_accuracy"] = (q.argmax(-1) == action.squeeze(-1)).float().mean()
-            out["policy_entropy"] = -(log_pi.exp() * log_pi).sum(-1).mean()
-        return TensorDict(out, batch_size=[])
+            out["policy_accuracy"] = (q.argmax(-1) == action.squeeze(-1)).float()
+            out["policy_entropy"] = -(log_pi.exp() * log_pi).sum(-1)
+        return TensorDict(out, batch_size=q.shape[:1])
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        """The BC loss on a batch of demonstrated transitions (batch ``[B]``)."""
+        return reduce_terms(self.terms(tensordict), self._reduce)

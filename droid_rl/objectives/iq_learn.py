@@ -32,7 +32,7 @@ from torchrl.objectives import LossModule
 from droid_rl.errors import ConfigError, DroidInputError
 from droid_rl.modules.ensemble import host_checks
 from droid_rl.objectives.avril import next_key
-from droid_rl.objectives.bc import check_soft_q_settings
+from droid_rl.objectives.bc import check_soft_q_settings, reduce_terms
 
 __all__ = ["IQ_LEARN_LOSS_KEYS", "IQLearnLoss", "soft_value"]
 
@@ -193,22 +193,28 @@ class IQLearnLoss(LossModule):
         posterior."""
         return self._parts(tensordict)[3]
 
-    def forward(self, tensordict: TensorDictBase) -> TensorDict:
-        """The IQ-Learn loss on a batch of demonstrated transitions (batch ``[B]``)."""
+    def terms(self, tensordict: TensorDictBase) -> TensorDict:
+        """The loss's terms per transition, before the reduction over the batch: a TensorDict of
+        batch ``[B]`` with the ``loss_*`` entries of :meth:`forward` and the diagnostics
+        (detached). :meth:`forward` is their mean (``reduction="sum"``: the losses' sum)."""
         td, q, action, r, v_next = self._parts(tensordict)
         v = self.soft_value(q)
         out = {
-            "loss_expert": self._reduce(-r),
-            "loss_value": self._reduce(v - self.gamma * v_next),
-            "loss_chi2": self._reduce(self.chi2_weight * r.pow(2)),
+            "loss_expert": -r,
+            "loss_value": v - self.gamma * v_next,
+            "loss_chi2": self.chi2_weight * r.pow(2),
         }
         if self.policy_distillation:
             strategy = td.get(self.tensor_keys.action_value_strategy)
-            out["loss_policy_distillation"] = self._reduce(self.beta * strategy.pow(2).mean(-1))
+            out["loss_policy_distillation"] = self.beta * strategy.pow(2).mean(-1)
         with torch.no_grad():
             log_pi = torch.log_softmax(self.inverse_temperature * q, dim=-1)
-            out["reward_mean"] = r.mean()
-            out["soft_value"] = v.mean()
-            out["policy_nll"] = -log_pi.gather(-1, action).mean()
-            out["policy_accuracy"] = (q.argmax(-1) == action.squeeze(-1)).float().mean()
-        return TensorDict(out, batch_size=[])
+            out["reward_mean"] = r.detach()
+            out["soft_value"] = v.detach()
+            out["policy_nll"] = -log_pi.gather(-1, action).squeeze(-1)
+            out["policy_accuracy"] = (q.argmax(-1) == action.squeeze(-1)).float()
+        return TensorDict(out, batch_size=q.shape[:1])
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        """The IQ-Learn loss on a batch of demonstrated transitions (batch ``[B]``)."""
+        return reduce_terms(self.terms(tensordict), self._reduce)
