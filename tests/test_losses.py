@@ -17,9 +17,11 @@ from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torch import nn
 
+from avril_reference import reference_avril
 from droid_rl.errors import ConfigError
-from droid_rl.methods import METHODS, MethodConfig, build_loss
+from droid_rl.methods import ANCHORS, METHODS, MethodConfig, build_loss
 from droid_rl.modules import PerActionNet, QHead, RewardHead, reward_module, value_module
+from droid_rl.modules.heads import LOG_STD_BOUND
 from droid_rl.objectives import AVRILLoss, DROIDLoss
 
 # --------------------------------------------------------------------------------------------------
@@ -87,7 +89,7 @@ def batch_td(b=BATCH):
     }, [n])
 
 
-def reference(b=BATCH, *, kl_all=False, kl_reduction="mean", gamma=1.0, mask=False, next_action="demonstrated", lmbda=1.0,
+def reference(b=BATCH, *, kl_all=False, kl_reduction="anchored", gamma=1.0, mask=False, next_action="demonstrated", lmbda=1.0,
               beta=1.0, reduction="mean", alpha=None, beta_q=None, mean_t=MEAN_TABLE, q_t=Q_TABLE):
     """docs/method.md written out in numpy/scipy, float64."""
     d, s, s2, a, a2 = b["d"], b["s"], b["s2"], b["a"], b["a2"]
@@ -98,7 +100,9 @@ def reference(b=BATCH, *, kl_all=False, kl_reduction="mean", gamma=1.0, mask=Fal
     policy = -log_pi[rows, a]
     # KL(N(mu, sigma^2) || N(0, 1)) = log(1/sigma) + (sigma^2 + mu^2) / 2 - 1/2
     kl_each = np.log(1 / sigma) + (sigma ** 2 + mu ** 2) / 2 - 0.5
-    kl = (kl_each.mean(1) if kl_reduction == "mean" else kl_each.sum(1)) if kl_all else kl_each[rows, a]
+    kl_all_reduced = {"mean": kl_each.mean(1), "sum": kl_each.sum(1),
+                      "anchored": kl_each[rows, a] + kl_each.mean(1)}[kl_reduction]
+    kl = kl_all_reduced if kl_all else kl_each[rows, a]
     if next_action == "demonstrated":
         v2 = q2[rows, a2]
     else:
@@ -110,6 +114,7 @@ def reference(b=BATCH, *, kl_all=False, kl_reduction="mean", gamma=1.0, mask=Fal
     red = np.mean if reduction == "mean" else np.sum
     out = {"loss_policy": red(policy), "loss_kl": red(kl), "loss_bellman": red(bellman),
            "reward_mean": mu[rows, a].mean(), "reward_log_std": np.log(sigma[rows, a]).mean(),
+           "reward_log_std_at_bound": (np.log(sigma[rows, a]) <= 0.1 - 5.0).mean(),
            "policy_accuracy": (q.argmax(1) == a).mean(), "td_mean": td.mean()}
     if alpha is not None:
         out["loss_reward_distillation"] = red(alpha * (STRAT_MEAN_TABLE[d, s] ** 2).mean(1))
@@ -163,12 +168,13 @@ SWITCHES = list(itertools.product(
 def test_avril_loss_equals_hand_computation(kl_all, gamma, mask, next_action, lmbda, beta, reduction):
     loss = AVRILLoss(*table_networks(), kl_all_actions=kl_all, gamma=gamma, terminal_mask=mask,
                      next_action=next_action, lmbda=lmbda, inverse_temperature=beta, reduction=reduction)
-    out = loss(batch_td())
-    assert_matches(out, reference(kl_all=kl_all, gamma=gamma, mask=mask, next_action=next_action,
-                                  lmbda=lmbda, beta=beta, reduction=reduction))
+    want = reference(kl_all=kl_all, gamma=gamma, mask=mask, next_action=next_action, lmbda=lmbda,
+                     beta=beta, reduction=reduction)
+    assert_matches(loss(batch_td()), want)
+    assert_matches(reference_avril(loss, batch_td()), want)  # the tests' oracle, too
 
 
-@pytest.mark.parametrize("reduction", ["mean", "sum"])
+@pytest.mark.parametrize("reduction", ["anchored", "mean", "sum"])
 def test_enhancement_1_reduction_equals_hand_computation(reduction):
     loss = AVRILLoss(*table_networks(), kl_all_actions=True, kl_action_reduction=reduction)
     assert_matches(loss(batch_td()), reference(kl_all=True, kl_reduction=reduction))
@@ -349,7 +355,7 @@ def test_next_state_is_scored_with_the_transitions_demonstrator():
 # --------------------------------------------------------------------------------------------------
 
 
-def _train_toy(kl_all_actions, steps=300, kl_action_reduction="mean"):
+def _train_toy(kl_all_actions, steps=300, kl_action_reduction="anchored"):
     """One state, three actions, only action 0 demonstrated; real PerActionNets trained with Adam.
 
     The reward posterior of every action starts far from the prior: mean ~3, variance ~0.02.
@@ -384,11 +390,12 @@ def _train_toy(kl_all_actions, steps=300, kl_action_reduction="mean"):
     return [t[0] for t in start], mean[0], torch.exp(2 * log_std[0])
 
 
-@pytest.mark.parametrize("reduction", ["mean", "sum"])
+@pytest.mark.parametrize("reduction", ["anchored", "mean", "sum"])
 def test_enhancement_1_pulls_undemonstrated_actions_to_the_prior(reduction):
-    """Corollary 1.1, with the presets' mean over actions and with the sum."""
-    # the mean weighs each action's KL by 1/3 here, so it takes about 3x the steps to the same optimum
-    steps = 900 if reduction == "mean" else 300
+    """Corollary 1.1, with the presets' anchored form, the plain mean over actions and the sum."""
+    # the mean weighs each undemonstrated action's KL by 1/3 here (anchored too), so it takes about
+    # 3x the steps to the same optimum
+    steps = 300 if reduction == "sum" else 900
     (m0, ls0), mean, var = _train_toy(kl_all_actions=True, steps=steps, kl_action_reduction=reduction)
     assert torch.all(m0[1:] > 2.5) and torch.all(torch.exp(2 * ls0[1:]) < 0.05)  # started far away
     assert torch.all(mean[1:].abs() < 0.02), mean
@@ -402,6 +409,182 @@ def test_without_enhancement_1_undemonstrated_actions_stay_away_from_the_prior()
     kl = 0.5 * (mean[1:] ** 2 + var[1:] - 1) - 0.5 * torch.log(var[1:])
     assert torch.all(kl > 1.0), (mean, var)
     assert torch.all(mean[1:] > 1.5), mean
+
+
+class LeafPosterior(nn.Module):
+    """A reward posterior given directly as parameters ``[B, A]`` (row ``b`` of the batch): the
+    loss's gradient with respect to each (state, action) posterior, read off by autograd."""
+
+    def __init__(self, mean, log_std):
+        super().__init__()
+        self.mean = nn.Parameter(torch.as_tensor(mean, dtype=torch.float64).clone())
+        self.log_std = nn.Parameter(torch.as_tensor(log_std, dtype=torch.float64).clone())
+
+    def forward(self, observation, demonstrator):
+        return self.mean, self.log_std
+
+
+@pytest.mark.parametrize("reduction", ["anchored", "mean"])
+def test_undemonstrated_posteriors_get_gradient_from_the_kl_only(reduction):
+    """Corollary 1.1 term by term: at an action not demonstrated at a state, the policy and
+    Bellman terms give the posterior no gradient, the KL gives it (1/A) of the KL's own gradient
+    (per row of the batch mean); at the demonstrated action the anchored KL's gradient is (1 + 1/A)
+    times the KL's, the plain mean's 1/A of it."""
+    rows, a = np.arange(len(BATCH["s"])), BATCH["a"]
+    mean0, log_std0 = MEAN_TABLE[BATCH["d"], BATCH["s"]], LOG_STD_TABLE[BATCH["d"], BATCH["s"]]
+    posterior = LeafPosterior(mean0, log_std0)
+    reward = TensorDictModule(posterior, in_keys=["observation", "demonstrator"],
+                              out_keys=["reward_mean", "reward_log_std"])
+    loss = AVRILLoss(reward, table_networks()[1], kl_all_actions=True,
+                     kl_action_reduction=reduction, enhancement_2=True)
+    out = loss(batch_td())
+    params = [posterior.mean, posterior.log_std]
+    grads = {}
+    for k in ("loss_policy", "loss_bellman", "loss_kl"):
+        got = (torch.autograd.grad(out[k], params, allow_unused=True, retain_graph=True)
+               if out[k].requires_grad else [None, None])  # the policy term: Q tables only
+        grads[k] = [torch.zeros_like(p) if g is None else g for p, g in zip(params, got)]
+    demonstrated = np.zeros_like(mean0, dtype=bool)
+    demonstrated[rows, a] = True
+    n, n_actions = mean0.shape
+    # d KL(N(mu, sigma^2) || N(0, 1)) / d mu = mu, / d log sigma = sigma^2 - 1; the batch mean: 1/n
+    own = [mean0 / n, (np.exp(2 * log_std0) - 1) / n]
+    at_demonstrated = (1 + 1 / n_actions) if reduction == "anchored" else 1 / n_actions
+    weight = np.where(demonstrated, at_demonstrated, 1 / n_actions)
+    for j in range(2):
+        for k in ("loss_policy", "loss_bellman"):
+            assert np.all(grads[k][j].numpy()[~demonstrated] == 0), k
+        np.testing.assert_allclose(grads["loss_kl"][j].numpy(), weight * own[j], rtol=1e-12)
+    assert np.abs(grads["loss_bellman"][1].numpy()[demonstrated]).min() > 0
+
+
+def _zero_residual_loss(method):
+    """``method``'s networks (2 demonstrators, 2 actions) with ``Q = 0`` everywhere and every
+    reward mean 0: the TD error is 0 and the posterior means sit at their optimum, 0, for good (the
+    mean rows of the reward heads' output layers start at 0 and get no gradient there). What is
+    left to learn is the log-std, from the KL and the Bellman term alone."""
+    torch.manual_seed(0)
+    loss = dataclasses.replace(method, hidden=(16,)).create(n_demonstrators=2, obs_dim=4,
+                                                            n_actions=2)
+    with torch.no_grad():
+        for p in loss.value_network.parameters():
+            p.zero_()
+        head = loss.reward_network.module
+        for part in (head.members, head.task):
+            last = part.mlp.layers[-1]  # outputs (action, [mean, raw log-std]) flattened
+            last.weight[..., 0::2] = 0
+            last.bias[..., 0::2] = 0
+    return loss
+
+
+def _train_log_std(loss, batch, steps=150, lr=0.05):
+    """The posterior mean and log-std at the demonstrated pairs ``[B]`` after ``steps`` Adam steps
+    on the reward network, and the loss's diagnostics then."""
+    opt = torch.optim.Adam(loss.reward_network.parameters(), lr=lr)  # Q stays 0
+    for _ in range(steps):
+        out = loss(batch)
+        opt.zero_grad()
+        loss_total(out).backward()
+        opt.step()
+    with torch.no_grad():
+        head = loss.reward_network.module
+        mean, log_std = head(batch["observation"], batch["demonstrator"])[:2]
+        action = batch["action"].unsqueeze(-1)
+        out = loss(batch)
+        return mean.gather(-1, action).squeeze(-1), log_std.gather(-1, action).squeeze(-1), out
+
+
+def test_the_plain_mean_drives_the_demonstrated_log_std_to_its_bound_and_the_preset_does_not():
+    """At a demonstrated pair whose TD error the posterior mean matches, the plain mean over the
+    actions leaves ``(1 - 1/A) log sigma`` of the Bellman term uncancelled, and sigma falls to the
+    reward head's bound; the preset's anchored KL cancels it, and sigma settles at the optimum
+    ``sigma^2 = 1 / (A + 1)`` of ``-(1/A) log sigma + (1 + 1/A) sigma^2 / 2``."""
+    droid = METHODS["droid"]
+    batch = TensorDict({
+        "observation": torch.randn(8, 4, generator=torch.Generator().manual_seed(0)),
+        "action": torch.tensor([0, 1, 1, 0, 1, 0, 0, 1]),
+        "demonstrator": torch.arange(8) % 2,
+        "next": {"observation": torch.randn(8, 4, generator=torch.Generator().manual_seed(1)),
+                 "action": torch.tensor([1, 0, 0, 1, 1, 0, 1, 0]),
+                 "terminated": (torch.arange(8) % 2 == 1).unsqueeze(-1)},
+    }, [8])
+    bound = -LOG_STD_BOUND
+    mean_mean, log_std_mean, out_mean = _train_log_std(
+        _zero_residual_loss(dataclasses.replace(droid, kl_action_reduction="mean")), batch)
+    mean_preset, log_std_preset, out_preset = _train_log_std(_zero_residual_loss(droid), batch)
+    assert torch.all(mean_mean == 0) and torch.all(mean_preset == 0)
+    assert torch.all(log_std_mean < bound + 0.1), log_std_mean
+    assert torch.all(log_std_preset > bound + 1), log_std_preset
+    torch.testing.assert_close(log_std_preset, torch.full((8,), -0.5 * math.log(3)), atol=0.02,
+                               rtol=0)
+    # the loss's own diagnostic says so
+    assert (out_mean["reward_log_std_at_bound"].item(), out_preset["reward_log_std_at_bound"].item()
+            ) == (1.0, 0.0)
+    torch.testing.assert_close(out_mean["reward_log_std"], log_std_mean.mean())
+    torch.testing.assert_close(out_preset["reward_log_std"], log_std_preset.mean())
+
+
+def test_the_posterior_diagnostic_counts_the_demonstrated_pairs_at_the_bound():
+    """``reward_log_std_at_bound``: the share of demonstrated pairs with log-std within 0.1 of the
+    head's lower bound -5, whatever the other actions' log-stds."""
+    log_std = LOG_STD_TABLE.copy()
+    rows, d, s, a = np.arange(5), BATCH["d"], BATCH["s"], BATCH["a"]
+    log_std[d, s, a] = [-4.95, -4.85, -5.0, 0.3, -4.9]  # at, not at, at, not at, at the margin
+    others = np.ones_like(log_std, dtype=bool)
+    others[d, s, a] = False
+    log_std[others] = -5.0  # undemonstrated pairs at the bound do not count
+    r_net = TensorDictModule(Table(MEAN_TABLE, log_std), in_keys=["observation", "demonstrator"],
+                             out_keys=["reward_mean", "reward_log_std"])
+    out = AVRILLoss(r_net, table_networks()[1], kl_all_actions=True)(batch_td())
+    assert out["reward_log_std_at_bound"].item() == pytest.approx(3 / 5, abs=1e-12)
+    assert out["reward_log_std"].item() == pytest.approx(log_std[d, s, a][rows].mean(), abs=1e-12)
+
+
+def _hand_bellman(loss, batch, *, detach):
+    """DROID's Bellman term written out from its heads (gamma 0.99, terminal mask, expected next
+    value), with ``V(s')`` detached by hand or not."""
+    r_head, q_head = loss.reward_network.module, loss.value_network.module
+    obs, demo, a = batch["observation"], batch["demonstrator"], batch["action"].unsqueeze(-1)
+    mean, log_std = (x.gather(-1, a).squeeze(-1) for x in r_head(obs, demo)[:2])
+    q = q_head(obs, demo)[0]
+    q_next = q_head(batch["next", "observation"], demo)[0]
+    v_next = (torch.softmax(q_next, -1) * q_next).sum(-1)
+    if detach:
+        v_next = v_next.detach()
+    v_next = v_next * (~batch["next", "terminated"].reshape(-1)).float()
+    td = q.gather(-1, a).squeeze(-1) - 0.99 * v_next
+    return (0.5 * math.log(2 * math.pi) + log_std
+            + 0.5 * ((td - mean) * torch.exp(-log_std)).pow(2)).mean()
+
+
+@pytest.mark.parametrize("which", ["loss", "oracle"])
+def test_a_detached_next_value_stops_the_bellman_gradient_there(which):
+    """``next_value_gradient="detached"``: the value network's gradient from ``loss_bellman`` is
+    the one with ``V(s')`` detached by hand; ``"through"`` (the preset) is the undetached one, and
+    the two differ. The losses themselves are equal. The same holds for the tests' oracle
+    (tests/avril_reference.py)."""
+    torch.manual_seed(0)
+    losses = {g: build_loss(dataclasses.replace(METHODS["droid"], next_value_gradient=g),
+                            n_demonstrators=N_DEMO, obs_dim=OBS, n_actions=ACT, hidden=(8,))
+              for g in ("through", "detached")}
+    losses["detached"].load_state_dict(losses["through"].state_dict())
+    assert METHODS["droid"].next_value_gradient == "through"
+    batch = _method_batch([0, 1, 2, 0, 1, 2])
+    grads = {}
+    for g, loss in losses.items():
+        params = list(loss.value_network.parameters())
+        out = loss(batch.clone()) if which == "loss" else reference_avril(loss, batch.clone())
+        hand = _hand_bellman(loss, batch, detach=g == "detached")
+        torch.testing.assert_close(out["loss_bellman"], hand)
+        grads[g] = torch.autograd.grad(out["loss_bellman"], params)
+        for got, want in zip(grads[g], torch.autograd.grad(hand, params)):
+            torch.testing.assert_close(got, want)
+    torch.testing.assert_close(losses["through"](batch)["loss_bellman"],
+                               losses["detached"](batch)["loss_bellman"])
+    diff = max(float((a - b).abs().max()) for a, b in zip(grads["through"], grads["detached"]))
+    assert diff > 1e-3, diff
+    with pytest.raises(ConfigError, match="next_value_gradient"):
+        AVRILLoss(*table_networks(), next_value_gradient="stopped")
 
 
 # --------------------------------------------------------------------------------------------------
@@ -481,7 +664,8 @@ N_DEMO, OBS, ACT = 3, 2, 4
 
 
 def test_methods_table_is_the_spec_table():
-    assert set(METHODS) == set(PRESET_TABLE)
+    # the anchors beyond the paper are checked in tests/test_anchors.py
+    assert set(METHODS) - set(ANCHORS) == set(PRESET_TABLE)
     for name, (per, rd, pd, e1, e2) in PRESET_TABLE.items():
         m = METHODS[name]
         assert (m.per_demonstrator, m.reward_distillation, m.policy_distillation, m.kl_all_actions,
@@ -720,16 +904,6 @@ def test_set_keys_on_avril_loss_with_a_terminal_key():
 # --- the terminal mask skips the next-state network on terminal rows, exactly -------------------
 
 
-def _full_evaluation(loss, batch):
-    """The unskipped computation: the value network on every next state, masked afterwards."""
-    td = batch.clone(False)
-    loss.reward_network(td)
-    loss.value_network(td)
-    nxt = loss._next_tensordict(batch)
-    loss.value_network(nxt)
-    return loss._avril_terms(td, nxt, None)
-
-
 @pytest.mark.parametrize("method", ["droid", "ablation_2", "ablation_4"])  # presets with Enhancement 2
 @pytest.mark.parametrize("features", [None, 3])
 @pytest.mark.parametrize("terminal", ["some", "all"])
@@ -738,7 +912,6 @@ def test_terminal_rows_skip_the_next_state_network_exactly(method, features, ter
     b, n_actions, n_demo = 10, 5, 3
     kw = dict(feature_dim=features) if features else {}
     loss = build_loss(method, n_demonstrators=n_demo, obs_dim=4, n_actions=n_actions, hidden=(8, 8), **kw)
-    loss.fast = False  # the reference path runs value_network, whose calls the hook counts
     assert loss.terminal_mask
     done = torch.arange(b) % 2 == 0 if terminal == "some" else torch.ones(b, dtype=torch.bool)
     data = {"observation": torch.randn(b, 4), "action": torch.randint(0, n_actions, (b,)),
@@ -750,18 +923,18 @@ def test_terminal_rows_skip_the_next_state_network_exactly(method, features, ter
         data[("next", "action_features")] = torch.randn(b, n_actions, features)
     batch = TensorDict(data, batch_size=[b])
 
-    rows = []
-    hook = loss.value_network.register_forward_hook(lambda m, args, out: rows.append(out.batch_size[0]))
+    rows = []  # the batch rows of each call of the Q head (its observation's first dimension)
+    hook = loss.value_network.module.register_forward_hook(
+        lambda m, args, out: rows.append(args[0].shape[0]))
     out = loss(batch)
     hook.remove()
     assert rows == ([b, b // 2] if terminal == "some" else [b])  # s, then the live s' only
     total = sum(v for k, v in out.items() if k.startswith("loss_"))
     grads = torch.autograd.grad(total, list(loss.parameters()), allow_unused=True)
 
-    losses, _ = _full_evaluation(loss, batch)
-    # the distillation terms see the state only, which the skip does not touch
-    ref_total = sum(v for k, v in loss(batch).items() if k.endswith("_distillation"))
-    ref_total = ref_total + sum(loss._reduce(v) for v in losses.values())
+    # the unskipped computation (tests/avril_reference.py): the value network on every next
+    # state, masked afterwards
+    ref_total = loss_total(reference_avril(loss, batch))
     torch.testing.assert_close(total, ref_total)
     ref_grads = torch.autograd.grad(ref_total, list(loss.parameters()), allow_unused=True)
     for g, r in zip(grads, ref_grads):
@@ -771,19 +944,30 @@ def test_terminal_rows_skip_the_next_state_network_exactly(method, features, ter
             torch.testing.assert_close(g, r)
 
 
-def test_kl_action_reduction_mean_divides_the_enhancement_1_term_by_the_action_count():
+def test_kl_action_reductions_of_enhancement_1_against_each_other():
+    """On the same weights: the mean is the sum over the actions divided by their count, and the
+    presets' anchored form is that mean plus AVRIL's own KL at the demonstrated action (the loss
+    without Enhancement 1)."""
     torch.manual_seed(0)
-    configs = {"mean": METHODS["droid"],  # the preset's own reduction
-               "sum": dataclasses.replace(METHODS["droid"], kl_action_reduction="sum", hidden=(8,))}
+    droid = METHODS["droid"]
+    configs = {"anchored": droid,  # the preset's own reduction
+               "mean": dataclasses.replace(droid, kl_action_reduction="mean"),
+               "sum": dataclasses.replace(droid, kl_action_reduction="sum"),
+               "avril_kl": dataclasses.replace(droid, kl_all_actions=False)}
     losses = {r: build_loss(cfg, n_demonstrators=N_DEMO, obs_dim=OBS, n_actions=ACT, hidden=(8,))
               for r, cfg in configs.items()}
-    losses["mean"].load_state_dict(losses["sum"].state_dict())
-    assert {r: loss.kl_action_reduction for r, loss in losses.items()} == {"mean": "mean", "sum": "sum"}
+    for r in ("anchored", "mean", "avril_kl"):
+        losses[r].load_state_dict(losses["sum"].state_dict())
+    assert {r: losses[r].kl_action_reduction for r in ("anchored", "mean", "sum")} == {
+        "anchored": "anchored", "mean": "mean", "sum": "sum"}
     batch = _method_batch([0, 1, 2, 0, 1, 2])
     out = {r: loss(batch) for r, loss in losses.items()}
-    assert out["sum"]["loss_kl"] > 0
+    assert out["sum"]["loss_kl"] > 0 and out["avril_kl"]["loss_kl"] > 0
     torch.testing.assert_close(out["mean"]["loss_kl"], out["sum"]["loss_kl"] / ACT)
+    torch.testing.assert_close(out["anchored"]["loss_kl"],
+                               out["mean"]["loss_kl"] + out["avril_kl"]["loss_kl"])
     for k in ("loss_policy", "loss_bellman"):
-        torch.testing.assert_close(out["mean"][k], out["sum"][k])
+        for r in ("anchored", "mean", "avril_kl"):
+            torch.testing.assert_close(out[r][k], out["sum"][k])
     with pytest.raises(ConfigError, match="kl_action_reduction"):
         AVRILLoss(*table_networks(), kl_all_actions=True, kl_action_reduction="max")

@@ -1,10 +1,12 @@
-"""The fast training step (docs/speed.md): the same losses and gradients as the reference path,
-each network evaluated only at the actions its terms read, no host reads in a compiled step, and
-``device=`` placement."""
+"""The fast training step (docs/speed.md): the same losses and gradients as the test oracles
+(tests/avril_reference.py for AVRIL and DROID, tests/cql_reference.py for CQL: every network at
+every action), each network evaluated only at the actions its terms read, no host reads in a
+compiled step, and ``device=`` placement."""
 
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 
 import numpy as np
@@ -12,7 +14,9 @@ import pytest
 import torch
 from tensordict import TensorDict
 
+from avril_reference import ReferenceAVRILLoss, opaque_networks, reference_avril
 from conftest import raw_demos
+from cql_reference import ReferenceCQLLoss
 from droid_rl.data import make_demonstrations
 from droid_rl.downstream import train_cql
 from droid_rl.errors import ConfigError, DroidInputError
@@ -21,6 +25,7 @@ from droid_rl.methods import METHODS, build_loss
 from droid_rl.modules import PerActionNet, QHead, RewardHead
 from droid_rl.modules.distributional import make_cql_actor
 from droid_rl.objectives import AVRILLoss
+from droid_rl.objectives.avril import takes_actions
 from droid_rl.objectives.cql import DistributionalCQLLoss
 from droid_rl.training import TrainingConfig, train_offline
 
@@ -77,24 +82,34 @@ def assert_same_step(reference: torch.nn.Module, fast: torch.nn.Module, batch: T
 
 
 def fast_and_reference(make):
+    """The test oracle (tests/avril_reference.py) on the loss's own weights, and the loss."""
     torch.manual_seed(0)
-    fast = make()
-    reference = copy.deepcopy(fast)
-    reference.fast = False
-    assert fast.fast
-    return reference, fast
+    loss = make()
+    return ReferenceAVRILLoss(loss), loss
 
 
-# --- fast == reference --------------------------------------------------------------------------
+# --- the loss == its oracle ---------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("method", sorted(METHODS))
+# the anchors (BC, IQ-Learn) read every action of one network anyway: nothing to compare
+@pytest.mark.parametrize("method", sorted(m for m, c in METHODS.items() if c.objective == "avril"))
 @pytest.mark.parametrize("features", [True, False])
-def test_fast_path_equals_reference_for_every_preset(method, features):
+@pytest.mark.parametrize("networks", ["heads", "generic"])
+def test_fast_path_equals_reference_for_every_preset(method, features, networks):
+    """``"generic"``: the same networks behind modules that take no ``action=``, which the loss
+    evaluates at every action (its path for any TensorDictModule)."""
     kw = {"feature_dim": FEAT} if features else {}
     reference, fast = fast_and_reference(lambda: build_loss(
         method, n_demonstrators=N_DEMO, obs_dim=OBS, n_actions=N_ACT, hidden=(16, 16), **kw))
+    if networks == "generic":
+        opaque_networks(fast)
+        assert not takes_actions(fast.reward_network) and not takes_actions(fast.value_network)
+    else:
+        assert takes_actions(fast.reward_network) and takes_actions(fast.value_network)
     assert_same_step(reference, fast, mars_batch(features=features))
+    # the oracle as benchmarks/mars_step.py times it: terminal next states skipped
+    assert_same_step(ReferenceAVRILLoss(fast, skip_terminal=True), fast,
+                     mars_batch(features=features))
 
 
 @pytest.mark.parametrize("terminal", ["none", "all"])
@@ -110,6 +125,25 @@ def test_fast_path_equals_reference_for_each_next_value(terminal, next_action):
     assert_same_step(reference, fast, mars_batch(terminal=terminal))
 
 
+@pytest.mark.parametrize("reduction", ["anchored", "mean", "sum"])
+def test_fast_path_equals_reference_for_each_kl_action_reduction(reduction):
+    reference, fast = fast_and_reference(lambda: build_loss(
+        dataclasses.replace(METHODS["ablation_4"], kl_action_reduction=reduction),
+        n_demonstrators=N_DEMO, obs_dim=OBS, n_actions=N_ACT, feature_dim=FEAT, hidden=(16, 16)))
+    assert fast.kl_action_reduction == reduction
+    assert_same_step(reference, fast, mars_batch())
+
+
+@pytest.mark.parametrize("next_action", ["expected", "soft"])
+def test_fast_path_equals_reference_with_a_detached_next_value(next_action):
+    reference, fast = fast_and_reference(lambda: build_loss(
+        dataclasses.replace(METHODS["droid"], next_action=next_action,
+                            next_value_gradient="detached"),
+        n_demonstrators=N_DEMO, obs_dim=OBS, n_actions=N_ACT, feature_dim=FEAT, hidden=(16, 16)))
+    assert fast.next_value_gradient == "detached"
+    assert_same_step(reference, fast, mars_batch())
+
+
 def _cql(atoms: int, dueling: bool, double: bool, features: bool) -> DistributionalCQLLoss:
     actor = make_cql_actor(OBS, N_ACT, feature_dim=FEAT if features else None, n_atoms=atoms,
                            v_min=-1.0, v_max=2.0, dueling=dueling, hidden=(16, 16))
@@ -120,25 +154,36 @@ def _cql(atoms: int, dueling: bool, double: bool, features: bool) -> Distributio
     return loss
 
 
+def cql_and_reference(loss: DistributionalCQLLoss) -> tuple[torch.nn.Module, DistributionalCQLLoss]:
+    """The test oracle (tests/cql_reference.py) on ``loss``'s own weights, and ``loss``."""
+    torch.manual_seed(0)
+    return ReferenceCQLLoss(loss), loss
+
+
 @pytest.mark.parametrize(("atoms", "dueling", "double"),
                          [(51, True, True), (51, False, True), (51, True, False), (1, False, False),
                           (1, True, True)])
 @pytest.mark.parametrize("terminal", ["some", "all", "none"])
-def test_fast_cql_equals_reference(atoms, dueling, double, terminal):
-    reference, fast = fast_and_reference(lambda: _cql(atoms, dueling, double, features=True))
-    assert_same_step(reference, fast, mars_batch(terminal=terminal, reward=True))
+def test_cql_equals_the_reference(atoms, dueling, double, terminal):
+    torch.manual_seed(0)
+    reference, loss = cql_and_reference(_cql(atoms, dueling, double, features=True))
+    assert_same_step(reference, loss, mars_batch(terminal=terminal, reward=True))
     # the per-sample priority written into the batch agrees too
     a, b = mars_batch(terminal=terminal, reward=True), mars_batch(terminal=terminal, reward=True)
-    reference(a), fast(b)
+    reference(a), loss(b)
     torch.testing.assert_close(b["td_error"], a["td_error"], rtol=1e-5, atol=1e-6)
 
 
-def test_fast_cql_equals_reference_for_vector_input():
-    reference, fast = fast_and_reference(lambda: _cql(51, True, True, features=False))
-    assert_same_step(reference, fast, mars_batch(features=False, reward=True))
+@pytest.mark.parametrize(("atoms", "dueling", "double"),
+                         [(51, True, True), (51, False, False), (1, False, False), (1, True, True)])
+@pytest.mark.parametrize("terminal", ["some", "all", "none"])
+def test_cql_equals_the_reference_for_vector_input(atoms, dueling, double, terminal):
+    torch.manual_seed(0)
+    reference, loss = cql_and_reference(_cql(atoms, dueling, double, features=False))
+    assert_same_step(reference, loss, mars_batch(features=False, terminal=terminal, reward=True))
 
 
-def test_fast_cql_bad_action_still_raises_on_cpu():
+def test_cql_bad_action_still_raises_on_cpu():
     loss = _cql(51, True, True, features=True)
     bad = mars_batch(reward=True)
     bad["action"][0] = N_ACT
@@ -262,13 +307,12 @@ def _soft_loss(beta: float, gamma: float = 0.9) -> AVRILLoss:
                      next_action="soft", inverse_temperature=beta)
 
 
-@pytest.mark.parametrize("fast", [True, False])
-def test_soft_next_value_is_the_hand_computed_logsumexp(fast):
+@pytest.mark.parametrize("which", ["loss", "oracle"])
+def test_soft_next_value_is_the_hand_computed_logsumexp(which):
     beta, gamma = 2.5, 0.9
     loss = _soft_loss(beta, gamma)
-    loss.fast = fast
     batch = mars_batch()
-    out = loss(batch)
+    out = loss(batch) if which == "loss" else reference_avril(loss, batch)
     reward, q = loss.reward_network.module, loss.value_network.module
     with torch.no_grad():
         args = batch["observation"], batch["demonstrator"], batch["action_features"]
@@ -347,8 +391,8 @@ def test_fast_step_on_cuda_equals_cpu():
         torch.testing.assert_close(out_g[k].cpu(), out_c[k], rtol=1e-4, atol=1e-5)
     for a, b in zip(g_g, g_c):
         torch.testing.assert_close(a.cpu(), b, rtol=1e-4, atol=1e-5)
-    reference, fast = fast_and_reference(lambda: _cql(51, True, True, features=True).to("cuda"))
-    assert_same_step(reference, fast, mars_batch(reward=True).to("cuda"))
+    reference, loss = cql_and_reference(_cql(51, True, True, features=True).to("cuda"))
+    assert_same_step(reference, loss, mars_batch(reward=True).to("cuda"))
 
 
 def _relabelled_demos():

@@ -2,10 +2,13 @@
 test per experiment and metric with (seed, demonstration) blocks, the Nemenyi post-hoc test of
 DROID against each baseline and each ablation, Shapiro-Wilk and Levene checks, and the pairwise
 PERMANOVA of the demonstrators' heterogeneity; beside the tests, Experiment 3's validity check
-per seed and the headroom of every metric between the reference rows (ceiling and floor).
+per seed (Experiment 3 pools the seeds that pass it, :func:`experiment3_pool`) and the headroom of
+every metric between the reference rows (ceiling and floor).
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -26,15 +29,18 @@ from droid_rl.protocol.experiments import (
     REFERENCE,
     TRUE_REWARD,
 )
+from droid_rl.protocol.results import DomainAnalysis, UnitOutput
 from droid_rl.stats import compare_methods, homoscedasticity, normality, permanova_pairwise
 from droid_rl.stats.headroom import gap_closed, separates
 
 __all__ = [
+    "Experiment3Pool",
     "analyse",
     "assumption_rows",
     "block_table",
     "compare",
     "comparison_rows",
+    "experiment3_pool",
     "headroom",
     "metric_means",
     "validity",
@@ -150,6 +156,35 @@ def validity(records: list[dict], domain: str, seeds) -> dict[int, dict]:
     return out
 
 
+@dataclass(frozen=True)
+class Experiment3Pool:
+    """Which seeds one domain's Experiment 3 pools, and whether it counts.
+
+    Attributes:
+        seeds: the seeds pooled into Experiment 3's tests: those whose validity check passes (every
+            seed when none passes: its comparisons are then only shown).
+        left_out: the seeds whose validity check fails.
+        counts: Experiment 3 enters the win / tie / loss counts: at least two thirds of the seeds
+            (rounded up: 2 of 3, 1 of 1) pass.
+    """
+
+    seeds: tuple[int, ...]
+    left_out: tuple[int, ...]
+    counts: bool
+
+
+def experiment3_pool(checks: dict[int, dict]) -> Experiment3Pool:
+    """Experiment 3's pooling rule (docs/protocol.md, Experiment 3's validity check) from the
+    validity check of each seed (:func:`validity`): pool the seeds that pass; count the experiment
+    when they are at least two thirds of the seeds run, rounded up, so that a majority of the
+    seeds, and at least two of them wherever two or more ran, stand behind its tests."""
+    valid = tuple(s for s, c in checks.items() if c["valid"])
+    left_out = tuple(s for s in checks if s not in valid)
+    needed = -(-2 * len(checks) // 3)  # ceil(2 n / 3) in integers
+    return Experiment3Pool(seeds=valid or tuple(checks), left_out=left_out,
+                           counts=bool(valid) and len(valid) >= needed)
+
+
 def headroom(records: list[dict], domain: str, experiment: str, methods: list[str]) -> dict:
     """Per metric of one experiment: whether the ceiling is significantly better than the floor
     (:func:`droid_rl.stats.headroom.separates`, over the (seed, demonstration) blocks) and the
@@ -173,18 +208,20 @@ def headroom(records: list[dict], domain: str, experiment: str, methods: list[st
     return out
 
 
-def analyse(domain: str, runs: list[dict], config: ProtocolConfig) -> dict:
-    """Every statistic of one domain, from the pooled records of its seeds' unit outputs.
-
-    Returns ``paper`` / ``ablation`` (experiment -> metric -> comparison), ``tables``
-    ((experiment, kind) -> metric -> block table), ``notes``, ``assumptions``, ``heterogeneity``
-    (the PERMANOVA result), ``validity`` (seed -> Experiment 3's check) and
-    ``experiment3_valid`` (every seed passes; ``None`` without Experiment 3), ``headroom``
-    (experiment -> metric -> :func:`headroom`) and the pooled ``records``.
-    """
-    records = [r for run in runs for r in run["records"]]
-    paper = list(PAPER_METHODS)
+def analyse(domain: str, runs: list[UnitOutput], config: ProtocolConfig) -> DomainAnalysis:
+    """Every statistic of one domain (:class:`~droid_rl.protocol.results.DomainAnalysis`), from
+    the pooled records of its seeds' unit outputs; Experiment 3's tests, means and headroom from
+    the seeds :func:`experiment3_pool` pools only."""
+    records = [r for run in runs for r in run.records]
     out = {"paper": {}, "ablation": {}, "tables": {}, "notes": [], "assumptions": {}}
+    out["validity"], out["experiment3_valid"], out["experiment3_pool"] = {}, None, None
+    if config.runs_experiment3:
+        out["validity"] = validity(records, domain, config.seeds)
+        pool = experiment3_pool(out["validity"])
+        out["experiment3_pool"], out["experiment3_valid"] = pool, pool.counts
+        # Experiment 3's tests, means and headroom read the pooled seeds only
+        records = [r for r in records if r["experiment"] != EXP3 or r["seed"] in pool.seeds]
+    paper = list(PAPER_METHODS)
     for experiment in config.experiments():
         comps, tables, notes = compare(records, domain, experiment, paper)
         out["paper"][experiment], out["tables"][(experiment, "paper")] = comps, tables
@@ -196,22 +233,20 @@ def analyse(domain: str, runs: list[dict], config: ProtocolConfig) -> dict:
             comps, tables, notes = compare(records, domain, experiment, [*ablations, REFERENCE])
             out["ablation"][experiment], out["tables"][(experiment, "ablation")] = comps, tables
             out["notes"] += [f"ablations, {EXPERIMENTS[experiment]}: {n}" for n in notes]
-    out["validity"], out["experiment3_valid"] = {}, None
-    if config.runs_experiment3:
-        out["validity"] = validity(records, domain, config.seeds)
-        out["experiment3_valid"] = all(v["valid"] for v in out["validity"].values())
     ablation_entrants = [m for m in config.methods_of(domain) if m not in PAPER_METHODS]
     out["headroom"] = {
         e: headroom(records, domain, e, paper + (ablation_entrants if e != EXP3 else []))
         for e in config.experiments()
     }
-    x = np.concatenate([run["features"][0] for run in runs])
-    groups = np.concatenate([run["features"][1] for run in runs])
+    x = np.concatenate([run.features[0] for run in runs])
+    groups = np.concatenate([run.features[1] for run in runs])
     out["heterogeneity"] = permanova_pairwise(
         x, groups, permutations=config.permutations, seed=config.seeds[0]
     )
     out["records"] = records
-    return out
+    # a method without a reward posterior (the anchors) logs no diagnostic: its record says nothing
+    out["posterior"] = [p for run in runs for p in run.posterior if "reward_log_std" in p]
+    return DomainAnalysis(**out)
 
 
 def metric_means(records: list[dict]) -> list[tuple]:
@@ -230,13 +265,13 @@ def metric_means(records: list[dict]) -> list[tuple]:
     return out
 
 
-def comparison_rows(stats: dict) -> list[tuple]:
+def comparison_rows(stats: dict[str, DomainAnalysis]) -> list[tuple]:
     """The report's DROID-vs tables as rows: Friedman and Nemenyi per domain, kind, experiment,
     metric."""
     rows = []
     for domain, st in stats.items():
         for kind in ("paper", "ablation"):
-            for experiment, comps in st[kind].items():
+            for experiment, comps in getattr(st, kind).items():
                 for metric, c in comps.items():
                     for baseline, post in c.posthoc.items():
                         rows.append(

@@ -1,4 +1,4 @@
-"""The job cache (``--cache DIR``, docs/protocol.md "Long runs"): finished jobs and finished units
+"""The job cache (``--cache DIR``, docs/reliability.md, section 4): finished jobs and finished units
 on disk, so that a stopped sweep resumes where it stopped and seeds run apart pool into one report.
 
 A cache entry is keyed by its :class:`JobSpec` (which job), the settings it depends on (read from
@@ -21,7 +21,7 @@ import numpy as np
 from droid_rl.checkpoint import atomic_write_bytes, load_checkpoint, save_checkpoint
 from droid_rl.errors import CheckpointError
 from droid_rl.protocol.config import ProtocolConfig
-from droid_rl.protocol.experiments import DOMAINS
+from droid_rl.protocol.results import JobResult, UnitOutput
 
 __all__ = [
     "JOB_VERSIONS",
@@ -45,8 +45,10 @@ __all__ = [
 #: job's key holds the method and CQL versions, as it reads a method's model. A bumped version
 #: starts fresh entries instead of mixing two codes.
 #: History: method 2, cql 2 — Enhancement 1 averaged over actions; experiment 3 on the
-#: downstream data (CartPole coverage) with the negated-reward validity runs.
-JOB_VERSIONS = {"method": 2, "cql": 2, "reference": 1}
+#: downstream data (CartPole coverage) with the negated-reward validity runs. method 3 —
+#: Enhancement 1 anchored at the demonstrated action's own KL; a method job returns its reward
+#: posterior's diagnostic.
+JOB_VERSIONS = {"method": 3, "cql": 2, "reference": 1}
 UNIT_FORMAT = "droid-rl benchmark unit 1"
 
 
@@ -83,20 +85,28 @@ def library_versions() -> dict[str, str]:
     return {lib.__name__: lib.__version__ for lib in (torch, np, scipy, tensordict, torchrl)}
 
 
+# the shared settings that say which units a sweep has and how it is analysed, not what a job
+# computes
+_EXTENT = ("domains", "seeds", "no_ablations", "anchors", "permutations")
+# the shared settings that change experiment 3 only
+_EXPERIMENT3 = ("no_cql",)
+
+
 def job_settings(kind: str, domain: str, config: ProtocolConfig) -> dict:
     """The settings a ``kind`` job of ``domain`` depends on: the config's results part without the
-    sweep's extent (domains, seeds, which presets run), the statistics' permutations, the other
-    domain's sizes and, for a method, the downstream CQL's (a rerun with other CQL settings reuses
-    the trained methods)."""
-    other = tuple(f"{d}_" for d in DOMAINS if d != domain)  # the other domains' sizes
-    extent = ("domains", "seeds", "no_ablations", "cartpole_ablations", "permutations")
-    return {
+    sweep's extent (domains, seeds, which methods run), the statistics' permutations and the other
+    domains' settings and, for a method, the downstream CQL's (a rerun with other CQL settings
+    reuses the trained methods). Flat, as in results.json's ``config``."""
+    method = kind in ("method", "reference")
+    settings = config.settings(domain)
+    own = settings.flat(("sizes", "cql", "cql_data"), experiment3=not method)
+    domains_keys = {k for s in config.domain_settings.values() for k in s.flat()}
+    shared = {
         k: v
         for k, v in config.as_dict().items()
-        if k not in extent
-        and not k.startswith(other)
-        and not (kind in ("method", "reference") and "cql" in k)
+        if k not in domains_keys and k not in _EXTENT and not (method and k in _EXPERIMENT3)
     }
+    return {**shared, **own}
 
 
 def _key(doc: dict) -> str:
@@ -152,51 +162,44 @@ def unit_path(
 
 
 def save_job(path: Path, out: dict) -> None:
-    """Write a finished job's plain-data result atomically (a droid-rl checkpoint file:
-    checksummed, loaded without pickled code)."""
+    """Write a finished job's plain-data result (:meth:`JobResult.to_plain`) atomically (a
+    droid-rl checkpoint file: checksummed, loaded without pickled code)."""
     save_checkpoint(path, {"job": out})
 
 
-def load_job(path: Path, rebuild=None) -> dict | None:
-    """A cached job's result (``rebuild(out)`` applied, e.g. to turn a stored state dict back into
-    a model), or ``None`` with a :class:`CacheWarning` when the file is damaged, so the job runs
+def load_job(path: Path, rebuild=JobResult.from_plain) -> JobResult | None:
+    """A cached job's result: ``rebuild`` of its plain data (its curves as tuples, marked as read
+    from the cache), e.g. :meth:`MethodResult.from_plain` with its model rebuilt from the stored
+    state dict; or ``None`` with a :class:`CacheWarning` when the file is damaged, so the job runs
     again and replaces it."""
     try:
-        out = load_checkpoint(path)["job"]
-        if rebuild is not None:
-            out = rebuild(out)
-    except (CheckpointError, KeyError, RuntimeError) as err:
+        doc = load_checkpoint(path)["job"]
+        doc["curves"], doc["cached"] = [tuple(c) for c in doc["curves"]], True
+        out = rebuild(doc)
+    except (CheckpointError, KeyError, RuntimeError, TypeError) as err:
         warnings.warn(
             f"--cache: ignoring the damaged entry {path} ({err}); running the job again",
             CacheWarning,
             stacklevel=2,
         )
         return None
-    out["curves"] = [tuple(c) for c in out["curves"]]
-    out["cached"] = True
     return out
 
 
 # Finished units: beside its jobs' files, each (domain, seed) unit's output is kept as one small
 # gzipped JSON file. A unit read back needs none of its jobs, so these files alone (git ignores the
 # .pt job files) let a later run, on another day or machine, pool seeds that ran apart into one
-# report: docs/protocol.md, "Running the protocol in pieces".
+# report: docs/reliability.md#running-the-protocol-in-pieces-unit-files.
 
 
-def save_unit(path: Path, output: dict) -> None:
+def save_unit(path: Path, output: UnitOutput) -> None:
     """Write a unit's output (:func:`droid_rl.protocol.jobs.assemble`) as gzipped JSON, atomically:
-    everything the results, report and figures use (the feature arrays keep their dtype), but not
-    the training curves, which run to megabytes at full size and only feed ``--logger``."""
-    plain = {k: v for k, v in output.items() if k not in ("features", "cached_jobs", "curves")}
-    plain["features"] = [
-        {"dtype": str(a.dtype), "shape": list(a.shape), "data": a.ravel().tolist()}
-        for a in output["features"]
-    ]
-    body = json.dumps({"format": UNIT_FORMAT, "unit": plain}).encode()
+    everything the results, report and figures use (:meth:`UnitOutput.to_plain`)."""
+    body = json.dumps({"format": UNIT_FORMAT, "unit": output.to_plain()}).encode()
     atomic_write_bytes(path, gzip.compress(body, mtime=0))
 
 
-def load_unit(path: Path) -> dict | None:
+def load_unit(path: Path) -> UnitOutput | None:
     """A finished unit's output (with no training curves), or ``None`` with a
     :class:`CacheWarning` when the file is damaged, so the unit's jobs run (or are read from their
     own cache files) again and the file is replaced."""
@@ -204,11 +207,7 @@ def load_unit(path: Path) -> dict | None:
         doc = json.loads(gzip.decompress(path.read_bytes()).decode("utf-8"))
         if doc.get("format") != UNIT_FORMAT:
             raise ValueError(f"format {doc.get('format')!r}, expected {UNIT_FORMAT!r}")
-        out = doc["unit"]
-        out["features"] = tuple(
-            np.asarray(f["data"], dtype=f["dtype"]).reshape(f["shape"]) for f in out["features"]
-        )
-        out["curves"], out["cached_jobs"] = [], out["jobs"]
+        out = UnitOutput.from_plain(doc["unit"])
     except (
         OSError,
         EOFError,

@@ -1,10 +1,14 @@
 """A finished sweep's outputs (docs/protocol.md): ``results.json`` (every metric of every
 demonstration, method, experiment, domain and seed), ``report.md`` (tables and a plain-words
-summary generated from the statistics), ``tables.tex`` and ``timings.json``."""
+summary generated from the statistics), ``tables.tex`` and ``timings.json``. The report's sections
+on the run's own checks (Experiment 3's validity, headroom, assumptions, the reward posterior) are
+in :mod:`droid_rl.protocol.report_checks`."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -24,6 +28,13 @@ from droid_rl.protocol.experiments import (
     REFERENCE_ROWS,
     TRUE_REWARD,
 )
+from droid_rl.protocol.report_checks import (
+    assumption_lines,
+    headroom_lines,
+    posterior_lines,
+    validity_lines,
+)
+from droid_rl.protocol.report_format import fmt, num
 from droid_rl.stats import apa_table
 
 __all__ = [
@@ -37,21 +48,16 @@ __all__ = [
 ]
 
 
-def fmt(x: float, d: int = 3) -> str:
-    return "n/a" if not np.isfinite(x) else f"{x:.{d}f}"
-
-
-def num(x: float) -> str:
-    """Three decimals, or four significant digits for large values (CartPole KL can reach 1e5)."""
-    return f"{x:.3f}" if abs(x) < 1000 else f"{x:.4g}"
-
-
 def results_of(config: ProtocolConfig, runs: dict, stats: dict) -> dict:
     """``results.json``: the config, the experiments and metrics, every record, the reward
     recovery and the heterogeneity tests. Timings live apart (``timings.json``), so that two runs
     with the same seed write identical bytes."""
-    records = [r for d in config.domains for run in runs[d] for r in run["records"]]
-    recovery = [r for d in config.domains for run in runs[d] for r in run["recovery"]]
+    records = [r for d in config.domains for run in runs[d] for r in run.records]
+    recovery = [r for d in config.domains for run in runs[d] for r in run.recovery]
+    posterior = [p for d in config.domains for p in stats[d].posterior]
+    # units kept from before the posterior diagnostic was recorded have none: their results.json
+    # stays as it was written
+    extra = {"posterior_diagnostic": posterior} if posterior else {}
     return {
         "config": config.as_dict(),
         "experiments": {e: EXPERIMENTS[e] for e in config.experiments()},
@@ -66,6 +72,11 @@ def results_of(config: ProtocolConfig, runs: dict, stats: dict) -> dict:
             d: {str(seed): check for seed, check in st["validity"].items()}
             for d, st in stats.items()
         },
+        "experiment3_pool": {
+            d: dataclasses.asdict(st["experiment3_pool"])
+            for d, st in stats.items()
+            if st["experiment3_pool"] is not None
+        },
         "headroom": {d: st["headroom"] for d, st in stats.items()},
         "records": records,
         "reward_recovery": recovery,
@@ -78,6 +89,7 @@ def results_of(config: ProtocolConfig, runs: dict, stats: dict) -> dict:
             }
             for d, st in stats.items()
         },
+        **extra,
     }
 
 
@@ -138,78 +150,6 @@ def reference_lines(stats: dict, domain: str, experiment: str) -> list[str]:
             cells.append(f"{num(v.mean())} ± {num(sem)}" if len(v) else "—")
         if any(c != "—" for c in cells):
             lines.append(f"| *{LABEL[ref]}* | " + " | ".join(cells) + " |")
-    return lines
-
-
-def validity_lines(stats: dict) -> list[str]:
-    """The report's first table: Experiment 3's validity check per domain and seed."""
-    rows = [(d, seed, c) for d, st in stats.items() for seed, c in st["validity"].items()]
-    if not rows:
-        return []
-    lines = [
-        "## Experiment 3's validity check",
-        "",
-        (
-            "CQL on the true reward against CQL on the negated true reward, same data and "
-            "settings, scored on the held-out demonstrations. Valid: the true reward's policy has "
-            "the significantly higher true return (one-sided Wilcoxon signed-rank, α = 0.05) *and* "
-            "reaches 90 % of the demonstrators' own true return (CartPole) or the goal on 90 % of "
-            "the held-out sols (Mars). Where it fails, Experiment 3 cannot tell a reward from its "
-            "negation: its comparisons are shown but kept out of the win/tie/loss counts."
-        ),
-        "",
-        (
-            "| Domain | Seed | True return (true reward) | True return (negated) | p | Criterion "
-            "| Achieved | Valid |"
-        ),
-        "|:---|---:|---:|---:|---:|:---|---:|:---:|",
-    ]
-    for d, seed, c in rows:
-        lines.append(
-            f"| {get_domain(d).label} | {seed} | {num(c['true_return_mean'])} | "
-            f"{num(c['negated_return_mean'])} | {c['p_value']:.3g} | {c['criterion']} "
-            f"(≥ {c['required']:.2f}) | {fmt(c['achieved'], 2)} | "
-            f"{'yes' if c['valid'] else '**no**'} |"
-        )
-    return lines + [""]
-
-
-def headroom_lines(d, stats: dict, experiments: list[str]) -> list[str]:
-    """Per experiment and metric: ceiling, floor, whether they separate, and the gap each paper
-    method closes."""
-    lines = [
-        f"### Headroom ({d.label})",
-        "",
-        (
-            "Share of the floor-to-ceiling gap each method closes, (method − floor) / (ceiling − "
-            "floor) of the means: 0 is the uniform-random floor, 1 the demonstrators' own "
-            "soft-optimal policies. A metric is *too close to separate methods* when the ceiling "
-            "is not significantly better than the floor on it (one-sided paired Wilcoxon, "
-            "α = 0.05): every method lies between the two, so its rank tests there have nothing "
-            "to find."
-        ),
-        "",
-        "| Experiment | Metric | Ceiling | Floor | p | "
-        + " | ".join(LABEL[m] for m in PAPER_METHODS)
-        + " |",
-        "|:---|:---|---:|---:|---:|" + "---:|" * len(PAPER_METHODS),
-    ]
-    close = []
-    for experiment in experiments:
-        for metric, h in stats["headroom"].get(experiment, {}).items():
-            gaps = " | ".join(fmt(h["gap_closed"].get(m, float("nan")), 2) for m in PAPER_METHODS)
-            flag = "" if h["separates"] else " (too close)"
-            lines.append(
-                f"| {EXPERIMENTS[experiment]} | {METRIC_LABEL[metric]}{flag} | {num(h['ceiling'])} "
-                f"| {num(h['floor'])} | {h['p_value']:.3g} | {gaps} |"
-            )
-            if not h["separates"]:
-                close.append(f"{METRIC_LABEL[metric]} ({EXPERIMENTS[experiment]})")
-    lines += [
-        "",
-        "Too close to separate methods: " + ("; ".join(close) if close else "none") + ".",
-        "",
-    ]
     return lines
 
 
@@ -274,8 +214,9 @@ def glance_lines(stats: dict) -> list[str]:
         "",
         ("wins / ties / losses: DROID against the baselines (and, on Experiments 1-2 where they "
         "ran, the ablations) on every metric; win or loss is a significant Nemenyi test after a "
-        "significant Friedman test, α = 0.05; *invalid*: Experiment 3's validity check failed, so "
-        "it is not counted. ceiling > floor: the metrics on which the demonstrators' own policies "
+        "significant Friedman test, α = 0.05; *invalid*: fewer than two thirds of the seeds pass "
+        "Experiment 3's validity check, so it is not counted. "
+        "ceiling > floor: the metrics on which the demonstrators' own policies "
         "are significantly better than uniform random; DROID's share of the gap: the median over "
         "those metrics of (DROID − floor) / (ceiling − floor)."),
         "",
@@ -328,8 +269,8 @@ def summary_lines(domain: str, stats: dict) -> list[str]:
     ]
     if excluded:
         lines.append(
-            f"Experiment 3 is invalid on {d.label} (its validity check fails on at least one "
-            "seed), so its comparisons are left out of these counts."
+            f"Experiment 3 is invalid on {d.label} (fewer than two thirds of its seeds pass the "
+            "validity check), so its comparisons are left out of these counts."
         )
     lines.append("Significantly better: " + ("; ".join(wins) if wins else "nowhere") + ".")
     lines.append("Significantly worse: " + ("; ".join(losses) if losses else "nowhere") + ".")
@@ -400,42 +341,9 @@ def domain_section(
     if stats["notes"]:
         lines += ["Notes: " + "; ".join(stats["notes"]) + ".", ""]
     lines += headroom_lines(d, stats, config.experiments())
-    lines += _assumptions(d, stats) + _heterogeneity(d, stats["heterogeneity"])
+    lines += assumption_lines(d, stats) + _heterogeneity(d, stats["heterogeneity"])
     lines += _recovery(d, recovery, config)
-    return lines
-
-
-def _assumptions(d, stats: dict) -> list[str]:
-    lines = [
-        f"### Assumption checks ({d.label}, paper methods)",
-        "",
-        "| Experiment | Metric | Shapiro–Wilk: non-normal samples | min p | Levene p |",
-        "|:---|:---|---:|---:|---:|",
-    ]
-    n_tests = n_nonnormal = n_lev = n_lev_rej = 0
-    for experiment, rows in stats["assumptions"].items():
-        for r in rows:
-            n_tests += r["n_samples"]
-            n_nonnormal += r["non_normal"]
-            n_lev += int(np.isfinite(r["levene_p"]))
-            n_lev_rej += int(r["levene_rejected"])
-            lines.append(
-                f"| {EXPERIMENTS[experiment]} | {METRIC_LABEL[r['metric']]} | "
-                f"{r['non_normal']} / {r['n_samples']} | {fmt(r['min_shapiro_p'], 4)} | "
-                f"{fmt(r['levene_p'], 4)} |"
-            )
-    lines += [
-        "",
-        f"Shapiro–Wilk rejects normality for {n_nonnormal} of {n_tests} method samples and "
-        f"Levene rejects equal variances for {n_lev_rej} of {n_lev} metric families"
-        + (
-            ": the parametric ANOVA assumptions do not hold throughout, hence the "
-            "non-parametric Friedman test (supplement §3)."
-            if n_nonnormal + n_lev_rej
-            else ": no violation detected at this size; the non-parametric tests remain valid."
-        ),
-        "",
-    ]
+    lines += posterior_lines(d, stats["posterior"], config)
     return lines
 
 
@@ -500,9 +408,11 @@ def render_report(
     seconds: dict,
     figures: list[str],
     cached: int = 0,
+    sections: Sequence[str] = (),
 ) -> str:
-    """``report.md``: the run's mode, sizes and times, the summary, one section per domain and
-    the figures. ``seconds``: per domain the job time, per stage this run's wall time, ``total``."""
+    """``report.md``: the run's mode, sizes and times, the summary, one section per domain, the
+    lines of ``sections`` (e.g. the anchors', :mod:`droid_rl.protocol.anchors`) and the figures.
+    ``seconds``: per domain the job time, per stage this run's wall time, ``total``."""
     # a domain's job time is stored with each job, so it can far exceed this run's wall time when
     # the jobs were read back; the two are stated apart so that the line does not read as a
     # contradiction
@@ -527,7 +437,8 @@ def render_report(
         "Sizes: " + sizes,
         "",
         "Blocks are (seed, demonstration) pairs: the seeds' demonstrations are pooled into one "
-        "Friedman test per experiment and metric. "
+        "Friedman test per experiment and metric (Experiment 3: the seeds whose validity check "
+        "passes). "
         + (
             "Experiment 3 scores, for each held-out demonstration, the CQL policy trained on its "
             "own demonstrator's learned reward."
@@ -543,6 +454,7 @@ def render_report(
         lines += summary_lines(domain, st)
     for domain, st in stats.items():
         lines += domain_section(domain, st, recovery, config)
+    lines += list(sections)
     lines += (
         ["## Figures", ""] + [f"![{Path(f).stem}](figures/{Path(f).name})" for f in figures] + [""]
     )

@@ -12,6 +12,7 @@ from collections.abc import Sequence
 import torch
 
 from droid_rl.protocol.analysis import analyse
+from droid_rl.protocol.anchors import analyse_anchors, anchor_results, anchors_section
 from droid_rl.protocol.backends import run_graph
 from droid_rl.protocol.config import ProtocolConfig
 from droid_rl.protocol.figures import draw_figures
@@ -46,33 +47,37 @@ def run_protocol(config: ProtocolConfig) -> dict:
     runs = {
         d: [out for unit, out in zip(units, outputs) if unit.domain == d] for d in config.domains
     }
-    seconds = {d: sum(run["seconds"] for run in runs[d]) for d in config.domains}  # job time
+    seconds = {d: sum(run.seconds for run in runs[d]) for d in config.domains}  # job time
     seconds[f"sweep ({config.backend})"] = time.perf_counter() - t0
-    cached = sum(run["cached_jobs"] for d in config.domains for run in runs[d])
+    cached = sum(run.cached_jobs for d in config.domains for run in runs[d])
     if config.cache is not None:  # a cached job's seconds are those measured when it ran
         print(
-            f"--cache: {cached} of {sum(run['jobs'] for d in config.domains for run in runs[d])} "
+            f"--cache: {cached} of {sum(run.jobs for d in config.domains for run in runs[d])} "
             f"jobs read from {config.cache}",
             file=sys.stderr,
         )
     # where the time goes, per domain and stage (summed over seeds): timings.json only
     stages = {
-        f"{d}: {stage}": sum(run["stage_seconds"][stage] for run in runs[d])
+        f"{d}: {stage}": sum(run.stage_seconds[stage] for run in runs[d])
         for d in config.domains
-        for stage in runs[d][0]["stage_seconds"]
+        for stage in runs[d][0].stage_seconds
     }
 
     # 3. the statistics, per domain over its seeds, and the figures
     t = time.perf_counter()
     stats = {d: analyse(d, runs[d], config) for d in config.domains}
+    anchors = {d: analyse_anchors(d, stats[d], config) for d in config.domains} if config.anchors else {}
     figures = draw_figures(stats, runs, config, figures_dir)
     seconds["statistics and figures"] = time.perf_counter() - t
     seconds["total"] = time.perf_counter() - t0
 
     # 4. the outputs
     results = results_of(config, runs, stats)
+    if anchors:  # their records and tests apart from the paper's (droid_rl.protocol.anchors)
+        results = anchor_results(results, anchors)
     report = render_report(
-        stats, results["reward_recovery"], config, seconds, [str(f) for f in figures], cached
+        stats, results["reward_recovery"], config, seconds, [str(f) for f in figures], cached,
+        sections=anchors_section(anchors, config) if anchors else [],
     )
     write_outputs(
         config.out,
