@@ -297,15 +297,8 @@ def test_scripts_import_only_public_names(tmp_path):
     assert len(_private_imports(probe)) == 3
 
 
-#: Modules allowed past the limit, each with its reason.
-_LONG_MODULES = {
-    # the reference and fast CQL paths, being reduced to one path elsewhere
-    "droid_rl/objectives/cql.py",
-}
-
-
 def test_no_module_is_over_600_lines():
     """One concept per module: none of droid_rl/ grows past 600 lines (split it by concept)."""
     long = {str(p.relative_to(ROOT)): n for p in sorted((ROOT / "droid_rl").rglob("*.py"))
             if (n := len(p.read_text().splitlines())) > 600}
-    assert set(long) <= _LONG_MODULES, f"modules over 600 lines: {long}"
+    assert not long, f"modules over 600 lines: {long}"
