@@ -35,6 +35,7 @@ from droid_rl.protocol.report_checks import (
     validity_lines,
 )
 from droid_rl.protocol.report_format import fmt, num
+from droid_rl.protocol.results import DomainAnalysis
 from droid_rl.stats import apa_table
 
 __all__ = [
@@ -48,7 +49,9 @@ __all__ = [
 ]
 
 
-def results_of(config: ProtocolConfig, runs: dict, stats: dict) -> dict:
+def results_of(
+    config: ProtocolConfig, runs: dict, stats: dict[str, DomainAnalysis]
+) -> dict:
     """``results.json``: the config, the experiments and metrics, every record, the reward
     recovery and the heterogeneity tests. Timings live apart (``timings.json``), so that two runs
     with the same seed write identical bytes."""
@@ -69,23 +72,23 @@ def results_of(config: ProtocolConfig, runs: dict, stats: dict) -> dict:
             for d in config.domains
         },
         "experiment3_validity": {
-            d: {str(seed): check for seed, check in st["validity"].items()}
+            d: {str(seed): check for seed, check in st.validity.items()}
             for d, st in stats.items()
         },
         "experiment3_pool": {
-            d: dataclasses.asdict(st["experiment3_pool"])
+            d: dataclasses.asdict(st.experiment3_pool)
             for d, st in stats.items()
-            if st["experiment3_pool"] is not None
+            if st.experiment3_pool is not None
         },
-        "headroom": {d: st["headroom"] for d, st in stats.items()},
+        "headroom": {d: st.headroom for d, st in stats.items()},
         "records": records,
         "reward_recovery": recovery,
         "heterogeneity": {
             d: {
-                "labels": list(st["heterogeneity"].labels),
-                "p_adjusted": st["heterogeneity"].p_adjusted.to_numpy().tolist(),
-                "p_raw": st["heterogeneity"].p_raw.to_numpy().tolist(),
-                "statistic": st["heterogeneity"].statistic.to_numpy().tolist(),
+                "labels": list(st.heterogeneity.labels),
+                "p_adjusted": st.heterogeneity.p_adjusted.to_numpy().tolist(),
+                "p_raw": st.heterogeneity.p_raw.to_numpy().tolist(),
+                "statistic": st.heterogeneity.statistic.to_numpy().tolist(),
             }
             for d, st in stats.items()
         },
@@ -94,12 +97,12 @@ def results_of(config: ProtocolConfig, runs: dict, stats: dict) -> dict:
 
 
 def means_table(
-    stats: dict, domain: str, experiment: str, kind: str, methods: list[str]
+    stats: DomainAnalysis, domain: str, experiment: str, kind: str, methods: list[str]
 ) -> list[str]:
     """Mean ± s.e.m. per method and metric (best mean in bold), like supplement Tables 4-5: one
     experiment's block tables of ``kind`` ("paper", "ablation"), a row per method."""
     d = get_domain(domain)
-    tables = stats["tables"][(experiment, kind)]
+    tables = stats.tables[(experiment, kind)]
     head = (
         "| Method | "
         + " | ".join(
@@ -128,7 +131,7 @@ def means_table(
     return lines + reference_lines(stats, domain, experiment)
 
 
-def reference_lines(stats: dict, domain: str, experiment: str) -> list[str]:
+def reference_lines(stats: DomainAnalysis, domain: str, experiment: str) -> list[str]:
     """The reference rows of one experiment's means table (mean ± s.e.m. over the same
     demonstrations; in italics: they are not entrants of the tests)."""
     d = get_domain(domain)
@@ -139,7 +142,7 @@ def reference_lines(stats: dict, domain: str, experiment: str) -> list[str]:
             v = np.asarray(
                 [
                     r["value"]
-                    for r in stats["records"]
+                    for r in stats.records
                     if r["experiment"] == experiment and r["method"] == ref
                     and r["metric"] == metric
                 ],
@@ -153,21 +156,21 @@ def reference_lines(stats: dict, domain: str, experiment: str) -> list[str]:
     return lines
 
 
-def droid_verdicts(domain: str, stats: dict) -> list[dict]:
+def droid_verdicts(domain: str, stats: DomainAnalysis) -> list[dict]:
     """Every comparison of DROID in one domain's tests, in the report's order: the paper
     methods in every experiment, then the ablations in Experiments 1-2. Each is a dict with
     ``experiment``, ``method``, ``metric``, ``verdict`` ("win" / "tie" / "loss",
     :func:`~droid_rl.protocol.analysis.verdict`) and ``counted`` (False for an Experiment 3 whose
     validity check failed: shown, not counted)."""
     d = get_domain(domain)
-    excluded = stats.get("experiment3_valid") is False
+    excluded = stats.experiment3_valid is False
     out = []
     for kind, methods, experiments in (
         ("paper", PAPER_METHODS, list(EXPERIMENTS)),
         ("ablation", ABLATIONS, [EXP1, EXP2]),
     ):
         for experiment in experiments:
-            comps = stats[kind].get(experiment)
+            comps = getattr(stats, kind).get(experiment)
             if not comps:
                 continue
             for m in (m for m in methods if m != REFERENCE):
@@ -179,7 +182,7 @@ def droid_verdicts(domain: str, stats: dict) -> list[dict]:
     return out
 
 
-def glance_lines(stats: dict) -> list[str]:
+def glance_lines(stats: dict[str, DomainAnalysis]) -> list[str]:
     """The results at a glance: per domain and experiment, DROID's wins, ties and losses (every
     comparison of :func:`droid_verdicts`) and the ceiling and floor: on how many metrics the
     demonstrators' own policies are significantly better than uniform random, and the median
@@ -201,7 +204,7 @@ def glance_lines(stats: dict) -> list[str]:
                 count = [str(sum(v["verdict"] == k for v in mine)) for k in ("win", "tie", "loss")]
             else:
                 count = ["invalid"] * 3
-            head = st["headroom"].get(experiment, {})
+            head = st.headroom.get(experiment, {})
             separating = [h for h in head.values() if h["separates"]]
             gaps = [h["gap_closed"].get("droid", float("nan")) for h in separating]
             gaps = [g for g in gaps if np.isfinite(g)]
@@ -224,11 +227,11 @@ def glance_lines(stats: dict) -> list[str]:
     return lines
 
 
-def summary_lines(domain: str, stats: dict) -> list[str]:
+def summary_lines(domain: str, stats: DomainAnalysis) -> list[str]:
     """The plain-words summary of one domain, generated from the tests: a win / tie / loss grid
     and the list of every significant win and loss."""
     d = get_domain(domain)
-    het = stats["heterogeneity"]
+    het = stats.heterogeneity
     n_pairs = len(het.labels) * (len(het.labels) - 1) // 2
     n_sig = int(np.triu(het.significant.to_numpy(), 1).sum())
     lines = [
@@ -244,7 +247,7 @@ def summary_lines(domain: str, stats: dict) -> list[str]:
         "|:---|:---|" + ":---:|" * len(d.metrics),
     ]
     total, wins, losses = {"win": 0, "tie": 0, "loss": 0}, [], []
-    excluded = stats.get("experiment3_valid") is False
+    excluded = stats.experiment3_valid is False
     rows: dict[tuple[str, str], list[str]] = {}
     for v in droid_verdicts(domain, stats):
         cells = rows.setdefault((v["experiment"], v["method"]), ["—"] * len(d.metrics))
@@ -295,13 +298,13 @@ def _apa(comparisons: dict, **kwargs) -> str:
 
 
 def domain_section(
-    domain: str, stats: dict, recovery: list[dict], config: ProtocolConfig
+    domain: str, stats: DomainAnalysis, recovery: list[dict], config: ProtocolConfig
 ) -> list[str]:
     """One domain's part of the report: its tests' tables, per-experiment means, assumption
     checks, heterogeneity and reward recovery."""
     d = get_domain(domain)
     lines = [f"## {d.label}", ""]
-    paper_results = {e: stats["paper"][e] for e in config.experiments() if stats["paper"][e]}
+    paper_results = {e: stats.paper[e] for e in config.experiments() if stats.paper[e]}
     if paper_results:
         lines += [
             _apa(paper_results, title=f"{d.label}: DROID vs baselines (cf. supplement Tables 2-3)"),
@@ -310,7 +313,7 @@ def domain_section(
     for experiment in config.experiments():
         lines += [f"Means ± s.e.m., {EXPERIMENTS[experiment]}:", ""]
         lines += means_table(stats, domain, experiment, "paper", list(PAPER_METHODS)) + [""]
-    exp3 = [r for r in stats["records"] if r["experiment"] == EXP3 and r["method"] == TRUE_REWARD]
+    exp3 = [r for r in stats.records if r["experiment"] == EXP3 and r["method"] == TRUE_REWARD]
     if exp3:
         lines += [
             "Reference (not tested): CQL on the *true* reward of each demonstrator, held-out: "
@@ -321,10 +324,10 @@ def domain_section(
             + ".",
             "",
         ]
-    if stats["ablation"]:
+    if stats.ablation:
         lines += [
             _apa(
-                stats["ablation"],
+                stats.ablation,
                 title=f"{d.label}: DROID vs ablations (cf. supplement Tables 4-5)",
                 first_column="Ablation",
             ),
@@ -338,12 +341,12 @@ def domain_section(
             lines += means_table(stats, domain, experiment, "ablation", [*ABLATIONS, REFERENCE]) + [
                 ""
             ]
-    if stats["notes"]:
-        lines += ["Notes: " + "; ".join(stats["notes"]) + ".", ""]
+    if stats.notes:
+        lines += ["Notes: " + "; ".join(stats.notes) + ".", ""]
     lines += headroom_lines(d, stats, config.experiments())
-    lines += assumption_lines(d, stats) + _heterogeneity(d, stats["heterogeneity"])
+    lines += assumption_lines(d, stats) + _heterogeneity(d, stats.heterogeneity)
     lines += _recovery(d, recovery, config)
-    lines += posterior_lines(d, stats["posterior"], config)
+    lines += posterior_lines(d, stats.posterior, config)
     return lines
 
 
@@ -402,7 +405,7 @@ def _recovery(d, recovery: list[dict], config: ProtocolConfig) -> list[str]:
 
 
 def render_report(
-    stats: dict,
+    stats: dict[str, DomainAnalysis],
     recovery: list[dict],
     config: ProtocolConfig,
     seconds: dict,
@@ -461,13 +464,13 @@ def render_report(
     return "\n".join(lines)
 
 
-def latex_tables(stats: dict) -> str:
+def latex_tables(stats: dict[str, DomainAnalysis]) -> str:
     """``tables.tex``: the APA tables of every domain and kind, as LaTeX."""
     return "\n".join(
-        _apa(st[kind], fmt="latex", title=f"{get_domain(d).label} ({kind})")
+        _apa(getattr(st, kind), fmt="latex", title=f"{get_domain(d).label} ({kind})")
         for d, st in stats.items()
         for kind in ("paper", "ablation")
-        if any(st[kind].values())
+        if any(getattr(st, kind).values())
     )
 
 

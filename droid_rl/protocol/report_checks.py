@@ -14,14 +14,15 @@ from droid_rl.protocol.config import ProtocolConfig
 from droid_rl.protocol.domains import get_domain
 from droid_rl.protocol.experiments import EXPERIMENTS, LABEL, METRIC_LABEL
 from droid_rl.protocol.report_format import fmt, num
+from droid_rl.protocol.results import DomainAnalysis
 
 __all__ = ["assumption_lines", "headroom_lines", "posterior_lines", "validity_lines"]
 
 
-def validity_lines(stats: dict) -> list[str]:
+def validity_lines(stats: dict[str, DomainAnalysis]) -> list[str]:
     """The report's first table: Experiment 3's validity check per domain and seed, then which
     seeds each domain's Experiment 3 pools and every seed it leaves out, with that seed's check."""
-    rows = [(d, seed, c) for d, st in stats.items() for seed, c in st["validity"].items()]
+    rows = [(d, seed, c) for d, st in stats.items() for seed, c in st.validity.items()]
     if not rows:
         return []
     lines = [
@@ -53,17 +54,17 @@ def validity_lines(stats: dict) -> list[str]:
         )
     lines.append("")
     for d, st in stats.items():
-        pool = st["experiment3_pool"]
+        pool = st.experiment3_pool
         if pool is None:
             continue
         seeds = ", ".join(map(str, pool.seeds))
         if not pool.left_out:
             lines.append(f"- {get_domain(d).label}: Experiment 3 pools every seed ({seeds}).")
             continue
-        why = "; ".join(_left_out(seed, st["validity"][seed]) for seed in pool.left_out)
+        why = "; ".join(_left_out(seed, st.validity[seed]) for seed in pool.left_out)
         verdict_text = ("counts" if pool.counts else
                         "does not count (fewer than two thirds of the seeds pass)")
-        pooled = f"pools seeds {seeds}" if pool.seeds != tuple(st["validity"]) else (
+        pooled = f"pools seeds {seeds}" if pool.seeds != tuple(st.validity) else (
             f"pools every seed ({seeds}) for display only")
         lines.append(f"- {get_domain(d).label}: Experiment 3 {pooled} and {verdict_text}; "
                      f"left out: {why}.")
@@ -83,7 +84,7 @@ def _left_out(seed: int, c: dict) -> str:
             + ", ".join(failed) + ")")
 
 
-def headroom_lines(d, stats: dict, experiments: list[str]) -> list[str]:
+def headroom_lines(d, stats: DomainAnalysis, experiments: list[str]) -> list[str]:
     """Per experiment and metric: ceiling, floor, whether they separate, and the gap each paper
     method closes."""
     lines = [
@@ -105,7 +106,7 @@ def headroom_lines(d, stats: dict, experiments: list[str]) -> list[str]:
     ]
     close = []
     for experiment in experiments:
-        for metric, h in stats["headroom"].get(experiment, {}).items():
+        for metric, h in stats.headroom.get(experiment, {}).items():
             gaps = " | ".join(fmt(h["gap_closed"].get(m, float("nan")), 2) for m in PAPER_METHODS)
             flag = "" if h["separates"] else " (too close)"
             lines.append(
@@ -122,7 +123,7 @@ def headroom_lines(d, stats: dict, experiments: list[str]) -> list[str]:
     return lines
 
 
-def assumption_lines(d, stats: dict) -> list[str]:
+def assumption_lines(d, stats: DomainAnalysis) -> list[str]:
     """Shapiro-Wilk and Levene on the paper methods' samples, per experiment and metric: whether
     the parametric tests' assumptions hold (they need not: the tests are non-parametric)."""
     lines = [
@@ -132,7 +133,7 @@ def assumption_lines(d, stats: dict) -> list[str]:
         "|:---|:---|---:|---:|---:|",
     ]
     n_tests = n_nonnormal = n_lev = n_lev_rej = 0
-    for experiment, rows in stats["assumptions"].items():
+    for experiment, rows in stats.assumptions.items():
         for r in rows:
             n_tests += r["n_samples"]
             n_nonnormal += r["non_normal"]

@@ -147,10 +147,7 @@ class DomainAnalysis:
     PERMANOVA; ``records``: the pooled records of every seed (Experiment 3's from the pooled seeds
     only); ``posterior``: the reward-posterior diagnostics, one per seed and method with a reward
     posterior (:attr:`UnitOutput.posterior`; none for units kept from before they were
-    recorded).
-
-    The report reads it by key too (``stats["paper"]``, ``stats.get(...)``), as it read the dict
-    this class replaces."""
+    recorded)."""
 
     paper: dict
     ablation: dict
@@ -164,11 +161,3 @@ class DomainAnalysis:
     heterogeneity: Any
     records: list[dict]
     posterior: list[dict]
-
-    def __getitem__(self, key: str) -> Any:
-        if key not in self.__dataclass_fields__:
-            raise KeyError(key)
-        return getattr(self, key)
-
-    def get(self, key: str, default: Any = None) -> Any:
-        return getattr(self, key) if key in self.__dataclass_fields__ else default
