@@ -17,14 +17,12 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
-import numpy as np
-
 from droid_rl.methods import ANCHORS, PAPER_METHODS
 from droid_rl.protocol.analysis import compare, verdict
 from droid_rl.protocol.config import ProtocolConfig
 from droid_rl.protocol.domains import get_domain
 from droid_rl.protocol.experiments import EXP3, EXPERIMENTS, LABEL, METRIC_LABEL, REFERENCE
-from droid_rl.protocol.report_format import num
+from droid_rl.protocol.report_format import means_rows
 from droid_rl.protocol.results import DomainAnalysis
 from droid_rl.stats import MetricComparison, apa_table
 
@@ -152,28 +150,7 @@ def anchor_results(results: dict, analyses: dict[str, AnchorAnalysis]) -> dict:
 
 def _means_lines(domain: str, a: AnchorAnalysis, experiment: str) -> list[str]:
     """Mean ± s.e.m. of every entrant of one experiment's anchor test (best mean in bold)."""
-    d = get_domain(domain)
-    family = entrants(experiment)[0]
-    lines = [
-        "| Method | " + " | ".join(
-            f"{METRIC_LABEL[m]} {'↑' if d.higher_is_better[m] else '↓'}" for m in d.metrics) + " |",
-        "|:---|" + "---:|" * len(d.metrics),
-    ]
-    cells = {}
-    for metric in d.metrics:
-        t = a.tables[experiment].get(metric)
-        if t is None or len(t) == 0:
-            continue
-        mean = t.mean(0)
-        sem = t.std(0, ddof=1) / np.sqrt(len(t)) if len(t) > 1 else np.zeros(len(family))
-        best = int(np.argmax(mean) if d.higher_is_better[metric] else np.argmin(mean))
-        for j in range(len(family)):
-            text = f"{num(mean[j])} ± {num(sem[j])}"
-            cells[(j, metric)] = f"**{text}**" if j == best else text
-    for j, m in enumerate(family):
-        lines.append(f"| {LABEL[m]} | " + " | ".join(cells.get((j, metric), "—")
-                                                   for metric in d.metrics) + " |")
-    return lines
+    return means_rows(get_domain(domain), a.tables[experiment], entrants(experiment)[0])
 
 
 def anchors_section(analyses: dict[str, AnchorAnalysis], config: ProtocolConfig) -> list[str]:

@@ -34,7 +34,7 @@ from droid_rl.protocol.report_checks import (
     posterior_lines,
     validity_lines,
 )
-from droid_rl.protocol.report_format import fmt, num
+from droid_rl.protocol.report_format import fmt, means_rows, num
 from droid_rl.protocol.results import DomainAnalysis
 from droid_rl.stats import apa_table
 
@@ -101,34 +101,8 @@ def means_table(
 ) -> list[str]:
     """Mean ± s.e.m. per method and metric (best mean in bold), like supplement Tables 4-5: one
     experiment's block tables of ``kind`` ("paper", "ablation"), a row per method."""
-    d = get_domain(domain)
-    tables = stats.tables[(experiment, kind)]
-    head = (
-        "| Method | "
-        + " | ".join(
-            f"{METRIC_LABEL[m]} {'↑' if d.higher_is_better[m] else '↓'}" for m in d.metrics
-        )
-        + " |"
-    )
-    lines = [head, "|:---|" + "---:|" * len(d.metrics)]
-    cells = {}
-    for metric in d.metrics:
-        t = tables[metric]
-        if len(t) == 0:
-            continue
-        mean = t.mean(0)
-        sem = t.std(0, ddof=1) / np.sqrt(len(t)) if len(t) > 1 else np.zeros(len(methods))
-        best = int(np.argmax(mean) if d.higher_is_better[metric] else np.argmin(mean))
-        for j in range(len(methods)):
-            text = f"{num(mean[j])} ± {num(sem[j])}"
-            cells[(j, metric)] = f"**{text}**" if j == best else text
-    for j, m in enumerate(methods):
-        lines.append(
-            f"| {LABEL[m]} | "
-            + " | ".join(cells.get((j, metric), "—") for metric in d.metrics)
-            + " |"
-        )
-    return lines + reference_lines(stats, domain, experiment)
+    rows = means_rows(get_domain(domain), stats.tables[(experiment, kind)], methods)
+    return rows + reference_lines(stats, domain, experiment)
 
 
 def reference_lines(stats: DomainAnalysis, domain: str, experiment: str) -> list[str]:
