@@ -465,7 +465,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_dataset_args(c, n_sols=64, cells=128)
     c.set_defaults(func=_cmd_check)
 
-    from droid_rl.recipes import RECIPES  # names only: each recipe's module loads when it runs
+    from droid_rl.recipes import (
+        RECIPES,  # names only: each recipe's module loads when it runs
+    )
 
     names = ", ".join(sorted(RECIPES))
     t = sub.add_parser(

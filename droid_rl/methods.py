@@ -30,7 +30,13 @@ from torchrl.objectives import LossModule
 
 from droid_rl.errors import CheckpointError, ConfigError
 from droid_rl.model_file import load_model, save_model
-from droid_rl.modules import PerActionNet, QHead, RewardHead, reward_module, value_module
+from droid_rl.modules import (
+    PerActionNet,
+    QHead,
+    RewardHead,
+    reward_module,
+    value_module,
+)
 from droid_rl.objectives import BCLoss, DROIDLoss, IQLearnLoss
 from droid_rl.objectives.avril import KL_ACTION_REDUCTIONS, NEXT_VALUE_GRADIENTS
 from droid_rl.validation import (

@@ -23,7 +23,14 @@ from droid_rl.data import (
 )
 from droid_rl.errors import ConfigError, DroidInputError
 from droid_rl.evaluation import LearnedModel
-from droid_rl.methods import ANCHORS, METHODS, MethodConfig, build_loss, load_method, save_method
+from droid_rl.methods import (
+    ANCHORS,
+    METHODS,
+    MethodConfig,
+    build_loss,
+    load_method,
+    save_method,
+)
 from droid_rl.modules import PerActionNet, QHead, value_module
 from droid_rl.objectives import BCLoss, IQLearnLoss
 from droid_rl.training import total_loss

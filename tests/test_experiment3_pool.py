@@ -9,7 +9,12 @@ import pytest
 
 from droid_rl.methods import PAPER_METHODS
 from droid_rl.protocol import ProtocolConfig
-from droid_rl.protocol.analysis import Experiment3Pool, analyse, block_table, experiment3_pool
+from droid_rl.protocol.analysis import (
+    Experiment3Pool,
+    analyse,
+    block_table,
+    experiment3_pool,
+)
 from droid_rl.protocol.experiments import EXP1, EXP2, EXP3, NEGATED_REWARD, TRUE_REWARD
 from droid_rl.protocol.report import droid_verdicts, results_of, summary_lines
 from droid_rl.protocol.report_checks import validity_lines

@@ -21,9 +21,20 @@ from chromium import Chromium, find_chromium  # tests/chromium.py
 from droid_rl.cli import main
 from droid_rl.errors import ConfigError, DroidInputError
 from droid_rl.explain import FEATURE_GROUPS, write_report
-from droid_rl.explain.html import html_page, planner_choices, recommend_planners, write_html
+from droid_rl.explain.html import (
+    html_page,
+    planner_choices,
+    recommend_planners,
+    write_html,
+)
 from droid_rl.methods import build_loss, save_method
-from envs.mars import FEATURE_NAMES, TerrainParams, build_grid, generate_terrain, occlude
+from envs.mars import (
+    FEATURE_NAMES,
+    TerrainParams,
+    build_grid,
+    generate_terrain,
+    occlude,
+)
 
 # Everything but the missing-extra test needs the html extra (in [test]).
 needs_plotly = pytest.mark.skipif(importlib.util.find_spec("plotly") is None,

@@ -20,7 +20,13 @@ from torch import nn
 from avril_reference import reference_avril
 from droid_rl.errors import ConfigError
 from droid_rl.methods import ANCHORS, METHODS, MethodConfig, build_loss
-from droid_rl.modules import PerActionNet, QHead, RewardHead, reward_module, value_module
+from droid_rl.modules import (
+    PerActionNet,
+    QHead,
+    RewardHead,
+    reward_module,
+    value_module,
+)
 from droid_rl.modules.heads import LOG_STD_BOUND
 from droid_rl.objectives import AVRILLoss, DROIDLoss
 

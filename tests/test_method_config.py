@@ -25,7 +25,13 @@ from droid_rl.methods import (
 )
 from droid_rl.model_file import save_model
 from droid_rl.training import TrainingConfig, train_offline
-from droid_rl.validation import check_bool, check_choice, check_int, check_number, check_widths
+from droid_rl.validation import (
+    check_bool,
+    check_choice,
+    check_int,
+    check_number,
+    check_widths,
+)
 
 OBS, ACT, FEAT = 3, 4, 5
 

@@ -26,7 +26,11 @@ from droid_rl.data import (
 )
 from droid_rl.errors import ConfigError, DemonstrationError, DroidInputError
 from droid_rl.methods import PAPER_METHODS, check_methods
-from droid_rl.stats import demonstrator_heterogeneity, episode_features, permanova_pairwise
+from droid_rl.stats import (
+    demonstrator_heterogeneity,
+    episode_features,
+    permanova_pairwise,
+)
 
 # ---- operators on CartPole-v1 ----------------------------------------------------------------
 

@@ -15,7 +15,14 @@ import torch
 from droid_rl.data import make_demonstrations, make_replay_buffer
 from droid_rl.errors import CheckpointError, ConfigError
 from droid_rl.loggers import make_logger
-from droid_rl.methods import ANCHORS, METHODS, build_loss, get_method, load_method, save_method
+from droid_rl.methods import (
+    ANCHORS,
+    METHODS,
+    build_loss,
+    get_method,
+    load_method,
+    save_method,
+)
 from droid_rl.model_file import load_model, save_model
 from droid_rl.trainer import make_offline_trainer
 from droid_rl.training import TrainingConfig, total_loss, train_offline

@@ -14,7 +14,14 @@ All of it works on a trained Mars method (``LearnedModel`` or the loss of ``buil
 part alone. See ``docs/explain.md``.
 """
 
-from droid_rl.explain._common import PARTS, Query, as_model, make_query, q_value_part, reward_part
+from droid_rl.explain._common import (
+    PARTS,
+    Query,
+    as_model,
+    make_query,
+    q_value_part,
+    reward_part,
+)
 from droid_rl.explain.recommend import Recommendation, recommend_path
 from droid_rl.explain.report import write_report
 from droid_rl.explain.shapley import (

@@ -23,7 +23,12 @@ from droid_rl.explain._common import (
     make_query,
     resolve_part,
 )
-from droid_rl.explain.shapley import Attribution, PathAttribution, attribute_actions, attribute_path
+from droid_rl.explain.shapley import (
+    Attribution,
+    PathAttribution,
+    attribute_actions,
+    attribute_path,
+)
 from droid_rl.explain.topk import TopK, top_k_from_query
 from droid_rl.explain.uncertainty import UncertaintyMap, uncertainty_from_query
 from envs.mars import Terrain, WaypointGrid, build_grid

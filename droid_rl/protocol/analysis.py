@@ -30,7 +30,12 @@ from droid_rl.protocol.experiments import (
     TRUE_REWARD,
 )
 from droid_rl.protocol.results import DomainAnalysis, UnitOutput
-from droid_rl.stats import compare_methods, homoscedasticity, normality, permanova_pairwise
+from droid_rl.stats import (
+    compare_methods,
+    homoscedasticity,
+    normality,
+    permanova_pairwise,
+)
 from droid_rl.stats.headroom import gap_closed, separates
 
 __all__ = [

@@ -21,7 +21,13 @@ from droid_rl.methods import ANCHORS, PAPER_METHODS
 from droid_rl.protocol.analysis import compare, verdict
 from droid_rl.protocol.config import ProtocolConfig
 from droid_rl.protocol.domains import get_domain
-from droid_rl.protocol.experiments import EXP3, EXPERIMENTS, LABEL, METRIC_LABEL, REFERENCE
+from droid_rl.protocol.experiments import (
+    EXP3,
+    EXPERIMENTS,
+    LABEL,
+    METRIC_LABEL,
+    REFERENCE,
+)
 from droid_rl.protocol.report_format import means_rows
 from droid_rl.protocol.results import DomainAnalysis
 from droid_rl.stats import MetricComparison, apa_table

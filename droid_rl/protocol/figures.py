@@ -15,7 +15,14 @@ from droid_rl.methods import ABLATIONS, PAPER_METHODS
 from droid_rl.protocol.analysis import verdict
 from droid_rl.protocol.config import ProtocolConfig
 from droid_rl.protocol.domains import get_domain
-from droid_rl.protocol.experiments import EXP1, EXP2, EXPERIMENTS, LABEL, METRIC_LABEL, REFERENCE
+from droid_rl.protocol.experiments import (
+    EXP1,
+    EXP2,
+    EXPERIMENTS,
+    LABEL,
+    METRIC_LABEL,
+    REFERENCE,
+)
 from droid_rl.protocol.results import DomainAnalysis, UnitOutput
 
 __all__ = ["bar_chart", "draw_figures", "heterogeneity_figure"]

@@ -18,7 +18,12 @@ from droid_rl.protocol.config import ProtocolConfig
 from droid_rl.protocol.figures import draw_figures
 from droid_rl.protocol.flags import parse_args
 from droid_rl.protocol.jobs import build_graph
-from droid_rl.protocol.report import latex_tables, render_report, results_of, write_outputs
+from droid_rl.protocol.report import (
+    latex_tables,
+    render_report,
+    results_of,
+    write_outputs,
+)
 from droid_rl.protocol.tracking import log_curves, log_wandb_summary, make_tracker
 
 __all__ = ["main", "run_protocol"]

@@ -38,7 +38,12 @@ import torch
 import envs  # noqa: F401  (registers droid/MarsPathPlanning-v0)
 from droid_rl.data import make_demonstrations, save_demonstrations
 from droid_rl.errors import ConfigError
-from droid_rl.evaluation.mars import METRICS, demonstrated_paths, reward_recovery, sol_metrics
+from droid_rl.evaluation.mars import (
+    METRICS,
+    demonstrated_paths,
+    reward_recovery,
+    sol_metrics,
+)
 from droid_rl.evaluation.model import LearnedModel
 from droid_rl.loggers import make_logger
 from droid_rl.methods import PAPER_METHODS, get_method, save_method

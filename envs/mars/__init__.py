@@ -60,7 +60,13 @@ from envs.mars.planners import (
 )
 from envs.mars.render import paths_figure, render_paths
 from envs.mars.state import STATE_DIM, STATE_NAMES, make_state
-from envs.mars.terrain import Terrain, TerrainParams, generate_terrain, load_terrain, save_terrain
+from envs.mars.terrain import (
+    Terrain,
+    TerrainParams,
+    generate_terrain,
+    load_terrain,
+    save_terrain,
+)
 from envs.mars.viewshed import MAST_HEIGHT_M, occlude, viewshed
 
 __all__ = [
