@@ -28,7 +28,7 @@ from droid_rl.protocol.experiments import (
     METRIC_LABEL,
     REFERENCE,
 )
-from droid_rl.protocol.report_format import means_rows
+from droid_rl.protocol.report_format import means_rows, wtl_counts
 from droid_rl.protocol.results import DomainAnalysis
 from droid_rl.stats import MetricComparison, apa_table
 
@@ -193,10 +193,7 @@ def anchors_section(analyses: dict[str, AnchorAnalysis], config: ProtocolConfig)
                         if v["experiment"] == experiment and v["method"] == anchor]
                 if not mine:
                     continue
-                if mine[0]["counted"]:
-                    count = [str(sum(v["verdict"] == k for v in mine)) for k in ("win", "tie", "loss")]
-                else:
-                    count = ["invalid"] * 3
+                count = wtl_counts(mine)
                 lines.append(f"| {EXPERIMENTS[experiment]} | {LABEL[anchor]} | "
                              + " | ".join(count) + " |")
         lines.append("")

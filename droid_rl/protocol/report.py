@@ -34,7 +34,7 @@ from droid_rl.protocol.report_checks import (
     posterior_lines,
     validity_lines,
 )
-from droid_rl.protocol.report_format import fmt, means_rows, num
+from droid_rl.protocol.report_format import fmt, means_rows, num, wtl_counts
 from droid_rl.protocol.results import DomainAnalysis
 from droid_rl.stats import apa_table
 
@@ -174,10 +174,7 @@ def glance_lines(stats: dict[str, DomainAnalysis]) -> list[str]:
             mine = [v for v in verdicts if v["experiment"] == experiment]
             if not mine:
                 continue
-            if mine[0]["counted"]:
-                count = [str(sum(v["verdict"] == k for v in mine)) for k in ("win", "tie", "loss")]
-            else:
-                count = ["invalid"] * 3
+            count = wtl_counts(mine)
             head = st.headroom.get(experiment, {})
             separating = [h for h in head.values() if h["separates"]]
             gaps = [h["gap_closed"].get("droid", float("nan")) for h in separating]

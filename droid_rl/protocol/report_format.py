@@ -10,7 +10,7 @@ import numpy as np
 
 from droid_rl.protocol.experiments import LABEL, METRIC_LABEL
 
-__all__ = ["fmt", "means_rows", "num"]
+__all__ = ["fmt", "means_rows", "num", "wtl_counts"]
 
 
 def fmt(x: float, d: int = 3) -> str:
@@ -47,3 +47,11 @@ def means_rows(domain, tables: Mapping[str, np.ndarray], methods: Sequence[str])
         lines.append(f"| {LABEL[m]} | "
                      + " | ".join(cells.get((j, metric), "—") for metric in d.metrics) + " |")
     return lines
+
+
+def wtl_counts(verdicts: Sequence[Mapping]) -> list[str]:
+    """The win / tie / loss counts of one experiment's verdicts, or "invalid" three times where
+    the experiment is not counted (Experiment 3 without enough valid seeds)."""
+    if not verdicts[0]["counted"]:
+        return ["invalid"] * 3
+    return [str(sum(v["verdict"] == k for v in verdicts)) for k in ("win", "tie", "loss")]
