@@ -109,6 +109,7 @@ def test_ray_backend_gives_identical_results(benchmark, wandb_run, tmp_path):
         assert (out / name).stat().st_size > 0, name
 
 
+@pytest.mark.slow
 def test_wandb_logs_metrics_tables_and_figures(benchmark, wandb_run):
     runs = list((wandb_run / "wandb" / "wandb").glob("offline-run-*"))
     assert len(runs) == 1, runs
@@ -147,6 +148,7 @@ def test_wandb_logs_metrics_tables_and_figures(benchmark, wandb_run):
     assert (run / "files" / "report.md").read_text() == (wandb_run / "report.md").read_text()
 
 
+@pytest.mark.slow
 def test_local_backend_with_csv_logger_needs_no_ray(benchmark, monkeypatch, tmp_path):
     monkeypatch.setitem(sys.modules, "ray", None)  # import ray -> ImportError: the local backend never asks
     out = tmp_path / "csv"

@@ -183,6 +183,7 @@ def chain():
     protocol.unregister_domain("chain")
 
 
+@pytest.mark.slow
 def test_a_registered_domain_runs_the_protocol_end_to_end(chain, tmp_path):
     results = protocol.main(["--domains", "chain", "--seeds", "0", "--out", str(tmp_path),
                              "--no-progress", "--permutations", "99", "--chain-cql-iterations",

@@ -248,6 +248,7 @@ def _drawn(img: np.ndarray) -> dict[str, float]:
             "magma": float(((b > g + 30) & (r > g + 30)).mean())}
 
 
+@pytest.mark.slow
 @needs_plotly
 @pytest.mark.skipif(find_chromium() is None,
                     reason="no Chromium (apt-get install chromium); .ci/run installs it")
