@@ -125,7 +125,10 @@ def test_the_operators_own_policy_replays_every_held_out_demonstration(heldout):
         assert not row.not_computable
     assert not scores.not_computable
     assert [p.demonstrator for p in scores.demonstrators] == [0, 1]
-    assert all(p.kl == 0.0 and p.n_rollouts == 2 for p in scores.demonstrators)
+    for p in scores.demonstrators:
+        assert p.kl == 0.0 and p.n_rollouts == 2 and p.mean_env_return == p.mean_demonstration_return
+        assert p.n_rollout_states == p.n_demonstration_states == sum(
+            r.length + 1 for r in scores.episodes if r.demonstrator == p.demonstrator)
     # the two operators really differ: by_angle falls before the cap, centring does not
     assert max(r.length for r in scores.episodes if r.demonstrator == 0) < STEPS
     assert all(r.length == STEPS for r in scores.episodes if r.demonstrator == 1)
@@ -156,6 +159,7 @@ def test_distribution_mode_marks_the_trajectory_metrics_and_ranks_policies_by_kl
     assert [r.reset_seed for r in right.episodes] == [7, 8, 9, 10] * 2
     assert [p.n_rollouts for p in right.demonstrators] == [4, 4]
     for good, bad in zip(right.demonstrators, left.demonstrators):
+        assert good.mean_demonstration_return == bad.mean_demonstration_return > 0
         assert np.isfinite(good.kl) and good.kl < bad.kl
         assert good.mean_env_return > bad.mean_env_return
     assert np.isfinite(right.episodes[0].env_return)

@@ -125,6 +125,8 @@ class DemonstratorScore:
         n_rollout_states, n_demonstration_states: states in the two pooled sets, before any
             subsampling (an episode of ``T`` steps visits ``T + 1`` states).
         mean_env_return: mean of the rollouts' env returns.
+        mean_demonstration_return: mean return of its held-out demonstrations (sum of their
+            ``("next", "reward")``); ``None`` where the data carries no rewards.
     """
 
     demonstrator: int
@@ -133,6 +135,7 @@ class DemonstratorScore:
     n_rollout_states: int
     n_demonstration_states: int
     mean_env_return: float
+    mean_demonstration_return: float | None
 
 
 @dataclass(frozen=True)
@@ -537,7 +540,9 @@ def _distribution(act, env, dset, demos, max_steps, seed, per_demonstrator):
 def _pooled(demos, rows, rollouts, rng) -> tuple[DemonstratorScore, ...]:
     out = []
     for d in sorted({demo.demonstrator for demo in demos}):
-        expert = np.concatenate([demo.states for demo in demos if demo.demonstrator == d])
+        own = [demo for demo in demos if demo.demonstrator == d]
+        expert = np.concatenate([demo.states for demo in own])
+        returns = [demo.ret for demo in own]
         mine = [k for k, row in enumerate(rows) if row.demonstrator == d]
         visited = np.concatenate([rollouts[k].observations for k in mine])
         out.append(DemonstratorScore(
@@ -547,5 +552,8 @@ def _pooled(demos, rows, rollouts, rng) -> tuple[DemonstratorScore, ...]:
             n_rollout_states=len(visited),
             n_demonstration_states=len(expert),
             mean_env_return=float(np.mean([rows[k].env_return for k in mine])),
+            mean_demonstration_return=(
+                None if None in returns else float(np.mean(returns))
+            ),
         ))
     return tuple(out)
