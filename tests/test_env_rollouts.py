@@ -228,3 +228,50 @@ def test_a_policy_output_that_is_not_one_action_is_refused(heldout):
                         max_steps=5)
     assert r.actions.tolist() == [1] * r.length and r.observations.shape == (r.length + 1, 4)
     assert r.info["reset_seed"] == 0
+
+
+# ---- studies/own_data_cartpole.py: its recording, at a tiny size --------------------------------
+
+
+def _study(monkeypatch):
+    import importlib.util
+    import sys
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "studies" / "own_data_cartpole.py"
+    spec = importlib.util.spec_from_file_location("own_data_cartpole", path)
+    module = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, spec.name, module)  # its dataclasses look their module up
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_study_records_operators_that_load_back_with_their_reset_seeds(tmp_path, monkeypatch):
+    pytest.importorskip("jax")  # minari.DataCollector needs minari[create]
+    study = _study(monkeypatch)
+    root = tmp_path / "minari"
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(root))  # restored after the test
+    names = ["left", "jittery", "spin"]
+    ids = study.record(root, operators=names, episodes=3, max_steps=40, seed=1)
+    assert ids == [f"cartpole-operators/{n}-v0" for n in names]
+    dset = load_demonstration_set(ids)
+    assert dset.demonstrators == tuple(ids) and dset.env_id == "CartPole-v1"
+    assert [len(dset.episodes(d)) for d in range(3)] == [3, 3, 3]
+    assert sorted(dset.reset_seeds.values()) == sorted(
+        100_000 + 1000 * i + k for i in range(3) for k in range(3))
+    assert bool((dset.demos["step"] < 40).all()) and dset.has_rewards
+    with pytest.raises(ConfigError, match="--root: cartpole-operators/left-v0 already exists"):
+        study.record(root, operators=names[:2], episodes=3, max_steps=40)
+    with pytest.raises(ConfigError, match="--operators: expected at least 2 distinct"):
+        study.record(root, operators=["left", "nobody"], episodes=3)
+    # the seeds replay: every held-out episode starts again from its first state (paired mode)
+    heldout = split_demonstration_set(dset, seed=0).heldout
+    rules = [study.Operator(o.rule, o.x_pref, random_share=0.0)
+             for o in (study.OPERATORS[n] for n in names)]
+    rng = np.random.default_rng(0)  # unused: the rules take no random action
+    scores = score_rollouts(as_act([lambda obs, r=r: r.act(obs, rng) for r in rules]),
+                            dset.env_spec, heldout, max_steps=40)
+    assert scores.mode == "paired" and len(scores.episodes) == 3
+    command = study.benchmark_command(root, ids, tmp_path / "cache", tmp_path / "report")
+    assert f"MINARI_DATASETS_PATH={root}" in command
+    assert f"--data {' '.join(ids)} --env CartPole-v1" in command
