@@ -144,6 +144,21 @@ def test_another_policy_is_strictly_farther_from_every_demonstration(heldout):
     assert any(r.env_return != r.demonstration_return for r in swapped.episodes)
 
 
+def test_a_learned_model_plugs_in_as_the_policy_of_each_demonstrator(heldout):
+    from droid_rl.evaluation import LearnedModel
+    from droid_rl.methods import build_loss
+
+    torch.manual_seed(0)
+    model = LearnedModel(build_loss("droid", n_demonstrators=2, obs_dim=4, n_actions=2))
+    scores = score_rollouts(model.act, "CartPole-v1", heldout, max_steps=STEPS)
+    assert scores.mode == "paired"
+    for row, rollout in zip(scores.episodes, scores.rollouts):
+        states = rollout.observations[:-1]
+        mine = model.act(states, np.full(len(states), row.demonstrator))
+        assert mine.tolist() == rollout.actions.tolist()
+        assert row.frechet >= 0 and np.isfinite(row.kl)
+
+
 def test_distribution_mode_marks_the_trajectory_metrics_and_ranks_policies_by_kl(recorded):
     demos, _ = recorded  # a TensorDict without reset seeds: nothing can be paired
     right = score_rollouts(as_act(OPERATORS), "CartPole-v1", demos, max_steps=STEPS, seed=7)

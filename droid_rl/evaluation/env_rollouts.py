@@ -138,7 +138,7 @@ class DemonstratorScore:
     mean_demonstration_return: float | None
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # it holds the rollouts' arrays, which have no truth value
 class RolloutScores:
     """What :func:`score_rollouts` measured.
 
@@ -200,7 +200,8 @@ def _make_env(env) -> tuple[gym.Env, bool]:
 
 def _action(act: ActFn, obs: np.ndarray, demonstrator: int, n_actions: int) -> int:
     """The one action ``act`` takes at ``obs`` [obs_dim], checked."""
-    raw = act(obs[None].astype(np.float32, copy=False), np.array([demonstrator], dtype=np.int64))
+    # a copy, so that a policy writing into its input cannot change the recorded states
+    raw = act(obs[None].copy(), np.array([demonstrator], dtype=np.int64))
     try:
         out = np.asarray(raw).reshape(-1)
     except (TypeError, ValueError) as err:
