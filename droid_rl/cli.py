@@ -11,7 +11,8 @@ Subcommands:
   ``--data``, a method trained on your own demonstrations (a memory-mapped folder or a local Minari
   dataset, docs/own_data.md) and saved as a model file;
 - ``benchmark``: the paper's protocol (:mod:`droid_rl.protocol`, the same flags as
-  ``recipes/benchmark.py``).
+  ``recipes/benchmark.py``), or, with ``--data``, the protocol on your own demonstrations
+  (:mod:`droid_rl.protocol.data_benchmark`, docs/own_data.md#benchmark-your-data).
 
 Bad input prints one line ``error: ...`` on stderr and exits with status 2 (no traceback).
 """
@@ -367,9 +368,12 @@ def _cmd_train(args) -> int:
 
 def _cmd_benchmark(args) -> int:
     # imported here: the protocol loads the statistics stack, which the other commands never need
-    from droid_rl.protocol import main as run_benchmark
-
-    run_benchmark(list(args.recipe_args), prog="droid-rl benchmark")
+    argv = list(args.recipe_args)
+    if any(a == "--data" or a.startswith("--data=") for a in argv):  # your own demonstrations
+        from droid_rl.protocol.data_benchmark import main as run_benchmark
+    else:
+        from droid_rl.protocol import main as run_benchmark
+    run_benchmark(argv, prog="droid-rl benchmark")
     return 0
 
 

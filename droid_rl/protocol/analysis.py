@@ -34,7 +34,6 @@ from droid_rl.stats import (
     compare_methods,
     homoscedasticity,
     normality,
-    permanova_pairwise,
 )
 from droid_rl.stats.headroom import gap_closed, separates
 
@@ -220,14 +219,15 @@ def analyse(domain: str, runs: list[UnitOutput], config: ProtocolConfig) -> Doma
     records = [r for run in runs for r in run.records]
     out = {"paper": {}, "ablation": {}, "tables": {}, "notes": [], "assumptions": {}}
     out["validity"], out["experiment3_valid"], out["experiment3_pool"] = {}, None, None
-    if config.runs_experiment3:
+    experiments = config.experiments_of(domain)
+    if EXP3 in experiments:
         out["validity"] = validity(records, domain, config.seeds)
         pool = experiment3_pool(out["validity"])
         out["experiment3_pool"], out["experiment3_valid"] = pool, pool.counts
         # Experiment 3's tests, means and headroom read the pooled seeds only
         records = [r for r in records if r["experiment"] != EXP3 or r["seed"] in pool.seeds]
-    paper = list(PAPER_METHODS)
-    for experiment in config.experiments():
+    paper = config.paper_methods_of(domain)
+    for experiment in experiments:
         comps, tables, notes = compare(records, domain, experiment, paper)
         out["paper"][experiment], out["tables"][(experiment, "paper")] = comps, tables
         out["notes"] += [f"{EXPERIMENTS[experiment]}: {n}" for n in notes]
@@ -241,13 +241,9 @@ def analyse(domain: str, runs: list[UnitOutput], config: ProtocolConfig) -> Doma
     ablation_entrants = [m for m in config.methods_of(domain) if m not in PAPER_METHODS]
     out["headroom"] = {
         e: headroom(records, domain, e, paper + (ablation_entrants if e != EXP3 else []))
-        for e in config.experiments()
+        for e in experiments
     }
-    x = np.concatenate([run.features[0] for run in runs])
-    groups = np.concatenate([run.features[1] for run in runs])
-    out["heterogeneity"] = permanova_pairwise(
-        x, groups, permutations=config.permutations, seed=config.seeds[0]
-    )
+    out["heterogeneity"] = get_domain(domain).heterogeneity(runs, config)
     out["records"] = records
     # a method without a reward posterior (the anchors) logs no diagnostic: its record says nothing
     out["posterior"] = [p for run in runs for p in run.posterior if "reward_log_std" in p]

@@ -59,11 +59,17 @@ def anchor_cql_runs(config: ProtocolConfig, n_demonstrators: int) -> list[tuple[
     return [(name, i) for name in ANCHOR_REWARDS for i in range(n_demonstrators)]
 
 
-def entrants(experiment: str) -> tuple[list[str], list[str]]:
+def entrants(
+    experiment: str, trained: tuple[str, ...] | None = None
+) -> tuple[list[str], list[str]]:
     """``(family, anchors)`` of one experiment's anchor test: the methods of its Friedman test
-    (DROID last) and the anchors DROID is compared with."""
-    anchors = [a for a in ANCHORS if experiment != EXP3 or a in ANCHOR_REWARDS]
-    baselines = [m for m in PAPER_METHODS if m != REFERENCE]
+    (DROID last) and the anchors DROID is compared with; of the ``trained`` methods only, where a
+    domain names its methods (:meth:`~droid_rl.protocol.domains.Domain.chosen_methods`)."""
+    def kept(m: str) -> bool:
+        return trained is None or m in trained
+
+    anchors = [a for a in ANCHORS if (experiment != EXP3 or a in ANCHOR_REWARDS) and kept(a)]
+    baselines = [m for m in PAPER_METHODS if m != REFERENCE and kept(m)]
     return [*baselines, *anchors, REFERENCE], anchors
 
 
@@ -80,19 +86,26 @@ class AnchorAnalysis:
         notes: metrics left untested and blocks left out, in words.
         experiment3_valid: Experiment 3's validity check over the domain's seeds (``None``
             without Experiment 3): where it fails, Experiment 3's verdicts are shown, not counted.
+        trained: the methods the domain's units trained, where it names them (``None``: every
+            paper method and anchor).
     """
 
     comparisons: dict[str, dict[str, MetricComparison]]
     tables: dict[str, dict]
     notes: list[str]
     experiment3_valid: bool | None
+    trained: tuple[str, ...] | None = None
+
+    def entrants(self, experiment: str) -> tuple[list[str], list[str]]:
+        """:func:`entrants` of one experiment, of the methods trained."""
+        return entrants(experiment, self.trained)
 
     def verdicts(self) -> list[dict]:
         """DROID against each anchor, per experiment and metric: ``experiment``, ``method``,
         ``metric``, ``verdict`` ("win" / "tie" / "loss") and ``counted``."""
         out = []
         for experiment, comps in self.comparisons.items():
-            for anchor in entrants(experiment)[1]:
+            for anchor in self.entrants(experiment)[1]:
                 for metric, c in comps.items():
                     out.append({"experiment": experiment, "method": anchor, "metric": metric,
                                 "verdict": verdict(c, LABEL[anchor]),
@@ -108,8 +121,9 @@ def analyse_anchors(
     :func:`~droid_rl.protocol.analysis.analyse` returns, whose pooled records hold the
     anchors')."""
     comparisons, tables, notes = {}, {}, []
-    for experiment in config.experiments():
-        family, anchors = entrants(experiment)
+    trained = get_domain(domain).chosen_methods(config)
+    for experiment in config.experiments_of(domain):
+        family, anchors = entrants(experiment, trained)
         comps, tabs, why = compare(stats.records, domain, experiment, family)
         keep = [LABEL[a] for a in anchors]
         comparisons[experiment] = {
@@ -118,7 +132,7 @@ def analyse_anchors(
         }
         tables[experiment] = tabs
         notes += [f"{EXPERIMENTS[experiment]}: {n}" for n in why]
-    return AnchorAnalysis(comparisons, tables, notes, stats.experiment3_valid)
+    return AnchorAnalysis(comparisons, tables, notes, stats.experiment3_valid, trained)
 
 
 def _comparison_data(c: MetricComparison) -> dict:
@@ -138,11 +152,12 @@ def anchor_results(results: dict, analyses: dict[str, AnchorAnalysis]) -> dict:
     (so that every other entry is what a sweep without them writes), beside the anchor tests
     per domain, experiment and metric and DROID's verdicts against each anchor."""
     names = set(ANCHORS)
+    first = next(iter(analyses.values()))  # the domains' families are alike unless one chose
     out = dict(results)
     out["records"] = [r for r in results["records"] if r["method"] not in names]
     out["anchors"] = {
-        "methods": list(ANCHORS),
-        "entrants": {e: entrants(e)[0] for e in results["experiments"]},
+        "methods": [a for a in ANCHORS if first.trained is None or a in first.trained],
+        "entrants": {e: first.entrants(e)[0] for e in results["experiments"]},
         "comparisons": {
             d: {e: {m: _comparison_data(c) for m, c in comps.items()}
                 for e, comps in a.comparisons.items()}
@@ -156,7 +171,7 @@ def anchor_results(results: dict, analyses: dict[str, AnchorAnalysis]) -> dict:
 
 def _means_lines(domain: str, a: AnchorAnalysis, experiment: str) -> list[str]:
     """Mean ± s.e.m. of every entrant of one experiment's anchor test (best mean in bold)."""
-    return means_rows(get_domain(domain), a.tables[experiment], entrants(experiment)[0])
+    return means_rows(get_domain(domain), a.tables[experiment], a.entrants(experiment)[0])
 
 
 def anchors_section(analyses: dict[str, AnchorAnalysis], config: ProtocolConfig) -> list[str]:
@@ -188,7 +203,7 @@ def anchors_section(analyses: dict[str, AnchorAnalysis], config: ProtocolConfig)
         ]
         verdicts = a.verdicts()
         for experiment in a.comparisons:
-            for anchor in entrants(experiment)[1]:
+            for anchor in a.entrants(experiment)[1]:
                 mine = [v for v in verdicts
                         if v["experiment"] == experiment and v["method"] == anchor]
                 if not mine:

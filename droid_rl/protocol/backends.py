@@ -17,6 +17,7 @@ from droid_rl.errors import ConfigError
 from droid_rl.protocol import cache
 from droid_rl.protocol.cache import JobSpec
 from droid_rl.protocol.config import ProtocolConfig
+from droid_rl.protocol.domains import register_from_settings
 from droid_rl.protocol.jobs import Unit, assemble, cql_groups, run_cql_group, run_job
 from droid_rl.protocol.results import JobResult, MethodResult, UnitOutput
 
@@ -100,6 +101,7 @@ def _ray_job(
     ``ray_jobs.json``."""
     import ray
 
+    register_from_settings(config.domain_settings)  # a user's data set's domain, rebuilt here
     out = run_job(spec, config, data, method)
     node = ray.get_runtime_context().get_node_id()
     if isinstance(out, JobResult):
@@ -116,6 +118,7 @@ def _ray_cql_group(
     that Ray resolves them), each result naming the node, as :func:`_ray_job`'s."""
     import ray
 
+    register_from_settings(config.domain_settings)
     outs = run_cql_group(specs, config, data, list(methods))
     node = ray.get_runtime_context().get_node_id()
     return [dataclasses.replace(out, node=node) for out in outs]

@@ -13,12 +13,13 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from droid_rl.errors import ConfigError
-from droid_rl.methods import ABLATIONS, PAPER_METHODS
+from droid_rl.methods import ABLATIONS, ANCHORS, PAPER_METHODS
 from droid_rl.protocol.domains import DomainSettings, domain_names, get_domain
 from droid_rl.protocol.experiments import (
     BACKENDS,
     EXP1,
     EXP2,
+    EXP3,
     EXPERIMENTS,
     LOGGERS,
     NEGATED_REWARD,
@@ -256,21 +257,37 @@ class ProtocolConfig:
     def methods_of(self, domain: str) -> list[str]:
         """Experiments 1-2: the paper methods, plus the ablations where the domain runs them
         (:meth:`~droid_rl.protocol.domains.Domain.runs_ablations`: on Mars, supplement Tables 4-5,
-        and with ``cartpole_ablations`` on CartPole)."""
+        and with ``cartpole_ablations`` on CartPole); where the domain names its methods
+        (:meth:`~droid_rl.protocol.domains.Domain.chosen_methods`), those of them that are not
+        anchors."""
+        chosen = get_domain(domain).chosen_methods(self)
+        if chosen is not None:
+            return [m for m in chosen if m not in ANCHORS]
         if get_domain(domain).runs_ablations(self):
             return [*PAPER_METHODS, *ABLATIONS]
         return list(PAPER_METHODS)
+
+    def paper_methods_of(self, domain: str) -> list[str]:
+        """The paper's methods a unit of ``domain`` trains, in the paper's order (all four unless
+        the domain names its methods)."""
+        return [m for m in PAPER_METHODS if m in self.methods_of(domain)]
 
     def experiments(self) -> list[str]:
         """The experiments a sweep runs: all three, or experiments 1-2 with ``no_cql``."""
         return list(EXPERIMENTS) if self.runs_experiment3 else [EXP1, EXP2]
 
+    def experiments_of(self, domain: str) -> list[str]:
+        """The experiments ``domain`` runs: :meth:`experiments`, without Experiment 3 where the
+        domain cannot run it (:meth:`~droid_rl.protocol.domains.Domain.capabilities`)."""
+        able = get_domain(domain).capabilities(self).experiment3
+        return [e for e in self.experiments() if e != EXP3 or able]
+
     def cql_runs_of(self, domain: str, n_demonstrators: int) -> list[tuple[str, int]]:
         """Experiment 3's downstream runs of one unit: (paper method, the true reward or its
         negation, demonstrator)."""
-        if not self.runs_experiment3:
+        if EXP3 not in self.experiments_of(domain):
             return []
-        names = (*PAPER_METHODS, TRUE_REWARD, NEGATED_REWARD)
+        names = (*self.paper_methods_of(domain), TRUE_REWARD, NEGATED_REWARD)
         return [(name, i) for name in names for i in range(n_demonstrators)]
 
     def mode(self) -> str:
@@ -278,10 +295,12 @@ class ProtocolConfig:
         size)."""
         quick = self.preset == "quick"
         base = (ProtocolConfig.quick() if quick else ProtocolConfig.paper()).as_dict()
+        # what a domain's data is (a user's data set's sources), not a size: not an override
+        identity = {k for s in self.domain_settings.values() for k in s.flat_identity()}
         changed = [
             k
             for k, v in self.as_dict().items()
-            if k not in ("domains", "seeds") and base.get(k) != v
+            if k not in ("domains", "seeds") and k not in identity and base.get(k) != v
         ]
         return ("quick" if quick else "full") + (
             f" with overrides ({', '.join(changed)})" if changed else ""

@@ -11,7 +11,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-from droid_rl.methods import ABLATIONS, PAPER_METHODS
+from droid_rl.methods import ABLATIONS
 from droid_rl.protocol.analysis import verdict
 from droid_rl.protocol.config import ProtocolConfig
 from droid_rl.protocol.domains import get_domain
@@ -135,7 +135,8 @@ def draw_figures(
     figures = []
     for domain, st in stats.items():
         path = folder / f"{domain}_methods.png"
-        bar_chart(st, domain, "paper", list(PAPER_METHODS), config.experiments(), path)
+        bar_chart(st, domain, "paper", config.paper_methods_of(domain),
+                  config.experiments_of(domain), path)
         figures.append(path)
         if st.ablation:
             path = folder / f"{domain}_ablations.png"

@@ -91,11 +91,21 @@ def build_graph(config: ProtocolConfig) -> list[Unit]:
     """The sweep's units in the order their results are gathered (domains x seeds)."""
     units = []
     for domain, seed in config.units():
-        n = get_domain(domain).n_demonstrators(config)
-        # the anchors (when on) after every method and run of the paper's protocol
-        methods = [*config.methods_of(domain), *anchor_methods(config)]
-        runs = [*config.cql_runs_of(domain, n), *anchor_cql_runs(config, n)]
-        units.append(Unit(domain, seed, tuple(methods), tuple(runs)))
+        d = get_domain(domain)
+        n, able = d.n_demonstrators(config), d.capabilities(config)
+        chosen = d.chosen_methods(config)
+        if chosen is None:
+            # the anchors (when on) after every method and run of the paper's protocol
+            methods = [*config.methods_of(domain), *anchor_methods(config)]
+            runs = [*config.cql_runs_of(domain, n), *anchor_cql_runs(config, n)]
+        else:  # the domain's own choice, in its order; the anchors' runs where they are chosen
+            methods = list(chosen)
+            runs = config.cql_runs_of(domain, n) + [
+                r for r in anchor_cql_runs(config, n) if r[0] in chosen]
+        if not able.experiment3:  # the anchors' runs too (anchor_cql_runs reads the config only)
+            runs = []
+        references = tuple(r for r in REFERENCE_ROWS if r in able.references)
+        units.append(Unit(domain, seed, tuple(methods), tuple(runs), references))
     return units
 
 
@@ -290,10 +300,11 @@ def method_job(spec: JobSpec, data: dict, config: ProtocolConfig) -> MethodResul
     records, paths = imitation_records(
         domain, (model.act, model.log_probs), name, data, seed, config
     )
-    # the anchors have no reward posterior to correlate (docs/method.md#anchors)
+    # the anchors have no reward posterior to correlate (docs/method.md#anchors), and a domain
+    # without a true reward nothing to correlate it with
     recovery = recovery_records(
         domain.reward_recovery(model, heldout, config), domain, seed=seed, method=name
-    ) if model.has_reward else []
+    ) if model.has_reward and domain.capabilities(config).reward_recovery else []
     return MethodResult(
         records,
         curves.rows,

@@ -61,9 +61,16 @@ def results_of(
     # units kept from before the posterior diagnostic was recorded have none: their results.json
     # stays as it was written
     extra = {"posterior_diagnostic": posterior} if posterior else {}
+    # a domain that cannot compute some results names them (none for CartPole and Mars, whose
+    # results.json stays as it was)
+    missing = {d: [dataclasses.asdict(n) for n in get_domain(d).capabilities(config).not_computable]
+               for d in config.domains}
+    if any(missing.values()):
+        extra["not_computable"] = missing
+    run = {e for d in config.domains for e in config.experiments_of(d)}
     return {
         "config": config.as_dict(),
-        "experiments": {e: EXPERIMENTS[e] for e in config.experiments()},
+        "experiments": {e: EXPERIMENTS[e] for e in config.experiments() if e in run},
         "metrics": {
             d: {
                 m: {"label": METRIC_LABEL[m], "higher_is_better": get_domain(d).higher_is_better[m]}
@@ -149,7 +156,8 @@ def droid_verdicts(domain: str, stats: DomainAnalysis) -> list[dict]:
                 continue
             for m in (m for m in methods if m != REFERENCE):
                 for metric in d.metrics:
-                    if metric in comps:
+                    # a method the domain did not train has no test
+                    if metric in comps and LABEL[m] in comps[metric].posthoc:
                         out.append({"experiment": experiment, "method": m, "metric": metric,
                                     "verdict": verdict(comps[metric], LABEL[m]),
                                     "counted": not (excluded and experiment == EXP3)})
@@ -180,9 +188,11 @@ def glance_lines(stats: dict[str, DomainAnalysis]) -> list[str]:
             gaps = [h["gap_closed"].get("droid", float("nan")) for h in separating]
             gaps = [g for g in gaps if np.isfinite(g)]
             share = fmt(float(np.median(gaps)), 2) if gaps else "—"
+            # no ceiling row (a user's data set): no headroom to state
+            ceiling = f"{len(separating)} of {len(head)} metrics" if head else "—"
             lines.append(
                 f"| {d.label} | {EXPERIMENTS[experiment]} | " + " | ".join(count)
-                + f" | {len(separating)} of {len(head)} metrics | {share} |"
+                + f" | {ceiling} | {share} |"
             )
     lines += [
         "",
@@ -274,16 +284,21 @@ def domain_section(
     """One domain's part of the report: its tests' tables, per-experiment means, assumption
     checks, heterogeneity and reward recovery."""
     d = get_domain(domain)
+    able, experiments = d.capabilities(config), config.experiments_of(domain)
+    paper = config.paper_methods_of(domain)
     lines = [f"## {d.label}", ""]
-    paper_results = {e: stats.paper[e] for e in config.experiments() if stats.paper[e]}
+    if able.not_computable:
+        lines += ["Not computable here, and why:", ""]
+        lines += [f"- {n.what}: {n.reason}" for n in able.not_computable] + [""]
+    paper_results = {e: stats.paper[e] for e in experiments if stats.paper[e]}
     if paper_results:
         lines += [
             _apa(paper_results, title=f"{d.label}: DROID vs baselines (cf. supplement Tables 2-3)"),
             "",
         ]
-    for experiment in config.experiments():
+    for experiment in experiments:
         lines += [f"Means ± s.e.m., {EXPERIMENTS[experiment]}:", ""]
-        lines += means_table(stats, domain, experiment, "paper", list(PAPER_METHODS)) + [""]
+        lines += means_table(stats, domain, experiment, "paper", paper) + [""]
     exp3 = [r for r in stats.records if r["experiment"] == EXP3 and r["method"] == TRUE_REWARD]
     if exp3:
         lines += [
@@ -314,11 +329,13 @@ def domain_section(
             ]
     if stats.notes:
         lines += ["Notes: " + "; ".join(stats.notes) + ".", ""]
-    lines += headroom_lines(d, stats, config.experiments())
+    if "ceiling" in able.references:
+        lines += headroom_lines(d, stats, experiments)
     lines += assumption_lines(d, stats) + _heterogeneity(d, stats.heterogeneity)
-    lines += _recovery(d, recovery, config)
+    if able.reward_recovery:
+        lines += _recovery(d, recovery, config)
     lines += posterior_lines(d, stats.posterior, config)
-    return lines
+    return lines + d.report_lines(stats, config)
 
 
 def _heterogeneity(d, het) -> list[str]:
@@ -328,8 +345,8 @@ def _heterogeneity(d, het) -> list[str]:
         "",
         (
             f"Pairwise PERMANOVA ({het.permutations} permutations, Euclidean distance on "
-            f"standardised {d.feature_description}) between {who}s over every demonstration of "
-            f"every seed; Holm-adjusted p-values (* < {het.alpha:g})."
+            f"standardised {d.feature_description}) between {who}s over "
+            f"{d.heterogeneity_scope}; Holm-adjusted p-values (* < {het.alpha:g})."
         ),
         "",
         f"| {who} | " + " | ".join(het.labels) + " |",
@@ -416,8 +433,10 @@ def render_report(
         + (
             "Experiment 3 scores, for each held-out demonstration, the CQL policy trained on its "
             "own demonstrator's learned reward."
-            if config.runs_experiment3
+            if any(EXP3 in config.experiments_of(d) for d in config.domains)
             else "Experiment 3 was not run (--no-cql)."
+            if not config.runs_experiment3
+            else "Experiment 3 was not run: its domain cannot (see \"Not computable\" below)."
         ),
         "",
     ]

@@ -8,13 +8,15 @@ known to the protocol: its flags, its settings in every
 CartPole (:mod:`.cartpole`) and Mars (:mod:`.mars`) register here, in this order.
 """
 
-from droid_rl.protocol.domains.base import Domain, Policy
+from droid_rl.protocol.domains.base import Capabilities, Domain, NotComputable, Policy
 from droid_rl.protocol.domains.cartpole import CartPole, CartPoleSettings
 from droid_rl.protocol.domains.mars import Mars, MarsSettings
 from droid_rl.protocol.domains.registry import (
     domain_names,
     get_domain,
+    only_registered,
     register_domain,
+    register_from_settings,
     unregister_domain,
 )
 from droid_rl.protocol.domains.settings import (
@@ -28,17 +30,21 @@ from droid_rl.protocol.domains.settings import (
 __all__ = [
     "CQL_FIELDS",
     "SECTIONS",
+    "Capabilities",
     "CartPole",
     "CartPoleSettings",
     "Domain",
     "DomainSettings",
     "Mars",
     "MarsSettings",
+    "NotComputable",
     "Policy",
     "check_cql_settings",
     "domain_names",
     "get_domain",
+    "only_registered",
     "register_domain",
+    "register_from_settings",
     "setting",
     "unregister_domain",
 ]

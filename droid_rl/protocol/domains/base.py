@@ -12,20 +12,56 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 from droid_rl.evaluation.validity import experiment3_validity
 from droid_rl.protocol.domains.settings import DomainSettings
+from droid_rl.protocol.experiments import REFERENCE_ROWS
 
 if TYPE_CHECKING:  # the config holds the domains' settings: it imports this package, not back
     from droid_rl.protocol.config import ProtocolConfig
     from droid_rl.protocol.results import UnitOutput
 
-__all__ = ["Domain", "Policy"]
+__all__ = ["Capabilities", "Domain", "NotComputable", "Policy"]
 
 #: ``(act, log_probs)`` of a policy in a domain's own calling convention (see each domain)
 Policy = tuple[Callable, Callable]
+
+
+@dataclass(frozen=True)
+class NotComputable:
+    """One result a domain cannot give, and why (report.md and results.json name it).
+
+    Attributes:
+        what: the result, in the report's words ("reward recovery", "Experiment 3").
+        reason: why not, in a sentence ("the data has no true reward").
+    """
+
+    what: str
+    reason: str
+
+
+@dataclass(frozen=True)
+class Capabilities:
+    """What a domain can compute (docs/domains.md#what-a-domain-can-compute). A built-in domain has
+    everything; a domain made from a user's data may lack a true reward (no reward recovery), an
+    environment or rewards (no Experiment 3) or the demonstrators' own policies (no ceiling row).
+
+    Attributes:
+        experiment3: Experiment 3 (downstream CQL on each learned reward, with its validity check
+            on the true reward and its negation) runs.
+        reward_recovery: the learned rewards are correlated with a true reward.
+        references: the reference rows it scores (a subset of
+            :data:`~droid_rl.protocol.experiments.REFERENCE_ROWS`).
+        not_computable: every result left out, with its reason, for the report.
+    """
+
+    experiment3: bool = True
+    reward_recovery: bool = True
+    references: tuple[str, ...] = REFERENCE_ROWS
+    not_computable: tuple[NotComputable, ...] = ()
 
 
 class Domain(ABC):
@@ -55,6 +91,8 @@ class Domain(ABC):
     demonstrator_key: str
     #: what the heterogeneity test's features are, in the report's words
     feature_description: str
+    #: which demonstrations the heterogeneity test pools, in the report's words
+    heterogeneity_scope: str = "every demonstration of every seed"
     #: Experiment 3's absolute validity criterion: the keyword of
     #: :func:`droid_rl.evaluation.validity.experiment3_validity` and the metric (of the true
     #: reward's CQL rows) that feeds it
@@ -70,6 +108,16 @@ class Domain(ABC):
     def runs_ablations(self, config: ProtocolConfig) -> bool:
         """Whether experiments 1-2 run Ablations 1-6 besides the paper methods."""
         return False
+
+    def capabilities(self, config: ProtocolConfig) -> Capabilities:
+        """What this domain computes under ``config`` (default: everything)."""
+        return Capabilities()
+
+    def chosen_methods(self, config: ProtocolConfig) -> tuple[str, ...] | None:
+        """The methods its units train, in order, where the domain names them (a user's
+        ``--methods``); ``None``: the protocol's own (the paper's methods, the ablations where
+        :meth:`runs_ablations`, the anchors with ``anchors``)."""
+        return None
 
     @abstractmethod
     def n_demonstrators(self, config: ProtocolConfig) -> int: ...
@@ -120,6 +168,23 @@ class Domain(ABC):
     @abstractmethod
     def reward_recovery(self, model, heldout, config: ProtocolConfig) -> dict:
         """Correlation of the learned and true rewards (``droid_rl.evaluation.<domain>``)."""
+
+    def heterogeneity(self, runs: list[UnitOutput], config: ProtocolConfig):
+        """The pairwise PERMANOVA of the demonstrators (a
+        :class:`~droid_rl.stats.PairwisePermanova`) over the heterogeneity features of every unit
+        of ``runs`` (the domain's seeds; each seed's demonstrations are its own)."""
+        import numpy as np
+
+        from droid_rl.stats import permanova_pairwise
+
+        x = np.concatenate([run.features[0] for run in runs])
+        groups = np.concatenate([run.features[1] for run in runs])
+        return permanova_pairwise(x, groups, permutations=config.permutations, seed=config.seeds[0])
+
+    def report_lines(self, stats, config: ProtocolConfig) -> list[str]:
+        """Lines of the domain's own at the end of its report section (``stats``: its
+        :class:`~droid_rl.protocol.results.DomainAnalysis`)."""
+        return []
 
     def kept_paths(self, rows: list[dict]) -> dict[int, list]:
         """From a method's experiment-2 rows, what the unit keeps for the domain's figures."""

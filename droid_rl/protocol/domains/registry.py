@@ -6,14 +6,23 @@ when :mod:`droid_rl.protocol.domains` is imported; another domain registers with
 
 from __future__ import annotations
 
+import contextlib
 import re
+from collections.abc import Iterator, Mapping
 
 from droid_rl.errors import ConfigError
 from droid_rl.protocol.domains.base import Domain
 from droid_rl.protocol.domains.settings import check_settings_type
 from droid_rl.protocol.experiments import METRIC_LABEL
 
-__all__ = ["domain_names", "get_domain", "register_domain", "unregister_domain"]
+__all__ = [
+    "domain_names",
+    "get_domain",
+    "only_registered",
+    "register_domain",
+    "register_from_settings",
+    "unregister_domain",
+]
 
 _DOMAINS: dict[str, Domain] = {}
 _NAME = re.compile(r"[a-z][a-z0-9]*")
@@ -75,3 +84,31 @@ def get_domain(name: str) -> Domain:
 def domain_names() -> tuple[str, ...]:
     """The registered domains' names, in the order of registration."""
     return tuple(_DOMAINS)
+
+
+@contextlib.contextmanager
+def only_registered(*domains: Domain) -> Iterator[None]:
+    """Run a block with exactly ``domains`` registered (e.g. a user's data set alone, so that its
+    sweep's config, results.json and report hold no other domain's settings); the registry and
+    the metric labels are restored as they were afterwards, whatever the block raised."""
+    saved, labels = dict(_DOMAINS), dict(METRIC_LABEL)
+    _DOMAINS.clear()
+    METRIC_LABEL.clear()  # in place: the other modules hold this very dict
+    try:
+        for domain in domains:
+            register_domain(domain)
+        yield
+    finally:
+        _DOMAINS.clear()
+        _DOMAINS.update(saved)
+        METRIC_LABEL.clear()
+        METRIC_LABEL.update(labels)
+
+
+def register_from_settings(settings: Mapping) -> None:
+    """Register every domain of ``settings`` (a config's ``domain_settings``) that this process
+    does not know yet and whose settings rebuild it (:meth:`DomainSettings.build_domain`): a Ray
+    worker of a sweep over a user's data set, which no module registers on import."""
+    for name, s in settings.items():
+        if name not in _DOMAINS and (domain := s.build_domain()) is not None:
+            register_domain(domain)

@@ -40,6 +40,7 @@ def setting(
     experiment3: bool = False,
     minimum: float | None = None,
     choices: tuple[str, ...] | None = None,
+    identity: bool = False,
 ) -> Any:
     """A field of a :class:`DomainSettings`.
 
@@ -52,11 +53,13 @@ def setting(
             method's cache entry does not depend on it.
         minimum: the smallest value a number may take.
         choices: the values a string may take.
+        identity: the setting says which data the domain is (a user's data set's sources), not
+            a size: the report's mode line does not call it an override.
     """
     if section not in SECTIONS:
         raise ConfigError(f"section: expected one of {list(SECTIONS)}, got {section!r}")
     meta = {"help": help, "section": section, "experiment3": experiment3, "minimum": minimum,
-            "choices": choices}
+            "choices": choices, "identity": identity}
     if quick is not dataclasses.MISSING:
         meta["quick"] = quick
     return dataclasses.field(default=default, metadata=meta)
@@ -152,6 +155,17 @@ class DomainSettings:
             for f in dataclasses.fields(self)
             if f.metadata["section"] in sections and (experiment3 or not f.metadata["experiment3"])
         }
+
+    def flat_identity(self) -> list[str]:
+        """The flat names of the :func:`setting` fields marked ``identity``."""
+        return [f"{self.domain}_{f.name}" for f in dataclasses.fields(self)
+                if f.metadata.get("identity")]
+
+    def build_domain(self):
+        """The :class:`~droid_rl.protocol.domains.Domain` these settings rebuild, for a process
+        that has not registered it (a Ray worker), or ``None``: a domain registered when its
+        module is imported (CartPole, Mars) needs nothing rebuilt."""
+        return
 
     @property
     def cql(self) -> tuple[float, float, str]:
