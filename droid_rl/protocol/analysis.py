@@ -153,8 +153,8 @@ def validity(records: list[dict], domain: str, seeds) -> dict[int, dict]:
             }
 
         out[seed] = d.validity(
-            values(TRUE_REWARD, "true_return"),
-            values(NEGATED_REWARD, "true_return"),
+            values(TRUE_REWARD, d.return_metric),
+            values(NEGATED_REWARD, d.return_metric),
             values(TRUE_REWARD, criterion_metric),
         )
     return out

@@ -65,6 +65,18 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
                    help="training iterations of every method (default 1000, the paper's budget)")
     p.add_argument("--batch-size", type=int, default=s.batch_size,
                    help="transitions per step of every method (default 256)")
+    p.add_argument("--max-steps", type=int, default=s.max_steps,
+                   help="with an environment: rollout length cap (default: the data's longest "
+                        "episode; a rollout also ends where the env ends it)")
+    g = p.add_argument_group("experiment 3's downstream CQL (with an environment and rewards; "
+                             "defaults: CartPole's calibrated settings, docs/protocol.md)")
+    g.add_argument("--cql-iterations", type=int, default=s.cql_iterations,
+                   help="downstream CQL iterations (50000)")
+    g.add_argument("--cql-lr", type=float, default=s.cql_lr, help="Adam learning rate (1e-3)")
+    g.add_argument("--cql-weight", type=float, default=s.cql_weight,
+                   help="weight of the conservative term (0.001)")
+    g.add_argument("--cql-reward-scale", choices=("none", "max"), default=s.cql_reward_scale,
+                   help="rescale every relabelled reward into [-1, 1] ('max') or not ('none')")
     p.add_argument("--lr", type=float, default=1e-4,
                    help="Adam learning rate of every method (default 1e-4, supplement Table 1)")
     p.add_argument("--permutations", type=int, default=999, help="PERMANOVA permutations (999)")
@@ -94,14 +106,16 @@ def data_settings(dataset: DemonstrationSet, sources: Sequence[str], *,
                   demonstrator_field: str | None = None, n_actions: int | None = None,
                   env: str | None = None, methods: Sequence[str] = DEFAULT_METHODS,
                   feature_keys: Sequence[str] = ("observation",), train_fraction: float = 0.8,
-                  iterations: int = 1000, batch_size: int = 256) -> DataSetSettings:
-    """The :class:`DataSetSettings` of a checked data set read from ``sources``."""
+                  iterations: int = 1000, batch_size: int = 256,
+                  **more) -> DataSetSettings:
+    """The :class:`DataSetSettings` of a checked data set read from ``sources`` (``more``: its
+    other fields, e.g. ``max_steps``, ``cql_iterations``)."""
     return DataSetSettings(
         sources=json.dumps([_source_name(s) for s in sources]),
         demonstrator_field=demonstrator_field or "", n_actions=n_actions or 0,
         methods=" ".join(methods), feature_keys=" ".join(feature_keys),
         fingerprint=dataset.fingerprint(), env=env or "", train_fraction=train_fraction,
-        iterations=iterations, batch_size=batch_size)
+        iterations=iterations, batch_size=batch_size, **more)
 
 
 def run_data_benchmark(settings: DataSetSettings, dataset: DemonstrationSet | None = None,
@@ -112,7 +126,7 @@ def run_data_benchmark(settings: DataSetSettings, dataset: DemonstrationSet | No
     ``dataset``: the data ``settings`` name, where it is read already."""
     from droid_rl.protocol.sweep import run_protocol
 
-    domain = DataSet(dataset if dataset is not None else settings.load())
+    domain = DataSet(dataset if dataset is not None else settings.load(), env=settings.env or None)
     anchors = any(m in ANCHORS for m in settings.methods.split())
     with only_registered(domain):
         config = ProtocolConfig.paper(domains=(domain.name,), anchors=anchors,
@@ -137,12 +151,15 @@ def main(argv: Sequence[str] | None = None, prog: str | None = None) -> dict:
     settings = data_settings(dataset, a.data, demonstrator_field=a.demonstrator_field,
                              n_actions=a.n_actions, env=env, methods=methods,
                              feature_keys=a.feature_keys, train_fraction=a.train_fraction,
-                             iterations=a.iterations, batch_size=a.batch_size)
+                             iterations=a.iterations, batch_size=a.batch_size,
+                             max_steps=a.max_steps, cql_iterations=a.cql_iterations,
+                             cql_lr=a.cql_lr, cql_weight=a.cql_weight,
+                             cql_reward_scale=a.cql_reward_scale)
     shared = {"seeds": tuple(a.seeds), "lr": a.lr, "permutations": a.permutations,
               "threads": a.threads, "device": a.device, "out": a.out,
               "no_progress": a.no_progress, "cache": a.cache, "backend": a.backend,
               "address": a.address, "ray_cpus": a.ray_cpus, "logger": a.logger}
     # the shared settings are checked before anything is written, too
-    with only_registered(DataSet(dataset)):
+    with only_registered(DataSet(dataset, env=env)):
         ProtocolConfig.paper(domains=("dataset",), domain_settings={"dataset": settings}, **shared)
     return run_data_benchmark(settings, dataset, **shared)

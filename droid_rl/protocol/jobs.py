@@ -336,8 +336,7 @@ def _downstream_reward(domain: Domain, name: str, i: int, method: MethodResult |
     if name == TRUE_REWARD:
         return domain.true_reward(i)
     if name == NEGATED_REWARD:
-        true = domain.true_reward(i)
-        return lambda obs, who, feats: -true(obs, who, feats)
+        return domain.negated_true_reward(i)
     if not method.model.has_reward:  # IQ-Learn: its reward reads each transition's next state
         return LearnedRewardTransform(method.model, i)
     return learned_reward_fn(method.model, i)

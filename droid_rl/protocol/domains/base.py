@@ -97,6 +97,9 @@ class Domain(ABC):
     #: :func:`droid_rl.evaluation.validity.experiment3_validity` and the metric (of the true
     #: reward's CQL rows) that feeds it
     validity_criterion: tuple[str, str]
+    #: the metric of the return that Experiment 3's validity check compares (the true reward's
+    #: CQL policy's against the negated reward's)
+    return_metric: str = "true_return"
     #: whether Experiment 3's CQL runs take vector observations, so that a unit's runs can train
     #: stacked (:func:`droid_rl.downstream.train_cql_stacked`); per-action features cannot
     cql_stackable: bool = False
@@ -164,6 +167,12 @@ class Domain(ABC):
         """Demonstrator ``i``'s ground-truth reward as a relabelling function
         ``(observation, demonstrator, action_features) -> [T, n_actions]`` for
         :func:`droid_rl.data.relabel_rewards`."""
+
+    def negated_true_reward(self, i: int) -> Callable:
+        """Experiment 3's control: the negation of :meth:`true_reward` (``i``'s), in the same
+        form."""
+        true = self.true_reward(i)
+        return lambda obs, who, feats: -true(obs, who, feats)
 
     @abstractmethod
     def reward_recovery(self, model, heldout, config: ProtocolConfig) -> dict:

@@ -29,6 +29,9 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
+import torch
+from tensordict import TensorDictBase
+from torchrl.envs import Transform
 
 from droid_rl.data.sources import (
     DemonstrationSet,
@@ -36,6 +39,7 @@ from droid_rl.data.sources import (
     split_demonstration_set,
 )
 from droid_rl.errors import ConfigError, DemonstrationError
+from droid_rl.evaluation.env_rollouts import TRAJECTORY_METRICS, score_rollouts
 from droid_rl.evaluation.reference import UniformPolicy
 from droid_rl.methods import ANCHORS, PAPER_METHODS, check_methods, network_inputs
 from droid_rl.protocol.domains.base import Capabilities, Domain, NotComputable, Policy
@@ -45,7 +49,7 @@ from droid_rl.protocol.experiments import FLOOR
 if TYPE_CHECKING:
     from droid_rl.protocol.config import ProtocolConfig
 
-__all__ = ["DEFAULT_METHODS", "DataSet", "DataSetSettings"]
+__all__ = ["DEFAULT_METHODS", "DataSet", "DataSetSettings", "RecordedReward"]
 
 #: What ``--methods`` defaults to: the paper's four methods, then the anchors.
 DEFAULT_METHODS = (*PAPER_METHODS, *ANCHORS)
@@ -77,6 +81,8 @@ class DataSetSettings(DomainSettings):
     env: str = setting("", "the Gymnasium env id the policies are scored in ('': none)",
                        identity=True)
     train_fraction: float = setting(0.8, "share of each demonstrator's episodes trained on")
+    max_steps: int = setting(0, "rollout length cap, with an environment (0: the data's longest "
+                             "episode; a rollout also ends where the env ends it)", minimum=0)
     iterations: int = setting(1000, "training iterations", minimum=1)
     batch_size: int = setting(256, "transitions per step", minimum=1)
     cql_iterations: int = setting(50_000, "downstream CQL iterations", minimum=1,
@@ -122,29 +128,70 @@ class DataSetSettings(DomainSettings):
         return dataset
 
     def build_domain(self) -> DataSet:
-        return DataSet(self.load())
+        return DataSet(self.load(), env=self.env or None)
+
+
+class RecordedReward(Transform):
+    """Experiment 3's "true reward" of a user's data set: each transition's own recorded reward
+    (``("next", "reward")``, times ``sign``: -1 is the negated control), whoever demonstrated it.
+    A transform, for :func:`droid_rl.data.relabel_rewards`."""
+
+    def __init__(self, sign: float = 1.0) -> None:
+        super().__init__(in_keys=[("next", "reward")], out_keys=[("next", "reward")])
+        self.sign = float(sign)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if ("next", "reward") not in tensordict.keys(True):
+            raise DemonstrationError("next/reward: the data records no reward to relabel with")
+        return tensordict.set(("next", "reward"), self.sign * tensordict["next", "reward"])
+
+    def _call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return self.forward(tensordict)
+
+
+#: the rollout metrics' labels and directions (docs/own_data.md#rollouts-in-your-environment)
+_LABELS = {"log_likelihood": "Log Likelihood", "kl": "KL Divergence",
+           "frechet": "Fréchet Distance", "hausdorff": "Undirected Hausdorff",
+           "env_return": "Environment Return"}
+_HIGHER = {"log_likelihood": True, "kl": False, "frechet": False, "hausdorff": False,
+           "env_return": True}
 
 
 class DataSet(Domain):
-    """A user's :class:`~droid_rl.data.DemonstrationSet` as a domain (no environment: the
-    log-likelihood of the demonstrators' actions only)."""
+    """A user's :class:`~droid_rl.data.DemonstrationSet` as a domain: the log-likelihood of the
+    demonstrators' actions always; with an environment ``env`` (a Gymnasium id the data fits,
+    :func:`droid_rl.data.check_env`), rollouts from each demonstration's reset seed, scored
+    against it (:func:`droid_rl.evaluation.score_rollouts`: Fréchet, Hausdorff, KL and the env's
+    return; by the env's return only without reset seeds), and, where the data records rewards,
+    Experiment 3 on them."""
 
     name = "dataset"
     label = "Your data"
     settings_type = DataSetSettings
-    metrics = ("log_likelihood",)
-    higher_is_better = {"log_likelihood": True}
-    metric_labels = {"log_likelihood": "Log Likelihood"}
     demonstration_key = "episode"
     demonstrator_key = "demonstrator"
     heterogeneity_scope = "every episode of the data, once (every seed splits the same episodes)"
-    validity_criterion = ("demonstrator_return", "expert_true_return")
+    # the criterion: 90 % of the held-out demonstrations' own recorded return
+    validity_criterion = ("demonstrator_return", "demonstration_return")
+    return_metric = "env_return"
 
-    def __init__(self, dataset: DemonstrationSet) -> None:
+    def __init__(self, dataset: DemonstrationSet, env: str | None = None) -> None:
         if not isinstance(dataset, DemonstrationSet):
             raise ConfigError(f"dataset: expected a DemonstrationSet, got {type(dataset).__name__}")
-        self.dataset = dataset
+        self.dataset, self.env = dataset, env or None
         self.n_actions = dataset.n_actions
+        self.paired = self.env is not None and dataset.reset_seeds is not None
+        if self.env is None:
+            metrics = ("log_likelihood",)
+        elif self.paired:
+            metrics = ("log_likelihood", *TRAJECTORY_METRICS, "env_return")
+        else:
+            metrics = ("log_likelihood", "env_return")
+        self.metrics = metrics
+        self.higher_is_better = {m: _HIGHER[m] for m in metrics}
+        self.metric_labels = {m: _LABELS[m] for m in metrics}
+        extra = ("length",) if self.env is not None else ()
+        self.extra_metrics = extra + (("demonstration_return",) if dataset.has_rewards else ())
 
     # ---- what it is ------------------------------------------------------------------------
 
@@ -156,7 +203,6 @@ class DataSet(Domain):
         return "per-episode mean and standard deviation of each observation dimension"
 
     def capabilities(self, config: ProtocolConfig) -> Capabilities:
-        s = self.settings(config)
         missing = [
             NotComputable("reward recovery", "the data has no true reward to correlate a "
                           "learned reward with"),
@@ -164,19 +210,31 @@ class DataSet(Domain):
                           "floor", "the demonstrators' own policies are unknown: only their "
                           "recorded actions are"),
         ]
-        if not s.env:
+        if self.env is None:
             missing.append(NotComputable(
                 "rollout metrics (Fréchet, Hausdorff and KL distances to the demonstrations, "
                 "the environment's return)", "no environment: give --env ENV_ID (the default is "
                 "the env a Minari dataset was recorded in)"))
-        why = ([] if self.dataset.has_rewards else [("the data records no reward for its "
-                                                    "validity check")])
-        why += [] if s.env else ["no environment scores the CQL policies by its return"]
-        why += ["this version scores policies by log-likelihood only"] if s.env and not why else []
-        missing.append(NotComputable("Experiment 3 (downstream CQL on each learned reward)",
-                                     "; ".join(why)))
-        return Capabilities(experiment3=False, reward_recovery=False, references=(FLOOR,),
+        elif not self.paired:
+            missing.append(NotComputable(
+                "Fréchet, Hausdorff and KL distances to each held-out demonstration",
+                "the data stores no reset seeds, so a rollout cannot start where its "
+                "demonstration did; the rollouts are scored by the environment's return only"))
+        why = [] if self.dataset.has_rewards else [("the data records no reward for its "
+                                                   "validity check")]
+        if self.env is None:
+            why.append("no environment scores the CQL policies by its return")
+        if why:
+            missing.append(NotComputable("Experiment 3 (downstream CQL on each learned reward)",
+                                         "; ".join(why)))
+        return Capabilities(experiment3=not why, reward_recovery=False, references=(FLOOR,),
                             not_computable=tuple(missing))
+
+    def max_steps(self, config: ProtocolConfig) -> int:
+        """The rollouts' step cap: the setting, or the data's longest episode (its recording's own
+        cap, so that a rollout is compared with demonstrations as long as it may be)."""
+        cap = self.settings(config).max_steps
+        return cap or int(self.dataset.demos["step"].max()) + 1
 
     def chosen_methods(self, config: ProtocolConfig) -> tuple[str, ...]:
         return tuple(self.settings(config).methods.split())
@@ -212,13 +270,15 @@ class DataSet(Domain):
 
     def score(self, policy, split, data, *, seed, config, demonstrators=None):
         """One row per episode of ``split`` (in storage order): the mean log-probability of the
-        demonstrator's recorded actions under ``policy`` (nats per step)."""
+        demonstrator's recorded actions under ``policy`` (nats per step), and with an environment
+        the rollout's scores (:meth:`rollout_scores`)."""
         _, log_probs = policy
         obs, who = split["observation"].numpy(), split["demonstrator"].numpy()
         action, episode = split["action"].numpy(), split["episode"].numpy()
         feats = split.get("action_features", None)
         logp = log_probs(obs, who) if feats is None else log_probs(obs, who, feats.numpy())
         chosen = np.asarray(logp)[np.arange(len(action)), action]
+        reward = split.get(("next", "reward"), None)
         _, first = np.unique(episode, return_index=True)
         rows = []
         for e in episode[np.sort(first)]:
@@ -226,9 +286,45 @@ class DataSet(Domain):
             i = int(who[sel][0])
             if demonstrators is not None and i not in demonstrators:
                 continue
-            rows.append({"episode": int(e), "demonstrator": i,
-                         "log_likelihood": float(chosen[sel].mean())})
+            row = {"episode": int(e), "demonstrator": i,
+                   "log_likelihood": float(chosen[sel].mean())}
+            if reward is not None:
+                row["demonstration_return"] = float(reward[torch.from_numpy(sel)].sum())
+            rows.append(row)
+        if self.env is not None:
+            rows = self.rollout_scores(policy, split, rows, seed=seed, config=config,
+                                       demonstrators=demonstrators)
         return rows
+
+    def rollout_scores(self, policy, split, rows: list[dict], *, seed: int,
+                       config: ProtocolConfig, demonstrators=None) -> list[dict]:
+        """``rows`` with each episode's rollout scores: paired with its demonstration by its reset
+        seed (Fréchet, Hausdorff, KL, env return, length), or, without reset seeds, the ``j``-th
+        rollout of a demonstrator (from reset ``seed + j``, the same for every method) given to
+        its ``j``-th episode (env return, length)."""
+        act, _ = policy
+        ids = [r["episode"] for r in rows]
+        seeds = self.dataset.reset_seeds
+        scores = score_rollouts(
+            act, self.env, split, max_steps=self.max_steps(config), seed=seed,
+            reset_seeds=None if seeds is None else {e: seeds[e] for e in
+                                                    np.unique(split["episode"].numpy())},
+            demonstrators=demonstrators)
+        if self.paired:
+            by_episode = {s.episode: s for s in scores.episodes}
+            matched = [by_episode[e] for e in ids]
+        else:  # demonstrator by demonstrator, as many rollouts as it has episodes here
+            queue = {}
+            for s in scores.episodes:
+                queue.setdefault(s.demonstrator, []).append(s)
+            matched = [queue[r["demonstrator"]].pop(0) for r in rows]
+        out = []
+        for row, s in zip(rows, matched):
+            row = {**row, "env_return": s.env_return, "length": s.length}
+            if self.paired:
+                row |= {m: getattr(s, m) for m in TRAJECTORY_METRICS}
+            out.append(row)
+        return out
 
     def cql_policy(self, policy) -> Policy:
         return (lambda o, w, *f: policy.act(o, *f)), (lambda o, w, *f: policy.log_probs(o, *f))
@@ -237,9 +333,16 @@ class DataSet(Domain):
         floor = UniformPolicy(self.n_actions, seed=seed)
         return {FLOOR: (floor.act, floor.log_probs)}
 
-    def true_reward(self, i: int):
-        raise ConfigError("true_reward: a user's data set has no true reward (Experiment 3 is "
-                          "not computable here)")
+    def true_reward(self, i: int) -> RecordedReward:
+        """The data's own recorded reward (every demonstrator's transitions keep theirs)."""
+        if not self.dataset.has_rewards:
+            raise ConfigError("true_reward: the data records no reward (Experiment 3 is not "
+                              "computable here)")
+        return RecordedReward(1.0)
+
+    def negated_true_reward(self, i: int) -> RecordedReward:
+        self.true_reward(i)
+        return RecordedReward(-1.0)
 
     def reward_recovery(self, model, heldout, config):
         raise ConfigError("reward_recovery: a user's data set has no true reward to recover")
