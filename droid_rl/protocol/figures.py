@@ -134,10 +134,11 @@ def draw_figures(
     first seed's unit."""
     figures = []
     for domain, st in stats.items():
-        path = folder / f"{domain}_methods.png"
-        bar_chart(st, domain, "paper", config.paper_methods_of(domain),
-                  config.experiments_of(domain), path)
-        figures.append(path)
+        paper = config.paper_methods_of(domain)
+        if paper:  # none where a domain chose anchors only
+            path = folder / f"{domain}_methods.png"
+            bar_chart(st, domain, "paper", paper, config.experiments_of(domain), path)
+            figures.append(path)
         if st.ablation:
             path = folder / f"{domain}_ablations.png"
             bar_chart(st, domain, "ablation", [*ABLATIONS, REFERENCE], [EXP1, EXP2], path)

@@ -296,7 +296,7 @@ def domain_section(
             _apa(paper_results, title=f"{d.label}: DROID vs baselines (cf. supplement Tables 2-3)"),
             "",
         ]
-    for experiment in experiments:
+    for experiment in experiments if paper else []:  # none where only anchors were chosen
         lines += [f"Means ± s.e.m., {EXPERIMENTS[experiment]}:", ""]
         lines += means_table(stats, domain, experiment, "paper", paper) + [""]
     exp3 = [r for r in stats.records if r["experiment"] == EXP3 and r["method"] == TRUE_REWARD]
