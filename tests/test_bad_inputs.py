@@ -757,6 +757,51 @@ CASES += [
     Case("benchmark-repeated-method", lambda t: _check_methods(["droid", "droid"]), r"methods"),
 ]
 
+def _bench_folders(tmp: Path, episodes=((2,), (2,)), obs_dims=(4, 4)) -> list[str]:
+    """One ``save_demonstrations`` folder per demonstrator, ``episodes[k]`` episodes each."""
+    out = []
+    for k, (eps, dim) in enumerate(zip(episodes, obs_dims)):
+        raw = raw_demos(eps, steps=4, obs_dim=dim, n_actions=2, seed=k)
+        for key in ("observation", "next/observation"):
+            raw[key] = raw[key] * 0.01  # inside CartPole-v1's bounds
+        out.append(str(save_demonstrations(make_demonstrations(raw, n_actions=2),
+                                           tmp / f"op{k}", n_actions=2)))
+    return out
+
+
+def _continuous_folders(tmp: Path) -> list[str]:
+    for k in range(2):
+        _td_rollout(action=torch.rand(6, 1)).memmap(tmp / f"cont{k}")
+    return [str(tmp / "cont0"), str(tmp / "cont1")]
+
+
+def _bench_data(tmp: Path, flags=(), data=None):
+    """``droid-rl benchmark --data`` (droid_rl.protocol.data_benchmark.main) up to its error."""
+    from droid_rl.protocol.data_benchmark import main
+
+    data = _bench_folders(tmp) if data is None else data
+    return main(["--data", *data, "--out", str(tmp / "out"), "--no-progress", *flags])
+
+
+CASES += [
+    Case("benchmark-data-one-demonstrator", lambda t: _bench_data(
+        t, data=_bench_folders(t, episodes=((2,),), obs_dims=(4,))), r"demonstrator"),
+    Case("benchmark-data-demonstrator-with-one-episode", lambda t: _bench_data(
+        t, data=_bench_folders(t, episodes=((2,), (1,)))), r"demonstrator"),
+    Case("benchmark-data-continuous-actions", lambda t: _bench_data(
+        t, data=_continuous_folders(t)), r"action"),
+    Case("benchmark-data-mismatched-spaces", lambda t: _bench_data(
+        t, data=_bench_folders(t, obs_dims=(4, 5))), r"observation_space"),
+    Case("benchmark-data-env-does-not-fit", lambda t: _bench_data(
+        t, ["--env", "MountainCar-v0"]), r"env"),
+    Case("benchmark-data-unknown-method", lambda t: _bench_data(
+        t, ["--methods", "droid", "avril"]), r"methods"),
+    Case("benchmark-data-unknown-feature-key", lambda t: _bench_data(
+        t, ["--feature-keys", "speed"]), r"keys"),
+    Case("benchmark-data-train-fraction", lambda t: _bench_data(
+        t, ["--train-fraction", "1.0"]), r"--train-fraction"),
+]
+
 #: argparse rows: the flag is rejected by argparse itself (usage error, exit status 2).
 ARGPARSE_CASES: list[tuple[str, list[str], str]] = [
     ("recipe-unknown-logger", ["--logger", "foo"], "--logger"),

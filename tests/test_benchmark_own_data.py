@@ -266,3 +266,19 @@ def test_a_cached_rerun_trains_nothing_and_writes_the_same_results(tmp_path, mon
     data[1] = operator(tmp_path, "spin", by_spin, seed=5)
     run(tmp_path / "c", data, *flags)
     assert "--cache: 0 of 8 jobs read" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_ray_workers_rebuild_the_domain_and_give_identical_results(tmp_path):
+    ray = pytest.importorskip("ray")
+    data = [operator(tmp_path, "angle", by_angle, reset_seeds=True, episodes=4),
+            operator(tmp_path, "spin", by_spin, reset_seeds=True, episodes=4)]
+    flags = ["--env", "CartPole-v1", "--methods", "avril_single", "droid", "iq_learn",
+             "--iterations", "3", "--cql-iterations", "3", "--seeds", "0"]
+    run(tmp_path / "local", data, *flags)
+    run(tmp_path / "ray", data, *flags, "--backend", "ray", "--ray-cpus", "2")
+    assert not ray.is_initialized()
+    local = (tmp_path / "local" / "results.json").read_bytes()
+    assert (tmp_path / "ray" / "results.json").read_bytes() == local
+    jobs = json.loads((tmp_path / "ray" / "ray_jobs.json").read_text())["jobs"]
+    assert {j["kind"] for j in jobs} == {"prepare", "method", "cql", "reference"}
