@@ -132,7 +132,7 @@ def test_without_an_env_the_report_has_log_likelihood_only_and_names_the_rest(tm
     data[1] = operator(tmp_path, "spin", by_spin, rewards=False)
     out = tmp_path / "out"
     results = run(out, data, "--methods", "avril_batch", "droid", "bc", "--iterations", "5",
-                  "--seeds", "0")
+                  "--seeds", "0", "--feature-keys", "observation", "action")
     assert list(results["experiments"]) == [EXP1, EXP2]
     assert list(results["metrics"]["dataset"]) == ["log_likelihood"]
     records = results["records"] + results["anchors"]["records"]
@@ -145,6 +145,7 @@ def test_without_an_env_the_report_has_log_likelihood_only_and_names_the_rest(tm
     reasons = " ".join(n["reason"] for n in results["not_computable"]["dataset"])
     assert "no environment" in reasons and "records no reward" in reasons
     report = (out / "report.md").read_text()
+    assert "summarising `observation`, `action` over the episode" in report
     assert "Not computable here, and why:" in report
     assert all(f"- {w}: " in report for w in whats)
     assert "### Reward recovery" not in report and "### Headroom" not in report
@@ -181,6 +182,28 @@ def test_with_an_env_and_rewards_rollouts_and_experiment_3_run(tmp_path):
     reasons = {n["what"]: n["reason"] for n in results["not_computable"]["dataset"]}
     assert "reset seeds" in reasons["Fréchet, Hausdorff and KL distances to each held-out "
                                     "demonstration"]
+
+
+def test_the_env_defaults_to_the_one_a_minari_dataset_was_recorded_in(tmp_path, monkeypatch):
+    pytest.importorskip("minari")
+    pytest.importorskip("h5py")
+    from droid_rl.data import to_minari
+
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    parts = [record(policy, 4, seed=k)[0] for k, policy in enumerate((by_angle, by_spin))]
+    parts[1]["demonstrator"][:] = 1
+    parts[1]["episode"] += 10
+    demos = make_demonstrations({k: np.concatenate([p[k] for p in parts]) for k in parts[0]},
+                                n_actions=2)
+    with pytest.warns(UserWarning):  # Minari's advice to name an author
+        to_minari(demos, "pole/both-v0", n_actions=2, env="CartPole-v1",
+                  demonstrators=["angle", "spin"], demonstrator_field="operator")
+    results = run(tmp_path / "out", ["pole/both-v0"], "--demonstrator-field", "operator",
+                  "--methods", "bc", "--iterations", "1", "--seeds", "0")
+    assert results["config"]["dataset_env"] == "CartPole-v1"
+    assert results["heterogeneity"]["dataset"]["labels"] == ["angle", "spin"]
+    # to_minari keeps no reset seeds: the rollouts are compared by the env's return
+    assert list(results["metrics"]["dataset"]) == ["log_likelihood", "env_return"]
 
 
 def _continuous(tmp_path) -> list[str]:

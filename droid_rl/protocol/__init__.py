@@ -7,7 +7,9 @@ Mars), :mod:`.config` (the :class:`ProtocolConfig` and its presets), :mod:`.resu
 and units hand on), :mod:`.cache` (versioned job specs, job and unit files), :mod:`.jobs` (the
 jobs and the job graph), :mod:`.backends` (local and Ray), :mod:`.analysis`, :mod:`.figures`,
 :mod:`.report`, :mod:`.tracking`, :mod:`.flags` (the command line) and :mod:`.sweep` (all of it,
-in order); beside them :mod:`.agreement` (whether two runs tell the same story).
+in order); beside them :mod:`.agreement` (whether two runs tell the same story) and
+:mod:`.data_benchmark` (``droid-rl benchmark --data``: the protocol on a user's own data set, the
+domain :mod:`.domains.dataset`).
 """
 
 from droid_rl.protocol.config import ProtocolConfig

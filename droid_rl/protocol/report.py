@@ -18,6 +18,7 @@ from droid_rl.protocol.analysis import verdict
 from droid_rl.protocol.config import ProtocolConfig
 from droid_rl.protocol.domains import get_domain
 from droid_rl.protocol.experiments import (
+    CEILING,
     EXP1,
     EXP2,
     EXP3,
@@ -329,7 +330,7 @@ def domain_section(
             ]
     if stats.notes:
         lines += ["Notes: " + "; ".join(stats.notes) + ".", ""]
-    if "ceiling" in able.references:
+    if CEILING in able.references:
         lines += headroom_lines(d, stats, experiments)
     lines += assumption_lines(d, stats) + _heterogeneity(d, stats.heterogeneity)
     if able.reward_recovery:

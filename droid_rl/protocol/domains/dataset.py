@@ -198,9 +198,9 @@ class DataSet(Domain):
     def feature_keys(self, config: ProtocolConfig) -> list[str]:
         return self.settings(config).feature_keys.split()
 
-    @property
-    def feature_description(self) -> str:  # the report's words; the keys are the default's
-        return "per-episode mean and standard deviation of each observation dimension"
+    #: the report's words; the section "Are my demonstrators really different?" names the fields
+    feature_description = ("per-episode summaries of the fields named below (mean and standard "
+                           "deviation of each dimension; the share of each action)")
 
     def capabilities(self, config: ProtocolConfig) -> Capabilities:
         missing = [
@@ -366,9 +366,10 @@ class DataSet(Domain):
         lines = [
             "### Are my demonstrators really different?",
             "",
-            (f"One sample per episode (the mean and standard deviation of {keys} over the "
-             f"episode); pairwise PERMANOVA, {het.permutations} permutations, Holm-corrected "
-             f"over the {len(labels) * (len(labels) - 1) // 2} pairs, α = {het.alpha:g}."),
+            (f"One sample per episode, summarising {keys} over the episode (the mean and "
+             "standard deviation of each dimension; for actions, the share of each); pairwise "
+             f"PERMANOVA, {het.permutations} permutations, Holm-corrected over the "
+             f"{len(labels) * (len(labels) - 1) // 2} pairs, α = {het.alpha:g}."),
             "",
         ]
         for i, a in enumerate(labels):
