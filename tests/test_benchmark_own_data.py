@@ -204,6 +204,10 @@ def test_the_env_defaults_to_the_one_a_minari_dataset_was_recorded_in(tmp_path, 
     assert results["heterogeneity"]["dataset"]["labels"] == ["angle", "spin"]
     # to_minari keeps no reset seeds: the rollouts are compared by the env's return
     assert list(results["metrics"]["dataset"]) == ["log_likelihood", "env_return"]
+    results = run(tmp_path / "none", ["pole/both-v0"], "--demonstrator-field", "operator",
+                  "--env", "none", "--methods", "bc", "--iterations", "1", "--seeds", "0")
+    assert results["config"]["dataset_env"] == ""
+    assert list(results["metrics"]["dataset"]) == ["log_likelihood"]
 
 
 def _continuous(tmp_path) -> list[str]:

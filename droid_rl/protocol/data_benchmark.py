@@ -20,6 +20,7 @@ from pathlib import Path
 
 from droid_rl.data.env_check import check_env
 from droid_rl.data.sources import DemonstrationSet, load_demonstration_set
+from droid_rl.errors import DemonstrationError
 from droid_rl.methods import ANCHORS, check_methods
 from droid_rl.protocol.config import ProtocolConfig
 from droid_rl.protocol.domains import only_registered
@@ -47,8 +48,9 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("--n-actions", type=int, default=None,
                    help="the action count, for a TensorDict of index actions")
     p.add_argument("--env", default=None, metavar="ENV_ID",
-                   help="a Gymnasium env id whose spaces the data must fit (default: the env a "
-                        "Minari dataset was recorded in)")
+                   help="a Gymnasium env id whose spaces the data must fit, to roll the "
+                        "policies out in (default: the env a Minari dataset was recorded in; "
+                        "'none': no rollouts)")
     p.add_argument("--methods", nargs="+", default=list(DEFAULT_METHODS),
                    help=f"the methods to train (default: {' '.join(DEFAULT_METHODS)})")
     p.add_argument("--feature-keys", nargs="+", default=s.feature_keys.split(), metavar="KEY",
@@ -145,9 +147,13 @@ def main(argv: Sequence[str] | None = None, prog: str | None = None) -> dict:
     from droid_rl.stats.heterogeneity import episode_features
 
     episode_features(dataset.demos, a.feature_keys)  # names a field the data lacks, here
-    env = a.env or dataset.env_id
+    env = None if a.env == "none" else a.env or dataset.env_id
     if env is not None:
         check_env(dataset, env).close()
+        if dataset.feature_shape is not None:  # score_rollouts steps Box observations only
+            raise DemonstrationError(
+                f"env: the data has per-action features {dataset.feature_shape}, which rollouts "
+                "cannot take; benchmark without an environment (--env none)")
     settings = data_settings(dataset, a.data, demonstrator_field=a.demonstrator_field,
                              n_actions=a.n_actions, env=env, methods=methods,
                              feature_keys=a.feature_keys, train_fraction=a.train_fraction,

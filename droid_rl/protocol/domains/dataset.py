@@ -2,15 +2,17 @@
 domain behind ``droid-rl benchmark --data``, made from a validated
 :class:`~droid_rl.data.DemonstrationSet`.
 
-Each seed splits the same episodes anew, per demonstrator (:func:`droid_rl.data.split_demonstration_set`:
-0.8 of each one's episodes to train on, at least one held out), and trains every chosen method on
-the training part with the same iterations, batch size, learning rate and networks. Without a
-true reward or the demonstrators' own policies, what the protocol can measure is how well each
-method predicts each demonstrator's recorded actions: Experiments 1 and 2 score the
-log-likelihood of the training and of the held-out episodes' actions. Everything else the
-built-in domains report and this one cannot (reward recovery, the ceiling row and its headroom,
-the trajectory metrics and the environment's return without an environment, Experiment 3) is
-named with its reason (:class:`~droid_rl.protocol.domains.Capabilities`).
+Each seed splits the same episodes anew, per demonstrator
+(:func:`droid_rl.data.split_demonstration_set`: 0.8 of each one's episodes to train on, at least
+one held out), and trains every chosen method on the training part with the same iterations,
+batch size, learning rate and networks. Without a true reward or the demonstrators' own policies,
+what can always be measured is how well each method predicts each demonstrator's recorded
+actions: Experiments 1 and 2 score the log-likelihood of the training and of the held-out
+episodes' actions. With an environment the policies are rolled out too
+(:func:`droid_rl.evaluation.score_rollouts`), and with recorded rewards as well Experiment 3 runs
+on them. Everything the built-in domains report and this one cannot (reward recovery, the ceiling
+row and its headroom, and as the case may be the rollout metrics and Experiment 3) is named with
+its reason (:class:`~droid_rl.protocol.domains.Capabilities`).
 
 A policy is ``act(observations [k, d], demonstrators [k][, action_features [k, A, F]]) ->
 actions [k]`` and ``log_probs`` likewise ``-> [k, A]``.
