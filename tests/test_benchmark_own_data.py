@@ -199,7 +199,7 @@ def test_the_env_defaults_to_the_one_a_minari_dataset_was_recorded_in(tmp_path, 
         to_minari(demos, "pole/both-v0", n_actions=2, env="CartPole-v1",
                   demonstrators=["angle", "spin"], demonstrator_field="operator")
     results = run(tmp_path / "out", ["pole/both-v0"], "--demonstrator-field", "operator",
-                  "--methods", "bc", "--iterations", "1", "--seeds", "0")
+                  "--methods", "bc", "--iterations", "1", "--cql-iterations", "2", "--seeds", "0")
     assert results["config"]["dataset_env"] == "CartPole-v1"
     assert results["heterogeneity"]["dataset"]["labels"] == ["angle", "spin"]
     # to_minari keeps no reset seeds: the rollouts are compared by the env's return
