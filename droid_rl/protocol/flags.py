@@ -25,7 +25,9 @@ __all__ = ["build_parser", "parse_args"]
 
 DESCRIPTION = (
     "The paper's experimental protocol (docs/protocol.md, supplement §§2-3): every "
-    "method, three experiments, Friedman/Nemenyi and PERMANOVA statistics, one report."
+    "method, three experiments, Friedman/Nemenyi and PERMANOVA statistics, one report. "
+    "On your own demonstrations: droid-rl benchmark --data ID [ID ...] (its flags: "
+    "droid-rl benchmark --data x --help; docs/own_data.md)."
 )
 
 
