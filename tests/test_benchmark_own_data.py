@@ -13,6 +13,7 @@ import json
 import gymnasium as gym
 import numpy as np
 import pytest
+from cartpole_recording import record_episode
 
 from droid_rl.data import make_demonstrations, save_demonstrations
 from droid_rl.errors import DroidInputError
@@ -39,23 +40,11 @@ def record(policy, n_episodes: int, seed: int, *, steps: int = 60, share_random:
     parts, seeds = [], {}
     for e in range(n_episodes):
         seeds[e] = int(rng.integers(2**31))
-        obs, _ = env.reset(seed=seeds[e])
-        states, actions, rewards = [obs], [], []
-        while True:
-            a = int(rng.integers(2)) if rng.random() < share_random else policy(obs)
-            obs, r, terminated, truncated, _ = env.step(a)
-            states.append(obs)
-            actions.append(a)
-            rewards.append(r)
-            if terminated or truncated:
-                break
-        s, a, t = np.array(states), np.array(actions), len(actions)
-        last = np.arange(t) == t - 1
-        parts.append({"observation": s[:-1], "action": a, "next/observation": s[1:],
-                      "next/action": np.append(a[1:], a[-1]), "next/terminated": last & terminated,
-                      "next/done": last, "next/reward": np.array(rewards, np.float32),
-                      "demonstrator": np.zeros(t, np.int64), "episode": np.full(t, e),
-                      "step": np.arange(t)})
+
+        def choose(obs):
+            return int(rng.integers(2)) if rng.random() < share_random else policy(obs)
+
+        parts.append(record_episode(env, seeds[e], choose, demonstrator=0, episode=e))
     return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}, seeds
 
 

@@ -11,6 +11,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from cartpole_recording import record_episode
 
 from droid_rl.data import (
     load_demonstration_set,
@@ -62,24 +63,9 @@ def record(n_episodes: int, seed: int):
         for _ in range(n_episodes):
             e = len(parts)
             seeds[e] = int(rng.integers(2**31))
-            obs, _ = env.reset(seed=seeds[e])
-            states, actions, rewards = [obs], [], []
-            while True:
-                action = rule(obs)
-                obs, reward, terminated, truncated, _ = env.step(action)
-                states.append(obs)
-                actions.append(action)
-                rewards.append(reward)
-                if terminated or truncated:
-                    break
-            s, a, t = np.array(states), np.array(actions), len(actions)
-            last = np.arange(t) == t - 1
-            parts.append({
-                "observation": s[:-1], "action": a, "next/observation": s[1:],
-                "next/action": np.append(a[1:], a[-1]), "next/terminated": last & terminated,
-                "next/done": last, "next/reward": np.array(rewards, np.float32)[:, None],
-                "demonstrator": np.full(t, d), "episode": np.full(t, e), "step": np.arange(t),
-            })
+            part = record_episode(env, seeds[e], rule, demonstrator=d, episode=e)
+            part["next/reward"] = part["next/reward"][:, None]
+            parts.append(part)
     arrays = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
     return make_demonstrations(arrays, n_actions=2), seeds
 

@@ -125,13 +125,17 @@ class Domain(ABC):
     @abstractmethod
     def n_demonstrators(self, config: ProtocolConfig) -> int: ...
 
-    @abstractmethod
     def training_sizes(self, config: ProtocolConfig) -> tuple[int, int]:
-        """(iterations, batch size) of every method."""
+        """(iterations, batch size) of every method: the settings' ``iterations`` and
+        ``batch_size`` (override where a domain names them otherwise)."""
+        s = self.settings(config)
+        return s.iterations, s.batch_size
 
-    @abstractmethod
     def cql_sizes(self, config: ProtocolConfig) -> tuple[int, int]:
-        """(iterations, batch size) of experiment 3's downstream CQL."""
+        """(iterations, batch size) of experiment 3's downstream CQL: the settings'
+        ``cql_iterations`` and the methods' ``batch_size`` (Mars has a batch size of its own)."""
+        s = self.settings(config)
+        return s.cql_iterations, s.batch_size
 
     @abstractmethod
     def prepare(self, seed: int, config: ProtocolConfig) -> dict:

@@ -107,14 +107,6 @@ class CartPole(Domain):
     def n_demonstrators(self, config: ProtocolConfig) -> int:
         return 4  # envs.cartpole's 4 demonstrators
 
-    def training_sizes(self, config: ProtocolConfig) -> tuple[int, int]:
-        s = self.settings(config)
-        return s.iterations, s.batch_size
-
-    def cql_sizes(self, config: ProtocolConfig) -> tuple[int, int]:
-        s = self.settings(config)
-        return s.cql_iterations, s.batch_size
-
     def generate(self, seed: int, config: ProtocolConfig) -> dict:
         from envs.cartpole import generate_demonstrations
 

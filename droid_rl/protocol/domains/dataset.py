@@ -244,14 +244,6 @@ class DataSet(Domain):
     def n_demonstrators(self, config: ProtocolConfig) -> int:
         return self.dataset.n_demonstrators
 
-    def training_sizes(self, config: ProtocolConfig) -> tuple[int, int]:
-        s = self.settings(config)
-        return s.iterations, s.batch_size
-
-    def cql_sizes(self, config: ProtocolConfig) -> tuple[int, int]:
-        s = self.settings(config)
-        return s.cql_iterations, s.batch_size
-
     # ---- a unit's data and its scores --------------------------------------------------------
 
     def prepare(self, seed: int, config: ProtocolConfig) -> dict:

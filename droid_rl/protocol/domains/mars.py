@@ -90,10 +90,6 @@ class Mars(Domain):
     def n_demonstrators(self, config: ProtocolConfig) -> int:
         return self.settings(config).planners
 
-    def training_sizes(self, config: ProtocolConfig) -> tuple[int, int]:
-        s = self.settings(config)
-        return s.iterations, s.batch_size
-
     def cql_sizes(self, config: ProtocolConfig) -> tuple[int, int]:
         s = self.settings(config)
         return s.cql_iterations, s.cql_batch_size
