@@ -14,6 +14,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from cartpole_recording import record_episode
 from tensordict import TensorDict
 
 from droid_rl.data import (
@@ -69,31 +70,12 @@ def record(policies, n_episodes: int, seed: int, *, steps: int = 50, share_rando
         for _ in range(n_episodes):
             e = len(parts)
             seeds[e] = int(rng.integers(2**31))
-            obs, _ = env.reset(seed=seeds[e])
-            states, actions = [obs], []
-            while True:
-                action = act_with_noise(policy, obs, rng, share_random)
-                obs, _, terminated, truncated, _ = env.step(action)
-                states.append(obs)
-                actions.append(action)
-                if terminated or truncated:
-                    break
-            s, a = np.array(states), np.array(actions)
-            t = len(a)
-            last = np.arange(t) == t - 1
-            parts.append(
-                {
-                    "observation": s[:-1],
-                    "action": a,
-                    "next/observation": s[1:],
-                    "next/action": np.append(a[1:], a[-1]),
-                    "next/terminated": last & terminated,
-                    "next/done": last,
-                    "demonstrator": np.full(t, d),
-                    "episode": np.full(t, e),
-                    "step": np.arange(t),
-                }
+            part = record_episode(
+                env, seeds[e], lambda o, p=policy: act_with_noise(p, o, rng, share_random),
+                demonstrator=d, episode=e,
             )
+            del part["next/reward"]  # these operators' data carries no reward
+            parts.append(part)
     arrays = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
     return make_demonstrations(arrays, n_actions=2), seeds
 
