@@ -298,3 +298,37 @@ def test_ray_workers_rebuild_the_domain_and_give_identical_results(tmp_path):
     assert (tmp_path / "ray" / "results.json").read_bytes() == local
     jobs = json.loads((tmp_path / "ray" / "ray_jobs.json").read_text())["jobs"]
     assert {j["kind"] for j in jobs} == {"prepare", "method", "cql", "reference"}
+
+
+@pytest.mark.slow
+def test_kept_own_data_run_rebuilds_from_its_unit_byte_for_byte(tmp_path, monkeypatch):
+    """docs/runs/own_data_cartpole: the operators recorded again (same seeds, same data) and
+    benchmarked with `--cache docs/runs/own_data_cartpole/units` run no job and write the kept
+    results.json byte for byte."""
+    import importlib.util
+    import sys
+    from pathlib import Path
+
+    from test_benchmark import skip_unless_kept_libraries
+
+    from droid_rl.protocol import backends
+
+    root = Path(__file__).resolve().parents[1]
+    kept = root / "docs" / "runs" / "own_data_cartpole"
+    skip_unless_kept_libraries()
+    spec = importlib.util.spec_from_file_location("own_data_cartpole",
+                                                  root / "studies" / "own_data_cartpole.py")
+    study = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = study
+    spec.loader.exec_module(study)
+    ids = study.record(tmp_path / "minari")
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+
+    def no_training(units, config):
+        raise AssertionError("the kept unit does not cover this run")
+
+    monkeypatch.setattr(backends, "run_local", no_training)
+    monkeypatch.setattr(backends, "run_ray", no_training)
+    benchmark(["--data", *ids, "--env", "CartPole-v1", "--seeds", "0", "--no-progress",
+               "--cache", str(kept / "units"), "--out", str(tmp_path / "out")])
+    assert (tmp_path / "out" / "results.json").read_bytes() == (kept / "results.json").read_bytes()
