@@ -285,6 +285,52 @@ def test_a_cached_rerun_trains_nothing_and_writes_the_same_results(tmp_path, mon
 
 
 @pytest.mark.slow
+def test_experiment_3_trains_stacked_and_each_run_is_bitwise_its_own(tmp_path, monkeypatch):
+    from droid_rl.protocol import jobs
+
+    data = [operator(tmp_path, "angle", by_angle, reset_seeds=True, episodes=4),
+            operator(tmp_path, "spin", by_spin, reset_seeds=True, episodes=4)]
+    flags = ["--env", "CartPole-v1", "--methods", "avril_batch", "droid", "iq_learn",
+             "--iterations", "3", "--cql-iterations", "100", "--seeds", "0"]
+    groups, group_job = [], jobs.cql_group_job
+
+    def recording(specs, *args):
+        groups.append(len(specs))
+        return group_job(specs, *args)
+
+    monkeypatch.setattr(jobs, "cql_group_job", recording)
+    run(tmp_path / "alone", data, *flags, "--cql-stack", "1")
+    assert groups == []
+    stacked = run(tmp_path / "stacked", data, *flags, "--cql-stack", "4")
+    # 3 methods and the two reference rewards per demonstrator: 10 runs, in groups of 4, 4 and 2
+    assert groups == [4, 4, 2]
+    assert (tmp_path / "stacked" / "results.json").read_bytes() == \
+        (tmp_path / "alone" / "results.json").read_bytes()
+    # the runs learned different policies (equal records would pass trivially otherwise)
+    returns = {r["method"]: r["value"] for r in stacked["records"]
+               if r["experiment"] == EXP3 and r["metric"] == "env_return"}
+    assert len(set(returns.values())) > 1
+
+
+def test_data_with_per_action_features_trains_its_cql_runs_one_at_a_time(tmp_path):
+    from droid_rl.data import load_demonstration_set
+    from droid_rl.protocol.domains.dataset import DataSet
+
+    folders = [operator(tmp_path, "a", by_angle), operator(tmp_path, "b", by_spin)]
+    assert DataSet(load_demonstration_set(folders)).cql_stackable
+    featured = []
+    for name, policy in (("fa", by_angle), ("fb", by_spin)):
+        arrays, _ = record(policy, 3, 0)
+        for key in ("action_features", "next/action_features"):
+            arrays[key] = np.zeros((len(arrays["action"]), 2, 3), np.float32)
+        featured.append(str(save_demonstrations(
+            make_demonstrations(arrays, n_actions=2), tmp_path / name, n_actions=2,
+            metadata={"demonstrators": [name]})))
+    dataset = load_demonstration_set(featured)
+    assert dataset.feature_shape == (2, 3) and not DataSet(dataset).cql_stackable
+
+
+@pytest.mark.slow
 def test_ray_workers_rebuild_the_domain_and_give_identical_results(tmp_path):
     ray = pytest.importorskip("ray")
     data = [operator(tmp_path, "angle", by_angle, reset_seeds=True, episodes=4),

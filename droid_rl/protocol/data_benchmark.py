@@ -95,6 +95,9 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     g.add_argument("--ray-cpus", type=int, default=None,
                    help="--backend ray without --address: CPUs of the local Ray")
     g.add_argument("--logger", choices=LOGGERS, default="none", help="training curves")
+    g.add_argument("--cql-stack", type=int, default=12, metavar="N",
+                   help="train this many of a seed's Experiment-3 CQL runs together on the CPU, "
+                        "each bitwise its own run (12; 1: one at a time)")
     return p
 
 
@@ -164,7 +167,8 @@ def main(argv: Sequence[str] | None = None, prog: str | None = None) -> dict:
     shared = {"seeds": tuple(a.seeds), "lr": a.lr, "permutations": a.permutations,
               "threads": a.threads, "device": a.device, "out": a.out,
               "no_progress": a.no_progress, "cache": a.cache, "backend": a.backend,
-              "address": a.address, "ray_cpus": a.ray_cpus, "logger": a.logger}
+              "address": a.address, "ray_cpus": a.ray_cpus, "logger": a.logger,
+              "cql_stack": a.cql_stack}
     # the shared settings are checked before anything is written, too
     with only_registered(DataSet(dataset, env=env)):
         ProtocolConfig.paper(domains=("dataset",), domain_settings={"dataset": settings}, **shared)

@@ -183,6 +183,9 @@ class DataSet(Domain):
         self.dataset, self.env = dataset, env or None
         self.n_actions = dataset.n_actions
         self.paired = self.env is not None and dataset.reset_seeds is not None
+        # vector observations: Experiment 3's CQL runs can train stacked, each bitwise its own
+        # run (--cql-stack); per-action features cannot
+        self.cql_stackable = dataset.feature_shape is None
         if self.env is None:
             metrics = ("log_likelihood",)
         elif self.paired:
