@@ -161,6 +161,13 @@ def test_with_an_env_and_rewards_rollouts_and_experiment_3_run(tmp_path):
     assert runs == {"avril_batch", "droid", "true_reward", "negated_true_reward", "floor"}
     assert [n["what"].split(" ")[0] for n in results["not_computable"]["dataset"]] == [
         "reward", "the"]
+    # the report's validity check names the data's own reward, not a built-in domain's
+    report = (tmp_path / "out" / "report.md").read_text()
+    validity = report.split("## Experiment 3's validity check")[1].split("\n## ")[0]
+    assert "CQL on the recorded reward against CQL on the negated recorded reward" in validity
+    assert "own recorded return (your data)" in validity
+    assert "| Env return (recorded reward) | Env return (negated) |" in validity
+    assert not any(w in validity for w in ("true reward", "CartPole", "Mars"))
 
     # without reset seeds the rollouts are compared by the env's return only, the rest named
     data = [operator(tmp_path / "b", "angle", by_angle, rewards=False),

@@ -116,6 +116,9 @@ def test_experiment3_tests_pool_the_valid_seeds_and_the_report_names_the_rest(in
 
     lines = "\n".join(validity_lines({"cartpole": stats}))
     summary = "\n".join(summary_lines("cartpole", stats))
+    # a CartPole-only report states CartPole's absolute criterion and not Mars's
+    assert "90 % of the demonstrators' own true return (CartPole)." in lines
+    assert "Mars" not in lines
     if not invalid:
         assert "CartPole: Experiment 3 pools every seed (0, 1, 2)." in lines
         assert "left out" not in lines

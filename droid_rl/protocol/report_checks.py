@@ -11,7 +11,7 @@ from droid_rl.methods import PAPER_METHODS
 from droid_rl.modules.heads import LOG_STD_BOUND
 from droid_rl.objectives.avril import AT_BOUND_MARGIN
 from droid_rl.protocol.config import ProtocolConfig
-from droid_rl.protocol.domains import get_domain
+from droid_rl.protocol.domains import Domain, get_domain
 from droid_rl.protocol.experiments import EXPERIMENTS, LABEL, METRIC_LABEL
 from droid_rl.protocol.report_format import fmt, num
 from droid_rl.protocol.results import DomainAnalysis
@@ -25,23 +25,27 @@ def validity_lines(stats: dict[str, DomainAnalysis]) -> list[str]:
     rows = [(d, seed, c) for d, st in stats.items() for seed, c in st.validity.items()]
     if not rows:
         return []
+    domains = [get_domain(d) for d in dict.fromkeys(d for d, _, _ in rows)]
+    # every domain of one report names its reward alike: the built-ins a true reward, a user's
+    # data set (which runs alone) its recorded one
+    reward, ret = domains[0].reference_reward_name, domains[0].return_name
+    goals = " or ".join(d.validity_goal for d in domains)
     lines = [
         "## Experiment 3's validity check",
         "",
         (
-            "CQL on the true reward against CQL on the negated true reward, same data and "
-            "settings, scored on the held-out demonstrations. Valid: the true reward's policy has "
-            "the significantly higher true return (one-sided Wilcoxon signed-rank, α = 0.05) *and* "
-            "reaches 90 % of the demonstrators' own true return (CartPole) or the goal on 90 % of "
-            "the held-out sols (Mars). Where it fails, Experiment 3 cannot tell a reward from its "
+            f"CQL on the {reward} against CQL on the negated {reward}, same data and "
+            f"settings, scored on the held-out demonstrations. Valid: the {reward}'s policy has "
+            f"the significantly higher {ret} (one-sided Wilcoxon signed-rank, α = 0.05) *and* "
+            f"{goals}. Where it fails, Experiment 3 cannot tell a reward from its "
             "negation on that seed: Experiment 3 pools only the seeds that pass, and counts for a "
             "domain when at least two thirds of its seeds pass (two of three); otherwise its "
             "comparisons are shown but kept out of the win/tie/loss counts."
         ),
         "",
         (
-            "| Domain | Seed | True return (true reward) | True return (negated) | p | Criterion "
-            "| Achieved | Valid |"
+            f"| Domain | Seed | {ret.capitalize()} ({reward}) | {ret.capitalize()} (negated) | p "
+            "| Criterion | Achieved | Valid |"
         ),
         "|:---|---:|---:|---:|---:|:---|---:|:---:|",
     ]
@@ -61,7 +65,8 @@ def validity_lines(stats: dict[str, DomainAnalysis]) -> list[str]:
         if not pool.left_out:
             lines.append(f"- {get_domain(d).label}: Experiment 3 pools every seed ({seeds}).")
             continue
-        why = "; ".join(_left_out(seed, st.validity[seed]) for seed in pool.left_out)
+        why = "; ".join(_left_out(seed, st.validity[seed], get_domain(d))
+                        for seed in pool.left_out)
         verdict_text = ("counts" if pool.counts else
                         "does not count (fewer than two thirds of the seeds pass)")
         pooled = f"pools seeds {seeds}" if pool.seeds != tuple(st.validity) else (
@@ -71,15 +76,15 @@ def validity_lines(stats: dict[str, DomainAnalysis]) -> list[str]:
     return lines + [""]
 
 
-def _left_out(seed: int, c: dict) -> str:
+def _left_out(seed: int, c: dict, domain: Domain) -> str:
     """One left-out seed and its check's figures: which part failed."""
     failed = []
     if not c["significant"]:
-        failed.append("the true reward's policy is not significantly better "
+        failed.append(f"the {domain.reference_reward_name}'s policy is not significantly better "
                       f"(p {c['p_value']:.3g})")
     if not c["absolute_ok"]:
         failed.append(f"{c['criterion']} {fmt(c['achieved'], 2)}, short of {c['required']:.2f}")
-    return (f"seed {seed} (true return {num(c['true_return_mean'])} against "
+    return (f"seed {seed} ({domain.return_name} {num(c['true_return_mean'])} against "
             f"{num(c['negated_return_mean'])} for the negated reward, p {c['p_value']:.3g}; "
             + ", ".join(failed) + ")")
 

@@ -100,6 +100,11 @@ class Domain(ABC):
     #: the metric of the return that Experiment 3's validity check compares (the true reward's
     #: CQL policy's against the negated reward's)
     return_metric: str = "true_return"
+    #: the report's words for Experiment 3's reference reward, for the return the validity check
+    #: compares, and for the check's absolute half (a clause after "and")
+    reference_reward_name: str = "true reward"
+    return_name: str = "true return"
+    validity_goal: str = "meets the absolute criterion of the table's Criterion column"
     #: whether Experiment 3's CQL runs take vector observations, so that a unit's runs can train
     #: stacked (:func:`droid_rl.downstream.train_cql_stacked`); per-action features cannot
     cql_stackable: bool = False

@@ -100,6 +100,7 @@ class CartPole(Domain):
     demonstrator_key = "demonstrator"
     feature_description = "per-episode mean and standard deviation of each state dimension"
     validity_criterion = ("demonstrator_return", "expert_true_return")
+    validity_goal = "reaches 90 % of the demonstrators' own true return (CartPole)"
 
     def runs_ablations(self, config: ProtocolConfig) -> bool:
         return self.settings(config).ablations

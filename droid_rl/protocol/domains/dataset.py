@@ -176,6 +176,9 @@ class DataSet(Domain):
     # the criterion: 90 % of the held-out demonstrations' own recorded return
     validity_criterion = ("demonstrator_return", "demonstration_return")
     return_metric = "env_return"
+    reference_reward_name = "recorded reward"
+    return_name = "env return"
+    validity_goal = "reaches 90 % of the held-out demonstrations' own recorded return (your data)"
 
     def __init__(self, dataset: DemonstrationSet, env: str | None = None) -> None:
         if not isinstance(dataset, DemonstrationSet):

@@ -83,6 +83,7 @@ class Mars(Domain):
         "path features (the 13 features of the chosen midpoint and of the chosen end waypoint)"
     )
     validity_criterion = ("final_distance", "final_distance")
+    validity_goal = "reaches the goal on 90 % of the held-out sols (Mars)"
 
     def runs_ablations(self, config: ProtocolConfig) -> bool:
         return not config.no_ablations  # the paper has Ablations 1-6 on Mars
