@@ -143,6 +143,25 @@ def test_without_an_env_the_report_has_log_likelihood_only_and_names_the_rest(tm
     assert (out / "figures" / "dataset_heterogeneity.png").is_file()
 
 
+def test_without_droid_the_report_shows_means_and_names_the_tests_not_computable(tmp_path):
+    data = [operator(tmp_path, "angle", by_angle), operator(tmp_path, "spin", by_spin)]
+    results = run(tmp_path / "out", data, "--methods", "avril_single", "msrd", "bc",
+                  "--iterations", "2", "--seeds", "0")
+    report = (tmp_path / "out" / "report.md").read_text()
+    # no claim about a method that was not trained, no empty DROID tables
+    assert "DROID wins" not in report and "DROID does not beat" not in report
+    assert "| DROID vs |" not in report and "| DROID |" not in report
+    assert "No comparisons of DROID: it is not among the methods trained here." in report
+    reasons = {n["what"]: n["reason"] for n in results["not_computable"]["dataset"]}
+    assert any(w.startswith("the rank tests") and "DROID is not among --methods" in r
+               for w, r in reasons.items())
+    # every chosen method's held-out mean is in the report, BC's in the anchors' table too
+    anchors = report.split("### Anchors (Your data)")[1]
+    for label in ("AVRIL Single", "MSRD"):
+        assert f"| {label} | -0." in report
+    assert "| BC | -0." in anchors and "| BC | — |" not in anchors
+
+
 def test_with_an_env_and_rewards_rollouts_and_experiment_3_run(tmp_path):
     data = [operator(tmp_path, "angle", by_angle, reset_seeds=True, episodes=6),
             operator(tmp_path, "spin", by_spin, reset_seeds=True, episodes=6)]

@@ -83,6 +83,8 @@ def compare(
     for metric in d.metrics:
         table, dropped = block_table(records, domain, experiment, metric, methods)
         tables[metric] = table
+        if REFERENCE not in methods:  # DROID not trained (a data set's --methods): no tests,
+            continue                   # as its capabilities say
         if dropped:
             notes.append(
                 f"{METRIC_LABEL[metric]}: {dropped} block(s) with a non-finite value left out"

@@ -70,7 +70,7 @@ def entrants(
 
     anchors = [a for a in ANCHORS if (experiment != EXP3 or a in ANCHOR_REWARDS) and kept(a)]
     baselines = [m for m in PAPER_METHODS if m != REFERENCE and kept(m)]
-    return [*baselines, *anchors, REFERENCE], anchors
+    return [*baselines, *anchors, *([REFERENCE] if kept(REFERENCE) else [])], anchors
 
 
 @dataclass(frozen=True)
@@ -124,6 +124,8 @@ def analyse_anchors(
     trained = get_domain(domain).chosen_methods(config)
     for experiment in config.experiments_of(domain):
         family, anchors = entrants(experiment, trained)
+        if not family:  # e.g. Experiment 3 of a data set whose --methods are BC alone
+            continue
         comps, tabs, why = compare(stats.records, domain, experiment, family)
         keep = [LABEL[a] for a in anchors]
         comparisons[experiment] = {
@@ -197,11 +199,12 @@ def anchors_section(analyses: dict[str, AnchorAnalysis], config: ProtocolConfig)
                  for e, comps in a.comparisons.items() if comps}
         if shown:
             lines += [apa_table(shown, title=f"{d.label}: DROID vs the anchors"), ""]
-        lines += [
-            "| Experiment | DROID vs | wins | ties | losses |",
-            "|:---|:---|---:|---:|---:|",
-        ]
         verdicts = a.verdicts()
+        if verdicts:  # none where DROID was not trained
+            lines += [
+                "| Experiment | DROID vs | wins | ties | losses |",
+                "|:---|:---|---:|---:|---:|",
+            ]
         for experiment in a.comparisons:
             for anchor in a.entrants(experiment)[1]:
                 mine = [v for v in verdicts
@@ -211,7 +214,8 @@ def anchors_section(analyses: dict[str, AnchorAnalysis], config: ProtocolConfig)
                 count = wtl_counts(mine)
                 lines.append(f"| {EXPERIMENTS[experiment]} | {LABEL[anchor]} | "
                              + " | ".join(count) + " |")
-        lines.append("")
+        if verdicts:
+            lines.append("")
         for experiment in a.comparisons:
             lines += [f"Means ± s.e.m. of the anchor test's entrants, {EXPERIMENTS[experiment]}:",
                       ""]

@@ -176,9 +176,11 @@ def glance_lines(stats: dict[str, DomainAnalysis]) -> list[str]:
         "| Domain | Experiment | wins | ties | losses | ceiling > floor | DROID's share of the gap |",
         "|:---|:---|---:|---:|---:|---:|---:|",
     ]
+    rows = 0
     for domain, st in stats.items():
         d = get_domain(domain)
         verdicts = droid_verdicts(domain, st)
+        rows += bool(verdicts)
         for experiment in EXPERIMENTS:
             mine = [v for v in verdicts if v["experiment"] == experiment]
             if not mine:
@@ -195,6 +197,8 @@ def glance_lines(stats: dict[str, DomainAnalysis]) -> list[str]:
                 f"| {d.label} | {EXPERIMENTS[experiment]} | " + " | ".join(count)
                 + f" | {ceiling} | {share} |"
             )
+    if not rows:  # DROID was not trained (a data set's --methods): nothing to count
+        return []
     lines += [
         "",
         ("wins / ties / losses: DROID against the baselines (and, on Experiments 1-2 where they "
@@ -225,13 +229,18 @@ def summary_lines(domain: str, stats: DomainAnalysis) -> list[str]:
             else " — no evidence here that the demonstrators differ."
         ),
         "",
+    ]
+    verdicts = droid_verdicts(domain, stats)
+    if not verdicts:  # DROID was not trained (a data set's --methods)
+        return lines + ["No comparisons of DROID: it is not among the methods trained here.", ""]
+    lines += [
         "| Experiment | DROID vs | " + " | ".join(METRIC_LABEL[m] for m in d.metrics) + " |",
         "|:---|:---|" + ":---:|" * len(d.metrics),
     ]
     total, wins, losses = {"win": 0, "tie": 0, "loss": 0}, [], []
     excluded = stats.experiment3_valid is False
     rows: dict[tuple[str, str], list[str]] = {}
-    for v in droid_verdicts(domain, stats):
+    for v in verdicts:
         cells = rows.setdefault((v["experiment"], v["method"]), ["—"] * len(d.metrics))
         col = d.metrics.index(v["metric"])
         if not v["counted"]:

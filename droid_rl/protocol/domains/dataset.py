@@ -235,6 +235,11 @@ class DataSet(Domain):
         if why:
             missing.append(NotComputable("Experiment 3 (downstream CQL on each learned reward)",
                                          "; ".join(why)))
+        if "droid" not in self.chosen_methods(config):
+            missing.append(NotComputable(
+                "the rank tests (a Friedman test, then Nemenyi tests of DROID against each "
+                "method) and DROID's wins, ties and losses", "DROID is not among --methods; "
+                "the chosen methods' means are shown"))
         return Capabilities(experiment3=not why, reward_recovery=False, references=(FLOOR,),
                             not_computable=tuple(missing))
 
