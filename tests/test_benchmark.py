@@ -511,6 +511,55 @@ def test_kept_report_rebuilds_from_its_units_byte_for_byte(benchmark, tmp_path, 
     assert (tmp_path / "results.json").read_bytes() == kept.read_bytes()
 
 
+#: revision 3's confirmatory run (seeds 3-5, anchors in): its units and the report built from them
+REV3_UNITS = ROOT / "docs" / "runs" / "protocol_rev3"
+REV3_REPORT = ROOT / "docs" / "runs" / "protocol_rev3_report" / "results.json"
+
+
+def test_confirmatory_units_are_the_files_todays_defaults_look_for(benchmark):
+    """Each unit of revision 3's confirmatory run is the file today's paper-size defaults (with
+    the anchors, under today's job versions) look for, so `--cache docs/runs/protocol_rev3` reads it
+    back and trains nothing; and it holds its own domain and seed, every experiment and the
+    anchors. A change to a default, a job version or a library version changes the key, and this
+    fails: the run's units would no longer match the code that stays."""
+    skip_unless_kept_libraries()
+    kept = sorted(REV3_UNITS.rglob("unit-*.json.gz"))
+    assert kept
+    config = benchmark.parse_args(["--cache", str(REV3_UNITS)])
+    assert config.anchors
+    for f in kept:
+        domain, seed = f.parts[-3], int(f.parts[-2].removeprefix("seed"))
+        assert seed in (3, 4, 5), f
+        assert unit_path(domain, seed, config) == f, f
+        out = benchmark.load_unit(f)
+        assert out.jobs == out.cached_jobs > 0
+        assert {(r["domain"], r["seed"]) for r in out.records} == {(domain, seed)}
+        assert {r["experiment"] for r in out.records} == set(benchmark.EXPERIMENTS)
+        assert {"bc", "bc_pooled", "iq_learn"} <= {r["method"] for r in out.records}
+
+
+@pytest.mark.slow
+def test_confirmatory_report_rebuilds_from_its_units_byte_for_byte(benchmark, tmp_path, monkeypatch):
+    """`python recipes/benchmark.py --seeds 3 4 5 --cache docs/runs/protocol_rev3 --out DIR` reads
+    every unit of revision 3's confirmatory run back, runs no job, and writes the kept
+    `results.json` byte for byte."""
+    if not REV3_REPORT.exists():
+        pytest.skip("docs/runs/protocol_rev3_report/results.json is built once the run's last unit "
+                    "is in")
+    skip_unless_kept_libraries()
+
+    def no_training(units, config):
+        raise AssertionError(f"the kept units do not cover {[(u.domain, u.seed) for u in units]}")
+
+    monkeypatch.setattr(backends, "run_local", no_training)
+    monkeypatch.setattr(backends, "run_ray", no_training)
+    config = json.loads(REV3_REPORT.read_bytes())["config"]
+    assert config["seeds"] == [3, 4, 5] and config["anchors"]
+    benchmark.main(["--cache", str(REV3_UNITS), "--out", str(tmp_path), "--domains",
+                    *config["domains"], "--seeds", *map(str, config["seeds"]), "--no-progress"])
+    assert (tmp_path / "results.json").read_bytes() == REV3_REPORT.read_bytes()
+
+
 def test_unit_keys_follow_the_settings_a_unit_depends_on(benchmark, tmp_path, monkeypatch):
     base = ["--domains", "cartpole", "--cache", str(tmp_path), *TINY]
     key = unit_path("cartpole", 0, benchmark.parse_args(base))
