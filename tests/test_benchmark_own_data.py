@@ -176,6 +176,7 @@ def test_with_an_env_and_rewards_rollouts_and_experiment_3_run(tmp_path):
     assert floor and all(1 <= r["value"] <= 60 for r in floor)
     check = results["experiment3_validity"]["dataset"]["0"]
     assert check["n"] == 2 and check["true_return_mean"] > 0
+    assert check["criterion"] == "share of the held-out demonstrations' own recorded return"
     runs = {r["method"] for r in results["records"] if r["experiment"] == EXP3}
     assert runs == {"avril_batch", "droid", "true_reward", "negated_true_reward", "floor"}
     assert [n["what"].split(" ")[0] for n in results["not_computable"]["dataset"]] == [
@@ -186,7 +187,7 @@ def test_with_an_env_and_rewards_rollouts_and_experiment_3_run(tmp_path):
     assert "CQL on the recorded reward against CQL on the negated recorded reward" in validity
     assert "own recorded return (your data)" in validity
     assert "| Env return (recorded reward) | Env return (negated) |" in validity
-    assert not any(w in validity for w in ("true reward", "CartPole", "Mars"))
+    assert not any(w in validity for w in ("true reward", "true return", "CartPole", "Mars"))
 
     # without reset seeds the rollouts are compared by the env's return only, the rest named
     data = [operator(tmp_path / "b", "angle", by_angle, rewards=False),

@@ -203,6 +203,11 @@ class DataSet(Domain):
 
     # ---- what it is ------------------------------------------------------------------------
 
+    def validity(self, true_rows: dict, negated_rows: dict, criterion: dict) -> dict:
+        # the data's return is recorded, not a known true return: say so in the Criterion column
+        check = super().validity(true_rows, negated_rows, criterion)
+        return {**check, "criterion": "share of the held-out demonstrations' own recorded return"}
+
     def feature_keys(self, config: ProtocolConfig) -> list[str]:
         return self.settings(config).feature_keys.split()
 
