@@ -105,6 +105,9 @@ class Domain(ABC):
     reference_reward_name: str = "true reward"
     return_name: str = "true return"
     validity_goal: str = "meets the absolute criterion of the table's Criterion column"
+    #: the Criterion column's words for that criterion; ``None``: the check's own, which name a
+    #: known true return or the goal
+    validity_criterion_words: str | None = None
     #: whether Experiment 3's CQL runs take vector observations, so that a unit's runs can train
     #: stacked (:func:`droid_rl.downstream.train_cql_stacked`); per-action features cannot
     cql_stackable: bool = False
@@ -231,8 +234,11 @@ class Domain(ABC):
         :attr:`validity_criterion` metric (demonstrations that lack a value are left out)."""
         ids = sorted(set(true_rows) & set(negated_rows) & set(criterion))
         keyword, _ = self.validity_criterion
-        return experiment3_validity(
+        check = experiment3_validity(
             [true_rows[k] for k in ids],
             [negated_rows[k] for k in ids],
             **{keyword: [criterion[k] for k in ids]},
         )
+        if self.validity_criterion_words is not None:
+            check["criterion"] = self.validity_criterion_words
+        return check

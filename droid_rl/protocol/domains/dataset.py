@@ -179,6 +179,8 @@ class DataSet(Domain):
     reference_reward_name = "recorded reward"
     return_name = "env return"
     validity_goal = "reaches 90 % of the held-out demonstrations' own recorded return (your data)"
+    # the data's return is recorded, not a known true return
+    validity_criterion_words = "share of the held-out demonstrations' own recorded return"
 
     def __init__(self, dataset: DemonstrationSet, env: str | None = None) -> None:
         if not isinstance(dataset, DemonstrationSet):
@@ -202,11 +204,6 @@ class DataSet(Domain):
         self.extra_metrics = extra + (("demonstration_return",) if dataset.has_rewards else ())
 
     # ---- what it is ------------------------------------------------------------------------
-
-    def validity(self, true_rows: dict, negated_rows: dict, criterion: dict) -> dict:
-        # the data's return is recorded, not a known true return: say so in the Criterion column
-        check = super().validity(true_rows, negated_rows, criterion)
-        return {**check, "criterion": "share of the held-out demonstrations' own recorded return"}
 
     def feature_keys(self, config: ProtocolConfig) -> list[str]:
         return self.settings(config).feature_keys.split()
