@@ -42,7 +42,6 @@ from droid_rl.protocol.experiments import (
 )
 
 BASELINES = tuple(m for m in PAPER_METHODS if m != REFERENCE)
-ANCHORS = ("bc", "bc_pooled", "iq_learn")
 BOUNDED = ("droid", "ablation_3", "ablation_4", "ablation_5", "ablation_6")  # anchored Enh. 1
 AT_BOUND_LIMIT = 0.05
 
@@ -84,12 +83,12 @@ def decide(results: dict) -> tuple[list[Hypothesis], list[str]]:
                 h_a.checked.append(cell)
                 if v == "loss":
                     h_a.losses.append(cell)
-            methods = [a for a in ANCHORS if any(r["method"] == a for r in records)]
-            if methods:
-                for metric, base, v in _verdicts(
-                    records, domain, experiment, methods, ["log_likelihood"]
-                ):
-                    context.append(f"{domain} {EXPERIMENTS[experiment]} {metric} vs {LABEL[base]}: {v}")
+            # the anchors' comparisons are the report's own section (results["anchors"]), run
+            # with the baselines and the anchors together in one Friedman test
+            for row in results.get("anchors", {}).get("verdicts", {}).get(domain, []):
+                if row["experiment"] == experiment and row["metric"] == "log_likelihood":
+                    context.append(f"{domain} {EXPERIMENTS[experiment]} log_likelihood vs "
+                                   f"{LABEL[row['method']]}: {row['verdict']}")
         p = pool.get(domain)
         if p is None or not p["counts"]:
             h_b.note += f"{domain}: Experiment 3 does not count ({p}). "

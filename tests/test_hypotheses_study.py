@@ -77,3 +77,22 @@ def test_h_c_fails_on_any_bounded_method_at_five_percent(study):
     del results["posterior_diagnostic"]
     (_, _, h_c), _ = study.decide(results)
     assert h_c.held is None
+
+
+def test_the_anchors_are_context_read_from_their_own_comparisons(study):
+    """The anchors' verdicts come from results.json's "anchors" section (the report's own
+    Friedman test with the baselines and anchors together), log-likelihood of Experiments 1-2 only,
+    and never enter a hypothesis."""
+    from droid_rl.protocol.experiments import EXP1, EXP3
+
+    results = _results(droid_shift=1.0, exp3_shift=1.0)
+    (h_a, _, _), context = study.decide(results)
+    assert context == []
+    results["anchors"] = {"verdicts": {"cartpole": [
+        {"experiment": EXP1, "method": "bc", "metric": "log_likelihood", "verdict": "loss", "counted": True},
+        {"experiment": EXP1, "method": "iq_learn", "metric": "kl", "verdict": "loss", "counted": True},
+        {"experiment": EXP3, "method": "iq_learn", "metric": "log_likelihood", "verdict": "win", "counted": True},
+    ]}}
+    (h_a2, _, _), context = study.decide(results)
+    assert context == ["cartpole Diverse Demonstration Modelling log_likelihood vs BC: loss"]
+    assert (h_a2.held, h_a2.losses) == (h_a.held, h_a.losses) == (True, [])
