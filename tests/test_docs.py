@@ -83,12 +83,10 @@ def _first_table_after(text: str, heading: str) -> list[str]:
 
 
 def test_readme_results_table_is_the_kept_reports():
-    """The README's results table is the kept full report's "Results at a glance", row for row."""
-    report = ROOT / "docs" / "runs" / "protocol_full" / "report.md"
-    if not report.exists():
-        pytest.skip("docs/runs/protocol_full/report.md is built once the protocol's last unit is in")
+    """The README's results table is the confirmatory run's kept report's "Results at a glance", row for row."""
+    report = ROOT / "docs" / "runs" / "protocol_rev3_report" / "report.md"
     readme = (ROOT / "README.md").read_text(encoding="utf-8")
-    assert "docs/runs/protocol_full/report.md" in readme
+    assert "docs/runs/protocol_rev3_report/report.md" in readme
     heading = "## Results at a glance"
     assert _first_table_after(readme, heading) == _first_table_after(report.read_text(encoding="utf-8"), heading)
 
