@@ -57,3 +57,16 @@ def raw_demos(
 def make_raw():
     """Factory fixture around :func:`raw_demos`."""
     return raw_demos
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_collection_modifyitems(config, items):
+    """Groups for pytest-xdist's ``--dist loadgroup`` (the README's test command): a module's tests
+    run in one worker, so that its module fixtures (several are tiny protocol runs, up to a minute)
+    are built once. The tests that start Ray are marked ``xdist_group("ray")`` in their modules and
+    run one after another in one worker: a Ray started without an address may join the newest
+    cluster on the machine, another test's. Without xdist the marks change nothing. ``tryfirst``:
+    xdist reads the marks in this same hook."""
+    for item in items:
+        if item.get_closest_marker("xdist_group") is None:
+            item.add_marker(pytest.mark.xdist_group(item.module.__name__))

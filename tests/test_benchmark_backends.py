@@ -17,6 +17,9 @@ from test_benchmark import TINY, load_benchmark
 
 from droid_rl.errors import ConfigError
 
+# one Ray at a time (tests/conftest.py); the Ray run compares with this module's local run
+pytestmark = pytest.mark.xdist_group("ray")
+
 
 @pytest.fixture(scope="module")
 def benchmark():

@@ -358,6 +358,7 @@ def test_data_with_per_action_features_trains_its_cql_runs_one_at_a_time(tmp_pat
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("ray")  # one Ray at a time (tests/conftest.py)
 def test_ray_workers_rebuild_the_domain_and_give_identical_results(tmp_path):
     ray = pytest.importorskip("ray")
     data = [operator(tmp_path, "angle", by_angle, reset_seeds=True, episodes=4),

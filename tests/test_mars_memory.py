@@ -1,9 +1,10 @@
 """The memory benchmark's per-job high-water mark: it rises with what a job holds and resets."""
 
 import importlib.util
+import subprocess
+import sys
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -22,15 +23,30 @@ def _benchmark():
     return module
 
 
+_PEAK_PROBE = """
+import importlib.util, sys
+import numpy as np
+spec = importlib.util.spec_from_file_location("mars_memory", sys.argv[1])
+bench = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(bench)
+bench.reset_peak()
+before = bench.peak_bytes()
+block = np.ones(200_000_000 // 8)  # 200 MB, every page touched
+held = bench.peak_bytes()
+del block
+bench.reset_peak()
+print(before, held, bench.peak_bytes())
+"""
+
+
 def test_peak_counts_a_held_allocation_and_resets_after_it_is_freed():
-    bench = _benchmark()
-    bench.reset_peak()
-    before = bench.peak_bytes()
-    block = np.ones(200_000_000 // 8)  # 200 MB, every page touched
-    held = bench.peak_bytes()
-    del block
-    bench.reset_peak()
-    after = bench.peak_bytes()
+    """In a fresh process, as the benchmark runs: a test runner's process that has run many tests
+    before (an xdist worker) was seen to keep the freed 200 MB resident, its C heap's state and not
+    the mark's; the mark itself is what this test checks."""
+    done = subprocess.run([sys.executable, "-c", _PEAK_PROBE, str(ROOT / "benchmarks" / "mars_memory.py")],
+                          capture_output=True, text=True, cwd=ROOT, check=False, timeout=120)
+    assert done.returncode == 0, done.stderr[-2000:]
+    before, held, after = map(int, done.stdout.split())
     assert held - before >= 180e6
     assert held - after >= 150e6
 

@@ -33,6 +33,7 @@ RAY = Path(sys.executable).with_name("ray")
 
 pytestmark = [
     pytest.mark.slow,  # a two-node Ray cluster and a sweep on it: minutes
+    pytest.mark.xdist_group("ray"),  # one Ray at a time (tests/conftest.py)
     pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc"),
     pytest.mark.skipif(not RAY.exists(), reason="no ray command beside this Python"),
 ]
