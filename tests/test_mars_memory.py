@@ -40,9 +40,9 @@ print(before, held, bench.peak_bytes())
 
 
 def test_peak_counts_a_held_allocation_and_resets_after_it_is_freed():
-    """In a fresh process, as the benchmark runs: a test runner's process that has run many tests
-    before (an xdist worker) was seen to keep the freed 200 MB resident, its C heap's state and not
-    the mark's; the mark itself is what this test checks."""
+    """Measured in a fresh process, as the benchmark runs: an xdist worker that had run many tests
+    before was seen to keep the freed 200 MB resident (its C heap's state, not the mark's), and the
+    mark is what this test checks."""
     done = subprocess.run([sys.executable, "-c", _PEAK_PROBE, str(ROOT / "benchmarks" / "mars_memory.py")],
                           capture_output=True, text=True, cwd=ROOT, check=False, timeout=120)
     assert done.returncode == 0, done.stderr[-2000:]
