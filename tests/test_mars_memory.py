@@ -1,6 +1,5 @@
 """The memory benchmark's per-job high-water mark: it rises with what a job holds and resets."""
 
-import importlib.util
 import subprocess
 import sys
 from pathlib import Path
@@ -12,15 +11,6 @@ ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.skipif(
     not Path("/proc/self/clear_refs").exists(), reason="reads the Linux kernel's VmHWM"
 )
-
-
-def _benchmark():
-    spec = importlib.util.spec_from_file_location(
-        "mars_memory", ROOT / "benchmarks" / "mars_memory.py"
-    )
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 _PEAK_PROBE = """
