@@ -34,6 +34,7 @@ from droid_rl.validation import (
     check_number,
     check_positive_int,
     move_to_device,
+    removed_keywords,
 )
 
 __all__ = ["TrainingConfig", "make_logger", "total_loss", "train_offline"]
@@ -89,6 +90,9 @@ class TrainingConfig:
                                   sampling=self.sampling, seed=self.seed)
 
 
+# removed in 5e44a4a: the settings have one place, the TrainingConfig
+@removed_keywords(iterations="training=TrainingConfig(iterations=...)",
+                  lr="training=TrainingConfig(lr=...)")
 def train_offline(
     loss_module: nn.Module,
     replay_buffer: Any,

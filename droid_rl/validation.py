@@ -9,14 +9,15 @@ got -1"``. ``bool`` is refused wherever a number is expected: ``True`` is an ``i
 
 from __future__ import annotations
 
+import functools
 import math
-from collections.abc import Collection
+from collections.abc import Callable, Collection
 from numbers import Integral, Real
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
-from droid_rl.errors import ConfigError, DroidInputError
+from droid_rl.errors import ConfigError, DroidInputError, RemovedArgumentError
 
 __all__ = [
     "check_bool",
@@ -29,7 +30,10 @@ __all__ = [
     "is_int",
     "is_number",
     "move_to_device",
+    "removed_keywords",
 ]
+
+_F = TypeVar("_F", bound=Callable[..., Any])
 
 
 def is_int(value: Any) -> bool:
@@ -175,3 +179,30 @@ def move_to_device(module, device: Any):
     except (RuntimeError, TypeError, AssertionError) as err:  # CUDA absent: torch asserts
         raise ConfigError(f"device: expected an available torch device, got {device!r} ({err})") from err
     return where
+
+
+def removed_keywords(**replacements: str) -> Callable[[_F], _F]:
+    """Decorate a public function so that a keyword it no longer takes names its replacement.
+
+    ``replacements`` maps each removed keyword to what to write instead, e.g.
+    ``@removed_keywords(iterations="training=TrainingConfig(iterations=...)")``. A call that passes
+    one raises :class:`~droid_rl.errors.RemovedArgumentError`: ``"train_offline: iterations= was
+    removed in favour of training=TrainingConfig(iterations=...)"``. The check runs before the
+    function, only on the keyword names (nothing is evaluated); any other keyword is left to Python.
+    The signature the function shows (``inspect.signature``, ``help``) stays its own.
+    """
+    def decorate(fn: _F) -> _F:
+        name = fn.__qualname__.replace(".__init__", "")
+
+        @functools.wraps(fn)
+        def wrapper(*args: Any, **kwargs: Any) -> Any:
+            gone = [k for k in replacements if k in kwargs]
+            if gone:
+                raise RemovedArgumentError(f"{name}: " + "; ".join(
+                    f"{k}= was removed in favour of {replacements[k]}" for k in gone)
+                    + " (see CHANGELOG.md)")
+            return fn(*args, **kwargs)
+
+        return wrapper  # type: ignore[return-value]
+
+    return decorate

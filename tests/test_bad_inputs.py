@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import hashlib
 import importlib.util
+import inspect
 import io
 import json
 import re
@@ -40,7 +41,7 @@ from droid_rl.data import (
     scale_rewards,
 )
 from droid_rl.downstream import train_cql
-from droid_rl.errors import DroidInputError
+from droid_rl.errors import DroidInputError, RemovedArgumentError
 from droid_rl.methods import ANCHORS, MethodConfig, build_loss, load_method, save_method
 from droid_rl.model_file import load_model, save_model
 from droid_rl.modules.distributional import make_cql_actor
@@ -397,6 +398,12 @@ CASES: list[Case] = [
     Case("train-checkpoint-interval-zero", lambda t: _train(checkpoint_dir=t / "ck", checkpoint_interval=0),
          r"checkpoint_interval"),
     Case("train-config-not-plain", lambda t: _train(checkpoint_dir=t / "ck", config={"out": Path("x")}), r"config"),
+    # keywords an earlier train_offline took: the error names the keyword and its replacement
+    Case("train-removed-iterations", lambda t: train_offline(_loss(), _demos(), iterations=100),
+         r"iterations= was removed in favour of training=TrainingConfig\(iterations=\.\.\.\)",
+         RemovedArgumentError),
+    Case("train-removed-lr", lambda t: train_offline(_loss(), _demos(), lr=1e-3),
+         r"lr= was removed in favour of training=TrainingConfig\(lr=\.\.\.\)", RemovedArgumentError),
     # --- configs: make_replay_buffer -------------------------------------------------------------
     Case("buffer-unknown-sampling", lambda t: make_replay_buffer(_demos(), sampling="x"), r"sampling"),
     Case("buffer-batch-size-zero", lambda t: make_replay_buffer(_demos(), batch_size=0), r"batch_size"),
@@ -827,6 +834,18 @@ def test_bad_input_raises_our_error_naming_the_field(case: Case, tmp_path):
     assert re.search(case.field, str(err)), f"message does not name {case.field!r}: {err}"
     # the error was raised by our code, not passed up from inside torch / numpy
     assert type(err).__module__.split(".")[0] in ("droid_rl", "envs")
+
+
+def test_a_removed_keyword_is_still_a_type_error_and_other_keywords_are_left_to_python():
+    """Code that caught the bare TypeError of a removed keyword still catches ours; a keyword
+    that never existed gets Python's own TypeError, and the signature shown stays the function's."""
+    with pytest.raises(TypeError, match="train_offline: iterations= was removed"):
+        train_offline(_loss(), _demos(), iterations=1, progress=False)
+    with pytest.raises(TypeError) as info:
+        train_offline(_loss(), _demos(), iteration=1, progress=False)
+    assert not isinstance(info.value, DroidInputError)
+    params = inspect.signature(train_offline).parameters
+    assert "training" in params and "iterations" not in params
 
 
 @pytest.mark.parametrize("case_id, argv, flag", ARGPARSE_CASES, ids=[c[0] for c in ARGPARSE_CASES])
