@@ -4,10 +4,20 @@
 answers in numpy-friendly form, without gradients. Demonstrator ``i``'s policy is
 ``argmax_a Q_i(s, a)`` for rollouts (supplement Eq. 2) and ``softmax(beta * Q_i(s, .))`` for
 likelihoods; the task parts alone (when the method distils) give the demonstrator-agnostic reward
-and policy. The anchors (docs/method.md#anchors) have no reward posterior: behavioural cloning has
-no reward at all, and IQ-Learn's reward ``Q(s, a) - gamma (1 - terminated) V(s')`` is a point
-estimate read at a transition (:meth:`LearnedModel.transition_reward`). :meth:`LearnedModel.policy` gives either policy as a TorchRL actor (a
-``TensorDictModule``) for ``env.rollout(..., policy=...)`` and TorchRL's collectors.
+and policy.
+
+Two rewards can be read (docs/method.md, "The Q-implied reward r_Q"):
+
+- ``"posterior"``: the reward head's posterior ``R_i(s, .)`` (:meth:`LearnedModel.reward`), read
+  at a state; AVRIL-type methods only (AVRIL Batch / Single, MSRD, DROID, the ablations);
+- ``"q"``: the Q-implied reward ``r_Q(s, a, s') = Q_i(s, a) - gamma (1 - terminated) V_i(s')``, a
+  point estimate read at a transition (:meth:`LearnedModel.transition_reward`), for every method
+  with a Bellman identity: the AVRIL-type methods and IQ-Learn, whose reward it is.
+
+Behavioural cloning has neither. Each method's default (``source=None``) is its reward as the
+protocol uses it: the posterior for AVRIL-type methods, ``r_Q`` for IQ-Learn.
+:meth:`LearnedModel.policy` gives either policy as a TorchRL actor (a ``TensorDictModule``) for
+``env.rollout(..., policy=...)`` and TorchRL's collectors.
 """
 
 from __future__ import annotations
@@ -20,7 +30,7 @@ from torch import nn
 
 from droid_rl.errors import DroidInputError
 
-__all__ = ["LearnedModel"]
+__all__ = ["REWARD_SOURCES", "LearnedModel"]
 
 
 def _tensor(x, dtype=torch.float32, device: torch.device | None = None) -> torch.Tensor | None:
@@ -35,6 +45,11 @@ def _numpy(t: torch.Tensor) -> np.ndarray:
 
 
 _ACTION_SPACES = ("one_hot", "categorical")
+#: The rewards a model can be read for (``source=``; ``None``: the method's default).
+REWARD_SOURCES = ("posterior", "q")
+# q_reward_every_action evaluates Q(s', .) on at most this many (next state, action) pairs at
+# once: [rows, A, hidden] activations stay near 16 MiB for 64-wide layers
+_PAIRS_PER_CHUNK = 1 << 16
 
 
 class _PolicyLogits(nn.Module):
@@ -98,13 +113,47 @@ class LearnedModel:
         return self.reward_head is not None
 
     @property
+    def has_q_reward(self) -> bool:
+        """Whether the method has a Bellman identity, hence a Q-implied reward ``r_Q``
+        (``transition_reward(..., source="q")``): the AVRIL-type methods and IQ-Learn, not
+        behavioural cloning."""
+        return callable(getattr(self.loss, "q_reward", None))
+
+    @property
     def has_transition_reward(self) -> bool:
-        """Whether the method's reward is read at transitions (IQ-Learn,
-        :meth:`transition_reward`)."""
-        return callable(getattr(self.loss, "reward", None)) and not self.has_reward
+        """Whether :meth:`transition_reward` answers with the method's default reward: every
+        method with a reward (the AVRIL-type methods' posterior mean, IQ-Learn's ``r_Q``), not
+        behavioural cloning."""
+        return self.has_reward or self.has_q_reward
+
+    def reward_source(self, source: str | None = None) -> str:
+        """The reward a call with ``source`` reads: ``"posterior"`` or ``"q"`` (``None``: the
+        method's default, the posterior where there is one, else ``r_Q``).
+
+        Raises:
+            DroidInputError: ``source`` is none of ``'posterior'``, ``'q'``, ``None``; the method
+                has no such reward (IQ-Learn has no posterior; behavioural cloning has no reward).
+        """
+        if source is not None and (not isinstance(source, str) or source not in REWARD_SOURCES):
+            raise DroidInputError(f"source: expected 'posterior', 'q' or None, got {source!r}")
+        if not self.has_transition_reward:
+            raise self._no_reward("reward")
+        if source is None:
+            return "posterior" if self.has_reward else "q"
+        if source == "posterior" and not self.has_reward:
+            raise DroidInputError(f"source: {self.method_name} has no reward posterior R(s, .); its "
+                                  "reward is the Q-implied reward: use source='q' or None")
+        if source == "q" and not self.has_q_reward:
+            raise self._no_bellman("source")
+        return source
+
+    def _no_bellman(self, what: str) -> DroidInputError:
+        return DroidInputError(f"{what}: {self.method_name} has no Bellman identity, hence no "
+                               "Q-implied reward and no next-state value (behavioural cloning fits "
+                               "softmax(beta Q) alone)")
 
     def _no_reward(self, what: str) -> DroidInputError:
-        if self.has_transition_reward:
+        if self.has_q_reward and not self.has_reward:
             return DroidInputError(
                 f"{what}: {self.method_name} has no reward posterior R(s, .): its reward "
                 "Q(s, a) - gamma (1 - terminated) V(s') needs the next state of each transition; "
@@ -112,6 +161,42 @@ class LearnedModel:
                 "transitions")
         return DroidInputError(f"{what}: {self.method_name} has no reward (behavioural cloning "
                                "learns a policy only)")
+
+    @property
+    def discount(self) -> float:
+        """``gamma`` of the method's Bellman identity (AVRIL Batch / Single, MSRD: 1; DROID and
+        IQ-Learn: 0.99 unless built otherwise)."""
+        if not self.has_q_reward:
+            raise self._no_bellman("discount")
+        return float(self.loss.gamma)
+
+    @property
+    def terminal_mask(self) -> bool:
+        """Whether a terminal next state contributes no ``V(s')`` in the method's Bellman
+        identity (off for AVRIL Batch / Single and MSRD)."""
+        if not self.has_q_reward:
+            raise self._no_bellman("terminal_mask")
+        return bool(self.loss.terminal_mask)
+
+    @torch.no_grad()
+    def next_values(self, q_next) -> np.ndarray:
+        """The method's own value ``V(s')`` from ``Q(s', .)``: ``[..., A] -> [...]`` (the units of
+        Q). The policy's expectation ``E_{a' ~ softmax(beta Q(s', .))} Q(s', a')`` for the
+        "expected" and "demonstrated" readings (AVRIL Batch / Single, MSRD, DROID), the soft value
+        ``(1 / beta) logsumexp_b beta Q(s', b)`` for "soft" and IQ-Learn. No terminal mask: apply
+        ``discount`` and ``terminal_mask`` yourself.
+
+        Raises:
+            DroidInputError: behavioural cloning (no Bellman identity); ``q_next`` is not
+                ``[..., n_actions]``.
+        """
+        if not self.has_q_reward:
+            raise self._no_bellman("next_values")
+        q = _tensor(q_next, device=self.device)
+        if q.ndim < 1 or q.shape[-1] != self.n_actions:
+            raise DroidInputError(f"q_next: expected shape [..., {self.n_actions}] (Q(s', .) at "
+                                  f"every action), got {list(q.shape)}")
+        return _numpy(self.loss.state_value(q))
 
     @property
     def has_task_reward(self) -> bool:
@@ -151,38 +236,137 @@ class LearnedModel:
         out = self.reward_head(*self._inputs(observation, demonstrator, action_features))
         return _numpy(out[0]), _numpy(out[1])
 
-    @torch.no_grad()
-    def transition_reward(self, observation, action, next_observation, terminated, demonstrator,
-                          action_features=None, next_action_features=None) -> np.ndarray:
-        """IQ-Learn's reward ``r_i(s, a, s') = Q_i(s, a) - gamma (1 - terminated) V_i(s')``, ``[B]``.
-
-        A point estimate, with no posterior (no ``log_std``). ``observation`` / ``next_observation``
-        ``[B, obs_dim]``, ``action`` ``[B]`` indices, ``terminated`` ``[B]`` bools, ``demonstrator``
-        one id or ``[B]`` ids, ``action_features`` / ``next_action_features`` ``[B, A, F]`` for
-        per-action-feature networks (Mars).
-
-        Raises:
-            DroidInputError: the method's reward is not read at transitions (an AVRIL-type
-                method: :meth:`reward`; behavioural cloning: no reward).
-        """
-        if not self.has_transition_reward:
-            if self.has_reward:
-                raise DroidInputError(f"transition_reward: {self.method_name} has a reward "
-                                      "posterior R(s, .); use reward(...)")
-            raise self._no_reward("transition_reward")
+    def _transitions(self, observation, action, next_observation, terminated, demonstrator,
+                     action_features, next_action_features) -> TensorDict:
+        """A checked TensorDict of ``B`` transitions in the losses' keys (docs/schema.md)."""
         obs, who, feats = self._inputs(observation, demonstrator, action_features)
+        if next_observation is None or terminated is None:
+            raise DroidInputError("next_observation, terminated: expected one next state and one "
+                                  f"terminated flag per transition, got {type(next_observation).__name__} "
+                                  f"and {type(terminated).__name__}")
         nxt, _, next_feats = self._inputs(next_observation, demonstrator, next_action_features)
         act = torch.as_tensor(np.asarray(action), dtype=torch.int64, device=self.device).reshape(-1)
         done = torch.as_tensor(np.asarray(terminated), dtype=torch.bool, device=self.device)
         if act.numel() != obs.shape[0] or done.numel() != obs.shape[0] or nxt.shape != obs.shape:
             raise DroidInputError(f"action, terminated, next_observation: expected {obs.shape[0]} "
                                   "transitions like observation")
+        if bool(((act < 0) | (act >= self.n_actions)).any()):
+            raise DroidInputError(f"action: expected indices in 0..{self.n_actions - 1}")
+        if self._features and (feats is None or next_feats is None):
+            raise DroidInputError("action_features, next_action_features: required by this "
+                                  "model's per-action-feature networks ([B, A, F] each)")
         root = {"observation": obs, "action": act, "demonstrator": who}
         nexts = {"observation": nxt, "terminated": done.reshape(-1, 1)}
         if feats is not None:
             root["action_features"], nexts["action_features"] = feats, next_feats
-        td = TensorDict({**root, "next": TensorDict(nexts, [obs.shape[0]])}, [obs.shape[0]])
-        return _numpy(self.loss.reward(td))
+        return TensorDict({**root, "next": TensorDict(nexts, [obs.shape[0]])}, [obs.shape[0]])
+
+    @property
+    def _features(self) -> bool:
+        return getattr(self.q_head.members, "feature_dim", None) is not None
+
+    @torch.no_grad()
+    def transition_reward(self, observation, action, next_observation, terminated, demonstrator,
+                          action_features=None, next_action_features=None, *,
+                          source: str | None = None) -> np.ndarray:
+        """The reward of each transition ``(s, a, s')``, ``[B]`` float32.
+
+        ``source="q"``: the Q-implied reward ``r_Q = Q_i(s, a) - gamma (1 - terminated * mask)
+        V_i(s')`` with the method's own ``gamma``, terminal mask and ``V`` (:meth:`next_values`;
+        the loss's ``q_reward``), for AVRIL-type methods and IQ-Learn. ``source="posterior"``: the
+        posterior mean of ``R_i(s, .)`` at ``a`` (:meth:`reward`; AVRIL-type methods; the next
+        state is checked but not read). ``None``: the method's default, the posterior for
+        AVRIL-type methods, ``r_Q`` for IQ-Learn (its reward). A point estimate either way (no
+        ``log_std``).
+
+        Args:
+            observation, next_observation: ``[B, obs_dim]``.
+            action: ``[B]`` indices.
+            terminated: ``[B]`` bools (whether ``s'`` is terminal).
+            demonstrator: one id or ``[B]`` ids.
+            action_features, next_action_features: ``[B, A, F]`` each, for per-action-feature
+                networks (Mars).
+            source: ``"posterior"``, ``"q"`` or ``None``.
+
+        Raises:
+            DroidInputError: behavioural cloning (no reward, no Bellman identity); a ``source``
+                the method lacks or none of ``'posterior'``, ``'q'``, ``None``; inputs of the
+                wrong shapes.
+        """
+        if source is not None and (not isinstance(source, str) or source not in REWARD_SOURCES):
+            self.reward_source(source)  # raises, naming source
+        if not self.has_transition_reward:
+            raise (self._no_bellman if source == "q" else self._no_reward)("transition_reward")
+        source = self.reward_source(source)
+        td = self._transitions(observation, action, next_observation, terminated, demonstrator,
+                               action_features, next_action_features)
+        if source == "q":
+            return _numpy(self.loss.q_reward(td))
+        mean = self.reward_head(td["observation"], td["demonstrator"], td.get("action_features", None))[0]
+        return _numpy(mean.gather(-1, td["action"].reshape(-1, 1)).squeeze(-1))
+
+    @torch.no_grad()
+    def q_reward_every_action(self, observation, demonstrator, next_observation, next_terminated,
+                              action_features=None, next_action_features=None) -> np.ndarray:
+        """``r_Q(s, a, s'_a)`` at every action ``a`` of each state, where the caller knows the
+        next state ``s'_a`` each action leads to (Mars: the chosen waypoint), ``[B, A]``.
+
+        The same reward as ``transition_reward(..., source="q")`` at each action. ``Q_i(s', .)`` is
+        evaluated on the non-terminal next states only (with the terminal mask) and in chunks of
+        at most 65536 (next state, action) pairs, so memory stays bounded beyond the inputs.
+
+        Args:
+            observation: ``[B, obs_dim]``.
+            demonstrator: one id or ``[B]`` ids.
+            next_observation: ``[B, A, obs_dim]``: the state action ``a`` leads to.
+            next_terminated: ``[B, A]`` bools.
+            action_features: ``[B, A, F]`` at ``s`` (per-action-feature networks).
+            next_action_features: ``[B, A, A, F]``: the features of every action at each
+                ``s'_a``.
+
+        Raises:
+            DroidInputError: behavioural cloning (no Bellman identity); inputs of the wrong
+                shapes.
+        """
+        if not self.has_q_reward:
+            raise self._no_bellman("q_reward_every_action")
+        obs, who, feats = self._inputs(observation, demonstrator, action_features)
+        b, d, a = obs.shape[0], obs.shape[1], self.n_actions
+        nxt = _tensor(next_observation, device=self.device)
+        if nxt is None or tuple(nxt.shape) != (b, a, d):
+            raise DroidInputError(f"next_observation: expected shape [{b}, {a}, {d}] (the next state "
+                                  f"of every action), got {None if nxt is None else list(nxt.shape)}")
+        done = None if next_terminated is None else torch.as_tensor(
+            np.asarray(next_terminated), dtype=torch.bool, device=self.device)
+        if done is None or tuple(done.shape) != (b, a):
+            raise DroidInputError(f"next_terminated: expected shape [{b}, {a}] bools, got "
+                                  f"{None if done is None else list(done.shape)}")
+        next_feats = _tensor(next_action_features, device=self.device)
+        if self._features:
+            f = self.q_head.members.feature_dim
+            if feats is None or tuple(feats.shape) != (b, a, f):
+                raise DroidInputError(f"action_features: expected shape [{b}, {a}, {f}], got "
+                                      f"{None if feats is None else list(feats.shape)}")
+            if next_feats is None or tuple(next_feats.shape) != (b, a, a, f):
+                raise DroidInputError(f"next_action_features: expected shape [{b}, {a}, {a}, {f}] "
+                                      "(every action's features at each next state), got "
+                                      f"{None if next_feats is None else list(next_feats.shape)}")
+            next_feats = next_feats.reshape(b * a, a, f)
+        else:
+            feats = next_feats = None  # vector networks read no features
+        q = self.q_head(obs, who, feats)[0]  # [B, A]
+        flat_nxt, flat_who = nxt.reshape(b * a, d), who.repeat_interleave(a)
+        v = q.new_zeros(b * a)
+        # a terminal next state's value is multiplied by 0: skip it where the mask is on
+        rows = (~done.reshape(-1) if self.loss.terminal_mask else
+                torch.ones(b * a, dtype=torch.bool, device=self.device)).nonzero().squeeze(-1)
+        step = max(1, _PAIRS_PER_CHUNK // a)
+        for start in range(0, rows.numel(), step):
+            idx = rows[start:start + step]
+            q_next = self.q_head(flat_nxt[idx], flat_who[idx],
+                                 None if next_feats is None else next_feats[idx])[0]
+            v[idx] = self.loss.state_value(q_next)
+        return _numpy(q - self.loss.gamma * v.reshape(b, a))
 
     @torch.no_grad()
     def task_reward(self, observation, action_features=None) -> tuple[np.ndarray, np.ndarray]:

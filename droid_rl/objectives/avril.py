@@ -21,6 +21,10 @@ terminal-aware, policy-expected target
 the supplement writes for AVRIL with terminal states handled. The three parts (``gamma``,
 ``terminal_mask``, ``next_action``) can be set one by one, and ``next_value_gradient`` says whether
 the Bellman term's gradient flows through ``V(s')``.
+
+The identity the Bellman term fits also makes ``Q`` a reward of its own, the Q-implied reward
+``r_Q(s, a, s') = Q(s, a) - gamma (1 - terminated) V(s')`` (:meth:`AVRILLoss.q_reward`,
+docs/method.md "The Q-implied reward r_Q").
 """
 
 from __future__ import annotations
@@ -34,7 +38,7 @@ from tensordict.nn import TensorDictModule
 from tensordict.utils import NestedKey, unravel_key
 from torchrl.objectives import LossModule
 
-from droid_rl.errors import ConfigError
+from droid_rl.errors import ConfigError, DroidInputError
 from droid_rl.modules.ensemble import host_checks
 from droid_rl.modules.heads import LOG_STD_BOUND, PerActionNet, QHead, RewardHead
 
@@ -371,13 +375,76 @@ class AVRILLoss(LossModule):
         return gaussian_kl_to_standard_normal(mean_a, log_std_a) + kl.mean(-1)
 
     def _next_value(self, q_next: torch.Tensor) -> torch.Tensor:
-        """``V(s') [L]`` from ``Q(s', .) [L, A]``: the policy's expectation, or the soft maximum
-        ``(1 / beta) logsumexp_b beta Q(s', b)``."""
+        """``V(s') [...]`` from ``Q(s', .) [..., A]``: the soft maximum
+        ``(1 / beta) logsumexp_b beta Q(s', b)`` for ``next_action="soft"``, otherwise the policy's
+        expectation ``sum_b softmax(beta Q(s', .))_b Q(s', b)`` (for ``"demonstrated"`` too: the
+        value of the policy whose draw the demonstrated next action is, see :meth:`q_reward`)."""
         beta = self.inverse_temperature
         if self.next_action == "soft":
             return torch.logsumexp(beta * q_next, dim=-1) / beta
         pi_next = torch.softmax(beta * q_next, dim=-1)
         return (pi_next * q_next).sum(-1)
+
+    def state_value(self, q: torch.Tensor) -> torch.Tensor:
+        """The value ``V(s)`` this loss reads from ``Q(s, .)``: ``[..., A] -> [...]`` (the units of
+        ``Q``): the soft value for ``next_action="soft"``, the policy's expectation
+        ``E_{b ~ softmax(beta Q(s, .))} Q(s, b)`` otherwise (``"demonstrated"`` included,
+        :meth:`q_reward`)."""
+        return self._next_value(q)
+
+    def q_reward(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """The reward the Q network implies through the Bellman identity this loss trains,
+        ``r_Q(s, a, s') = Q(s, a) - gamma (1 - d * mask) V(s')``, ``[B]`` (docs/method.md,
+        "The Q-implied reward r_Q").
+
+        ``gamma``, the terminal ``mask`` and ``V`` are the loss's own (:meth:`state_value`); ``d``
+        is ``("next", "terminated")``. With ``next_action="demonstrated"`` (AVRIL Batch, AVRIL
+        Single, MSRD) ``V(s')`` is the policy's expectation ``E_{a' ~ softmax(beta Q(s', .))}
+        Q(s', a')``, not ``Q`` at the recorded next action: a reward is a function of
+        ``(s, a, s')`` alone, and the demonstrated next action is a draw from the very policy
+        ``softmax(beta Q)`` the loss fits, whose expected value is what that reading estimates.
+
+        Args:
+            tensordict: batch ``[B]`` of transitions with ``action`` (int64 ``[B]``),
+                ``demonstrator``, the value network's in-keys (``observation``, and
+                ``action_features [B, A, F]`` for per-action features) at the state and under
+                ``"next"``, and ``("next", "terminated")`` when the terminal mask is on. The
+                demonstrated next action is not read.
+
+        Returns:
+            ``r_Q [B]``, in the units of ``Q``. Gradients flow as through any forward pass (wrap
+            the call in ``torch.no_grad()`` to read it).
+
+        Raises:
+            DroidInputError: a key it reads is missing.
+        """
+        keys = self.tensor_keys
+        needed = [keys.action, keys.demonstrator] + [
+            k for k in self.value_network.in_keys if k != keys.demonstrator]
+        needed += [next_key(k) for k in self.value_network.in_keys if k != keys.demonstrator]
+        if self.terminal_mask:
+            needed.append(next_key(keys.terminated))
+        present = set(tensordict.keys(include_nested=True))
+        for k in needed:
+            if unravel_key(k) not in present:
+                name = k if isinstance(k, str) else "/".join(k)
+                raise DroidInputError(f"{name}: missing; the Q-implied reward "
+                                      "Q(s, a) - gamma (1 - terminated) V(s') reads it")
+        action = tensordict[keys.action].long().reshape(-1, 1)
+        batch = action.shape[0]
+        value_key = unravel_key(keys.action_value)
+        q_a = self._run(self.value_network, tensordict)[value_key].gather(-1, action).squeeze(-1)
+        live = self._live_rows(tensordict)
+        if live is not None and not bool(live.any()):  # every next state is terminal
+            return q_a
+        v_next = self._next_value(
+            self._run(self.value_network, tensordict, at_next=True, rows=live)[value_key])
+        if live is not None:  # back to [B], 0 at the terminal rows
+            v_next = v_next.new_zeros(batch).index_copy(0, live.nonzero().squeeze(-1), v_next)
+        if self.terminal_mask:  # where the rows could not be skipped (see _live_rows)
+            not_terminal = (~tensordict[next_key(keys.terminated)].reshape(-1).bool()).to(v_next.dtype)
+            v_next = v_next * not_terminal
+        return q_a - self.gamma * v_next
 
     def _terms(self, tensordict: TensorDictBase, reads: _Reads):
         """The AVRIL losses and diagnostics per transition (two dicts of ``[B]`` tensors) from

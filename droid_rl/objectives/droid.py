@@ -40,6 +40,9 @@ class DROIDLoss(AVRILLoss):
 
     Output: the entries of :class:`AVRILLoss`, plus ``loss_reward_distillation`` and/or
     ``loss_policy_distillation`` for the distilled parts.
+
+    :meth:`~AVRILLoss.q_reward` (the Q-implied reward of each demonstrator's total ``Q_i``) and
+    :meth:`~AVRILLoss.state_value` are :class:`AVRILLoss`'s.
     """
 
     @dataclass

@@ -193,6 +193,17 @@ class IQLearnLoss(LossModule):
         posterior."""
         return self._parts(tensordict)[3]
 
+    def q_reward(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """The Q-implied reward ``r_Q = Q(s, a) - gamma (1 - terminated) V(s') [B]``, with the
+        soft ``V``: IQ-Learn's reward itself (:meth:`reward`), under the name every method with a
+        Bellman identity answers to (:meth:`droid_rl.objectives.AVRILLoss.q_reward`)."""
+        return self.reward(tensordict)
+
+    def state_value(self, q: torch.Tensor) -> torch.Tensor:
+        """The value ``V(s)`` this loss reads from ``Q(s, .)``: the soft value, ``[..., A] ->
+        [...]`` (:meth:`soft_value`; the name the AVRIL losses share)."""
+        return self.soft_value(q)
+
     def terms(self, tensordict: TensorDictBase) -> TensorDict:
         """The loss's terms per transition, before the reduction over the batch: a TensorDict of
         batch ``[B]`` with the ``loss_*`` entries of :meth:`forward` and the diagnostics

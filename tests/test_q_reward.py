@@ -1,0 +1,230 @@
+"""The Q-implied reward r_Q = Q(s, a) - gamma (1 - d * mask) V(s') (docs/method.md, "The Q-implied
+reward r_Q"): the losses' ``q_reward``, ``LearnedModel.transition_reward(source=...)``,
+``next_values`` / ``discount`` / ``terminal_mask``, ``q_reward_every_action``, and the relabelling
+that writes it (``learned_reward_fn`` / ``LearnedRewardTransform`` with ``source=``)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from droid_rl.errors import DroidInputError
+from droid_rl.evaluation import LearnedModel
+from droid_rl.evaluation import model as model_module
+from droid_rl.methods import build_loss, get_method
+
+# (method, gamma, terminal mask, next value) of the methods these tests cover
+SETTINGS = {
+    "droid": (0.99, True, "expected"),
+    "avril_single": (1.0, False, "expected"),  # "demonstrated": read as the policy's expectation
+    "iq_learn": (0.99, True, "soft"),
+}
+
+
+@pytest.fixture(scope="module")
+def cartpole():
+    """Tiny CartPole demonstrations (4 demonstrators, 80 transitions), every 7th next state marked
+    terminal: the experts balance for the 20 steps, and the mask needs terminal rows."""
+    from droid_rl.data import make_demonstrations
+    from envs.cartpole import generate_demonstrations
+
+    raw = generate_demonstrations(n_train=4, n_heldout=4, seed=0, max_steps=20)["train"]
+    td = make_demonstrations(raw, n_actions=2)
+    done = torch.zeros(len(td), 1, dtype=torch.bool)
+    done[::7] = True
+    td.set(("next", "terminated"), done)
+    return td
+
+
+def _model(method: str, data) -> LearnedModel:
+    torch.manual_seed(0)
+    return LearnedModel(get_method(method).create(data, n_actions=2))
+
+
+def _arrays(td):
+    return (td["observation"].numpy(), td["action"].numpy(), td["next", "observation"].numpy(),
+            td["next", "terminated"].reshape(-1).numpy(), td["demonstrator"].numpy())
+
+
+def _by_hand(model: LearnedModel, td, how: str, gamma: float, mask: bool) -> np.ndarray:
+    """Q(s, a) - gamma (1 - d * mask) V(s') from model.q_values, in float64."""
+    obs, act, nxt, done, who = _arrays(td)
+    q = model.q_values(obs, who).astype(np.float64)
+    qn = model.q_values(nxt, who).astype(np.float64)
+    beta = model.inverse_temperature
+    if how == "soft":
+        v = np.log(np.exp(beta * qn).sum(-1)) / beta
+    else:
+        pi = np.exp(beta * qn) / np.exp(beta * qn).sum(-1, keepdims=True)
+        v = (pi * qn).sum(-1)
+    alive = 1.0 - (done.astype(np.float64) if mask else 0.0)
+    return q[np.arange(len(act)), act] - gamma * alive * v, q, qn, v
+
+
+@pytest.mark.parametrize("method", list(SETTINGS))
+def test_q_reward_is_q_minus_the_discounted_next_value_by_hand(method, cartpole):
+    gamma, mask, how = SETTINGS[method]
+    model = _model(method, cartpole)
+    assert model.has_q_reward and model.has_transition_reward
+    assert model.discount == pytest.approx(gamma) and model.terminal_mask is mask
+    want, q, qn, v = _by_hand(model, cartpole, how, gamma, mask)
+    got = model.transition_reward(*_arrays(cartpole), source="q")
+    assert got.shape == (len(cartpole),) and got.dtype == np.float32
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+    with torch.no_grad():
+        np.testing.assert_allclose(model.loss.q_reward(cartpole).numpy(), got, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(model.next_values(qn), v, rtol=1e-5, atol=1e-5)
+    # the next value is not trivial: r_Q is not Q(s, a) where the next state counts
+    _, act, _, done, _ = _arrays(cartpole)
+    q_a = q[np.arange(len(act)), act]
+    assert np.abs(got - q_a)[~done].min() > 1e-4
+    if mask:  # a terminal next state gives no value: r_Q = Q(s, a) there
+        np.testing.assert_allclose(got[done], q_a[done], rtol=1e-6, atol=1e-6)
+    else:  # no mask (reference AVRIL): terminal rows bootstrap like any other
+        assert np.abs(got - q_a)[done].min() > 1e-4
+
+
+def test_the_demonstrated_reading_gives_the_policy_expectation_not_the_recorded_next_action(cartpole):
+    model = _model("avril_single", cartpole)
+    assert model.loss.next_action == "demonstrated"
+    obs, act, nxt, done, who = _arrays(cartpole)
+    qn = model.q_values(nxt, who)
+    q_a = model.q_values(obs, who)[np.arange(len(act)), act]
+    recorded = q_a - qn[np.arange(len(act)), cartpole["next", "action"].numpy()]
+    got = model.transition_reward(obs, act, nxt, done, who, source="q")
+    assert np.abs(got - recorded).max() > 1e-3
+    # nor does it read the next action at all
+    td = cartpole.clone()
+    td.set(("next", "action"), 1 - td["next", "action"])
+    with torch.no_grad():
+        torch.testing.assert_close(model.loss.q_reward(td), model.loss.q_reward(cartpole))
+
+
+def test_every_next_state_terminal_gives_q_at_the_action(cartpole):
+    model = _model("droid", cartpole)
+    obs, act, nxt, _, who = _arrays(cartpole)
+    got = model.transition_reward(obs, act, nxt, np.ones(len(act), bool), who, source="q")
+    np.testing.assert_allclose(got, model.q_values(obs, who)[np.arange(len(act)), act], rtol=1e-6)
+
+
+@pytest.mark.parametrize("method", ["droid", "avril_single"])
+def test_posterior_source_is_the_posterior_mean_at_the_action_and_the_default(method, cartpole):
+    model = _model(method, cartpole)
+    obs, act, nxt, done, who = _arrays(cartpole)
+    mean = model.reward(obs, who)[0][np.arange(len(act)), act]
+    posterior = model.transition_reward(obs, act, nxt, done, who, source="posterior")
+    np.testing.assert_array_equal(posterior, mean)
+    np.testing.assert_array_equal(model.transition_reward(obs, act, nxt, done, who), mean)
+    assert model.reward_source() == "posterior"
+    # the two rewards are different readings
+    assert np.abs(model.transition_reward(obs, act, nxt, done, who, source="q") - mean).max() > 1e-3
+
+
+def test_iq_learn_default_is_its_reward_and_it_has_no_posterior(cartpole):
+    model = _model("iq_learn", cartpole)
+    assert not model.has_reward and model.reward_source() == "q"
+    with torch.no_grad():
+        want = model.loss.reward(cartpole).numpy()
+    np.testing.assert_array_equal(model.transition_reward(*_arrays(cartpole)), want)
+    np.testing.assert_array_equal(model.transition_reward(*_arrays(cartpole), source="q"), want)
+    with pytest.raises(DroidInputError, match="source: iq_learn has no reward posterior"):
+        model.transition_reward(*_arrays(cartpole), source="posterior")
+
+
+def test_behavioural_cloning_has_no_q_reward(cartpole):
+    model = _model("bc", cartpole)
+    assert not model.has_q_reward and not model.has_transition_reward
+    for source in (None, "posterior"):
+        with pytest.raises(DroidInputError, match="bc has no reward"):
+            model.transition_reward(*_arrays(cartpole), source=source)
+    with pytest.raises(DroidInputError, match="bc has no Bellman identity"):
+        model.transition_reward(*_arrays(cartpole), source="q")
+    obs = cartpole["observation"].numpy()[:3]
+    for call in (lambda: model.next_values(np.zeros((3, 2))), lambda: model.discount,
+                 lambda: model.terminal_mask,
+                 lambda: model.q_reward_every_action(obs, 0, np.zeros((3, 2, 4)), np.zeros((3, 2), bool))):
+        with pytest.raises(DroidInputError, match="Bellman identity"):
+            call()
+
+
+@pytest.mark.parametrize("source", ["Q", 1, "head", True])
+def test_a_bad_source_is_refused_naming_it(source, cartpole):
+    model = _model("droid", cartpole)
+    with pytest.raises(DroidInputError, match=r"source: expected 'posterior', 'q' or None"):
+        model.transition_reward(*_arrays(cartpole), source=source)
+
+
+def test_next_values_checks_the_action_width(cartpole):
+    model = _model("droid", cartpole)
+    with pytest.raises(DroidInputError, match=r"q_next: expected shape \[\.\.\., 2\]"):
+        model.next_values(np.zeros((3, 5)))
+    assert model.next_values(np.zeros((2, 3, 2))).shape == (2, 3)
+
+
+def test_the_loss_names_a_missing_key():
+    from conftest import raw_demos
+    from droid_rl.data import make_demonstrations
+
+    td = make_demonstrations(raw_demos((2, 2), steps=4, obs_dim=3, n_actions=3), n_actions=3)
+    loss = build_loss("droid", n_demonstrators=2, obs_dim=3, n_actions=3)
+    with pytest.raises(DroidInputError, match="next/terminated: missing"):
+        loss.q_reward(td.exclude(("next", "terminated")))
+    with pytest.raises(DroidInputError, match="next/observation: missing"):
+        loss.q_reward(td.exclude(("next", "observation")))
+
+
+# --- every action at once (Mars: the next state of each waypoint is known) -----------------------
+
+B, A, D, F = 5, 4, 3, 2
+
+
+def _every_action_inputs(seed: int = 0):
+    g = np.random.default_rng(seed)
+    obs = g.normal(size=(B, D)).astype(np.float32)
+    nxt = g.normal(size=(B, A, D)).astype(np.float32)
+    done = g.random((B, A)) < 0.3
+    done[0, 0], done[0, 1] = True, False
+    feats = g.normal(size=(B, A, F)).astype(np.float32)
+    next_feats = g.normal(size=(B, A, A, F)).astype(np.float32)
+    who = np.array([0, 1, 0, 1, 1])
+    return obs, who, nxt, done, feats, next_feats
+
+
+@pytest.mark.parametrize("method, features", [("droid", True), ("avril_single", True),
+                                              ("iq_learn", True), ("msrd", False)])
+@pytest.mark.parametrize("chunk", [1 << 16, 3])
+def test_q_reward_every_action_agrees_with_transition_reward(method, features, chunk, monkeypatch):
+    monkeypatch.setattr(model_module, "_PAIRS_PER_CHUNK", chunk)  # 3 pairs: one next state a chunk
+    torch.manual_seed(0)
+    model = LearnedModel(build_loss(method, n_demonstrators=2, obs_dim=D, n_actions=A,
+                                    feature_dim=F if features else None))
+    obs, who, nxt, done, feats, next_feats = _every_action_inputs()
+    if not features:
+        feats = next_feats = None
+    every = model.q_reward_every_action(obs, who, nxt, done, feats, next_feats)
+    assert every.shape == (B, A)
+    for a in range(A):
+        one = model.transition_reward(obs, np.full(B, a), nxt[:, a], done[:, a], who,
+                                      None if feats is None else feats,
+                                      None if next_feats is None else next_feats[:, a], source="q")
+        np.testing.assert_allclose(every[:, a], one, rtol=1e-5, atol=1e-6)
+    q = model.q_values(obs, who, feats)
+    if model.terminal_mask:
+        np.testing.assert_allclose(every[done], q[done], rtol=1e-6)
+    assert np.abs(every - q)[~done].min() > 1e-5
+
+
+def test_q_reward_every_action_checks_shapes():
+    torch.manual_seed(0)
+    model = LearnedModel(build_loss("droid", n_demonstrators=2, obs_dim=D, n_actions=A, feature_dim=F))
+    obs, who, nxt, done, feats, next_feats = _every_action_inputs()
+    cases = {
+        "next_observation": (obs, who, nxt[:, :2], done, feats, next_feats),
+        "next_terminated": (obs, who, nxt, done[:, :2], feats, next_feats),
+        "action_features": (obs, who, nxt, done, None, next_feats),
+        "next_action_features": (obs, who, nxt, done, feats, next_feats[:, 0]),
+    }
+    for field, args in cases.items():
+        with pytest.raises(DroidInputError, match=f"^{field}: expected shape"):
+            model.q_reward_every_action(*args)
