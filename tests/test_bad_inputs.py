@@ -629,6 +629,22 @@ def _reward_transform(td, *args, **kw):
     return LearnedRewardTransform(*args, **kw)(td)
 
 
+def _transition_reward(method="droid", source=None, **kw):
+    """``LearnedModel.transition_reward`` of ``_demos()``'s transitions."""
+    td = _demos()
+    return _model(method, **kw).transition_reward(
+        td["observation"], td["action"], td["next", "observation"],
+        td["next", "terminated"].reshape(-1), td["demonstrator"], source=source)
+
+
+def _q_reward_every_action(next_observation=None, next_terminated=None, features=False):
+    """``LearnedModel.q_reward_every_action`` on 3 states (2 actions), one input replaced."""
+    model = _model("droid", feature_dim=2 if features else None)
+    nxt = np.zeros((3, 2, 4), np.float32) if next_observation is None else next_observation
+    done = np.zeros((3, 2), bool) if next_terminated is None else next_terminated
+    return model.q_reward_every_action(np.zeros((3, 4), np.float32), 0, nxt, done)
+
+
 def _cli_train(argv: list[str]):
     """``droid-rl train ARGV`` up to the error it raises (``main`` would print it and return 2)."""
     from droid_rl.cli import build_parser
@@ -688,6 +704,28 @@ CASES += [
         _demos(), _model("iq_learn"), 0, sample=True), r"sample"),
     Case("iq-learn-reward-transform-without-next", lambda t: _reward_transform(
         _demos().exclude("next"), _model("iq_learn"), 0), r"next/observation"),
+    Case("transition-reward-bad-source", lambda t: _transition_reward(source="Q"), r"^source"),
+    Case("transition-reward-iq-learn-posterior", lambda t: _transition_reward(
+        "iq_learn", source="posterior"), r"^source"),
+    Case("transition-reward-bc-q", lambda t: _transition_reward("bc", source="q"), r"^transition_reward"),
+    Case("next-values-bc", lambda t: _model("bc").next_values(np.zeros((3, 2))), r"^next_values"),
+    Case("next-values-wrong-width", lambda t: _model().next_values(np.zeros((3, 5))), r"^q_next"),
+    Case("q-reward-every-action-next-observation-shape", lambda t: _q_reward_every_action(
+        next_observation=np.zeros((3, 4), np.float32)), r"^next_observation"),
+    Case("q-reward-every-action-next-terminated-shape", lambda t: _q_reward_every_action(
+        next_terminated=np.zeros(3, bool)), r"^next_terminated"),
+    Case("q-reward-every-action-missing-features", lambda t: _q_reward_every_action(features=True),
+         r"^action_features"),
+    Case("q-reward-loss-without-next-observation", lambda t: _loss().q_reward(
+        _demos().exclude(("next", "observation"))), r"^next/observation"),
+    Case("learned-reward-fn-source-q", lambda t: __import__("droid_rl.data", fromlist=["x"]).learned_reward_fn(
+        _model(), 0, source="q"), r"^source"),
+    Case("reward-transform-bad-source", lambda t: _reward_transform(_demos(), _model(), 0, source="head"),
+         r"^source"),
+    Case("reward-transform-sample-q", lambda t: _reward_transform(
+        _demos(), _model(), 0, source="q", sample=True), r"^sample"),
+    Case("reward-transform-task-q-without-policy-distillation", lambda t: _reward_transform(
+        _demos(), _model("msrd"), "task", source="q"), r"^demonstrator"),
     Case("train-data-not-found", lambda t: _cli_train(["--data", str(t / "none"), "--out", str(t / "m.pt")]),
          r"--data"),
     Case("train-data-is-a-file", lambda t: _cli_train(["--data", str(_model_file(t)), "--out", str(t / "m.pt")]),

@@ -228,3 +228,109 @@ def test_q_reward_every_action_checks_shapes():
     for field, args in cases.items():
         with pytest.raises(DroidInputError, match=f"^{field}: expected shape"):
             model.q_reward_every_action(*args)
+
+
+# --- relabelling with r_Q: learned_reward_fn / LearnedRewardTransform (source=) ------------------
+
+
+def _posterior_at_action(model: LearnedModel, td) -> torch.Tensor:
+    """Today's relabelling of an AVRIL-type method, written out: the reward head's posterior mean
+    of each transition's own demonstrator at its action, ``[T, 1]``."""
+    with torch.no_grad():
+        mean = model.reward_head(td["observation"], td["demonstrator"])[0]
+    return mean.gather(-1, td["action"].reshape(-1, 1))
+
+
+def test_the_default_relabelling_is_unchanged(cartpole):
+    from droid_rl.data import LearnedRewardTransform, learned_reward_fn, relabel_rewards
+
+    model = _model("droid", cartpole)
+    want = _posterior_at_action(model, cartpole)
+    for reward in (learned_reward_fn(model), learned_reward_fn(model, source="posterior"),
+                   LearnedRewardTransform(model, "own"),
+                   LearnedRewardTransform(model, "own", source="posterior")):
+        assert torch.equal(relabel_rewards(cartpole, reward)["next", "reward"], want)
+    iq = _model("iq_learn", cartpole)
+    with torch.no_grad():
+        want = iq.loss.reward(cartpole).reshape(-1, 1)
+    for reward in (LearnedRewardTransform(iq, "own"), LearnedRewardTransform(iq, "own", source="q")):
+        assert torch.equal(relabel_rewards(cartpole, reward)["next", "reward"], want)
+
+
+@pytest.mark.parametrize("method", ["droid", "avril_single", "iq_learn"])
+def test_the_transform_writes_r_q_into_a_replay_buffer(method, cartpole):
+    from droid_rl.data import LearnedRewardTransform, make_replay_buffer
+
+    model = _model(method, cartpole)
+    buffer = make_replay_buffer(cartpole, batch_size=24, seed=0)
+    buffer.append_transform(LearnedRewardTransform(model, "own", source="q"))
+    batch = buffer.sample()
+    want = model.transition_reward(*_arrays(batch), source="q")
+    np.testing.assert_allclose(batch["next", "reward"][:, 0].numpy(), want, rtol=1e-6, atol=1e-6)
+    if model.has_reward:  # and it is not the posterior
+        posterior = model.transition_reward(*_arrays(batch), source="posterior")
+        assert np.abs(batch["next", "reward"][:, 0].numpy() - posterior).max() > 1e-3
+
+
+def test_the_transform_writes_r_q_inside_a_transformed_env(cartpole):
+    from torchrl.envs import GymEnv, TransformedEnv
+
+    import envs  # noqa: F401  (registers droid/HeteroCartPole-v0)
+    from droid_rl.data import LearnedRewardTransform
+
+    model = _model("droid", cartpole)
+    env = TransformedEnv(GymEnv("droid/HeteroCartPole-v0"), LearnedRewardTransform(model, 1, source="q"))
+    torch.manual_seed(1)
+    roll = env.rollout(6)
+    action = roll["action"].argmax(-1).numpy()
+    args = (roll["observation"].numpy(), action, roll["next", "observation"].numpy(),
+            roll["next", "terminated"].reshape(-1).numpy(), 1)
+    got = roll["next", "reward"].reshape(-1).numpy()
+    np.testing.assert_allclose(got, model.transition_reward(*args, source="q"), rtol=1e-6, atol=1e-6)
+    assert np.abs(got - model.transition_reward(*args)).max() > 1e-3  # not the posterior
+
+
+def test_the_task_q_reward_reads_v_from_the_task_q(cartpole):
+    from droid_rl.data import LearnedRewardTransform, relabel_rewards
+
+    model = _model("droid", cartpole)
+    assert model.has_task_policy
+    got = relabel_rewards(cartpole, LearnedRewardTransform(model, "task", source="q"))["next", "reward"]
+    obs, act, nxt, done, _ = _arrays(cartpole)
+    q, qn = model.task_q_values(obs).astype(np.float64), model.task_q_values(nxt).astype(np.float64)
+    pi = np.exp(qn) / np.exp(qn).sum(-1, keepdims=True)  # beta = 1
+    want = q[np.arange(len(act)), act] - 0.99 * (1.0 - done) * (pi * qn).sum(-1)
+    np.testing.assert_allclose(got[:, 0].numpy(), want, rtol=1e-5, atol=1e-5)
+    # it is not a demonstrator's r_Q
+    own = model.transition_reward(obs, act, nxt, done, 0, source="q")
+    assert np.abs(got[:, 0].numpy() - own).max() > 1e-4
+
+
+def test_relabelling_refuses_what_r_q_cannot_do(cartpole):
+    from droid_rl.data import LearnedRewardTransform, learned_reward_fn
+
+    droid, single = _model("droid", cartpole), _model("avril_single", cartpole)
+    with pytest.raises(DroidInputError, match="source: 'q'.*LearnedRewardTransform"):
+        learned_reward_fn(droid, 0, source="q")
+    with pytest.raises(DroidInputError, match="source: 'q'.*LearnedRewardTransform"):
+        learned_reward_fn(_model("iq_learn", cartpole), 0, source="q")
+    with pytest.raises(DroidInputError, match="sample: the Q-implied reward"):
+        LearnedRewardTransform(droid, 0, source="q", sample=True)
+    with pytest.raises(DroidInputError, match="demonstrator: 'task' with source='q' needs a method "
+                                              "with policy distillation"):
+        LearnedRewardTransform(single, "task", source="q")
+    with pytest.raises(DroidInputError, match="source: iq_learn has no reward posterior"):
+        LearnedRewardTransform(_model("iq_learn", cartpole), 0, source="posterior")
+    for source in ("Q", 1, "head"):
+        with pytest.raises(DroidInputError, match="source: expected 'posterior', 'q' or None"):
+            LearnedRewardTransform(droid, 0, source=source)
+        with pytest.raises(DroidInputError, match="source: expected 'posterior', 'q' or None"):
+            learned_reward_fn(droid, 0, source=source)
+    bc = _model("bc", cartpole)
+    for source in (None, "posterior", "q"):
+        with pytest.raises(DroidInputError, match="bc has no reward"):
+            LearnedRewardTransform(bc, 0, source=source)
+        with pytest.raises(DroidInputError, match="bc has no reward"):
+            learned_reward_fn(bc, 0, source=source)
+    with pytest.raises(DroidInputError, match="next/observation, next/terminated"):
+        LearnedRewardTransform(droid, 0, source="q")(cartpole.exclude("next"))

@@ -8,10 +8,12 @@ TorchRL transform: :class:`RewardRelabel` (any reward function) or :class:`Learn
 a replay buffer (``buffer.append_transform``); :class:`LearnedRewardTransform` also works inside a
 ``TransformedEnv``, so that any TorchRL algorithm can train online on a learned reward.
 
-IQ-Learn's reward ``Q(s, a) - gamma (1 - terminated) V(s')`` (docs/method.md#iq-learn) needs the
+The Q-implied reward ``r_Q = Q(s, a) - gamma (1 - terminated) V(s')`` (docs/method.md, "The
+Q-implied reward r_Q"; IQ-Learn's reward, and ``source="q"`` for the AVRIL-type methods) needs the
 next state: it reaches the data through :class:`LearnedRewardTransform`, which reads
 ``("next", "observation")`` and ``("next", "terminated")`` of each transition (and, in a
-``TransformedEnv``, of each step).
+``TransformedEnv``, of each step). ``source=None`` everywhere gives each method's default: the
+posterior mean for AVRIL-type methods, ``r_Q`` for IQ-Learn.
 """
 
 from __future__ import annotations
@@ -32,7 +34,7 @@ __all__ = ["LearnedRewardTransform", "RewardFn", "RewardRelabel", "learned_rewar
 RewardFn = Callable[[np.ndarray, np.ndarray, "np.ndarray | None"], np.ndarray]
 
 
-def learned_reward_fn(model, demonstrator: int | str = "own") -> RewardFn:
+def learned_reward_fn(model, demonstrator: int | str = "own", *, source: str | None = None) -> RewardFn:
     """The posterior-mean reward of a :class:`~droid_rl.evaluation.model.LearnedModel`.
 
     Args:
@@ -40,11 +42,24 @@ def learned_reward_fn(model, demonstrator: int | str = "own") -> RewardFn:
         demonstrator: ``"own"`` (each transition's own demonstrator), an id ``i`` (everyone's
             transitions scored with ``R_i``), or ``"task"`` (the shared task reward; methods with
             reward distillation only).
+        source: ``"posterior"`` or ``None`` (the posterior mean of ``R_i(s, .)``). The
+            Q-implied reward (``"q"``) reads each transition's next state, which a
+            :data:`RewardFn` (state, demonstrator, features) does not see: use
+            :class:`LearnedRewardTransform` (``source="q"``).
 
     Raises:
         DroidInputError: a method without a reward posterior (behavioural cloning; IQ-Learn, whose
-            transition reward :class:`LearnedRewardTransform` writes).
+            transition reward :class:`LearnedRewardTransform` writes); ``source="q"`` or a bad
+            ``source``.
     """
+    if source is not None:
+        model.reward_source(source)  # a bad value, or a source the method lacks, raises
+    if source == "q":
+        raise DroidInputError(
+            "source: 'q' (the Q-implied reward Q(s, a) - gamma (1 - terminated) V(s')) reads each "
+            "transition's next state, which a reward_fn(observation, demonstrator, "
+            "action_features) does not see; use LearnedRewardTransform(model, demonstrator, "
+            "source='q'), which reads next/observation")
     if not model.has_reward:
         model.reward(None, None)  # raises the model's own explanation
     if demonstrator == "task":
@@ -145,28 +160,40 @@ def _action_index(action: torch.Tensor, n_actions: int, lead: torch.Size) -> tor
 
 
 class LearnedRewardTransform(Transform):
-    """A trained model's reward ``R_i(s, a)``, written into ``("next", "reward")``.
+    """A trained model's reward of each transition, written into ``("next", "reward")``.
 
-    The reward of a transition is read at its state ``s`` and action ``a``: the posterior mean
-    (default) or, with ``sample=True``, a draw from the Gaussian posterior ``N(mu, sigma^2)``,
-    independent per transition. For IQ-Learn (docs/method.md#iq-learn) it is the point estimate
-    ``Q_i(s, a) - gamma (1 - terminated) V_i(s')``, which also reads the next state:
-    ``("next", "observation")``, ``("next", "terminated")`` (and ``("next", "action_features")``)
-    of a transition, or the observation and ``terminated`` an env step returns. It works in two
-    places:
+    Two rewards (``source``, docs/method.md "The Q-implied reward r_Q"):
+
+    - ``"posterior"`` (AVRIL-type methods): ``R_i(s, a)`` read at the state ``s`` and action
+      ``a``: the posterior mean or, with ``sample=True``, a draw from the Gaussian posterior
+      ``N(mu, sigma^2)``, independent per transition;
+    - ``"q"`` (AVRIL-type methods and IQ-Learn): the Q-implied reward
+      ``r_Q = Q_i(s, a) - gamma (1 - terminated) V_i(s')`` with the method's own ``gamma``,
+      terminal mask and ``V`` (:meth:`~droid_rl.evaluation.LearnedModel.transition_reward`), a
+      point estimate that also reads the next state: ``("next", "observation")``,
+      ``("next", "terminated")`` (and ``("next", "action_features")``) of a transition, or the
+      observation and ``terminated`` an env step returns;
+    - ``None`` (default): the method's own reward, the posterior for AVRIL-type methods and
+      ``r_Q`` for IQ-Learn (docs/method.md#iq-learn).
+
+    It works in two places:
 
     - a replay buffer (``buffer.append_transform(t)``) or a tensordict of transitions
       (``t(td)``, :func:`relabel_rewards`): ``observation``, ``action`` (and ``action_features``,
       ``demonstrator`` for ``"own"``) of batch ``[*B]`` -> ``("next", "reward") [*B, 1]``;
     - a ``TransformedEnv``: at every step the env's reward is replaced by the learned one for the
-      state the step started from and the action taken, so any TorchRL algorithm trains online
-      on it. ``"own"`` is not available there (an env has no demonstrator entry).
+      state the step started from and the action taken (and, for ``r_Q``, the state it reached),
+      so any TorchRL algorithm trains online on it. ``"own"`` is not available there (an env has
+      no demonstrator entry).
 
     Args:
         model: a :class:`~droid_rl.evaluation.LearnedModel`.
-        demonstrator: an id ``i``, ``"task"`` (the shared task reward, methods with reward
-            distillation) or ``"own"`` (each transition's own ``demonstrator``).
-        sample: a posterior sample instead of the posterior mean.
+        demonstrator: an id ``i``, ``"own"`` (each transition's own ``demonstrator``) or
+            ``"task"``: the shared task reward (the posterior: methods with reward distillation)
+            or, for ``source="q"``, the task Q's implied reward, ``V`` read from the task Q
+            (methods with policy distillation).
+        source: ``"posterior"``, ``"q"`` or ``None`` (the method's default).
+        sample: a posterior sample instead of the posterior mean (the posterior only).
         generator: the ``torch.Generator`` of the samples (default: torch's global one).
         observation_key, action_key, action_features_key, demonstrator_key: input keys. Actions
             are indices or one-hot vectors (TorchRL's ``GymEnv`` default).
@@ -177,6 +204,7 @@ class LearnedRewardTransform(Transform):
         model,
         demonstrator: int | str = 0,
         *,
+        source: str | None = None,
         sample: bool = False,
         generator: torch.Generator | None = None,
         observation_key="observation",
@@ -184,14 +212,23 @@ class LearnedRewardTransform(Transform):
         action_features_key="action_features",
         demonstrator_key="demonstrator",
     ) -> None:
+        if source is not None:
+            model.reward_source(source)  # a bad value raises, naming source
         if not (model.has_reward or model.has_transition_reward):
             model.reward(None, None)  # behavioural cloning: raises the model's own explanation
+        source = model.reward_source(source)
         if sample and not model.has_reward:
             raise DroidInputError(f"sample: {model.method_name}'s reward is a point estimate with "
                                   "no posterior to sample from")
+        if sample and source != "posterior":
+            raise DroidInputError("sample: the Q-implied reward (source='q') is a point estimate "
+                                  "with no posterior to sample from; use source='posterior'")
         if demonstrator == "task":
-            if not model.has_task_reward:
+            if source == "posterior" and not model.has_task_reward:
                 raise DroidInputError("demonstrator: 'task' needs a method with reward distillation")
+            if source == "q" and not model.has_task_policy:
+                raise DroidInputError("demonstrator: 'task' with source='q' needs a method with "
+                                      "policy distillation (a task Q whose implied reward it is)")
         elif demonstrator != "own" and (isinstance(demonstrator, bool) or not isinstance(demonstrator, (int, np.integer))
                                         or demonstrator < 0 or (model.n_members > 1 and demonstrator >= model.n_members)):
             raise DroidInputError(f"demonstrator: expected 'own', 'task' or an id in 0..{model.n_members - 1}, "
@@ -202,8 +239,9 @@ class LearnedRewardTransform(Transform):
         # gets ("next", "reward") from forward
         super().__init__(in_keys=[observation_key, action_key], out_keys=["reward"])
         self.model, self.demonstrator, self.sample, self.generator = model, demonstrator, bool(sample), generator
+        self.source = source
         self._keys = (observation_key, action_key, action_features_key, demonstrator_key)
-        head = model.reward_head if model.has_reward else model.q_head
+        head = model.reward_head if source == "posterior" else model.q_head
         self._features = getattr(head.members, "feature_dim", None) is not None
 
     def _features_of(self, td: TensorDictBase, feat_key) -> torch.Tensor | None:
@@ -234,13 +272,13 @@ class LearnedRewardTransform(Transform):
     def reward(self, td: TensorDictBase, next_td: TensorDictBase | None = None) -> torch.Tensor:
         """The reward of each transition of ``td`` (batch ``[*B]``): ``[*B, 1]`` float32.
 
-        ``next_td``: where the next state is read for IQ-Learn (default ``td["next"]``)."""
+        ``next_td``: where the next state is read for ``source="q"`` (default ``td["next"]``)."""
         obs_key, act_key, feat_key, _ = self._keys
         obs = td.get(obs_key)
         lead = obs.shape[:-1]
         flat = obs.reshape(-1, obs.shape[-1]).to(torch.float32)
         feats = self._features_of(td, feat_key)
-        if not self.model.has_reward:
+        if self.source == "q":
             return self._transition_reward(td, next_td, flat, feats, lead)
         head = self.model.reward_head
         if self.demonstrator == "task":
@@ -255,7 +293,7 @@ class LearnedRewardTransform(Transform):
         return r.reshape(*lead, 1)
 
     def _transition_reward(self, td, next_td, flat, feats, lead) -> torch.Tensor:
-        """IQ-Learn's ``Q(s, a) - gamma (1 - terminated) V(s')`` of each transition."""
+        """The Q-implied reward ``Q(s, a) - gamma (1 - terminated) V(s')`` of each transition."""
         obs_key, act_key, feat_key, _ = self._keys
         nxt = td.get("next", None) if next_td is None else next_td
         if nxt is None or obs_key not in nxt.keys(include_nested=True) or (
@@ -265,14 +303,27 @@ class LearnedRewardTransform(Transform):
                                   f"{self.model.method_name}'s reward, which reads the next state")
         n = flat.shape[0]
         action = _action_index(td.get(act_key), self.model.n_actions, lead).reshape(-1)
+        next_obs = nxt.get(obs_key).reshape(n, -1).to(torch.float32)
+        done = nxt.get("terminated").reshape(n, 1).bool()
+        next_feats = None if feats is None else self._features_of(nxt, feat_key)
+        if self.demonstrator == "task":
+            return self._task_q_reward(flat, action, next_obs, done, feats, next_feats).reshape(*lead, 1)
         root = {"observation": flat, "action": action, "demonstrator": self._who(td, n)}
-        nexts = {"observation": nxt.get(obs_key).reshape(n, -1).to(torch.float32),
-                 "terminated": nxt.get("terminated").reshape(n, 1).bool()}
+        nexts = {"observation": next_obs, "terminated": done}
         if feats is not None:
-            root["action_features"] = feats
-            nexts["action_features"] = self._features_of(nxt, feat_key)
+            root["action_features"], nexts["action_features"] = feats, next_feats
         batch = TensorDict({**root, "next": TensorDict(nexts, [n])}, [n])
-        return self.model.loss.reward(batch).reshape(*lead, 1)
+        return self.model.loss.q_reward(batch).reshape(*lead, 1)
+
+    def _task_q_reward(self, obs, action, next_obs, done, feats, next_feats) -> torch.Tensor:
+        """``Q_task(s, a) - gamma (1 - d * mask) V_task(s')`` ``[n]``, ``V`` read from the task Q
+        as the method reads its own (policy distillation)."""
+        model = self.model
+        q_a = model.q_head.task_part(obs, feats).gather(-1, action.reshape(-1, 1)).squeeze(-1)
+        v = model.loss.state_value(model.q_head.task_part(next_obs, next_feats))
+        if model.terminal_mask:
+            v = v * (~done.reshape(-1)).to(v.dtype)
+        return q_a - model.discount * v
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         tensordict.set(("next", "reward"), self.reward(tensordict))
