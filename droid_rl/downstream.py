@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
+from tqdm.auto import tqdm
 
 from droid_rl.data.buffer import make_replay_buffer
 from droid_rl.errors import ConfigError, DemonstrationError
@@ -221,6 +222,7 @@ def train_cql_stacked(
     seed: int = 0,
     loggers: Sequence[Any | None] | None = None,
     desc: str = "cql",
+    progress: bool = False,
 ) -> list[CQLPolicy]:
     """:func:`train_cql` of several relabellings of the same transitions at once (CPU, vector
     observations, distributional dueling double Q): one stacked computation per step
@@ -235,6 +237,7 @@ def train_cql_stacked(
         runs: ``K`` relabelled demonstrations, batch ``[T]``, equal in every entry but
             ``("next", "reward")``.
         loggers: one TorchRL logger (or ``None``) per run.
+        progress: show a tqdm bar of the steps (labelled ``desc`` and the run count).
         the rest: as :func:`train_cql`.
 
     Raises:
@@ -275,7 +278,8 @@ def train_cql_stacked(
     data.set(("next", "reward"), torch.stack(rewards, -1))
     buffer = make_replay_buffer(data, batch_size=min(batch_size, len(data)), seed=seed)
     optimizer = torch.optim.Adam(list(model.parameters()), lr=lr)
-    for step in range(iterations):
+    for step in tqdm(range(iterations), desc=f"{desc} ({len(runs)} runs)", disable=not progress,
+                     leave=False):
         batch = buffer.sample()
         out = model(batch.get("observation"), batch.get("action").reshape(-1).long(),
                     batch.get(("next", "observation")), batch.get(("next", "reward")).T.contiguous(),

@@ -19,6 +19,7 @@ from droid_rl.protocol.cache import JobSpec
 from droid_rl.protocol.config import ProtocolConfig
 from droid_rl.protocol.domains import register_from_settings
 from droid_rl.protocol.jobs import Unit, assemble, cql_groups, run_cql_group, run_job
+from droid_rl.protocol.progress import showing_steps
 from droid_rl.protocol.results import JobResult, MethodResult, UnitOutput
 
 __all__ = ["RAY_MAX_RETRIES", "run_graph", "run_local", "run_ray", "write_ray_jobs"]
@@ -63,7 +64,10 @@ def run_unit(unit: Unit, config: ProtocolConfig) -> UnitOutput:
 
 
 def run_local(units: list[Unit], config: ProtocolConfig) -> list[UnitOutput]:
-    return [run_unit(unit, config) for unit in units]
+    """Every unit with :func:`run_unit`; each job shows its own training steps too (a job can
+    take many minutes: one tick of the job bar), unless ``config.no_progress``."""
+    with showing_steps(not config.no_progress):
+        return [run_unit(unit, config) for unit in units]
 
 
 def check_reachable(address: str, timeout: float = 5.0) -> None:

@@ -45,6 +45,7 @@ from droid_rl.protocol.experiments import (
     REFERENCE_ROWS,
     TRUE_REWARD,
 )
+from droid_rl.protocol.progress import steps_shown
 from droid_rl.protocol.results import JobResult, MethodResult, UnitOutput
 from droid_rl.training import TrainingConfig, train_offline
 
@@ -196,8 +197,8 @@ def train_method(
     loss = build_loss(name, **net_kwargs, device=device)
     buffer = make_replay_buffer(train, batch_size=min(batch_size, len(train)), seed=seed)
     training = TrainingConfig(iterations=iterations, lr=lr, batch_size=buffer.batch_size, seed=seed)
-    train_offline(loss, buffer, training=training, progress=False, logger=logger, desc="train",
-                  device=device)
+    train_offline(loss, buffer, training=training, progress=steps_shown(), logger=logger,
+                  desc="train", device=device)
     return LearnedModel(loss)
 
 
@@ -387,6 +388,7 @@ def cql_job(spec: JobSpec, data: dict, method: MethodResult | None,
         cql_weight=weight,
         logger=curves,
         device=config.device,
+        progress=steps_shown(),
     )
     return _cql_result(domain, spec, policy, data, config, curves)
 
@@ -417,7 +419,8 @@ def cql_group_job(specs: list[JobSpec], data: dict, methods: list[MethodResult |
     lr, weight, _ = config.cql_settings(domain.name)
     iterations, batch = domain.cql_sizes(config)
     policies = train_cql_stacked(runs, n_actions=domain.n_actions, iterations=iterations,
-                                 batch_size=batch, seed=seed, lr=lr, cql_weight=weight, loggers=curves)
+                                 batch_size=batch, seed=seed, lr=lr, cql_weight=weight, loggers=curves,
+                                 progress=steps_shown())
     after_init = torch.get_rng_state()
     outs = []
     for spec, policy, (python_state, numpy_state), recorder in zip(specs, policies, states, curves):
