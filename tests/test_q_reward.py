@@ -334,3 +334,14 @@ def test_relabelling_refuses_what_r_q_cannot_do(cartpole):
             learned_reward_fn(bc, 0, source=source)
     with pytest.raises(DroidInputError, match="next/observation, next/terminated"):
         LearnedRewardTransform(droid, 0, source="q")(cartpole.exclude("next"))
+
+
+@pytest.mark.parametrize("method, same", [("droid", True), ("avril_single", False)])
+def test_r_q_is_the_target_the_posterior_mean_is_fitted_to(method, same, cartpole):
+    """With the expected reading, the Bellman term's td (its diagnostic td_mean) is r_Q itself;
+    with the demonstrated reading it is Q(s, a) - Q(s', a'), which r_Q replaces by its expectation."""
+    model = _model(method, cartpole)
+    with torch.no_grad():
+        td = model.loss.terms(cartpole)["td_mean"]
+        r_q = model.loss.q_reward(cartpole)
+    assert torch.allclose(td, r_q, atol=1e-6) is same
