@@ -30,11 +30,16 @@ from droid_rl.evaluation.metrics import (
 )
 from droid_rl.evaluation.rollout import rollout_lockstep
 
-__all__ = ["ENV_ID", "HIGHER_IS_BETTER", "METRICS", "episode_metrics", "reward_recovery"]
+__all__ = ["ENV_ID", "HIGHER_IS_BETTER", "METRICS", "RECOVERY_GAMMA", "episode_metrics", "reward_recovery",
+           "reward_sources", "shaping_recovery"]
 
 ENV_ID = "droid/HeteroCartPole-v0"
 METRICS = ("kl", "frechet", "hausdorff", "log_likelihood", "true_return")
 HIGHER_IS_BETTER = {"kl": False, "frechet": False, "hausdorff": False, "log_likelihood": True, "true_return": True}
+
+#: the discount EPIC compares CartPole's rewards under: the one experiment 3's CQL optimises them
+#: with (droid_rl.downstream.train_cql's default)
+RECOVERY_GAMMA = 0.99
 
 # act(observations [k, 4], demonstrators [k]) -> actions [k]; log_probs(...) -> [k, 2]
 ActFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
@@ -115,3 +120,42 @@ def reward_recovery(model, demos: TensorDictBase, n_demonstrators: int) -> dict:
         learned = model.task_reward(states)[0] if model.has_task_reward else model.reward(states, 0)[0]
         out["task"] = reward_correlation(learned.ravel(), true_reward(states, 0, part="task").ravel())
     return out
+
+
+def reward_sources(model) -> list[str]:
+    """The rewards a model gives, in :meth:`~droid_rl.evaluation.model.LearnedModel.transition_reward`'s
+    words: ``"posterior"`` (the reward head's mean; AVRIL-type methods) and ``"q"`` (the
+    Q-implied reward; every method with a Bellman identity, IQ-Learn's only one); none for
+    behavioural cloning."""
+    return [s for s, has in (("posterior", model.has_reward), ("q", model.has_q_reward)) if has]
+
+
+def shaping_recovery(model, episodes: TensorDictBase, episode_ids: np.ndarray,
+                     n_demonstrators: int, *, seed: int) -> list[dict]:
+    """Shaping-invariant reward recovery of every reward of ``model``
+    (:func:`~droid_rl.evaluation.episodic_shaping.episodic_recovery`): per source
+    (:func:`reward_sources`) and demonstrator ``i``, the EPIC distance and the episode-return r of
+    the learned ``R_i`` against the true ``R_i`` over every episode of ``episodes`` (whoever
+    demonstrated it: ``R_i`` is scored on the others' behaviour too).
+
+    Returns:
+        One row per (source, demonstrator, metric): ``source``, ``demonstrator``, ``metric``
+        (``"epic"``, ``"return_r"``) and ``value``.
+    """
+    from droid_rl.evaluation.episodic_shaping import episodic_recovery
+    from envs.cartpole import true_reward
+
+    rows = []
+    for source in reward_sources(model):
+        for i in range(n_demonstrators):
+            def learned(s, a, s2, d, i=i, source=source):
+                return model.transition_reward(s, a, s2, d, i, source=source)
+
+            def true(s, a, s2, d, i=i):
+                return true_reward(s, i)[np.arange(len(s)), a]
+
+            figures = episodic_recovery(learned, true, episodes, episode_ids,
+                                        gamma=RECOVERY_GAMMA, seed=seed)
+            rows += [{"source": source, "demonstrator": i, "metric": m, "value": v}
+                     for m, v in figures.items()]
+    return rows

@@ -13,12 +13,14 @@ terminal state's potential 0, so the return of the path ``(m, w)`` is
   Q implies through the Bellman identity;
 - :func:`return_correlation`: Pearson r of learned and true path returns, centred per sol (exactly
   invariant to shaping and to positive scaling);
-- :func:`demonstrated_rank`: where the demonstrated path ranks among its sol's sampled paths.
+- :func:`demonstrated_rank`: where the demonstrated path ranks among its sol's sampled paths;
+- :func:`sol_recovery`: both of one sol alone, the blocks of the benchmark's shaping-invariant
+  reward recovery (docs/protocol.md "Reward recovery").
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 
 import gymnasium as gym
 import numpy as np
@@ -31,10 +33,12 @@ __all__ = [
     "ReturnsFn",
     "RewardFn",
     "demonstrated_rank",
+    "iter_sol_paths",
     "q_returns",
     "return_correlation",
     "reward_returns",
     "sol_paths",
+    "sol_recovery",
 ]
 
 # reward(state [k, 9], action_features [k, A, F]) -> rewards [k, A] (also Q values, same shape)
@@ -49,6 +53,12 @@ def sol_paths(heldout, sols, n_midpoints: int, seed: int) -> list[dict]:
     states and features they lead to, ``s1 [K, 9]``, ``f1 [K, A, F]`` (through the env, so ``s1`` is
     what a rollout would see), and the demonstrated path's two states, features and actions
     (``demo_states [2, 9]``, ``demo_features [2, A, F]``, ``demo_actions [2]``)."""
+    return list(iter_sol_paths(heldout, sols, n_midpoints, seed))
+
+
+def iter_sol_paths(heldout, sols, n_midpoints: int, seed: int) -> Iterator[dict]:
+    """:func:`sol_paths` one sol at a time (in sol order, the same draws), so that only one sol's
+    ``[K, A, F]`` features are held at once (about 7 MB for ``K = 32``)."""
     import envs  # noqa: F401  (registers droid/MarsPathPlanning-v0)
     from envs.mars.grid import N_ACTIONS
 
@@ -56,7 +66,6 @@ def sol_paths(heldout, sols, n_midpoints: int, seed: int) -> list[dict]:
     rng = np.random.default_rng(seed)
     keys = ("observation", "action_features", "action")
     state, feats, action = (heldout[k].numpy() for k in keys)
-    out = []
     for sol, demo in sorted(mars_eval.demonstrated_paths(heldout).items()):
         m = rng.choice(N_ACTIONS, size=n_midpoints, replace=False)
         obs0, _ = env.reset(options={"sol": sol})
@@ -67,11 +76,10 @@ def sol_paths(heldout, sols, n_midpoints: int, seed: int) -> list[dict]:
             s1.append(obs1["observation"])
             f1.append(obs1["action_features"])
         rows = demo["rows"]
-        out.append({"sol": sol, "planner": demo["planner"], "s0": obs0["observation"],
-                    "f0": obs0["action_features"], "m": m, "s1": np.stack(s1), "f1": np.stack(f1),
-                    "demo_states": state[rows], "demo_features": feats[rows],
-                    "demo_actions": action[rows]})
-    return out
+        yield {"sol": sol, "planner": demo["planner"], "s0": obs0["observation"],
+               "f0": obs0["action_features"], "m": m, "s1": np.stack(s1), "f1": np.stack(f1),
+               "demo_states": state[rows], "demo_features": feats[rows],
+               "demo_actions": action[rows]}
 
 
 def reward_returns(reward: RewardFn) -> ReturnsFn:
@@ -87,22 +95,37 @@ def reward_returns(reward: RewardFn) -> ReturnsFn:
     return returns
 
 
-def q_returns(q_values: RewardFn, beta: float = 1.0) -> ReturnsFn:
+def q_returns(q_values: RewardFn, beta: float = 1.0, *,
+              next_value: Callable[[np.ndarray], np.ndarray] | None = None,
+              gamma: float = 1.0) -> ReturnsFn:
     """Path returns under the reward the policy's Q implies through the Bellman identity,
-    ``r_Q(s, a) = Q(s, a) − E_{a'~π}[Q(s', a')]`` (``π = softmax(β Q)``; 0 after the terminal
-    step): ``Q(s0, m) − E_π Q(s1(m), ·) + Q(s1(m), w)``. The next state of every sampled midpoint
-    is known here, so this reward exists at every action, not only the demonstrated ones."""
+    ``r_Q(s, a, s') = Q(s, a) − γ (1 − d) V(s')`` (docs/method.md, "The Q-implied reward"; 0
+    next value after the terminal step): ``Q(s0, m) − γ V(s1(m)) + Q(s1(m), w)``. The next state of
+    every sampled midpoint is known here, so this reward exists at every action, not only the
+    demonstrated ones.
 
-    def next_value(q: np.ndarray) -> np.ndarray:
+    Args:
+        q_values: ``Q(s, .)`` in :data:`RewardFn` form.
+        beta: the policy's inverse temperature; with ``next_value=None``, ``V(s') =
+            E_{a'~softmax(β Q)} Q(s', a')``.
+        next_value: the method's own reading of ``V(s')`` from ``Q(s', .)`` (``[K, A] -> [K]``,
+            e.g. :meth:`~droid_rl.evaluation.model.LearnedModel.next_values`); overrides ``beta``.
+        gamma: the discount of the Bellman identity (the method's own).
+    """
+
+    def expected(q: np.ndarray) -> np.ndarray:
         return (softmax(beta * q, axis=-1) * q).sum(-1)
+
+    value = expected if next_value is None else next_value
 
     def returns(path: dict) -> tuple[np.ndarray, float]:
         q0 = q_values(path["s0"][None], path["f0"][None])[0]  # [A]
         q1 = q_values(path["s1"], path["f1"])  # [K, A]
-        sampled = (q0[path["m"]] - next_value(q1))[:, None] + q1
+        sampled = (q0[path["m"]] - gamma * np.asarray(value(q1)))[:, None] + q1
         qd = q_values(path["demo_states"], path["demo_features"])  # [2, A]: start, midpoint
         a = path["demo_actions"]
-        return sampled, float(qd[0, a[0]] - next_value(qd[1]) + qd[1, a[1]])
+        v1 = float(np.asarray(value(qd[1:2]))[0])
+        return sampled, float(qd[0, a[0]] - gamma * v1 + qd[1, a[1]])
 
     return returns
 
@@ -131,3 +154,13 @@ def return_correlation(learned: ReturnsFn, true: ReturnsFn, paths: list[dict]) -
         lhs.append((g_learned - g_learned.mean()).ravel())
         rhs.append((g_true - g_true.mean()).ravel())
     return reward_correlation(np.concatenate(lhs), np.concatenate(rhs))
+
+
+def sol_recovery(learned: ReturnsFn, true: ReturnsFn, path: dict) -> dict[str, float]:
+    """One sol's shaping-invariant recovery of a learned reward: ``return_r``, the Pearson r of
+    learned and true returns over the sol's sampled paths (a constant per sol, such as
+    ``−Φ(s0)``, cannot move it), and ``demo_rank``, :func:`demonstrated_rank` of that sol alone."""
+    g_learned, demo = learned(path)
+    g_true = true(path)[0]
+    return {"return_r": reward_correlation(g_learned.ravel(), g_true.ravel()),
+            "demo_rank": float((g_learned < demo).mean())}
