@@ -242,7 +242,7 @@ def test_cql_weight_and_reward_scale_reach_every_cql_run(benchmark, monkeypatch,
     spy_cql_runs(monkeypatch, lambda data, k: seen.append((k["cql_weight"], float(data["next", "reward"].abs().max()))))
     args = benchmark.parse_args([*TINY, *extra])
     backends.run_unit(unit_of(args, "cartpole", 0), args)
-    assert len(seen) == 24 and {w for w, _ in seen} == {weight}
+    assert len(seen) == 28 and {w for w, _ in seen} == {weight}  # 24, and the Q-implied row's 4
     peaks = [p for _, p in seen]
     if scaled:
         assert all(p == pytest.approx(1.0) for p in peaks)
@@ -478,7 +478,8 @@ def test_kept_units_are_the_files_their_code_looked_for(benchmark, monkeypatch):
     folder = ROOT / "docs" / "runs" / "protocol"
     kept = sorted(folder.rglob("unit-*.json.gz"))
     assert kept
-    config = benchmark.parse_args(["--cache", str(folder), "--no-anchors"])  # they predate them
+    # they predate the anchors and the pieces beyond the paper
+    config = benchmark.parse_args(["--cache", str(folder), *extent_flags({})])
     for f in kept:
         domain, seed = f.parts[-3], int(f.parts[-2].removeprefix("seed"))
         assert unit_path(domain, seed, config) != f, f
@@ -507,8 +508,16 @@ def test_kept_report_rebuilds_from_its_units_byte_for_byte(benchmark, tmp_path, 
     config = json.loads(kept.read_bytes())["config"]
     benchmark.main(["--cache", str(ROOT / "docs" / "runs" / "protocol"), "--out", str(tmp_path),
                     "--domains", *config["domains"], "--seeds", *map(str, config["seeds"]),
-                    "--no-progress", "--anchors" if config.get("anchors") else "--no-anchors"])
+                    "--no-progress", *extent_flags(config)])
     assert (tmp_path / "results.json").read_bytes() == kept.read_bytes()
+
+
+def extent_flags(config: dict) -> list[str]:
+    """The flags that give a sweep the pieces beyond the paper a kept run's results.json
+    ``config`` had: each one appears there only when it was on (the anchors, the
+    shaping-invariant reward recovery, experiment 3's Q-implied reward row)."""
+    return [f"--{'' if config.get(key) else 'no-'}{key.replace('_', '-')}"
+            for key in ("anchors", "shaping_recovery", "q_reward_row")]
 
 
 #: revision 3's confirmatory run (seeds 3-5, anchors in): its units and the report built from them
@@ -518,14 +527,17 @@ REV3_REPORT = ROOT / "docs" / "runs" / "protocol_rev3_report" / "results.json"
 
 def test_confirmatory_units_are_the_files_todays_defaults_look_for(benchmark):
     """Each unit of revision 3's confirmatory run is the file today's paper-size defaults (with
-    the anchors, under today's job versions) look for, so `--cache docs/runs/protocol_rev3` reads it
-    back and trains nothing; and it holds its own domain and seed, every experiment and the
-    anchors. A change to a default, a job version or a library version changes the key, and this
-    fails: the run's units would no longer match the code that stays."""
+    the anchors, under today's job versions) look for without the pieces that came after it (the
+    shaping-invariant recovery, the Q-implied reward row), so `--cache docs/runs/protocol_rev3
+    --no-shaping-recovery --no-q-reward-row` reads it back and trains nothing; and it holds its own
+    domain and seed, every experiment and the anchors. A change to a default, a job version or a
+    library version changes the key, and this fails: the run's units would no longer match the
+    code that stays."""
     skip_unless_kept_libraries()
     kept = sorted(REV3_UNITS.rglob("unit-*.json.gz"))
     assert kept
-    config = benchmark.parse_args(["--cache", str(REV3_UNITS)])
+    config = benchmark.parse_args(["--cache", str(REV3_UNITS), "--no-shaping-recovery",
+                                   "--no-q-reward-row"])
     assert config.anchors
     for f in kept:
         domain, seed = f.parts[-3], int(f.parts[-2].removeprefix("seed"))
@@ -540,9 +552,9 @@ def test_confirmatory_units_are_the_files_todays_defaults_look_for(benchmark):
 
 @pytest.mark.slow
 def test_confirmatory_report_rebuilds_from_its_units_byte_for_byte(benchmark, tmp_path, monkeypatch):
-    """`python recipes/benchmark.py --seeds 3 4 5 --cache docs/runs/protocol_rev3 --out DIR` reads
-    every unit of revision 3's confirmatory run back, runs no job, and writes the kept
-    `results.json` byte for byte."""
+    """`python recipes/benchmark.py --seeds 3 4 5 --cache docs/runs/protocol_rev3 --out DIR
+    --no-shaping-recovery --no-q-reward-row` reads every unit of revision 3's confirmatory run
+    back, runs no job, and writes the kept `results.json` byte for byte."""
     if not REV3_REPORT.exists():
         pytest.skip("docs/runs/protocol_rev3_report/results.json is built once the run's last unit "
                     "is in")
@@ -556,7 +568,8 @@ def test_confirmatory_report_rebuilds_from_its_units_byte_for_byte(benchmark, tm
     config = json.loads(REV3_REPORT.read_bytes())["config"]
     assert config["seeds"] == [3, 4, 5] and config["anchors"]
     benchmark.main(["--cache", str(REV3_UNITS), "--out", str(tmp_path), "--domains",
-                    *config["domains"], "--seeds", *map(str, config["seeds"]), "--no-progress"])
+                    *config["domains"], "--seeds", *map(str, config["seeds"]), "--no-progress",
+                    *extent_flags(config)])
     assert (tmp_path / "results.json").read_bytes() == REV3_REPORT.read_bytes()
 
 
@@ -567,7 +580,8 @@ def test_unit_keys_follow_the_settings_a_unit_depends_on(benchmark, tmp_path, mo
     assert key == unit_path("cartpole", 0, benchmark.parse_args(
         [*base, "--mars-iterations", "7", "--permutations", "199", "--seeds", "0", "5"]))
     for extra in (["--cartpole-cql-iterations", "3"], ["--cartpole-ablations"], ["--no-cql"],
-                  ["--lr", "1e-3"], ["--anchors"]):
+                  ["--lr", "1e-3"], ["--anchors"], ["--no-shaping-recovery"],
+                  ["--no-q-reward-row"]):
         assert key != unit_path("cartpole", 0, benchmark.parse_args([*base, *extra])), extra
     assert key != unit_path("cartpole", 1, benchmark.parse_args(base))
     # a bumped version of either job kind starts a fresh unit file

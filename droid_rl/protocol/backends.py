@@ -20,6 +20,7 @@ from droid_rl.protocol.config import ProtocolConfig
 from droid_rl.protocol.domains import register_from_settings
 from droid_rl.protocol.jobs import Unit, assemble, cql_groups, run_cql_group, run_job
 from droid_rl.protocol.progress import showing_steps
+from droid_rl.protocol.q_reward_row import cql_model_name
 from droid_rl.protocol.results import JobResult, MethodResult, UnitOutput
 
 __all__ = ["RAY_MAX_RETRIES", "run_graph", "run_local", "run_ray", "write_ray_jobs"]
@@ -52,15 +53,21 @@ def run_unit(unit: Unit, config: ProtocolConfig) -> UnitOutput:
         for spec in tqdm(unit.method_specs(), desc=f"{where}: methods", disable=config.no_progress)
     ]
     method_of = dict(zip(unit.methods, methods))
+    recoveries = [
+        run_job(spec, config, data, method_of[spec.name])
+        for spec in tqdm(unit.recovery_specs(), desc=f"{where}: reward recovery",
+                         disable=config.no_progress or not unit.recoveries)
+    ]
     cqls = [
         out
         for group in tqdm(
             cql_groups(unit, config), desc=f"{where}: downstream CQL", disable=config.no_progress
         )
-        for out in run_cql_group(group, config, data, [method_of.get(s.name) for s in group])
+        for out in run_cql_group(group, config, data,
+                                 [method_of.get(cql_model_name(s.name)) for s in group])
     ]
     references = [run_job(spec, config, data) for spec in unit.reference_specs()]
-    return assemble(unit, data, methods, cqls, references)
+    return assemble(unit, data, methods, cqls, references, recoveries)
 
 
 def run_local(units: list[Unit], config: ProtocolConfig) -> list[UnitOutput]:
@@ -233,24 +240,29 @@ def run_ray(units: list[Unit], config: ProtocolConfig) -> list[UnitOutput]:
             methods = [task.remote(spec, config, data) for spec in unit.method_specs()]
             method_of = dict(zip(unit.methods, methods))
             cqls = [
-                group_task.remote(group, config, data, *[method_of.get(s.name) for s in group])
+                group_task.remote(group, config, data,
+                                  *[method_of.get(cql_model_name(s.name)) for s in group])
                 for group in cql_groups(unit, config)
             ]
             references = [task.remote(spec, config, data) for spec in unit.reference_specs()]
-            submitted.append((unit, data, methods, cqls, references))
+            recoveries = [task.remote(spec, config, data, method_of[spec.name])
+                          for spec in unit.recovery_specs()]
+            submitted.append((unit, data, methods, cqls, references, recoveries))
         outputs, rows = [], []
-        for unit, data, methods, cqls, references in submitted:
+        for unit, data, methods, cqls, references, recoveries in submitted:
             data, methods = ray.get(data), ray.get(methods)
             cqls = [out for group in ray.get(cqls) for out in group]
-            references = ray.get(references)
-            outputs.append(assemble(unit, data, methods, cqls, references))
+            references, recoveries = ray.get(references), ray.get(recoveries)
+            outputs.append(assemble(unit, data, methods, cqls, references, recoveries))
             specs = [
                 JobSpec("prepare", unit.domain, unit.seed),
                 *unit.method_specs(),
                 *unit.cql_specs(),
                 *unit.reference_specs(),
+                *unit.recovery_specs(),
             ]
-            rows += [_job_row(s, o) for s, o in zip(specs, [data, *methods, *cqls, *references])]
+            done = [data, *methods, *cqls, *references, *recoveries]
+            rows += [_job_row(s, o) for s, o in zip(specs, done)]
         write_ray_jobs(config.out / "ray_jobs.json", rows, ray.nodes())
         return outputs
     finally:

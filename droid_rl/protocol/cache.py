@@ -25,6 +25,7 @@ from droid_rl.protocol.results import JobResult, UnitOutput
 
 __all__ = [
     "JOB_VERSIONS",
+    "RECOVERY_VERSION",
     "UNIT_FORMAT",
     "CacheWarning",
     "JobSpec",
@@ -49,14 +50,21 @@ __all__ = [
 #: Enhancement 1 anchored at the demonstrated action's own KL; a method job returns its reward
 #: posterior's diagnostic.
 JOB_VERSIONS = {"method": 3, "cql": 2, "reference": 1}
+#: The version of the shaping-invariant recovery jobs' code (droid_rl.protocol.reward_recovery,
+#: droid_rl.evaluation.shaping, .episodic_shaping). Apart from :data:`JOB_VERSIONS`, whose every
+#: entry is in every unit's key: a unit without recovery jobs keeps the key it had before they
+#: existed.
+RECOVERY_VERSION = 1
 UNIT_FORMAT = "droid-rl benchmark unit 1"
 
 
 @dataclass(frozen=True)
 class JobSpec:
     """One job of a unit: its data (``"prepare"``, never cached: it takes seconds), one method
-    (``"method"``: training, experiments 1-2, reward recovery) or one experiment-3 run (``"cql"``:
-    the method ``name``, or the true reward, relabelled for ``demonstrator``)."""
+    (``"method"``: training, experiments 1-2, reward recovery), one reference row
+    (``"reference"``), one method's shaping-invariant reward recovery (``"recovery"``, which reads
+    that method's model) or one experiment-3 run (``"cql"``: the method ``name``, or the true
+    reward, relabelled for ``demonstrator``)."""
 
     kind: str
     domain: str
@@ -68,6 +76,8 @@ class JobSpec:
     def versions(self) -> dict[str, int]:
         if self.kind in ("method", "reference"):
             return {self.kind: JOB_VERSIONS[self.kind]}
+        if self.kind == "recovery":
+            return {"method": JOB_VERSIONS["method"], "recovery": RECOVERY_VERSION}
         return {k: JOB_VERSIONS[k] for k in ("method", "cql")}
 
 
@@ -87,7 +97,8 @@ def library_versions() -> dict[str, str]:
 
 # the shared settings that say which units a sweep has and how it is analysed, not what a job
 # computes
-_EXTENT = ("domains", "seeds", "no_ablations", "anchors", "permutations")
+_EXTENT = ("domains", "seeds", "no_ablations", "anchors", "shaping_recovery", "q_reward_row",
+           "permutations")
 # the shared settings that change experiment 3 only
 _EXPERIMENT3 = ("no_cql",)
 
@@ -97,7 +108,7 @@ def job_settings(kind: str, domain: str, config: ProtocolConfig) -> dict:
     sweep's extent (domains, seeds, which methods run), the statistics' permutations and the other
     domains' settings and, for a method, the downstream CQL's (a rerun with other CQL settings
     reuses the trained methods). Flat, as in results.json's ``config``."""
-    method = kind in ("method", "reference")
+    method = kind in ("method", "reference", "recovery")
     settings = config.settings(domain)
     own = settings.flat(("sizes", "cql", "cql_data"), experiment3=not method)
     domains_keys = {k for s in config.domain_settings.values() for k in s.flat()}
@@ -141,23 +152,28 @@ def unit_path(
     config: ProtocolConfig,
     methods: list[str],
     cql_runs: list[tuple[str, int]],
+    recoveries: list[str] = (),
 ) -> Path | None:
     """``CACHE/<domain>/seed<seed>/unit-<key>.json.gz``, or ``None`` without a cache. The key holds
-    what the unit's output depends on: its settings (experiment 3's included), which methods and
-    downstream runs it has, the job versions and the libraries' versions."""
+    what the unit's output depends on: its settings (experiment 3's included), which methods,
+    downstream runs and recovery jobs it has, the job versions and the libraries' versions (the
+    recovery jobs and their version only where it has some, so that a unit without them keeps its
+    earlier key)."""
     if config.cache is None:
         return None
-    key = _key(
-        {
-            "domain": domain,
-            "seed": seed,
-            "settings": job_settings("cql", domain, config),
-            "methods": methods,
-            "cql_jobs": [list(r) for r in cql_runs],
-            "versions": dict(JOB_VERSIONS),
-            "libraries": library_versions(),
-        }
-    )
+    doc = {
+        "domain": domain,
+        "seed": seed,
+        "settings": job_settings("cql", domain, config),
+        "methods": methods,
+        "cql_jobs": [list(r) for r in cql_runs],
+        "versions": dict(JOB_VERSIONS),
+        "libraries": library_versions(),
+    }
+    if recoveries:
+        doc["recovery_jobs"] = list(recoveries)
+        doc["recovery_version"] = RECOVERY_VERSION
+    key = _key(doc)
     return config.cache / domain / f"seed{seed}" / f"unit-{key}.json.gz"
 
 

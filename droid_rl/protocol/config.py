@@ -62,6 +62,13 @@ class ProtocolConfig:
     # trained like every method and compared with DROID in a section of their own; on at the
     # paper's sizes, off in the quick preset
     anchors: bool = True
+    # beyond the paper (docs/protocol.md "Reward recovery"): every learned reward's recovery by
+    # figures that potential shaping cannot move, for the reward head and for the Q-implied reward
+    # r_Q alike, in jobs of their own (droid_rl.protocol.reward_recovery)
+    shaping_recovery: bool = True
+    # beyond the paper: experiment 3's row "DROID (Q-implied reward)", CQL on DROID's r_Q, kept
+    # apart from the paper's counts (droid_rl.protocol.q_reward_row)
+    q_reward_row: bool = True
     # where the networks train and run ("cpu", "cuda", "cuda:1"); another device may change the
     # last digits of the results, so it enters results.json's config (and the cache keys) when
     # it is not the CPU
@@ -156,8 +163,10 @@ class ProtocolConfig:
                 raise ConfigError(f"--{name}: expected an integer, got {value!r}")
             if value < 1:
                 raise ConfigError(f"--{name}: expected an integer >= 1, got {value}")
-        if not isinstance(self.anchors, bool):
-            raise ConfigError(f"--anchors: expected true or false, got {self.anchors!r}")
+        for name in ("anchors", "shaping_recovery", "q_reward_row"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(f"--{name.replace('_', '-')}: expected true or false, got "
+                                  f"{getattr(self, name)!r}")
         if isinstance(self.lr, bool) or not isinstance(self.lr, (int, float)):
             raise ConfigError(f"--lr: expected a number, got {self.lr!r}")
         bad = [d for d in self.domains if d not in domain_names()]
@@ -222,9 +231,10 @@ class ProtocolConfig:
         """The settings that determine the results (results.json's ``config``), flat: the shared
         ones and every registered domain's as ``<domain>_<field>``, section by section
         (:data:`~droid_rl.protocol.domains.SECTIONS`), the layout of the kept runs' results.json.
-        ``no_cql`` and ``anchors`` appear only when set and ``device`` only when not the CPU, so that
-        a sweep with every experiment, without the anchors and on the CPU keeps the config (and the
-        cache keys) it had before these settings existed."""
+        ``no_cql``, ``anchors``, ``shaping_recovery`` and ``q_reward_row`` appear only when set and
+        ``device`` only when not the CPU, so that a sweep with every experiment, without the
+        pieces beyond the paper and on the CPU keeps the config (and the cache keys) it had before
+        these settings existed."""
         def section(name: str) -> dict:
             return {k: v for s in self.domain_settings.values() for k, v in s.flat((name,)).items()}
 
@@ -237,6 +247,10 @@ class ProtocolConfig:
             out["no_cql"] = True
         if self.anchors:
             out["anchors"] = True
+        if self.shaping_recovery:
+            out["shaping_recovery"] = True
+        if self.q_reward_row:
+            out["q_reward_row"] = True
         if self.device != "cpu":
             out["device"] = self.device
         return out

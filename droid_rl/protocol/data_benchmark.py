@@ -79,6 +79,10 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
                    help="weight of the conservative term (0.001)")
     g.add_argument("--cql-reward-scale", choices=("none", "max"), default=s.cql_reward_scale,
                    help="rescale every relabelled reward into [-1, 1] ('max') or not ('none')")
+    g.add_argument("--q-reward-row", action=argparse.BooleanOptionalAction, default=True,
+                   help="with droid among --methods: also run CQL on DROID's Q-implied reward "
+                        "r_Q, a row of its own beside DROID's reward head (docs/protocol.md "
+                        "\"Which reward to hand on\"; default: on)")
     p.add_argument("--lr", type=float, default=1e-4,
                    help="Adam learning rate of every method (default 1e-4, supplement Table 1)")
     p.add_argument("--permutations", type=int, default=999, help="PERMANOVA permutations (999)")
@@ -134,7 +138,9 @@ def run_data_benchmark(settings: DataSetSettings, dataset: DemonstrationSet | No
     domain = DataSet(dataset if dataset is not None else settings.load(), env=settings.env or None)
     anchors = any(m in ANCHORS for m in settings.methods.split())
     with only_registered(domain):
+        # a user's data has no true reward to recover (the data set's capabilities say so)
         config = ProtocolConfig.paper(domains=(domain.name,), anchors=anchors,
+                                      shaping_recovery=False,
                                       domain_settings={domain.name: settings}, **shared)
         return run_protocol(config)
 
@@ -168,7 +174,7 @@ def main(argv: Sequence[str] | None = None, prog: str | None = None) -> dict:
               "threads": a.threads, "device": a.device, "out": a.out,
               "no_progress": a.no_progress, "cache": a.cache, "backend": a.backend,
               "address": a.address, "ray_cpus": a.ray_cpus, "logger": a.logger,
-              "cql_stack": a.cql_stack}
+              "cql_stack": a.cql_stack, "q_reward_row": a.q_reward_row}
     # the shared settings are checked before anything is written, too
     with only_registered(DataSet(dataset, env=env)):
         ProtocolConfig.paper(domains=("dataset",), domain_settings={"dataset": settings}, **shared)

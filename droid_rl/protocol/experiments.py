@@ -11,6 +11,7 @@ from droid_rl.methods import ABLATIONS
 __all__ = [
     "BACKENDS",
     "CEILING",
+    "DROID_Q",
     "EXP1",
     "EXP2",
     "EXP3",
@@ -37,6 +38,9 @@ REFERENCE = "droid"  # the method every statistical test compares the others wit
 TRUE_REWARD = "true_reward"  # experiment 3's reference row: CQL on the ground-truth reward
 # experiment 3's validity check: CQL on the negated ground-truth reward, same data and settings
 NEGATED_REWARD = "negated_true_reward"
+# experiment 3's row beyond the paper (droid_rl.protocol.q_reward_row): CQL on DROID's Q-implied
+# reward r_Q (docs/method.md, "The Q-implied reward") instead of its reward head's mean
+DROID_Q = "droid_q"
 # the reference rows of every experiment's table (not entrants of any test): the demonstrators'
 # own soft-optimal policies and a uniform-random policy (droid_rl.evaluation.reference)
 CEILING, FLOOR = "ceiling", "floor"
@@ -48,6 +52,7 @@ LABEL = {
     "droid": "DROID",
     TRUE_REWARD: "true reward",
     NEGATED_REWARD: "negated true reward",
+    DROID_Q: "DROID (Q-implied reward)",
     CEILING: "ceiling (demonstrators)",
     FLOOR: "floor (uniform random)",
     **{a: f"Ablation {a.split('_')[1]}" for a in ABLATIONS},

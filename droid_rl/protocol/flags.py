@@ -59,6 +59,24 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
         "seed and compare DROID with them in a section of their own (default: on at the paper's "
         "sizes, off with --quick)",
     )
+    p.add_argument(
+        "--shaping-recovery",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="beyond the paper: score every learned reward, the reward head and the Q-implied "
+        "reward r_Q alike, by figures that potential shaping cannot move (CartPole: EPIC "
+        "distance and episode-return r; Mars: path-return r and the demonstrated path's rank), "
+        "with their own Friedman / Nemenyi tests (default: on; --no-shaping-recovery rebuilds "
+        "reports kept from before it existed)",
+    )
+    p.add_argument(
+        "--q-reward-row",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="beyond the paper: experiment 3's row 'DROID (Q-implied reward)', CQL on DROID's "
+        "r_Q, compared with DROID's reward head and IQ-Learn's reward apart from the paper's "
+        "counts (default: on; --no-q-reward-row rebuilds reports kept from before it existed)",
+    )
     for name in domain_names():
         domain = get_domain(name)
         domain_flags(

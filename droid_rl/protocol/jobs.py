@@ -3,9 +3,10 @@
 A sweep is a list of units, one per (domain, seed). A unit is a small graph of jobs: its data
 (``prepare``), then one ``method`` job per method (training, experiments 1-2, reward recovery),
 one ``reference`` job per reference row (the ceiling and floor policies, scored in every
-experiment), then one ``cql`` job per (paper method, true reward or negated true reward,
-demonstrator) for experiment 3, which needs that method's model (on CartPole run in stacked groups,
-:func:`cql_groups`). :func:`assemble` turns a unit's job results into the unit's output; a backend
+experiment), one ``recovery`` job per method with a reward (its shaping-invariant reward recovery,
+which needs that method's model), then one ``cql`` job per (paper method, true reward or negated
+true reward, demonstrator) for experiment 3, which needs that method's model (on CartPole run in
+stacked groups, :func:`cql_groups`). :func:`assemble` turns a unit's job results into the unit's output; a backend
 (:mod:`droid_rl.protocol.backends`) decides where the jobs run.
 """
 
@@ -31,7 +32,7 @@ from droid_rl.data import (
 )
 from droid_rl.downstream import train_cql, train_cql_stacked
 from droid_rl.evaluation.model import LearnedModel
-from droid_rl.methods import build_loss
+from droid_rl.methods import build_loss, get_method
 from droid_rl.protocol import cache
 from droid_rl.protocol.anchors import anchor_cql_runs, anchor_methods
 from droid_rl.protocol.cache import JobSpec
@@ -46,6 +47,7 @@ from droid_rl.protocol.experiments import (
     TRUE_REWARD,
 )
 from droid_rl.protocol.progress import steps_shown
+from droid_rl.protocol.q_reward_row import DROID_Q, q_reward_runs
 from droid_rl.protocol.results import JobResult, MethodResult, UnitOutput
 from droid_rl.training import TrainingConfig, train_offline
 
@@ -56,6 +58,7 @@ __all__ = [
     "assemble",
     "build_graph",
     "cql_groups",
+    "has_a_reward",
     "run_cql_group",
     "run_job",
     "train_method",
@@ -71,6 +74,8 @@ class Unit:
     methods: tuple[str, ...]
     cql_runs: tuple[tuple[str, int], ...]
     references: tuple[str, ...] = REFERENCE_ROWS
+    #: the methods whose rewards get a shaping-invariant recovery job
+    recoveries: tuple[str, ...] = ()
 
     def method_specs(self) -> list[JobSpec]:
         return [JobSpec("method", self.domain, self.seed, name) for name in self.methods]
@@ -81,10 +86,14 @@ class Unit:
     def cql_specs(self) -> list[JobSpec]:
         return [JobSpec("cql", self.domain, self.seed, name, i) for name, i in self.cql_runs]
 
+    def recovery_specs(self) -> list[JobSpec]:
+        return [JobSpec("recovery", self.domain, self.seed, name) for name in self.recoveries]
+
     def path(self, config: ProtocolConfig):
         """Its unit file (:func:`droid_rl.protocol.cache.unit_path`), or ``None``."""
         return cache.unit_path(
-            self.domain, self.seed, config, list(self.methods), list(self.cql_runs)
+            self.domain, self.seed, config, list(self.methods), list(self.cql_runs),
+            list(self.recoveries),
         )
 
 
@@ -103,11 +112,21 @@ def build_graph(config: ProtocolConfig) -> list[Unit]:
             methods = list(chosen)
             runs = config.cql_runs_of(domain, n) + [
                 r for r in anchor_cql_runs(config, n) if r[0] in chosen]
+        runs += q_reward_runs(config, methods, n)
         if not able.experiment3:  # the anchors' runs too (anchor_cql_runs reads the config only)
             runs = []
         references = tuple(r for r in REFERENCE_ROWS if r in able.references)
-        units.append(Unit(domain, seed, tuple(methods), tuple(runs), references))
+        recoveries = ()
+        if config.shaping_recovery and able.reward_recovery and d.shaping_metrics:
+            recoveries = tuple(m for m in methods if has_a_reward(m))
+        units.append(Unit(domain, seed, tuple(methods), tuple(runs), references, recoveries))
     return units
+
+
+def has_a_reward(method: str) -> bool:
+    """Whether a method learns a reward: a reward head or a Bellman identity (every AVRIL-type
+    method and IQ-Learn; behavioural cloning learns a policy only)."""
+    return get_method(method).objective != "bc"
 
 
 class CurveRecorder:
@@ -316,6 +335,18 @@ def method_job(spec: JobSpec, data: dict, config: ProtocolConfig) -> MethodResul
     )
 
 
+def recovery_job(spec: JobSpec, data: dict, method: MethodResult,
+                 config: ProtocolConfig) -> JobResult:
+    """One method's shaping-invariant reward recovery (:meth:`Domain.shaping_recovery`) from its
+    trained model (``method``, from :func:`method_job`): its records, each with the domain, seed
+    and method."""
+    domain = get_domain(spec.domain)
+    rows = domain.shaping_recovery(method.model, data, seed=spec.seed, config=config)
+    keys = ("source", "demonstration", "demonstrator", "metric", "value")
+    return JobResult([{"domain": domain.name, "seed": spec.seed, "method": spec.name,
+                       **{k: r[k] for k in keys}} for r in rows])
+
+
 def reference_job(spec: JobSpec, data: dict, config: ProtocolConfig) -> JobResult:
     """One reference row (``spec.name``: ``"ceiling"`` or ``"floor"``) scored exactly like a
     method, on the training demonstrations (experiment 1) and the held-out ones (experiment 2).
@@ -338,6 +369,8 @@ def _downstream_reward(domain: Domain, name: str, i: int, method: MethodResult |
         return domain.true_reward(i)
     if name == NEGATED_REWARD:
         return domain.negated_true_reward(i)
+    if name == DROID_Q:  # DROID's Q-implied reward, which reads each transition's next state
+        return LearnedRewardTransform(method.model, i, source="q")
     if not method.model.has_reward:  # IQ-Learn: its reward reads each transition's next state
         return LearnedRewardTransform(method.model, i)
     return learned_reward_fn(method.model, i)
@@ -455,7 +488,7 @@ def run_job(
 
     Returns the unit's data (the domain's :meth:`~Domain.prepare`, with its ``seconds`` and
     ``cached``) for a ``prepare`` job, else its :class:`JobResult` (a method's:
-    :class:`MethodResult`)."""
+    :class:`MethodResult`). ``method``: the method result a ``cql`` or ``recovery`` job reads."""
     torch.set_num_threads(config.threads)
     single_threaded_blas()
     path = cache.job_path(spec, config)
@@ -476,6 +509,8 @@ def run_job(
             out = method_job(spec, data, config)
         elif spec.kind == "reference":
             out = reference_job(spec, data, config)
+        elif spec.kind == "recovery":
+            out = recovery_job(spec, data, method, config)
         else:
             out = cql_job(spec, data, method, config)
         out.seconds, out.cached = time.perf_counter() - t, False
@@ -518,10 +553,14 @@ def assemble(
     methods: list[MethodResult],
     cqls: list[JobResult],
     references: list[JobResult],
+    recoveries: list[JobResult] = (),
 ) -> UnitOutput:
     """A unit's output from its jobs' results, in a fixed order: the methods' records, then
-    experiment 3's, then the reference rows'. ``seconds`` adds up the jobs' run times."""
-    jobs = [*methods, *cqls, *references]
+    experiment 3's, then the reference rows'; the recovery jobs' records apart (``shaping``).
+    ``seconds`` adds up the jobs' run times (a stage "reward recovery" only where there are
+    recovery jobs)."""
+    jobs = [*methods, *cqls, *references, *recoveries]
+    stages = {"reward recovery": sum(out.seconds for out in recoveries)} if recoveries else {}
     reference_records = [r for out in references for r in out.records]
     return UnitOutput(
         records=[r for out in (*methods, *cqls) for r in out.records]
@@ -538,8 +577,10 @@ def assemble(
             "methods": sum(out.seconds for out in methods),
             "downstream CQL": sum(out.seconds for out in cqls),
             "reference rows": sum(out.seconds for out in references),
+            **stages,
         },
         figure_summary=get_domain(unit.domain).figure_summary(
             data, {name: out.paths for name, out in zip(unit.methods, methods)}
         ),
+        shaping=[r for out in recoveries for r in out.records],
     )

@@ -91,7 +91,9 @@ class UnitOutput:
     ``seconds``: its jobs' time added up, ``stage_seconds`` the same per stage; ``jobs`` and
     ``cached_jobs``: how many jobs it has and how many were read from the cache;
     ``figure_summary``: what the domain keeps for its own figures
-    (:meth:`~droid_rl.protocol.domains.Domain.figure_summary`), or ``None``."""
+    (:meth:`~droid_rl.protocol.domains.Domain.figure_summary`), or ``None``; ``shaping``: the
+    shaping-invariant reward recovery's records (droid_rl.protocol.reward_recovery), empty for a
+    unit without recovery jobs."""
 
     records: list[dict]
     recovery: list[dict]
@@ -103,13 +105,17 @@ class UnitOutput:
     stage_seconds: dict[str, float]
     figure_summary: dict | None = None
     posterior: list[dict] = field(default_factory=list)
+    shaping: list[dict] = field(default_factory=list)
 
     def to_plain(self) -> dict:
         """The unit file's content: everything but the training curves (they run to megabytes
         at full size and only feed ``--logger``), the feature arrays with their dtype. The figure
-        summary keeps the key the first unit files (Mars's sols) gave it."""
+        summary keeps the key the first unit files (Mars's sols) gave it; ``shaping`` is there only
+        where the unit has recovery jobs."""
         out = {"records": self.records, "recovery": self.recovery, "posterior": self.posterior,
                "seconds": self.seconds, "jobs": self.jobs, "stage_seconds": self.stage_seconds}
+        if self.shaping:
+            out["shaping"] = self.shaping
         if self.figure_summary is not None:
             out["sol_figure"] = self.figure_summary
         out["features"] = [
@@ -128,7 +134,7 @@ class UnitOutput:
         return cls(records=doc["records"], recovery=doc["recovery"], features=features,
                    curves=[], seconds=doc["seconds"], cached_jobs=doc["jobs"], jobs=doc["jobs"],
                    stage_seconds=doc["stage_seconds"], figure_summary=doc.get("sol_figure"),
-                   posterior=doc.get("posterior", []))
+                   posterior=doc.get("posterior", []), shaping=doc.get("shaping", []))
 
 
 @dataclass

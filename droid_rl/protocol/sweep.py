@@ -18,11 +18,21 @@ from droid_rl.protocol.config import ProtocolConfig
 from droid_rl.protocol.figures import draw_figures
 from droid_rl.protocol.flags import parse_args
 from droid_rl.protocol.jobs import build_graph
+from droid_rl.protocol.q_reward_row import (
+    analyse_q_reward,
+    q_reward_results,
+    q_reward_section,
+)
 from droid_rl.protocol.report import (
     latex_tables,
     render_report,
     results_of,
     write_outputs,
+)
+from droid_rl.protocol.reward_recovery import (
+    analyse_shaping,
+    shaping_results,
+    shaping_section,
 )
 from droid_rl.protocol.tracking import log_curves, log_wandb_summary, make_tracker
 
@@ -62,16 +72,25 @@ def run_protocol(config: ProtocolConfig) -> dict:
             file=sys.stderr,
         )
     # where the time goes, per domain and stage (summed over seeds): timings.json only
+    # a stage a unit lacks (reward recovery, in a unit kept from before it existed) took 0 s there
     stages = {
-        f"{d}: {stage}": sum(run.stage_seconds[stage] for run in runs[d])
+        f"{d}: {stage}": sum(run.stage_seconds.get(stage, 0.0) for run in runs[d])
         for d in config.domains
-        for stage in runs[d][0].stage_seconds
+        for stage in dict.fromkeys(s for run in runs[d] for s in run.stage_seconds)
     }
 
     # 3. the statistics, per domain over its seeds, and the figures
     t = time.perf_counter()
     stats = {d: analyse(d, runs[d], config) for d in config.domains}
     anchors = {d: analyse_anchors(d, stats[d], config) for d in config.domains} if config.anchors else {}
+    # the methods each domain's units trained, in their order (the pieces beyond the paper read
+    # which of them are there)
+    trained = {d: list(dict.fromkeys(m for u in units if u.domain == d for m in u.methods))
+               for d in config.domains}
+    shaping = {d: a for d in config.domains
+               if (a := analyse_shaping(d, runs[d], trained[d])) is not None}
+    q_rows = {d: a for d in config.domains
+              if (a := analyse_q_reward(d, stats[d], config, trained[d])) is not None}
     figures = draw_figures(stats, runs, config, figures_dir)
     seconds["statistics and figures"] = time.perf_counter() - t
     seconds["total"] = time.perf_counter() - t0
@@ -80,9 +99,16 @@ def run_protocol(config: ProtocolConfig) -> dict:
     results = results_of(config, runs, stats)
     if anchors:  # their records and tests apart from the paper's (droid_rl.protocol.anchors)
         results = anchor_results(results, anchors)
+    if q_rows:  # apart from the paper's too (droid_rl.protocol.q_reward_row)
+        results = q_reward_results(results, q_rows)
+    if shaping:
+        results = shaping_results(results, shaping)
+    sections = [*(anchors_section(anchors, config) if anchors else []),
+                *(q_reward_section(q_rows) if q_rows else []),
+                *(shaping_section(shaping) if shaping else [])]
     report = render_report(
         stats, results["reward_recovery"], config, seconds, [str(f) for f in figures], cached,
-        sections=anchors_section(anchors, config) if anchors else [],
+        sections=sections,
     )
     write_outputs(
         config.out,

@@ -111,6 +111,16 @@ class Domain(ABC):
     #: whether Experiment 3's CQL runs take vector observations, so that a unit's runs can train
     #: stacked (:func:`droid_rl.downstream.train_cql_stacked`); per-action features cannot
     cql_stackable: bool = False
+    #: the shaping-invariant reward recovery's metrics (:meth:`shaping_recovery`,
+    #: :mod:`droid_rl.protocol.reward_recovery`) in the order of the report's table; none: the
+    #: domain has no such recovery (its units run no recovery jobs)
+    shaping_metrics: tuple[str, ...] = ()
+    #: metric -> whether higher is better, for every shaping metric
+    shaping_higher_is_better: Mapping[str, bool] = {}
+    #: metric -> the report's label, for every shaping metric
+    shaping_labels: Mapping[str, str] = {}
+    #: what one block of the shaping metrics' tests is, in the report's words
+    shaping_block: str = "demonstrator"
 
     def settings(self, config: ProtocolConfig) -> DomainSettings:
         """This domain's settings in ``config``."""
@@ -189,6 +199,18 @@ class Domain(ABC):
     @abstractmethod
     def reward_recovery(self, model, heldout, config: ProtocolConfig) -> dict:
         """Correlation of the learned and true rewards (``droid_rl.evaluation.<domain>``)."""
+
+    def shaping_recovery(self, model, data: dict, *, seed: int, config: ProtocolConfig) -> list[dict]:
+        """Every reward of ``model`` (the reward head's mean, ``"posterior"``, and the Q-implied
+        reward, ``"q"``) scored against the true rewards by :attr:`shaping_metrics`, figures
+        that potential shaping cannot move (docs/protocol.md "Reward recovery").
+
+        Returns:
+            One row per (source, block, metric): ``source``, ``demonstration`` (the block's id
+            within the seed: what :attr:`shaping_block` names), ``demonstrator`` (whose reward),
+            ``metric`` and ``value``.
+        """
+        raise NotImplementedError(f"{self.name}: no shaping-invariant reward recovery")
 
     def heterogeneity(self, runs: list[UnitOutput], config: ProtocolConfig):
         """The pairwise PERMANOVA of the demonstrators (a

@@ -101,6 +101,9 @@ class CartPole(Domain):
     feature_description = "per-episode mean and standard deviation of each state dimension"
     validity_criterion = ("demonstrator_return", "expert_true_return")
     validity_goal = "reaches 90 % of the demonstrators' own true return (CartPole)"
+    shaping_metrics = ("epic", "return_r")
+    shaping_higher_is_better = {"epic": False, "return_r": True}
+    shaping_labels = {"epic": "EPIC distance", "return_r": "Episode-return r"}
 
     def runs_ablations(self, config: ProtocolConfig) -> bool:
         return self.settings(config).ablations
@@ -187,3 +190,27 @@ class CartPole(Domain):
 
     def reward_recovery(self, model, heldout, config):
         return cartpole_eval.reward_recovery(model, heldout, self.n_demonstrators(config))
+
+    @staticmethod
+    def recovery_episodes(data: dict):
+        """The episodes the shaping-invariant recovery reads: the held-out demonstrations and the
+        unit's perturbed expert rollouts (Experiment 3's coverage episodes, which fail and so
+        spread the returns), with one episode id per transition ``[T]``."""
+        import torch
+
+        keys = ["observation", "action", "episode", ("next", "observation"), ("next", "terminated")]
+        heldout, train = data["heldout"], data["train"]
+        parts, ids = [heldout.select(*keys)], [heldout["episode"].numpy()]
+        downstream = data["downstream"]
+        rollout = downstream["episode"] > train["episode"].max()
+        if bool(rollout.any()):  # ids after the held-out ones: the splits number theirs apart
+            extra = downstream[rollout].select(*keys)
+            parts.append(extra)
+            ids.append(extra["episode"].numpy() + int(ids[0].max()) + 1)
+        return torch.cat(parts), np.concatenate(ids)
+
+    def shaping_recovery(self, model, data, *, seed, config):
+        episodes, ids = self.recovery_episodes(data)
+        rows = cartpole_eval.shaping_recovery(model, episodes, ids, self.n_demonstrators(config),
+                                              seed=seed)
+        return [{**r, "demonstration": r["demonstrator"]} for r in rows]

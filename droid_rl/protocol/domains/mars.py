@@ -84,6 +84,10 @@ class Mars(Domain):
     )
     validity_criterion = ("final_distance", "final_distance")
     validity_goal = "reaches the goal on 90 % of the held-out sols (Mars)"
+    shaping_metrics = ("return_r", "demo_rank")
+    shaping_higher_is_better = {"return_r": True, "demo_rank": True}
+    shaping_labels = {"return_r": "Path-return r", "demo_rank": "Demonstrated path's rank"}
+    shaping_block = "held-out sol"
 
     def runs_ablations(self, config: ProtocolConfig) -> bool:
         return not config.no_ablations  # the paper has Ablations 1-6 on Mars
@@ -147,6 +151,11 @@ class Mars(Domain):
 
     def reward_recovery(self, model, heldout, config):
         return mars_eval.reward_recovery(model, heldout, self.n_demonstrators(config))
+
+    def shaping_recovery(self, model, data, *, seed, config):
+        rows = mars_eval.shaping_recovery(model, data["heldout"], data["sols"], seed=seed)
+        return [{"source": r["source"], "demonstration": r["sol"], "demonstrator": r["planner"],
+                 "metric": r["metric"], "value": r["value"]} for r in rows]
 
     def kept_paths(self, rows):
         return {int(r["sol"]): r["path"] for r in rows}
