@@ -1,5 +1,6 @@
-"""The Q-implied reward r_Q = Q(s, a) - gamma (1 - d * mask) V(s') (docs/method.md, "The Q-implied
-reward r_Q"): the losses' ``q_reward``, ``LearnedModel.transition_reward(source=...)``,
+"""The Q-implied reward r_Q = Q(s, a) - gamma (1 - d) V(s') (docs/method.md, "The Q-implied
+reward r_Q"; a terminal next state has the value 0 for every method, whatever the terminal mask it
+trained with): the losses' ``q_reward``, ``LearnedModel.transition_reward(source=...)``,
 ``next_values`` / ``discount`` / ``terminal_mask``, ``q_reward_every_action``, and the relabelling
 that writes it (``learned_reward_fn`` / ``LearnedRewardTransform`` with ``source=``)."""
 
@@ -14,7 +15,7 @@ from droid_rl.evaluation import LearnedModel
 from droid_rl.evaluation import model as model_module
 from droid_rl.methods import build_loss, get_method
 
-# (method, gamma, terminal mask, next value) of the methods these tests cover
+# (method, gamma, the terminal mask it trains with, next value) of the methods these tests cover
 SETTINGS = {
     "droid": (0.99, True, "expected"),
     "avril_single": (1.0, False, "expected"),  # "demonstrated": read as the policy's expectation
@@ -47,8 +48,8 @@ def _arrays(td):
             td["next", "terminated"].reshape(-1).numpy(), td["demonstrator"].numpy())
 
 
-def _by_hand(model: LearnedModel, td, how: str, gamma: float, mask: bool) -> np.ndarray:
-    """Q(s, a) - gamma (1 - d * mask) V(s') from model.q_values, in float64."""
+def _by_hand(model: LearnedModel, td, how: str, gamma: float) -> np.ndarray:
+    """Q(s, a) - gamma (1 - d) V(s') from model.q_values, in float64, for every method."""
     obs, act, nxt, done, who = _arrays(td)
     q = model.q_values(obs, who).astype(np.float64)
     qn = model.q_values(nxt, who).astype(np.float64)
@@ -58,7 +59,7 @@ def _by_hand(model: LearnedModel, td, how: str, gamma: float, mask: bool) -> np.
     else:
         pi = np.exp(beta * qn) / np.exp(beta * qn).sum(-1, keepdims=True)
         v = (pi * qn).sum(-1)
-    alive = 1.0 - (done.astype(np.float64) if mask else 0.0)
+    alive = 1.0 - done.astype(np.float64)
     return q[np.arange(len(act)), act] - gamma * alive * v, q, qn, v
 
 
@@ -68,7 +69,7 @@ def test_q_reward_is_q_minus_the_discounted_next_value_by_hand(method, cartpole)
     model = _model(method, cartpole)
     assert model.has_q_reward and model.has_transition_reward
     assert model.discount == pytest.approx(gamma) and model.terminal_mask is mask
-    want, q, qn, v = _by_hand(model, cartpole, how, gamma, mask)
+    want, q, qn, v = _by_hand(model, cartpole, how, gamma)
     got = model.transition_reward(*_arrays(cartpole), source="q")
     assert got.shape == (len(cartpole),) and got.dtype == np.float32
     np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
@@ -78,11 +79,14 @@ def test_q_reward_is_q_minus_the_discounted_next_value_by_hand(method, cartpole)
     # the next value is not trivial: r_Q is not Q(s, a) where the next state counts
     _, act, _, done, _ = _arrays(cartpole)
     q_a = q[np.arange(len(act)), act]
+    assert done.any() and (~done).any()
     assert np.abs(got - q_a)[~done].min() > 1e-4
-    if mask:  # a terminal next state gives no value: r_Q = Q(s, a) there
-        np.testing.assert_allclose(got[done], q_a[done], rtol=1e-6, atol=1e-6)
-    else:  # no mask (reference AVRIL): terminal rows bootstrap like any other
-        assert np.abs(got - q_a)[done].min() > 1e-4
+    # a terminal next state gives no value, with or without the training mask: r_Q = Q(s, a) there
+    np.testing.assert_allclose(got[done], q_a[done], rtol=1e-6, atol=1e-6)
+    if not mask:  # AVRIL Single trains without the mask; its r_Q still stops at a terminal s'
+        bootstrapped = q_a - gamma * v  # the old reading, Q - V(s') at the terminal rows too
+        assert np.abs(got - bootstrapped)[done].min() > 1e-4
+        np.testing.assert_allclose(got[~done], bootstrapped[~done], rtol=1e-5, atol=1e-5)
 
 
 def test_the_demonstrated_reading_gives_the_policy_expectation_not_the_recorded_next_action(cartpole):
@@ -170,6 +174,11 @@ def test_the_loss_names_a_missing_key():
     loss = build_loss("droid", n_demonstrators=2, obs_dim=3, n_actions=3)
     with pytest.raises(DroidInputError, match="next/terminated: missing"):
         loss.q_reward(td.exclude(("next", "terminated")))
+    # read by every method's r_Q, also by one that trains without the terminal mask
+    single = build_loss("avril_single", n_demonstrators=2, obs_dim=3, n_actions=3)
+    assert not single.terminal_mask
+    with pytest.raises(DroidInputError, match="next/terminated: missing; the Q-implied reward"):
+        single.q_reward(td.exclude(("next", "terminated")))
     with pytest.raises(DroidInputError, match="next/observation: missing"):
         loss.q_reward(td.exclude(("next", "observation")))
 
@@ -210,8 +219,7 @@ def test_q_reward_every_action_agrees_with_transition_reward(method, features, c
                                       None if next_feats is None else next_feats[:, a], source="q")
         np.testing.assert_allclose(every[:, a], one, rtol=1e-5, atol=1e-6)
     q = model.q_values(obs, who, feats)
-    if model.terminal_mask:
-        np.testing.assert_allclose(every[done], q[done], rtol=1e-6)
+    np.testing.assert_allclose(every[done], q[done], rtol=1e-6)  # with or without the mask
     assert np.abs(every - q)[~done].min() > 1e-5
 
 

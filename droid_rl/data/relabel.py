@@ -168,8 +168,9 @@ class LearnedRewardTransform(Transform):
       ``a``: the posterior mean or, with ``sample=True``, a draw from the Gaussian posterior
       ``N(mu, sigma^2)``, independent per transition;
     - ``"q"`` (AVRIL-type methods and IQ-Learn): the Q-implied reward
-      ``r_Q = Q_i(s, a) - gamma (1 - terminated) V_i(s')`` with the method's own ``gamma``,
-      terminal mask and ``V`` (:meth:`~droid_rl.evaluation.LearnedModel.transition_reward`), a
+      ``r_Q = Q_i(s, a) - gamma (1 - terminated) V_i(s')`` with the method's own ``gamma`` and
+      ``V``, a terminal next state at value 0 for every method whatever its terminal mask
+      (:meth:`~droid_rl.evaluation.LearnedModel.transition_reward`), a
       point estimate that also reads the next state: ``("next", "observation")``,
       ``("next", "terminated")`` (and ``("next", "action_features")``) of a transition, or the
       observation and ``terminated`` an env step returns;
@@ -316,13 +317,13 @@ class LearnedRewardTransform(Transform):
         return self.model.loss.q_reward(batch).reshape(*lead, 1)
 
     def _task_q_reward(self, obs, action, next_obs, done, feats, next_feats) -> torch.Tensor:
-        """``Q_task(s, a) - gamma (1 - d * mask) V_task(s')`` ``[n]``, ``V`` read from the task Q
-        as the method reads its own (policy distillation)."""
+        """``Q_task(s, a) - gamma (1 - d) V_task(s')`` ``[n]``, ``V`` read from the task Q as the
+        method reads its own (policy distillation); a terminal next state has the value 0 whatever
+        the method's terminal mask, as in every ``r_Q``."""
         model = self.model
         q_a = model.q_head.task_part(obs, feats).gather(-1, action.reshape(-1, 1)).squeeze(-1)
         v = model.loss.state_value(model.q_head.task_part(next_obs, next_feats))
-        if model.terminal_mask:
-            v = v * (~done.reshape(-1)).to(v.dtype)
+        v = v * (~done.reshape(-1)).to(v.dtype)
         return q_a - model.discount * v
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:

@@ -12,7 +12,9 @@ Two rewards can be read (docs/method.md, "The Q-implied reward r_Q"):
   at a state; AVRIL-type methods only (AVRIL Batch / Single, MSRD, DROID, the ablations);
 - ``"q"``: the Q-implied reward ``r_Q(s, a, s') = Q_i(s, a) - gamma (1 - terminated) V_i(s')``, a
   point estimate read at a transition (:meth:`LearnedModel.transition_reward`), for every method
-  with a Bellman identity: the AVRIL-type methods and IQ-Learn, whose reward it is.
+  with a Bellman identity: the AVRIL-type methods and IQ-Learn, whose reward it is. A terminal
+  next state has the value 0 there for every method, whatever it trained with
+  (:attr:`LearnedModel.terminal_mask`): ``r_Q`` is a reward for the real, episodic environment.
 
 Behavioural cloning has neither. Each method's default (``source=None``) is its reward as the
 protocol uses it: the posterior for AVRIL-type methods, ``r_Q`` for IQ-Learn.
@@ -172,8 +174,12 @@ class LearnedModel:
 
     @property
     def terminal_mask(self) -> bool:
-        """Whether a terminal next state contributes no ``V(s')`` in the method's Bellman
-        identity (off for AVRIL Batch / Single and MSRD)."""
+        """Whether a terminal next state contributed no ``V(s')`` to the Bellman identity the
+        method trained with (off for AVRIL Batch / Single and MSRD). What the method trained
+        with only: the Q-implied reward (:meth:`transition_reward` with ``source="q"``,
+        :meth:`q_reward_every_action`) gives a terminal next state the value 0 whatever this
+        says, since ``r_Q`` is a reward for the real, episodic environment, where nothing follows
+        a terminal state."""
         if not self.has_q_reward:
             raise self._no_bellman("terminal_mask")
         return bool(self.loss.terminal_mask)
@@ -184,7 +190,7 @@ class LearnedModel:
         Q). The policy's expectation ``E_{a' ~ softmax(beta Q(s', .))} Q(s', a')`` for the
         "expected" and "demonstrated" readings (AVRIL Batch / Single, MSRD, DROID), the soft value
         ``(1 / beta) logsumexp_b beta Q(s', b)`` for "soft" and IQ-Learn. No terminal mask: apply
-        ``discount`` and ``terminal_mask`` yourself.
+        ``discount`` and ``(1 - terminated)`` yourself (as ``r_Q`` does for every method).
 
         Raises:
             DroidInputError: behavioural cloning (no Bellman identity); ``q_next`` is not
@@ -271,9 +277,12 @@ class LearnedModel:
                           source: str | None = None) -> np.ndarray:
         """The reward of each transition ``(s, a, s')``, ``[B]`` float32.
 
-        ``source="q"``: the Q-implied reward ``r_Q = Q_i(s, a) - gamma (1 - terminated * mask)
-        V_i(s')`` with the method's own ``gamma``, terminal mask and ``V`` (:meth:`next_values`;
-        the loss's ``q_reward``), for AVRIL-type methods and IQ-Learn. ``source="posterior"``: the
+        ``source="q"``: the Q-implied reward ``r_Q = Q_i(s, a) - gamma (1 - terminated)
+        V_i(s')`` with the method's own ``gamma`` and ``V`` (:meth:`next_values`; the loss's
+        ``q_reward``), for AVRIL-type methods and IQ-Learn. A terminal next state has the value 0
+        for every method, also those trained without the terminal mask (:attr:`terminal_mask`):
+        ``r_Q`` is a reward for the real, episodic environment, where nothing follows a terminal
+        state, and there the value of ``softmax(beta Q)`` under it is ``Q`` itself. ``source="posterior"``: the
         posterior mean of ``R_i(s, .)`` at ``a`` (:meth:`reward`; AVRIL-type methods; the next
         state is checked but not read). ``None``: the method's default, the posterior for
         AVRIL-type methods, ``r_Q`` for IQ-Learn (its reward). A point estimate either way (no
@@ -311,9 +320,10 @@ class LearnedModel:
         """``r_Q(s, a, s'_a)`` at every action ``a`` of each state, where the caller knows the
         next state ``s'_a`` each action leads to (Mars: the chosen waypoint), ``[B, A]``.
 
-        The same reward as ``transition_reward(..., source="q")`` at each action. ``Q_i(s', .)`` is
-        evaluated on the non-terminal next states only (with the terminal mask) and in chunks of
-        at most 65536 (next state, action) pairs, so memory stays bounded beyond the inputs.
+        The same reward as ``transition_reward(..., source="q")`` at each action: a terminal
+        ``s'_a`` has the value 0 for every method. ``Q_i(s', .)`` is evaluated on the non-terminal
+        next states only and in chunks of at most 65536 (next state, action) pairs, so memory
+        stays bounded beyond the inputs.
 
         Args:
             observation: ``[B, obs_dim]``.
@@ -357,9 +367,8 @@ class LearnedModel:
         q = self.q_head(obs, who, feats)[0]  # [B, A]
         flat_nxt, flat_who = nxt.reshape(b * a, d), who.repeat_interleave(a)
         v = q.new_zeros(b * a)
-        # a terminal next state's value is multiplied by 0: skip it where the mask is on
-        rows = (~done.reshape(-1) if self.loss.terminal_mask else
-                torch.ones(b * a, dtype=torch.bool, device=self.device)).nonzero().squeeze(-1)
+        # a terminal next state has the value 0 (for every method, whatever its terminal_mask)
+        rows = (~done.reshape(-1)).nonzero().squeeze(-1)
         step = max(1, _PAIRS_PER_CHUNK // a)
         for start in range(0, rows.numel(), step):
             idx = rows[start:start + step]

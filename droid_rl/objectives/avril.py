@@ -24,7 +24,8 @@ the Bellman term's gradient flows through ``V(s')``.
 
 The identity the Bellman term fits also makes ``Q`` a reward of its own, the Q-implied reward
 ``r_Q(s, a, s') = Q(s, a) - gamma (1 - terminated) V(s')`` (:meth:`AVRILLoss.q_reward`,
-docs/method.md "The Q-implied reward r_Q").
+docs/method.md "The Q-implied reward r_Q"): a terminal next state has the value 0 there whatever
+``terminal_mask``, since r_Q is a reward for the real, episodic environment.
 """
 
 from __future__ import annotations
@@ -130,7 +131,8 @@ class AVRILLoss(LossModule):
             ``next_action="expected"``; ``False`` sets the reference ``gamma=1``, no mask,
             ``"demonstrated"``. Explicit values of the three parts override it.
         gamma: discount of the Bellman target.
-        terminal_mask: no bootstrapping from terminal next states.
+        terminal_mask: no bootstrapping from terminal next states in the training loss's
+            Bellman target (:meth:`q_reward` gives them the value 0 either way).
         next_action: ``"demonstrated"`` (``Q(s', a')``), ``"expected"`` (``E_pi[Q(s', .)]``) or
             ``"soft"`` (the soft value ``(1 / beta) logsumexp_b beta Q(s', b)``, the value of a
             maximum-entropy demonstrator; it tends to ``max_b Q(s', b)`` as ``beta`` grows).
@@ -392,24 +394,43 @@ class AVRILLoss(LossModule):
         :meth:`q_reward`)."""
         return self._next_value(q)
 
+    def _non_terminal_rows(self, not_terminal: torch.Tensor) -> torch.Tensor | None:
+        """``not_terminal [B]`` (bool) as the rows to evaluate ``V(s')`` on, for :meth:`q_reward`:
+        ``None`` (every row) where reading it is not free (not eager CPU,
+        :func:`~droid_rl.modules.ensemble.host_checks`) or where no next state is terminal.
+        Unlike :meth:`_live_rows` (the training loss's) it does not depend on the terminal mask:
+        ``r_Q`` always gives a terminal next state the value 0."""
+        if not host_checks(not_terminal) or bool(not_terminal.all()):
+            return None
+        return not_terminal
+
     def q_reward(self, tensordict: TensorDictBase) -> torch.Tensor:
         """The reward the Q network implies through the Bellman identity this loss trains,
-        ``r_Q(s, a, s') = Q(s, a) - gamma (1 - d * mask) V(s')``, ``[B]`` (docs/method.md,
-        "The Q-implied reward r_Q").
+        ``r_Q(s, a, s') = Q(s, a) - gamma (1 - d) V(s')``, ``[B]`` (docs/method.md,
+        "The Q-implied reward r_Q"), with ``d = ("next", "terminated")``.
 
-        ``gamma``, the terminal ``mask`` and ``V`` are the loss's own (:meth:`state_value`); ``d``
-        is ``("next", "terminated")``. With ``next_action="demonstrated"`` (AVRIL Batch, AVRIL
-        Single, MSRD) ``V(s')`` is the policy's expectation ``E_{a' ~ softmax(beta Q(s', .))}
-        Q(s', a')``, not ``Q`` at the recorded next action: a reward is a function of
-        ``(s, a, s')`` alone, and the demonstrated next action is a draw from the very policy
-        ``softmax(beta Q)`` the loss fits, whose expected value is what that reading estimates.
+        ``gamma`` and ``V`` are the loss's own (:meth:`state_value`); a terminal next state has
+        the value 0 whatever the loss's ``terminal_mask``. ``r_Q`` is a reward for the real,
+        episodic environment, where nothing follows a terminal state: with ``V(terminal) = 0``
+        the value of the policy ``softmax(beta Q)`` under ``r_Q`` there is ``Q`` itself (the
+        Bellman identity telescopes along every path up to its terminal step), which is what
+        makes ``r_Q`` the reward ``Q`` implies. Bootstrapping from a terminal state, as the
+        training without the mask does (AVRIL Batch, AVRIL Single, MSRD, Ablations 1 and 3),
+        would give a reward whose value in that environment is not ``Q``. The training loss
+        itself is unchanged.
+
+        With ``next_action="demonstrated"`` (AVRIL Batch, AVRIL Single, MSRD) ``V(s')`` is the
+        policy's expectation ``E_{a' ~ softmax(beta Q(s', .))} Q(s', a')``, not ``Q`` at the
+        recorded next action: a reward is a function of ``(s, a, s')`` alone, and the
+        demonstrated next action is a draw from the very policy ``softmax(beta Q)`` the loss
+        fits, whose expected value is what that reading estimates.
 
         Args:
             tensordict: batch ``[B]`` of transitions with ``action`` (int64 ``[B]``),
                 ``demonstrator``, the value network's in-keys (``observation``, and
                 ``action_features [B, A, F]`` for per-action features) at the state and under
-                ``"next"``, and ``("next", "terminated")`` when the terminal mask is on. The
-                demonstrated next action is not read.
+                ``"next"``, and ``("next", "terminated")``. The demonstrated next action is not
+                read.
 
         Returns:
             ``r_Q [B]``, in the units of ``Q``. Gradients flow as through any forward pass (wrap
@@ -422,8 +443,7 @@ class AVRILLoss(LossModule):
         needed = [keys.action, keys.demonstrator] + [
             k for k in self.value_network.in_keys if k != keys.demonstrator]
         needed += [next_key(k) for k in self.value_network.in_keys if k != keys.demonstrator]
-        if self.terminal_mask:
-            needed.append(next_key(keys.terminated))
+        needed.append(next_key(keys.terminated))
         present = set(tensordict.keys(include_nested=True))
         for k in needed:
             if unravel_key(k) not in present:
@@ -434,16 +454,16 @@ class AVRILLoss(LossModule):
         batch = action.shape[0]
         value_key = unravel_key(keys.action_value)
         q_a = self._run(self.value_network, tensordict)[value_key].gather(-1, action).squeeze(-1)
-        live = self._live_rows(tensordict)
+        not_terminal = ~tensordict[next_key(keys.terminated)].reshape(-1).bool()
+        live = self._non_terminal_rows(not_terminal)
         if live is not None and not bool(live.any()):  # every next state is terminal
             return q_a
         v_next = self._next_value(
             self._run(self.value_network, tensordict, at_next=True, rows=live)[value_key])
         if live is not None:  # back to [B], 0 at the terminal rows
             v_next = v_next.new_zeros(batch).index_copy(0, live.nonzero().squeeze(-1), v_next)
-        if self.terminal_mask:  # where the rows could not be skipped (see _live_rows)
-            not_terminal = (~tensordict[next_key(keys.terminated)].reshape(-1).bool()).to(v_next.dtype)
-            v_next = v_next * not_terminal
+        else:  # where the rows could not be skipped (or none is terminal)
+            v_next = v_next * not_terminal.to(v_next.dtype)
         return q_a - self.gamma * v_next
 
     def _terms(self, tensordict: TensorDictBase, reads: _Reads):
