@@ -353,3 +353,23 @@ def test_r_q_is_the_target_the_posterior_mean_is_fitted_to(method, same, cartpol
         td = model.loss.terms(cartpole)["td_mean"]
         r_q = model.loss.q_reward(cartpole)
     assert torch.allclose(td, r_q, atol=1e-6) is same
+
+
+def test_an_iq_learn_without_the_terminal_mask_still_gives_a_terminal_step_the_value_0(cartpole):
+    """A custom IQ-Learn trained without the mask bootstraps from terminal states in its training
+    reward, but its Q-implied reward, as every method's, gives them the value 0: r_Q = Q(s, a)
+    there, and its own reward elsewhere."""
+    import dataclasses
+
+    config = dataclasses.replace(get_method("iq_learn"), terminal_mask=False)
+    torch.manual_seed(0)
+    loss = config.create(cartpole, n_actions=2)
+    td = cartpole[:64]
+    done = td[("next", "terminated")].reshape(-1)
+    assert done.any() and (~done).any()
+    with torch.no_grad():
+        r_q, own = loss.q_reward(td), loss.reward(td)
+        q = loss.value_network(td.clone(False))["action_value"].gather(-1, td["action"].reshape(-1, 1))
+    assert torch.allclose(r_q[done], q.squeeze(-1)[done], atol=1e-6)
+    assert not torch.allclose(own[done], r_q[done])
+    assert torch.equal(r_q[~done], own[~done])

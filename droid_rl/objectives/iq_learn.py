@@ -195,9 +195,17 @@ class IQLearnLoss(LossModule):
 
     def q_reward(self, tensordict: TensorDictBase) -> torch.Tensor:
         """The Q-implied reward ``r_Q = Q(s, a) - gamma (1 - terminated) V(s') [B]``, with the
-        soft ``V``: IQ-Learn's reward itself (:meth:`reward`), under the name every method with a
-        Bellman identity answers to (:meth:`droid_rl.objectives.AVRILLoss.q_reward`)."""
-        return self.reward(tensordict)
+        soft ``V``, under the name every method with a Bellman identity answers to
+        (:meth:`droid_rl.objectives.AVRILLoss.q_reward`): IQ-Learn's reward itself (:meth:`reward`)
+        with the terminal mask on, as every preset has it. A terminal next state's value is 0
+        here whatever the mask (docs/method.md, "The Q-implied reward r_Q"): without the mask,
+        :meth:`reward`, the training's reward, still bootstraps from it."""
+        if self.terminal_mask:
+            return self.reward(tensordict)
+        q = self.value_network(tensordict.clone(False)).get(self.tensor_keys.action_value)
+        action = tensordict.get(self.tensor_keys.action).long().reshape(-1, 1)
+        alive = self._not_terminal(tensordict).to(q.dtype)
+        return q.gather(-1, action).squeeze(-1) - self.gamma * alive * self.next_values(tensordict)
 
     def state_value(self, q: torch.Tensor) -> torch.Tensor:
         """The value ``V(s)`` this loss reads from ``Q(s, .)``: the soft value, ``[..., A] ->
