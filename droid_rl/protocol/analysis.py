@@ -43,6 +43,7 @@ __all__ = [
     "assumption_rows",
     "block_table",
     "compare",
+    "comparison_data",
     "comparison_rows",
     "experiment3_pool",
     "headroom",
@@ -108,6 +109,21 @@ def verdict(comparison, baseline_label: str) -> str:
     if not (comparison.friedman.significant and post.significant):
         return "tie"
     return "win" if post.statistic > 0 else "loss"
+
+
+def comparison_data(c) -> dict:
+    """One metric's Friedman test and Nemenyi tests (a :class:`~droid_rl.stats.MetricComparison`)
+    as results.json holds them: blocks, statistic, p-value, degrees of freedom, mean ranks and each
+    post-hoc test with the reference's verdict."""
+    return {
+        "n_blocks": c.friedman.n_blocks,
+        "friedman": {"statistic": c.friedman.statistic, "p_value": c.friedman.p_value,
+                     "dof": c.friedman.dof, "significant": c.friedman.significant},
+        "mean_ranks": dict(c.friedman.mean_ranks),
+        "posthoc": {b: {"statistic": p.statistic, "p_value": p.p_value,
+                        "significant": p.significant, "verdict": verdict(c, b)}
+                    for b, p in c.posthoc.items()},
+    }
 
 
 def assumption_rows(tables: dict, methods: list[str]) -> list[dict]:

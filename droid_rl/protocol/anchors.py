@@ -18,7 +18,7 @@ import dataclasses
 from dataclasses import dataclass
 
 from droid_rl.methods import ANCHORS, PAPER_METHODS
-from droid_rl.protocol.analysis import compare, verdict
+from droid_rl.protocol.analysis import compare, comparison_data, verdict
 from droid_rl.protocol.config import ProtocolConfig
 from droid_rl.protocol.domains import get_domain
 from droid_rl.protocol.experiments import (
@@ -137,18 +137,6 @@ def analyse_anchors(
     return AnchorAnalysis(comparisons, tables, notes, stats.experiment3_valid, trained)
 
 
-def _comparison_data(c: MetricComparison) -> dict:
-    return {
-        "n_blocks": c.friedman.n_blocks,
-        "friedman": {"statistic": c.friedman.statistic, "p_value": c.friedman.p_value,
-                     "dof": c.friedman.dof, "significant": c.friedman.significant},
-        "mean_ranks": dict(c.friedman.mean_ranks),
-        "posthoc": {b: {"statistic": p.statistic, "p_value": p.p_value,
-                        "significant": p.significant, "verdict": verdict(c, b)}
-                    for b, p in c.posthoc.items()},
-    }
-
-
 def anchor_results(results: dict, analyses: dict[str, AnchorAnalysis]) -> dict:
     """results.json with the anchors: their records move from ``records`` into ``anchors``
     (so that every other entry is what a sweep without them writes), beside the anchor tests
@@ -161,7 +149,7 @@ def anchor_results(results: dict, analyses: dict[str, AnchorAnalysis]) -> dict:
         "methods": [a for a in ANCHORS if first.trained is None or a in first.trained],
         "entrants": {e: first.entrants(e)[0] for e in results["experiments"]},
         "comparisons": {
-            d: {e: {m: _comparison_data(c) for m, c in comps.items()}
+            d: {e: {m: comparison_data(c) for m, c in comps.items()}
                 for e, comps in a.comparisons.items()}
             for d, a in analyses.items()
         },

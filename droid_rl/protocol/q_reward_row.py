@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 from droid_rl.errors import DroidInputError
 from droid_rl.methods import PAPER_METHODS
-from droid_rl.protocol.analysis import block_table, verdict
+from droid_rl.protocol.analysis import block_table, comparison_data, verdict
 from droid_rl.protocol.config import ProtocolConfig
 from droid_rl.protocol.domains import get_domain
 from droid_rl.protocol.experiments import (
@@ -130,16 +130,8 @@ def q_reward_results(results: dict, analyses: dict[str, QRewardAnalysis]) -> dic
     out["q_reward_row"] = {
         "method": DROID_Q,
         "family": {d: a.family for d, a in analyses.items()},
-        "comparisons": {
-            d: {m: {"friedman": {"statistic": c.friedman.statistic, "p_value": c.friedman.p_value,
-                                 "significant": c.friedman.significant},
-                    "mean_ranks": dict(c.friedman.mean_ranks),
-                    "posthoc": {b: {"statistic": p.statistic, "p_value": p.p_value,
-                                    "significant": p.significant, "verdict": verdict(c, b)}
-                                for b, p in c.posthoc.items()}}
-                for m, c in a.comparisons.items()}
-            for d, a in analyses.items()
-        },
+        "comparisons": {d: {m: comparison_data(c) for m, c in a.comparisons.items()}
+                        for d, a in analyses.items()},
         "verdicts": {d: a.verdicts() for d, a in analyses.items()},
         "records": [r for r in results["records"] if r["method"] == DROID_Q],
     }

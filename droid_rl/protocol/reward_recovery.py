@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from droid_rl.errors import DroidInputError
+from droid_rl.protocol.analysis import comparison_data
 from droid_rl.protocol.domains import get_domain
 from droid_rl.protocol.experiments import LABEL, REFERENCE
 from droid_rl.protocol.report_format import fmt, num
@@ -115,20 +116,13 @@ def analyse_shaping(domain: str, runs: list[UnitOutput], methods: list[str]) -> 
 def shaping_results(results: dict, analyses: dict[str, ShapingAnalysis]) -> dict:
     """results.json with the shaping-invariant recovery: per domain its entrants, per-demonstrator
     means and tests, beside every record (``shaping_recovery``)."""
-    def comparison(c: MetricComparison) -> dict:
-        return {"friedman": {"statistic": c.friedman.statistic, "p_value": c.friedman.p_value,
-                             "significant": c.friedman.significant, "n_blocks": c.friedman.n_blocks},
-                "mean_ranks": dict(c.friedman.mean_ranks),
-                "posthoc": {b: {"statistic": p.statistic, "p_value": p.p_value,
-                                "significant": p.significant} for b, p in c.posthoc.items()}}
-
     out = dict(results)
     out["shaping_recovery"] = {
         d: {"entrants": [list(e) for e in a.entrants],
             "per_demonstrator": {m: {label: {str(i): v for i, v in by.items()}
                                      for label, by in rows.items()}
                                  for m, rows in a.per_demonstrator.items()},
-            "comparisons": {ref: {m: comparison(c) for m, c in comps.items()}
+            "comparisons": {ref: {m: comparison_data(c) for m, c in comps.items()}
                             for ref, comps in a.comparisons.items()},
             "notes": a.notes,
             "records": a.records}
