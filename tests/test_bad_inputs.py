@@ -45,6 +45,7 @@ from droid_rl.errors import DroidInputError, RemovedArgumentError
 from droid_rl.methods import ANCHORS, MethodConfig, build_loss, load_method, save_method
 from droid_rl.model_file import load_model, save_model
 from droid_rl.modules.distributional import make_cql_actor
+from droid_rl.objectives import AVRILLoss, DROIDLoss
 from droid_rl.objectives.cql import DistributionalCQLLoss
 from droid_rl.training import TrainingConfig, train_offline
 from envs.cartpole import HeteroCartPoleEnv
@@ -404,6 +405,12 @@ CASES: list[Case] = [
          RemovedArgumentError),
     Case("train-removed-lr", lambda t: train_offline(_loss(), _demos(), lr=1e-3),
          r"lr= was removed in favour of training=TrainingConfig\(lr=\.\.\.\)", RemovedArgumentError),
+    Case("loss-removed-fast", lambda t: AVRILLoss(None, None, fast=True),
+         r"AVRILLoss: fast= was removed in favour of leaving it out", RemovedArgumentError),
+    Case("droid-loss-removed-fast", lambda t: DROIDLoss(None, None, fast=False),
+         r"DROIDLoss: fast= was removed in favour of leaving it out", RemovedArgumentError),
+    Case("cql-loss-removed-fast", lambda t: DistributionalCQLLoss(None, fast=True),
+         r"DistributionalCQLLoss: fast= was removed in favour of leaving it out", RemovedArgumentError),
     # --- configs: make_replay_buffer -------------------------------------------------------------
     Case("buffer-unknown-sampling", lambda t: make_replay_buffer(_demos(), sampling="x"), r"sampling"),
     Case("buffer-batch-size-zero", lambda t: make_replay_buffer(_demos(), batch_size=0), r"batch_size"),

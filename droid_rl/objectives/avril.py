@@ -42,6 +42,7 @@ from torchrl.objectives import LossModule
 from droid_rl.errors import ConfigError, DroidInputError
 from droid_rl.modules.ensemble import host_checks
 from droid_rl.modules.heads import LOG_STD_BOUND, PerActionNet, QHead, RewardHead
+from droid_rl.validation import removed_keywords
 
 __all__ = [
     "AT_BOUND_MARGIN",
@@ -192,6 +193,7 @@ class AVRILLoss(LossModule):
     reward_network: TensorDictModule
     value_network: TensorDictModule
 
+    @removed_keywords(fast="leaving it out: one path remains, the former fast=True")
     def __init__(
         self,
         reward_network: TensorDictModule,

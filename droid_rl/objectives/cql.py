@@ -51,6 +51,7 @@ from torchrl.objectives.utils import ValueEstimators, distance_loss
 from droid_rl.errors import ConfigError, DroidInputError
 from droid_rl.modules.distributional import DuelingDistributionalQNet
 from droid_rl.modules.ensemble import host_checks
+from droid_rl.validation import removed_keywords
 
 __all__ = ["DistributionalCQLLoss", "categorical_projection", "project_onto_support"]
 
@@ -207,6 +208,7 @@ class DistributionalCQLLoss(LossModule):
     value_network_params: TensorDictParams
     target_value_network_params: TensorDictParams
 
+    @removed_keywords(fast="leaving it out: one path remains, the former fast=True")
     def __init__(
         self,
         value_network: TensorDictModuleBase,

@@ -22,6 +22,7 @@ from tensordict.utils import NestedKey, unravel_key
 
 from droid_rl.errors import ConfigError
 from droid_rl.objectives.avril import AVRIL_LOSS_KEYS, AVRILLoss
+from droid_rl.validation import removed_keywords
 
 __all__ = ["DROIDLoss"]
 
@@ -60,6 +61,7 @@ class DROIDLoss(AVRILLoss):
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
 
+    @removed_keywords(fast="leaving it out: one path remains, the former fast=True")
     def __init__(
         self,
         reward_network: TensorDictModule,
