@@ -95,6 +95,8 @@ def cartpole_unit():
 
 def test_cartpole_recovers_each_reward_of_a_method_on_held_out_and_rollout_episodes(cartpole_unit):
     config, data, models = cartpole_unit
+    assert [models[m].reward_sources for m in ("droid", "iq_learn", "bc")] == [
+        ("posterior", "q"), ("q",), ()]
     domain = get_domain("cartpole")
     _, ids = domain.recovery_episodes(data)
     # the held-out episodes and the four perturbed rollouts, numbered apart

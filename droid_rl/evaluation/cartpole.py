@@ -31,7 +31,7 @@ from droid_rl.evaluation.metrics import (
 from droid_rl.evaluation.rollout import rollout_lockstep
 
 __all__ = ["ENV_ID", "HIGHER_IS_BETTER", "METRICS", "RECOVERY_GAMMA", "episode_metrics", "reward_recovery",
-           "reward_sources", "shaping_recovery"]
+           "shaping_recovery"]
 
 ENV_ID = "droid/HeteroCartPole-v0"
 METRICS = ("kl", "frechet", "hausdorff", "log_likelihood", "true_return")
@@ -122,19 +122,11 @@ def reward_recovery(model, demos: TensorDictBase, n_demonstrators: int) -> dict:
     return out
 
 
-def reward_sources(model) -> list[str]:
-    """The rewards a model gives, in :meth:`~droid_rl.evaluation.model.LearnedModel.transition_reward`'s
-    words: ``"posterior"`` (the reward head's mean; AVRIL-type methods) and ``"q"`` (the
-    Q-implied reward; every method with a Bellman identity, IQ-Learn's only one); none for
-    behavioural cloning."""
-    return [s for s, has in (("posterior", model.has_reward), ("q", model.has_q_reward)) if has]
-
-
 def shaping_recovery(model, episodes: TensorDictBase, episode_ids: np.ndarray,
                      n_demonstrators: int, *, seed: int) -> list[dict]:
     """Shaping-invariant reward recovery of every reward of ``model``
     (:func:`~droid_rl.evaluation.episodic_shaping.episodic_recovery`): per source
-    (:func:`reward_sources`) and demonstrator ``i``, the EPIC distance and the episode-return r of
+    (:attr:`~droid_rl.evaluation.model.LearnedModel.reward_sources`) and demonstrator ``i``, the EPIC distance and the episode-return r of
     the learned ``R_i`` against the true ``R_i`` over every episode of ``episodes`` (whoever
     demonstrated it: ``R_i`` is scored on the others' behaviour too).
 
@@ -146,7 +138,7 @@ def shaping_recovery(model, episodes: TensorDictBase, episode_ids: np.ndarray,
     from envs.cartpole import true_reward
 
     rows = []
-    for source in reward_sources(model):
+    for source in model.reward_sources:
         for i in range(n_demonstrators):
             def learned(s, a, s2, d, i=i, source=source):
                 return model.transition_reward(s, a, s2, d, i, source=source)

@@ -152,7 +152,7 @@ def shaping_recovery(model, demos: TensorDictBase, sols, *, seed: int,
     """Shaping-invariant reward recovery of every reward of ``model`` on each held-out sol of
     ``demos``: per source (the reward head's mean, ``"posterior"``, and the Q-implied reward,
     ``"q"``, read with the method's own next value and discount; see
-    :func:`droid_rl.evaluation.cartpole.reward_sources`), the sol's planner's learned reward
+    :attr:`~droid_rl.evaluation.model.LearnedModel.reward_sources`), the sol's planner's learned reward
     against its true one over the sol's sampled paths (:func:`droid_rl.evaluation.shaping.sol_recovery`:
     ``return_r`` and ``demo_rank``).
 
@@ -161,10 +161,9 @@ def shaping_recovery(model, demos: TensorDictBase, sols, *, seed: int,
         ``value``.
     """
     from droid_rl.evaluation import shaping
-    from droid_rl.evaluation.cartpole import reward_sources
     from envs.mars.planners import true_reward
 
-    sources = reward_sources(model)
+    sources = model.reward_sources
     rows = []
     for path in shaping.iter_sol_paths(demos, sols, midpoints, seed):
         i = path["planner"]

@@ -122,6 +122,13 @@ class LearnedModel:
         return callable(getattr(self.loss, "q_reward", None))
 
     @property
+    def reward_sources(self) -> tuple[str, ...]:
+        """Every reward the method gives, as :meth:`transition_reward`'s ``source`` names them:
+        ``"posterior"`` (the reward head's mean; AVRIL-type methods) and ``"q"`` (``r_Q``; every
+        method with a Bellman identity); none for behavioural cloning."""
+        return tuple(s for s, has in (("posterior", self.has_reward), ("q", self.has_q_reward)) if has)
+
+    @property
     def has_transition_reward(self) -> bool:
         """Whether :meth:`transition_reward` answers with the method's default reward: every
         method with a reward (the AVRIL-type methods' posterior mean, IQ-Learn's ``r_Q``), not
