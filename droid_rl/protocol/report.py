@@ -311,8 +311,11 @@ def domain_section(
         lines += means_table(stats, domain, experiment, "paper", paper) + [""]
     exp3 = [r for r in stats.records if r["experiment"] == EXP3 and r["method"] == TRUE_REWARD]
     if exp3:
+        # the built-in domains' wording as it was; a user's data names its own reward
+        reward = ("*true* reward" if d.reference_reward_name == "true reward"
+                  else f"*{d.reference_reward_name}*")
         lines += [
-            "Reference (not tested): CQL on the *true* reward of each demonstrator, held-out: "
+            f"Reference (not tested): CQL on the {reward} of each demonstrator, held-out: "
             + ", ".join(
                 f"{METRIC_LABEL[m]} {np.mean([r['value'] for r in exp3 if r['metric'] == m]):.3f}"
                 for m in d.metrics
