@@ -417,6 +417,29 @@ class LearnedModel:
         """Greedy actions ``argmax_a Q_i(s, a)``, int64 ``[B]``."""
         return self.q_values(observation, demonstrator, action_features).argmax(-1)
 
+    def add_demonstrator(self, demos, *, iterations: int = 300, batch_size: int | None = None,
+                         lr: float = 1e-3, seed: int = 0, progress: bool = False) -> LearnedModel:
+        """A new model with one more demonstrator, ``N`` (the old ``n_members``; a pooled model
+        answers the same for it as for everyone), trained on ``demos`` (``[T]`` transitions of
+        the newcomer; their ids are ignored) with the method's own loss; this model is not
+        changed. Task parts and old members stay frozen; a network without a task part gets a
+        new member trained from scratch (AVRIL Single, BC, IQ-Learn: the honest baseline); a
+        pooled model (AVRIL Batch, BC Pooled) is fine-tuned whole. The new member starts from a
+        ``seed``-ed fresh draw of the members' initialiser. :func:`droid_rl.adaptation.adapt_loss`
+        says more."""
+        from droid_rl.adaptation import add_demonstrator
+
+        return add_demonstrator(self, demos, iterations=iterations, batch_size=batch_size, lr=lr,
+                                seed=seed, progress=progress)
+
+    def closest_demonstrator(self, demos) -> list[tuple[int, float]]:
+        """``[(member, mean log-likelihood per transition of demos' actions under its policy)]``
+        over every member, best first: whose style the new demonstrations are closest to
+        (:func:`droid_rl.adaptation.closest_demonstrator`)."""
+        from droid_rl.adaptation import closest_demonstrator
+
+        return closest_demonstrator(self, demos)
+
     def policy(
         self,
         demonstrator: int | None = None,
