@@ -854,6 +854,68 @@ CASES += [
         t, ["--train-fraction", "1.0"]), r"--train-fraction"),
 ]
 
+def _adapt_demos(obs_dim: int = 4, n_actions: int = 2):
+    """A newcomer's demonstrations (any ids: they all become the new member)."""
+    return make_demonstrations(raw_demos((2,), steps=4, obs_dim=obs_dim, n_actions=n_actions,
+                                         seed=5), n_actions=n_actions)
+
+
+def _unbuilt_model():
+    """A model whose loss has no method config (not built by MethodConfig.create)."""
+    from droid_rl.evaluation import LearnedModel
+
+    loss = _loss()
+    del loss.build_config
+    return LearnedModel(loss)
+
+
+def _cli_adapt(tmp: Path, argv: list[str]):
+    """``droid-rl adapt`` on a saved two-demonstrator model and a newcomer's folder, ``argv``
+    overriding (argparse keeps an option's last value), up to the error it raises."""
+    from droid_rl.cli import build_parser
+
+    model, data = tmp / "model.pt", tmp / "newcomer"
+    if not model.exists():
+        save_method(model, _loss())
+    if not data.exists():
+        save_demonstrations(_adapt_demos(), data, n_actions=2)
+    args = build_parser().parse_args(["adapt", "--model", str(model), "--data", str(data),
+                                      "--out", str(tmp / "adapted.pt"), *argv])
+    return args.func(args)
+
+
+def _three_action_folder(tmp: Path) -> str:
+    return str(save_demonstrations(_adapt_demos(n_actions=3), tmp / "three", n_actions=3))
+
+
+CASES += [
+    Case("adapt-empty-data", lambda t: _model().add_demonstrator(_adapt_demos()[:0]), r"^demos"),
+    Case("adapt-not-demonstrations", lambda t: _model().add_demonstrator([1, 2]), r"^demos"),
+    Case("adapt-observation-width", lambda t: _model().add_demonstrator(_adapt_demos(obs_dim=5)),
+         r"^observation"),
+    Case("adapt-action-out-of-range", lambda t: _model().add_demonstrator(
+        _adapt_demos(n_actions=3)), r"action"),
+    Case("adapt-features-missing", lambda t: _model(feature_dim=3).add_demonstrator(_adapt_demos()),
+         r"^action_features"),
+    Case("adapt-iterations-zero", lambda t: _model().add_demonstrator(_adapt_demos(), iterations=0),
+         r"^iterations"),
+    Case("adapt-loss-without-method-config", lambda t: _unbuilt_model().add_demonstrator(
+        _adapt_demos()), r"^model"),
+    Case("closest-demonstrator-observation-width", lambda t: _model().closest_demonstrator(
+        _adapt_demos(obs_dim=5)), r"^observation"),
+    Case("adapt-cli-model-not-a-model-file", lambda t: _cli_adapt(t, ["--model", str(_written(
+        t / "notes.pt", lambda p: p.write_bytes(b"not a model")))]), r"^path"),
+    Case("adapt-cli-model-missing", lambda t: _cli_adapt(t, ["--model", str(t / "none.pt")]),
+         r"^--model"),
+    Case("adapt-cli-iterations-zero", lambda t: _cli_adapt(t, ["--iterations", "0"]),
+         r"^--iterations"),
+    Case("adapt-cli-observation-width", lambda t: _cli_adapt(t, ["--data", str(save_demonstrations(
+        _adapt_demos(obs_dim=5), t / "wide", n_actions=2))]), r"^observation"),
+    Case("adapt-cli-action-count", lambda t: _cli_adapt(t, ["--data", _three_action_folder(t)]),
+         r"^n_actions"),
+    Case("adapt-cli-out-is-a-folder", lambda t: _cli_adapt(t, ["--out", str(t)]), r"^--out"),
+]
+
 #: argparse rows: the flag is rejected by argparse itself (usage error, exit status 2).
 ARGPARSE_CASES: list[tuple[str, list[str], str]] = [
     ("recipe-unknown-logger", ["--logger", "foo"], "--logger"),
