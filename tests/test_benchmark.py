@@ -515,9 +515,9 @@ def test_kept_report_rebuilds_from_its_units_byte_for_byte(benchmark, tmp_path, 
 def extent_flags(config: dict) -> list[str]:
     """The flags that give a sweep the pieces beyond the paper a kept run's results.json
     ``config`` had: each one appears there only when it was on (the anchors, the
-    shaping-invariant reward recovery, experiment 3's Q-implied reward row)."""
+    shaping-invariant reward recovery, experiment 3's Q-implied reward row, Experiment 4)."""
     return [f"--{'' if config.get(key) else 'no-'}{key.replace('_', '-')}"
-            for key in ("anchors", "shaping_recovery", "q_reward_row")]
+            for key in ("anchors", "shaping_recovery", "q_reward_row", "exp4")]
 
 
 #: revision 3's confirmatory run (seeds 3-5, anchors in): its units and the report built from them
@@ -528,8 +528,9 @@ REV3_REPORT = ROOT / "docs" / "runs" / "protocol_rev3_report" / "results.json"
 def test_confirmatory_units_are_the_files_todays_defaults_look_for(benchmark):
     """Each unit of revision 3's confirmatory run is the file today's paper-size defaults (with
     the anchors, under today's job versions) look for without the pieces that came after it (the
-    shaping-invariant recovery, the Q-implied reward row), so `--cache docs/runs/protocol_rev3
-    --no-shaping-recovery --no-q-reward-row` reads it back and trains nothing; and it holds its own
+    shaping-invariant recovery, the Q-implied reward row, Experiment 4), so `--cache
+    docs/runs/protocol_rev3 --no-shaping-recovery --no-q-reward-row --no-exp4` reads it back and
+    trains nothing; and it holds its own
     domain and seed, every experiment and the anchors. A change to a default, a job version or a
     library version changes the key, and this fails: the run's units would no longer match the
     code that stays."""
@@ -537,7 +538,7 @@ def test_confirmatory_units_are_the_files_todays_defaults_look_for(benchmark):
     kept = sorted(REV3_UNITS.rglob("unit-*.json.gz"))
     assert kept
     config = benchmark.parse_args(["--cache", str(REV3_UNITS), "--no-shaping-recovery",
-                                   "--no-q-reward-row"])
+                                   "--no-q-reward-row", "--no-exp4"])
     assert config.anchors
     for f in kept:
         domain, seed = f.parts[-3], int(f.parts[-2].removeprefix("seed"))
@@ -553,7 +554,7 @@ def test_confirmatory_units_are_the_files_todays_defaults_look_for(benchmark):
 @pytest.mark.slow
 def test_confirmatory_report_rebuilds_from_its_units_byte_for_byte(benchmark, tmp_path, monkeypatch):
     """`python recipes/benchmark.py --seeds 3 4 5 --cache docs/runs/protocol_rev3 --out DIR
-    --no-shaping-recovery --no-q-reward-row` reads every unit of revision 3's confirmatory run
+    --no-shaping-recovery --no-q-reward-row --no-exp4` reads every unit of revision 3's confirmatory run
     back, runs no job, and writes the kept `results.json` byte for byte."""
     if not REV3_REPORT.exists():
         pytest.skip("docs/runs/protocol_rev3_report/results.json is built once the run's last unit "
@@ -581,7 +582,7 @@ def test_unit_keys_follow_the_settings_a_unit_depends_on(benchmark, tmp_path, mo
         [*base, "--mars-iterations", "7", "--permutations", "199", "--seeds", "0", "5"]))
     for extra in (["--cartpole-cql-iterations", "3"], ["--cartpole-ablations"], ["--no-cql"],
                   ["--lr", "1e-3"], ["--anchors"], ["--no-shaping-recovery"],
-                  ["--no-q-reward-row"]):
+                  ["--no-q-reward-row"], ["--no-exp4"]):
         assert key != unit_path("cartpole", 0, benchmark.parse_args([*base, *extra])), extra
     assert key != unit_path("cartpole", 1, benchmark.parse_args(base))
     # a bumped version of either job kind starts a fresh unit file

@@ -403,7 +403,7 @@ def test_kept_own_data_run_rebuilds_from_its_unit_byte_for_byte(tmp_path, monkey
 
     monkeypatch.setattr(backends, "run_local", no_training)
     monkeypatch.setattr(backends, "run_ray", no_training)
-    # the run predates experiment 3's Q-implied reward row
+    # the run predates experiment 3's Q-implied reward row and Experiment 4
     benchmark(["--data", *ids, "--env", "CartPole-v1", "--seeds", "0", "--no-progress",
-               "--no-q-reward-row", "--cache", str(kept / "units"), "--out", str(tmp_path / "out")])
+               "--no-q-reward-row", "--no-exp4", "--cache", str(kept / "units"), "--out", str(tmp_path / "out")])
     assert (tmp_path / "out" / "results.json").read_bytes() == (kept / "results.json").read_bytes()

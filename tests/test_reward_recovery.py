@@ -146,7 +146,7 @@ def test_the_pieces_beyond_the_paper_add_jobs_and_change_none(tmp_path, monkeypa
     them on trains no method again."""
     cache = tmp_path / "cache"
     off = main([*TINY, "--out", str(tmp_path / "off"), "--cache", str(cache),
-                "--no-shaping-recovery", "--no-q-reward-row"])
+                "--no-shaping-recovery", "--no-q-reward-row", "--no-exp4"])
     assert "shaping_recovery" not in off and "q_reward_row" not in off
     assert "shaping_recovery" not in off["config"]
 
@@ -155,11 +155,12 @@ def test_the_pieces_beyond_the_paper_add_jobs_and_change_none(tmp_path, monkeypa
     trained = []
     real = jobs_module.train_method
     monkeypatch.setattr(jobs_module, "train_method", lambda *a, **k: trained.append(a[0]) or real(*a, **k))
-    on = main([*TINY, "--out", str(tmp_path / "on"), "--cache", str(cache)])
+    on = main([*TINY, "--out", str(tmp_path / "on"), "--cache", str(cache), "--no-exp4"])
     assert trained == []  # every method read back from the cache
     for key in ("records", "reward_recovery", "heterogeneity", "experiment3_validity", "anchors"):
         assert json.dumps(on[key]) == json.dumps(off[key]), key  # NaN != NaN: compare the text
     assert on["config"] == {**off["config"], "shaping_recovery": True, "q_reward_row": True}
+    assert "experiment4" not in on
     row = on["q_reward_row"]["records"]
     assert row and {r["method"] for r in row} == {DROID_Q}
     assert {r["experiment"] for r in row} == {EXP3}
@@ -174,7 +175,7 @@ def test_the_pieces_beyond_the_paper_add_jobs_and_change_none(tmp_path, monkeypa
     assert "## Which reward to hand on" in report
     assert "## Reward recovery that shaping cannot move" not in (tmp_path / "off" / "report.md").read_text()
     # the same again from the cache's unit file: byte for byte
-    again = main([*TINY, "--out", str(tmp_path / "again"), "--cache", str(cache)])
+    again = main([*TINY, "--out", str(tmp_path / "again"), "--cache", str(cache), "--no-exp4"])
     assert trained == []
     assert json.dumps(again) == json.dumps(on)
     assert (tmp_path / "again" / "results.json").read_bytes() == (tmp_path / "on" / "results.json").read_bytes()

@@ -67,7 +67,16 @@ def run_unit(unit: Unit, config: ProtocolConfig) -> UnitOutput:
                                  [method_of.get(cql_model_name(s.name)) for s in group])
     ]
     references = [run_job(spec, config, data) for spec in unit.reference_specs()]
-    return assemble(unit, data, methods, cqls, references, recoveries)
+    folds = [run_job(spec, config, data) for spec in tqdm(
+        unit.fold_specs(), desc=f"{where}: experiment 4 folds",
+        disable=config.no_progress or not unit.exp4_folds)]
+    fold_of = {(s.name, s.demonstrator): out for s, out in zip(unit.fold_specs(), folds)}
+    adapted = [run_job(spec, config, data, fold_of[(spec.name, spec.demonstrator)])
+               for spec in tqdm(unit.adapt_specs(), desc=f"{where}: experiment 4 adaptations",
+                                disable=config.no_progress or not unit.exp4_folds)]
+    exp4_refs = [run_job(spec, config, data) for spec in unit.exp4_reference_specs()]
+    return assemble(unit, data, methods, cqls, references, recoveries,
+                    [*folds, *adapted, *exp4_refs])
 
 
 def run_local(units: list[Unit], config: ProtocolConfig) -> list[UnitOutput]:
@@ -247,21 +256,29 @@ def run_ray(units: list[Unit], config: ProtocolConfig) -> list[UnitOutput]:
             references = [task.remote(spec, config, data) for spec in unit.reference_specs()]
             recoveries = [task.remote(spec, config, data, method_of[spec.name])
                           for spec in unit.recovery_specs()]
-            submitted.append((unit, data, methods, cqls, references, recoveries))
+            folds = [task.remote(spec, config, data) for spec in unit.fold_specs()]
+            fold_of = {(s.name, s.demonstrator): f for s, f in zip(unit.fold_specs(), folds)}
+            exp4 = [*folds,
+                    *[task.remote(spec, config, data, fold_of[(spec.name, spec.demonstrator)])
+                      for spec in unit.adapt_specs()],
+                    *[task.remote(spec, config, data) for spec in unit.exp4_reference_specs()]]
+            submitted.append((unit, data, methods, cqls, references, recoveries, exp4))
         outputs, rows = [], []
-        for unit, data, methods, cqls, references, recoveries in submitted:
+        for unit, data, methods, cqls, references, recoveries, exp4 in submitted:
             data, methods = ray.get(data), ray.get(methods)
             cqls = [out for group in ray.get(cqls) for out in group]
             references, recoveries = ray.get(references), ray.get(recoveries)
-            outputs.append(assemble(unit, data, methods, cqls, references, recoveries))
+            exp4 = ray.get(exp4)
+            outputs.append(assemble(unit, data, methods, cqls, references, recoveries, exp4))
             specs = [
                 JobSpec("prepare", unit.domain, unit.seed),
                 *unit.method_specs(),
                 *unit.cql_specs(),
                 *unit.reference_specs(),
                 *unit.recovery_specs(),
+                *unit.exp4_specs(),
             ]
-            done = [data, *methods, *cqls, *references, *recoveries]
+            done = [data, *methods, *cqls, *references, *recoveries, *exp4]
             rows += [_job_row(s, o) for s, o in zip(specs, done)]
         write_ray_jobs(config.out / "ray_jobs.json", rows, ray.nodes())
         return outputs

@@ -24,6 +24,8 @@ from droid_rl.protocol.config import ProtocolConfig
 from droid_rl.protocol.results import JobResult, UnitOutput
 
 __all__ = [
+    "EXP4_KINDS",
+    "EXP4_VERSION",
     "JOB_VERSIONS",
     "RECOVERY_VERSION",
     "UNIT_FORMAT",
@@ -55,6 +57,12 @@ JOB_VERSIONS = {"method": 3, "cql": 2, "reference": 1}
 #: entry is in every unit's key: a unit without recovery jobs keeps the key it had before they
 #: existed.
 RECOVERY_VERSION = 1
+#: The version of Experiment 4's jobs' code (droid_rl.protocol.experiment4, droid_rl.adaptation),
+#: apart from :data:`JOB_VERSIONS` for the same reason.
+EXP4_VERSION = 1
+#: Experiment 4's job kinds: a method trained on a fold, its adaptation to the fold's new
+#: demonstrators, a reference row on their test episodes
+EXP4_KINDS = ("fold", "adapt", "exp4_reference")
 UNIT_FORMAT = "droid-rl benchmark unit 1"
 
 
@@ -78,6 +86,9 @@ class JobSpec:
             return {self.kind: JOB_VERSIONS[self.kind]}
         if self.kind == "recovery":
             return {"method": JOB_VERSIONS["method"], "recovery": RECOVERY_VERSION}
+        if self.kind in EXP4_KINDS:
+            base = "reference" if self.kind == "exp4_reference" else "method"
+            return {base: JOB_VERSIONS[base], "exp4": EXP4_VERSION}
         return {k: JOB_VERSIONS[k] for k in ("method", "cql")}
 
 
@@ -98,7 +109,7 @@ def library_versions() -> dict[str, str]:
 # the shared settings that say which units a sweep has and how it is analysed, not what a job
 # computes
 _EXTENT = ("domains", "seeds", "no_ablations", "anchors", "shaping_recovery", "q_reward_row",
-           "permutations")
+           "exp4", "permutations")
 # the shared settings that change experiment 3 only
 _EXPERIMENT3 = ("no_cql",)
 
@@ -108,7 +119,7 @@ def job_settings(kind: str, domain: str, config: ProtocolConfig) -> dict:
     sweep's extent (domains, seeds, which methods run), the statistics' permutations and the other
     domains' settings and, for a method, the downstream CQL's (a rerun with other CQL settings
     reuses the trained methods). Flat, as in results.json's ``config``."""
-    method = kind in ("method", "reference", "recovery")
+    method = kind in ("method", "reference", "recovery", *EXP4_KINDS)
     settings = config.settings(domain)
     own = settings.flat(("sizes", "cql", "cql_data"), experiment3=not method)
     domains_keys = {k for s in config.domain_settings.values() for k in s.flat()}
@@ -153,12 +164,13 @@ def unit_path(
     methods: list[str],
     cql_runs: list[tuple[str, int]],
     recoveries: list[str] = (),
+    exp4: list = (),
 ) -> Path | None:
     """``CACHE/<domain>/seed<seed>/unit-<key>.json.gz``, or ``None`` without a cache. The key holds
     what the unit's output depends on: its settings (experiment 3's included), which methods,
     downstream runs and recovery jobs it has, the job versions and the libraries' versions (the
     recovery jobs and their version only where it has some, so that a unit without them keeps its
-    earlier key)."""
+    earlier key; Experiment 4's jobs likewise)."""
     if config.cache is None:
         return None
     doc = {
@@ -173,6 +185,9 @@ def unit_path(
     if recoveries:
         doc["recovery_jobs"] = list(recoveries)
         doc["recovery_version"] = RECOVERY_VERSION
+    if exp4:
+        doc["exp4_jobs"] = [list(j) for j in exp4]
+        doc["exp4_version"] = EXP4_VERSION
     key = _key(doc)
     return config.cache / domain / f"seed{seed}" / f"unit-{key}.json.gz"
 

@@ -69,6 +69,9 @@ class ProtocolConfig:
     # beyond the paper: experiment 3's row "DROID (Q-implied reward)", CQL on DROID's r_Q, kept
     # apart from the paper's counts (droid_rl.protocol.q_reward_row)
     q_reward_row: bool = True
+    # beyond the paper: Experiment 4, a new demonstrator (zero-shot task parts and few-shot
+    # adaptation; droid_rl.protocol.experiment4), in jobs of its own
+    exp4: bool = True
     # where the networks train and run ("cpu", "cuda", "cuda:1"); another device may change the
     # last digits of the results, so it enters results.json's config (and the cache keys) when
     # it is not the CPU
@@ -163,7 +166,7 @@ class ProtocolConfig:
                 raise ConfigError(f"--{name}: expected an integer, got {value!r}")
             if value < 1:
                 raise ConfigError(f"--{name}: expected an integer >= 1, got {value}")
-        for name in ("anchors", "shaping_recovery", "q_reward_row"):
+        for name in ("anchors", "shaping_recovery", "q_reward_row", "exp4"):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"--{name.replace('_', '-')}: expected true or false, got "
                                   f"{getattr(self, name)!r}")
@@ -231,7 +234,7 @@ class ProtocolConfig:
         """The settings that determine the results (results.json's ``config``), flat: the shared
         ones and every registered domain's as ``<domain>_<field>``, section by section
         (:data:`~droid_rl.protocol.domains.SECTIONS`), the layout of the kept runs' results.json.
-        ``no_cql``, ``anchors``, ``shaping_recovery`` and ``q_reward_row`` appear only when set and
+        ``no_cql``, ``anchors``, ``shaping_recovery``, ``q_reward_row`` and ``exp4`` appear only when set and
         ``device`` only when not the CPU, so that a sweep with every experiment, without the
         pieces beyond the paper and on the CPU keeps the config (and the cache keys) it had before
         these settings existed."""
@@ -251,6 +254,8 @@ class ProtocolConfig:
             out["shaping_recovery"] = True
         if self.q_reward_row:
             out["q_reward_row"] = True
+        if self.exp4:
+            out["exp4"] = True
         if self.device != "cpu":
             out["device"] = self.device
         return out

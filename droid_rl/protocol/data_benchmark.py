@@ -79,6 +79,10 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
                    help="weight of the conservative term (0.001)")
     g.add_argument("--cql-reward-scale", choices=("none", "max"), default=s.cql_reward_scale,
                    help="rescale every relabelled reward into [-1, 1] ('max') or not ('none')")
+    p.add_argument("--exp4", action=argparse.BooleanOptionalAction, default=True,
+                   help="Experiment 4 with 3 demonstrators or more: each held out in turn, the "
+                        "methods trained on the others, scored zero-shot and after adapting to 1, "
+                        "3 and 10 of its episodes (docs/protocol.md \"Experiment 4\"; default: on)")
     g.add_argument("--q-reward-row", action=argparse.BooleanOptionalAction, default=True,
                    help="with droid among --methods: also run CQL on DROID's Q-implied reward "
                         "r_Q, a row of its own beside DROID's reward head (docs/protocol.md "
@@ -174,7 +178,7 @@ def main(argv: Sequence[str] | None = None, prog: str | None = None) -> dict:
               "threads": a.threads, "device": a.device, "out": a.out,
               "no_progress": a.no_progress, "cache": a.cache, "backend": a.backend,
               "address": a.address, "ray_cpus": a.ray_cpus, "logger": a.logger,
-              "cql_stack": a.cql_stack, "q_reward_row": a.q_reward_row}
+              "cql_stack": a.cql_stack, "q_reward_row": a.q_reward_row, "exp4": a.exp4}
     # the shared settings are checked before anything is written, too
     with only_registered(DataSet(dataset, env=env)):
         ProtocolConfig.paper(domains=("dataset",), domain_settings={"dataset": settings}, **shared)

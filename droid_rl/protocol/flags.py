@@ -77,6 +77,15 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
         "r_Q, compared with DROID's reward head and IQ-Learn's reward apart from the paper's "
         "counts (default: on; --no-q-reward-row rebuilds reports kept from before it existed)",
     )
+    p.add_argument(
+        "--exp4",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="beyond the paper: Experiment 4, a new demonstrator: demonstrators held out in folds, "
+        "the task parts scored zero-shot and every method adapted to 1, 3 and 10 of the new "
+        "demonstrator's episodes (default: on; --no-exp4 rebuilds reports kept from before it "
+        "existed)",
+    )
     for name in domain_names():
         domain = get_domain(name)
         domain_flags(

@@ -38,6 +38,14 @@ from droid_rl.protocol.anchors import anchor_cql_runs, anchor_methods
 from droid_rl.protocol.cache import JobSpec
 from droid_rl.protocol.config import ProtocolConfig
 from droid_rl.protocol.domains import Domain, get_domain
+from droid_rl.protocol.experiment4 import (
+    adapt_job,
+    adapt_methods,
+    exp4_reference_job,
+    fold_job,
+    fold_methods,
+    fold_rebuild,
+)
 from droid_rl.protocol.experiments import (
     EXP1,
     EXP2,
@@ -76,6 +84,10 @@ class Unit:
     references: tuple[str, ...] = REFERENCE_ROWS
     #: the methods whose rewards get a shaping-invariant recovery job
     recoveries: tuple[str, ...] = ()
+    #: Experiment 4: how many folds, the methods each fold trains and those it adapts
+    exp4_folds: int = 0
+    exp4_fold_methods: tuple[str, ...] = ()
+    exp4_adapt_methods: tuple[str, ...] = ()
 
     def method_specs(self) -> list[JobSpec]:
         return [JobSpec("method", self.domain, self.seed, name) for name in self.methods]
@@ -89,11 +101,29 @@ class Unit:
     def recovery_specs(self) -> list[JobSpec]:
         return [JobSpec("recovery", self.domain, self.seed, name) for name in self.recoveries]
 
+    def fold_specs(self) -> list[JobSpec]:
+        return [JobSpec("fold", self.domain, self.seed, name, f)
+                for f in range(self.exp4_folds) for name in self.exp4_fold_methods]
+
+    def adapt_specs(self) -> list[JobSpec]:
+        return [JobSpec("adapt", self.domain, self.seed, name, f)
+                for f in range(self.exp4_folds) for name in self.exp4_adapt_methods]
+
+    def exp4_reference_specs(self) -> list[JobSpec]:
+        if not self.exp4_folds:
+            return []
+        return [JobSpec("exp4_reference", self.domain, self.seed, name) for name in self.references]
+
+    def exp4_specs(self) -> list[JobSpec]:
+        """Every Experiment 4 job, in the order :func:`assemble` takes their results."""
+        return [*self.fold_specs(), *self.adapt_specs(), *self.exp4_reference_specs()]
+
     def path(self, config: ProtocolConfig):
         """Its unit file (:func:`droid_rl.protocol.cache.unit_path`), or ``None``."""
         return cache.unit_path(
             self.domain, self.seed, config, list(self.methods), list(self.cql_runs),
             list(self.recoveries),
+            [(s.kind, s.name, s.demonstrator) for s in self.exp4_specs()],
         )
 
 
@@ -119,7 +149,10 @@ def build_graph(config: ProtocolConfig) -> list[Unit]:
         recoveries = ()
         if config.shaping_recovery and able.reward_recovery and d.shaping_metrics:
             recoveries = tuple(m for m in methods if has_a_reward(m))
-        units.append(Unit(domain, seed, tuple(methods), tuple(runs), references, recoveries))
+        folds = len(d.exp4_folds(seed, config)) if config.exp4 else 0
+        units.append(Unit(domain, seed, tuple(methods), tuple(runs), references, recoveries,
+                          folds, tuple(fold_methods(methods)) if folds else (),
+                          tuple(adapt_methods(methods)) if folds else ()))
     return units
 
 
@@ -487,13 +520,15 @@ def run_job(
     jobs ran before it in the same process. With a cache, a finished job is read back instead.
 
     Returns the unit's data (the domain's :meth:`~Domain.prepare`, with its ``seconds`` and
-    ``cached``) for a ``prepare`` job, else its :class:`JobResult` (a method's:
-    :class:`MethodResult`). ``method``: the method result a ``cql`` or ``recovery`` job reads."""
+    ``cached``) for a ``prepare`` job, else its :class:`JobResult` (a method's or a fold's:
+    :class:`MethodResult`). ``method``: the method result a ``cql`` or ``recovery`` job reads
+    (an ``adapt`` job: its fold's)."""
     torch.set_num_threads(config.threads)
     single_threaded_blas()
     path = cache.job_path(spec, config)
     if path is not None and path.exists():
         rebuild = (_model_back(spec.name, data, config.device) if spec.kind == "method"
+                   else fold_rebuild(spec, data, config) if spec.kind == "fold"
                    else JobResult.from_plain)
         out = cache.load_job(path, rebuild)
         if out is not None:
@@ -511,6 +546,12 @@ def run_job(
             out = reference_job(spec, data, config)
         elif spec.kind == "recovery":
             out = recovery_job(spec, data, method, config)
+        elif spec.kind == "fold":
+            out = fold_job(spec, data, config)
+        elif spec.kind == "adapt":
+            out = adapt_job(spec, data, method, config)
+        elif spec.kind == "exp4_reference":
+            out = exp4_reference_job(spec, data, config)
         else:
             out = cql_job(spec, data, method, config)
         out.seconds, out.cached = time.perf_counter() - t, False
@@ -554,13 +595,19 @@ def assemble(
     cqls: list[JobResult],
     references: list[JobResult],
     recoveries: list[JobResult] = (),
+    exp4: list[JobResult] = (),
 ) -> UnitOutput:
     """A unit's output from its jobs' results, in a fixed order: the methods' records, then
     experiment 3's, then the reference rows'; the recovery jobs' records apart (``shaping``).
     ``seconds`` adds up the jobs' run times (a stage "reward recovery" only where there are
     recovery jobs)."""
-    jobs = [*methods, *cqls, *references, *recoveries]
+    jobs = [*methods, *cqls, *references, *recoveries, *exp4]
     stages = {"reward recovery": sum(out.seconds for out in recoveries)} if recoveries else {}
+    if exp4:  # its folds' training and its adaptations apart (docs/protocol.md "Experiment 4")
+        kinds = [s.kind for s in unit.exp4_specs()]
+        for kind, stage in (("fold", "experiment 4: folds"), ("adapt", "experiment 4: adaptations"),
+                            ("exp4_reference", "experiment 4: reference rows")):
+            stages[stage] = sum(out.seconds for k, out in zip(kinds, exp4) if k == kind)
     reference_records = [r for out in references for r in out.records]
     return UnitOutput(
         records=[r for out in (*methods, *cqls) for r in out.records]
@@ -583,4 +630,5 @@ def assemble(
             data, {name: out.paths for name, out in zip(unit.methods, methods)}
         ),
         shaping=[r for out in recoveries for r in out.records],
+        exp4=[r for out in exp4 for r in out.records],
     )

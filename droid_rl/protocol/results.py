@@ -93,7 +93,8 @@ class UnitOutput:
     ``figure_summary``: what the domain keeps for its own figures
     (:meth:`~droid_rl.protocol.domains.Domain.figure_summary`), or ``None``; ``shaping``: the
     shaping-invariant reward recovery's records (droid_rl.protocol.reward_recovery), empty for a
-    unit without recovery jobs."""
+    unit without recovery jobs; ``exp4``: Experiment 4's records (droid_rl.protocol.experiment4),
+    likewise."""
 
     records: list[dict]
     recovery: list[dict]
@@ -106,6 +107,7 @@ class UnitOutput:
     figure_summary: dict | None = None
     posterior: list[dict] = field(default_factory=list)
     shaping: list[dict] = field(default_factory=list)
+    exp4: list[dict] = field(default_factory=list)
 
     def to_plain(self) -> dict:
         """The unit file's content: everything but the training curves (they run to megabytes
@@ -116,6 +118,8 @@ class UnitOutput:
                "seconds": self.seconds, "jobs": self.jobs, "stage_seconds": self.stage_seconds}
         if self.shaping:
             out["shaping"] = self.shaping
+        if self.exp4:
+            out["exp4"] = self.exp4
         if self.figure_summary is not None:
             out["sol_figure"] = self.figure_summary
         out["features"] = [
@@ -134,7 +138,8 @@ class UnitOutput:
         return cls(records=doc["records"], recovery=doc["recovery"], features=features,
                    curves=[], seconds=doc["seconds"], cached_jobs=doc["jobs"], jobs=doc["jobs"],
                    stage_seconds=doc["stage_seconds"], figure_summary=doc.get("sol_figure"),
-                   posterior=doc.get("posterior", []), shaping=doc.get("shaping", []))
+                   posterior=doc.get("posterior", []), shaping=doc.get("shaping", []),
+                   exp4=doc.get("exp4", []))
 
 
 @dataclass

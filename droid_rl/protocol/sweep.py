@@ -15,6 +15,12 @@ from droid_rl.protocol.analysis import analyse
 from droid_rl.protocol.anchors import analyse_anchors, anchor_results, anchors_section
 from droid_rl.protocol.backends import run_graph
 from droid_rl.protocol.config import ProtocolConfig
+from droid_rl.protocol.experiment4 import (
+    analyse_exp4,
+    exp4_figure,
+    exp4_results,
+    exp4_section,
+)
 from droid_rl.protocol.figures import draw_figures
 from droid_rl.protocol.flags import parse_args
 from droid_rl.protocol.jobs import build_graph
@@ -91,6 +97,10 @@ def run_protocol(config: ProtocolConfig) -> dict:
                if (a := analyse_shaping(d, runs[d], trained[d])) is not None}
     q_rows = {d: a for d in config.domains
               if (a := analyse_q_reward(d, stats[d], config, trained[d])) is not None}
+    exp4 = {d: a for d in config.domains
+            if (a := analyse_exp4(d, runs[d], trained[d], config)) is not None}
+    exp4_figures = {d: str(f) for d, a in exp4.items()
+                    if (f := exp4_figure(d, a, figures_dir)) is not None}
     figures = draw_figures(stats, runs, config, figures_dir)
     seconds["statistics and figures"] = time.perf_counter() - t
     seconds["total"] = time.perf_counter() - t0
@@ -103,9 +113,12 @@ def run_protocol(config: ProtocolConfig) -> dict:
         results = q_reward_results(results, q_rows)
     if shaping:
         results = shaping_results(results, shaping)
+    if exp4:
+        results = exp4_results(results, exp4)
     sections = [*(anchors_section(anchors, config) if anchors else []),
                 *(q_reward_section(q_rows) if q_rows else []),
-                *(shaping_section(shaping) if shaping else [])]
+                *(shaping_section(shaping) if shaping else []),
+                *(exp4_section(exp4, exp4_figures) if exp4 else [])]
     report = render_report(
         stats, results["reward_recovery"], config, seconds, [str(f) for f in figures], cached,
         sections=sections,

@@ -212,6 +212,13 @@ class Domain(ABC):
         """
         raise NotImplementedError(f"{self.name}: no shaping-invariant reward recovery")
 
+    def exp4_folds(self, seed: int, config: ProtocolConfig) -> list[tuple[int, ...]]:
+        """Experiment 4's folds of one seed (docs/protocol.md "Experiment 4"): the demonstrators
+        each fold holds out. Default: each demonstrator in turn, with 3 demonstrators or more (a
+        fold must leave two to learn from); none with fewer."""
+        n = self.n_demonstrators(config)
+        return [(i,) for i in range(n)] if n >= 3 else []
+
     def heterogeneity(self, runs: list[UnitOutput], config: ProtocolConfig):
         """The pairwise PERMANOVA of the demonstrators (a
         :class:`~droid_rl.stats.PairwisePermanova`) over the heterogeneity features of every unit

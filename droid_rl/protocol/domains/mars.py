@@ -152,6 +152,15 @@ class Mars(Domain):
     def reward_recovery(self, model, heldout, config):
         return mars_eval.reward_recovery(model, heldout, self.n_demonstrators(config))
 
+    def exp4_folds(self, seed, config):
+        """One fold of two planners, drawn by the seed: a Mars method takes minutes to train, so
+        eight folds of one would cost eight trainings of every method."""
+        n = self.n_demonstrators(config)
+        if n < 4:
+            return super().exp4_folds(seed, config) if n >= 3 else []
+        held = np.random.default_rng([seed, 4]).choice(n, size=2, replace=False)
+        return [tuple(sorted(int(i) for i in held))]
+
     def shaping_recovery(self, model, data, *, seed, config):
         rows = mars_eval.shaping_recovery(model, data["heldout"], data["sols"], seed=seed)
         return [{"source": r["source"], "demonstration": r["sol"], "demonstrator": r["planner"],
