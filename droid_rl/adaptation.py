@@ -9,9 +9,9 @@ model it starts from is not changed. What is trained depends on the method:
   2, 3, 5; a task Q: policy distillation, DROID / ablations 1, 2, 3, 6): frozen, with every old
   member. The new member is the strategy part on top of it, so a newcomer inherits what the
   others share and learns only its own deviation.
-- **a network without a task part** (MSRD's Q, AVRIL Single, ablation 4, BC, IQ-Learn, the reward
-  of ablation 6): the new member is a whole network of its own, trained from scratch on the new
-  data, the old members frozen. For AVRIL Single, BC and IQ-Learn that is all there is: the honest
+- **a network without a task part** (the Q of MSRD and ablation 5, AVRIL Single, ablation 4, BC,
+  IQ-Learn, the reward of ablation 6): the new member is a whole network of its own, trained
+  from scratch on the new data, the old members frozen. For AVRIL Single, BC and IQ-Learn that is all there is: the honest
   baseline, nothing learned from the other demonstrators carries over.
 - **a pooled model** (AVRIL Batch, BC Pooled; ``per_demonstrator=False``): there is one model for
   everyone, so it is fine-tuned (every weight) on the new data. It still answers the same for
