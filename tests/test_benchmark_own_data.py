@@ -329,8 +329,9 @@ def test_experiment_3_trains_stacked_and_each_run_is_bitwise_its_own(tmp_path, m
     run(tmp_path / "alone", data, *flags, "--cql-stack", "1")
     assert groups == []
     stacked = run(tmp_path / "stacked", data, *flags, "--cql-stack", "4")
-    # 3 methods and the two reference rewards per demonstrator: 10 runs, in groups of 4, 4 and 2
-    assert groups == [4, 4, 2]
+    # 3 methods, the two reference rewards and DROID's Q-implied reward per demonstrator: 12 runs,
+    # in groups of 4
+    assert groups == [4, 4, 4]
     assert (tmp_path / "stacked" / "results.json").read_bytes() == \
         (tmp_path / "alone" / "results.json").read_bytes()
     # the runs learned different policies (equal records would pass trivially otherwise)
