@@ -370,10 +370,10 @@ def add_demonstrator(
     (``model.n_members`` for a per-demonstrator method), trained on ``demos``: the task parts and
     the old members frozen, a pooled model fine-tuned (:func:`adapt_loss`). ``model`` is not
     changed."""
-    from droid_rl.evaluation.model import LearnedModel
-
-    return LearnedModel(adapt_loss(model.loss, demos, iterations=iterations,
-                                   batch_size=batch_size, lr=lr, seed=seed, progress=progress))
+    # type(model), not an import: droid_rl.evaluation's LearnedModel delegates here, and the
+    # two must not import each other
+    return type(model)(adapt_loss(model.loss, demos, iterations=iterations,
+                                  batch_size=batch_size, lr=lr, seed=seed, progress=progress))
 
 
 @torch.no_grad()

@@ -13,10 +13,8 @@ Subcommands:
 - ``relabel``: a trained model's learned reward written into demonstrations (``next/reward``):
   the reward posterior's mean, or with ``--reward-source q`` the Q-implied reward ``r_Q``
   (docs/method.md, "The Q-implied reward r_Q"), for offline RL on it;
-- ``adapt``: a new demonstrator joins a trained model: the known demonstrators ranked by how
-  likely their policies make its actions, then one more member trained on its episodes alone
-  (:mod:`droid_rl.adaptation`, docs/own_data.md#a-new-demonstrator-joins), saved as a new model
-  file;
+- ``adapt``: a new demonstrator joins a trained model file (:mod:`droid_rl.adaptation_cli`,
+  docs/own_data.md#a-new-demonstrator-joins);
 - ``benchmark``: the paper's protocol (:mod:`droid_rl.protocol`, the same flags as
   ``recipes/benchmark.py``), or, with ``--data``, the protocol on your own demonstrations
   (:mod:`droid_rl.protocol.data_benchmark`, docs/own_data.md#benchmark-your-data).
@@ -425,79 +423,9 @@ def _cmd_relabel(args) -> int:
 
 
 def _cmd_adapt(args) -> int:
-    """``adapt``: the closest known demonstrators, then the model with the new one, saved."""
-    import torch
+    from droid_rl.adaptation_cli import run_adapt
 
-    from droid_rl.adaptation import (
-        ADAPT_BATCH_SIZE,
-        adapt_loss,
-        check_adaptable,
-        closest_demonstrator,
-        describe_adaptation,
-    )
-    from droid_rl.evaluation import LearnedModel
-    from droid_rl.methods import load_method, save_method
-    from droid_rl.model_file import load_model
-    from droid_rl.validation import check_int, check_number, check_positive_int
-
-    log = (lambda *a: None) if args.quiet else (lambda *a: print(*a, flush=True))
-    # everything is checked before the data is read, and nothing is written before the end
-    if args.out.is_dir():
-        raise ConfigError(f"--out: {args.out} is a folder; expected the path of the model file to "
-                          "write")
-    if not args.model.is_file():
-        raise ConfigError(f"--model: {args.model} is not a file; expected a model file "
-                          "(droid-rl train --data ... --out model.pt, or save_method)")
-    loss = load_method(args.model)
-    cfg = check_adaptable(loss)
-    iterations = check_positive_int("--iterations", args.iterations)
-    batch_size = None if args.batch_size is None else check_positive_int("--batch-size",
-                                                                         args.batch_size)
-    lr = check_number("--lr", args.lr, minimum=0.0, min_open=True)
-    seed = check_int("--seed", args.seed, minimum=0)
-    extra = dict(load_model(args.model)[0].get("extra") or {})
-    model = LearnedModel(loss)
-    n_old = int(loss.build_config["build"]["n_demonstrators"])
-    old_names = extra.get("demonstrators")
-    if not isinstance(old_names, list) or len(old_names) != n_old:
-        old_names = list(range(n_old))
-    t = time.perf_counter()
-    demos, n_actions, names = _load_data(args.data, args.demonstrator_field, args.last_action)
-    if int(n_actions) != model.n_actions:
-        raise ConfigError(f"n_actions: --data {args.data} has {int(n_actions)} actions, the model "
-                          f"{model.n_actions}; expected demonstrations of the model's action set")
-    ranking = closest_demonstrator(model, demos)  # checks the data against the model
-    # the data's own name for its one demonstrator, else where it came from
-    new_name = names[0] if len(names) == 1 and isinstance(names[0], str) else str(args.data)
-    log(f"data: {demos.shape[0]} transitions, {len(torch.unique(demos['episode']))} episodes of "
-        f"the new demonstrator {new_name!r} ({time.perf_counter() - t:.1f} s)")
-    if cfg.per_demonstrator:
-        log("closest known demonstrators (mean log-likelihood per step of the new data's actions "
-            "under each one's policy, best first):")
-        for member, ll in ranking:
-            log(f"  {member} ({old_names[member]}): {ll:.4f}")
-    else:
-        log(f"{cfg.name} is pooled, one policy for everyone: mean log-likelihood per step of the "
-            f"new data's actions {ranking[0][1]:.4f}")
-    log(f"adapting: {describe_adaptation(cfg)}")
-    t = time.perf_counter()
-    batch = batch_size or min(ADAPT_BATCH_SIZE, demos.shape[0])
-    new = adapt_loss(loss, demos, iterations=iterations, batch_size=batch, lr=lr, seed=seed,
-                     progress=not args.quiet)
-    after = closest_demonstrator(LearnedModel(new), demos)
-    mine = dict(after)[n_old if cfg.per_demonstrator else 0]  # a pooled model has one member
-    history = new.adaptation_history
-    log(f"trained demonstrator {n_old} ({new_name}): {iterations} steps of batch {batch} in "
-        f"{time.perf_counter() - t:.1f} s, final loss {history[-1]['loss']:.4g}; its mean "
-        f"log-likelihood of the new data {mine:.4f}")
-    demonstrators = [n if isinstance(n, (int, str)) else str(n) for n in old_names] + [new_name]
-    adapted = list(extra.get("adapted") or []) + [
-        {"demonstrator": n_old, "data": str(args.data), "iterations": iterations,
-         "batch_size": batch, "lr": lr, "seed": seed, "from_model": str(args.model)}]
-    path = save_method(args.out, new, **{**extra, "demonstrators": demonstrators,
-                                         "adapted": adapted})
-    log(f"wrote {path} (droid_rl.methods.load_method loads it)")
-    return 0
+    return run_adapt(args, _load_data)
 
 
 def _cmd_benchmark(args) -> int:
@@ -656,34 +584,9 @@ def build_parser() -> argparse.ArgumentParser:
     rl.add_argument("--quiet", action="store_true", help="print nothing but errors")
     rl.set_defaults(func=_cmd_relabel, last_action="repeat")
 
-    ad = sub.add_parser(
-        "adapt", help="a new demonstrator joins a trained model (a new model file)",
-        description="Rank the model's demonstrators by the mean log-likelihood of the new "
-        "demonstrator's actions under each one's policy (whose style is the newcomer's closest "
-        "to), then train one more member, demonstrator N, on the new data alone with the method's "
-        "own loss: a strategy member on the frozen task parts (DROID, MSRD, distilling "
-        "ablations), a new member from scratch where a network has no task part (AVRIL Single, "
-        "BC, IQ-Learn), or the one pooled model fine-tuned (AVRIL Batch, BC Pooled). The old "
-        "members are frozen and --model is not changed; the new model file loads with "
-        "droid_rl.methods.load_method and can be adapted again (docs/own_data.md).")
-    ad.add_argument("--model", type=Path, required=True,
-                    help="the trained model file (droid-rl train --data ... --out model.pt, or "
-                         "save_method)")
-    ad.add_argument("--data", required=True, metavar="FOLDER_OR_MINARI_ID",
-                    help="the new demonstrator's episodes: a demonstration folder or a local "
-                         "Minari dataset id (every demonstrator id in it is the newcomer)")
-    ad.add_argument("--out", type=Path, required=True, help="the model file to write")
-    ad.add_argument("--iterations", type=int, default=300,
-                    help="adaptation steps (default 300)")
-    ad.add_argument("--batch-size", type=int, default=None,
-                    help="transitions per step (default min(256, transitions))")
-    ad.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate (default 1e-3)")
-    ad.add_argument("--seed", type=int, default=0,
-                    help="seed of the new member's initial weights and of the sampling (default 0)")
-    for flag in ("--demonstrator-field", "--last-action"):
-        ad.add_argument(flag, **dict(_DATA_OPTIONS)[flag])
-    ad.add_argument("--quiet", action="store_true", help="print nothing but errors")
-    ad.set_defaults(func=_cmd_adapt, last_action="repeat")
+    from droid_rl.adaptation_cli import add_adapt_parser
+
+    add_adapt_parser(sub, _DATA_OPTIONS).set_defaults(func=_cmd_adapt)
 
     b = sub.add_parser(
         "benchmark", help="run the paper's protocol (droid_rl.protocol; docs/protocol.md)",
