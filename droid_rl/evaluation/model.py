@@ -419,8 +419,9 @@ class LearnedModel:
 
     def add_demonstrator(self, demos, *, iterations: int = 300, batch_size: int | None = None,
                          lr: float = 1e-3, seed: int = 0, progress: bool = False) -> LearnedModel:
-        """A new model with one more demonstrator, ``N`` (the old ``n_members``; a pooled model
-        answers the same for it as for everyone), trained on ``demos`` (``[T]`` transitions of
+        """A new model with one more demonstrator, ``N`` (the number it was built for: the old
+        ``n_members`` of a per-demonstrator method; a pooled model keeps its one member and
+        answers the same for every id), trained on ``demos`` (``[T]`` transitions of
         the newcomer; their ids are ignored) with the method's own loss; this model is not
         changed. Task parts and old members stay frozen; a network without a task part gets a
         new member trained from scratch (AVRIL Single, BC, IQ-Learn: the honest baseline); a
