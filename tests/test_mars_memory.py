@@ -52,7 +52,7 @@ def test_each_job_frees_its_own_cycles_and_leaves_nothing_frozen():
 
     import torch
 
-    from droid_rl.protocol.jobs import released_after
+    from droid_rl.protocol.job_process import released_after
 
     class Holder:
         pass

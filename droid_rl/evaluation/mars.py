@@ -34,13 +34,8 @@ __all__ = [
     "demonstrated_paths",
     "path_features",
     "reward_recovery",
-    "shaping_recovery",
     "sol_metrics",
 ]
-
-#: midpoints sampled per held-out sol for the shaping-invariant recovery (as
-#: studies/reward_shaping.py); every one of the 4096 end waypoints follows each
-RECOVERY_MIDPOINTS = 32
 
 ENV_ID = "droid/MarsPathPlanning-v0"
 METRICS = ("hausdorff", "midpoint_distance", "final_distance", "log_likelihood", "true_return")
@@ -146,38 +141,3 @@ def reward_recovery(model, demos: TensorDictBase, n_planners: int) -> dict:
         out["task"] = reward_correlation(learned.ravel(), true_reward(feats, state, 0, part="task").ravel())
     return out
 
-
-def shaping_recovery(model, demos: TensorDictBase, sols, *, seed: int,
-                     midpoints: int = RECOVERY_MIDPOINTS) -> list[dict]:
-    """Shaping-invariant reward recovery of every reward of ``model`` on each held-out sol of
-    ``demos``: per source (the reward head's mean, ``"posterior"``, and the Q-implied reward,
-    ``"q"``, read with the method's own next value and discount; see
-    :attr:`~droid_rl.evaluation.model.LearnedModel.reward_sources`), the sol's planner's learned reward
-    against its true one over the sol's sampled paths (:func:`droid_rl.evaluation.shaping.sol_recovery`:
-    ``return_r`` and ``demo_rank``).
-
-    Returns:
-        One row per (source, sol, metric): ``source``, ``sol``, ``planner``, ``metric`` and
-        ``value``.
-    """
-    from droid_rl.evaluation import shaping
-    from envs.mars.planners import true_reward
-
-    sources = model.reward_sources
-    rows = []
-    for path in shaping.iter_sol_paths(demos, sols, midpoints, seed):
-        i = path["planner"]
-        truth = shaping.reward_returns(lambda s, f, i=i: true_reward(f, s, i))
-        learned = {}
-        if "posterior" in sources:
-            learned["posterior"] = shaping.reward_returns(
-                lambda s, f, i=i: model.reward(s, np.full(len(s), i), f)[0])
-        if "q" in sources:
-            learned["q"] = shaping.q_returns(
-                lambda s, f, i=i: model.q_values(s, np.full(len(s), i), f),
-                next_value=model.next_values, gamma=model.discount)
-        for source in sources:
-            for metric, value in shaping.sol_recovery(learned[source], truth, path).items():
-                rows.append({"source": source, "sol": path["sol"], "planner": i,
-                             "metric": metric, "value": value})
-    return rows

@@ -15,7 +15,8 @@ terminal state's potential 0, so the return of the path ``(m, w)`` is
   invariant to shaping and to positive scaling);
 - :func:`demonstrated_rank`: where the demonstrated path ranks among its sol's sampled paths;
 - :func:`sol_recovery`: both of one sol alone, the blocks of the benchmark's shaping-invariant
-  reward recovery (docs/protocol.md "Reward recovery").
+  reward recovery (docs/protocol.md "Reward recovery"), which :func:`shaping_recovery` reads for
+  every reward of a model.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from collections.abc import Callable, Iterator
 import gymnasium as gym
 import numpy as np
 from scipy.special import softmax
+from tensordict import TensorDictBase
 
 from droid_rl.evaluation import mars as mars_eval
 from droid_rl.evaluation.metrics import reward_correlation
@@ -37,9 +39,14 @@ __all__ = [
     "q_returns",
     "return_correlation",
     "reward_returns",
+    "shaping_recovery",
     "sol_paths",
     "sol_recovery",
 ]
+
+#: midpoints sampled per held-out sol for the benchmark's shaping-invariant recovery (as
+#: studies/reward_shaping.py); every one of the 4096 end waypoints follows each
+RECOVERY_MIDPOINTS = 32
 
 # reward(state [k, 9], action_features [k, A, F]) -> rewards [k, A] (also Q values, same shape)
 RewardFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
@@ -164,3 +171,38 @@ def sol_recovery(learned: ReturnsFn, true: ReturnsFn, path: dict) -> dict[str, f
     g_true = true(path)[0]
     return {"return_r": reward_correlation(g_learned.ravel(), g_true.ravel()),
             "demo_rank": float((g_learned < demo).mean())}
+
+
+def shaping_recovery(model, demos: TensorDictBase, sols, *, seed: int,
+                     midpoints: int = RECOVERY_MIDPOINTS) -> list[dict]:
+    """Shaping-invariant reward recovery of every reward of ``model`` on each held-out sol of
+    ``demos``: per source (the reward head's mean, ``"posterior"``, and the Q-implied reward,
+    ``"q"``, read with the method's own next value and discount; see
+    :attr:`~droid_rl.evaluation.model.LearnedModel.reward_sources`), the sol's planner's learned reward
+    against its true one over the sol's sampled paths (:func:`droid_rl.evaluation.sol_recovery`:
+    ``return_r`` and ``demo_rank``).
+
+    Returns:
+        One row per (source, sol, metric): ``source``, ``sol``, ``planner``, ``metric`` and
+        ``value``.
+    """
+    from envs.mars.planners import true_reward
+
+    sources = model.reward_sources
+    rows = []
+    for path in iter_sol_paths(demos, sols, midpoints, seed):
+        i = path["planner"]
+        truth = reward_returns(lambda s, f, i=i: true_reward(f, s, i))
+        learned = {}
+        if "posterior" in sources:
+            learned["posterior"] = reward_returns(
+                lambda s, f, i=i: model.reward(s, np.full(len(s), i), f)[0])
+        if "q" in sources:
+            learned["q"] = q_returns(
+                lambda s, f, i=i: model.q_values(s, np.full(len(s), i), f),
+                next_value=model.next_values, gamma=model.discount)
+        for source in sources:
+            for metric, value in sol_recovery(learned[source], truth, path).items():
+                rows.append({"source": source, "sol": path["sol"], "planner": i,
+                             "metric": metric, "value": value})
+    return rows

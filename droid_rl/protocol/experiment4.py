@@ -222,19 +222,17 @@ def _scored(domain: Domain, model, member, part, data, i, config, *, seed, metho
     return out
 
 
-def fold_job(spec, data: dict, config: ProtocolConfig) -> MethodResult:
+def fold_job(spec, data: dict, config: ProtocolConfig, *, train, recorder) -> MethodResult:
     """One method trained on one fold (``spec.demonstrator``: the fold's index), exactly as the
-    method jobs train (:func:`droid_rl.protocol.jobs.train_method`), and its zero-shot records
-    where it has a zero-shot policy. The model rides along for the fold's ``adapt`` job."""
-    from droid_rl.protocol.jobs import CurveRecorder, train_method
-
+    method jobs train (``train``: :func:`droid_rl.protocol.jobs.train_method`, ``recorder`` its
+    curve recorder class, passed in by the job runner), and its zero-shot records where it has a
+    zero-shot policy. The model rides along for the fold's ``adapt`` job."""
     domain = get_domain(spec.domain)
     _, fd = _fold(domain, data, spec, config)
-    curves = CurveRecorder(f"{domain.name}/seed{spec.seed}/exp4/fold{spec.demonstrator}/{spec.name}")
+    curves = recorder(f"{domain.name}/seed{spec.seed}/exp4/fold{spec.demonstrator}/{spec.name}")
     iterations, batch = domain.training_sizes(config)
-    model = train_method(spec.name, fd["net"], fd["train"], iterations=iterations,
-                         batch_size=batch, seed=spec.seed, lr=config.lr, logger=curves,
-                         device=config.device)
+    model = train(spec.name, fd["net"], fd["train"], iterations=iterations, batch_size=batch,
+                  seed=spec.seed, lr=config.lr, logger=curves, device=config.device)
     records = []
     if zero_shot_reason(spec.name) is None:
         for i, part in fd["new"].items():

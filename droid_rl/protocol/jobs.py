@@ -12,12 +12,8 @@ stacked groups, :func:`cql_groups`). :func:`assemble` turns a unit's job results
 
 from __future__ import annotations
 
-import contextlib
-import ctypes
-import gc
 import random
 import time
-from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -32,7 +28,7 @@ from droid_rl.data import (
 )
 from droid_rl.downstream import train_cql, train_cql_stacked
 from droid_rl.evaluation.model import LearnedModel
-from droid_rl.methods import build_loss, get_method
+from droid_rl.methods import build_loss
 from droid_rl.protocol import cache
 from droid_rl.protocol.anchors import anchor_cql_runs, anchor_methods
 from droid_rl.protocol.cache import JobSpec
@@ -54,9 +50,15 @@ from droid_rl.protocol.experiments import (
     REFERENCE_ROWS,
     TRUE_REWARD,
 )
+from droid_rl.protocol.job_process import (
+    released_after,
+    seed_unit,
+    single_threaded_blas,
+)
 from droid_rl.protocol.progress import steps_shown
 from droid_rl.protocol.q_reward_row import DROID_Q, q_reward_runs
 from droid_rl.protocol.results import JobResult, MethodResult, UnitOutput
+from droid_rl.protocol.reward_recovery import has_a_reward, recovery_job
 from droid_rl.training import TrainingConfig, train_offline
 
 __all__ = [
@@ -156,12 +158,6 @@ def build_graph(config: ProtocolConfig) -> list[Unit]:
     return units
 
 
-def has_a_reward(method: str) -> bool:
-    """Whether a method learns a reward: a reward head or a Bellman identity (every AVRIL-type
-    method and IQ-Learn; behavioural cloning learns a policy only)."""
-    return get_method(method).objective != "bc"
-
-
 class CurveRecorder:
     """A stand-in TorchRL logger that keeps the training curves in memory: a unit returns them with
     its results (from a Ray worker too) and the tracker replays them into the real logger.
@@ -173,62 +169,6 @@ class CurveRecorder:
 
     def log_scalar(self, name: str, value: float, step: int | None = None) -> None:
         self.rows.append((f"{self.prefix}/{name}", int(step or 0), float(value)))
-
-
-def seed_unit(seed: int) -> None:
-    """Every global RNG a job may touch, seeded from the unit's own seed: a job's result depends
-    on its inputs only, not on which jobs ran before it in the same process (local backend, or a
-    reused Ray worker)."""
-    random.seed(seed)
-    np.random.seed(seed)
-    torch.manual_seed(seed)
-
-
-def single_threaded_blas() -> None:
-    """numpy's and scipy's BLAS (and OpenMP) on one thread in this process, whatever
-    ``OMP_NUM_THREADS`` was when they loaded: a multi-threaded BLAS sums in another order and
-    changes the last digit of, e.g., the reward correlations, so a job run inside another program
-    (a test, a notebook) that loaded numpy first would not match a Ray worker."""
-    from threadpoolctl import threadpool_limits
-
-    threadpool_limits(1)
-
-
-def _trim_heap() -> None:
-    try:
-        ctypes.CDLL(None).malloc_trim(0)
-    except (AttributeError, OSError):
-        pass
-
-
-@contextlib.contextmanager
-def released_after() -> Iterator[None]:
-    """Run a job, then collect the reference cycles it left and trim the heap, scanning only the
-    objects created inside.
-
-    Two things kept a local sweep's resident memory growing from job to job (measured by
-    ``benchmarks/mars_memory.py``; docs/speed.md "Memory"): each downstream CQL run leaves its
-    replay buffer in reference cycles, which Python's collector frees only when it next runs, and
-    glibc keeps freed heap memory mapped. A collection and a ``malloc_trim`` after every job bring
-    the process back to its baseline (where the C library has no ``malloc_trim``, not glibc, only
-    the collection runs).
-
-    A full collection walks every object the process holds: torch's, scipy's and matplotlib's
-    modules make that about a quarter of a second, which is nothing beside a job of the paper's
-    sizes but about half of a tiny protocol run's sweep (56 jobs; docs/speed.md). Everything alive when the job starts
-    is frozen out of the collector's way meanwhile (``gc.freeze``, so the collection sees the
-    job's objects only) and thawed after; it is collected as usual later on. A process that froze
-    objects itself (e.g. before forking) keeps them frozen: then the collection is a full one."""
-    own = gc.get_freeze_count() == 0  # thawing must not undo a freeze that is not ours
-    if own:
-        gc.freeze()
-    try:
-        yield
-    finally:
-        gc.collect()
-        if own:
-            gc.unfreeze()
-        _trim_heap()
 
 
 def train_method(
@@ -366,18 +306,6 @@ def method_job(spec: JobSpec, data: dict, config: ProtocolConfig) -> MethodResul
         paths=paths,
         model=model,
     )
-
-
-def recovery_job(spec: JobSpec, data: dict, method: MethodResult,
-                 config: ProtocolConfig) -> JobResult:
-    """One method's shaping-invariant reward recovery (:meth:`Domain.shaping_recovery`) from its
-    trained model (``method``, from :func:`method_job`): its records, each with the domain, seed
-    and method."""
-    domain = get_domain(spec.domain)
-    rows = domain.shaping_recovery(method.model, data, seed=spec.seed, config=config)
-    keys = ("source", "demonstration", "demonstrator", "metric", "value")
-    return JobResult([{"domain": domain.name, "seed": spec.seed, "method": spec.name,
-                       **{k: r[k] for k in keys}} for r in rows])
 
 
 def reference_job(spec: JobSpec, data: dict, config: ProtocolConfig) -> JobResult:
@@ -547,7 +475,7 @@ def run_job(
         elif spec.kind == "recovery":
             out = recovery_job(spec, data, method, config)
         elif spec.kind == "fold":
-            out = fold_job(spec, data, config)
+            out = fold_job(spec, data, config, train=train_method, recorder=CurveRecorder)
         elif spec.kind == "adapt":
             out = adapt_job(spec, data, method, config)
         elif spec.kind == "exp4_reference":

@@ -19,11 +19,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from droid_rl.errors import DroidInputError
+from droid_rl.methods import get_method
 from droid_rl.protocol.analysis import comparison_data
 from droid_rl.protocol.domains import get_domain
 from droid_rl.protocol.experiments import LABEL, REFERENCE
 from droid_rl.protocol.report_format import fmt, num
-from droid_rl.protocol.results import UnitOutput
+from droid_rl.protocol.results import JobResult, UnitOutput
 from droid_rl.stats import MetricComparison, apa_table, compare_methods
 
 __all__ = [
@@ -31,12 +32,32 @@ __all__ = [
     "ShapingAnalysis",
     "analyse_shaping",
     "entrant_label",
+    "has_a_reward",
+    "recovery_job",
     "shaping_results",
     "shaping_section",
 ]
 
 #: a reward's source -> its words in the report
 SOURCES = {"posterior": "head", "q": "r_Q"}
+
+
+def has_a_reward(method: str) -> bool:
+    """Whether a method learns a reward: a reward head or a Bellman identity (every AVRIL-type
+    method and IQ-Learn; behavioural cloning learns a policy only)."""
+    return get_method(method).objective != "bc"
+
+
+def recovery_job(spec, data: dict, method, config) -> JobResult:
+    """One method's shaping-invariant reward recovery job (``spec``: a ``"recovery"``
+    :class:`~droid_rl.protocol.cache.JobSpec`; :meth:`Domain.shaping_recovery`) from its trained
+    model (``method``: its :func:`~droid_rl.protocol.jobs.method_job` result): its records, each
+    with the domain, seed and method."""
+    domain = get_domain(spec.domain)
+    rows = domain.shaping_recovery(method.model, data, seed=spec.seed, config=config)
+    keys = ("source", "demonstration", "demonstrator", "metric", "value")
+    return JobResult([{"domain": domain.name, "seed": spec.seed, "method": spec.name,
+                       **{k: r[k] for k in keys}} for r in rows])
 
 
 def entrant_label(method: str, source: str) -> str:

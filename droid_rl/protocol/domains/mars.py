@@ -162,7 +162,9 @@ class Mars(Domain):
         return [tuple(sorted(int(i) for i in held))]
 
     def shaping_recovery(self, model, data, *, seed, config):
-        rows = mars_eval.shaping_recovery(model, data["heldout"], data["sols"], seed=seed)
+        from droid_rl.evaluation.shaping import shaping_recovery
+
+        rows = shaping_recovery(model, data["heldout"], data["sols"], seed=seed)
         return [{"source": r["source"], "demonstration": r["sol"], "demonstrator": r["planner"],
                  "metric": r["metric"], "value": r["value"]} for r in rows]
 
