@@ -11,7 +11,11 @@ import numpy as np
 import pytest
 import torch
 
-from droid_rl.evaluation.episodic_shaping import episode_returns, episodic_recovery
+from droid_rl.evaluation.episodic_shaping import (
+    episode_returns,
+    episodic_recovery,
+    recovery_episodes,
+)
 from droid_rl.protocol import jobs, main, parse_args
 from droid_rl.protocol.config import ProtocolConfig
 from droid_rl.protocol.domains import get_domain
@@ -27,7 +31,7 @@ def episodes():
     config = ProtocolConfig.paper(cartpole_train=8, cartpole_heldout=8, cartpole_max_steps=60,
                                   cartpole_cql_coverage_episodes=8,
                                   cartpole_cql_random_action_share=0.6)
-    return get_domain("cartpole").recovery_episodes(get_domain("cartpole").prepare(0, config))
+    return recovery_episodes(get_domain("cartpole").prepare(0, config))
 
 
 def _true(i: int):
@@ -98,7 +102,7 @@ def test_cartpole_recovers_each_reward_of_a_method_on_held_out_and_rollout_episo
     assert [models[m].reward_sources for m in ("droid", "iq_learn", "bc")] == [
         ("posterior", "q"), ("q",), ()]
     domain = get_domain("cartpole")
-    _, ids = domain.recovery_episodes(data)
+    _, ids = recovery_episodes(data)
     # the held-out episodes and the four perturbed rollouts, numbered apart
     assert len(np.unique(ids)) == len(np.unique(data["heldout"]["episode"].numpy())) + 4
     rows = domain.shaping_recovery(models["droid"], data, seed=0, config=config)

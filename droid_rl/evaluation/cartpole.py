@@ -124,30 +124,16 @@ def reward_recovery(model, demos: TensorDictBase, n_demonstrators: int) -> dict:
 
 def shaping_recovery(model, episodes: TensorDictBase, episode_ids: np.ndarray,
                      n_demonstrators: int, *, seed: int) -> list[dict]:
-    """Shaping-invariant reward recovery of every reward of ``model``
-    (:func:`~droid_rl.evaluation.episodic_shaping.episodic_recovery`): per source
-    (:attr:`~droid_rl.evaluation.model.LearnedModel.reward_sources`) and demonstrator ``i``, the EPIC distance and the episode-return r of
-    the learned ``R_i`` against the true ``R_i`` over every episode of ``episodes`` (whoever
-    demonstrated it: ``R_i`` is scored on the others' behaviour too).
-
-    Returns:
-        One row per (source, demonstrator, metric): ``source``, ``demonstrator``, ``metric``
-        (``"epic"``, ``"return_r"``) and ``value``.
-    """
-    from droid_rl.evaluation.episodic_shaping import episodic_recovery
+    """Shaping-invariant reward recovery of every reward of ``model``: per source and demonstrator
+    ``i``, the EPIC distance and the episode-return r of the learned ``R_i`` against the true
+    ``R_i`` over every episode of ``episodes``
+    (:func:`~droid_rl.evaluation.episodic_shaping.model_recovery`): one row per (source,
+    demonstrator, metric)."""
+    from droid_rl.evaluation.episodic_shaping import model_recovery
     from envs.cartpole import true_reward
 
-    rows = []
-    for source in model.reward_sources:
-        for i in range(n_demonstrators):
-            def learned(s, a, s2, d, i=i, source=source):
-                return model.transition_reward(s, a, s2, d, i, source=source)
+    def true(i: int):
+        return lambda s, a, s2, d: true_reward(s, i)[np.arange(len(s)), a]
 
-            def true(s, a, s2, d, i=i):
-                return true_reward(s, i)[np.arange(len(s)), a]
-
-            figures = episodic_recovery(learned, true, episodes, episode_ids,
-                                        gamma=RECOVERY_GAMMA, seed=seed)
-            rows += [{"source": source, "demonstrator": i, "metric": m, "value": v}
-                     for m, v in figures.items()]
-    return rows
+    return model_recovery(model, true, episodes, episode_ids, n_demonstrators,
+                          gamma=RECOVERY_GAMMA, seed=seed)

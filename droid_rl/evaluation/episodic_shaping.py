@@ -33,7 +33,7 @@ from droid_rl.evaluation.reward_metrics import (
     reward_correlation,
 )
 
-__all__ = ["TransitionReward", "episode_returns", "episodic_recovery"]
+__all__ = ["TransitionReward", "episode_returns", "episodic_recovery", "model_recovery", "recovery_episodes"]
 
 #: reward(observation [B, d], action [B], next_observation [B, d], terminated [B]) -> [B]
 TransitionReward = Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray], np.ndarray]
@@ -99,3 +99,49 @@ def episodic_recovery(
     epic = epic_distance(at_live(reward), at_live(true), gamma=gamma,
                          transitions=(obs[batch], action[batch], nxt[batch]), coverage=coverage)
     return {"epic": float(epic), "return_r": reward_correlation(g_learned, g_true)}
+
+
+def model_recovery(model, true: Callable[[int], TransitionReward], episodes: TensorDictBase,
+                   episode_ids: np.ndarray, n_demonstrators: int, *, gamma: float,
+                   seed: int) -> list[dict]:
+    """Every reward of ``model`` (each of its
+    :attr:`~droid_rl.evaluation.model.LearnedModel.reward_sources`) against every
+    demonstrator's true reward (``true(i)``, a :data:`TransitionReward`) by
+    :func:`episodic_recovery` over ``episodes``, whoever demonstrated them (``R_i`` is scored on
+    the others' behaviour too).
+
+    Returns:
+        One row per (source, demonstrator, metric): ``source``, ``demonstrator``, ``metric``
+        (``"epic"``, ``"return_r"``) and ``value``.
+    """
+    rows = []
+    for source in model.reward_sources:
+        for i in range(n_demonstrators):
+            def learned(s, a, s2, d, i=i, source=source):
+                return model.transition_reward(s, a, s2, d, i, source=source)
+
+            figures = episodic_recovery(learned, true(i), episodes, episode_ids, gamma=gamma,
+                                        seed=seed)
+            rows += [{"source": source, "demonstrator": i, "metric": m, "value": v}
+                     for m, v in figures.items()]
+    return rows
+
+
+def recovery_episodes(data: dict):
+    """The episodes a unit's shaping-invariant recovery reads: its held-out demonstrations and its
+    perturbed expert rollouts (the downstream data's episodes after the training ones: Experiment
+    3's coverage episodes, which fail and so spread the returns), with one episode id per
+    transition ``[T]`` (the rollouts' ids after the held-out ones: the splits number theirs
+    apart)."""
+    import torch
+
+    keys = ["observation", "action", "episode", ("next", "observation"), ("next", "terminated")]
+    heldout, train = data["heldout"], data["train"]
+    parts, ids = [heldout.select(*keys)], [heldout["episode"].numpy()]
+    downstream = data["downstream"]
+    rollout = downstream["episode"] > train["episode"].max()
+    if bool(rollout.any()):
+        extra = downstream[rollout].select(*keys)
+        parts.append(extra)
+        ids.append(extra["episode"].numpy() + int(ids[0].max()) + 1)
+    return torch.cat(parts), np.concatenate(ids)

@@ -191,26 +191,10 @@ class CartPole(Domain):
     def reward_recovery(self, model, heldout, config):
         return cartpole_eval.reward_recovery(model, heldout, self.n_demonstrators(config))
 
-    @staticmethod
-    def recovery_episodes(data: dict):
-        """The episodes the shaping-invariant recovery reads: the held-out demonstrations and the
-        unit's perturbed expert rollouts (Experiment 3's coverage episodes, which fail and so
-        spread the returns), with one episode id per transition ``[T]``."""
-        import torch
-
-        keys = ["observation", "action", "episode", ("next", "observation"), ("next", "terminated")]
-        heldout, train = data["heldout"], data["train"]
-        parts, ids = [heldout.select(*keys)], [heldout["episode"].numpy()]
-        downstream = data["downstream"]
-        rollout = downstream["episode"] > train["episode"].max()
-        if bool(rollout.any()):  # ids after the held-out ones: the splits number theirs apart
-            extra = downstream[rollout].select(*keys)
-            parts.append(extra)
-            ids.append(extra["episode"].numpy() + int(ids[0].max()) + 1)
-        return torch.cat(parts), np.concatenate(ids)
-
     def shaping_recovery(self, model, data, *, seed, config):
-        episodes, ids = self.recovery_episodes(data)
+        from droid_rl.evaluation.episodic_shaping import recovery_episodes
+
+        episodes, ids = recovery_episodes(data)
         rows = cartpole_eval.shaping_recovery(model, episodes, ids, self.n_demonstrators(config),
                                               seed=seed)
         return [{**r, "demonstration": r["demonstrator"]} for r in rows]
