@@ -9,6 +9,7 @@ from droid_rl.data.minari_datasets import from_minari, to_minari
 from droid_rl.data.relabel import (
     LearnedRewardTransform,
     RewardRelabel,
+    TransitionRewardRelabel,
     learned_reward_fn,
     relabel_rewards,
     scale_rewards,
@@ -28,6 +29,7 @@ __all__ = [
     "DemonstrationSplit",
     "LearnedRewardTransform",
     "RewardRelabel",
+    "TransitionRewardRelabel",
     "check_env",
     "from_minari",
     "from_tensordict",

@@ -27,8 +27,8 @@ from torchrl.envs.transforms import Transform
 
 from droid_rl.errors import DroidInputError
 
-__all__ = ["LearnedRewardTransform", "RewardFn", "RewardRelabel", "learned_reward_fn", "relabel_rewards",
-           "scale_rewards"]
+__all__ = ["LearnedRewardTransform", "RewardFn", "RewardRelabel", "TransitionRewardFn",
+           "TransitionRewardRelabel", "learned_reward_fn", "relabel_rewards", "scale_rewards"]
 
 # reward_fn(observation [B, d], demonstrator [B], action_features [B, A, F] | None) -> [B, A]
 RewardFn = Callable[[np.ndarray, np.ndarray, "np.ndarray | None"], np.ndarray]
@@ -143,6 +143,40 @@ class RewardRelabel(Transform):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         tensordict.set(("next", "reward"), _rewards(tensordict, self.reward_fn))
+        return tensordict
+
+    def _call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return self.forward(tensordict)
+
+
+#: reward_fn(observation [B, d], action [B], next_observation [B, d], terminated [B]) -> [B]
+TransitionRewardFn = Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray], np.ndarray]
+
+
+class TransitionRewardRelabel(Transform):
+    """A replay-buffer transform writing ``reward_fn(s, a, s', terminated)`` into
+    ``("next", "reward")``: a reward that reads the step's outcome as well as its state and action
+    (a Lunar Lander pilot's lands, crashes, ends on its side of the pad), which :class:`RewardRelabel`'s
+    ``[B, n_actions]`` at the state cannot say.
+
+    Reads ``observation``, ``action`` (indices), ``("next", "observation")`` and
+    ``("next", "terminated")`` of a batch ``[B]``.
+    """
+
+    def __init__(self, reward_fn: TransitionRewardFn) -> None:
+        super().__init__(in_keys=["observation", "action", ("next", "observation"),
+                                  ("next", "terminated")], out_keys=[("next", "reward")])
+        self.reward_fn = reward_fn
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        n = tensordict.shape[0]
+        values = np.asarray(self.reward_fn(
+            tensordict.get("observation").numpy(), tensordict.get("action").numpy().reshape(-1),
+            tensordict.get(("next", "observation")).numpy(),
+            tensordict.get(("next", "terminated")).numpy().reshape(-1).astype(bool)))
+        if values.shape != (n,):
+            raise DroidInputError(f"reward_fn: expected a [B] = [{n}] array, got shape {list(values.shape)}")
+        tensordict.set(("next", "reward"), torch.as_tensor(values, dtype=torch.float32).reshape(n, 1))
         return tensordict
 
     def _call(self, tensordict: TensorDictBase) -> TensorDictBase:

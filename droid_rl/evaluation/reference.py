@@ -21,7 +21,7 @@ from scipy.special import log_softmax
 
 from droid_rl.errors import DroidInputError
 
-__all__ = ["CartPoleCeiling", "MarsCeiling", "UniformPolicy"]
+__all__ = ["CartPoleCeiling", "LunarLanderCeiling", "MarsCeiling", "UniformPolicy"]
 
 
 class UniformPolicy:
@@ -75,6 +75,37 @@ class CartPoleCeiling:
     def log_probs(self, observation, demonstrators) -> np.ndarray:
         """``[k, 2]`` Boltzmann log-probabilities ``log softmax(beta Q_i(s, .))``."""
         return log_softmax(self.beta * self.q_values(observation, demonstrators), axis=-1)
+
+
+class LunarLanderCeiling:
+    """The Lunar Lander pilots' own Boltzmann controllers (:mod:`envs.lunarlander.pilots`): greedy
+    actions for rollouts, the very probabilities that generated the data for the likelihood.
+
+    Args:
+        beta: the pilots' inverse temperature, as used to generate the data (default: the
+            generator's).
+    """
+
+    def __init__(self, beta: float | None = None) -> None:
+        from envs.lunarlander import DEFAULT_BETA
+
+        self.beta = DEFAULT_BETA if beta is None else float(beta)
+
+    def probabilities(self, observation, demonstrators) -> np.ndarray:
+        """``[k, 4]`` the pilots' action probabilities."""
+        from envs.lunarlander import action_probabilities
+
+        return action_probabilities(np.asarray(observation), np.asarray(demonstrators, dtype=np.int64),
+                                    beta=self.beta)
+
+    def act(self, observation, demonstrators) -> np.ndarray:
+        """The pilot's most probable action, ``[k]`` int64."""
+        return self.probabilities(observation, demonstrators).argmax(-1).astype(np.int64)
+
+    def log_probs(self, observation, demonstrators) -> np.ndarray:
+        """``[k, 4]`` log-probabilities (a probability that underflows to 0 gives ``-inf``)."""
+        with np.errstate(divide="ignore"):
+            return np.log(self.probabilities(observation, demonstrators))
 
 
 class MarsCeiling:

@@ -39,6 +39,7 @@ class Rollout:
         rewards: ``[T]`` rewards returned by the env (the demonstrator's ground truth when the env
             is made with ``demonstrator=i``).
         terminated: the episode ended in a terminal state (not by truncation).
+        info: the env's ``info`` of the last step (e.g. Lunar Lander's ``outcome``).
     """
 
     observations: np.ndarray
@@ -72,6 +73,7 @@ def rollout_lockstep(
     env_kwargs: dict | None = None,
     demonstrator_kwarg: str = "demonstrator",
     seed: int = 0,
+    seeds: Sequence[int] | None = None,
 ) -> list[Rollout]:
     """Run one episode per entry of ``reset_options`` with ``policy``, all episodes in lockstep.
 
@@ -86,15 +88,19 @@ def rollout_lockstep(
         demonstrator_kwarg: the env's constructor argument that selects whose true reward it
             reports (``"demonstrator"`` for CartPole, ``"reward_planner"`` for Mars).
         seed: reset seed of episode ``k`` is ``seed + k``.
+        seeds: per episode, its own reset seed instead (a domain whose start is the reset seed's
+            draw, Lunar Lander, replays a demonstration's start with it).
     """
     if len(reset_options) != len(demonstrators):
         raise DroidInputError(
             f"demonstrators: expected one per episode ({len(reset_options)}), got {len(demonstrators)}"
         )
     envs = [gym.make(env_id, **{demonstrator_kwarg: int(d)}, **(env_kwargs or {})) for d in demonstrators]
-    obs, acts, rews = [], [], []
+    if seeds is not None and len(seeds) != len(envs):
+        raise DroidInputError(f"seeds: expected one per episode ({len(envs)}), got {len(seeds)}")
+    obs, acts, rews, infos = [], [], [], [{} for _ in envs]
     for k, (env, options) in enumerate(zip(envs, reset_options)):
-        o, _ = env.reset(seed=seed + k, options=options)
+        o, _ = env.reset(seed=seed + k if seeds is None else int(seeds[k]), options=options)
         obs.append([o])
         acts.append([])
         rews.append([])
@@ -108,7 +114,7 @@ def rollout_lockstep(
         actions = np.asarray(policy(batch, demo[live])).reshape(-1)
         still = []
         for k, a in zip(live, actions):
-            o, r, term, trunc, _ = envs[k].step(int(a))
+            o, r, term, trunc, infos[k] = envs[k].step(int(a))
             obs[k].append(o)
             acts[k].append(int(a))
             rews[k].append(float(r))
@@ -120,6 +126,6 @@ def rollout_lockstep(
     for env in envs:
         env.close()
     return [
-        Rollout(_stack(o), np.asarray(a, dtype=np.int64), np.asarray(r, dtype=np.float64), t)
-        for o, a, r, t in zip(obs, acts, rews, terminated)
+        Rollout(_stack(o), np.asarray(a, dtype=np.int64), np.asarray(r, dtype=np.float64), t, i)
+        for o, a, r, t, i in zip(obs, acts, rews, terminated, infos)
     ]

@@ -14,7 +14,12 @@ from pathlib import Path
 
 from droid_rl.errors import ConfigError
 from droid_rl.methods import ABLATIONS, ANCHORS, PAPER_METHODS
-from droid_rl.protocol.domains import DomainSettings, domain_names, get_domain
+from droid_rl.protocol.domains import (
+    DomainSettings,
+    default_domains,
+    domain_names,
+    get_domain,
+)
 from droid_rl.protocol.experiments import (
     BACKENDS,
     EXP1,
@@ -130,7 +135,7 @@ class ProtocolConfig:
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__  # a frozen dataclass normalises its own fields here
-        set_(self, "domains", domain_names() if self.domains is None else tuple(self.domains))
+        set_(self, "domains", default_domains() if self.domains is None else tuple(self.domains))
         set_(self, "seeds", tuple(int(s) for s in self.seeds))
         set_(self, "out", Path(self.out))
         if self.preset not in ("paper", "quick"):
@@ -232,14 +237,16 @@ class ProtocolConfig:
 
     def as_dict(self) -> dict:
         """The settings that determine the results (results.json's ``config``), flat: the shared
-        ones and every registered domain's as ``<domain>_<field>``, section by section
+        ones and each of the sweep's domains' as ``<domain>_<field>``, section by section
         (:data:`~droid_rl.protocol.domains.SECTIONS`), the layout of the kept runs' results.json.
         ``no_cql``, ``anchors``, ``shaping_recovery``, ``q_reward_row`` and ``exp4`` appear only when set and
         ``device`` only when not the CPU, so that a sweep with every experiment, without the
         pieces beyond the paper and on the CPU keeps the config (and the cache keys) it had before
         these settings existed."""
         def section(name: str) -> dict:
-            return {k: v for s in self.domain_settings.values() for k, v in s.flat((name,)).items()}
+            # the sweep's own domains: registering another domain changes no run's config
+            return {k: v for d, s in self.domain_settings.items() if d in self.domains
+                    for k, v in s.flat((name,)).items()}
 
         out = {"quick": self.preset == "quick", "domains": list(self.domains),
                "seeds": list(self.seeds), "no_ablations": self.no_ablations}
@@ -313,7 +320,8 @@ class ProtocolConfig:
         """ "quick" or "full", and which sizes were overridden (a report must not pass for another
         size)."""
         quick = self.preset == "quick"
-        base = (ProtocolConfig.quick() if quick else ProtocolConfig.paper()).as_dict()
+        preset = ProtocolConfig.quick if quick else ProtocolConfig.paper
+        base = preset(domains=self.domains).as_dict()
         # what a domain's data is (a user's data set's sources), not a size: not an override
         identity = {k for s in self.domain_settings.values() for k in s.flat_identity()}
         changed = [

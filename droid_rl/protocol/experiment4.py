@@ -185,14 +185,16 @@ def _records(domain: Domain, rows: list[dict], *, seed: int, method: str, shots:
 
 def _recovery(domain: Domain, model, member: int | None, test, i: int) -> float | None:
     """The new demonstrator's reward recovery: Pearson r of the learned reward (its member's
-    posterior mean; at k = 0 the task or pooled reward) and its true reward at every action of
-    its test states; ``None`` where the model has no such reward (BC, IQ-Learn, no task reward)
-    or the domain no true reward."""
+    posterior mean; at k = 0 the task or pooled reward) and its true reward at its test
+    transitions (the demonstrated actions: every domain's true reward is known there, one that
+    reads the next state too); ``None`` where the model has no such reward (BC, IQ-Learn, no task
+    reward)."""
+    from droid_rl.data import relabel_rewards
     from droid_rl.evaluation.metrics import reward_correlation
 
     if not model.has_reward:
         return None
-    obs = test["observation"].numpy()
+    obs, action = test["observation"].numpy(), test["action"].numpy().reshape(-1)
     feats = test.get("action_features", None)
     feats = None if feats is None else feats.numpy()
     if member is None:
@@ -204,8 +206,8 @@ def _recovery(domain: Domain, model, member: int | None, test, i: int) -> float 
             return None
     else:
         learned = model.reward(obs, member, feats)[0]
-    true = domain.true_reward(i)(obs, np.full(len(obs), i), feats)
-    return reward_correlation(np.asarray(learned).ravel(), np.asarray(true).ravel())
+    true = relabel_rewards(test, domain.true_reward(i))[("next", "reward")].numpy().reshape(-1)
+    return reward_correlation(np.asarray(learned)[np.arange(len(action)), action], true)
 
 
 def _scored(domain: Domain, model, member, part, data, i, config, *, seed, method, shots,
@@ -526,7 +528,7 @@ def exp4_section(analyses: dict[str, Exp4Analysis], figures: dict[str, str]) -> 
                               f"| {k} | " + " | ".join(wtl_counts(mine)) + " |", ""]
         if any(a.recovery.values()):
             lines += [f"Reward recovery of the new {d.demonstrator_key}s' true rewards (Pearson r "
-                      "at every action of their test states; mean over them): "
+                      "at their test transitions; mean over them): "
                       + "; ".join(f"k = {k}: " + ", ".join(f"{_label(m, k)} {num(v)}"
                                                            for m, v in rec.items())
                                   for k, rec in a.recovery.items() if rec) + ".", ""]

@@ -5,13 +5,16 @@ settings, each field declared once with :func:`setting`) and a :class:`Domain` s
 scoring, reference policies, true rewards, metrics and labels). :func:`register_domain` makes it
 known to the protocol: its flags, its settings in every
 :class:`~droid_rl.protocol.config.ProtocolConfig`, ``--domains`` and its part of the report.
-CartPole (:mod:`.cartpole`) and Mars (:mod:`.mars`) register here, in this order.
+CartPole (:mod:`.cartpole`), Mars (:mod:`.mars`) and Lunar Lander (:mod:`.lunarlander`, not yet
+in the default set of domains) register here, in this order.
 """
 
 from droid_rl.protocol.domains.base import Capabilities, Domain, NotComputable, Policy
 from droid_rl.protocol.domains.cartpole import CartPole, CartPoleSettings
+from droid_rl.protocol.domains.lunarlander import LunarLander, LunarLanderSettings
 from droid_rl.protocol.domains.mars import Mars, MarsSettings
 from droid_rl.protocol.domains.registry import (
+    default_domains,
     domain_names,
     get_domain,
     only_registered,
@@ -35,11 +38,14 @@ __all__ = [
     "CartPoleSettings",
     "Domain",
     "DomainSettings",
+    "LunarLander",
+    "LunarLanderSettings",
     "Mars",
     "MarsSettings",
     "NotComputable",
     "Policy",
     "check_cql_settings",
+    "default_domains",
     "domain_names",
     "get_domain",
     "only_registered",
@@ -49,6 +55,6 @@ __all__ = [
     "unregister_domain",
 ]
 
-for _domain in (CartPole(), Mars()):
+for _domain in (CartPole(), Mars(), LunarLander()):
     if _domain.name not in domain_names():  # a reload of this module registers nothing twice
         register_domain(_domain)

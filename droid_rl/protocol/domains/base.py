@@ -72,6 +72,8 @@ class Domain(ABC):
     name: str
     #: the report's name of the domain
     label: str
+    #: whether a sweep without ``--domains`` runs it
+    default: bool = True
     #: its settings: a frozen :class:`~.settings.DomainSettings` dataclass
     settings_type: type[DomainSettings]
     #: the tested metrics, in the order of the report's tables

@@ -16,6 +16,7 @@ from droid_rl.protocol.domains.settings import check_settings_type
 from droid_rl.protocol.experiments import METRIC_LABEL
 
 __all__ = [
+    "default_domains",
     "domain_names",
     "get_domain",
     "only_registered",
@@ -84,6 +85,14 @@ def get_domain(name: str) -> Domain:
 def domain_names() -> tuple[str, ...]:
     """The registered domains' names, in the order of registration."""
     return tuple(_DOMAINS)
+
+
+def default_domains() -> tuple[str, ...]:
+    """The domains a sweep runs when ``--domains`` is not given: the registered ones whose
+    :attr:`~droid_rl.protocol.domains.Domain.default` is on, in the order of registration (all of
+    them where none is)."""
+    chosen = tuple(n for n, d in _DOMAINS.items() if getattr(d, "default", True))
+    return chosen or domain_names()
 
 
 @contextlib.contextmanager
