@@ -79,7 +79,7 @@ def mean(results: dict, method: str, metric: str, experiment: str) -> float:
 def _registry_left_as_it_was():
     before = domains.domain_names()
     yield
-    assert domains.domain_names() == before == ("cartpole", "mars")
+    assert domains.domain_names() == before == ("cartpole", "mars", "lunarlander")
 
 
 def test_different_operators_are_told_apart_and_avril_single_beats_avril_batch(tmp_path):
@@ -408,3 +408,27 @@ def test_kept_own_data_run_rebuilds_from_its_unit_byte_for_byte(tmp_path, monkey
     benchmark(["--data", *ids, "--env", "CartPole-v1", "--seeds", "0", "--no-progress",
                "--no-q-reward-row", "--no-exp4", "--cache", str(kept / "units"), "--out", str(tmp_path / "out")])
     assert (tmp_path / "out" / "results.json").read_bytes() == (kept / "results.json").read_bytes()
+
+
+def by_cart(obs):
+    """Push back towards the centre."""
+    return int(obs[0] < 0)
+
+
+def test_experiment_4_runs_on_data_with_three_demonstrators_or_more(tmp_path):
+    """droid-rl benchmark --data holds each demonstrator out in turn where there are three or
+    more (a user asks the question of their own team), and none with two."""
+    three = [operator(tmp_path, name, policy, episodes=6)
+             for name, policy in (("angle", by_angle), ("spin", by_spin), ("cart", by_cart))]
+    flags = ["--env", "none", "--methods", "avril_batch", "droid", "--iterations", "3",
+             "--seeds", "0"]
+    results = run(tmp_path / "three", three, *flags)
+    e4 = results["experiment4"]["dataset"]
+    assert e4["folds"] == {"0": [[0], [1], [2]]}
+    assert e4["entrants"]["0"] == ["avril_batch", "droid"]  # both have a demonstrator-agnostic policy
+    assert {r["demonstrator"] for r in e4["records"]} == {0, 1, 2}
+    assert results["config"]["exp4"] is True
+    off = run(tmp_path / "off", three, *flags, "--no-exp4")
+    assert "experiment4" not in off and json.dumps(off["records"]) == json.dumps(results["records"])
+    two = run(tmp_path / "two", three[:2], *flags)
+    assert "experiment4" not in two
