@@ -27,13 +27,15 @@ from droid_rl.protocol.domains import get_domain
 ROOT = Path(__file__).resolve().parents[1]
 
 # both domains, one seed, few episodes / sols, 2-3 iterations: seconds per run; the paper's
-# protocol without the anchors (tests/test_anchors.py and the anchors tests below add them)
+# protocol without the anchors (tests/test_anchors.py and the anchors tests below add them), with
+# the shaping-invariant recovery and the Q-implied reward row, without Experiment 4
+# (tests/test_experiment4.py runs it)
 TINY = ["--seeds", "0", "--no-progress",
         "--cartpole-train", "8", "--cartpole-heldout", "8", "--cartpole-max-steps", "30",
         "--cartpole-iterations", "3", "--cartpole-cql-iterations", "2",
         "--mars-sols", "10", "--mars-planners", "2", "--mars-iterations", "3", "--mars-batch-size", "4",
         "--mars-cql-iterations", "2", "--mars-cql-batch-size", "4", "--permutations", "149",
-        "--no-anchors"]
+        "--no-anchors", "--no-exp4"]
 
 
 def load_benchmark() -> types.SimpleNamespace:
@@ -309,11 +311,12 @@ def test_cache_resumes_with_identical_results(benchmark, tiny_run, tmp_path, mon
     benchmark.main(["--out", str(tmp_path / "a"), "--cache", str(cache), *TINY])
     expected = (tiny_run / "results.json").read_bytes()
     assert (tmp_path / "a" / "results.json").read_bytes() == expected
-    # CartPole: 4 methods + 6 x 4 CQL (4 methods, the true reward and its negation) + 2 reference
-    # rows; Mars (2 planners): 10 methods + 6 x 2 CQL + 2 reference rows
-    assert calls == {"methods": 14, "cql": 36}
+    # CartPole: 4 methods + 7 x 4 CQL (4 methods, the true reward, its negation and DROID's
+    # Q-implied reward) + 2 reference rows + 4 recovery jobs; Mars (2 planners): 10 methods + 7 x 2
+    # CQL + 2 reference rows + 10 recovery jobs
+    assert calls == {"methods": 14, "cql": 42}
     entries = sorted(cache.rglob("*.pt"))
-    assert len(entries) == 54
+    assert len(entries) == 74
     assert len([p for p in entries if p.name.startswith("reference-")]) == 4
 
     calls.update(methods=0, cql=0)
@@ -321,9 +324,9 @@ def test_cache_resumes_with_identical_results(benchmark, tiny_run, tmp_path, mon
     assert calls == {"methods": 0, "cql": 0}
     assert (tmp_path / "b" / "results.json").read_bytes() == expected
     timings = json.loads((tmp_path / "b" / "timings.json").read_text())
-    assert timings["jobs from the cache"] == 54
+    assert timings["jobs from the cache"] == 74
     report = (tmp_path / "b" / "report.md").read_text()
-    assert "54 jobs were read from the cache" in report
+    assert "74 jobs were read from the cache" in report
     # the jobs' stored times (from the first run) are stated apart from this run's wall time
     wall = f"This run: {timings['total']:.0f} s wall time (sweep (local) {timings['sweep (local)']:.0f} s, "
     jobs = f"Job time: cartpole {timings['cartpole']:.0f} s, mars {timings['mars']:.0f} s."
@@ -605,10 +608,10 @@ def test_cache_keys_follow_the_settings_a_job_depends_on(benchmark, tmp_path, mo
     calls = count_training(benchmark, monkeypatch)
     benchmark.main(["--out", str(tmp_path / "b"), *base, "--cartpole-cql-iterations", "3",
                     "--mars-iterations", "7", "--permutations", "199"])
-    assert calls == {"methods": 0, "cql": 24}
+    assert calls == {"methods": 0, "cql": 28}  # 24, and the Q-implied reward row's 4
     calls.update(methods=0, cql=0)
     benchmark.main(["--out", str(tmp_path / "c"), *base, "--cql-weight", "0.5", "--cql-reward-scale", "max"])
-    assert calls == {"methods": 0, "cql": 24}
+    assert calls == {"methods": 0, "cql": 28}
 
     args = benchmark.parse_args(base)
     method, cql = JobSpec("method", "cartpole", 0, "droid"), JobSpec("cql", "cartpole", 0, "droid", 1)
@@ -708,7 +711,7 @@ def test_downstream_data_is_one_set_for_every_reward(benchmark, monkeypatch, tmp
     assert not bool(data["train"][("next", "terminated")].any())  # the experts never fail
     benchmark.main(["--domains", "cartpole", "--out", str(tmp_path), *TINY,
                     "--cartpole-cql-random-action-share", "0.5"])
-    assert len(seen) == 24 and len({s[:2] for s in seen}) == 1
+    assert len(seen) == 28 and len({s[:2] for s in seen}) == 1  # 24, and the Q-implied row's 4
     assert seen[0][2] and seen[0][3] > len(data["train"])
 
 
@@ -778,14 +781,24 @@ def test_anchors_leave_the_papers_tables_as_they_are(anchors_run, tiny_run):
     """results.json without its anchors entry, report.md without its Anchors section (and the
     header's wall time and sizes) and tables.tex are a sweep's without the anchors, byte for
     byte."""
+    # the pieces beyond the paper take the anchors in where they have them (IQ-Learn's reward in
+    # the Q-implied reward row's test and in the shaping-invariant recovery): apart here too
+    beyond = ("q_reward_row", "shaping_recovery")
     results = json.loads((anchors_run / "results.json").read_text())
     results.pop("anchors")
     results["config"].pop("anchors")
-    assert json.dumps(results, indent=1) == (tiny_run / "results.json").read_text()
+    plain_results = json.loads((tiny_run / "results.json").read_text())
+    for key in beyond:
+        assert results.pop(key) != plain_results.pop(key), key
+    assert json.dumps(results, indent=1) == json.dumps(plain_results, indent=1)
     assert (anchors_run / "tables.tex").read_bytes() == (tiny_run / "tables.tex").read_bytes()
-    report = (anchors_run / "report.md").read_text()
-    report = report[:report.index("## Anchors")] + report[report.index("## Figures"):]
-    lines, plain = report.splitlines(), (tiny_run / "report.md").read_text().splitlines()
+
+    def paper_part(report: str, first: str) -> str:  # up to the first section beyond the paper
+        return report[:report.index(first)] + report[report.index("## Figures"):]
+
+    report = paper_part((anchors_run / "report.md").read_text(), "## Anchors")
+    lines = report.splitlines()
+    plain = paper_part((tiny_run / "report.md").read_text(), "## Which reward to hand on").splitlines()
     assert len(lines) == len(plain)
     differ = [i for i, (a, b) in enumerate(zip(lines, plain)) if a != b]
     assert lines[4].replace(", `anchors=True`", "") == plain[4]  # the sizes line names the flag

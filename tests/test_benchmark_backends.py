@@ -105,8 +105,9 @@ def test_ray_backend_gives_identical_results(benchmark, wandb_run, tmp_path):
     timings = json.loads((out / "timings.json").read_text())
     assert "sweep (ray)" in timings and timings["cartpole"] > 0 and timings["mars"] > 0
     for domain in ("cartpole", "mars"):  # the stages add up to the domain's job time
-        stages = [timings[f"{domain}: {stage}"]
-                  for stage in ("data", "methods", "downstream CQL", "reference rows")]
+        stages = [v for k, v in timings.items() if k.startswith(f"{domain}: ")]
+        assert {f"{domain}: {s}" for s in ("data", "methods", "downstream CQL", "reference rows")} \
+            <= set(timings)
         assert min(stages) > 0 and sum(stages) == pytest.approx(timings[domain])
     for name in ("report.md", "tables.tex", "figures/mars_sol.png"):
         assert (out / name).stat().st_size > 0, name

@@ -38,14 +38,15 @@ pytestmark = [
     pytest.mark.skipif(not RAY.exists(), reason="no ray command beside this Python"),
 ]
 
-# CartPole only, one seed, experiment 3 included, no anchors: 1 data job, 4 methods, 24 CQL runs
-# and 2 reference rows, long enough (about a second each) that both nodes get some and a kill lands
+# CartPole only, one seed, experiment 3 included, no anchors and none of the pieces beyond the
+# paper: 1 data job, 4 methods, 24 CQL runs and 2 reference rows, long enough (about a second each) that both nodes get some and a kill lands
 # between jobs; the CQL runs one task each (--cql-stack 1), so that there are many tasks to spread
 # (stacked groups as Ray tasks: tests/test_benchmark_backends.py)
 REDUCED = ["--domains", "cartpole", "--seeds", "0", "--no-progress", "--cql-stack", "1",
            "--cartpole-train", "8", "--cartpole-heldout", "8", "--cartpole-max-steps", "30",
            "--cartpole-iterations", "60", "--cartpole-cql-iterations", "60",
-           "--permutations", "149", "--no-anchors"]
+           "--permutations", "149", "--no-anchors", "--no-shaping-recovery", "--no-q-reward-row",
+           "--no-exp4"]
 N_JOBS = 31
 
 

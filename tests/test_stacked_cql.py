@@ -169,12 +169,12 @@ def _unit(tmp_path, stack: int):
 @pytest.mark.slow
 def test_a_stacked_unit_gives_the_one_at_a_time_records_curves_and_job_files(tmp_path):
     alone = _unit(tmp_path, 1)
-    stacked = _unit(tmp_path, 5)  # groups of 5, 5, 5, 5 and 4
+    stacked = _unit(tmp_path, 5)  # groups of 5, 5, 5, 5, 5 and 3
     for key in ("records", "curves", "recovery", "jobs"):
         assert getattr(alone, key) == getattr(stacked, key), key
     assert stacked.cached_jobs == 0
     files = {p.name: p for p in (tmp_path / "cache-1").rglob("cql-*.pt")}
-    assert len(files) == 24
+    assert len(files) == 28  # 24, and the Q-implied reward row's 4
     for path in (tmp_path / "cache-5").rglob("cql-*.pt"):
         a, b = cache.load_job(files[path.name]), cache.load_job(path)
         assert a.records == b.records and a.curves == b.curves, path.name
@@ -196,7 +196,7 @@ def test_cql_groups_follow_the_domain_and_the_device():
     (cartpole,) = jobs.build_graph(config.replace(domains=("cartpole",)))
     (mars,) = jobs.build_graph(config.replace(domains=("mars",)))
     groups = jobs.cql_groups(cartpole, config)
-    assert [len(g) for g in groups] == [5, 5, 5, 5, 4]
+    assert [len(g) for g in groups] == [5, 5, 5, 5, 5, 3]  # 28 runs, the Q-implied reward row's 4 too
     assert [s for g in groups for s in g] == cartpole.cql_specs()  # in order, each once
     assert all(len(g) == 1 for g in jobs.cql_groups(mars, config))  # per-action features
     assert all(len(g) == 1 for g in jobs.cql_groups(cartpole, config.replace(cql_stack=1)))

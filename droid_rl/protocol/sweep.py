@@ -8,6 +8,7 @@ import os
 import sys
 import time
 from collections.abc import Sequence
+from pathlib import Path
 
 import torch
 
@@ -133,7 +134,8 @@ def run_protocol(config: ProtocolConfig) -> dict:
     if logger is not None:
         n_points = log_curves(logger, runs)
         if config.logger == "wandb":
-            log_wandb_summary(logger, results, stats, report, figures, config.out)
+            log_wandb_summary(logger, results, stats, report,
+                              [*figures, *map(Path, exp4_figures.values())], config.out)
         print(f"logged {n_points} training-curve points to {logger.log_dir}", file=sys.stderr)
     print(report)
     return results
