@@ -803,3 +803,43 @@ def test_anchors_leave_the_papers_tables_as_they_are(anchors_run, tiny_run):
     differ = [i for i, (a, b) in enumerate(zip(lines, plain)) if a != b]
     assert lines[4].replace(", `anchors=True`", "") == plain[4]  # the sizes line names the flag
     assert set(differ) <= {2, 4}  # this run's wall time, and the sizes
+
+
+#: the first look of seed 0 with every piece beyond the paper (docs/findings/first_look_seed0.md)
+FIRST_LOOK_UNITS = ROOT / "docs" / "runs" / "first_look_seed0"
+FIRST_LOOK_REPORT = ROOT / "docs" / "runs" / "first_look_seed0_report" / "results.json"
+
+
+def test_first_look_units_are_the_files_todays_defaults_look_for(benchmark):
+    """Each kept first-look unit is the file today's paper-size defaults look for (the anchors,
+    the shaping-invariant recovery, the Q-implied reward row and Experiment 4 on), with every
+    piece in it; a change to a default, a job version or a library version changes the key."""
+    skip_unless_kept_libraries()
+    kept = sorted(FIRST_LOOK_UNITS.rglob("unit-*.json.gz"))
+    assert kept
+    config = benchmark.parse_args(["--cache", str(FIRST_LOOK_UNITS)])
+    for f in kept:
+        domain, seed = f.parts[-3], int(f.parts[-2].removeprefix("seed"))
+        assert seed == 0, f
+        assert unit_path(domain, seed, config) == f, f
+        out = benchmark.load_unit(f)
+        assert out.jobs == out.cached_jobs > 0
+        assert out.shaping and out.exp4
+        assert benchmark.DROID_Q in {r["method"] for r in out.records}
+
+
+@pytest.mark.slow
+def test_first_look_report_rebuilds_from_its_units_byte_for_byte(benchmark, tmp_path, monkeypatch):
+    """`python recipes/benchmark.py --domains D --seeds 0 --cache docs/runs/first_look_seed0 --out
+    DIR` reads the kept units back, runs no job, and writes the kept results.json byte for byte."""
+    skip_unless_kept_libraries()
+
+    def no_training(units, config):
+        raise AssertionError(f"the kept units do not cover {[(u.domain, u.seed) for u in units]}")
+
+    monkeypatch.setattr(backends, "run_local", no_training)
+    monkeypatch.setattr(backends, "run_ray", no_training)
+    config = json.loads(FIRST_LOOK_REPORT.read_bytes())["config"]
+    benchmark.main(["--cache", str(FIRST_LOOK_UNITS), "--out", str(tmp_path), "--domains",
+                    *config["domains"], "--seeds", "0", "--no-progress", *extent_flags(config)])
+    assert (tmp_path / "results.json").read_bytes() == FIRST_LOOK_REPORT.read_bytes()
