@@ -585,7 +585,7 @@ def test_unit_keys_follow_the_settings_a_unit_depends_on(benchmark, tmp_path, mo
         [*base, "--mars-iterations", "7", "--permutations", "199", "--seeds", "0", "5"]))
     for extra in (["--cartpole-cql-iterations", "3"], ["--cartpole-ablations"], ["--no-cql"],
                   ["--lr", "1e-3"], ["--anchors"], ["--no-shaping-recovery"],
-                  ["--no-q-reward-row"], ["--no-exp4"]):
+                  ["--no-q-reward-row"], ["--exp4"]):
         assert key != unit_path("cartpole", 0, benchmark.parse_args([*base, *extra])), extra
     assert key != unit_path("cartpole", 1, benchmark.parse_args(base))
     # a bumped version of either job kind starts a fresh unit file
