@@ -72,6 +72,8 @@ def test_the_recovery_reads_held_out_episodes_and_rollouts_and_is_shaping_blind(
     from envs.lunarlander import true_reward
 
     _, d = data
+    x, pilots = d["features"]  # the heterogeneity test's: mean and s.d. of 8 dimensions per episode
+    assert x.shape == (16, 16) and np.bincount(pilots).tolist() == [4, 4, 4, 4]
     episodes, ids = recovery_episodes(d)
     assert len(np.unique(ids)) == len(np.unique(d["heldout"]["episode"].numpy())) + 4
 

@@ -129,16 +129,13 @@ class LunarLander(Domain):
     @staticmethod
     def features(*splits) -> tuple[np.ndarray, np.ndarray]:
         """Per episode: mean and standard deviation of each observation dimension (16 features:
-        where and how fast the lander flies, its tilt, its legs' contact), and its pilot."""
-        x, groups = [], []
-        for demos in splits:
-            obs = demos["observation"].numpy()
-            episode, who = demos["episode"].numpy(), demos["demonstrator"].numpy()
-            for e in np.unique(episode):
-                sel = episode == e
-                x.append(np.concatenate([obs[sel].mean(0), obs[sel].std(0)]))
-                groups.append(int(who[sel][0]))
-        return np.stack(x), np.array(groups)
+        where and how fast the lander flies, its tilt, its legs' contact), and its pilot
+        (:func:`droid_rl.stats.heterogeneity.episode_features`)."""
+        from droid_rl.stats.heterogeneity import episode_features
+
+        parts = [episode_features(demos) for demos in splits]
+        return (np.concatenate([p.values for p in parts]),
+                np.concatenate([p.demonstrators for p in parts]))
 
     def prepare(self, seed: int, config: ProtocolConfig) -> dict:
         data = self.generate(seed, config)
