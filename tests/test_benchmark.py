@@ -28,14 +28,15 @@ ROOT = Path(__file__).resolve().parents[1]
 
 # both domains, one seed, few episodes / sols, 2-3 iterations: seconds per run; the paper's
 # protocol without the anchors (tests/test_anchors.py and the anchors tests below add them), with
-# the shaping-invariant recovery and the Q-implied reward row, without Experiment 4
-# (tests/test_experiment4.py runs it)
+# the Q-implied reward row, without the shaping-invariant recovery (its EPIC distances cost about a
+# minute a CartPole unit; tests/test_reward_recovery.py runs it) and Experiment 4
+# (tests/test_experiment4.py)
 TINY = ["--seeds", "0", "--no-progress",
         "--cartpole-train", "8", "--cartpole-heldout", "8", "--cartpole-max-steps", "30",
         "--cartpole-iterations", "3", "--cartpole-cql-iterations", "2",
         "--mars-sols", "10", "--mars-planners", "2", "--mars-iterations", "3", "--mars-batch-size", "4",
         "--mars-cql-iterations", "2", "--mars-cql-batch-size", "4", "--permutations", "149",
-        "--no-anchors", "--no-exp4"]
+        "--no-anchors", "--no-shaping-recovery", "--no-exp4"]
 
 
 def load_benchmark() -> types.SimpleNamespace:
@@ -312,11 +313,11 @@ def test_cache_resumes_with_identical_results(benchmark, tiny_run, tmp_path, mon
     expected = (tiny_run / "results.json").read_bytes()
     assert (tmp_path / "a" / "results.json").read_bytes() == expected
     # CartPole: 4 methods + 7 x 4 CQL (4 methods, the true reward, its negation and DROID's
-    # Q-implied reward) + 2 reference rows + 4 recovery jobs; Mars (2 planners): 10 methods + 7 x 2
-    # CQL + 2 reference rows + 10 recovery jobs
+    # Q-implied reward) + 2 reference rows; Mars (2 planners): 10 methods + 7 x 2 CQL + 2 reference
+    # rows
     assert calls == {"methods": 14, "cql": 42}
     entries = sorted(cache.rglob("*.pt"))
-    assert len(entries) == 74
+    assert len(entries) == 60
     assert len([p for p in entries if p.name.startswith("reference-")]) == 4
 
     calls.update(methods=0, cql=0)
@@ -324,9 +325,9 @@ def test_cache_resumes_with_identical_results(benchmark, tiny_run, tmp_path, mon
     assert calls == {"methods": 0, "cql": 0}
     assert (tmp_path / "b" / "results.json").read_bytes() == expected
     timings = json.loads((tmp_path / "b" / "timings.json").read_text())
-    assert timings["jobs from the cache"] == 74
+    assert timings["jobs from the cache"] == 60
     report = (tmp_path / "b" / "report.md").read_text()
-    assert "74 jobs were read from the cache" in report
+    assert "60 jobs were read from the cache" in report
     # the jobs' stored times (from the first run) are stated apart from this run's wall time
     wall = f"This run: {timings['total']:.0f} s wall time (sweep (local) {timings['sweep (local)']:.0f} s, "
     jobs = f"Job time: cartpole {timings['cartpole']:.0f} s, mars {timings['mars']:.0f} s."
@@ -584,7 +585,7 @@ def test_unit_keys_follow_the_settings_a_unit_depends_on(benchmark, tmp_path, mo
     assert key == unit_path("cartpole", 0, benchmark.parse_args(
         [*base, "--mars-iterations", "7", "--permutations", "199", "--seeds", "0", "5"]))
     for extra in (["--cartpole-cql-iterations", "3"], ["--cartpole-ablations"], ["--no-cql"],
-                  ["--lr", "1e-3"], ["--anchors"], ["--no-shaping-recovery"],
+                  ["--lr", "1e-3"], ["--anchors"], ["--shaping-recovery"],
                   ["--no-q-reward-row"], ["--exp4"]):
         assert key != unit_path("cartpole", 0, benchmark.parse_args([*base, *extra])), extra
     assert key != unit_path("cartpole", 1, benchmark.parse_args(base))
@@ -781,15 +782,12 @@ def test_anchors_leave_the_papers_tables_as_they_are(anchors_run, tiny_run):
     """results.json without its anchors entry, report.md without its Anchors section (and the
     header's wall time and sizes) and tables.tex are a sweep's without the anchors, byte for
     byte."""
-    # the pieces beyond the paper take the anchors in where they have them (IQ-Learn's reward in
-    # the Q-implied reward row's test and in the shaping-invariant recovery): apart here too
-    beyond = ("q_reward_row", "shaping_recovery")
+    # the Q-implied reward row takes the anchors in (IQ-Learn's reward in its test): apart here too
     results = json.loads((anchors_run / "results.json").read_text())
     results.pop("anchors")
     results["config"].pop("anchors")
     plain_results = json.loads((tiny_run / "results.json").read_text())
-    for key in beyond:
-        assert results.pop(key) != plain_results.pop(key), key
+    assert results.pop("q_reward_row") != plain_results.pop("q_reward_row")
     assert json.dumps(results, indent=1) == json.dumps(plain_results, indent=1)
     assert (anchors_run / "tables.tex").read_bytes() == (tiny_run / "tables.tex").read_bytes()
 
