@@ -50,7 +50,7 @@ from droid_rl.methods import (
     get_method,
     network_inputs,
 )
-from droid_rl.protocol.analysis import comparison_data, verdict
+from droid_rl.protocol.analysis import block_table, comparison_data, verdict
 from droid_rl.protocol.config import ProtocolConfig
 from droid_rl.protocol.domains import Domain, NotComputable, get_domain
 from droid_rl.protocol.experiments import CEILING, FLOOR, LABEL, METRIC_LABEL, REFERENCE
@@ -327,16 +327,6 @@ class Exp4Analysis:
     folds: dict[int, list[list[int]]]
 
 
-def _table(records, metric, shots, methods):
-    cell = {(r["seed"], r["demonstration"], r["method"]): r["value"] for r in records
-            if r["metric"] == metric and r["shots"] == shots}
-    blocks = sorted({(s, d) for s, d, _ in cell})
-    table = np.asarray([[cell.get((s, d, m), np.nan) for m in methods] for s, d in blocks],
-                       dtype=float).reshape(len(blocks), len(methods))
-    keep = np.isfinite(table).all(axis=1)
-    return table[keep], int((~keep).sum())
-
-
 def analyse_exp4(domain: str, runs: list[UnitOutput], methods: list[str],
                  config: ProtocolConfig) -> Exp4Analysis | None:
     """Experiment 4's tests of ``domain`` from its units' ``exp4`` records (``None`` where they
@@ -354,7 +344,8 @@ def analyse_exp4(domain: str, runs: list[UnitOutput], methods: list[str],
         mine += [REFERENCE] if REFERENCE in present else []
         entrants[k], tables[k], references[k], comparisons[k] = mine, {}, {}, {}
         for metric in d.metrics:
-            table, dropped = _table(tested, metric, k, mine)
+            table, dropped = block_table([r for r in tested if r["shots"] == k], domain, EXP4,
+                                         metric, mine)
             tables[k][metric] = table
             if dropped:
                 notes.append(f"k = {k}, {METRIC_LABEL[metric]}: {dropped} block(s) with a "
