@@ -8,16 +8,19 @@ check of :func:`droid_rl.evaluation.validity.experiment3_validity` to the held-o
 
 Choice rule (fixed before any run): among the settings that pass the check on every calibration
 seed, the one whose true-reward policy scores best on the absolute criterion (share of the
-demonstrators' return on CartPole, share of sols with the goal reached on Mars), averaged over the
-seeds; ties go to fewer iterations, then the smaller CQL weight, then the smaller learning rate. If
+demonstrators' return on CartPole and Lunar Lander, share of sols with the goal reached on Mars),
+averaged over the seeds; ties go to fewer iterations, then the smaller CQL weight, then the smaller learning rate. If
 no setting passes, the study says so and picks by the same rule among all.
 
 The calibration seeds (default 100, 101) are apart from the protocol's seeds (0, 1, 2). The data,
-the downstream CQL runs, their scoring and the check are the protocol's own
+the downstream CQL runs (the protocol's anchor jobs: stacked where the domain's CQL stacks, each
+run bitwise its own), their scoring and the check are the protocol's own
 (:mod:`droid_rl.protocol`), at the sizes given here.
 
     python studies/calibrate_downstream.py --domain cartpole --out docs/runs/calibration
     python studies/calibrate_downstream.py --domain mars --sols 64 --planners 4 --out docs/runs/calibration
+    python studies/calibrate_downstream.py --domain lunarlander --seeds 100 --cql-weights 0.001 \
+        --reward-scales max --lrs 1e-3 --iterations 50000 --out docs/runs/calibration
 """
 
 from __future__ import annotations
@@ -31,81 +34,96 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from droid_rl.data import relabel_rewards, scale_rewards
-from droid_rl.downstream import train_cql
 from droid_rl.protocol import ProtocolConfig
+from droid_rl.protocol.analysis import validity
+from droid_rl.protocol.cache import JobSpec
 from droid_rl.protocol.domains import get_domain
+from droid_rl.protocol.experiments import NEGATED_REWARD, TRUE_REWARD
+from droid_rl.protocol.jobs import run_cql_group, stacked_groups
+
+#: each domain's size flags of this study: flag name -> the domain's setting
+SIZE_FLAGS = {
+    "cartpole": {"train": "train", "heldout": "heldout", "max_steps": "max_steps",
+                 "coverage_episodes": "cql_coverage_episodes",
+                 "random_action_share": "cql_random_action_share", "batch_size": "batch_size"},
+    "lunarlander": {"train": "train", "heldout": "heldout", "max_steps": "max_steps",
+                    "coverage_episodes": "cql_coverage_episodes",
+                    "random_action_share": "cql_random_action_share", "batch_size": "batch_size"},
+    "mars": {"sols": "sols", "planners": "planners", "batch_size": "cql_batch_size"},
+}
 
 
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--domain", choices=("cartpole", "mars"), required=True)
+    p.add_argument("--domain", choices=tuple(SIZE_FLAGS), required=True)
     p.add_argument("--seeds", nargs="+", type=int, default=[100, 101])
     p.add_argument("--out", type=Path, default=Path("out/calibration"))
+    p.add_argument("--cache", type=Path, default=None,
+                   help="job cache: a stopped study picks up its finished CQL runs from here")
     p.add_argument("--cql-weights", nargs="+", type=float, default=[0.1, 1.0])
     p.add_argument("--reward-scales", nargs="+", choices=("none", "max"), default=["none", "max"])
     p.add_argument("--lrs", nargs="+", type=float, default=[1e-4, 1e-3])
     p.add_argument("--iterations", nargs="+", type=int, default=[1000])
     p.add_argument("--coverage", nargs="+", choices=("yes", "no"), default=["yes"],
-                   help="CartPole: train on the demonstrations plus perturbed rollouts (yes) or alone (no)")
-    p.add_argument("--coverage-episodes", type=int, default=40, help="CartPole perturbed episodes (40)")
-    p.add_argument("--random-action-share", type=float, default=0.3, help="CartPole perturbation (0.3)")
-    # sizes: the protocol's paper sizes by default
-    p.add_argument("--train", type=int, default=40, help="CartPole training episodes (40)")
-    p.add_argument("--heldout", type=int, default=20, help="CartPole held-out episodes (20)")
-    p.add_argument("--max-steps", type=int, default=500, help="CartPole episode cap (500)")
-    p.add_argument("--batch-size", type=int, default=None, help="CQL batch (CartPole 256, Mars 16)")
-    p.add_argument("--sols", type=int, default=163, help="Mars sols (163)")
-    p.add_argument("--planners", type=int, default=8, help="Mars planners (8)")
-    return p.parse_args(argv)
+                   help="CartPole, Lunar Lander: train on the demonstrations plus perturbed rollouts "
+                        "(yes) or alone (no)")
+    # sizes: the protocol's paper sizes of the domain where not given
+    p.add_argument("--coverage-episodes", type=int, default=None, help="perturbed episodes (40)")
+    p.add_argument("--random-action-share", type=float, default=None, help="their perturbation (0.3)")
+    p.add_argument("--train", type=int, default=None, help="training episodes (40)")
+    p.add_argument("--heldout", type=int, default=None, help="held-out episodes (20)")
+    p.add_argument("--max-steps", type=int, default=None,
+                   help="episode cap (CartPole 500, Lunar Lander 1000)")
+    p.add_argument("--batch-size", type=int, default=None,
+                   help="CQL batch (CartPole, Lunar Lander 256, Mars 16)")
+    p.add_argument("--sols", type=int, default=None, help="Mars sols (163)")
+    p.add_argument("--planners", type=int, default=None, help="Mars planners (8)")
+    args = p.parse_args(argv)
+    foreign = [f for f in set().union(*SIZE_FLAGS.values()) - set(SIZE_FLAGS[args.domain])
+               if getattr(args, f) is not None]
+    if foreign:
+        p.error(f"--{foreign[0].replace('_', '-')}: not a size of --domain {args.domain}")
+    return args
 
 
-def protocol_config(args, coverage: bool) -> ProtocolConfig:
-    """The protocol's config at the study's sizes: its data job builds the downstream data."""
-    return ProtocolConfig.paper(
-        cartpole_train=args.train, cartpole_heldout=args.heldout, cartpole_max_steps=args.max_steps,
-        cartpole_cql_coverage_episodes=args.coverage_episodes if coverage else 0,
-        cartpole_cql_random_action_share=args.random_action_share,
-        mars_sols=args.sols, mars_planners=args.planners)
+def protocol_config(args, setting: dict) -> ProtocolConfig:
+    """The protocol's paper config at the study's sizes with one setting of the grid as the
+    domain's Experiment 3 CQL settings: the protocol's data job builds the downstream data and
+    its anchor jobs train and score the CQL runs."""
+    d = args.domain
+    flat = {f"{d}_{field}": getattr(args, flag) for flag, field in SIZE_FLAGS[d].items()
+            if getattr(args, flag) is not None}
+    if setting["coverage"] == "no" and "coverage_episodes" in SIZE_FLAGS[d]:
+        flat[f"{d}_cql_coverage_episodes"] = 0
+    flat |= {f"{d}_cql_weight": setting["cql_weight"], f"{d}_cql_reward_scale": setting["reward_scale"],
+             f"{d}_cql_lr": setting["lr"], f"{d}_cql_iterations": setting["iterations"]}
+    return ProtocolConfig.paper(domains=(d,), seeds=tuple(args.seeds), cache=args.cache, **flat)
 
 
-def downstream_rows(domain, data: dict, i: int, sign: float, setting: dict, seed: int, config, args) -> dict:
-    """CQL on ``sign`` x demonstrator ``i``'s true reward, on the unit's downstream data, scored on
-    ``i``'s held-out demonstrations: ``demonstration -> row``."""
-    true = domain.true_reward(i)
-    demos = relabel_rewards(data["downstream"], lambda obs, who, feats: sign * true(obs, who, feats))
-    if setting["reward_scale"] == "max":
-        demos = scale_rewards(demos)
-    _, batch = domain.cql_sizes(config)
-    policy = train_cql(demos, n_actions=domain.n_actions, iterations=setting["iterations"], lr=setting["lr"],
-                       batch_size=args.batch_size or batch, cql_weight=setting["cql_weight"], seed=seed)
-    rows = domain.score(domain.cql_policy(policy), data["heldout"], data, seed=seed, config=config,
-                        demonstrators=[i])
-    return {r[domain.demonstration_key]: r for r in rows}
-
-
-def check(domain, pos: dict, neg: dict) -> dict:
-    """The protocol's validity check (:meth:`Domain.validity`) on the two rewards' rows."""
-    _, criterion = domain.validity_criterion
-    return domain.validity({k: r["true_return"] for k, r in pos.items()},
-                           {k: r["true_return"] for k, r in neg.items()},
-                           {k: r[criterion] for k, r in pos.items()})
+def anchor_check(domain, data: dict, seed: int, config: ProtocolConfig) -> dict:
+    """Experiment 3's anchor runs of one unit (CQL per demonstrator on its true reward and on the
+    negated true reward, stacked where the domain's CQL stacks) and the protocol's validity check
+    on their held-out records (:func:`droid_rl.protocol.analysis.validity`)."""
+    specs = [JobSpec("cql", domain.name, seed, name, i)
+             for name in (TRUE_REWARD, NEGATED_REWARD) for i in range(domain.n_demonstrators(config))]
+    records = [record for group in stacked_groups(specs, config)
+               for out in run_cql_group(group, config, data, [None] * len(group))
+               for record in out.records]
+    return validity(records, domain.name, [seed])[seed]
 
 
 def sizes(args: argparse.Namespace) -> dict:
-    """The data and batch sizes a run used (its grid is in its rows)."""
-    if args.domain == "cartpole":
-        names = ("train", "heldout", "max_steps", "coverage_episodes", "random_action_share")
-    else:
-        names = ("sols", "planners")
-    return {name: getattr(args, name) for name in (*names, "batch_size")}
+    """The data and batch sizes a run used (its grid is in its rows): the domain's settings."""
+    s = get_domain(args.domain).settings(protocol_config(args, {
+        "coverage": "yes", "cql_weight": 0.0, "reward_scale": "none", "lr": 1e-3, "iterations": 1}))
+    return {flag: getattr(s, field) for flag, field in SIZE_FLAGS[args.domain].items()}
 
 
 def main(argv=None) -> dict:
     args = parse_args(argv)
     torch.set_num_threads(1)
     args.out.mkdir(parents=True, exist_ok=True)
-    coverage = args.coverage if args.domain == "cartpole" else ["no"]
+    coverage = args.coverage if args.domain != "mars" else ["no"]
     grid = [dict(cql_weight=w, reward_scale=s, lr=lr, iterations=it, coverage=c)
             for w, s, lr, it, c in itertools.product(args.cql_weights, args.reward_scales, args.lrs,
                                                        args.iterations, coverage)]
@@ -115,16 +133,11 @@ def main(argv=None) -> dict:
     start = time.time()
     for seed in args.seeds:
         for setting in grid:
-            config = protocol_config(args, setting["coverage"] == "yes")
+            config = protocol_config(args, setting)
             key = (seed, setting["coverage"])
             if key not in datasets:
                 datasets[key] = domain.prepare(seed, config)
-            data = datasets[key]
-            pos, neg = {}, {}
-            for i in range(domain.n_demonstrators(config)):
-                pos |= downstream_rows(domain, data, i, 1.0, setting, seed, config, args)
-                neg |= downstream_rows(domain, data, i, -1.0, setting, seed, config, args)
-            rows.append({"seed": seed, **setting, **check(domain, pos, neg)})
+            rows.append({"seed": seed, **setting, **anchor_check(domain, datasets[key], seed, config)})
             print(json.dumps(rows[-1]), flush=True)
     choice = choose(rows, grid)
     out = {"domain": args.domain, "seeds": args.seeds, "sizes": sizes(args), "rows": rows,

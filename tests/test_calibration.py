@@ -8,6 +8,8 @@ from pathlib import Path
 
 import pytest
 
+from droid_rl.protocol import jobs
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -47,6 +49,30 @@ def test_tiny_calibration_writes_its_table(calibrate, tmp_path):
     assert saved["rows"][0]["n"] == 8  # one pair per held-out episode
     assert saved["sizes"]["coverage_episodes"] == 8 and saved["sizes"]["random_action_share"] == 0.3
     assert "| 3 | 1 | none |" in (tmp_path / "cartpole.md").read_text()
+
+
+@pytest.mark.slow
+def test_lunar_lander_calibration_runs_the_protocols_anchor_jobs(calibrate, tmp_path, monkeypatch):
+    """The study's CQL runs are the protocol's anchor jobs (cached under the sweep's own names, so a
+    stopped study picks them up), and a size flag of another domain is refused."""
+    argv = ["--domain", "lunarlander", "--seeds", "3", "--train", "8", "--heldout", "8",
+            "--max-steps", "40", "--iterations", "5", "--cql-weights", "0.1", "--reward-scales", "max",
+            "--lrs", "1e-3", "--coverage-episodes", "4", "--cache", str(tmp_path / "cache"),
+            "--out", str(tmp_path / "a")]
+    first = calibrate.main(argv)
+    (row,) = first["rows"]
+    assert row["n"] == 8 and first["sizes"]["max_steps"] == 40
+    kept = sorted(p.name.rsplit("-", 1)[0] for p in (tmp_path / "cache" / "lunarlander" / "seed3").glob("*.pt"))
+    assert kept == [f"cql-{name}-{i}" for name in ("negated_true_reward", "true_reward") for i in range(4)]
+
+    def no_training(*args, **kwargs):
+        raise AssertionError("the cached runs were trained again")
+
+    monkeypatch.setattr(jobs, "cql_group_job", no_training)
+    again = calibrate.main([*argv[:-1], str(tmp_path / "b")])
+    assert again["rows"] == first["rows"]
+    with pytest.raises(SystemExit):
+        calibrate.parse_args(["--domain", "mars", "--train", "8"])
 
 
 def test_headroom_study_scores_ceiling_above_floor(tmp_path):

@@ -391,8 +391,14 @@ def cql_groups(unit: Unit, config: ProtocolConfig) -> list[list[JobSpec]]:
     """Experiment 3's jobs of ``unit`` in the groups :func:`run_cql_group` trains together: runs
     of ``config.cql_stack`` in their order where the domain's CQL stacks and runs on the CPU,
     else one by one."""
-    specs = unit.cql_specs()
-    stack = config.cql_stack if get_domain(unit.domain).cql_stackable and config.device == "cpu" else 1
+    return stacked_groups(unit.cql_specs(), config)
+
+
+def stacked_groups(specs: list[JobSpec], config: ProtocolConfig) -> list[list[JobSpec]]:
+    """Experiment 3 runs of one unit (``specs``, in their order) in groups of
+    ``config.cql_stack`` where their domain's CQL stacks and runs on the CPU, else one by one."""
+    stack = (config.cql_stack if specs and get_domain(specs[0].domain).cql_stackable
+             and config.device == "cpu" else 1)
     return [specs[i : i + stack] for i in range(0, len(specs), stack)]
 
 
