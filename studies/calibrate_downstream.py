@@ -103,13 +103,19 @@ def protocol_config(args, setting: dict) -> ProtocolConfig:
 def anchor_check(domain, data: dict, seed: int, config: ProtocolConfig) -> dict:
     """Experiment 3's anchor runs of one unit (CQL per demonstrator on its true reward and on the
     negated true reward, stacked where the domain's CQL stacks) and the protocol's validity check
-    on their held-out records (:func:`droid_rl.protocol.analysis.validity`)."""
+    on their held-out records (:func:`droid_rl.protocol.analysis.validity`), with each reward's
+    held-out means of the domain's metrics beside it (``means``: what the policies do, for
+    example how often they land)."""
     specs = [JobSpec("cql", domain.name, seed, name, i)
              for name in (TRUE_REWARD, NEGATED_REWARD) for i in range(domain.n_demonstrators(config))]
     records = [record for group in stacked_groups(specs, config)
                for out in run_cql_group(group, config, data, [None] * len(group))
                for record in out.records]
-    return validity(records, domain.name, [seed])[seed]
+    means = {name: {metric: float(np.mean([r["value"] for r in records
+                                           if r["method"] == name and r["metric"] == metric]))
+                    for metric in domain.metrics}
+             for name in (TRUE_REWARD, NEGATED_REWARD)}
+    return {**validity(records, domain.name, [seed])[seed], "means": means}
 
 
 def sizes(args: argparse.Namespace) -> dict:

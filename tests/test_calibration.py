@@ -62,6 +62,8 @@ def test_lunar_lander_calibration_runs_the_protocols_anchor_jobs(calibrate, tmp_
     first = calibrate.main(argv)
     (row,) = first["rows"]
     assert row["n"] == 8 and first["sizes"]["max_steps"] == 40
+    assert row["means"]["true_reward"]["true_return"] == pytest.approx(row["true_return_mean"])
+    assert 0 <= row["means"]["negated_true_reward"]["landed"] <= 1
     kept = sorted(p.name.rsplit("-", 1)[0] for p in (tmp_path / "cache" / "lunarlander" / "seed3").glob("*.pt"))
     assert kept == [f"cql-{name}-{i}" for name in ("negated_true_reward", "true_reward") for i in range(4)]
 
