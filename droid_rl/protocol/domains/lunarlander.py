@@ -34,9 +34,9 @@ __all__ = ["LunarLander", "LunarLanderSettings"]
 class LunarLanderSettings(DomainSettings):
     """Lunar Lander's sizes and Experiment 3's CQL settings. The CQL settings start from
     CartPole's calibrated ones with the rewards rescaled into [-1, 1] (a landing's +100 against
-    per-step shaping below 1); Lunar Lander's own calibration on its true reward is still to be
-    made (docs/protocol.md "Calibration"), and the domain joins the default set of domains once it
-    is."""
+    per-step shaping below 1). Lunar Lander's own calibration on its true reward has found no
+    setting that passes Experiment 3's validity check yet (docs/findings/calibration.md, "Lunar
+    Lander"), and the domain joins the default set of domains once one does."""
 
     domain = "lunarlander"
 
@@ -78,7 +78,7 @@ class LunarLander(Domain):
 
     name = "lunarlander"
     label = "Lunar Lander"
-    # not yet in the default set: its Experiment 3 calibration is still to be made
+    # not yet in the default set: no Experiment 3 setting passes its calibration yet
     default = False
     settings_type = LunarLanderSettings
     metrics = lunar_eval.METRICS
