@@ -41,16 +41,13 @@ from droid_rl.protocol.domains import get_domain
 from droid_rl.protocol.experiments import NEGATED_REWARD, TRUE_REWARD
 from droid_rl.protocol.jobs import run_cql_group, stacked_groups
 
+#: the size flags of the episodic domains (their data are episodes plus perturbed rollouts)
+_EPISODIC = {"train": "train", "heldout": "heldout", "max_steps": "max_steps",
+             "coverage_episodes": "cql_coverage_episodes",
+             "random_action_share": "cql_random_action_share", "batch_size": "batch_size"}
 #: each domain's size flags of this study: flag name -> the domain's setting
-SIZE_FLAGS = {
-    "cartpole": {"train": "train", "heldout": "heldout", "max_steps": "max_steps",
-                 "coverage_episodes": "cql_coverage_episodes",
-                 "random_action_share": "cql_random_action_share", "batch_size": "batch_size"},
-    "lunarlander": {"train": "train", "heldout": "heldout", "max_steps": "max_steps",
-                    "coverage_episodes": "cql_coverage_episodes",
-                    "random_action_share": "cql_random_action_share", "batch_size": "batch_size"},
-    "mars": {"sols": "sols", "planners": "planners", "batch_size": "cql_batch_size"},
-}
+SIZE_FLAGS = {"cartpole": _EPISODIC, "lunarlander": _EPISODIC,
+              "mars": {"sols": "sols", "planners": "planners", "batch_size": "cql_batch_size"}}
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -118,10 +115,10 @@ def anchor_check(domain, data: dict, seed: int, config: ProtocolConfig) -> dict:
     return {**validity(records, domain.name, [seed])[seed], "means": means}
 
 
-def sizes(args: argparse.Namespace) -> dict:
-    """The data and batch sizes a run used (its grid is in its rows): the domain's settings."""
-    s = get_domain(args.domain).settings(protocol_config(args, {
-        "coverage": "yes", "cql_weight": 0.0, "reward_scale": "none", "lr": 1e-3, "iterations": 1}))
+def sizes(args: argparse.Namespace, config: ProtocolConfig) -> dict:
+    """The data and batch sizes a run used (its grid is in its rows): the domain's settings
+    under ``config``, any of the run's configs."""
+    s = get_domain(args.domain).settings(config)
     return {flag: getattr(s, field) for flag, field in SIZE_FLAGS[args.domain].items()}
 
 
@@ -146,7 +143,7 @@ def main(argv=None) -> dict:
             rows.append({"seed": seed, **setting, **anchor_check(domain, datasets[key], seed, config)})
             print(json.dumps(rows[-1]), flush=True)
     choice = choose(rows, grid)
-    out = {"domain": args.domain, "seeds": args.seeds, "sizes": sizes(args), "rows": rows,
+    out = {"domain": args.domain, "seeds": args.seeds, "sizes": sizes(args, protocol_config(args, {**grid[0], "coverage": "yes"})), "rows": rows,
            "choice": choice, "seconds": round(time.time() - start, 1)}
     (args.out / f"{args.domain}.json").write_text(json.dumps(out, indent=1) + "\n")
     (args.out / f"{args.domain}.md").write_text(table(out) + "\n")
