@@ -143,7 +143,8 @@ def main(argv=None) -> dict:
             rows.append({"seed": seed, **setting, **anchor_check(domain, datasets[key], seed, config)})
             print(json.dumps(rows[-1]), flush=True)
     choice = choose(rows, grid)
-    out = {"domain": args.domain, "seeds": args.seeds, "sizes": sizes(args, protocol_config(args, {**grid[0], "coverage": "yes"})), "rows": rows,
+    ran = sizes(args, protocol_config(args, {**grid[0], "coverage": "yes"}))
+    out = {"domain": args.domain, "seeds": args.seeds, "sizes": ran, "rows": rows,
            "choice": choice, "seconds": round(time.time() - start, 1)}
     (args.out / f"{args.domain}.json").write_text(json.dumps(out, indent=1) + "\n")
     (args.out / f"{args.domain}.md").write_text(table(out) + "\n")
