@@ -101,18 +101,28 @@ def anchor_check(domain, data: dict, seed: int, config: ProtocolConfig) -> dict:
     """Experiment 3's anchor runs of one unit (CQL per demonstrator on its true reward and on the
     negated true reward, stacked where the domain's CQL stacks) and the protocol's validity check
     on their held-out records (:func:`droid_rl.protocol.analysis.validity`), with each reward's
-    held-out means of the domain's metrics beside it (``means``: what the policies do, for
-    example how often they land)."""
+    held-out means of the domain's metrics and extra metrics beside it (``means``: what the
+    policies do, for example how often they land and how long their episodes last; and
+    ``per_demonstrator``, the same per demonstrator, to tell which of them fail and how)."""
+    n = domain.n_demonstrators(config)
     specs = [JobSpec("cql", domain.name, seed, name, i)
-             for name in (TRUE_REWARD, NEGATED_REWARD) for i in range(domain.n_demonstrators(config))]
+             for name in (TRUE_REWARD, NEGATED_REWARD) for i in range(n)]
     records = [record for group in stacked_groups(specs, config)
                for out in run_cql_group(group, config, data, [None] * len(group))
                for record in out.records]
-    means = {name: {metric: float(np.mean([r["value"] for r in records
-                                           if r["method"] == name and r["metric"] == metric]))
-                    for metric in domain.metrics}
+    metrics = (*domain.metrics, *domain.extra_metrics)
+
+    def mean(name: str, metric: str, i: int | None = None) -> float:
+        return float(np.mean([r["value"] for r in records if r["method"] == name
+                              and r["metric"] == metric and i in (None, r["demonstrator"])]))
+
+    means = {name: {metric: mean(name, metric) for metric in metrics}
              for name in (TRUE_REWARD, NEGATED_REWARD)}
-    return {**validity(records, domain.name, [seed])[seed], "means": means}
+    per_demonstrator = {name: {str(i): {metric: mean(name, metric, i) for metric in metrics}
+                               for i in range(n)}
+                        for name in (TRUE_REWARD, NEGATED_REWARD)}
+    return {**validity(records, domain.name, [seed])[seed], "means": means,
+            "per_demonstrator": per_demonstrator}
 
 
 def sizes(args: argparse.Namespace, config: ProtocolConfig) -> dict:

@@ -6,6 +6,7 @@ import importlib.util
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from droid_rl.protocol import jobs
@@ -64,6 +65,11 @@ def test_lunar_lander_calibration_runs_the_protocols_anchor_jobs(calibrate, tmp_
     assert row["n"] == 8 and first["sizes"]["max_steps"] == 40
     assert row["means"]["true_reward"]["true_return"] == pytest.approx(row["true_return_mean"])
     assert 0 <= row["means"]["negated_true_reward"]["landed"] <= 1
+    # per pilot (2 held-out episodes each), the pilots' means average to the reward's mean
+    per = row["per_demonstrator"]["true_reward"]
+    assert sorted(per) == ["0", "1", "2", "3"]
+    assert np.mean([per[i]["length"] for i in per]) == pytest.approx(row["means"]["true_reward"]["length"])
+    assert all(1 <= per[i]["length"] <= 40 for i in per)
     kept = sorted(p.name.rsplit("-", 1)[0] for p in (tmp_path / "cache" / "lunarlander" / "seed3").glob("*.pt"))
     assert kept == [f"cql-{name}-{i}" for name in ("negated_true_reward", "true_reward") for i in range(4)]
 
