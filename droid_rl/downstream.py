@@ -10,9 +10,10 @@ from __future__ import annotations
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
+import scipy.signal
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tqdm.auto import tqdm
@@ -27,7 +28,11 @@ from droid_rl.objectives.target import ForeachSoftUpdate
 from droid_rl.training import TrainingConfig, train_offline
 from droid_rl.validation import check_number, move_to_device
 
-__all__ = ["CQLPolicy", "return_support", "train_cql", "train_cql_stacked"]
+__all__ = ["SUPPORTS", "CQLPolicy", "data_return_support", "return_support", "train_cql", "train_cql_stacked"]
+
+#: how the C51 support is chosen: ``"reward_bound"`` (:func:`return_support`, every return the
+#: rewards allow) or ``"data_returns"`` (:func:`data_return_support`, the data's own returns)
+SUPPORTS = ("reward_bound", "data_returns")
 
 
 def return_support(
@@ -50,6 +55,38 @@ def return_support(
     hi = max(float(rewards.max()), 0.0) * scale
     pad = margin * max(hi - lo, 1e-3)
     return lo - pad, hi + pad
+
+
+def data_return_support(demos: TensorDictBase, gamma: float, margin: float = 0.1) -> tuple[float, float]:
+    """A C51 support ``(v_min, v_max)`` spanning the discounted returns-to-go of the data's own
+    episodes, ``G_t = sum_k gamma^k r_{t+k}`` to each episode's end (``("next", "done")``), widened
+    by ``margin`` of their range on each side.
+
+    Where a few transitions carry a large reward and the rest small ones (Lunar Lander's +-100 at a
+    landing or a crash against per-step shaping below 1), :func:`return_support`'s bound, the
+    largest reward times the horizon's discount sum, is tens of times wider than any return the
+    data has, so those returns fall on two or three of the atoms and the values of nearby actions
+    differ by a small fraction of one atom (docs/findings/calibration.md, "Lunar Lander"). A
+    return outside the data's (an unseen action's) is projected onto the support's end.
+
+    ``demos``: validated demonstrations with ``("next", "reward")``, batch ``[T]``, episodes in
+    storage order (as :func:`droid_rl.data.make_demonstrations` keeps them).
+    """
+    rewards = demos.get(("next", "reward")).reshape(-1).double().numpy()
+    ends = np.flatnonzero(demos.get(("next", "done")).reshape(-1).numpy()) + 1
+    lo, hi = np.inf, -np.inf
+    for episode in np.split(rewards, ends[:-1] if len(ends) and ends[-1] == len(rewards) else ends):
+        if len(episode):  # G_t = r_t + gamma G_{t+1}: a first-order filter run backwards
+            g = scipy.signal.lfilter([1.0], [1.0, -gamma], episode[::-1])
+            lo, hi = min(lo, float(g.min())), max(hi, float(g.max()))
+    pad = margin * max(hi - lo, 1e-3)
+    return lo - pad, hi + pad
+
+
+def _check_support(support: str) -> str:
+    if support not in SUPPORTS:
+        raise ConfigError(f"support: expected one of {list(SUPPORTS)}, got {support!r}")
+    return support
 
 
 def _check_tau(tau: float) -> float:
@@ -80,14 +117,18 @@ def _standardised(demos: TensorDictBase) -> tuple[TensorDictBase, tuple]:
 
 
 def _cql_loss(demos: TensorDictBase, norm: tuple, *, n_actions: int, n_atoms: int, dueling: bool,
-              double: bool, gamma: float, cql_weight: float, hidden: tuple[int, ...], seed: int):
+              double: bool, gamma: float, cql_weight: float, hidden: tuple[int, ...], seed: int,
+              support: str = "reward_bound"):
     """The actor and its loss, initialised from ``seed``; the support covers the returns of
-    ``demos``'s rewards."""
+    ``demos``'s rewards (``support="reward_bound"``) or the data's own (``"data_returns"``)."""
     feature_dim = None if norm[2] is None else demos.get("action_features").shape[-1]
     torch.manual_seed(seed)
-    # the longest remaining episode bounds every return (Mars: 2 steps; CartPole: up to 500)
-    horizon = int(demos.get("step").max()) + 1
-    v_min, v_max = return_support(demos.get(("next", "reward")), gamma, horizon)
+    if support == "data_returns":
+        v_min, v_max = data_return_support(demos, gamma)
+    else:
+        # the longest remaining episode bounds every return (Mars: 2 steps; CartPole: up to 500)
+        horizon = int(demos.get("step").max()) + 1
+        v_min, v_max = return_support(demos.get(("next", "reward")), gamma, horizon)
     actor = make_cql_actor(demos.get("observation").shape[-1], n_actions, feature_dim=feature_dim,
                            n_atoms=n_atoms, v_min=v_min, v_max=v_max, dueling=dueling, hidden=hidden)
     return actor, DistributionalCQLLoss(actor, gamma=gamma, cql_weight=cql_weight, double=double)
@@ -157,6 +198,7 @@ def train_cql(
     tau: float = 0.005,
     hidden: tuple[int, ...] = (64, 64),
     seed: int = 0,
+    support: Literal["reward_bound", "data_returns"] = "reward_bound",
     progress: bool = False,
     logger: Any | None = None,
     desc: str = "cql",
@@ -174,10 +216,13 @@ def train_cql(
         iterations: optimisation steps (supplement Table 1: 1000).
         lr, batch_size: Adam learning rate and batch size.
         n_atoms, dueling, double: the Rainbow parts (1 atom, no dueling, no double: plain CQL).
-        gamma: discount; the C51 support is derived from the rewards with :func:`return_support`.
+        gamma: discount.
         cql_weight: weight of the conservative regulariser.
         tau: soft target-update rate (TorchRL's ``SoftUpdate``).
         seed: seeds the network initialisation and the sampling.
+        support: the C51 support: ``"reward_bound"``, every return the rewards allow
+            (:func:`return_support`), or ``"data_returns"``, the data's own returns-to-go
+            (:func:`data_return_support`; for rewards of a few large values among small ones).
         checkpoint_dir, checkpoint_interval, resume: checkpoint / resume the training (see
             :func:`droid_rl.training.train_offline`); the target network's parameters are in the
             loss's state dict and the ``SoftUpdate`` state is checkpointed with them, so a resumed
@@ -185,10 +230,11 @@ def train_cql(
         device: where the networks train and the returned policy runs (default the CPU); the
             relabelled data stays in CPU memory and each batch is copied over.
     """
-    tau = _check_tau(tau)
+    tau, support = _check_tau(tau), _check_support(support)
     data, norm = _standardised(demos)
     actor, loss = _cql_loss(demos, norm, n_actions=n_actions, n_atoms=n_atoms, dueling=dueling,
-                            double=double, gamma=gamma, cql_weight=cql_weight, hidden=hidden, seed=seed)
+                            double=double, gamma=gamma, cql_weight=cql_weight, hidden=hidden, seed=seed,
+                            support=support)
     obs_loc, obs_scale, feature_loc, feature_scale = norm
     device = move_to_device(loss, device)
     updater = ForeachSoftUpdate(loss, tau=tau)  # TorchRL's SoftUpdate, bitwise, in one lerp
@@ -197,6 +243,8 @@ def train_cql(
     run_config = {"n_actions": n_actions, "batch_size": batch_size, "n_atoms": n_atoms, "dueling": dueling,
                   "double": double, "gamma": gamma, "cql_weight": cql_weight, "tau": tau,
                   "hidden": list(hidden), "seed": seed, "n_transitions": len(data)}
+    if support != "reward_bound":  # the checkpoints of earlier runs resume as they were written
+        run_config["support"] = support
     training = TrainingConfig(iterations=iterations, lr=lr, batch_size=buffer.batch_size, seed=seed)
     train_offline(loss, buffer, training=training, progress=progress, logger=logger, desc=desc,
                   callback=lambda step, losses: updater.step(), checkpoint_dir=checkpoint_dir,
@@ -220,6 +268,7 @@ def train_cql_stacked(
     tau: float = 0.005,
     hidden: tuple[int, ...] = (64, 64),
     seed: int = 0,
+    support: Literal["reward_bound", "data_returns"] = "reward_bound",
     loggers: Sequence[Any | None] | None = None,
     desc: str = "cql",
     progress: bool = False,
@@ -254,6 +303,7 @@ def train_cql_stacked(
     settings = TrainingConfig(iterations=iterations, lr=lr)  # validated where train_cql's are
     iterations, lr = settings.iterations, settings.lr
     weight = 1 - (1 - _check_tau(tau))  # SoftUpdate's lerp weight, 1 - eps with eps = 1 - tau
+    support = _check_support(support)
     first = runs[0]
     if "action_features" in first:
         raise ConfigError("runs: stacked CQL takes vector observations; train per-action features "
@@ -272,7 +322,8 @@ def train_cql_stacked(
         rewards.append(run.get(("next", "reward")).reshape(-1))
     data, norm = _standardised(first)
     built = [_cql_loss(run, norm, n_actions=n_actions, n_atoms=n_atoms, dueling=True, double=True,
-                       gamma=gamma, cql_weight=cql_weight, hidden=hidden, seed=seed) for run in runs]
+                       gamma=gamma, cql_weight=cql_weight, hidden=hidden, seed=seed, support=support)
+             for run in runs]
     model = StackedCQL([loss for _, loss in built])
     # every run's rewards in one entry [T, K]: the buffer draws the same rows for all of them
     data.set(("next", "reward"), torch.stack(rewards, -1))

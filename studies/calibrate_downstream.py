@@ -34,6 +34,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from droid_rl.downstream import SUPPORTS
 from droid_rl.protocol import ProtocolConfig
 from droid_rl.protocol.analysis import validity
 from droid_rl.protocol.cache import JobSpec
@@ -61,6 +62,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--reward-scales", nargs="+", choices=("none", "max"), default=["none", "max"])
     p.add_argument("--lrs", nargs="+", type=float, default=[1e-4, 1e-3])
     p.add_argument("--iterations", nargs="+", type=int, default=[1000])
+    p.add_argument("--support", choices=SUPPORTS, default=None,
+                   help="Lunar Lander: the C51 support (its default: data_returns; "
+                        "droid_rl.downstream.SUPPORTS)")
     p.add_argument("--coverage", nargs="+", choices=("yes", "no"), default=["yes"],
                    help="CartPole, Lunar Lander: train on the demonstrations plus perturbed rollouts "
                         "(yes) or alone (no)")
@@ -80,6 +84,8 @@ def parse_args(argv=None) -> argparse.Namespace:
                if getattr(args, f) is not None]
     if foreign:
         p.error(f"--{foreign[0].replace('_', '-')}: not a size of --domain {args.domain}")
+    if args.support is not None and args.domain != "lunarlander":
+        p.error(f"--support: not a setting of --domain {args.domain} (its support is the rewards' bound)")
     return args
 
 
@@ -92,6 +98,8 @@ def protocol_config(args, setting: dict) -> ProtocolConfig:
             if getattr(args, flag) is not None}
     if setting["coverage"] == "no" and "coverage_episodes" in SIZE_FLAGS[d]:
         flat[f"{d}_cql_coverage_episodes"] = 0
+    if args.support is not None:
+        flat[f"{d}_cql_support"] = args.support
     flat |= {f"{d}_cql_weight": setting["cql_weight"], f"{d}_cql_reward_scale": setting["reward_scale"],
              f"{d}_cql_lr": setting["lr"], f"{d}_cql_iterations": setting["iterations"]}
     return ProtocolConfig.paper(domains=(d,), seeds=tuple(args.seeds), cache=args.cache, **flat)
@@ -150,7 +158,8 @@ def main(argv=None) -> dict:
             key = (seed, setting["coverage"])
             if key not in datasets:
                 datasets[key] = domain.prepare(seed, config)
-            rows.append({"seed": seed, **setting, **anchor_check(domain, datasets[key], seed, config)})
+            rows.append({"seed": seed, **setting, "support": domain.cql_support(config),
+                         **anchor_check(domain, datasets[key], seed, config)})
             print(json.dumps(rows[-1]), flush=True)
     choice = choose(rows, grid)
     ran = sizes(args, protocol_config(args, {**grid[0], "coverage": "yes"}))

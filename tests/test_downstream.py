@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from tensordict import TensorDict
 from torchrl.objectives import SoftUpdate
 
 from conftest import raw_demos
@@ -15,7 +16,7 @@ from droid_rl.data import (
     make_replay_buffer,
     relabel_rewards,
 )
-from droid_rl.downstream import CQLPolicy, return_support, train_cql
+from droid_rl.downstream import CQLPolicy, data_return_support, return_support, train_cql
 from droid_rl.errors import ConfigError, DemonstrationError, DroidInputError
 from droid_rl.evaluation.model import LearnedModel
 from droid_rl.methods import build_loss
@@ -99,6 +100,33 @@ def test_return_support_covers_every_discounted_return():
         return_support(torch.tensor([1.0]), gamma=1.0)
 
 
+def test_data_return_support_spans_the_datas_own_returns_to_go():
+    # two episodes, rewards (1, 0, -2) and (0.5, 0.5), gamma 0.9: returns-to-go by hand
+    rewards = torch.tensor([1.0, 0.0, -2.0, 0.5, 0.5]).reshape(5, 1)
+    done = torch.tensor([False, False, True, False, True]).reshape(5, 1)
+    td = TensorDict({("next", "reward"): rewards, ("next", "done"): done}, batch_size=[5])
+    returns = [1 + 0.9 * (0 + 0.9 * -2), 0 + 0.9 * -2, -2.0, 0.5 + 0.9 * 0.5, 0.5]
+    lo, hi = min(returns), max(returns)  # -2 and 0.95: no return crosses an episode's end
+    assert data_return_support(td, gamma=0.9) == pytest.approx((lo - 0.1 * (hi - lo), hi + 0.1 * (hi - lo)))
+    # the rewards' bound of the same data is wider: it allows -2 at every one of 3 steps
+    bound = return_support(rewards, gamma=0.9, horizon=3)
+    assert bound[0] < lo - 0.1 * (hi - lo) - 2
+
+
+def test_train_cql_builds_the_support_it_is_asked_for():
+    td = _learnable()
+    kwargs = {"n_actions": 2, "iterations": 1, "batch_size": 32, "gamma": 0.9}
+    data = train_cql(td, support="data_returns", **kwargs).actor.support
+    bound = train_cql(td, **kwargs).actor.support  # the default: the rewards' bound
+    assert (float(data[0]), float(data[-1])) == pytest.approx(data_return_support(td, 0.9))
+    horizon = int(td.get("step").max()) + 1
+    assert (float(bound[0]), float(bound[-1])) == pytest.approx(
+        return_support(td.get(("next", "reward")), 0.9, horizon))
+    assert float(data[-1] - data[0]) < float(bound[-1] - bound[0])
+    with pytest.raises(ConfigError, match="support: expected one of"):
+        train_cql(td, support="returns", **kwargs)
+
+
 def test_train_cql_needs_rewards():
     with pytest.raises(DemonstrationError, match="next/reward"):
         train_cql(demos(), n_actions=3, iterations=1)
@@ -170,8 +198,7 @@ def test_cql_runs_inside_torchrl_trainer_with_target_updates():
 def test_scale_rewards_divides_by_the_largest_magnitude():
     """scale_rewards: rewards into [-1, 1] by one positive factor (signs and ratios kept), a zero
     reward left as it is, the input untouched, and non-finite rewards refused."""
-    from tensordict import TensorDict
-
+    
     from droid_rl.data import scale_rewards
     from droid_rl.errors import DroidInputError
 

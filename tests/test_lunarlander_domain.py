@@ -99,6 +99,21 @@ def test_registering_it_changes_no_other_run():
         "full with overrides (lunarlander_train)"
 
 
+def test_its_experiment_3_support_is_the_datas_returns_and_the_others_keep_theirs(capsys):
+    """Lunar Lander's C51 support spans the data's returns-to-go (its rewards' bound is tens of
+    times wider: docs/findings/calibration.md); CartPole's and Mars's stay the rewards' bound,
+    so their kept runs are unchanged; the flag sets it and names its choices."""
+    config = parse_args(["--domains", "cartpole", "mars", "lunarlander"])
+    assert [get_domain(d).cql_support(config) for d in config.domains] == \
+        ["reward_bound", "reward_bound", "data_returns"]
+    assert config.as_dict()["lunarlander_cql_support"] == "data_returns"
+    other = parse_args(["--domains", "lunarlander", "--lunarlander-cql-support", "reward_bound"])
+    assert get_domain("lunarlander").cql_support(other) == "reward_bound"
+    with pytest.raises(SystemExit):
+        parse_args(["--domains", "lunarlander", "--lunarlander-cql-support", "tight"])
+    assert "--lunarlander-cql-support: invalid choice: 'tight'" in capsys.readouterr().err
+
+
 @pytest.mark.slow
 def test_every_experiment_runs_on_lunar_lander_through_its_plugin(tmp_path):
     argv = ["--out", str(tmp_path), "--domains", "lunarlander", "--seeds", "0", "--no-progress",

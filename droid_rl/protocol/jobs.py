@@ -380,6 +380,7 @@ def cql_job(spec: JobSpec, data: dict, method: MethodResult | None,
         seed=spec.seed,
         lr=lr,
         cql_weight=weight,
+        support=domain.cql_support(config),
         logger=curves,
         device=config.device,
         progress=steps_shown(),
@@ -420,7 +421,7 @@ def cql_group_job(specs: list[JobSpec], data: dict, methods: list[MethodResult |
     iterations, batch = domain.cql_sizes(config)
     policies = train_cql_stacked(runs, n_actions=domain.n_actions, iterations=iterations,
                                  batch_size=batch, seed=seed, lr=lr, cql_weight=weight, loggers=curves,
-                                 progress=steps_shown())
+                                 support=domain.cql_support(config), progress=steps_shown())
     after_init = torch.get_rng_state()
     outs = []
     for spec, policy, (python_state, numpy_state), recorder in zip(specs, policies, states, curves):

@@ -157,6 +157,12 @@ class Domain(ABC):
         s = self.settings(config)
         return s.cql_iterations, s.batch_size
 
+    def cql_support(self, config: ProtocolConfig) -> str:
+        """How experiment 3's C51 support is chosen (:data:`droid_rl.downstream.SUPPORTS`):
+        ``"reward_bound"``, every return the rewards allow; a domain whose rewards are a few
+        large values among small ones says ``"data_returns"`` (Lunar Lander's setting)."""
+        return "reward_bound"
+
     @abstractmethod
     def prepare(self, seed: int, config: ProtocolConfig) -> dict:
         """A unit's data: ``train`` / ``heldout`` demonstrations, ``net`` (the network sizes and

@@ -53,6 +53,10 @@ class LunarLanderSettings(DomainSettings):
                                 experiment3=True)
     cql_reward_scale: str = setting("max", "experiment 3's reward rescaling", section="cql",
                                     experiment3=True, choices=("none", "max"))
+    cql_support: str = setting(
+        "data_returns", "experiment 3's C51 support: the data's own returns-to-go or the rewards' "
+        "bound (docs/findings/calibration.md, \"Lunar Lander\")", section="cql", experiment3=True,
+        choices=("data_returns", "reward_bound"))
     cql_coverage_episodes: int = setting(
         40, "experiment 3: perturbed pilot episodes added to the CQL data (0: none)",
         section="cql_data", experiment3=True)
@@ -149,6 +153,9 @@ class LunarLander(Domain):
         return lunar_eval.episode_metrics(act, log_probs, split, data["reset_seed"],
                                           max_steps=self.settings(config).max_steps,
                                           demonstrators=demonstrators)
+
+    def cql_support(self, config: ProtocolConfig) -> str:
+        return self.settings(config).cql_support
 
     def cql_policy(self, policy) -> Policy:
         return (lambda o, w: policy.act(o)), (lambda o, w: policy.log_probs(o))
