@@ -16,7 +16,12 @@ from droid_rl.data import (
     make_replay_buffer,
     relabel_rewards,
 )
-from droid_rl.downstream import CQLPolicy, data_return_support, return_support, train_cql
+from droid_rl.downstream import (
+    CQLPolicy,
+    data_return_support,
+    return_support,
+    train_cql,
+)
 from droid_rl.errors import ConfigError, DemonstrationError, DroidInputError
 from droid_rl.evaluation.model import LearnedModel
 from droid_rl.methods import build_loss

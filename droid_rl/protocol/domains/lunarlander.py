@@ -32,11 +32,12 @@ __all__ = ["LunarLander", "LunarLanderSettings"]
 
 @dataclass(frozen=True)
 class LunarLanderSettings(DomainSettings):
-    """Lunar Lander's sizes and Experiment 3's CQL settings. The CQL settings start from
-    CartPole's calibrated ones with the rewards rescaled into [-1, 1] (a landing's +100 against
-    per-step shaping below 1). Lunar Lander's own calibration on its true reward has found no
-    setting that passes Experiment 3's validity check yet (docs/findings/calibration.md, "Lunar
-    Lander"), and the domain joins the default set of domains once one does."""
+    """Lunar Lander's sizes and Experiment 3's CQL settings. The CQL settings are the ones its
+    calibration on the true reward picks by its rule (docs/findings/calibration.md, "Lunar
+    Lander"): weight 0.1, rewards rescaled into [-1, 1], 200 perturbed episodes and a C51 support
+    spanning the data's own returns. They separate the true reward from its negation on both
+    calibration seeds, but no setting tried reaches 90 % of the pilots' return, so the validity
+    check fails and the domain joins the default set of domains only once one does."""
 
     domain = "lunarlander"
 
@@ -49,7 +50,7 @@ class LunarLanderSettings(DomainSettings):
                                   experiment3=True)
     cql_lr: float = setting(1e-3, "experiment 3's CQL Adam learning rate", section="cql",
                             experiment3=True)
-    cql_weight: float = setting(0.001, "experiment 3's CQL conservative weight", section="cql",
+    cql_weight: float = setting(0.1, "experiment 3's CQL conservative weight", section="cql",
                                 experiment3=True)
     cql_reward_scale: str = setting("max", "experiment 3's reward rescaling", section="cql",
                                     experiment3=True, choices=("none", "max"))
@@ -58,7 +59,7 @@ class LunarLanderSettings(DomainSettings):
         "bound (docs/findings/calibration.md, \"Lunar Lander\")", section="cql", experiment3=True,
         choices=("data_returns", "reward_bound"))
     cql_coverage_episodes: int = setting(
-        40, "experiment 3: perturbed pilot episodes added to the CQL data (0: none)",
+        200, "experiment 3: perturbed pilot episodes added to the CQL data (0: none)", quick=40,
         section="cql_data", experiment3=True)
     cql_random_action_share: float = setting(
         0.3, "experiment 3: per-step probability of a random action in those episodes",
@@ -82,7 +83,7 @@ class LunarLander(Domain):
 
     name = "lunarlander"
     label = "Lunar Lander"
-    # not yet in the default set: no Experiment 3 setting passes its calibration yet
+    # not yet in the default set: no Experiment 3 setting passes its validity check yet
     default = False
     settings_type = LunarLanderSettings
     metrics = lunar_eval.METRICS
