@@ -75,7 +75,7 @@ def data_return_support(demos: TensorDictBase, gamma: float, margin: float = 0.1
     rewards = demos.get(("next", "reward")).reshape(-1).double().numpy()
     ends = np.flatnonzero(demos.get(("next", "done")).reshape(-1).numpy()) + 1
     lo, hi = np.inf, -np.inf
-    for episode in np.split(rewards, ends[:-1] if len(ends) and ends[-1] == len(rewards) else ends):
+    for episode in np.split(rewards, ends):  # the split after the last end is empty
         if len(episode):  # G_t = r_t + gamma G_{t+1}: a first-order filter run backwards
             g = scipy.signal.lfilter([1.0], [1.0, -gamma], episode[::-1])
             lo, hi = min(lo, float(g.min())), max(hi, float(g.max()))

@@ -63,8 +63,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--lrs", nargs="+", type=float, default=[1e-4, 1e-3])
     p.add_argument("--iterations", nargs="+", type=int, default=[1000])
     p.add_argument("--support", choices=SUPPORTS, default=None,
-                   help="Lunar Lander: the C51 support (its default: data_returns; "
-                        "droid_rl.downstream.SUPPORTS)")
+                   help="a domain with a cql_support setting (Lunar Lander): the C51 support "
+                        "(droid_rl.downstream.SUPPORTS)")
     p.add_argument("--coverage", nargs="+", choices=("yes", "no"), default=["yes"],
                    help="CartPole, Lunar Lander: train on the demonstrations plus perturbed rollouts "
                         "(yes) or alone (no)")
@@ -84,7 +84,7 @@ def parse_args(argv=None) -> argparse.Namespace:
                if getattr(args, f) is not None]
     if foreign:
         p.error(f"--{foreign[0].replace('_', '-')}: not a size of --domain {args.domain}")
-    if args.support is not None and args.domain != "lunarlander":
+    if args.support is not None and not hasattr(get_domain(args.domain).settings_type, "cql_support"):
         p.error(f"--support: not a setting of --domain {args.domain} (its support is the rewards' bound)")
     return args
 

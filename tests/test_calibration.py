@@ -53,7 +53,7 @@ def test_tiny_calibration_writes_its_table(calibrate, tmp_path):
 
 
 @pytest.mark.slow
-def test_lunar_lander_calibration_runs_the_protocols_anchor_jobs(calibrate, tmp_path, monkeypatch):
+def test_lunar_lander_calibration_runs_the_protocols_anchor_jobs(calibrate, tmp_path, monkeypatch, capsys):
     """The study's CQL runs are the protocol's anchor jobs (cached under the sweep's own names, so a
     stopped study picks them up), and a size flag of another domain is refused."""
     argv = ["--domain", "lunarlander", "--seeds", "3", "--train", "8", "--heldout", "8",
@@ -81,6 +81,12 @@ def test_lunar_lander_calibration_runs_the_protocols_anchor_jobs(calibrate, tmp_
     assert again["rows"] == first["rows"]
     with pytest.raises(SystemExit):
         calibrate.parse_args(["--domain", "mars", "--train", "8"])
+    # the rows name the support they ran with; a domain without the setting refuses the flag
+    assert row["support"] == "data_returns"
+    assert calibrate.parse_args(["--domain", "lunarlander", "--support", "reward_bound"]).support == "reward_bound"
+    with pytest.raises(SystemExit):
+        calibrate.parse_args(["--domain", "cartpole", "--support", "data_returns"])
+    assert "--support: not a setting of --domain cartpole" in capsys.readouterr().err
 
 
 def test_headroom_study_scores_ceiling_above_floor(tmp_path):

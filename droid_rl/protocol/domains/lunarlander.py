@@ -17,6 +17,7 @@ import numpy as np
 
 import envs  # noqa: F401  (registers the environments)
 from droid_rl.data import TransitionRewardRelabel, make_demonstrations
+from droid_rl.downstream import SUPPORTS
 from droid_rl.errors import ConfigError
 from droid_rl.evaluation import lunarlander as lunar_eval
 from droid_rl.evaluation.reference import LunarLanderCeiling, UniformPolicy
@@ -57,7 +58,7 @@ class LunarLanderSettings(DomainSettings):
     cql_support: str = setting(
         "data_returns", "experiment 3's C51 support: the data's own returns-to-go or the rewards' "
         "bound (docs/findings/calibration.md, \"Lunar Lander\")", section="cql", experiment3=True,
-        choices=("data_returns", "reward_bound"))
+        choices=SUPPORTS)
     cql_coverage_episodes: int = setting(
         200, "experiment 3: perturbed pilot episodes added to the CQL data (0: none)", quick=40,
         section="cql_data", experiment3=True)
