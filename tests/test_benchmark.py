@@ -26,7 +26,7 @@ from droid_rl.protocol.domains import get_domain
 
 ROOT = Path(__file__).resolve().parents[1]
 
-# both domains, one seed, few episodes / sols, 2-3 iterations: seconds per run; the paper's
+# every domain, one seed, few episodes / sols, 2-3 iterations: seconds per run; the paper's
 # protocol without the anchors (tests/test_anchors.py and the anchors tests below add them), with
 # the Q-implied reward row, without the shaping-invariant recovery (its EPIC distances cost about a
 # minute a CartPole unit; tests/test_reward_recovery.py runs it) and Experiment 4
@@ -35,8 +35,15 @@ TINY = ["--seeds", "0", "--no-progress",
         "--cartpole-train", "8", "--cartpole-heldout", "8", "--cartpole-max-steps", "30",
         "--cartpole-iterations", "3", "--cartpole-cql-iterations", "2",
         "--mars-sols", "10", "--mars-planners", "2", "--mars-iterations", "3", "--mars-batch-size", "4",
-        "--mars-cql-iterations", "2", "--mars-cql-batch-size", "4", "--permutations", "149",
+        "--mars-cql-iterations", "2", "--mars-cql-batch-size", "4",
+        "--lunarlander-train", "8", "--lunarlander-heldout", "8", "--lunarlander-max-steps", "60",
+        "--lunarlander-iterations", "3", "--lunarlander-cql-iterations", "2",
+        "--lunarlander-cql-coverage-episodes", "4", "--permutations", "149",
         "--no-anchors", "--no-shaping-recovery", "--no-exp4"]
+
+
+#: the domains of a sweep without --domains (TINY's)
+DOMAINS = ("cartpole", "mars", "lunarlander")
 
 
 def load_benchmark() -> types.SimpleNamespace:
@@ -87,7 +94,7 @@ def test_results_have_every_field(benchmark, tiny_run):
     index = {(r["domain"], r["seed"], r["experiment"], r["method"], r["demonstration"], r["metric"]): r["value"]
              for r in records}
     assert len(index) == len(records)  # no duplicates
-    for domain in ("cartpole", "mars"):
+    for domain in DOMAINS:
         metrics = (*get_domain(domain).metrics, *get_domain(domain).extra_metrics)
         imitation = [*PAPER_METHODS, *ABLATIONS] if domain == "mars" else list(PAPER_METHODS)
         imitation += benchmark.REFERENCE_ROWS
@@ -678,7 +685,7 @@ def test_presets_are_the_flag_defaults(benchmark):
 @pytest.mark.slow
 def test_results_carry_the_validity_check_and_the_reference_rows(benchmark, tiny_run):
     results = json.loads((tiny_run / "results.json").read_text())
-    for domain in ("cartpole", "mars"):
+    for domain in DOMAINS:
         check = results["experiment3_validity"][domain]["0"]
         assert set(check) >= {"valid", "p_value", "significant", "absolute_ok", "achieved", "required"}
         assert check["n"] == len({r["demonstration"] for r in results["records"]
@@ -756,7 +763,7 @@ def test_anchors_write_their_section_and_results_entries(benchmark, anchors_run,
     assert anchors["methods"] == list(ANCHORS)
     records = anchors["records"]
     assert records and not {r["method"] for r in results["records"]} & set(ANCHORS)
-    for domain in ("cartpole", "mars"):
+    for domain in DOMAINS:
         mine = {(r["experiment"], r["method"]) for r in records if r["domain"] == domain}
         imitation = {(e, m) for e in (benchmark.EXP1, benchmark.EXP2) for m in ANCHORS}
         assert mine == imitation | {(benchmark.EXP3, "iq_learn")}  # BC has no reward

@@ -8,12 +8,13 @@ Two tiny runs (one local with ``--logger wandb``, one on a 2-CPU local Ray): abo
 from __future__ import annotations
 
 import json
+import re
 import struct
 import sys
 from pathlib import Path
 
 import pytest
-from test_benchmark import TINY, load_benchmark
+from test_benchmark import DOMAINS, TINY, load_benchmark
 
 from droid_rl.errors import ConfigError
 
@@ -91,20 +92,25 @@ def logged(run_dir: Path) -> dict[str, dict]:
 
 
 @pytest.mark.slow
-def test_ray_backend_gives_identical_results(benchmark, wandb_run, tmp_path):
+def test_ray_backend_gives_identical_results(benchmark, wandb_run, tmp_path, capsys):
     ray = pytest.importorskip("ray")
     out = tmp_path / "ray"
-    results = benchmark.main(["--out", str(out), "--backend", "ray", "--ray-cpus", "2", *TINY])
+    capsys.readouterr()
+    # with progress on: the driver's bar of finished tasks, which the numbers do not depend on
+    results = benchmark.main(["--out", str(out), "--backend", "ray", "--ray-cpus", "2",
+                              *[f for f in TINY if f != "--no-progress"]])
     assert not ray.is_initialized()  # the Ray it started is shut down again
+    bars = re.findall(r"ray: jobs: +(\d+)%\|.*?\| *(\d+)/(\d+) \[", capsys.readouterr().err)
+    assert bars and bars[-1][0] == "100" and bars[-1][1] == bars[-1][2] and int(bars[-1][2]) > 10
     local = (wandb_run / "results.json").read_bytes()
     assert (out / "results.json").read_bytes() == local
-    # not trivially equal: both domains, every experiment, and neither backend nor logger in the config
-    assert {r["domain"] for r in results["records"]} == {"cartpole", "mars"}
+    # not trivially equal: every domain, every experiment, and neither backend nor logger in the config
+    assert {r["domain"] for r in results["records"]} == set(DOMAINS)
     assert len({r["experiment"] for r in results["records"]}) == 3
     assert not {"backend", "address", "logger", "ray_cpus"} & set(json.loads(local)["config"])
     timings = json.loads((out / "timings.json").read_text())
-    assert "sweep (ray)" in timings and timings["cartpole"] > 0 and timings["mars"] > 0
-    for domain in ("cartpole", "mars"):  # the stages add up to the domain's job time
+    assert "sweep (ray)" in timings and all(timings[d] > 0 for d in DOMAINS)
+    for domain in DOMAINS:  # the stages add up to the domain's job time
         stages = [v for k, v in timings.items() if k.startswith(f"{domain}: ")]
         assert {f"{domain}: {s}" for s in ("data", "methods", "downstream CQL", "reference rows")} \
             <= set(timings)

@@ -89,10 +89,10 @@ def test_the_recovery_reads_held_out_episodes_and_rollouts_and_is_shaping_blind(
     assert other["epic"] > 0.01
 
 
-def test_registering_it_changes_no_other_run():
-    assert "lunarlander" in domain_names() and "lunarlander" not in default_domains()
-    config = parse_args(["--seeds", "0"])
-    assert config.domains == ("cartpole", "mars")
+def test_it_is_a_default_domain_and_leaves_a_sweep_without_it_as_it_was():
+    assert default_domains() == ("cartpole", "mars", "lunarlander") == domain_names()
+    assert parse_args(["--seeds", "0"]).domains == ("cartpole", "mars", "lunarlander")
+    config = parse_args(["--seeds", "0", "--domains", "cartpole", "mars"])
     assert not [k for k in config.as_dict() if k.startswith("lunarlander_")]
     assert "lunarlander_max_steps" in parse_args(["--domains", "lunarlander"]).as_dict()
     assert parse_args(["--domains", "lunarlander", "--lunarlander-train", "9"]).mode() == \

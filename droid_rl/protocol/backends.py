@@ -263,6 +263,8 @@ def run_ray(units: list[Unit], config: ProtocolConfig) -> list[UnitOutput]:
                       for spec in unit.adapt_specs()],
                     *[task.remote(spec, config, data) for spec in unit.exp4_reference_specs()]]
             submitted.append((unit, data, methods, cqls, references, recoveries, exp4))
+        _show_ray_progress([ref for entry in submitted for refs in entry[1:]
+                            for ref in (refs if isinstance(refs, list) else [refs])], config)
         outputs, rows = [], []
         for unit, data, methods, cqls, references, recoveries, exp4 in submitted:
             data, methods = ray.get(data), ray.get(methods)
@@ -285,3 +287,20 @@ def run_ray(units: list[Unit], config: ProtocolConfig) -> list[UnitOutput]:
     finally:
         if started_here:
             ray.shutdown()
+
+
+def _show_ray_progress(refs: list, config: ProtocolConfig) -> None:
+    """Wait for every submitted Ray task with one bar of finished tasks out of all (a stacked CQL
+    group is one task), its rate and the time left: the workers themselves draw no bars. Returns
+    when all have finished or one has failed (the caller's ``ray.get`` raises its error)."""
+    import ray
+
+    pending = list(refs)
+    with tqdm(total=len(pending), desc="ray: jobs", unit="job", disable=config.no_progress) as bar:
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1)
+            bar.update(len(done))
+            try:
+                ray.get(done)
+            except ray.exceptions.RayError:  # a task's error, or a worker lost
+                return

@@ -5,8 +5,8 @@ settings, each field declared once with :func:`setting`) and a :class:`Domain` s
 scoring, reference policies, true rewards, metrics and labels). :func:`register_domain` makes it
 known to the protocol: its flags, its settings in every
 :class:`~droid_rl.protocol.config.ProtocolConfig`, ``--domains`` and its part of the report.
-CartPole (:mod:`.cartpole`), Mars (:mod:`.mars`) and Lunar Lander (:mod:`.lunarlander`, not yet
-in the default set of domains) register here, in this order.
+CartPole (:mod:`.cartpole`), Mars (:mod:`.mars`) and Lunar Lander (:mod:`.lunarlander`) register
+here, in this order, and are the default set of domains.
 """
 
 from droid_rl.protocol.domains.base import Capabilities, Domain, NotComputable, Policy

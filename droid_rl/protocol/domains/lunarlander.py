@@ -37,8 +37,8 @@ class LunarLanderSettings(DomainSettings):
     calibration on the true reward picks by its rule (docs/findings/calibration.md, "Lunar
     Lander"): weight 0.1, rewards rescaled into [-1, 1], 200 perturbed episodes and a C51 support
     spanning the data's own returns. They separate the true reward from its negation on both
-    calibration seeds, but no setting tried reaches 90 % of the pilots' return, so the validity
-    check fails and the domain joins the default set of domains only once one does."""
+    calibration seeds, but no setting tried reaches 90 % of the pilots' return: where a unit's
+    validity check fails, its Experiment 3 is reported as descriptive, as on any domain."""
 
     domain = "lunarlander"
 
@@ -84,8 +84,6 @@ class LunarLander(Domain):
 
     name = "lunarlander"
     label = "Lunar Lander"
-    # not yet in the default set: no Experiment 3 setting passes its validity check yet
-    default = False
     settings_type = LunarLanderSettings
     metrics = lunar_eval.METRICS
     extra_metrics = ("expert_true_return", "length")
