@@ -124,8 +124,10 @@ def test_device_seed_checks_a_unit_against_a_reference_report(tmp_path, capsys):
     """The script on the CPU, tiny sizes, against a report of the same unit: the same seed trains
     the same networks, so everything agrees; against a run of another size, config_differences
     names the field."""
+    # the agreement reads the paper's records alone, so the pieces beyond them are left off
     sizes = ["--cartpole-train", "8", "--cartpole-heldout", "8", "--cartpole-max-steps", "20",
-             "--cartpole-iterations", "2", "--cartpole-cql-iterations", "2", "--permutations", "149"]
+             "--cartpole-iterations", "2", "--cartpole-cql-iterations", "2", "--permutations", "149",
+             "--no-shaping-recovery", "--no-exp4"]
     reference = tmp_path / "reference"
     protocol.main(["--domains", "cartpole", "--seeds", "0", "--no-progress", "--out", str(reference), *sizes])
     spec = importlib.util.spec_from_file_location("device_seed", ROOT / "benchmarks" / "device_seed.py")

@@ -134,19 +134,19 @@ def test_every_method_reports_its_reward_posterior(tiny_run):
     bound, in results.json and in one table per domain of the report."""
     results = json.loads((tiny_run / "results.json").read_text())
     rows = results["posterior_diagnostic"]
-    want = ({("cartpole", m) for m in PAPER_METHODS}
-            | {("mars", m) for m in (*PAPER_METHODS, *ABLATIONS)})
+    want = ({(d, m) for d in DOMAINS for m in PAPER_METHODS}
+            | {("mars", m) for m in ABLATIONS})
     assert {(r["domain"], r["method"]) for r in rows} == want and len(rows) == len(want)
     for r in rows:
         assert -5 <= r["reward_log_std"] <= 5 and 0 <= r["reward_log_std_at_bound"] <= 1, r
         assert r["step"] == 2 and r["seed"] == 0  # the last of the tiny run's 3 iterations
     report = (tiny_run / "report.md").read_text()
-    for label in ("CartPole", "Mars Path Planning"):
+    for label in (get_domain(d).label for d in DOMAINS):
         head = f"### Reward posterior at the demonstrated pairs ({label})"
         assert head in report
         table = report[report.index(head):].split("\n\n")[2].splitlines()
         assert table[0] == "| Method | mean log-std | share at the bound |"
-        domain = label.split()[0].lower()
+        domain = next(d for d in DOMAINS if get_domain(d).label == label)
         droid = next(r for r in rows if r["method"] == "droid" and r["domain"] == domain)
         cells = f"{droid['reward_log_std']:.2f} | {droid['reward_log_std_at_bound']:.2f}"
         assert f"| DROID | {cells} |" in table
@@ -179,8 +179,8 @@ def test_results_at_a_glance_add_up_to_the_summary(tiny_run):
     assert report.index("## Experiment 3's validity check") < report.index("## Results at a glance")
     glance = report[report.index("## Results at a glance"):report.index("## Summary")]
     rows = [r.split("|")[1:-1] for r in glance.splitlines() if r.startswith("| ") and "Domain" not in r]
-    assert len(rows) == 6  # 2 domains x 3 experiments
-    for label, domain in (("CartPole", "cartpole"), ("Mars Path Planning", "mars")):
+    assert len(rows) == 3 * len(DOMAINS)  # a row per domain and experiment
+    for label, domain in ((get_domain(d).label, d) for d in DOMAINS):
         mine = [r for r in rows if r[0].strip() == label]
         valid = all(c["valid"] for c in results["experiment3_validity"][domain].values())
         counted = [r for r in mine if r[2].strip() != "invalid"]
@@ -319,32 +319,32 @@ def test_cache_resumes_with_identical_results(benchmark, tiny_run, tmp_path, mon
     benchmark.main(["--out", str(tmp_path / "a"), "--cache", str(cache), *TINY])
     expected = (tiny_run / "results.json").read_bytes()
     assert (tmp_path / "a" / "results.json").read_bytes() == expected
-    # CartPole: 4 methods + 7 x 4 CQL (4 methods, the true reward, its negation and DROID's
-    # Q-implied reward) + 2 reference rows; Mars (2 planners): 10 methods + 7 x 2 CQL + 2 reference
-    # rows
-    assert calls == {"methods": 14, "cql": 42}
+    # CartPole and Lunar Lander, each: 4 methods + 7 x 4 CQL (4 methods, the true reward, its
+    # negation and DROID's Q-implied reward) + 2 reference rows; Mars (2 planners): 10 methods +
+    # 7 x 2 CQL + 2 reference rows
+    assert calls == {"methods": 18, "cql": 70}
     entries = sorted(cache.rglob("*.pt"))
-    assert len(entries) == 60
-    assert len([p for p in entries if p.name.startswith("reference-")]) == 4
+    assert len(entries) == 94
+    assert len([p for p in entries if p.name.startswith("reference-")]) == 6
 
     calls.update(methods=0, cql=0)
     benchmark.main(["--out", str(tmp_path / "b"), "--cache", str(cache), *TINY])
     assert calls == {"methods": 0, "cql": 0}
     assert (tmp_path / "b" / "results.json").read_bytes() == expected
     timings = json.loads((tmp_path / "b" / "timings.json").read_text())
-    assert timings["jobs from the cache"] == 60
+    assert timings["jobs from the cache"] == 94
     report = (tmp_path / "b" / "report.md").read_text()
-    assert "60 jobs were read from the cache" in report
+    assert "94 jobs were read from the cache" in report
     # the jobs' stored times (from the first run) are stated apart from this run's wall time
     wall = f"This run: {timings['total']:.0f} s wall time (sweep (local) {timings['sweep (local)']:.0f} s, "
-    jobs = f"Job time: cartpole {timings['cartpole']:.0f} s, mars {timings['mars']:.0f} s."
+    jobs = ("Job time: " + ", ".join(f"{d} {timings[d]:.0f} s" for d in DOMAINS) + ".")
     assert wall in report and jobs in report
 
     # as if stopped part-way: DROID's Mars model and two of the CQL runs never finished, so no unit
     # finished either (a unit's file is written once its every job is done)
     gone = [p for p in entries if p.parent.parent.name == "mars" and p.name.startswith("method-droid-")]
     gone += [p for p in entries if p.name.startswith("cql-msrd-")][:2]
-    assert len(gone) == 3 and len(list(cache.rglob("unit-*.json.gz"))) == 2
+    assert len(gone) == 3 and len(list(cache.rglob("unit-*.json.gz"))) == len(DOMAINS)
     for p in [*gone, *cache.rglob("unit-*.json.gz")]:
         p.unlink()
     calls.update(methods=0, cql=0)
@@ -697,7 +697,7 @@ def test_results_carry_the_validity_check_and_the_reference_rows(benchmark, tiny
                 assert set(h["gap_closed"]) >= set(PAPER_METHODS)
                 # the floor is uniform: its log-likelihood is -log A exactly
                 if metric == "log_likelihood":
-                    n_actions = 2 if domain == "cartpole" else 4096
+                    n_actions = {"cartpole": 2, "mars": 4096, "lunarlander": 4}[domain]
                     assert h["floor"] == pytest.approx(-np.log(n_actions))
     report = (tiny_run / "report.md").read_text()
     assert report.index("## Experiment 3's validity check") < report.index("## Summary")

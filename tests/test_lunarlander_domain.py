@@ -116,9 +116,12 @@ def test_its_experiment_3_support_is_the_datas_returns_and_the_others_keep_their
 
 @pytest.mark.slow
 def test_every_experiment_runs_on_lunar_lander_through_its_plugin(tmp_path):
+    """The pieces the benchmark's tiny run leaves off (the shaping-invariant recovery, Experiment
+    4) on Lunar Lander alone; its anchors are checked with every default domain's
+    (tests/test_benchmark.py)."""
     argv = ["--out", str(tmp_path), "--domains", "lunarlander", "--seeds", "0", "--no-progress",
             "--lunarlander-iterations", "3", "--lunarlander-cql-iterations", "2",
-            "--permutations", "149", "--anchors"]
+            "--permutations", "149"]
     for key, value in SIZES.items():
         argv += [f"--{key.replace('_', '-')}", str(value)]
     results = main(argv)
