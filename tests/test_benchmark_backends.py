@@ -17,6 +17,7 @@ import pytest
 from test_benchmark import DOMAINS, TINY, load_benchmark
 
 from droid_rl.errors import ConfigError
+from droid_rl.protocol.config import ProtocolConfig
 
 # one Ray at a time (tests/conftest.py); the Ray run compares with this module's local run
 pytestmark = pytest.mark.xdist_group("ray")
@@ -201,3 +202,32 @@ def test_unreachable_address_fails_fast(benchmark, tmp_path):
     pytest.importorskip("ray")
     with pytest.raises(ConfigError, match="no Ray head node answers"):
         benchmark.main(["--out", str(tmp_path), "--backend", "ray", "--address", "127.0.0.1:1", *TINY])
+
+
+@pytest.mark.slow
+def test_the_ray_bar_fetches_each_result_once_and_stops_at_a_failed_task():
+    """The driver's bar fetches every task's result as it finishes (the sweep reads those, not a
+    second copy); at a failed task it stops waiting for the rest, so a sweep raises the error
+    without waiting for the tasks still running."""
+    ray = pytest.importorskip("ray")
+    from droid_rl.protocol.backends import _gather_with_progress
+
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        @ray.remote
+        def job(value, wait=0.0, fail=False):
+            import time
+
+            time.sleep(wait)
+            if fail:
+                raise ValueError("job failed")
+            return value
+
+        quick, failing, slow = job.remote(1), job.remote(2, wait=1.0, fail=True), job.remote(3, wait=120.0)
+        fetched = _gather_with_progress([quick, failing, slow], ProtocolConfig(no_progress=True))
+        assert fetched == {quick: 1}  # the slow task still runs: the gather did not wait for it
+        with pytest.raises(ValueError, match="job failed"):
+            ray.get(failing)
+        assert _gather_with_progress([quick], ProtocolConfig(no_progress=True)) == {quick: 1}
+    finally:
+        ray.shutdown()

@@ -203,7 +203,7 @@ def test_cql_runs_inside_torchrl_trainer_with_target_updates():
 def test_scale_rewards_divides_by_the_largest_magnitude():
     """scale_rewards: rewards into [-1, 1] by one positive factor (signs and ratios kept), a zero
     reward left as it is, the input untouched, and non-finite rewards refused."""
-    
+
     from droid_rl.data import scale_rewards
     from droid_rl.errors import DroidInputError
 

@@ -263,14 +263,19 @@ def run_ray(units: list[Unit], config: ProtocolConfig) -> list[UnitOutput]:
                       for spec in unit.adapt_specs()],
                     *[task.remote(spec, config, data) for spec in unit.exp4_reference_specs()]]
             submitted.append((unit, data, methods, cqls, references, recoveries, exp4))
-        _show_ray_progress([ref for entry in submitted for refs in entry[1:]
-                            for ref in (refs if isinstance(refs, list) else [refs])], config)
+        fetched = _gather_with_progress(
+            [ref for _, data, *lists in submitted for ref in [data, *(r for refs in lists for r in refs)]],
+            config,
+        )
+
+        def get(refs: list) -> list:  # what the bar fetched; ray.get raises a failed task's error
+            return [fetched[r] if r in fetched else ray.get(r) for r in refs]
+
         outputs, rows = [], []
         for unit, data, methods, cqls, references, recoveries, exp4 in submitted:
-            data, methods = ray.get(data), ray.get(methods)
-            cqls = [out for group in ray.get(cqls) for out in group]
-            references, recoveries = ray.get(references), ray.get(recoveries)
-            exp4 = ray.get(exp4)
+            (data,), methods = get([data]), get(methods)
+            cqls = [out for group in get(cqls) for out in group]
+            references, recoveries, exp4 = get(references), get(recoveries), get(exp4)
             outputs.append(assemble(unit, data, methods, cqls, references, recoveries, exp4))
             specs = [
                 JobSpec("prepare", unit.domain, unit.seed),
@@ -289,18 +294,20 @@ def run_ray(units: list[Unit], config: ProtocolConfig) -> list[UnitOutput]:
             ray.shutdown()
 
 
-def _show_ray_progress(refs: list, config: ProtocolConfig) -> None:
-    """Wait for every submitted Ray task with one bar of finished tasks out of all (a stacked CQL
-    group is one task), its rate and the time left: the workers themselves draw no bars. Returns
-    when all have finished or one has failed (the caller's ``ray.get`` raises its error)."""
+def _gather_with_progress(refs: list, config: ProtocolConfig) -> dict:
+    """Every submitted Ray task's result, fetched as it finishes, with one bar of finished tasks
+    out of all (a stacked CQL group is one task), its rate and the time left: the workers
+    themselves draw no bars. Stops at the first failed task, whose error the caller's ``ray.get``
+    then raises; returns ``{ref: result}`` of those fetched."""
     import ray
 
-    pending = list(refs)
+    fetched, pending = {}, list(refs)
     with tqdm(total=len(pending), desc="ray: jobs", unit="job", disable=config.no_progress) as bar:
         while pending:
-            done, pending = ray.wait(pending, num_returns=1)
-            bar.update(len(done))
+            (ref,), pending = ray.wait(pending, num_returns=1)
+            bar.update()
             try:
-                ray.get(done)
+                fetched[ref] = ray.get(ref)
             except ray.exceptions.RayError:  # a task's error, or a worker lost
-                return
+                break
+    return fetched
